@@ -1,1 +1,8 @@
+//! What every psqd process needs: seeding, the environment spec, and (as they land) the
+//! model, the priority math and the wire types.
+
 pub mod rng;
+pub mod spec;
+
+pub use rng::Rng;
+pub use spec::EnvSpec;

@@ -1,0 +1,1 @@
+//! psqd-learner (being written in this session).

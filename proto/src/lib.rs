@@ -1,0 +1,1 @@
+//! psqd-proto (being written in this session).

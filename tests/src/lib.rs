@@ -1,0 +1,1 @@
+//! psqd-tests (being written in this session).

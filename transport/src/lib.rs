@@ -1,0 +1,1 @@
+//! psqd-transport (being written in this session).
