@@ -3,6 +3,8 @@
 
 pub mod rng;
 pub mod spec;
+pub mod wire;
 
 pub use rng::Rng;
 pub use spec::EnvSpec;
+pub use wire::{Transition, WireDims};

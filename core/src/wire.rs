@@ -1,0 +1,649 @@
+//! The transition record actors send to the learner, in two encodings:
+//!
+//! - [`Transition`]: a fixed-size `#[repr(C)]` record that lives directly in iceoryx2 shared
+//!   memory (zero copy). Its arrays have room for [`MAX_OBS_DIM`] / [`MAX_ACTION_DIM`] /
+//!   [`MAX_SUBTASKS`]; the run's actual dimensions ([`WireDims`]) are stored in every record and
+//!   fixed per run, and every slot past them is zero, so a record's bytes are fully determined
+//!   by its contents (no uninitialised or stale bytes, no implicit padding).
+//! - the *packed* encoding ([`encode_packed`] / [`decode_packed`]): the used fields only,
+//!   little-endian, for gRPC across hosts (layout described in `proto/psqd/v1/transport.proto`).
+//!
+//! [`Transition::validate`] is the single check both transports run before anything is ingested.
+
+use crate::EnvSpec;
+
+/// Largest observation the shared-memory record holds (planar arm: 6).
+pub const MAX_OBS_DIM: usize = 8;
+/// Largest action the shared-memory record holds (planar arm: 3).
+pub const MAX_ACTION_DIM: usize = 4;
+/// Most subtasks (reward and terminal vector length) a record holds (point-nav: 3).
+pub const MAX_SUBTASKS: usize = 4;
+/// Version of the packed encoding (`TransitionLayout.layout_version`).
+pub const PACKED_LAYOUT_VERSION: u32 = 1;
+/// Bit of the packed `flags` byte that carries `truncated`; bits `0..n_subtasks` are terminals.
+const TRUNCATED_BIT: u8 = 1 << 7;
+
+/// Why a record or a packed batch was rejected; carries the offending value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WireError {
+    #[error("{what} {value} exceeds the wire maximum {max}")]
+    DimTooLarge {
+        what: &'static str,
+        value: usize,
+        max: usize,
+    },
+    #[error("{what} is {found}, the run expects {expected}")]
+    DimMismatch {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    #[error("non-finite {field}[{index}] = {value}")]
+    NonFinite {
+        field: &'static str,
+        index: usize,
+        value: f32,
+    },
+    #[error("{field} flag is {value}, expected 0 or 1")]
+    BadFlag { field: &'static str, value: u8 },
+    #[error("unused slot {field}[{index}] is not zero")]
+    UnusedNotZero { field: &'static str, index: usize },
+    #[error("slice of {found} values given for {field}, the run expects {expected}")]
+    SliceLen {
+        field: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    #[error("unknown packed layout version {0}")]
+    UnknownLayout(u32),
+    #[error("record_bytes is {found}, the dimensions give {expected}")]
+    RecordBytes { expected: usize, found: usize },
+    #[error("batch holds {found} bytes, {count} records need {expected}")]
+    Truncated {
+        count: usize,
+        expected: usize,
+        found: usize,
+    },
+    #[error("packed flags byte {0:#04x} sets bits beyond the subtasks")]
+    BadPackedFlags(u8),
+}
+
+/// The per-run dimensions of every transition; checked on connect and on every record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct WireDims {
+    obs_dim: u8,
+    action_dim: u8,
+    n_subtasks: u8,
+}
+
+impl WireDims {
+    /// Dimensions that fit the fixed-size record, or which one does not.
+    pub fn new(obs_dim: usize, action_dim: usize, n_subtasks: usize) -> Result<Self, WireError> {
+        let check = |what, value: usize, max: usize| {
+            if value == 0 || value > max {
+                Err(WireError::DimTooLarge { what, value, max })
+            } else {
+                Ok(value as u8)
+            }
+        };
+        Ok(Self {
+            obs_dim: check("obs_dim", obs_dim, MAX_OBS_DIM)?,
+            action_dim: check("action_dim", action_dim, MAX_ACTION_DIM)?,
+            n_subtasks: check("n_subtasks", n_subtasks, MAX_SUBTASKS)?,
+        })
+    }
+
+    /// The dimensions of an environment's transitions.
+    pub fn from_spec(spec: &EnvSpec) -> Result<Self, WireError> {
+        Self::new(spec.obs_dim, spec.action_dim, spec.n_subtasks())
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim as usize
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.action_dim as usize
+    }
+
+    pub fn n_subtasks(&self) -> usize {
+        self.n_subtasks as usize
+    }
+
+    /// Bytes of one record in the packed encoding.
+    pub fn packed_record_bytes(&self) -> usize {
+        4 * (2 * self.obs_dim() + self.action_dim() + self.n_subtasks()) + PACKED_TAIL_BYTES
+    }
+
+    /// Errors unless `other` equals these dimensions (naming the first field that differs).
+    pub fn expect_equal(&self, other: &WireDims) -> Result<(), WireError> {
+        let pairs = [
+            ("obs_dim", self.obs_dim(), other.obs_dim()),
+            ("action_dim", self.action_dim(), other.action_dim()),
+            ("n_subtasks", self.n_subtasks(), other.n_subtasks()),
+        ];
+        for (what, expected, found) in pairs {
+            if expected != found {
+                return Err(WireError::DimMismatch {
+                    what,
+                    expected,
+                    found,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// episode_id + weights_version + actor_id + step + flags.
+const PACKED_TAIL_BYTES: usize = 8 + 8 + 4 + 4 + 1;
+
+/// One environment step as it travels through shared memory: 128 bytes, two cache lines,
+/// every byte a field (see the layout assertions below).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition {
+    pub obs: [f32; MAX_OBS_DIM],
+    pub next_obs: [f32; MAX_OBS_DIM],
+    pub action: [f32; MAX_ACTION_DIM],
+    /// The whole reward vector, index = subtask in priority order.
+    pub rewards: [f32; MAX_SUBTASKS],
+    pub episode_id: u64,
+    /// Version of the weights snapshot the actor acted with.
+    pub weights_version: u64,
+    pub actor_id: u32,
+    /// Step index within the episode.
+    pub step: u32,
+    /// Per-subtask terminal flags (0 or 1). Truncation is *not* a terminal.
+    pub terminals: [u8; MAX_SUBTASKS],
+    /// 1 when the episode was cut at the horizon (bootstrap through it), else 0.
+    pub truncated: u8,
+    pub obs_dim: u8,
+    pub action_dim: u8,
+    pub n_subtasks: u8,
+}
+
+// The record is shared between processes byte for byte: pin its size and every offset, so a
+// field added or reordered without thought fails to compile instead of corrupting a run.
+const _: () = {
+    use core::mem::{align_of, offset_of, size_of};
+    assert!(size_of::<Transition>() == 128);
+    assert!(align_of::<Transition>() == 8);
+    assert!(offset_of!(Transition, next_obs) == 32);
+    assert!(offset_of!(Transition, action) == 64);
+    assert!(offset_of!(Transition, rewards) == 80);
+    assert!(offset_of!(Transition, episode_id) == 96);
+    assert!(offset_of!(Transition, weights_version) == 104);
+    assert!(offset_of!(Transition, actor_id) == 112);
+    assert!(offset_of!(Transition, step) == 116);
+    assert!(offset_of!(Transition, terminals) == 120);
+    assert!(offset_of!(Transition, truncated) == 124);
+    assert!(offset_of!(Transition, obs_dim) == 125);
+    assert!(offset_of!(Transition, action_dim) == 126);
+    assert!(offset_of!(Transition, n_subtasks) == 127);
+};
+
+// SAFETY: `Transition` is `#[repr(C)]`, holds only plain numbers in fixed-size arrays (no
+// pointers, no references, no heap data, no process-local handles), and has no implicit padding
+// (asserted above), so it is valid to share between processes by copying its bytes.
+unsafe impl iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend for Transition {
+    // SAFETY: the name identifies this exact layout; bump it with any layout change, so
+    // processes built from different versions refuse to connect instead of misreading data.
+    unsafe fn type_name() -> &'static str {
+        "psqd.Transition.v1"
+    }
+}
+
+/// The fields of a transition as slices of the run's dimensions, for [`Transition::new`].
+#[derive(Debug, Clone, Copy)]
+pub struct TransitionParts<'a> {
+    pub obs: &'a [f32],
+    pub next_obs: &'a [f32],
+    pub action: &'a [f32],
+    pub rewards: &'a [f32],
+    pub terminals: &'a [bool],
+    pub truncated: bool,
+    pub actor_id: u32,
+    pub episode_id: u64,
+    pub step: u32,
+    pub weights_version: u64,
+}
+
+impl Transition {
+    /// A record of the given dimensions with every value zero.
+    pub fn zeroed(dims: WireDims) -> Self {
+        Self {
+            obs: [0.0; MAX_OBS_DIM],
+            next_obs: [0.0; MAX_OBS_DIM],
+            action: [0.0; MAX_ACTION_DIM],
+            rewards: [0.0; MAX_SUBTASKS],
+            episode_id: 0,
+            weights_version: 0,
+            actor_id: 0,
+            step: 0,
+            terminals: [0; MAX_SUBTASKS],
+            truncated: 0,
+            obs_dim: dims.obs_dim,
+            action_dim: dims.action_dim,
+            n_subtasks: dims.n_subtasks,
+        }
+    }
+
+    /// Builds a record, checking every slice length against `dims` and every value is finite.
+    pub fn new(dims: WireDims, parts: TransitionParts<'_>) -> Result<Self, WireError> {
+        let mut t = Self::zeroed(dims);
+        copy_exact("obs", &mut t.obs[..dims.obs_dim()], parts.obs)?;
+        copy_exact("next_obs", &mut t.next_obs[..dims.obs_dim()], parts.next_obs)?;
+        copy_exact("action", &mut t.action[..dims.action_dim()], parts.action)?;
+        copy_exact("rewards", &mut t.rewards[..dims.n_subtasks()], parts.rewards)?;
+        if parts.terminals.len() != dims.n_subtasks() {
+            return Err(WireError::SliceLen {
+                field: "terminals",
+                expected: dims.n_subtasks(),
+                found: parts.terminals.len(),
+            });
+        }
+        for (slot, &done) in t.terminals.iter_mut().zip(parts.terminals) {
+            *slot = u8::from(done);
+        }
+        t.truncated = u8::from(parts.truncated);
+        t.actor_id = parts.actor_id;
+        t.episode_id = parts.episode_id;
+        t.step = parts.step;
+        t.weights_version = parts.weights_version;
+        t.validate(dims)?;
+        Ok(t)
+    }
+
+    /// The dimensions this record claims (not yet checked against anything).
+    pub fn dims(&self) -> Result<WireDims, WireError> {
+        WireDims::new(
+            self.obs_dim as usize,
+            self.action_dim as usize,
+            self.n_subtasks as usize,
+        )
+    }
+
+    pub fn obs(&self) -> &[f32] {
+        &self.obs[..self.obs_dim as usize]
+    }
+
+    pub fn next_obs(&self) -> &[f32] {
+        &self.next_obs[..self.obs_dim as usize]
+    }
+
+    pub fn action(&self) -> &[f32] {
+        &self.action[..self.action_dim as usize]
+    }
+
+    pub fn rewards(&self) -> &[f32] {
+        &self.rewards[..self.n_subtasks as usize]
+    }
+
+    /// Terminal flag of subtask `i` (priority index).
+    pub fn terminal(&self, i: usize) -> bool {
+        self.terminals[i] != 0
+    }
+
+    /// The one check every received record passes before it is ingested: the run's
+    /// dimensions, finite values in used slots, zero in unused slots, flags 0 or 1.
+    pub fn validate(&self, dims: WireDims) -> Result<(), WireError> {
+        dims.expect_equal(&self.dims()?)?;
+        check_floats("obs", &self.obs, dims.obs_dim())?;
+        check_floats("next_obs", &self.next_obs, dims.obs_dim())?;
+        check_floats("action", &self.action, dims.action_dim())?;
+        check_floats("rewards", &self.rewards, dims.n_subtasks())?;
+        for (index, &flag) in self.terminals.iter().enumerate() {
+            if index >= dims.n_subtasks() && flag != 0 {
+                return Err(WireError::UnusedNotZero {
+                    field: "terminals",
+                    index,
+                });
+            }
+            if flag > 1 {
+                return Err(WireError::BadFlag {
+                    field: "terminals",
+                    value: flag,
+                });
+            }
+        }
+        if self.truncated > 1 {
+            return Err(WireError::BadFlag {
+                field: "truncated",
+                value: self.truncated,
+            });
+        }
+        Ok(())
+    }
+}
+
+fn copy_exact(field: &'static str, dst: &mut [f32], src: &[f32]) -> Result<(), WireError> {
+    if dst.len() != src.len() {
+        return Err(WireError::SliceLen {
+            field,
+            expected: dst.len(),
+            found: src.len(),
+        });
+    }
+    dst.copy_from_slice(src);
+    Ok(())
+}
+
+fn check_floats(field: &'static str, values: &[f32], used: usize) -> Result<(), WireError> {
+    for (index, &value) in values.iter().enumerate() {
+        if index < used {
+            if !value.is_finite() {
+                return Err(WireError::NonFinite {
+                    field,
+                    index,
+                    value,
+                });
+            }
+        } else if value.to_bits() != 0 {
+            return Err(WireError::UnusedNotZero { field, index });
+        }
+    }
+    Ok(())
+}
+
+/// Appends `records` in the packed encoding (used fields only, little-endian) to `out`.
+/// The caller has validated them against `dims`.
+pub fn encode_packed(dims: WireDims, records: &[Transition], out: &mut Vec<u8>) {
+    out.reserve(records.len() * dims.packed_record_bytes());
+    for t in records {
+        debug_assert_eq!(t.dims().ok(), Some(dims));
+        for v in t.obs().iter().chain(t.next_obs()).chain(t.action()) {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in t.rewards() {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&t.episode_id.to_le_bytes());
+        out.extend_from_slice(&t.weights_version.to_le_bytes());
+        out.extend_from_slice(&t.actor_id.to_le_bytes());
+        out.extend_from_slice(&t.step.to_le_bytes());
+        let mut flags = 0u8;
+        for i in 0..dims.n_subtasks() {
+            flags |= t.terminals[i] << i;
+        }
+        if t.truncated != 0 {
+            flags |= TRUNCATED_BIT;
+        }
+        out.push(flags);
+    }
+}
+
+/// Decodes `count` packed records into `out` and validates each; on any error `out` is left
+/// exactly as it was (nothing from a bad batch is ingested).
+pub fn decode_packed(
+    dims: WireDims,
+    record_bytes: usize,
+    count: usize,
+    bytes: &[u8],
+    out: &mut Vec<Transition>,
+) -> Result<(), WireError> {
+    let expected_record = dims.packed_record_bytes();
+    if record_bytes != expected_record {
+        return Err(WireError::RecordBytes {
+            expected: expected_record,
+            found: record_bytes,
+        });
+    }
+    let expected = count.saturating_mul(record_bytes);
+    if bytes.len() != expected {
+        return Err(WireError::Truncated {
+            count,
+            expected,
+            found: bytes.len(),
+        });
+    }
+    let start = out.len();
+    out.reserve(count);
+    let result = (|| {
+        for chunk in bytes.chunks_exact(record_bytes) {
+            let t = decode_one(dims, chunk)?;
+            t.validate(dims)?;
+            out.push(t);
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        out.truncate(start);
+    }
+    result
+}
+
+fn decode_one(dims: WireDims, chunk: &[u8]) -> Result<Transition, WireError> {
+    let mut reader = LeReader { bytes: chunk };
+    let mut t = Transition::zeroed(dims);
+    for v in &mut t.obs[..dims.obs_dim()] {
+        *v = reader.f32();
+    }
+    for v in &mut t.next_obs[..dims.obs_dim()] {
+        *v = reader.f32();
+    }
+    for v in &mut t.action[..dims.action_dim()] {
+        *v = reader.f32();
+    }
+    for v in &mut t.rewards[..dims.n_subtasks()] {
+        *v = reader.f32();
+    }
+    t.episode_id = u64::from_le_bytes(reader.take());
+    t.weights_version = u64::from_le_bytes(reader.take());
+    t.actor_id = u32::from_le_bytes(reader.take());
+    t.step = u32::from_le_bytes(reader.take());
+    let [flags] = reader.take::<1>();
+    let terminal_mask = (1u8 << dims.n_subtasks()) - 1;
+    if flags & !(terminal_mask | TRUNCATED_BIT) != 0 {
+        return Err(WireError::BadPackedFlags(flags));
+    }
+    for i in 0..dims.n_subtasks() {
+        t.terminals[i] = (flags >> i) & 1;
+    }
+    t.truncated = u8::from(flags & TRUNCATED_BIT != 0);
+    Ok(t)
+}
+
+/// Reads fixed-size little-endian values from a chunk whose length was checked up front.
+struct LeReader<'a> {
+    bytes: &'a [u8],
+}
+
+impl LeReader<'_> {
+    fn take<const N: usize>(&mut self) -> [u8; N] {
+        let (head, rest) = self.bytes.split_at(N);
+        self.bytes = rest;
+        let mut out = [0u8; N];
+        out.copy_from_slice(head);
+        out
+    }
+
+    fn f32(&mut self) -> f32 {
+        f32::from_le_bytes(self.take())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn dims() -> WireDims {
+        WireDims::new(2, 2, 3).unwrap()
+    }
+
+    fn sample(step: u32) -> Transition {
+        Transition::new(
+            dims(),
+            TransitionParts {
+                obs: &[1.0, -2.0],
+                next_obs: &[1.5, -1.0],
+                action: &[0.5, 0.25],
+                rewards: &[-1.0, 0.0, -0.5],
+                terminals: &[true, false, false],
+                truncated: step % 2 == 0,
+                actor_id: 7,
+                episode_id: 42,
+                step,
+                weights_version: 9,
+            },
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn dims_past_the_record_capacity_are_rejected() {
+        assert_eq!(
+            WireDims::new(MAX_OBS_DIM + 1, 2, 3),
+            Err(WireError::DimTooLarge {
+                what: "obs_dim",
+                value: MAX_OBS_DIM + 1,
+                max: MAX_OBS_DIM
+            })
+        );
+        assert!(WireDims::new(2, 0, 3).is_err());
+    }
+
+    #[test]
+    fn point_nav_spec_gives_its_dims() {
+        let spec = EnvSpec {
+            name: "point-nav".into(),
+            obs_dim: 2,
+            action_dim: 2,
+            subtasks: vec!["obstacle".into(), "top_reach".into(), "side_reach".into()],
+            horizon: 101,
+        };
+        assert_eq!(WireDims::from_spec(&spec).unwrap(), dims());
+        // 4 * (2 + 2 + 2 + 3) + 25
+        assert_eq!(dims().packed_record_bytes(), 61);
+    }
+
+    #[test]
+    fn new_rejects_wrong_slice_lengths_and_non_finite_values() {
+        let mut parts = TransitionParts {
+            obs: &[1.0, 2.0, 3.0],
+            next_obs: &[0.0, 0.0],
+            action: &[0.0, 0.0],
+            rewards: &[0.0; 3],
+            terminals: &[false; 3],
+            truncated: false,
+            actor_id: 0,
+            episode_id: 0,
+            step: 0,
+            weights_version: 0,
+        };
+        assert_eq!(
+            Transition::new(dims(), parts),
+            Err(WireError::SliceLen {
+                field: "obs",
+                expected: 2,
+                found: 3
+            })
+        );
+        parts.obs = &[0.0, f32::NAN];
+        assert!(matches!(
+            Transition::new(dims(), parts),
+            Err(WireError::NonFinite {
+                field: "obs",
+                index: 1,
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn validate_catches_garbage_in_unused_slots_and_bad_flags() {
+        let mut t = sample(0);
+        t.obs[MAX_OBS_DIM - 1] = 1.0;
+        assert_eq!(
+            t.validate(dims()),
+            Err(WireError::UnusedNotZero {
+                field: "obs",
+                index: MAX_OBS_DIM - 1
+            })
+        );
+        let mut t = sample(0);
+        t.truncated = 2;
+        assert!(matches!(t.validate(dims()), Err(WireError::BadFlag { .. })));
+        let mut t = sample(0);
+        t.rewards[1] = f32::INFINITY;
+        assert!(t.validate(dims()).is_err());
+        let t = sample(0);
+        assert!(matches!(
+            t.validate(WireDims::new(3, 2, 3).unwrap()),
+            Err(WireError::DimMismatch {
+                what: "obs_dim",
+                expected: 3,
+                found: 2
+            })
+        ));
+    }
+
+    #[test]
+    fn packed_roundtrip_is_exact() {
+        let records: Vec<_> = (0..5).map(sample).collect();
+        let mut bytes = Vec::new();
+        encode_packed(dims(), &records, &mut bytes);
+        assert_eq!(bytes.len(), 5 * 61);
+        let mut out = Vec::new();
+        decode_packed(dims(), 61, 5, &bytes, &mut out).unwrap();
+        assert_eq!(out, records);
+    }
+
+    #[test]
+    fn truncated_or_corrupt_packed_batches_ingest_nothing() {
+        let records: Vec<_> = (0..3).map(sample).collect();
+        let mut bytes = Vec::new();
+        encode_packed(dims(), &records, &mut bytes);
+        let mut out = vec![sample(99)];
+        assert_eq!(
+            decode_packed(dims(), 61, 3, &bytes[..bytes.len() - 1], &mut out),
+            Err(WireError::Truncated {
+                count: 3,
+                expected: 183,
+                found: 182
+            })
+        );
+        assert_eq!(
+            decode_packed(dims(), 60, 3, &bytes, &mut out),
+            Err(WireError::RecordBytes {
+                expected: 61,
+                found: 60
+            })
+        );
+        // A NaN in the last record's reward: the first two must not stay in `out`.
+        let nan_at = 2 * 61 + 4 * 6;
+        bytes[nan_at..nan_at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        assert!(decode_packed(dims(), 61, 3, &bytes, &mut out).is_err());
+        assert_eq!(out, vec![sample(99)]);
+    }
+
+    proptest! {
+        #[test]
+        fn packed_roundtrip_any_finite_values(
+            vals in proptest::collection::vec(-1e6f32..1e6, 9),
+            flags in 0u8..8,
+            truncated: bool,
+            episode_id: u64,
+            step: u32,
+        ) {
+            let t = Transition::new(dims(), TransitionParts {
+                obs: &vals[0..2],
+                next_obs: &vals[2..4],
+                action: &vals[4..6],
+                rewards: &vals[6..9],
+                terminals: &[flags & 1 != 0, flags & 2 != 0, flags & 4 != 0],
+                truncated,
+                actor_id: 1,
+                episode_id,
+                step,
+                weights_version: 3,
+            }).unwrap();
+            let mut bytes = Vec::new();
+            encode_packed(dims(), &[t], &mut bytes);
+            let mut out = Vec::new();
+            decode_packed(dims(), 61, 1, &bytes, &mut out).unwrap();
+            prop_assert_eq!(out, vec![t]);
+        }
+    }
+}
