@@ -1,6 +1,8 @@
 //! What every psqd process needs: seeding, the environment spec, and (as they land) the
 //! model, the priority math and the wire types.
 
+pub mod nn;
+pub mod priority;
 pub mod rng;
 pub mod spec;
 pub mod wire;

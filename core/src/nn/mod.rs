@@ -1,0 +1,10 @@
+//! The numeric core: an f32 MLP over sgemm, a fast `tanh`, and Adam.
+
+pub mod adam;
+mod gemm;
+pub mod mlp;
+pub mod tanh;
+
+pub use adam::{Adam, AdamConfig};
+pub use mlp::{Activation, Mlp, MlpCache, MlpError, MlpSpec};
+pub use tanh::{tanh_f32, tanh_inplace};

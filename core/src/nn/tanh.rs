@@ -1,0 +1,106 @@
+//! A vectorisable `tanh` for f32 (DESIGN.md §8: scalar `tanhf` costs ~20 ns and dominated
+//! every framework on this machine).
+//!
+//! The rational approximation `x·P(x²)/Q(x²)` on `[−7.9988, 7.9988]` (outside it `tanh` is ±1
+//! to f32 precision) is the one Eigen and XNNPACK use; its maximum absolute error against the
+//! float64 `tanh` is a few 1e-7 (tested below). It has no branches, so LLVM vectorises the loop;
+//! on x86-64 an AVX2+FMA copy is selected at run time.
+
+const CLAMP: f32 = 7.998_811_7;
+const A1: f32 = 4.893_524_5e-3;
+const A3: f32 = 6.372_619_3e-4;
+const A5: f32 = 1.485_722_4e-5;
+const A7: f32 = 5.122_297e-8;
+const A9: f32 = -8.604_672e-11;
+const A11: f32 = 2.000_188e-13;
+const A13: f32 = -2.760_768_5e-16;
+const B0: f32 = 4.893_525e-3;
+const B2: f32 = 2.268_434_6e-3;
+const B4: f32 = 1.185_347e-4;
+const B6: f32 = 1.198_258_4e-6;
+
+/// `tanh(x)` by the rational approximation (NaN in, NaN out).
+#[inline(always)]
+pub fn tanh_f32(x: f32) -> f32 {
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = x2.mul_add(A13, A11);
+    p = x2.mul_add(p, A9);
+    p = x2.mul_add(p, A7);
+    p = x2.mul_add(p, A5);
+    p = x2.mul_add(p, A3);
+    p = x2.mul_add(p, A1);
+    p *= x;
+    let mut q = x2.mul_add(B6, B4);
+    q = x2.mul_add(q, B2);
+    q = x2.mul_add(q, B0);
+    p / q
+}
+
+#[inline(always)]
+fn tanh_loop(xs: &mut [f32]) {
+    for x in xs {
+        *x = tanh_f32(*x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn tanh_loop_avx2(xs: &mut [f32]) {
+    tanh_loop(xs)
+}
+
+/// Applies `tanh` to every element in place.
+pub fn tanh_inplace(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { tanh_loop_avx2(xs) };
+            return;
+        }
+    }
+    tanh_loop(xs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn max_error_against_f64_tanh_is_below_5e7() {
+        let mut worst = 0.0f64;
+        let n = 400_000;
+        let mut xs: Vec<f32> = (0..=n)
+            .map(|i| -10.0 + 20.0 * i as f32 / n as f32)
+            .collect();
+        xs.extend([
+            0.0,
+            -0.0,
+            1e-30,
+            -1e-30,
+            1e-4,
+            50.0,
+            -50.0,
+            f32::MAX,
+            f32::MIN,
+        ]);
+        let reference: Vec<f64> = xs.iter().map(|&x| (x as f64).tanh()).collect();
+        tanh_inplace(&mut xs);
+        for (y, r) in xs.iter().zip(&reference) {
+            worst = worst.max((*y as f64 - r).abs());
+            assert!(y.abs() <= 1.0, "tanh out of range: {y}");
+        }
+        assert!(worst < 5e-7, "max abs error {worst:e}");
+    }
+
+    #[test]
+    fn odd_and_nan_preserving() {
+        for x in [0.1f32, 0.7, 2.5, 6.0] {
+            assert_eq!(tanh_f32(-x), -tanh_f32(x));
+        }
+        let mut v = [f32::NAN];
+        tanh_inplace(&mut v);
+        assert!(v[0].is_nan());
+    }
+}
