@@ -2,9 +2,11 @@
 //! model, the priority math and the wire types.
 
 pub mod nn;
+pub mod policy;
 pub mod priority;
 pub mod rng;
 pub mod spec;
+pub mod weights;
 pub mod wire;
 
 pub use rng::Rng;

@@ -1,0 +1,406 @@
+//! Acting with PSQD's arbiter (DESIGN.md §1), in `core` so that actors can run the policy
+//! without linking the learner.
+//!
+//! A policy holds one soft Q-net per priority level (`qs[0]` = highest priority), the slack
+//! `ε_i` of every constraint level, and the proposal mechanism:
+//! - **grid** (importance sampling): a 20×20 grid over `[−1,1]²` with fresh N(0, σ²) jitter per
+//!   call; the arbiter's categorical over its points;
+//! - **ASVGD**: one sampler net per level, `a = tanh(f_φ(s, ζ))`; N candidates from each with the
+//!   same ζ, resampled by the arbiter weights.
+//!
+//! With one level the policy is that subtask's plain Boltzmann policy `π(a|s) ∝ exp Q(s,a)`
+//! (pre-training exploration).
+
+use crate::Rng;
+use crate::nn::{Mlp, MlpCache};
+use crate::priority::{masked_log_weights, priority_mask, sample_log_categorical};
+use serde::{Deserialize, Serialize};
+
+/// The jittered uniform grid of candidate actions (2-D actions only).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GridSpec {
+    /// Points per side (20 → 400 candidates).
+    pub side: usize,
+    /// Standard deviation of the fresh Gaussian jitter added to every point on every call.
+    pub jitter_std: f32,
+}
+
+impl Default for GridSpec {
+    fn default() -> Self {
+        Self {
+            side: 20,
+            jitter_std: 0.1,
+        }
+    }
+}
+
+impl GridSpec {
+    /// Number of candidates.
+    pub fn len(&self) -> usize {
+        self.side * self.side
+    }
+    pub fn is_empty(&self) -> bool {
+        self.side == 0
+    }
+
+    /// Writes `side²` jittered points (`K × 2`, row-major) into `out`.
+    pub fn fill(&self, rng: &mut Rng, out: &mut [f32]) {
+        debug_assert_eq!(out.len(), 2 * self.len());
+        let step = if self.side > 1 {
+            2.0 / (self.side - 1) as f32
+        } else {
+            0.0
+        };
+        let mut k = 0;
+        for i in 0..self.side {
+            for j in 0..self.side {
+                out[k] = -1.0 + step * i as f32 + self.jitter_std * rng.normal_f32();
+                out[k + 1] = -1.0 + step * j as f32 + self.jitter_std * rng.normal_f32();
+                k += 2;
+            }
+        }
+    }
+}
+
+/// Errors building a policy from outside nets.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PolicyError {
+    #[error("a policy needs at least one q-net")]
+    NoNets,
+    #[error("{levels} priority levels need {} slacks, got {got}", levels - 1)]
+    EpsCount { levels: usize, got: usize },
+    #[error("slack {0} is negative or not finite")]
+    BadEps(f32),
+    #[error("q-net {index} takes {got} inputs, expected obs_dim + action_dim = {expected}")]
+    QShape {
+        index: usize,
+        expected: usize,
+        got: usize,
+    },
+    #[error(
+        "sampler net {index} has shape {got_in} → {got_out}, expected {expected_in} → {expected_out}"
+    )]
+    SamplerShape {
+        index: usize,
+        expected_in: usize,
+        expected_out: usize,
+        got_in: usize,
+        got_out: usize,
+    },
+    #[error("{qs} q-nets but {samplers} sampler nets")]
+    SamplerCount { qs: usize, samplers: usize },
+    #[error("the grid sampler needs 2-d actions, got {0}")]
+    GridDims(usize),
+    #[error("observation has {got} values, expected {expected}")]
+    ObsDim { expected: usize, got: usize },
+    #[error("observation contains a non-finite value ({0})")]
+    ObsNotFinite(f32),
+    #[error("need at least one particle")]
+    NoParticles,
+}
+
+/// How candidate actions are proposed.
+#[derive(Debug, Clone)]
+pub enum Proposals {
+    Grid(GridSpec),
+    /// One sampler net per level and the number of particles drawn from each.
+    Asvgd {
+        samplers: Vec<Mlp>,
+        particles: usize,
+    },
+}
+
+/// What one action choice looked like (for logging and tests).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActInfo {
+    /// The state's priority level, 1-based (`n` when every constraint prefix was satisfiable).
+    pub level: usize,
+    /// Index of the chosen candidate.
+    pub candidate: usize,
+}
+
+/// The arbiter policy `π_≻(a|s) ∝ 1[a ∈ ∩A_i(s)]·exp Q_level(s,a)` over proposed candidates.
+#[derive(Debug, Clone)]
+pub struct ArbiterPolicy {
+    qs: Vec<Mlp>,
+    eps: Vec<f32>,
+    obs_dim: usize,
+    action_dim: usize,
+    proposals: Proposals,
+    // Scratch reused between calls.
+    candidates: Vec<f32>,
+    inputs: Vec<f32>,
+    q_values: Vec<Vec<f32>>,
+    allowed: Vec<bool>,
+    logw: Vec<f32>,
+    state_part: Vec<f32>,
+    action_part: Vec<f32>,
+    cache: MlpCache,
+}
+
+impl ArbiterPolicy {
+    /// Builds and checks a policy; `qs[i]` takes `[obs ‖ action]`.
+    pub fn new(
+        qs: Vec<Mlp>,
+        eps: Vec<f32>,
+        obs_dim: usize,
+        action_dim: usize,
+        proposals: Proposals,
+    ) -> Result<Self, PolicyError> {
+        if qs.is_empty() {
+            return Err(PolicyError::NoNets);
+        }
+        if eps.len() + 1 != qs.len() {
+            return Err(PolicyError::EpsCount {
+                levels: qs.len(),
+                got: eps.len(),
+            });
+        }
+        if let Some(&e) = eps.iter().find(|e| !(e.is_finite() && **e >= 0.0)) {
+            return Err(PolicyError::BadEps(e));
+        }
+        for (index, q) in qs.iter().enumerate() {
+            if q.input_dim() != obs_dim + action_dim || q.output_dim() != 1 {
+                return Err(PolicyError::QShape {
+                    index,
+                    expected: obs_dim + action_dim,
+                    got: q.input_dim(),
+                });
+            }
+        }
+        let k = match &proposals {
+            Proposals::Grid(g) => {
+                if action_dim != 2 {
+                    return Err(PolicyError::GridDims(action_dim));
+                }
+                if g.is_empty() {
+                    return Err(PolicyError::NoParticles);
+                }
+                g.len()
+            }
+            Proposals::Asvgd {
+                samplers,
+                particles,
+            } => {
+                if samplers.len() != qs.len() {
+                    return Err(PolicyError::SamplerCount {
+                        qs: qs.len(),
+                        samplers: samplers.len(),
+                    });
+                }
+                if *particles == 0 {
+                    return Err(PolicyError::NoParticles);
+                }
+                for (index, s) in samplers.iter().enumerate() {
+                    if s.input_dim() != obs_dim + action_dim || s.output_dim() != action_dim {
+                        return Err(PolicyError::SamplerShape {
+                            index,
+                            expected_in: obs_dim + action_dim,
+                            expected_out: action_dim,
+                            got_in: s.input_dim(),
+                            got_out: s.output_dim(),
+                        });
+                    }
+                }
+                particles * samplers.len()
+            }
+        };
+        let levels = qs.len();
+        Ok(Self {
+            qs,
+            eps,
+            obs_dim,
+            action_dim,
+            proposals,
+            candidates: vec![0.0; k * action_dim],
+            inputs: Vec::new(),
+            q_values: vec![vec![0.0; k]; levels],
+            allowed: vec![false; k],
+            logw: vec![0.0; k],
+            state_part: Vec::new(),
+            action_part: Vec::new(),
+            cache: MlpCache::default(),
+        })
+    }
+
+    /// Number of priority levels.
+    pub fn levels(&self) -> usize {
+        self.qs.len()
+    }
+
+    /// Candidates of the last call (`K × action_dim`) and their arbiter log-weights.
+    pub fn last_candidates(&self) -> (&[f32], &[f32]) {
+        (&self.candidates, &self.logw)
+    }
+
+    /// Draws an action for `obs` into `action`.
+    pub fn act(
+        &mut self,
+        obs: &[f32],
+        rng: &mut Rng,
+        action: &mut [f32],
+    ) -> Result<ActInfo, PolicyError> {
+        if obs.len() != self.obs_dim {
+            return Err(PolicyError::ObsDim {
+                expected: self.obs_dim,
+                got: obs.len(),
+            });
+        }
+        if let Some(&v) = obs.iter().find(|v| !v.is_finite()) {
+            return Err(PolicyError::ObsNotFinite(v));
+        }
+        let (da, ds) = (self.action_dim, self.obs_dim);
+        let k = self.allowed.len();
+        match &self.proposals {
+            Proposals::Grid(g) => {
+                g.fill(rng, &mut self.candidates);
+                for (q, out) in self.qs.iter().zip(&mut self.q_values) {
+                    let h = q.first_width();
+                    self.state_part.resize(h, 0.0);
+                    self.action_part.resize(k * h, 0.0);
+                    q.state_part(obs, &mut self.state_part);
+                    q.action_part(&self.candidates, k, &mut self.action_part);
+                    out.copy_from_slice(q.forward_split(
+                        &self.state_part,
+                        &self.action_part,
+                        None,
+                        &mut self.cache,
+                    ));
+                }
+            }
+            Proposals::Asvgd {
+                samplers,
+                particles,
+            } => {
+                let n = *particles;
+                // Same ζ for every level's sampler.
+                self.inputs.resize(n * (ds + da), 0.0);
+                for row in self.inputs.chunks_exact_mut(ds + da) {
+                    row[..ds].copy_from_slice(obs);
+                    rng.fill_normal(&mut row[ds..]);
+                }
+                for (l, s) in samplers.iter().enumerate() {
+                    let out = s.forward(&self.inputs, n, &mut self.cache);
+                    let dst = &mut self.candidates[l * n * da..(l + 1) * n * da];
+                    for (d, &o) in dst.iter_mut().zip(out) {
+                        *d = crate::nn::tanh_f32(o);
+                    }
+                }
+                self.inputs.resize(k * (ds + da), 0.0);
+                for (row, a) in self
+                    .inputs
+                    .chunks_exact_mut(ds + da)
+                    .zip(self.candidates.chunks_exact(da))
+                {
+                    row[..ds].copy_from_slice(obs);
+                    row[ds..].copy_from_slice(a);
+                }
+                for (q, out) in self.qs.iter().zip(&mut self.q_values) {
+                    out.copy_from_slice(q.forward(&self.inputs, k, &mut self.cache));
+                }
+            }
+        }
+        let levels = self.qs.len();
+        let cons: Vec<&[f32]> = self.q_values[..levels - 1]
+            .iter()
+            .map(Vec::as_slice)
+            .collect();
+        let m = priority_mask(&cons, &self.eps, &mut self.allowed);
+        masked_log_weights(&self.q_values[m], &self.allowed, &mut self.logw);
+        let j = sample_log_categorical(&self.logw, rng);
+        action.copy_from_slice(&self.candidates[j * da..(j + 1) * da]);
+        Ok(ActInfo {
+            level: m + 1,
+            candidate: j,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{Activation, MlpSpec};
+
+    fn q(seed: u64, input: usize) -> Mlp {
+        let spec = MlpSpec {
+            input_dim: input,
+            hidden: vec![16, 16],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
+        Mlp::new(spec, &mut Rng::new(seed)).unwrap()
+    }
+
+    #[test]
+    fn grid_policy_respects_masks_and_is_deterministic() {
+        let qs = vec![q(1, 4), q(2, 4), q(3, 4)];
+        let mut p = ArbiterPolicy::new(
+            qs.clone(),
+            vec![0.05, 0.05],
+            2,
+            2,
+            Proposals::Grid(GridSpec::default()),
+        )
+        .unwrap();
+        let mut p2 = p.clone();
+        let (mut r1, mut r2) = (Rng::new(7), Rng::new(7));
+        let (mut a1, mut a2) = ([0.0; 2], [0.0; 2]);
+        for t in 0..20 {
+            let obs = [t as f32 * 0.3 - 3.0, 1.0];
+            let info = p.act(&obs, &mut r1, &mut a1).unwrap();
+            p2.act(&obs, &mut r2, &mut a2).unwrap();
+            assert_eq!(a1, a2);
+            assert!(p.allowed[info.candidate]);
+            assert!((2..=3).contains(&info.level));
+            // The chosen candidate is within ε of Q₁'s best over this call's candidates.
+            let best = p.q_values[0]
+                .iter()
+                .copied()
+                .fold(f32::NEG_INFINITY, f32::max);
+            assert!(p.q_values[0][info.candidate] >= best - 0.05);
+        }
+        assert!(matches!(
+            p.act(&[0.0], &mut r1, &mut a1),
+            Err(PolicyError::ObsDim { .. })
+        ));
+        assert!(matches!(
+            p.act(&[f32::NAN, 0.0], &mut r1, &mut a1),
+            Err(PolicyError::ObsNotFinite(_))
+        ));
+        assert!(matches!(
+            ArbiterPolicy::new(qs, vec![0.1], 2, 2, Proposals::Grid(GridSpec::default())),
+            Err(PolicyError::EpsCount { .. })
+        ));
+    }
+
+    #[test]
+    fn asvgd_policy_draws_squashed_candidates() {
+        let (ds, da) = (6, 3);
+        let sampler = |seed| {
+            let spec = MlpSpec {
+                input_dim: ds + da,
+                hidden: vec![8],
+                output_dim: da,
+                activation: Activation::Relu,
+            };
+            Mlp::new(spec, &mut Rng::new(seed)).unwrap()
+        };
+        let mut p = ArbiterPolicy::new(
+            vec![q(1, ds + da), q(2, ds + da)],
+            vec![0.5],
+            ds,
+            da,
+            Proposals::Asvgd {
+                samplers: vec![sampler(5), sampler(6)],
+                particles: 10,
+            },
+        )
+        .unwrap();
+        let mut rng = Rng::new(3);
+        let mut a = [0.0; 3];
+        let info = p.act(&[0.1; 6], &mut rng, &mut a).unwrap();
+        assert!(a.iter().all(|x| x.abs() <= 1.0));
+        assert!(info.candidate < 20 && info.level == 2);
+    }
+}

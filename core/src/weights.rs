@@ -1,0 +1,268 @@
+//! A versioned, self-describing weights format for checkpoints and for the wire.
+//!
+//! ```text
+//! magic "PSQDWTS1" | format u32 | header_len u32 | header (JSON) | params (f32 LE, net by net)
+//!                  | checksum u64 (FNV-1a 64 over every byte before it)
+//! ```
+//! The JSON header names every net and carries its shape and activation (`MlpSpec`) and
+//! parameter count, plus the monotonically increasing snapshot `version` the learner assigns.
+//! Decoding checks everything before building a net: magic, format, lengths, checksum,
+//! shapes, finiteness.
+
+use crate::nn::{Mlp, MlpError, MlpSpec};
+use serde::{Deserialize, Serialize};
+
+/// First bytes of every weights blob.
+pub const MAGIC: &[u8; 8] = b"PSQDWTS1";
+/// The layout version this code writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+/// Refuse headers larger than this (a corrupt length must not allocate gigabytes).
+const MAX_HEADER: usize = 1 << 20;
+
+/// Errors decoding a weights blob; each says what was wrong and the offending value.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    #[error("not a psqd weights blob (magic {0:?})")]
+    BadMagic(Vec<u8>),
+    #[error("unsupported weights format {0} (this build reads {FORMAT_VERSION})")]
+    UnsupportedFormat(u32),
+    #[error("weights blob truncated: need {need} bytes, have {have}")]
+    Truncated { need: usize, have: usize },
+    #[error("weights header of {0} bytes is larger than the {MAX_HEADER}-byte limit")]
+    HeaderTooLarge(usize),
+    #[error("weights checksum mismatch: stored {stored:#018x}, computed {computed:#018x}")]
+    Checksum { stored: u64, computed: u64 },
+    #[error("bad weights header: {0}")]
+    Header(String),
+    #[error("net {name:?} in weights: {source}")]
+    Net { name: String, source: MlpError },
+    #[error("weights blob has {0} trailing bytes")]
+    Trailing(usize),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NetHeader {
+    name: String,
+    spec: MlpSpec,
+    params: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Header {
+    version: u64,
+    nets: Vec<NetHeader>,
+}
+
+/// A set of named nets at one snapshot version (`q/<subtask>`, `sampler/<subtask>`, …).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WeightsSnapshot {
+    pub version: u64,
+    pub nets: Vec<(String, Mlp)>,
+}
+
+/// FNV-1a 64-bit hash: enough to catch corruption and truncation, cheap and dependency-free.
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+fn take<'a>(bytes: &'a [u8], at: &mut usize, n: usize) -> Result<&'a [u8], WeightsError> {
+    let need = at.checked_add(n).ok_or(WeightsError::Truncated {
+        need: usize::MAX,
+        have: bytes.len(),
+    })?;
+    let s = bytes.get(*at..need).ok_or(WeightsError::Truncated {
+        need,
+        have: bytes.len(),
+    })?;
+    *at = need;
+    Ok(s)
+}
+
+impl WeightsSnapshot {
+    /// The net called `name`, if present.
+    pub fn get(&self, name: &str) -> Option<&Mlp> {
+        self.nets.iter().find(|(n, _)| n == name).map(|(_, m)| m)
+    }
+
+    /// Serialises the snapshot.
+    pub fn encode(&self) -> Vec<u8> {
+        let header = Header {
+            version: self.version,
+            nets: self
+                .nets
+                .iter()
+                .map(|(name, m)| NetHeader {
+                    name: name.clone(),
+                    spec: m.spec().clone(),
+                    params: m.params().len(),
+                })
+                .collect(),
+        };
+        // Serialising plain structs of strings and integers cannot fail.
+        let json = serde_json::to_vec(&header).unwrap_or_default();
+        let n_params: usize = self.nets.iter().map(|(_, m)| m.params().len()).sum();
+        let mut out = Vec::with_capacity(16 + json.len() + 4 * n_params + 8);
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        out.extend_from_slice(&json);
+        for (_, m) in &self.nets {
+            for p in m.params() {
+                out.extend_from_slice(&p.to_le_bytes());
+            }
+        }
+        let sum = fnv1a64(&out);
+        out.extend_from_slice(&sum.to_le_bytes());
+        out
+    }
+
+    /// Parses and checks a blob written by [`encode`](Self::encode).
+    pub fn decode(bytes: &[u8]) -> Result<Self, WeightsError> {
+        let mut at = 0;
+        let magic = take(bytes, &mut at, 8)?;
+        if magic != MAGIC {
+            return Err(WeightsError::BadMagic(magic.to_vec()));
+        }
+        let format = u32::from_le_bytes(take(bytes, &mut at, 4)?.try_into().unwrap_or_default());
+        if format != FORMAT_VERSION {
+            return Err(WeightsError::UnsupportedFormat(format));
+        }
+        if bytes.len() < 8 + 4 + 4 + 8 {
+            return Err(WeightsError::Truncated {
+                need: 24,
+                have: bytes.len(),
+            });
+        }
+        let (body, tail) = bytes.split_at(bytes.len() - 8);
+        let stored = u64::from_le_bytes(tail.try_into().unwrap_or_default());
+        let computed = fnv1a64(body);
+        if stored != computed {
+            return Err(WeightsError::Checksum { stored, computed });
+        }
+        let header_len =
+            u32::from_le_bytes(take(body, &mut at, 4)?.try_into().unwrap_or_default()) as usize;
+        if header_len > MAX_HEADER {
+            return Err(WeightsError::HeaderTooLarge(header_len));
+        }
+        let header: Header = serde_json::from_slice(take(body, &mut at, header_len)?)
+            .map_err(|e| WeightsError::Header(e.to_string()))?;
+        let mut nets = Vec::with_capacity(header.nets.len());
+        for nh in header.nets {
+            let expected = nh.spec.param_count();
+            if expected != nh.params {
+                return Err(WeightsError::Net {
+                    name: nh.name,
+                    source: MlpError::ParamCount {
+                        expected,
+                        got: nh.params,
+                    },
+                });
+            }
+            let raw = take(
+                body,
+                &mut at,
+                nh.params.checked_mul(4).unwrap_or(usize::MAX),
+            )?;
+            let params = raw
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            let mlp = Mlp::from_params(nh.spec, params).map_err(|source| WeightsError::Net {
+                name: nh.name.clone(),
+                source,
+            })?;
+            nets.push((nh.name, mlp));
+        }
+        if at != body.len() {
+            return Err(WeightsError::Trailing(body.len() - at));
+        }
+        Ok(Self {
+            version: header.version,
+            nets,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Rng;
+    use crate::nn::Activation;
+
+    fn snapshot() -> WeightsSnapshot {
+        let mut rng = Rng::new(1);
+        let spec = |h: usize, act| MlpSpec {
+            input_dim: 4,
+            hidden: vec![h, h],
+            output_dim: 1,
+            activation: act,
+        };
+        WeightsSnapshot {
+            version: 42,
+            nets: vec![
+                (
+                    "q/obstacle".into(),
+                    Mlp::new(spec(8, Activation::Tanh), &mut rng).unwrap(),
+                ),
+                (
+                    "q/top_reach".into(),
+                    Mlp::new(spec(5, Activation::Relu), &mut rng).unwrap(),
+                ),
+            ],
+        }
+    }
+
+    #[test]
+    fn roundtrip_is_exact_and_deterministic() {
+        let s = snapshot();
+        let bytes = s.encode();
+        assert_eq!(bytes, snapshot().encode());
+        assert_eq!(WeightsSnapshot::decode(&bytes).unwrap(), s);
+        assert!(s.get("q/top_reach").is_some() && s.get("q/nope").is_none());
+    }
+
+    #[test]
+    fn corruption_truncation_and_wrong_versions_are_rejected() {
+        let bytes = snapshot().encode();
+        for cut in [0, 7, 20, bytes.len() / 2, bytes.len() - 1] {
+            assert!(
+                WeightsSnapshot::decode(&bytes[..cut]).is_err(),
+                "accepted a blob cut at {cut}"
+            );
+        }
+        let mut flipped = bytes.clone();
+        let mid = flipped.len() - 20;
+        flipped[mid] ^= 0x10;
+        assert!(matches!(
+            WeightsSnapshot::decode(&flipped),
+            Err(WeightsError::Checksum { .. })
+        ));
+        let mut magic = bytes.clone();
+        magic[0] = b'X';
+        assert!(matches!(
+            WeightsSnapshot::decode(&magic),
+            Err(WeightsError::BadMagic(_))
+        ));
+        let mut fmt = bytes.clone();
+        fmt[8] = 9;
+        assert!(matches!(
+            WeightsSnapshot::decode(&fmt),
+            Err(WeightsError::UnsupportedFormat(9))
+        ));
+    }
+
+    #[test]
+    fn non_finite_parameters_are_rejected() {
+        let mut s = snapshot();
+        s.nets[1].1.params_mut()[3] = f32::NAN;
+        let err = WeightsSnapshot::decode(&s.encode()).unwrap_err();
+        assert!(err.to_string().contains("q/top_reach"), "{err}");
+    }
+}
