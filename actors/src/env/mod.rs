@@ -1,0 +1,231 @@
+//! The environment interface shared by every psqd task, and the registry of environments.
+//!
+//! An environment owns its buffers: `reset` and `step` return views into them, so stepping
+//! allocates nothing. Every reward and terminal vector has one entry per subtask, in the
+//! environment's priority order (`spec().subtasks`).
+
+pub mod planar_arm;
+pub mod point_nav;
+
+pub use planar_arm::PlanarArm;
+pub use point_nav::PointNav;
+pub use psqd_core::EnvSpec;
+
+/// Names accepted by [`make_env`], in the order they are documented.
+pub const ENV_NAMES: [&str; 2] = [point_nav::NAME, planar_arm::NAME];
+
+/// Why an environment refused a call; nothing about the environment changed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EnvError {
+    #[error("unknown environment {0:?} (known: point-nav, planar-arm)")]
+    UnknownEnv(String),
+    #[error("action has {got} values, expected {expected}")]
+    ActionLength { expected: usize, got: usize },
+    #[error("action value {value} at index {index} is not finite")]
+    NonFiniteAction { index: usize, value: f32 },
+    #[error("start state has {got} values, expected {expected}")]
+    StartLength { expected: usize, got: usize },
+    #[error("start state value {value} at index {index} is not finite")]
+    NonFiniteStart { index: usize, value: f32 },
+    #[error("invalid start state {start:?}: {reason}")]
+    InvalidStart { start: Vec<f32>, reason: String },
+    #[error("the episode is over (terminal or truncated); call reset first")]
+    EpisodeOver,
+}
+
+/// The outcome of one environment step, borrowed from the environment's own buffers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step<'a> {
+    /// Observation after the step.
+    pub obs: &'a [f32],
+    /// One reward per subtask, priority order.
+    pub rewards: &'a [f32],
+    /// One terminal flag per subtask: the subtask's episode ends here (bootstrap with 0).
+    pub terminals: &'a [bool],
+    /// The horizon was reached; *not* a terminal (bootstrap as usual).
+    pub truncated: bool,
+    /// The highest-priority constraint was violated in this step (obstacle entered, zone overlapped).
+    pub violation: bool,
+}
+
+/// A deterministic, seedable environment with vector rewards.
+pub trait Env: Send {
+    /// Dimensions, subtask names (priority order) and horizon.
+    fn spec(&self) -> &EnvSpec;
+
+    /// Starts an episode from the environment's start distribution; same seed → same episode.
+    fn reset(&mut self, seed: u64) -> &[f32];
+
+    /// Starts an episode from a given state (point position or joint angles).
+    fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError>;
+
+    /// Applies one action. Errors leave the environment unchanged.
+    fn step(&mut self, action: &[f32]) -> Result<Step<'_>, EnvError>;
+
+    /// Steps taken in the current episode.
+    fn t(&self) -> u32;
+}
+
+/// Builds an environment by its CLI/config name.
+pub fn make_env(name: &str) -> Result<Box<dyn Env>, EnvError> {
+    match name {
+        point_nav::NAME => Ok(Box::new(PointNav::new())),
+        planar_arm::NAME => Ok(Box::new(PlanarArm::new())),
+        other => Err(EnvError::UnknownEnv(other.to_owned())),
+    }
+}
+
+/// The spec of an environment by name, without building its physics.
+pub fn env_spec(name: &str) -> Result<EnvSpec, EnvError> {
+    match name {
+        point_nav::NAME => Ok(point_nav::spec()),
+        planar_arm::NAME => Ok(planar_arm::spec()),
+        other => Err(EnvError::UnknownEnv(other.to_owned())),
+    }
+}
+
+/// Checks an action's length and finiteness (shared by every environment).
+pub(crate) fn check_action(action: &[f32], expected: usize) -> Result<(), EnvError> {
+    if action.len() != expected {
+        return Err(EnvError::ActionLength {
+            expected,
+            got: action.len(),
+        });
+    }
+    match action.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(EnvError::NonFiniteAction {
+            index,
+            value: action[index],
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Checks a start state's length and finiteness (shared by every environment).
+pub(crate) fn check_start(start: &[f32], expected: usize) -> Result<(), EnvError> {
+    if start.len() != expected {
+        return Err(EnvError::StartLength {
+            expected,
+            got: start.len(),
+        });
+    }
+    match start.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(EnvError::NonFiniteStart {
+            index,
+            value: start[index],
+        }),
+        None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn registry_builds_every_named_env_with_matching_spec() {
+        for name in ENV_NAMES {
+            let env = make_env(name).unwrap();
+            assert_eq!(env.spec(), &env_spec(name).unwrap());
+            assert_eq!(env.spec().name, name);
+        }
+        assert_eq!(
+            make_env("cart-pole").err(),
+            Some(EnvError::UnknownEnv("cart-pole".into()))
+        );
+    }
+
+    #[test]
+    fn bad_actions_are_errors_and_change_nothing() {
+        for name in ENV_NAMES {
+            let mut env = make_env(name).unwrap();
+            let obs0 = env.reset(1).to_vec();
+            let dim = env.spec().action_dim;
+            assert!(matches!(
+                env.step(&vec![0.0; dim + 1]),
+                Err(EnvError::ActionLength { .. })
+            ));
+            let mut nan = vec![0.0; dim];
+            nan[dim - 1] = f32::NAN;
+            assert!(matches!(
+                env.step(&nan),
+                Err(EnvError::NonFiniteAction { .. })
+            ));
+            nan[dim - 1] = f32::INFINITY;
+            assert!(matches!(
+                env.step(&nan),
+                Err(EnvError::NonFiniteAction { .. })
+            ));
+            assert_eq!(env.t(), 0);
+            let step = env.step(&vec![0.0; dim]).unwrap();
+            assert_eq!(step.obs.len(), obs0.len());
+        }
+    }
+}
+
+/// Counts heap allocations per thread, so tests can show that `step` allocates nothing.
+#[cfg(test)]
+pub(crate) mod alloc_count {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    thread_local! { static COUNT: Cell<u64> = const { Cell::new(0) }; }
+
+    struct Counting;
+
+    // SAFETY: forwards every call to the system allocator unchanged.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            let _ = COUNT.try_with(|c| c.set(c.get() + 1));
+            // SAFETY: same contract as our caller's.
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            // SAFETY: same contract as our caller's.
+            unsafe { System.dealloc(ptr, layout) }
+        }
+        unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+            let _ = COUNT.try_with(|c| c.set(c.get() + 1));
+            // SAFETY: same contract as our caller's.
+            unsafe { System.realloc(ptr, layout, new_size) }
+        }
+    }
+
+    #[global_allocator]
+    static GLOBAL: Counting = Counting;
+
+    /// Allocations made by this thread while running `f`.
+    pub(crate) fn allocations(f: impl FnOnce()) -> u64 {
+        let before = COUNT.with(Cell::get);
+        f();
+        COUNT.with(Cell::get) - before
+    }
+}
+
+#[cfg(test)]
+mod alloc_tests {
+    use super::*;
+
+    /// point-nav's step is ours end to end. planar-arm's own code is allocation-free too, but
+    /// rapier's `PhysicsPipeline::step` allocates about ten small buffers per physics step, so
+    /// it is not asserted here (BENCHMARKS.md has the cost).
+    #[test]
+    fn point_nav_step_allocates_nothing() {
+        for name in [point_nav::NAME] {
+            let mut env = make_env(name).unwrap();
+            env.reset(3);
+            let dim = env.spec().action_dim;
+            // Warm up: the physics engine sizes its work buffers on the first steps.
+            for _ in 0..5 {
+                env.step(&vec![0.3; dim]).unwrap();
+            }
+            let action = vec![-0.2; dim];
+            let n = alloc_count::allocations(|| {
+                for _ in 0..50 {
+                    std::hint::black_box(env.step(&action).unwrap());
+                }
+            });
+            assert_eq!(n, 0, "{name}: {n} allocations in 50 steps");
+        }
+    }
+}

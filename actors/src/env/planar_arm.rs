@@ -1,0 +1,597 @@
+//! `planar-arm`: a 3-link arm that must reach around a forbidden zone — the 2-D counterpart of
+//! the PSQD paper's Franka Panda experiment (DESIGN.md §4).
+//!
+//! ## Geometry (world units, radians)
+//! - Fixed base at the origin, no gravity (the arm lies on a table, seen from above).
+//! - Links of lengths [`LINK_LENGTHS`] = 1.0, 0.8, 0.6 and half-width [`LINK_HALF_WIDTH`] = 0.05,
+//!   each a rapier2d cuboid collider on a dynamic body; the bodies form one rapier multibody
+//!   chained by revolute joints (joint `i` at the distal end of link `i − 1`).
+//! - Joint ranges [`JOINT_RANGES`]: shoulder `[−π, π]`, elbow and wrist `[−2.8, 2.8]`.
+//! - Actions `a ∈ [−1, 1]³` (clamped) set each joint motor's target angle
+//!   `lo + (a + 1)/2 · (hi − lo)`, i.e. `a · hi` for these symmetric ranges; the motors are
+//!   over-damped position servos. One env step is [`SUBSTEPS`] = 4 physics steps of
+//!   [`PHYSICS_DT`] = 0.025 s (0.1 s in all).
+//! - Forbidden zone [`ZONE`]: the square `x, y ∈ [1.2, 1.6]`, across the straight arm's sweep
+//!   from the start pose to the target, at a radius (≥ 1.69) that a folded arm never reaches.
+//! - Start pose: all joints at 0 (the arm stretched along +x) plus `N(0, 0.05²)` per joint from
+//!   the seed; at rest.
+//! - Target: the end effector of the pose [`TARGET_POSE`] = (π/2, 0.3, 0.3), i.e. about
+//!   (−0.575, 2.259), reached within [`REACH_TOLERANCE`] = 0.15.
+//!
+//! Straight joint-space motion from the start to the target pose sweeps the wrist and last link
+//! through the zone; the detour "fold the wrist, fold the elbow, swing the shoulder, unfold" does
+//! not. The tests drive both through the real physics.
+//!
+//! ## Subtasks (priority order)
+//! - `avoid`: −10 for every env step in which any link collider overlaps the zone (checked after
+//!   every physics sub-step, so a fast swing cannot tunnel through); never terminal.
+//! - `reach`: −1 per step; +100 and terminal when the end effector is within tolerance.
+//!
+//! Observation: the three joint angles, then the three joint angular velocities.
+
+use super::{Env, EnvError, EnvSpec, Step, check_action, check_start};
+use psqd_core::Rng;
+use rapier2d::math::{Pose, Vec2};
+use rapier2d::parry::query::details::intersection_test_cuboid_cuboid;
+use rapier2d::parry::shape::Cuboid;
+use rapier2d::prelude::{
+    ColliderBuilder, ColliderHandle, InteractionGroups, JointAxis, MultibodyJointHandle,
+    PhysicsWorld, RevoluteJointBuilder, RigidBodyBuilder,
+};
+#[cfg(test)]
+use std::f32::consts::FRAC_PI_4;
+use std::f32::consts::{FRAC_PI_2, PI};
+
+pub(crate) const NAME: &str = "planar-arm";
+/// Steps per episode before truncation.
+pub const HORIZON: u32 = 100;
+/// Link lengths, base to tip.
+pub const LINK_LENGTHS: [f32; 3] = [1.0, 0.8, 0.6];
+/// Half of each link's width.
+pub const LINK_HALF_WIDTH: f32 = 0.05;
+/// `[lo, hi]` of each joint's target angle.
+pub const JOINT_RANGES: [[f32; 2]; 3] = [[-PI, PI], [-2.8, 2.8], [-2.8, 2.8]];
+/// The forbidden rectangle `[x_min, x_max, y_min, y_max]`.
+pub const ZONE: [f32; 4] = [1.2, 1.6, 1.2, 1.6];
+/// The pose whose end effector defines the target.
+pub const TARGET_POSE: [f32; 3] = [FRAC_PI_2, 0.3, 0.3];
+/// Distance of the end effector to the target that counts as reached.
+pub const REACH_TOLERANCE: f32 = 0.15;
+/// Physics sub-steps per env step.
+pub const SUBSTEPS: usize = 4;
+/// Length of one physics sub-step in seconds.
+pub const PHYSICS_DT: f32 = 0.025;
+/// Standard deviation of the start pose noise per joint.
+pub const START_STD: f32 = 0.05;
+/// Servo gains (acceleration-based motor), over-damped so that the inertial coupling between
+/// the links does not make the arm overshoot: a pose settles in about 0.9 s (9 env steps).
+const SERVO_STIFFNESS: f32 = 900.0;
+const SERVO_DAMPING: f32 = 120.0;
+/// Subtask names in priority order.
+pub const SUBTASKS: [&str; 2] = ["avoid", "reach"];
+/// Reward of `avoid` in a step that overlaps the zone.
+pub const ZONE_PENALTY: f32 = -10.0;
+/// Reward of `reach` in the step that reaches the target.
+pub const REACH_BONUS: f32 = 100.0;
+
+pub(crate) fn spec() -> EnvSpec {
+    EnvSpec {
+        name: NAME.to_owned(),
+        obs_dim: 6,
+        action_dim: 3,
+        subtasks: SUBTASKS.iter().map(|s| (*s).to_owned()).collect(),
+        horizon: HORIZON,
+    }
+}
+
+/// End-effector position of joint angles `q` (planar forward kinematics).
+pub fn end_effector(q: &[f32; 3]) -> [f32; 2] {
+    let (mut x, mut y, mut angle) = (0.0f32, 0.0f32, 0.0f32);
+    for (qi, l) in q.iter().zip(LINK_LENGTHS) {
+        angle += qi;
+        x += l * angle.cos();
+        y += l * angle.sin();
+    }
+    [x, y]
+}
+
+/// The target position of the end effector.
+pub fn target() -> [f32; 2] {
+    end_effector(&TARGET_POSE)
+}
+
+/// Pose of each link's centre for joint angles `q` (kinematics only, no physics).
+fn link_centres(q: &[f32; 3]) -> [Pose; 3] {
+    let mut joint = Vec2::ZERO;
+    let mut angle = 0.0f32;
+    let mut out = [Pose::IDENTITY; 3];
+    for i in 0..3 {
+        angle += q[i];
+        let dir = Vec2::new(angle.cos(), angle.sin());
+        out[i] = Pose::new(joint + dir * (0.5 * LINK_LENGTHS[i]), angle);
+        joint += dir * LINK_LENGTHS[i];
+    }
+    out
+}
+
+/// The forbidden zone as a parry shape and its pose.
+fn zone_shape() -> (Pose, Cuboid) {
+    let [x0, x1, y0, y1] = ZONE;
+    (
+        Pose::from_translation(Vec2::new(0.5 * (x0 + x1), 0.5 * (y0 + y1))),
+        Cuboid::new(Vec2::new(0.5 * (x1 - x0), 0.5 * (y1 - y0))),
+    )
+}
+
+fn link_shape(i: usize) -> Cuboid {
+    Cuboid::new(Vec2::new(0.5 * LINK_LENGTHS[i], LINK_HALF_WIDTH))
+}
+
+/// Whether any link of the arm at joint angles `q` overlaps the zone (pure geometry; used to
+/// validate start poses and by tests to reason about paths).
+pub fn pose_overlaps_zone(q: &[f32; 3]) -> bool {
+    let (zone_pose, zone) = zone_shape();
+    link_centres(q).iter().enumerate().any(|(i, pose)| {
+        intersection_test_cuboid_cuboid(&zone_pose.inv_mul(pose), &zone, &link_shape(i))
+    })
+}
+
+/// The arm as a rapier multibody on a fixed base, all joints at 0 and at rest.
+fn build_world() -> (PhysicsWorld, [MultibodyJointHandle; 3], [ColliderHandle; 3]) {
+    let mut world = PhysicsWorld::new();
+    world.gravity = Vec2::ZERO;
+    world.integration_parameters.dt = PHYSICS_DT;
+    // Our sub-steps are the solver's sub-steps: one solver iteration per physics step, so the
+    // zone can be checked after each of them (rapier's default of 4 internal iterations per
+    // step would cost 2.3× with no visible change to the servo).
+    world.integration_parameters.num_solver_iterations = 1;
+    let base = world.insert_body(RigidBodyBuilder::fixed());
+    let mut parent = base;
+    let mut parent_anchor = Vec2::ZERO;
+    let mut joints = Vec::with_capacity(3);
+    let mut colliders = Vec::with_capacity(3);
+    let mut x = 0.0;
+    for (len, [lo, hi]) in LINK_LENGTHS.into_iter().zip(JOINT_RANGES) {
+        // Links never collide with anything: the zone is checked by explicit intersection
+        // tests, and neighbouring links overlap at their joints by construction.
+        let (body, collider) = world.insert(
+            RigidBodyBuilder::dynamic()
+                .translation(Vec2::new(x, 0.0))
+                .can_sleep(false),
+            ColliderBuilder::cuboid(0.5 * len, LINK_HALF_WIDTH)
+                .translation(Vec2::new(0.5 * len, 0.0))
+                .sensor(true)
+                .collision_groups(InteractionGroups::none()),
+        );
+        let joint = RevoluteJointBuilder::new()
+            .local_anchor1(parent_anchor)
+            .local_anchor2(Vec2::ZERO)
+            .limits([lo, hi])
+            .motor_position(0.0, SERVO_STIFFNESS, SERVO_DAMPING);
+        let handle = world
+            .insert_multibody_joint(parent, body, joint)
+            .expect("a chain of three revolute joints is a valid multibody");
+        joints.push(handle);
+        colliders.push(collider);
+        parent = body;
+        parent_anchor = Vec2::new(len, 0.0);
+        x += len;
+    }
+    (
+        world,
+        [joints[0], joints[1], joints[2]],
+        [colliders[0], colliders[1], colliders[2]],
+    )
+}
+
+/// The planar-arm environment: a rapier2d multibody with servo motors.
+pub struct PlanarArm {
+    spec: EnvSpec,
+    world: PhysicsWorld,
+    joints: [MultibodyJointHandle; 3],
+    colliders: [ColliderHandle; 3],
+    zone: (Pose, Cuboid),
+    target: [f32; 2],
+    obs: [f32; 6],
+    rewards: [f32; 2],
+    terminals: [bool; 2],
+    t: u32,
+    /// An episode that reached the target has ended: stepping it is an error until reset.
+    reached: bool,
+}
+
+impl std::fmt::Debug for PlanarArm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PlanarArm")
+            .field("obs", &self.obs)
+            .field("t", &self.t)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Default for PlanarArm {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl PlanarArm {
+    pub fn new() -> Self {
+        let (world, joints, colliders) = build_world();
+        let mut env = Self {
+            spec: spec(),
+            world,
+            joints,
+            colliders,
+            zone: zone_shape(),
+            target: target(),
+            obs: [0.0; 6],
+            rewards: [0.0; 2],
+            terminals: [false; 2],
+            t: 0,
+            reached: false,
+        };
+        env.set_pose(&[0.0; 3]);
+        env
+    }
+
+    /// Current end-effector position (from the physics state).
+    pub fn end_effector(&self) -> [f32; 2] {
+        let last = &self.world.bodies[self.world.colliders[self.colliders[2]]
+            .parent()
+            .expect("link collider has a body")];
+        let tip = last.position() * Vec2::new(LINK_LENGTHS[2], 0.0);
+        [tip.x, tip.y]
+    }
+
+    /// Places the arm at rest at joint angles `q`, motors holding that pose.
+    fn set_pose(&mut self, q: &[f32; 3]) {
+        let handle0 = self.joints[0];
+        for (i, handle) in self.joints.iter().enumerate() {
+            let (mb, link_id) = self
+                .world
+                .multibody_joints
+                .get_mut(*handle)
+                .expect("arm joint exists");
+            let link = mb.link_mut(link_id).expect("arm link exists");
+            let current = link.joint.coords()[2];
+            link.joint.apply_displacement(&[q[i] - current]);
+            link.joint.data.set_motor_position(
+                JointAxis::AngX,
+                q[i],
+                SERVO_STIFFNESS,
+                SERVO_DAMPING,
+            );
+        }
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get_mut(handle0)
+            .expect("arm joint exists");
+        mb.generalized_velocity_mut().fill(0.0);
+        mb.forward_kinematics(&self.world.bodies, true);
+        mb.update_rigid_bodies(&mut self.world.bodies, true);
+        for handle in self.colliders {
+            let collider = &self.world.colliders[handle];
+            let body = collider.parent().expect("link collider has a body");
+            let pose = *self.world.bodies[body].position()
+                * *collider.position_wrt_parent().expect("attached");
+            self.world.colliders[handle].set_position(pose);
+        }
+        self.read_obs();
+    }
+
+    fn read_obs(&mut self) {
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get(self.joints[0])
+            .expect("arm joint exists");
+        for (i, handle) in self.joints.iter().enumerate() {
+            let (_, link_id) = self
+                .world
+                .multibody_joints
+                .get(*handle)
+                .expect("arm joint exists");
+            let link = mb.link(link_id).expect("arm link exists");
+            self.obs[i] = link.joint.coords()[2];
+            self.obs[3 + i] = mb.joint_velocity(link)[0];
+        }
+    }
+
+    fn overlaps_zone(&self) -> bool {
+        let (zone_pose, zone) = &self.zone;
+        self.colliders.iter().any(|h| {
+            let c = &self.world.colliders[*h];
+            let shape = c.shape().as_cuboid().expect("links are cuboids");
+            intersection_test_cuboid_cuboid(&zone_pose.inv_mul(c.position()), zone, shape)
+        })
+    }
+
+    fn start(&mut self, q: &[f32; 3]) -> &[f32] {
+        // A fresh world per episode: no solver state or rounding carries over between episodes,
+        // so a reused environment replays exactly what a new one does.
+        (self.world, self.joints, self.colliders) = build_world();
+        self.set_pose(q);
+        self.rewards = [0.0; 2];
+        self.terminals = [false; 2];
+        self.t = 0;
+        self.reached = false;
+        &self.obs
+    }
+}
+
+impl Env for PlanarArm {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64) -> &[f32] {
+        let mut rng = Rng::new(seed);
+        loop {
+            let q = [0, 1, 2].map(|i| {
+                (START_STD * rng.normal_f32()).clamp(JOINT_RANGES[i][0], JOINT_RANGES[i][1])
+            });
+            if !pose_overlaps_zone(&q) {
+                return self.start(&q);
+            }
+        }
+    }
+
+    fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError> {
+        check_start(start, 3)?;
+        let q = [start[0], start[1], start[2]];
+        let invalid = |reason: String| EnvError::InvalidStart {
+            start: start.to_vec(),
+            reason,
+        };
+        for (i, (v, [lo, hi])) in q.iter().zip(JOINT_RANGES).enumerate() {
+            if !(lo..=hi).contains(v) {
+                return Err(invalid(format!(
+                    "joint {i} angle outside its range [{lo}, {hi}]"
+                )));
+            }
+        }
+        if pose_overlaps_zone(&q) {
+            return Err(invalid("the arm overlaps the forbidden zone".to_owned()));
+        }
+        Ok(self.start(&q))
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Step<'_>, EnvError> {
+        check_action(action, 3)?;
+        if self.t >= HORIZON || self.reached {
+            return Err(EnvError::EpisodeOver);
+        }
+        for (i, handle) in self.joints.iter().enumerate() {
+            let [lo, hi] = JOINT_RANGES[i];
+            let target = lo + 0.5 * (action[i].clamp(-1.0, 1.0) + 1.0) * (hi - lo);
+            let (mb, link_id) = self
+                .world
+                .multibody_joints
+                .get_mut(*handle)
+                .expect("arm joint exists");
+            let link = mb.link_mut(link_id).expect("arm link exists");
+            link.joint.data.set_motor_position(
+                JointAxis::AngX,
+                target,
+                SERVO_STIFFNESS,
+                SERVO_DAMPING,
+            );
+        }
+        let mut overlapped = false;
+        for _ in 0..SUBSTEPS {
+            self.world.step();
+            overlapped |= self.overlaps_zone();
+        }
+        self.read_obs();
+        let tip = self.end_effector();
+        let reached = (tip[0] - self.target[0]).hypot(tip[1] - self.target[1]) <= REACH_TOLERANCE;
+        self.rewards = [
+            if overlapped { ZONE_PENALTY } else { 0.0 },
+            if reached { REACH_BONUS } else { -1.0 },
+        ];
+        self.terminals = [false, reached];
+        self.reached = reached;
+        self.t += 1;
+        Ok(Step {
+            obs: &self.obs,
+            rewards: &self.rewards,
+            terminals: &self.terminals,
+            truncated: self.t >= HORIZON && !reached,
+            violation: overlapped,
+        })
+    }
+
+    fn t(&self) -> u32 {
+        self.t
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Maps joint angles to the action that commands them.
+    fn action_for(q: &[f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|i| {
+            let [lo, hi] = JOINT_RANGES[i];
+            2.0 * (q[i] - lo) / (hi - lo) - 1.0
+        })
+    }
+
+    fn angles(obs: &[f32]) -> [f32; 3] {
+        [obs[0], obs[1], obs[2]]
+    }
+
+    /// Drives the arm through `waypoints`, commanding each for `hold` steps; returns
+    /// (zone violations, reached, steps).
+    fn drive(env: &mut PlanarArm, waypoints: &[[f32; 3]], hold: u32) -> (u32, bool, u32) {
+        let mut violations = 0;
+        for q in waypoints {
+            for _ in 0..hold {
+                let s = env.step(&action_for(q)).unwrap();
+                violations += u32::from(s.violation);
+                if s.terminals[1] {
+                    return (violations, true, env.t());
+                }
+            }
+        }
+        (violations, false, env.t())
+    }
+
+    #[test]
+    fn servo_reaches_a_commanded_pose_within_bounded_steps() {
+        let mut env = PlanarArm::new();
+        env.reset_to(&[0.0, 0.0, 0.0]).unwrap();
+        let goal = [-1.0, 0.7, -1.2];
+        let mut settled_at = None;
+        for t in 1..=20 {
+            let s = env.step(&action_for(&goal)).unwrap();
+            let err = angles(s.obs)
+                .iter()
+                .zip(goal)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            if err < 0.02 && settled_at.is_none() {
+                settled_at = Some(t);
+            }
+        }
+        let settled_at = settled_at.expect("servo settles within 20 steps (2 s)");
+        assert!(settled_at <= 12, "settled after {settled_at} steps");
+        let obs = env.obs;
+        assert!(obs[3..].iter().all(|v| v.abs() < 0.05), "at rest: {obs:?}");
+    }
+
+    #[test]
+    fn pose_overlapping_the_zone_costs_ten_and_a_clear_pose_nothing() {
+        // At (π/4, 0, 0) the straight arm lies on the diagonal through the zone.
+        let mut env = PlanarArm::new();
+        assert!(pose_overlaps_zone(&[FRAC_PI_4, 0.0, 0.0]));
+        assert!(
+            env.reset_to(&[FRAC_PI_4, 0.0, 0.0]).is_err(),
+            "zone starts are rejected"
+        );
+        env.reset_to(&[0.5, 0.0, 0.0]).unwrap();
+        let mut overlapping = None;
+        for _ in 0..10 {
+            let s = env.step(&action_for(&[FRAC_PI_4, 0.0, 0.0])).unwrap();
+            overlapping = Some((s.rewards[0], s.violation));
+        }
+        assert_eq!(overlapping, Some((ZONE_PENALTY, true)));
+        env.reset_to(&[0.0, 0.0, 0.0]).unwrap();
+        let s = env.step(&action_for(&[0.0, 0.0, 0.0])).unwrap();
+        assert_eq!(
+            (s.rewards[0], s.violation, s.rewards[1]),
+            (0.0, false, -1.0)
+        );
+        assert_eq!(s.terminals, &[false, false]);
+    }
+
+    #[test]
+    fn reaching_the_target_gives_the_bonus_and_ends_the_episode() {
+        let mut env = PlanarArm::new();
+        // Start next to the target pose, away from the zone.
+        env.reset_to(&[FRAC_PI_2 + 0.3, 0.3, 0.3]).unwrap();
+        let (violations, reached, steps) = drive(&mut env, &[TARGET_POSE], 30);
+        assert!(reached, "reached after {steps} steps");
+        assert_eq!(violations, 0);
+        assert_eq!(env.rewards, [0.0, REACH_BONUS]);
+        assert_eq!(env.terminals, [false, true]);
+        assert_eq!(env.step(&[0.0; 3]), Err(EnvError::EpisodeOver));
+    }
+
+    /// The folded detour: fold the wrist, fold the elbow, swing the shoulder, unfold.
+    const DETOUR: [[f32; 3]; 4] = [
+        [0.0, 0.0, 2.6],
+        [0.0, 2.6, 2.6],
+        [FRAC_PI_2, 2.6, 2.6],
+        TARGET_POSE,
+    ];
+
+    #[test]
+    fn straight_joint_space_path_crosses_the_zone_and_the_detour_does_not() {
+        // Geometry: dense interpolation of each segment, links checked against the zone.
+        let crosses = |path: &[[f32; 3]]| {
+            path.windows(2).any(|w| {
+                (0..=200).any(|k| {
+                    let t = k as f32 / 200.0;
+                    pose_overlaps_zone(&[0, 1, 2].map(|i| w[0][i] + t * (w[1][i] - w[0][i])))
+                })
+            })
+        };
+        let start = [0.0, 0.0, 0.0];
+        assert!(
+            crosses(&[start, TARGET_POSE]),
+            "the direct path must sweep through the zone"
+        );
+        let mut detour = vec![start];
+        detour.extend(DETOUR);
+        assert!(!crosses(&detour), "the detour must stay clear of the zone");
+
+        // Physics: the same two plans executed by the servos.
+        let mut env = PlanarArm::new();
+        env.reset_to(&start).unwrap();
+        let (violations, reached, _) = drive(&mut env, &[TARGET_POSE], 40);
+        assert!(violations > 0, "direct motion overlaps the zone");
+        assert!(reached, "direct motion reaches the target");
+        env.reset_to(&start).unwrap();
+        let (violations, reached, steps) = drive(&mut env, &DETOUR, 15);
+        assert_eq!(violations, 0, "the detour never overlaps the zone");
+        assert!(
+            reached && steps <= HORIZON,
+            "the detour reaches the target within the horizon ({steps} steps)"
+        );
+    }
+
+    #[test]
+    fn physics_colliders_agree_with_kinematics() {
+        let mut env = PlanarArm::new();
+        for q in [[0.3f32, -0.4, 1.0], [2.0, 1.0, -2.0], [-1.0, 2.5, 0.2]] {
+            env.reset_to(&q).unwrap();
+            let tip = env.end_effector();
+            let fk = end_effector(&q);
+            assert!(
+                (tip[0] - fk[0]).abs() < 1e-4 && (tip[1] - fk[1]).abs() < 1e-4,
+                "{tip:?} vs {fk:?}"
+            );
+            assert_eq!(angles(&env.obs), q);
+        }
+    }
+
+    #[test]
+    fn same_seed_gives_identical_trajectory_bytes() {
+        let run = |seed: u64| {
+            let mut env = PlanarArm::new();
+            let mut bytes: Vec<u8> = env
+                .reset(seed)
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect();
+            let mut rng = Rng::new(seed);
+            for _ in 0..30 {
+                let a = [
+                    rng.uniform_range(-1.0, 1.0),
+                    rng.uniform_range(-1.0, 1.0),
+                    rng.uniform_range(-1.0, 1.0),
+                ];
+                let s = env.step(&a).unwrap();
+                bytes.extend(s.obs.iter().chain(s.rewards).flat_map(|v| v.to_le_bytes()));
+                if s.terminals[1] {
+                    break;
+                }
+            }
+            bytes
+        };
+        assert_eq!(run(4), run(4));
+        assert_ne!(run(4), run(5));
+        // A reused environment gives the same episode as a fresh one.
+        let mut env = PlanarArm::new();
+        env.reset(99);
+        for _ in 0..10 {
+            env.step(&[0.9, -0.9, 0.5]).unwrap();
+        }
+        let reused = env.reset(4).to_vec();
+        assert_eq!(reused, PlanarArm::new().reset(4).to_vec());
+    }
+}

@@ -1,0 +1,393 @@
+//! `point-nav`: the 2-D navigation task of the PSQD paper (DESIGN.md §4).
+//!
+//! The agent is a point in `[−10, 10]²` that moves by its (norm-clipped) velocity action. An
+//! inverted U of three rectangles stands around the origin; the agent can pass through it — the
+//! rectangles are parry shapes used for distance queries, like rapier sensor colliders — but
+//! entering it is a violation and terminal for the `obstacle` subtask. The dynamics are
+//! kinematic, so a step is a vector add, a clip and three point–cuboid distance queries; no
+//! physics pipeline runs.
+//!
+//! Subtasks in priority order, rewards on the post-step state with `d` the distance to the
+//! nearest rectangle (0 inside or on the boundary):
+//! - `obstacle`: `−exp(−d²/2) − 10·1[d ≤ 0]`, terminal when `d ≤ 0`;
+//! - `top_reach`: `−1` while `y < 7`, else 0; never terminal;
+//! - `side_reach`: `−1` while `x < 7`, else 0; never terminal.
+//!
+//! Episodes are truncated after [`HORIZON`] steps; truncation is not a terminal.
+
+use super::{Env, EnvError, EnvSpec, Step, check_action, check_start};
+use psqd_core::Rng;
+use rapier2d::math::Vec2;
+use rapier2d::parry::query::PointQuery;
+use rapier2d::parry::shape::Cuboid;
+
+pub(crate) const NAME: &str = "point-nav";
+/// Steps per episode before truncation.
+pub const HORIZON: u32 = 101;
+/// Half-width of the square state space.
+pub const BOUND: f32 = 10.0;
+/// Standard deviation of the start distribution `N(0, σ²·I)`.
+pub const START_STD: f32 = 3.0;
+/// The reach subtasks are satisfied at or beyond this coordinate.
+pub const REACH: f32 = 7.0;
+/// The obstacle as axis-aligned rectangles `[x_min, x_max, y_min, y_max]`.
+pub const RECTANGLES: [[f32; 4]; 3] = [
+    [-5.0, 5.0, 3.0, 5.0],
+    [-5.0, -3.0, -5.0, 3.0],
+    [3.0, 5.0, -5.0, 3.0],
+];
+/// The fixed evaluation starts of DESIGN.md §6.
+pub const FIXED_STARTS: [[f32; 2]; 10] = [
+    [-8.0, -9.0],
+    [-4.0, -9.0],
+    [0.0, -9.0],
+    [4.0, -9.0],
+    [8.0, -9.0],
+    [-7.5, 0.0],
+    [-2.0, 0.0],
+    [0.0, 0.0],
+    [2.0, 0.0],
+    [7.5, 0.0],
+];
+/// Subtask names in priority order.
+pub const SUBTASKS: [&str; 3] = ["obstacle", "top_reach", "side_reach"];
+
+pub(crate) fn spec() -> EnvSpec {
+    EnvSpec {
+        name: NAME.to_owned(),
+        obs_dim: 2,
+        action_dim: 2,
+        subtasks: SUBTASKS.iter().map(|s| (*s).to_owned()).collect(),
+        horizon: HORIZON,
+    }
+}
+
+/// The inverted-U obstacle as parry cuboids, each with its centre.
+#[derive(Debug, Clone)]
+pub struct Obstacle {
+    parts: [(Vec2, Cuboid); 3],
+}
+
+impl Default for Obstacle {
+    fn default() -> Self {
+        Self {
+            parts: RECTANGLES.map(|[x0, x1, y0, y1]| {
+                let centre = Vec2::new(0.5 * (x0 + x1), 0.5 * (y0 + y1));
+                (
+                    centre,
+                    Cuboid::new(Vec2::new(0.5 * (x1 - x0), 0.5 * (y1 - y0))),
+                )
+            }),
+        }
+    }
+}
+
+impl Obstacle {
+    /// Distance from `(x, y)` to the nearest rectangle; 0 inside or on the boundary.
+    #[inline]
+    pub fn distance(&self, x: f32, y: f32) -> f32 {
+        let p = Vec2::new(x, y);
+        self.parts
+            .iter()
+            .map(|(centre, cuboid)| cuboid.distance_to_local_point(p - *centre, true))
+            .fold(f32::INFINITY, f32::min)
+    }
+
+    /// Whether `(x, y)` is inside the obstacle (boundary included).
+    #[inline]
+    pub fn contains(&self, x: f32, y: f32) -> bool {
+        self.distance(x, y) <= 0.0
+    }
+}
+
+/// The `obstacle` reward for a post-step distance `d`.
+#[inline]
+pub fn obstacle_reward(d: f32) -> f32 {
+    -(-0.5 * d * d).exp() - if d <= 0.0 { 10.0 } else { 0.0 }
+}
+
+/// The point-navigation environment.
+#[derive(Debug, Clone)]
+pub struct PointNav {
+    spec: EnvSpec,
+    obstacle: Obstacle,
+    obs: [f32; 2],
+    rewards: [f32; 3],
+    terminals: [bool; 3],
+    t: u32,
+}
+
+impl Default for PointNav {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl PointNav {
+    pub fn new() -> Self {
+        Self {
+            spec: spec(),
+            obstacle: Obstacle::default(),
+            obs: [0.0; 2],
+            rewards: [0.0; 3],
+            terminals: [false; 3],
+            t: 0,
+        }
+    }
+
+    /// The obstacle geometry (for evaluation and plots).
+    pub fn obstacle(&self) -> &Obstacle {
+        &self.obstacle
+    }
+
+    fn start(&mut self, x: f32, y: f32) -> &[f32] {
+        self.obs = [x, y];
+        self.rewards = [0.0; 3];
+        self.terminals = [false; 3];
+        self.t = 0;
+        &self.obs
+    }
+}
+
+impl Env for PointNav {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64) -> &[f32] {
+        let mut rng = Rng::new(seed);
+        loop {
+            let x = (START_STD * rng.normal_f32()).clamp(-BOUND, BOUND);
+            let y = (START_STD * rng.normal_f32()).clamp(-BOUND, BOUND);
+            if !self.obstacle.contains(x, y) {
+                return self.start(x, y);
+            }
+        }
+    }
+
+    fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError> {
+        check_start(start, 2)?;
+        let (x, y) = (start[0], start[1]);
+        let invalid = |reason: &str| EnvError::InvalidStart {
+            start: start.to_vec(),
+            reason: reason.to_owned(),
+        };
+        if x.abs() > BOUND || y.abs() > BOUND {
+            return Err(invalid("outside the box [-10, 10]^2"));
+        }
+        if self.obstacle.contains(x, y) {
+            return Err(invalid("inside the obstacle"));
+        }
+        Ok(self.start(x, y))
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Step<'_>, EnvError> {
+        check_action(action, 2)?;
+        if self.t >= HORIZON {
+            return Err(EnvError::EpisodeOver);
+        }
+        let (mut ax, mut ay) = (action[0], action[1]);
+        let norm = ax.hypot(ay);
+        if norm > 1.0 {
+            ax /= norm;
+            ay /= norm;
+        }
+        let x = (self.obs[0] + ax).clamp(-BOUND, BOUND);
+        let y = (self.obs[1] + ay).clamp(-BOUND, BOUND);
+        let d = self.obstacle.distance(x, y);
+        let inside = d <= 0.0;
+        self.obs = [x, y];
+        self.rewards = [
+            obstacle_reward(d),
+            if y < REACH { -1.0 } else { 0.0 },
+            if x < REACH { -1.0 } else { 0.0 },
+        ];
+        self.terminals = [inside, false, false];
+        self.t += 1;
+        Ok(Step {
+            obs: &self.obs,
+            rewards: &self.rewards,
+            terminals: &self.terminals,
+            truncated: self.t >= HORIZON,
+            violation: inside,
+        })
+    }
+
+    fn t(&self) -> u32 {
+        self.t
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn at(x: f32, y: f32) -> PointNav {
+        let mut env = PointNav::new();
+        env.start(x, y);
+        env
+    }
+
+    /// Steps from `(x, y)` by `a` and returns (obs, rewards, terminals, violation).
+    fn step_from(x: f32, y: f32, a: [f32; 2]) -> ([f32; 2], [f32; 3], [bool; 3], bool) {
+        let mut env = at(x, y);
+        let s = env.step(&a).unwrap();
+        (
+            [s.obs[0], s.obs[1]],
+            [s.rewards[0], s.rewards[1], s.rewards[2]],
+            [s.terminals[0], s.terminals[1], s.terminals[2]],
+            s.violation,
+        )
+    }
+
+    #[test]
+    fn obstacle_reward_inside_each_rectangle_is_minus_eleven() {
+        // d = 0 inside: −exp(0) − 10 = −11, terminal, a violation.
+        for (x, y) in [(0.0, 4.0), (-4.0, 0.0), (4.0, 0.0)] {
+            let (_, r, term, viol) = step_from(x, y - 0.5, [0.0, 0.5]);
+            assert_eq!(r[0], -11.0, "at ({x}, {y})");
+            assert_eq!(term, [true, false, false]);
+            assert!(viol);
+        }
+    }
+
+    #[test]
+    fn obstacle_reward_on_an_edge_counts_as_inside() {
+        // The right edge of the right column, x = 5, y = 0: d = 0.
+        let (_, r, term, _) = step_from(5.5, 0.0, [-0.5, 0.0]);
+        assert_eq!(r[0], -11.0);
+        assert!(term[0]);
+        // The top edge of the bar, y = 5.
+        let (_, r, _, _) = step_from(0.0, 5.5, [0.0, -0.5]);
+        assert_eq!(r[0], -11.0);
+    }
+
+    #[test]
+    fn obstacle_reward_near_a_corner_uses_the_diagonal_distance() {
+        // (6, 6) is nearest to the bar's corner (5, 5): d = √2, reward −exp(−1) ≈ −0.367879.
+        let (_, r, term, viol) = step_from(6.0, 5.5, [0.0, 0.5]);
+        assert!((r[0] - (-(-1.0f32).exp())).abs() < 1e-6, "{}", r[0]);
+        assert!(!term[0] && !viol);
+        // Inside the U, below the bar, at (0, 2): d = 1 to the bar, reward −exp(−½).
+        let (_, r, _, _) = step_from(0.0, 1.5, [0.0, 0.5]);
+        assert!((r[0] + (-0.5f32).exp()).abs() < 1e-6, "{}", r[0]);
+    }
+
+    #[test]
+    fn obstacle_reward_far_away_vanishes() {
+        // (−9, −9): nearest is the left column's corner (−5, −5), d = √32, exp(−16) ≈ 1.1e−7.
+        let (_, r, _, _) = step_from(-9.0, -9.5, [0.0, 0.5]);
+        assert!((r[0] + (-16.0f32).exp()).abs() < 1e-9, "{}", r[0]);
+        assert_eq!(obstacle_reward(100.0), 0.0);
+    }
+
+    #[test]
+    fn reach_rewards_switch_at_seven() {
+        let (_, r, _, _) = step_from(0.0, 6.5, [0.0, 0.49]);
+        assert_eq!(r[1], -1.0, "y = 6.99 is below the line");
+        let (_, r, _, _) = step_from(0.0, 6.5, [0.0, 0.5]);
+        assert_eq!(r[1], 0.0, "y = 7 reaches the top");
+        let (_, r, _, _) = step_from(6.5, -8.0, [0.49, 0.0]);
+        assert_eq!(r[2], -1.0);
+        let (_, r, term, _) = step_from(6.5, -8.0, [0.5, 0.0]);
+        assert_eq!(r[2], 0.0);
+        assert_eq!(
+            term,
+            [false, false, false],
+            "reach subtasks never terminate"
+        );
+    }
+
+    #[test]
+    fn actions_longer_than_one_are_scaled_to_unit_norm() {
+        let (obs, ..) = step_from(-8.0, -8.0, [3.0, 4.0]);
+        assert!(
+            (obs[0] - (-8.0 + 0.6)).abs() < 1e-6 && (obs[1] - (-8.0 + 0.8)).abs() < 1e-6,
+            "{obs:?}"
+        );
+        let (obs, ..) = step_from(-8.0, -8.0, [0.3, -0.4]);
+        assert_eq!(obs, [-7.7, -8.4], "short actions are not scaled");
+    }
+
+    #[test]
+    fn positions_are_clipped_to_the_box() {
+        let (obs, ..) = step_from(9.5, -9.5, [1.0, 0.0]);
+        assert_eq!(obs, [10.0, -9.5]);
+        let (obs, ..) = step_from(-9.8, 9.9, [-0.6, 0.8]);
+        assert_eq!(obs, [-10.0, 10.0]);
+    }
+
+    #[test]
+    fn truncation_at_step_101_and_not_before() {
+        let mut env = PointNav::new();
+        env.reset_to(&[-9.0, -9.0]).unwrap();
+        for t in 1..=HORIZON {
+            let s = env.step(&[0.0, 0.0]).unwrap();
+            assert_eq!(s.truncated, t == HORIZON, "step {t}");
+            assert_eq!(s.terminals, &[false; 3]);
+        }
+        assert_eq!(env.step(&[0.0, 0.0]), Err(EnvError::EpisodeOver));
+        env.reset(0);
+        assert!(env.step(&[0.0, 0.0]).is_ok(), "reset starts a new episode");
+    }
+
+    #[test]
+    fn invalid_starts_are_rejected_with_the_reason() {
+        let mut env = PointNav::new();
+        let err = env.reset_to(&[0.0, 4.0]).unwrap_err();
+        assert!(err.to_string().contains("inside the obstacle"), "{err}");
+        assert!(
+            env.reset_to(&[11.0, 0.0])
+                .unwrap_err()
+                .to_string()
+                .contains("outside the box")
+        );
+        assert!(matches!(
+            env.reset_to(&[1.0]),
+            Err(EnvError::StartLength { .. })
+        ));
+        assert!(matches!(
+            env.reset_to(&[f32::NAN, 1.0]),
+            Err(EnvError::NonFiniteStart { .. })
+        ));
+        for s in FIXED_STARTS {
+            assert_eq!(env.reset_to(&s).unwrap(), &s, "fixed start {s:?} is valid");
+        }
+    }
+
+    #[test]
+    fn same_seed_gives_identical_trajectory_bytes() {
+        let run = |seed: u64| {
+            let mut env = PointNav::new();
+            let mut bytes = Vec::new();
+            bytes.extend(env.reset(seed).iter().flat_map(|v| v.to_le_bytes()));
+            let mut rng = psqd_core::Rng::new(seed ^ 0xABCD);
+            while env.t() < HORIZON {
+                let a = [rng.uniform_range(-1.5, 1.5), rng.uniform_range(-1.5, 1.5)];
+                let s = env.step(&a).unwrap();
+                bytes.extend(s.obs.iter().chain(s.rewards).flat_map(|v| v.to_le_bytes()));
+                bytes.extend(s.terminals.iter().map(|&b| b as u8));
+            }
+            bytes
+        };
+        assert_eq!(run(17), run(17));
+        assert_ne!(run(17), run(18));
+    }
+
+    proptest! {
+        #[test]
+        fn start_states_are_never_inside_the_obstacle(seed in any::<u64>()) {
+            let mut env = PointNav::new();
+            let obs = env.reset(seed).to_vec();
+            prop_assert!(!env.obstacle().contains(obs[0], obs[1]), "start {:?}", obs);
+            prop_assert!(obs.iter().all(|v| v.abs() <= BOUND));
+        }
+
+        #[test]
+        fn violation_iff_inside_any_rectangle(x in -10.0f32..10.0, y in -10.0f32..10.0) {
+            let inside = RECTANGLES.iter().any(|[x0, x1, y0, y1]| (*x0..=*x1).contains(&x) && (*y0..=*y1).contains(&y));
+            prop_assert_eq!(Obstacle::default().contains(x, y), inside);
+        }
+    }
+}
