@@ -88,6 +88,37 @@ pub fn sample_log_categorical(logw: &[f32], rng: &mut Rng) -> usize {
     last_positive
 }
 
+/// Draws `n` indices i.i.d. from `p_j ∝ exp(logw_j)` (inverse CDF, `O(K + n log K)`), into `out`.
+pub fn sample_log_categorical_n(
+    logw: &[f32],
+    n: usize,
+    rng: &mut Rng,
+    cdf: &mut Vec<f64>,
+    out: &mut Vec<usize>,
+) {
+    debug_assert!(!logw.is_empty());
+    let m = logw.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    cdf.clear();
+    let mut acc = 0.0;
+    for &l in logw {
+        acc += weight(l, m);
+        cdf.push(acc);
+    }
+    out.clear();
+    for _ in 0..n {
+        let u = rng.uniform_f64() * acc;
+        // First index whose cumulative weight exceeds u: zero-weight entries never qualify.
+        let j = cdf.partition_point(|&c| c <= u).min(logw.len() - 1);
+        // u rounded up to the total: step back to the last entry with weight.
+        let j = if j + 1 == logw.len() && weight(logw[j], m) == 0.0 {
+            cdf.iter().rposition(|&c| c < acc).map_or(0, |p| p + 1)
+        } else {
+            j
+        };
+        out.push(j);
+    }
+}
+
 #[inline]
 fn weight(l: f32, max: f64) -> f64 {
     if l == LN_ZERO && max > LN_ZERO as f64 {
@@ -235,6 +266,14 @@ mod tests {
         for (c, p) in [(counts[0], 0.1), (counts[1], 0.2), (counts[3], 0.7)] {
             assert!((c as f64 / 1e5 - p).abs() < 0.01, "{counts:?}");
         }
+        let (mut cdf, mut idx) = (Vec::new(), Vec::new());
+        sample_log_categorical_n(&logw, 100_000, &mut rng, &mut cdf, &mut idx);
+        let mut counts = [0usize; 4];
+        idx.iter().for_each(|&j| counts[j] += 1);
+        assert_eq!(counts[2], 0);
+        for (c, p) in [(counts[0], 0.1), (counts[1], 0.2), (counts[3], 0.7)] {
+            assert!((c as f64 / 1e5 - p).abs() < 0.01, "{counts:?}");
+        }
         // Large magnitudes are handled in log space.
         assert_eq!(sample_log_categorical(&[1e30, LN_ZERO], &mut rng), 0);
         assert_eq!(
@@ -264,6 +303,11 @@ mod tests {
             prop_assert!(m >= 1 && m <= n_cons);
             let mut logw = vec![0.0; k];
             masked_log_weights(&qs[m], &allowed, &mut logw);
+            let (mut cdf, mut many) = (Vec::new(), Vec::new());
+            sample_log_categorical_n(&logw, 50, &mut rng, &mut cdf, &mut many);
+            for j in many {
+                prop_assert!(allowed[j]);
+            }
             for _ in 0..50 {
                 let j = sample_log_categorical(&logw, &mut rng);
                 prop_assert!(allowed[j]);

@@ -1,1 +1,15 @@
-//! psqd-learner (being written in this session).
+//! The psqd learner: one replay buffer for every subtask, soft Q-learning with both proposal
+//! samplers (importance sampling over the jittered grid, amortised SVGD), and PSQD's
+//! prioritised adaptation (DESIGN.md §1). The update is a pure function of (nets, batch, rng);
+//! [`trainer::Learner`] runs one update stream per active subtask on its own thread.
+
+pub mod asvgd;
+pub mod config;
+pub mod replay;
+pub mod sql;
+pub mod trainer;
+
+pub use config::{ConfigError, LearnerConfig, SamplerKind, ValueEstimator};
+pub use replay::{Batch, ReplayBuffer, ReplayError};
+pub use sql::{Constraint, QNets, UpdateError, UpdateStats};
+pub use trainer::{Learner, LearnerError, TrainReport};

@@ -1,0 +1,531 @@
+//! Soft Q-learning with an amortised SVGD sampler (DESIGN.md §1), for higher-dimensional
+//! actions (planar arm). One update = one sampler step and one Q step, both from the same batch.
+//!
+//! Sampler `a = tanh(f_φ(s, ζ))`, `ζ ~ N(0, I)`. Per state: `2N` draws, the first `N` "fixed"
+//! `x_i` (constants), the last `N` "updated" `y_j`;
+//! `log p(x) = Q_k(s,x) + Σ_i ln c̃_i(s,x) + Σ_d ln(1 − x_d² + 1e−6)` with the smooth indicator
+//! `c̃_i = ½ + arctan(100·(d_i + ε_i))/π`, `d_i = Q_i(s,x) − max Q_i` over the fixed particles;
+//! `g_i = ∇_x log p(x_i)`; RBF kernel `κ_ij = exp(−‖x_i − y_j‖²/h)`,
+//! `h = max(median ‖x_i − y_j‖² / ln N, 1e−3)`; Stein direction
+//! `φ(y_j) = (1/N) Σ_i [κ_ij g_i + ∇_{x_i} κ_ij]`; the sampler's gradient is
+//! `−Σ_{b,j} (∂y_j/∂φ)ᵀ φ(y_j)`, a vector–Jacobian product through `tanh` and the net.
+//!
+//! Q step: as in [`crate::sql`], with `N` proposals per next state drawn from the sampler
+//! (`value_estimator = "sampled"`) or uniformly in `[−1,1]^D` (`"grid"`: Monte-Carlo quadrature,
+//! the continuous analogue of the grid), `V = logmeanexp(Q_target + ln C)` with the hard mask.
+
+use crate::config::{LearnerConfig, ValueEstimator};
+use crate::replay::Batch;
+use crate::sql::{Constraint, QNets, UpdateError, UpdateStats};
+use psqd_core::Rng;
+use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec, tanh_inplace};
+use psqd_core::priority::{LN_ZERO, logmeanexp, masked_log_weights, priority_mask};
+
+/// The sampler net and its optimiser.
+#[derive(Debug, Clone)]
+pub struct SamplerNets {
+    pub net: Mlp,
+    pub adam: Adam,
+    pub grads: Vec<f32>,
+}
+
+impl SamplerNets {
+    /// `[s ‖ ζ] → hidden → action_dim` (squashed by `tanh` outside the net).
+    pub fn new(
+        obs_dim: usize,
+        action_dim: usize,
+        cfg: &LearnerConfig,
+        rng: &mut Rng,
+    ) -> Result<Self, MlpError> {
+        let spec = MlpSpec {
+            input_dim: obs_dim + action_dim,
+            hidden: cfg.sampler.hidden.clone(),
+            output_dim: action_dim,
+            activation: cfg.activation,
+        };
+        let net = Mlp::new(spec, rng)?;
+        let n = net.params().len();
+        Ok(Self {
+            net,
+            adam: Adam::new(AdamConfig::with_lr(cfg.sampler.lr), n),
+            grads: vec![0.0; n],
+        })
+    }
+
+    /// Draws `n` actions for `state` into `out` (`n × action_dim`); `inputs` is scratch.
+    pub fn sample(
+        &self,
+        state: &[f32],
+        n: usize,
+        rng: &mut Rng,
+        inputs: &mut Vec<f32>,
+        cache: &mut MlpCache,
+        out: &mut Vec<f32>,
+    ) {
+        let (ds, da) = (state.len(), self.net.output_dim());
+        inputs.resize(n * (ds + da), 0.0);
+        for row in inputs.chunks_exact_mut(ds + da) {
+            row[..ds].copy_from_slice(state);
+            rng.fill_normal(&mut row[ds..]);
+        }
+        out.clear();
+        out.extend_from_slice(self.net.forward(inputs, n, cache));
+        tanh_inplace(out);
+    }
+}
+
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    inputs: Vec<f32>,
+    z_inputs: Vec<f32>,
+    actions: Vec<f32>,
+    q: Vec<f32>,
+    q_cons: Vec<Vec<f32>>,
+    allowed: Vec<bool>,
+    logw: Vec<f32>,
+    cache: MlpCache,
+    cache_y: MlpCache,
+    y_inputs: Vec<f32>,
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    g: Vec<f32>,
+    dq: Vec<f32>,
+    ones: Vec<f32>,
+    d2: Vec<f32>,
+    sorted: Vec<f32>,
+    phi: Vec<f32>,
+    d_out: Vec<f32>,
+    grads_tmp: Vec<f32>,
+    grads: Vec<f32>,
+    phi_sq: f64,
+}
+
+/// Preallocated workspace of the ASVGD update.
+#[derive(Debug, Clone)]
+pub struct AsvgdUpdater {
+    obs_dim: usize,
+    action_dim: usize,
+    estimator: ValueEstimator,
+    value_particles: usize,
+    svgd_particles: usize,
+    gamma: f32,
+    reward_scale: f32,
+    tau: f32,
+    hard_every: u64,
+    threads: usize,
+    values: Vec<f32>,
+    levels: Vec<u32>,
+    scratch: Vec<Scratch>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    d_out: Vec<f32>,
+    cache: MlpCache,
+}
+
+/// Smooth indicator `c̃ = ½ + arctan(z)/π` with `z = 100(d + ε)` and `d ln c̃/dd`, in f64 and in
+/// the form that keeps precision for very negative `z` (`c̃ = arctan(−1/z)/π` there).
+fn smooth_indicator(d: f32, eps: f32) -> (f64, f64) {
+    let z = 100.0 * (d as f64 + eps as f64);
+    let c = if z < -1.0 {
+        (-1.0 / z).atan() / std::f64::consts::PI
+    } else {
+        0.5 + z.atan() / std::f64::consts::PI
+    };
+    let dc = 100.0 / (std::f64::consts::PI * (1.0 + z * z));
+    (c, dc / c)
+}
+
+struct Shared<'a> {
+    ds: usize,
+    da: usize,
+    q: &'a Mlp,
+    target: &'a Mlp,
+    sampler: &'a Mlp,
+    cons: &'a [Constraint],
+    obs: &'a [f32],
+    next_obs: &'a [f32],
+    estimator: ValueEstimator,
+    value_particles: usize,
+    svgd_particles: usize,
+}
+
+fn fill_rows(state: &[f32], actions: &[f32], da: usize, out: &mut Vec<f32>) {
+    out.clear();
+    for a in actions.chunks_exact(da) {
+        out.extend_from_slice(state);
+        out.extend_from_slice(a);
+    }
+}
+
+impl Shared<'_> {
+    /// Soft value of next state `b` and its priority level.
+    fn value(&self, b: usize, scr: &mut Scratch, rng: &mut Rng) -> (f32, u32) {
+        let (ds, da, n) = (self.ds, self.da, self.value_particles);
+        let s = &self.next_obs[b * ds..(b + 1) * ds];
+        match self.estimator {
+            ValueEstimator::Sampled => {
+                scr.z_inputs.resize(n * (ds + da), 0.0);
+                for row in scr.z_inputs.chunks_exact_mut(ds + da) {
+                    row[..ds].copy_from_slice(s);
+                    rng.fill_normal(&mut row[ds..]);
+                }
+                scr.actions.clear();
+                scr.actions.extend_from_slice(self.sampler.forward(
+                    &scr.z_inputs,
+                    n,
+                    &mut scr.cache,
+                ));
+                tanh_inplace(&mut scr.actions);
+            }
+            ValueEstimator::Grid => {
+                scr.actions.resize(n * da, 0.0);
+                scr.actions
+                    .iter_mut()
+                    .for_each(|a| *a = rng.uniform_range(-1.0, 1.0));
+            }
+        }
+        fill_rows(s, &scr.actions, da, &mut scr.inputs);
+        scr.q.clear();
+        scr.q
+            .extend_from_slice(self.target.forward(&scr.inputs, n, &mut scr.cache));
+        scr.q_cons.resize(self.cons.len(), Vec::new());
+        for (c, out) in self.cons.iter().zip(&mut scr.q_cons) {
+            out.clear();
+            out.extend_from_slice(c.q.forward(&scr.inputs, n, &mut scr.cache));
+        }
+        let refs: Vec<&[f32]> = scr.q_cons.iter().map(Vec::as_slice).collect();
+        let eps: Vec<f32> = self.cons.iter().map(|c| c.eps).collect();
+        scr.allowed.resize(n, true);
+        let level = priority_mask(&refs, &eps, &mut scr.allowed) as u32 + 1;
+        scr.logw.resize(n, 0.0);
+        masked_log_weights(&scr.q, &scr.allowed, &mut scr.logw);
+        (logmeanexp(&scr.logw), level)
+    }
+
+    /// Adds state `b`'s sampler gradient `−(∂y/∂φ)ᵀ φ(y)` into `scr.grads`.
+    fn sampler_grad(&self, b: usize, scr: &mut Scratch, rng: &mut Rng) {
+        let (ds, da, n) = (self.ds, self.da, self.svgd_particles);
+        let s = &self.obs[b * ds..(b + 1) * ds];
+        let din = ds + da;
+        // Fixed particles x_i (constants) and updated particles y_j (cache kept for the VJP).
+        for (buf, out, cache) in [
+            (&mut scr.z_inputs, &mut scr.xs, &mut scr.cache),
+            (&mut scr.y_inputs, &mut scr.ys, &mut scr.cache_y),
+        ] {
+            buf.resize(n * din, 0.0);
+            for row in buf.chunks_exact_mut(din) {
+                row[..ds].copy_from_slice(s);
+                rng.fill_normal(&mut row[ds..]);
+            }
+            out.clear();
+            out.extend_from_slice(self.sampler.forward(buf, n, cache));
+            tanh_inplace(out);
+        }
+        // g_i = ∇_x Q_k(s, x_i) + Σ_c ∇_x ln c̃_c(s, x_i) + ∇_x Σ_d ln(1 − x_d² + 1e−6).
+        fill_rows(s, &scr.xs, da, &mut scr.inputs);
+        scr.ones.clear();
+        scr.ones.resize(n, 1.0);
+        scr.dq.resize(n * din, 0.0);
+        scr.g.resize(n * da, 0.0);
+        self.q.forward(&scr.inputs, n, &mut scr.cache);
+        self.q.backward(
+            &scr.inputs,
+            n,
+            &mut scr.cache,
+            &scr.ones,
+            None,
+            Some(&mut scr.dq),
+        );
+        for i in 0..n {
+            for d in 0..da {
+                let x = scr.xs[i * da + d];
+                scr.g[i * da + d] = scr.dq[i * din + ds + d] - 2.0 * x / (1.0 - x * x + 1e-6);
+            }
+        }
+        for c in self.cons {
+            scr.q.clear();
+            scr.q
+                .extend_from_slice(c.q.forward(&scr.inputs, n, &mut scr.cache));
+            c.q.backward(
+                &scr.inputs,
+                n,
+                &mut scr.cache,
+                &scr.ones,
+                None,
+                Some(&mut scr.dq),
+            );
+            let best = scr.q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            for i in 0..n {
+                let (_, dlog) = smooth_indicator(scr.q[i] - best, c.eps);
+                for d in 0..da {
+                    scr.g[i * da + d] += (dlog * scr.dq[i * din + ds + d] as f64) as f32;
+                }
+            }
+        }
+        // RBF kernel with the median heuristic.
+        scr.d2.resize(n * n, 0.0);
+        for i in 0..n {
+            for j in 0..n {
+                let mut acc = 0.0;
+                for d in 0..da {
+                    let e = scr.xs[i * da + d] - scr.ys[j * da + d];
+                    acc += e * e;
+                }
+                scr.d2[i * n + j] = acc;
+            }
+        }
+        scr.sorted.clear();
+        scr.sorted.extend_from_slice(&scr.d2);
+        let mid = scr.sorted.len() / 2;
+        let (_, &mut median, _) = scr.sorted.select_nth_unstable_by(mid, f32::total_cmp);
+        let h = (median / (n as f32).ln()).max(1e-3);
+        // φ(y_j) = (1/N) Σ_i κ_ij [g_i − 2(x_i − y_j)/h].
+        scr.phi.clear();
+        scr.phi.resize(n * da, 0.0);
+        for i in 0..n {
+            for j in 0..n {
+                let k = (-scr.d2[i * n + j] / h).exp();
+                for d in 0..da {
+                    let rep = -2.0 * (scr.xs[i * da + d] - scr.ys[j * da + d]) / h;
+                    scr.phi[j * da + d] += k * (scr.g[i * da + d] + rep);
+                }
+            }
+        }
+        scr.d_out.resize(n * da, 0.0);
+        for ((o, p), &y) in scr.d_out.iter_mut().zip(scr.phi.iter_mut()).zip(&scr.ys) {
+            *p /= n as f32;
+            scr.phi_sq += (*p as f64) * (*p as f64);
+            // Loss −Σ yᵀφ (φ held constant): ∂/∂u = −φ ⊙ (1 − y²) through y = tanh(u).
+            *o = -*p * (1.0 - y * y);
+        }
+        scr.grads_tmp.resize(self.sampler.params().len(), 0.0);
+        self.sampler.backward(
+            &scr.y_inputs,
+            n,
+            &mut scr.cache_y,
+            &scr.d_out,
+            Some(&mut scr.grads_tmp),
+            None,
+        );
+        for (a, &g) in scr.grads.iter_mut().zip(&scr.grads_tmp) {
+            *a += g;
+        }
+    }
+}
+
+impl AsvgdUpdater {
+    pub fn new(obs_dim: usize, action_dim: usize, cfg: &LearnerConfig) -> Self {
+        Self {
+            obs_dim,
+            action_dim,
+            estimator: cfg.value_estimator,
+            value_particles: cfg.sampler.value_particles,
+            svgd_particles: cfg.sampler.svgd_particles,
+            gamma: cfg.gamma,
+            reward_scale: cfg.reward_scale,
+            tau: cfg.tau,
+            hard_every: cfg.hard_update_every,
+            threads: cfg.threads_per_update,
+            values: Vec::new(),
+            levels: Vec::new(),
+            scratch: vec![Scratch::default(); cfg.threads_per_update],
+            x: Vec::new(),
+            y: Vec::new(),
+            d_out: Vec::new(),
+            cache: MlpCache::default(),
+        }
+    }
+
+    /// Sets the number of threads used inside one update.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+        self.scratch.resize(self.threads, Scratch::default());
+    }
+
+    /// Runs `f(b, scratch, rng)` for every state `b` of the batch, split over the threads; each
+    /// chunk gets its own derived RNG (results depend on seed and thread count only).
+    fn for_states<F>(&mut self, bsz: usize, rng: &mut Rng, f: F)
+    where
+        F: Fn(usize, &mut Scratch, &mut Rng) -> (f32, u32) + Sync,
+    {
+        let threads = self.threads.min(bsz).max(1);
+        let chunk = bsz.div_ceil(threads);
+        let seeds: Vec<u64> = (0..threads).map(|_| rng.next_u64()).collect();
+        self.values.resize(bsz, 0.0);
+        self.levels.resize(bsz, 1);
+        let run = |t: usize, vals: &mut [f32], lv: &mut [u32], scr: &mut Scratch, seed: u64| {
+            let mut rng = Rng::new(seed);
+            for (i, (v, l)) in vals.iter_mut().zip(lv.iter_mut()).enumerate() {
+                (*v, *l) = f(t * chunk + i, scr, &mut rng);
+            }
+        };
+        if threads == 1 {
+            run(
+                0,
+                &mut self.values,
+                &mut self.levels,
+                &mut self.scratch[0],
+                seeds[0],
+            );
+        } else {
+            std::thread::scope(|sc| {
+                for (((vals, lv), scr), (t, &seed)) in self
+                    .values
+                    .chunks_mut(chunk)
+                    .zip(self.levels.chunks_mut(chunk))
+                    .zip(self.scratch.iter_mut())
+                    .zip(seeds.iter().enumerate())
+                {
+                    let run = &run;
+                    sc.spawn(move || run(t, vals, lv, scr, seed));
+                }
+            });
+        }
+    }
+
+    /// One Stein step of the sampler for the states `obs` (`B × obs_dim`) against the online
+    /// `q` and the constraints. Returns the mean `‖φ‖²` per particle. Nothing is applied if a
+    /// gradient is not finite.
+    pub fn sampler_step(
+        &mut self,
+        q: &Mlp,
+        sampler: &mut SamplerNets,
+        cons: &[Constraint],
+        obs: &[f32],
+        rng: &mut Rng,
+        step: u64,
+    ) -> Result<f32, UpdateError> {
+        let (ds, da) = (self.obs_dim, self.action_dim);
+        let bsz = obs.len() / ds;
+        let n_params = sampler.net.params().len();
+        for s in &mut self.scratch {
+            s.grads.clear();
+            s.grads.resize(n_params, 0.0);
+            s.phi_sq = 0.0;
+        }
+        let shared = Shared {
+            ds,
+            da,
+            q,
+            target: q,
+            sampler: &sampler.net,
+            cons,
+            obs,
+            next_obs: obs,
+            estimator: self.estimator,
+            value_particles: self.value_particles,
+            svgd_particles: self.svgd_particles,
+        };
+        self.for_states(bsz, rng, |b, scr, rng| {
+            shared.sampler_grad(b, scr, rng);
+            (0.0, 1)
+        });
+        sampler.grads.fill(0.0);
+        let mut phi_sq = 0.0;
+        for s in &self.scratch {
+            for (a, &g) in sampler.grads.iter_mut().zip(&s.grads) {
+                *a += g;
+            }
+            phi_sq += s.phi_sq;
+        }
+        if let Some(&g) = sampler.grads.iter().find(|g| !g.is_finite()) {
+            return Err(UpdateError::NonFinite {
+                what: "sampler gradient",
+                value: g,
+                step,
+            });
+        }
+        sampler.adam.step(sampler.net.params_mut(), &sampler.grads);
+        Ok((phi_sq / (bsz * self.svgd_particles) as f64) as f32)
+    }
+
+    /// One sampler step (with the Q before this update's Q step) and one Q step.
+    #[allow(clippy::too_many_arguments)]
+    pub fn update(
+        &mut self,
+        nets: &mut QNets,
+        sampler: &mut SamplerNets,
+        cons: &[Constraint],
+        batch: &Batch,
+        k: usize,
+        n_sub: usize,
+        rng: &mut Rng,
+    ) -> Result<UpdateStats, UpdateError> {
+        let bsz = batch.size;
+        let (ds, da) = (self.obs_dim, self.action_dim);
+        let step = nets.steps + 1;
+        let sampler_loss = self.sampler_step(&nets.q, sampler, cons, &batch.obs, rng, step)?;
+        // Q step: soft values of the next states, TD target, regression at (s, a).
+        let shared = Shared {
+            ds,
+            da,
+            q: &nets.q,
+            target: &nets.target,
+            sampler: &sampler.net,
+            cons,
+            obs: &batch.obs,
+            next_obs: &batch.next_obs,
+            estimator: self.estimator,
+            value_particles: self.value_particles,
+            svgd_particles: self.svgd_particles,
+        };
+        self.for_states(bsz, rng, |b, scr, rng| shared.value(b, scr, rng));
+        if let Some(&v) = self
+            .values
+            .iter()
+            .find(|v| !v.is_finite() || **v <= LN_ZERO)
+        {
+            return Err(UpdateError::NonFinite {
+                what: "soft value",
+                value: v,
+                step,
+            });
+        }
+        self.y.clear();
+        for b in 0..bsz {
+            let r = batch.rewards[b * n_sub + k];
+            // Per-subtask terminal; truncation never reaches the buffer as a terminal.
+            let done = batch.terminals[b * n_sub + k];
+            self.y
+                .push(self.reward_scale * r + self.gamma * (1.0 - done) * self.values[b]);
+        }
+        self.x.clear();
+        for b in 0..bsz {
+            self.x.extend_from_slice(&batch.obs[b * ds..(b + 1) * ds]);
+            self.x
+                .extend_from_slice(&batch.actions[b * da..(b + 1) * da]);
+        }
+        let q_loss = nets.regress(&self.x, &self.y, &mut self.cache, &mut self.d_out)?;
+        nets.update_target(self.tau, self.hard_every);
+        let mean_value = (self.values.iter().map(|&v| v as f64).sum::<f64>() / bsz as f64) as f32;
+        let mean_level = (self.levels.iter().map(|&l| l as f64).sum::<f64>() / bsz as f64) as f32;
+        Ok(UpdateStats {
+            q_loss,
+            mean_value,
+            mean_level,
+            sampler_loss,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn smooth_indicator_is_accurate_in_both_tails() {
+        let (c, dlog) = smooth_indicator(0.0, 1.0);
+        assert!((c - (0.5 + 100f64.atan() / std::f64::consts::PI)).abs() < 1e-12);
+        assert!(dlog > 0.0);
+        let (c, _) = smooth_indicator(-1.0, 1.0);
+        assert!((c - 0.5).abs() < 1e-9);
+        // Far outside the indifference space: c̃ ≈ 1/(π|z|), positive and finite.
+        let (c, dlog) = smooth_indicator(-1e4, 1.0);
+        let z = 100.0 * (-1e4 + 1.0);
+        assert!(
+            (c / (1.0 / (std::f64::consts::PI * -z)) - 1.0).abs() < 1e-6,
+            "{c}"
+        );
+        assert!(dlog.is_finite() && dlog > 0.0);
+    }
+}

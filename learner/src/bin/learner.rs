@@ -1,0 +1,162 @@
+//! The `learner` process. Transport and coordinator wiring land with their issues; what works
+//! now: printing and checking the config, and training from a replay snapshot (pre-training or
+//! offline adaptation) into a weights file.
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use psqd_core::{EnvSpec, Rng};
+use psqd_learner::{Learner, LearnerConfig, ReplayBuffer};
+use std::path::PathBuf;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "learner",
+    about = "psqd learner: soft Q-learning and PSQD adaptation"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Print the default learner config as TOML (`--preset planar-arm` for the arm).
+    DefaultConfig {
+        #[arg(long, default_value = "point-nav")]
+        preset: String,
+    },
+    /// Parse and validate a learner config file.
+    CheckConfig {
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// Train from a replay snapshot and write a weights snapshot.
+    TrainOffline {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        replay: PathBuf,
+        /// Subtask names in priority order (as many as the replay's reward columns).
+        #[arg(long, value_delimiter = ',')]
+        subtasks: Vec<String>,
+        /// Gradient steps per trained subtask.
+        #[arg(long, default_value_t = 1000)]
+        steps: u64,
+        /// Start from these weights (required for adaptation).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Adapt this level (2..=n) offline, after filtering the data; omit to pre-train all.
+        #[arg(long)]
+        level: Option<usize>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn load_config(path: Option<&PathBuf>) -> Result<LearnerConfig> {
+    match path {
+        None => Ok(LearnerConfig::default()),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            LearnerConfig::from_toml(&text).with_context(|| format!("in {}", p.display()))
+        }
+    }
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .init();
+    match Cli::parse().cmd {
+        Cmd::DefaultConfig { preset } => {
+            let cfg = match preset.as_str() {
+                "point-nav" => LearnerConfig::default(),
+                "planar-arm" => LearnerConfig::planar_arm(),
+                other => bail!("unknown preset {other:?} (point-nav, planar-arm)"),
+            };
+            print!(
+                "{}",
+                toml::to_string(&cfg).context("serialising the config")?
+            );
+        }
+        Cmd::CheckConfig { config } => {
+            load_config(Some(&config))?;
+            println!("{}: ok", config.display());
+        }
+        Cmd::TrainOffline {
+            config,
+            replay,
+            subtasks,
+            steps,
+            weights,
+            level,
+            out,
+        } => {
+            let cfg = load_config(config.as_ref())?;
+            let buffer = ReplayBuffer::load(&replay)
+                .with_context(|| format!("loading replay {}", replay.display()))?;
+            let (obs_dim, action_dim, n_sub) = buffer.dims();
+            if subtasks.len() != n_sub {
+                bail!(
+                    "--subtasks names {} subtasks but the replay has {n_sub} reward columns",
+                    subtasks.len()
+                );
+            }
+            let spec = EnvSpec {
+                name: "replay".into(),
+                obs_dim,
+                action_dim,
+                subtasks,
+                horizon: 0,
+            };
+            let mut learner = Learner::new(cfg.clone(), spec).context("building the learner")?;
+            if let Some(w) = &weights {
+                let bytes = std::fs::read(w).with_context(|| format!("reading {}", w.display()))?;
+                let snap = psqd_core::weights::WeightsSnapshot::decode(&bytes)
+                    .with_context(|| format!("decoding {}", w.display()))?;
+                learner.load_snapshot(&snap)?;
+            }
+            let data = match level {
+                Some(k) => {
+                    if weights.is_none() {
+                        bail!("--level needs --weights with the pre-trained nets");
+                    }
+                    learner.begin_adaptation(k)?;
+                    let kept =
+                        learner.filter_offline(&buffer, k, &mut Rng::derive(cfg.seed, 99))?;
+                    tracing::info!(kept = kept.len(), of = buffer.len(), "offline filtering");
+                    kept
+                }
+                None => buffer,
+            };
+            let chunk = 1000.min(steps.max(1));
+            let mut done = 0;
+            while done < steps {
+                let n = chunk.min(steps - done);
+                for r in learner.train(&data, n) {
+                    let r = r?;
+                    tracing::info!(
+                        subtask = r.subtask,
+                        steps = r.total_steps,
+                        q_loss = r.mean_q_loss,
+                        "trained"
+                    );
+                }
+                done += n;
+            }
+            let snap = learner.snapshot(
+                learner
+                    .trainers()
+                    .iter()
+                    .map(|t| t.steps())
+                    .max()
+                    .unwrap_or(0),
+            );
+            std::fs::write(&out, snap.encode())
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!("wrote {} (version {})", out.display(), snap.version);
+        }
+    }
+    Ok(())
+}

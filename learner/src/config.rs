@@ -1,0 +1,351 @@
+//! Every hyper-parameter of the learner in one documented struct, defaults written once
+//! (DESIGN.md §5, point-nav from the paper's archived runs). The coordinator embeds
+//! [`LearnerConfig`] in its TOML config as a table; unknown keys are rejected.
+
+use psqd_core::nn::Activation;
+use psqd_core::policy::GridSpec;
+use serde::{Deserialize, Serialize};
+
+/// How the soft value `V(s')` of the TD target is estimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ValueEstimator {
+    /// Quadrature: `logmeanexp` of the masked target Q over all proposal points (the jittered
+    /// grid for IS, uniform draws in `[−1,1]^D` for ASVGD). One pass; the textbook soft value.
+    /// The default, because it is unbiased and costs one pass instead of two.
+    Grid,
+    /// The reference's estimator: proposals drawn from the (masked) Boltzmann policy of the
+    /// online Q (IS) or from the sampler net (ASVGD), then `logmeanexp` of the masked target Q at
+    /// them. Two passes for IS, and biased upwards.
+    Sampled,
+}
+
+/// Which proposal mechanism (DESIGN.md §1) a subtask uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SamplerKind {
+    /// Importance sampling over the jittered grid (2-D actions).
+    Grid,
+    /// Amortised SVGD sampler network.
+    Asvgd,
+}
+
+/// The `[sampler]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SamplerConfig {
+    pub kind: SamplerKind,
+    /// The IS grid: points per side and jitter std (20 × 20, N(0, 0.1²)).
+    pub grid: GridSpec,
+    /// Parity with the reference code: draw the sampled estimator's proposals from ONE
+    /// categorical over the whole batch (mixing states) instead of one per state. Off by default;
+    /// only meaningful with `value_estimator = "sampled"` and the grid sampler.
+    pub batch_mixing: bool,
+    /// Proposals per next state for the TD target when they are drawn (sampled estimator,
+    /// ASVGD); the grid estimator with IS always uses every grid point.
+    pub value_particles: usize,
+    /// ASVGD: particles per state in the sampler update (`N` fixed and `N` updated).
+    pub svgd_particles: usize,
+    /// ASVGD sampler net hidden widths (input `[s ‖ ζ]`, output `action_dim`, `tanh` squash).
+    pub hidden: Vec<usize>,
+    /// ASVGD sampler learning rate.
+    pub lr: f32,
+}
+
+impl Default for SamplerConfig {
+    fn default() -> Self {
+        Self {
+            kind: SamplerKind::Grid,
+            grid: GridSpec::default(),
+            batch_mixing: false,
+            value_particles: 400,
+            svgd_particles: 32,
+            hidden: vec![256, 256],
+            lr: 1e-4,
+        }
+    }
+}
+
+/// Learner hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Q net hidden widths (input `[s ‖ a]`, output 1).
+    pub hidden: Vec<usize>,
+    /// Hidden activation of every net.
+    pub activation: Activation,
+    /// Adam learning rate of the Q nets.
+    pub q_lr: f32,
+    /// Discount γ.
+    pub gamma: f32,
+    /// Multiplies every reward in the TD target.
+    pub reward_scale: f32,
+    pub batch_size: usize,
+    /// Polyak rate τ of the target net after every step (0 disables).
+    pub tau: f32,
+    /// Hard target copy every this many steps (0 disables).
+    pub hard_update_every: u64,
+    pub replay_capacity: usize,
+    /// Gradient steps per environment step per subtask.
+    pub updates_per_env_step: u32,
+    pub value_estimator: ValueEstimator,
+    pub sampler: SamplerConfig,
+    /// Slack ε_i of each constraint level in priority order (`n − 1` values for `n` subtasks).
+    pub eps: Vec<f32>,
+    /// Sampled actions per state for offline data filtering.
+    pub filter_particles: usize,
+    /// Threads inside one update (the subtasks already run on a thread each).
+    pub threads_per_update: usize,
+    /// Seed of every net initialisation and of all sampling.
+    pub seed: u64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![32, 32, 32],
+            activation: Activation::Tanh,
+            q_lr: 1e-3,
+            gamma: 0.99,
+            reward_scale: 1.0,
+            batch_size: 64,
+            tau: 0.0,
+            hard_update_every: 100,
+            replay_capacity: 1_000_000,
+            updates_per_env_step: 1,
+            value_estimator: ValueEstimator::Grid,
+            sampler: SamplerConfig::default(),
+            eps: vec![1.0, 1.0],
+            filter_particles: 32,
+            threads_per_update: 1,
+            seed: 0,
+        }
+    }
+}
+
+/// A configuration value that cannot be used, with the key and the value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{key} = {value} is out of range ({expected})")]
+    OutOfRange {
+        key: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+    #[error(
+        "sampler.batch_mixing = true needs value_estimator = \"sampled\" and sampler.kind = \"grid\""
+    )]
+    BatchMixing,
+    #[error("eps has {got} values but the task has {subtasks} subtasks (need {})", subtasks.saturating_sub(1))]
+    EpsCount { subtasks: usize, got: usize },
+    #[error("the grid sampler needs 2-d actions, the environment has {0}")]
+    GridDims(usize),
+    #[error("bad learner config: {0}")]
+    Parse(String),
+}
+
+fn check(
+    ok: bool,
+    key: &'static str,
+    value: impl std::fmt::Display,
+    expected: &'static str,
+) -> Result<(), ConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::OutOfRange {
+            key,
+            value: value.to_string(),
+            expected,
+        })
+    }
+}
+
+impl LearnerConfig {
+    /// The planar-arm preset of DESIGN.md §5: 256×256 tanh nets, ASVGD, τ 0.005, hard copy every
+    /// 10,000 steps.
+    pub fn planar_arm() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            tau: 0.005,
+            hard_update_every: 10_000,
+            batch_size: 128,
+            eps: vec![1.0],
+            sampler: SamplerConfig {
+                kind: SamplerKind::Asvgd,
+                value_particles: 64,
+                svgd_particles: 32,
+                ..SamplerConfig::default()
+            },
+            value_estimator: ValueEstimator::Sampled,
+            ..Self::default()
+        }
+    }
+
+    /// Parses a TOML table (unknown keys rejected) and validates it.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let cfg: Self = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every value on its own (see [`validate_for`](Self::validate_for) for the checks
+    /// against an environment).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let finite_pos = |x: f32| x.is_finite() && x > 0.0;
+        check(
+            !self.hidden.is_empty() && !self.hidden.contains(&0),
+            "hidden",
+            format!("{:?}", self.hidden),
+            "non-empty, positive widths",
+        )?;
+        check(finite_pos(self.q_lr), "q_lr", self.q_lr, "> 0")?;
+        check(
+            self.gamma.is_finite() && (0.0..1.0).contains(&self.gamma),
+            "gamma",
+            self.gamma,
+            "0 ≤ γ < 1",
+        )?;
+        check(
+            self.reward_scale.is_finite(),
+            "reward_scale",
+            self.reward_scale,
+            "finite",
+        )?;
+        check(self.batch_size >= 1, "batch_size", self.batch_size, "≥ 1")?;
+        check(
+            self.tau.is_finite() && (0.0..=1.0).contains(&self.tau),
+            "tau",
+            self.tau,
+            "0 ≤ τ ≤ 1",
+        )?;
+        check(
+            self.replay_capacity >= self.batch_size,
+            "replay_capacity",
+            self.replay_capacity,
+            "≥ batch_size",
+        )?;
+        check(
+            self.updates_per_env_step >= 1,
+            "updates_per_env_step",
+            self.updates_per_env_step,
+            "≥ 1",
+        )?;
+        check(
+            self.filter_particles >= 1,
+            "filter_particles",
+            self.filter_particles,
+            "≥ 1",
+        )?;
+        check(
+            (1..=64).contains(&self.threads_per_update),
+            "threads_per_update",
+            self.threads_per_update,
+            "1..=64",
+        )?;
+        for &e in &self.eps {
+            check(e.is_finite() && e >= 0.0, "eps", e, "finite, ≥ 0")?;
+        }
+        let s = &self.sampler;
+        check(
+            s.grid.side >= 2 && s.grid.side <= 1000,
+            "sampler.grid.side",
+            s.grid.side,
+            "2..=1000",
+        )?;
+        check(
+            s.grid.jitter_std.is_finite() && s.grid.jitter_std >= 0.0,
+            "sampler.grid.jitter_std",
+            s.grid.jitter_std,
+            "finite, ≥ 0",
+        )?;
+        check(
+            s.value_particles >= 1,
+            "sampler.value_particles",
+            s.value_particles,
+            "≥ 1",
+        )?;
+        check(
+            s.svgd_particles >= 2,
+            "sampler.svgd_particles",
+            s.svgd_particles,
+            "≥ 2 (the median heuristic divides by ln N)",
+        )?;
+        check(
+            !s.hidden.is_empty() && !s.hidden.contains(&0),
+            "sampler.hidden",
+            format!("{:?}", s.hidden),
+            "non-empty, positive widths",
+        )?;
+        check(finite_pos(s.lr), "sampler.lr", s.lr, "> 0")?;
+        if s.batch_mixing
+            && (self.value_estimator != ValueEstimator::Sampled || s.kind != SamplerKind::Grid)
+        {
+            return Err(ConfigError::BatchMixing);
+        }
+        Ok(())
+    }
+
+    /// [`validate`](Self::validate) plus the checks against the environment's shape.
+    pub fn validate_for(&self, spec: &psqd_core::EnvSpec) -> Result<(), ConfigError> {
+        self.validate()?;
+        if self.eps.len() + 1 != spec.n_subtasks() {
+            return Err(ConfigError::EpsCount {
+                subtasks: spec.n_subtasks(),
+                got: self.eps.len(),
+            });
+        }
+        if self.sampler.kind == SamplerKind::Grid && spec.action_dim != 2 {
+            return Err(ConfigError::GridDims(spec.action_dim));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_design_values_and_valid() {
+        let c = LearnerConfig::default();
+        assert_eq!(c.hidden, vec![32, 32, 32]);
+        assert_eq!(
+            (c.q_lr, c.gamma, c.batch_size, c.tau, c.hard_update_every),
+            (1e-3, 0.99, 64, 0.0, 100)
+        );
+        assert_eq!(
+            (
+                c.sampler.grid.side,
+                c.sampler.grid.jitter_std,
+                c.sampler.batch_mixing
+            ),
+            (20, 0.1, false)
+        );
+        c.validate().unwrap();
+        LearnerConfig::planar_arm().validate().unwrap();
+    }
+
+    #[test]
+    fn toml_roundtrip_and_unknown_keys() {
+        let c = LearnerConfig::from_toml(
+            "gamma = 0.9\nvalue_estimator = \"sampled\"\n[sampler]\nbatch_mixing = true\n",
+        )
+        .unwrap();
+        assert_eq!(c.gamma, 0.9);
+        assert!(c.sampler.batch_mixing);
+        let text = toml::to_string(&LearnerConfig::default()).unwrap();
+        assert_eq!(
+            LearnerConfig::from_toml(&text).unwrap(),
+            LearnerConfig::default()
+        );
+        let err = LearnerConfig::from_toml("gamam = 0.9").unwrap_err();
+        assert!(err.to_string().contains("gamam"), "{err}");
+        let err = LearnerConfig::from_toml("[sampler]\nbatch_mixing = true").unwrap_err();
+        assert_eq!(err, ConfigError::BatchMixing);
+        let err = LearnerConfig::from_toml("gamma = 1.5").unwrap_err();
+        assert!(err.to_string().contains("gamma = 1.5"), "{err}");
+        let err = LearnerConfig::from_toml("value_estimator = \"exact\"").unwrap_err();
+        assert!(err.to_string().contains("exact"), "{err}");
+    }
+}

@@ -1,0 +1,752 @@
+//! Soft Q-learning with importance sampling over the jittered grid (DESIGN.md §1), written out
+//! step by step; constrained by higher-priority nets when adapting (PSQD).
+//!
+//! One update, for a batch `(s, a, r, s', done)`:
+//! 1. fresh jittered grid `a'_1..a'_K` (shared by the whole batch);
+//! 2. for every next state: `Q_target(s', a'_j)` and each constraint's `Q_i(s', a'_j)` through the
+//!    split first layer; the state's priority mask `C(s', ·)` at its level;
+//! 3. `V(s')` by the configured estimator (quadrature over the grid, or the reference's samples
+//!    from the masked Boltzmann policy of the online Q);
+//! 4. `y = reward_scale·r_k + γ(1 − done_k)V(s')` — truncation is not a terminal, and `done_k` is
+//!    this subtask's own flag;
+//! 5. MSE on the online `Q(s, a)`, Adam on `Q_k` only;
+//! 6. target update: polyak after every step, hard copy every `hard_update_every` steps.
+
+use crate::config::{LearnerConfig, ValueEstimator};
+use crate::replay::Batch;
+use psqd_core::Rng;
+use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec};
+use psqd_core::policy::GridSpec;
+use psqd_core::priority::{
+    LN_ZERO, logmeanexp, masked_log_weights, priority_mask, sample_log_categorical_n,
+};
+use std::sync::Arc;
+
+/// A frozen higher-priority soft Q-net and its slack ε (its own target: it no longer changes).
+#[derive(Debug, Clone)]
+pub struct Constraint {
+    pub q: Arc<Mlp>,
+    pub eps: f32,
+}
+
+/// An update that must not be applied, with what was not finite.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum UpdateError {
+    #[error("non-finite {what} ({value}) at step {step}")]
+    NonFinite {
+        what: &'static str,
+        value: f32,
+        step: u64,
+    },
+}
+
+/// A trained soft Q-function: online net, target net, optimiser state.
+#[derive(Debug, Clone)]
+pub struct QNets {
+    pub q: Mlp,
+    pub target: Mlp,
+    pub adam: Adam,
+    pub grads: Vec<f32>,
+    /// Gradient steps applied so far.
+    pub steps: u64,
+}
+
+impl QNets {
+    /// A fresh Q net `[s ‖ a] → hidden → 1` and its target copy.
+    pub fn new(
+        obs_dim: usize,
+        action_dim: usize,
+        cfg: &LearnerConfig,
+        rng: &mut Rng,
+    ) -> Result<Self, MlpError> {
+        let spec = MlpSpec {
+            input_dim: obs_dim + action_dim,
+            hidden: cfg.hidden.clone(),
+            output_dim: 1,
+            activation: cfg.activation,
+        };
+        let q = Mlp::new(spec, rng)?;
+        let n = q.params().len();
+        Ok(Self {
+            target: q.clone(),
+            q,
+            adam: Adam::new(AdamConfig::with_lr(cfg.q_lr), n),
+            grads: vec![0.0; n],
+            steps: 0,
+        })
+    }
+
+    /// Online regression step on `x = [s ‖ a]` rows towards `y`: returns the MSE before the step.
+    /// Nothing is applied if the loss or any gradient is not finite.
+    pub fn regress(
+        &mut self,
+        x: &[f32],
+        y: &[f32],
+        cache: &mut MlpCache,
+        d_out: &mut Vec<f32>,
+    ) -> Result<f32, UpdateError> {
+        let b = y.len();
+        let q = self.q.forward(x, b, cache);
+        d_out.clear();
+        let mut loss = 0.0f64;
+        for (&qi, &yi) in q.iter().zip(y) {
+            let e = qi - yi;
+            loss += (e as f64) * (e as f64);
+            // ∂/∂q of (1/B)Σ(q − y)².
+            d_out.push(2.0 * e / b as f32);
+        }
+        let loss = (loss / b as f64) as f32;
+        let step = self.steps + 1;
+        if !loss.is_finite() {
+            return Err(UpdateError::NonFinite {
+                what: "q loss",
+                value: loss,
+                step,
+            });
+        }
+        self.q
+            .backward(x, b, cache, d_out, Some(&mut self.grads), None);
+        if let Some(&g) = self.grads.iter().find(|g| !g.is_finite()) {
+            return Err(UpdateError::NonFinite {
+                what: "q gradient",
+                value: g,
+                step,
+            });
+        }
+        self.adam.step(self.q.params_mut(), &self.grads);
+        self.steps = step;
+        Ok(loss)
+    }
+
+    /// Target update after a step: polyak with `tau` (if > 0), hard copy every `hard_every`.
+    pub fn update_target(&mut self, tau: f32, hard_every: u64) {
+        if tau > 0.0 {
+            self.target.polyak_from(&self.q, tau);
+        }
+        if hard_every > 0 && self.steps % hard_every == 0 {
+            self.target.copy_from(&self.q);
+        }
+    }
+}
+
+/// What one update measured.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct UpdateStats {
+    /// MSE of the online Q against the TD target, before the step.
+    pub q_loss: f32,
+    /// Mean soft value `V(s')` over the batch.
+    pub mean_value: f32,
+    /// Mean priority level of the next states (1-based; 1 when unconstrained).
+    pub mean_level: f32,
+    /// Sampler surrogate (ASVGD only): mean `‖φ‖²` per particle.
+    pub sampler_loss: f32,
+}
+
+/// Per-thread scratch for the per-state part of the update.
+#[derive(Debug, Clone, Default)]
+struct StateScratch {
+    state_part: Vec<f32>,
+    q_target: Vec<f32>,
+    q_cons: Vec<Vec<f32>>,
+    q_policy: Vec<f32>,
+    allowed: Vec<bool>,
+    logw: Vec<f32>,
+    idx: Vec<usize>,
+    cdf: Vec<f64>,
+    vals: Vec<f32>,
+    cache: MlpCache,
+}
+
+/// Preallocated workspace of the IS update (one per trained subtask).
+#[derive(Debug, Clone)]
+pub struct GridUpdater {
+    obs_dim: usize,
+    grid: GridSpec,
+    estimator: ValueEstimator,
+    batch_mixing: bool,
+    value_particles: usize,
+    gamma: f32,
+    reward_scale: f32,
+    tau: f32,
+    hard_every: u64,
+    threads: usize,
+    candidates: Vec<f32>,
+    /// Per-action first-layer parts: `[target, online, constraint…]`, each `K × width`.
+    parts: Vec<Vec<f32>>,
+    values: Vec<f32>,
+    levels: Vec<u32>,
+    scratch: Vec<StateScratch>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    d_out: Vec<f32>,
+    cache: MlpCache,
+    mix_logw: Vec<f32>,
+    mix_allowed: Vec<bool>,
+}
+
+/// The columns of a batch the update reads for subtask `k`.
+fn td_target(
+    cfg_scale: f32,
+    gamma: f32,
+    batch: &Batch,
+    k: usize,
+    n_sub: usize,
+    values: &[f32],
+    y: &mut Vec<f32>,
+) {
+    y.clear();
+    for (b, &v) in values.iter().enumerate().take(batch.size) {
+        let r = batch.rewards[b * n_sub + k];
+        let done = batch.terminals[b * n_sub + k];
+        y.push(cfg_scale * r + gamma * (1.0 - done) * v);
+    }
+}
+
+impl GridUpdater {
+    pub fn new(obs_dim: usize, cfg: &LearnerConfig) -> Self {
+        let s = &cfg.sampler;
+        Self {
+            obs_dim,
+            grid: s.grid,
+            estimator: cfg.value_estimator,
+            batch_mixing: s.batch_mixing,
+            value_particles: s.value_particles,
+            gamma: cfg.gamma,
+            reward_scale: cfg.reward_scale,
+            tau: cfg.tau,
+            hard_every: cfg.hard_update_every,
+            threads: cfg.threads_per_update,
+            candidates: vec![0.0; 2 * s.grid.len()],
+            parts: Vec::new(),
+            values: Vec::new(),
+            levels: Vec::new(),
+            scratch: vec![StateScratch::default(); cfg.threads_per_update],
+            x: Vec::new(),
+            y: Vec::new(),
+            d_out: Vec::new(),
+            cache: MlpCache::default(),
+            mix_logw: Vec::new(),
+            mix_allowed: Vec::new(),
+        }
+    }
+
+    /// Sets the number of threads used inside one update.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+        self.scratch.resize(self.threads, StateScratch::default());
+    }
+
+    /// One SQL/PSQD gradient step of `nets` (subtask column `k` of an `n_sub`-subtask batch).
+    pub fn update(
+        &mut self,
+        nets: &mut QNets,
+        cons: &[Constraint],
+        batch: &Batch,
+        k: usize,
+        n_sub: usize,
+        rng: &mut Rng,
+    ) -> Result<UpdateStats, UpdateError> {
+        let (ds, bsz, kk) = (self.obs_dim, batch.size, self.grid.len());
+        // 1. One jittered grid for the whole batch.
+        self.grid.fill(rng, &mut self.candidates);
+        // 2. Per-action parts of the first layer, once per update.
+        let sampled = self.estimator == ValueEstimator::Sampled;
+        let nets_for_parts: Vec<&Mlp> = [&nets.target, &nets.q]
+            .into_iter()
+            .chain(cons.iter().map(|c| &*c.q))
+            .collect();
+        self.parts.resize(nets_for_parts.len(), Vec::new());
+        for (i, (net, part)) in nets_for_parts.iter().zip(&mut self.parts).enumerate() {
+            if i == 1 && !sampled {
+                continue;
+            }
+            part.resize(kk * net.first_width(), 0.0);
+            net.action_part(&self.candidates, kk, part);
+        }
+        self.values.resize(bsz, 0.0);
+        self.levels.resize(bsz, 1);
+        let eps: Vec<f32> = cons.iter().map(|c| c.eps).collect();
+        let cons_q: Vec<&Mlp> = cons.iter().map(|c| &*c.q).collect();
+        let job = StateJob {
+            ds,
+            kk,
+            target: &nets.target,
+            online: &nets.q,
+            cons: &cons_q,
+            eps: &eps,
+            parts: &self.parts,
+            next_obs: &batch.next_obs,
+            estimator: self.estimator,
+            value_particles: self.value_particles,
+        };
+        if self.batch_mixing && sampled {
+            batch_mixed_values(
+                &job,
+                &mut self.scratch[0],
+                &mut self.mix_logw,
+                &mut self.mix_allowed,
+                &mut self.values,
+                &mut self.levels,
+                rng,
+            );
+        } else {
+            // 3. Soft values, states split over threads; each chunk has its own derived RNG so the
+            //    result depends on the seed and the thread count only.
+            let threads = self.threads.min(bsz).max(1);
+            let chunk = bsz.div_ceil(threads);
+            let seeds: Vec<u64> = (0..threads).map(|_| rng.next_u64()).collect();
+            if threads == 1 {
+                job.run(
+                    0,
+                    &mut self.values,
+                    &mut self.levels,
+                    &mut self.scratch[0],
+                    &mut Rng::new(seeds[0]),
+                );
+            } else {
+                std::thread::scope(|sc| {
+                    for (((vals, lv), scr), (t, &seed)) in self
+                        .values
+                        .chunks_mut(chunk)
+                        .zip(self.levels.chunks_mut(chunk))
+                        .zip(self.scratch.iter_mut())
+                        .zip(seeds.iter().enumerate())
+                    {
+                        let job = &job;
+                        sc.spawn(move || job.run(t * chunk, vals, lv, scr, &mut Rng::new(seed)));
+                    }
+                });
+            }
+        }
+        if let Some(&v) = self
+            .values
+            .iter()
+            .find(|v| !v.is_finite() || **v <= LN_ZERO)
+        {
+            return Err(UpdateError::NonFinite {
+                what: "soft value",
+                value: v,
+                step: nets.steps + 1,
+            });
+        }
+        // 4. TD target.
+        td_target(
+            self.reward_scale,
+            self.gamma,
+            batch,
+            k,
+            n_sub,
+            &self.values,
+            &mut self.y,
+        );
+        // 5. Regression of the online Q at (s, a).
+        self.x.clear();
+        let da = batch.actions.len() / bsz.max(1);
+        for b in 0..bsz {
+            self.x.extend_from_slice(&batch.obs[b * ds..(b + 1) * ds]);
+            self.x
+                .extend_from_slice(&batch.actions[b * da..(b + 1) * da]);
+        }
+        let q_loss = nets.regress(&self.x, &self.y, &mut self.cache, &mut self.d_out)?;
+        // 6. Target network.
+        nets.update_target(self.tau, self.hard_every);
+        let mean_value = (self.values.iter().map(|&v| v as f64).sum::<f64>() / bsz as f64) as f32;
+        let mean_level = (self.levels.iter().map(|&l| l as f64).sum::<f64>() / bsz as f64) as f32;
+        Ok(UpdateStats {
+            q_loss,
+            mean_value,
+            mean_level,
+            sampler_loss: 0.0,
+        })
+    }
+}
+
+/// Read-only inputs of the per-state soft-value computation.
+struct StateJob<'a> {
+    ds: usize,
+    kk: usize,
+    target: &'a Mlp,
+    online: &'a Mlp,
+    cons: &'a [&'a Mlp],
+    eps: &'a [f32],
+    parts: &'a [Vec<f32>],
+    next_obs: &'a [f32],
+    estimator: ValueEstimator,
+    value_particles: usize,
+}
+
+impl StateJob<'_> {
+    /// Evaluates Q at every grid point for next state `b` into `scr` and returns its priority
+    /// level (1-based); leaves the mask in `scr.allowed`.
+    fn grid_q(
+        &self,
+        b: usize,
+        scr: &mut StateScratch,
+        need_target: bool,
+        need_policy: bool,
+    ) -> u32 {
+        let s = &self.next_obs[b * self.ds..(b + 1) * self.ds];
+        let kk = self.kk;
+        scr.q_cons.resize(self.cons.len(), Vec::new());
+        scr.allowed.resize(kk, true);
+        let eval = |net: &Mlp,
+                    part: &[f32],
+                    out: &mut Vec<f32>,
+                    scr_sp: &mut Vec<f32>,
+                    cache: &mut MlpCache| {
+            scr_sp.resize(net.first_width(), 0.0);
+            net.state_part(s, scr_sp);
+            out.clear();
+            out.extend_from_slice(net.forward_split(scr_sp, part, None, cache));
+        };
+        if need_target {
+            eval(
+                self.target,
+                &self.parts[0],
+                &mut scr.q_target,
+                &mut scr.state_part,
+                &mut scr.cache,
+            );
+        }
+        if need_policy {
+            eval(
+                self.online,
+                &self.parts[1],
+                &mut scr.q_policy,
+                &mut scr.state_part,
+                &mut scr.cache,
+            );
+        }
+        for (i, net) in self.cons.iter().enumerate() {
+            let mut out = std::mem::take(&mut scr.q_cons[i]);
+            eval(
+                net,
+                &self.parts[2 + i],
+                &mut out,
+                &mut scr.state_part,
+                &mut scr.cache,
+            );
+            scr.q_cons[i] = out;
+        }
+        let refs: Vec<&[f32]> = scr.q_cons.iter().map(Vec::as_slice).collect();
+        priority_mask(&refs, self.eps, &mut scr.allowed) as u32 + 1
+    }
+
+    /// Target Q of next state `b` at the grid rows `scr.idx`, plus `ln C`, into `scr.vals`.
+    fn sampled_target(&self, b: usize, scr: &mut StateScratch) {
+        let s = &self.next_obs[b * self.ds..(b + 1) * self.ds];
+        scr.state_part.resize(self.target.first_width(), 0.0);
+        self.target.state_part(s, &mut scr.state_part);
+        let q = self.target.forward_split(
+            &scr.state_part,
+            &self.parts[0],
+            Some(&scr.idx),
+            &mut scr.cache,
+        );
+        scr.vals.clear();
+        scr.vals.extend(
+            q.iter()
+                .zip(&scr.idx)
+                .map(|(&q, &j)| if scr.allowed[j] { q } else { LN_ZERO }),
+        );
+    }
+
+    fn run(
+        &self,
+        first: usize,
+        values: &mut [f32],
+        levels: &mut [u32],
+        scr: &mut StateScratch,
+        rng: &mut Rng,
+    ) {
+        for (i, (v, lv)) in values.iter_mut().zip(levels.iter_mut()).enumerate() {
+            let b = first + i;
+            match self.estimator {
+                ValueEstimator::Grid => {
+                    *lv = self.grid_q(b, scr, true, false);
+                    // V(s') = logmeanexp_j [Q_target(s', a'_j) + ln C(s', a'_j)] over all K points.
+                    scr.logw.resize(self.kk, 0.0);
+                    masked_log_weights(&scr.q_target, &scr.allowed, &mut scr.logw);
+                    *v = logmeanexp(&scr.logw);
+                }
+                ValueEstimator::Sampled => {
+                    *lv = self.grid_q(b, scr, false, true);
+                    // Proposals from this state's masked Boltzmann policy of the online Q …
+                    scr.logw.resize(self.kk, 0.0);
+                    masked_log_weights(&scr.q_policy, &scr.allowed, &mut scr.logw);
+                    sample_log_categorical_n(
+                        &scr.logw,
+                        self.value_particles,
+                        rng,
+                        &mut scr.cdf,
+                        &mut scr.idx,
+                    );
+                    // … then the masked target Q at them (second pass), V = logmeanexp.
+                    self.sampled_target(b, scr);
+                    *v = logmeanexp(&scr.vals);
+                }
+            }
+        }
+    }
+}
+
+/// The reference's sampled estimator: ONE categorical over all `B × K` (state, grid point)
+/// pairs, so a state's proposals come from other states' policies. Parity experiments only.
+fn batch_mixed_values(
+    job: &StateJob<'_>,
+    scr: &mut StateScratch,
+    logw: &mut Vec<f32>,
+    allowed: &mut Vec<bool>,
+    values: &mut [f32],
+    levels: &mut [u32],
+    rng: &mut Rng,
+) {
+    let (kk, bsz) = (job.kk, values.len());
+    logw.resize(bsz * kk, 0.0);
+    allowed.resize(bsz * kk, false);
+    for b in 0..bsz {
+        levels[b] = job.grid_q(b, scr, false, true);
+        masked_log_weights(&scr.q_policy, &scr.allowed, &mut logw[b * kk..(b + 1) * kk]);
+        allowed[b * kk..(b + 1) * kk].copy_from_slice(&scr.allowed);
+    }
+    let n = job.value_particles;
+    let mut all = Vec::new();
+    sample_log_categorical_n(logw, bsz * n, rng, &mut scr.cdf, &mut all);
+    for b in 0..bsz {
+        // Draw g of the flat categorical goes to state b = g / N; only its grid point is kept.
+        scr.idx.clear();
+        scr.idx
+            .extend(all[b * n..(b + 1) * n].iter().map(|&flat| flat % kk));
+        scr.allowed.clear();
+        scr.allowed
+            .extend_from_slice(&allowed[b * kk..(b + 1) * kk]);
+        job.sampled_target(b, scr);
+        values[b] = logmeanexp(&scr.vals);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::ReplayBuffer;
+    use psqd_core::nn::{Activation, MlpSpec};
+
+    /// Q(s, a) = c·a as a net with no hidden layer.
+    fn linear_q(c: [f32; 2]) -> Mlp {
+        let spec = MlpSpec {
+            input_dim: 4,
+            hidden: vec![],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
+        Mlp::from_params(spec, vec![0.0, 0.0, c[0], c[1], 0.0]).unwrap()
+    }
+
+    fn qnets(q: Mlp) -> QNets {
+        let n = q.params().len();
+        QNets {
+            target: q.clone(),
+            q,
+            adam: Adam::new(AdamConfig::with_lr(1e-3), n),
+            grads: vec![0.0; n],
+            steps: 0,
+        }
+    }
+
+    fn batch_at(next: [f32; 2], size: usize) -> Batch {
+        Batch {
+            size,
+            obs: next.repeat(size),
+            actions: vec![0.0; 2 * size],
+            rewards: vec![0.0; size],
+            next_obs: next.repeat(size),
+            terminals: vec![0.0; size],
+        }
+    }
+
+    /// (1/n) Σ_i exp(c·g_i) over g_i = −1 + 2i/(n−1): a geometric series.
+    fn grid_mean_exp(c: f64, n: usize) -> f64 {
+        let r = (2.0 * c / (n - 1) as f64).exp();
+        (-c).exp() * (1.0 - r.powi(n as i32)) / (n as f64 * (1.0 - r))
+    }
+
+    fn cfg(jitter: f32) -> LearnerConfig {
+        let mut cfg = LearnerConfig {
+            hard_update_every: 0,
+            ..LearnerConfig::default()
+        };
+        cfg.sampler.grid.jitter_std = jitter;
+        cfg
+    }
+
+    /// For Q(s,a) = c·a the grid soft value factorises: V = Σ_d ln[(1/n) Σ_i exp(c_d g_i)], and
+    /// tends to the continuous ln Π_d sinh(c_d)/c_d. With N(0, σ²) jitter each point's
+    /// `exp` gains the factor exp(c_d² σ²/2) in expectation.
+    #[test]
+    fn grid_soft_value_matches_the_closed_form() {
+        let c = [1.5f32, -0.7];
+        let exact: f64 = c.iter().map(|&cd| grid_mean_exp(cd as f64, 20).ln()).sum();
+        let continuous: f64 = c
+            .iter()
+            .map(|&cd| ((cd as f64).sinh() / cd as f64).ln())
+            .sum();
+        // The grid includes both ends of each side (weight 1/n instead of 1/(2(n−1))), an O(1/n)
+        // quadrature error: about 0.04 here.
+        assert!(
+            (exact - continuous).abs() < 0.05,
+            "grid {exact} vs integral {continuous}"
+        );
+        let mut rng = Rng::new(0);
+        let mut u = GridUpdater::new(2, &cfg(0.0));
+        let stats = u
+            .update(
+                &mut qnets(linear_q(c)),
+                &[],
+                &batch_at([0.3, 0.1], 4),
+                0,
+                1,
+                &mut rng,
+            )
+            .unwrap();
+        assert!(
+            (stats.mean_value as f64 - exact).abs() < 1e-5,
+            "{} vs {exact}",
+            stats.mean_value
+        );
+        assert_eq!(stats.mean_level, 1.0);
+
+        let sigma = 0.1f64;
+        let jittered = exact
+            + c.iter()
+                .map(|&cd| (cd as f64).powi(2) * sigma * sigma / 2.0)
+                .sum::<f64>();
+        let mut u = GridUpdater::new(2, &cfg(sigma as f32));
+        let mut sum = 0.0;
+        for _ in 0..200 {
+            sum += u
+                .update(
+                    &mut qnets(linear_q(c)),
+                    &[],
+                    &batch_at([0.3, 0.1], 4),
+                    0,
+                    1,
+                    &mut rng,
+                )
+                .unwrap()
+                .mean_value as f64;
+        }
+        assert!(
+            (sum / 200.0 - jittered).abs() < 5e-3,
+            "{} vs {jittered}",
+            sum / 200.0
+        );
+    }
+
+    /// Constrained target: with Q₁(s,a) = 4a₀ and ε = 1, the mask keeps grid points with
+    /// 4a₀ ≥ 4 − 1, i.e. a₀ ≥ 0.75 (the last 3 of 20 columns); V = ln[(1/K) Σ_allowed exp Q₂].
+    #[test]
+    fn constrained_soft_value_masks_and_counts_every_particle() {
+        let q2 = [0.5f32, 1.0];
+        let cons = [Constraint {
+            q: Arc::new(linear_q([4.0, 0.0])),
+            eps: 1.0,
+        }];
+        for estimator in [ValueEstimator::Grid, ValueEstimator::Sampled] {
+            let mut c = cfg(0.0);
+            c.value_estimator = estimator;
+            let mut u = GridUpdater::new(2, &c);
+            let mut rng = Rng::new(1);
+            let stats = u
+                .update(
+                    &mut qnets(linear_q(q2)),
+                    &cons,
+                    &batch_at([0.0, 0.0], 2),
+                    0,
+                    1,
+                    &mut rng,
+                )
+                .unwrap();
+            assert_eq!(stats.mean_level, 2.0);
+            let g = |i: usize| -1.0 + 2.0 * i as f64 / 19.0;
+            let mut sum = 0.0;
+            for i in 0..20 {
+                for j in 0..20 {
+                    if 4.0 * g(i) >= 4.0 * g(19) - 1.0 {
+                        sum += (q2[0] as f64 * g(i) + q2[1] as f64 * g(j)).exp();
+                    }
+                }
+            }
+            match estimator {
+                ValueEstimator::Grid => {
+                    let expected = (sum / 400.0).ln();
+                    assert!(
+                        (stats.mean_value as f64 - expected).abs() < 1e-5,
+                        "{} vs {expected}",
+                        stats.mean_value
+                    );
+                }
+                ValueEstimator::Sampled => {
+                    // Samples come from the masked policy, so every one is allowed and the
+                    // estimate lies between the masked quadrature and the allowed maximum.
+                    let max = q2[0] as f64 + q2[1] as f64;
+                    assert!(
+                        stats.mean_value as f64 > (sum / 400.0).ln()
+                            && (stats.mean_value as f64) <= max + 1e-5
+                    );
+                }
+            }
+        }
+    }
+
+    /// A repeated continuous bandit: one state that returns to itself, r(a) = −‖a − a*‖²,
+    /// γ = 0.5. With Q = r + c the grid value is V = c + L, L = E[logmeanexp_j r(a'_j)] over the
+    /// jittered grid, so the soft Bellman fixed point is Q*(a) = r(a) + γL/(1 − γ).
+    #[test]
+    fn sql_converges_to_the_analytic_soft_optimal_q_on_a_bandit() {
+        let star = [0.4f32, -0.3];
+        let r = |a: &[f32]| -((a[0] - star[0]).powi(2) + (a[1] - star[1]).powi(2));
+        let mut cfg = LearnerConfig {
+            gamma: 0.5,
+            hard_update_every: 25,
+            batch_size: 64,
+            q_lr: 3e-3,
+            ..LearnerConfig::default()
+        };
+        cfg.hidden = vec![32, 32];
+        let mut rng = Rng::new(5);
+        // L by Monte Carlo over the same jittered grid.
+        let grid = cfg.sampler.grid;
+        let mut pts = vec![0.0; 2 * grid.len()];
+        let mut l_sum = 0.0;
+        for _ in 0..2000 {
+            grid.fill(&mut rng, &mut pts);
+            let rs: Vec<f32> = pts.chunks_exact(2).map(r).collect();
+            l_sum += logmeanexp(&rs) as f64;
+        }
+        let l = l_sum / 2000.0;
+        let c = cfg.gamma as f64 * l / (1.0 - cfg.gamma as f64);
+        let mut buf = ReplayBuffer::new(2, 2, 1, 10_000).unwrap();
+        for _ in 0..4000 {
+            let a = [rng.uniform_range(-1.0, 1.0), rng.uniform_range(-1.0, 1.0)];
+            buf.push(&[0.0, 0.0], &a, &[r(&a)], &[false], &[0.0, 0.0])
+                .unwrap();
+        }
+        let mut nets = QNets::new(2, 2, &cfg, &mut rng).unwrap();
+        let mut u = GridUpdater::new(2, &cfg);
+        let (mut batch, mut idx) = (Batch::default(), Vec::new());
+        for _ in 0..1500 {
+            buf.sample(cfg.batch_size, &mut rng, &mut idx, &mut batch)
+                .unwrap();
+            u.update(&mut nets, &[], &batch, 0, 1, &mut rng).unwrap();
+        }
+        let mut cache = MlpCache::default();
+        let mut worst = 0.0f64;
+        for a0 in [-0.8f32, -0.3, 0.0, 0.4, 0.7] {
+            for a1 in [-0.8f32, -0.3, 0.2, 0.6] {
+                let q = nets.q.forward(&[0.0, 0.0, a0, a1], 1, &mut cache)[0] as f64;
+                worst = worst.max((q - (r(&[a0, a1]) as f64 + c)).abs());
+            }
+        }
+        assert!(worst < 0.1, "max |Q − Q*| = {worst} (c = {c})");
+    }
+}

@@ -1,0 +1,421 @@
+//! The learner loop as a library: one [`SubtaskTrainer`] per subtask (its Q, target, optimiser,
+//! sampler and RNG stream), and [`Learner`], which trains every active subtask in parallel —
+//! one update stream per subtask on its own thread, all reading the one replay buffer.
+//!
+//! Phases (DESIGN.md §3) map onto two calls: pre-training trains every subtask unconstrained;
+//! [`Learner::begin_adaptation`] freezes the higher-priority nets as constraints of level `k` and
+//! trains only `Q_k`. A non-finite loss, gradient or value stops that subtask with an error
+//! and leaves its nets at the last finite parameters, so no bad checkpoint can be written.
+
+use crate::asvgd::{AsvgdUpdater, SamplerNets};
+use crate::config::{ConfigError, LearnerConfig, SamplerKind};
+use crate::replay::{Batch, ReplayBuffer, ReplayError};
+use crate::sql::{Constraint, GridUpdater, QNets, UpdateError, UpdateStats};
+use psqd_core::nn::{Mlp, MlpError};
+use psqd_core::policy::{ArbiterPolicy, PolicyError, Proposals};
+use psqd_core::priority::priority_mask;
+use psqd_core::weights::{WeightsError, WeightsSnapshot};
+use psqd_core::{EnvSpec, Rng};
+use std::sync::Arc;
+
+/// Errors of the learner loop; each names the subtask and what went wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error("building nets: {0}")]
+    Net(#[from] MlpError),
+    #[error("subtask {subtask:?} stopped: {source}")]
+    Diverged {
+        subtask: String,
+        source: UpdateError,
+    },
+    #[error("subtask {subtask:?}: {source}")]
+    Replay {
+        subtask: String,
+        source: ReplayError,
+    },
+    #[error("no subtask {0:?} (levels are 1..={1})")]
+    NoLevel(usize, usize),
+    #[error("building the policy: {0}")]
+    Policy(#[from] PolicyError),
+    #[error("weights: {0}")]
+    Weights(#[from] WeightsError),
+    #[error("weights lack net {0:?}")]
+    MissingNet(String),
+    #[error("net {name:?} in weights has shape {got:?}, expected {expected:?}")]
+    NetShape {
+        name: String,
+        expected: Box<psqd_core::nn::MlpSpec>,
+        got: Box<psqd_core::nn::MlpSpec>,
+    },
+}
+
+/// What a subtask's round of training did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrainReport {
+    pub subtask: usize,
+    /// Gradient steps done in this round.
+    pub steps: u64,
+    /// Total gradient steps of this subtask's Q.
+    pub total_steps: u64,
+    /// Statistics of the round's last update.
+    pub last: UpdateStats,
+    /// Mean Q loss over the round.
+    pub mean_q_loss: f32,
+}
+
+#[derive(Debug, Clone)]
+enum Updater {
+    Grid(GridUpdater),
+    Asvgd(AsvgdUpdater, SamplerNets),
+}
+
+/// Everything one subtask's update stream owns.
+#[derive(Debug, Clone)]
+pub struct SubtaskTrainer {
+    name: String,
+    index: usize,
+    n_sub: usize,
+    batch_size: usize,
+    nets: QNets,
+    updater: Updater,
+    constraints: Vec<Constraint>,
+    rng: Rng,
+    batch: Batch,
+    idx: Vec<usize>,
+    failed: Option<UpdateError>,
+}
+
+impl SubtaskTrainer {
+    fn step(&mut self, buffer: &ReplayBuffer) -> Result<UpdateStats, LearnerError> {
+        let subtask = || self.name.clone();
+        buffer
+            .sample(
+                self.batch_size,
+                &mut self.rng,
+                &mut self.idx,
+                &mut self.batch,
+            )
+            .map_err(|source| LearnerError::Replay {
+                subtask: subtask(),
+                source,
+            })?;
+        let res = match &mut self.updater {
+            Updater::Grid(u) => u.update(
+                &mut self.nets,
+                &self.constraints,
+                &self.batch,
+                self.index,
+                self.n_sub,
+                &mut self.rng,
+            ),
+            Updater::Asvgd(u, s) => u.update(
+                &mut self.nets,
+                s,
+                &self.constraints,
+                &self.batch,
+                self.index,
+                self.n_sub,
+                &mut self.rng,
+            ),
+        };
+        res.map_err(|source| {
+            self.failed = Some(source.clone());
+            LearnerError::Diverged {
+                subtask: self.name.clone(),
+                source,
+            }
+        })
+    }
+
+    /// `steps` gradient steps from `buffer`; stops at the first error.
+    pub fn train(
+        &mut self,
+        buffer: &ReplayBuffer,
+        steps: u64,
+    ) -> Result<TrainReport, LearnerError> {
+        if let Some(source) = &self.failed {
+            return Err(LearnerError::Diverged {
+                subtask: self.name.clone(),
+                source: source.clone(),
+            });
+        }
+        let mut last = UpdateStats::default();
+        let mut loss_sum = 0.0f64;
+        for _ in 0..steps {
+            last = self.step(buffer)?;
+            loss_sum += last.q_loss as f64;
+        }
+        Ok(TrainReport {
+            subtask: self.index,
+            steps,
+            total_steps: self.nets.steps,
+            last,
+            mean_q_loss: (loss_sum / steps.max(1) as f64) as f32,
+        })
+    }
+
+    /// The online soft Q-net.
+    pub fn q(&self) -> &Mlp {
+        &self.nets.q
+    }
+    /// The target net.
+    pub fn target(&self) -> &Mlp {
+        &self.nets.target
+    }
+    /// The ASVGD sampler net, if this subtask uses one.
+    pub fn sampler(&self) -> Option<&Mlp> {
+        match &self.updater {
+            Updater::Asvgd(_, s) => Some(&s.net),
+            Updater::Grid(_) => None,
+        }
+    }
+    /// Whether a non-finite value stopped this subtask.
+    pub fn failure(&self) -> Option<&UpdateError> {
+        self.failed.as_ref()
+    }
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+    /// Gradient steps applied so far.
+    pub fn steps(&self) -> u64 {
+        self.nets.steps
+    }
+}
+
+/// The learner: a trainer per subtask and which of them are being trained.
+#[derive(Debug, Clone)]
+pub struct Learner {
+    cfg: LearnerConfig,
+    spec: EnvSpec,
+    trainers: Vec<SubtaskTrainer>,
+    active: Vec<bool>,
+}
+
+impl Learner {
+    /// Fresh nets for every subtask of `spec` (all active: pre-training).
+    pub fn new(cfg: LearnerConfig, spec: EnvSpec) -> Result<Self, LearnerError> {
+        cfg.validate_for(&spec)?;
+        let n_sub = spec.n_subtasks();
+        let mut trainers = Vec::with_capacity(n_sub);
+        for (index, name) in spec.subtasks.iter().enumerate() {
+            let mut init = Rng::derive(cfg.seed, 2 * index as u64);
+            let nets = QNets::new(spec.obs_dim, spec.action_dim, &cfg, &mut init)?;
+            let updater = match cfg.sampler.kind {
+                SamplerKind::Grid => Updater::Grid(GridUpdater::new(spec.obs_dim, &cfg)),
+                SamplerKind::Asvgd => Updater::Asvgd(
+                    AsvgdUpdater::new(spec.obs_dim, spec.action_dim, &cfg),
+                    SamplerNets::new(spec.obs_dim, spec.action_dim, &cfg, &mut init)?,
+                ),
+            };
+            trainers.push(SubtaskTrainer {
+                name: name.clone(),
+                index,
+                n_sub,
+                batch_size: cfg.batch_size,
+                nets,
+                updater,
+                constraints: Vec::new(),
+                rng: Rng::derive(cfg.seed, 2 * index as u64 + 1),
+                batch: Batch::default(),
+                idx: Vec::new(),
+                failed: None,
+            });
+        }
+        Ok(Self {
+            active: vec![true; n_sub],
+            cfg,
+            spec,
+            trainers,
+        })
+    }
+
+    pub fn config(&self) -> &LearnerConfig {
+        &self.cfg
+    }
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    pub fn trainers(&self) -> &[SubtaskTrainer] {
+        &self.trainers
+    }
+    /// Indices of the subtasks being trained.
+    pub fn active(&self) -> Vec<usize> {
+        (0..self.trainers.len())
+            .filter(|&i| self.active[i])
+            .collect()
+    }
+
+    /// Adaptation of level `k` (1-based, `2..=n`): `Q_1..Q_{k−1}` are frozen as constraints
+    /// (their current online nets, with `ε` from the config) and only `Q_k` is trained from now on.
+    pub fn begin_adaptation(&mut self, k: usize) -> Result<(), LearnerError> {
+        let n = self.trainers.len();
+        if !(2..=n).contains(&k) {
+            return Err(LearnerError::NoLevel(k, n));
+        }
+        let constraints: Vec<Constraint> = (0..k - 1)
+            .map(|i| Constraint {
+                q: Arc::new(self.trainers[i].nets.q.clone()),
+                eps: self.cfg.eps[i],
+            })
+            .collect();
+        self.trainers[k - 1].constraints = constraints;
+        self.active = (0..n).map(|i| i == k - 1).collect();
+        Ok(())
+    }
+
+    /// `steps` gradient steps for every active subtask, in parallel (one thread each), all
+    /// reading `buffer`. Returns one result per active subtask; a failed subtask stays failed.
+    pub fn train(
+        &mut self,
+        buffer: &ReplayBuffer,
+        steps: u64,
+    ) -> Vec<Result<TrainReport, LearnerError>> {
+        let active = &self.active;
+        let mut jobs: Vec<&mut SubtaskTrainer> = self
+            .trainers
+            .iter_mut()
+            .filter(|t| active[t.index])
+            .collect();
+        if jobs.len() == 1 {
+            return vec![jobs[0].train(buffer, steps)];
+        }
+        std::thread::scope(|sc| {
+            let handles: Vec<_> = jobs
+                .iter_mut()
+                .map(|t| sc.spawn(move || t.train(buffer, steps)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                .collect()
+        })
+    }
+
+    /// The arbiter policy over `levels` (subtask indices in priority order, e.g. `[0, 1]` for the
+    /// level-2 agent, `[j]` for subtask `j`'s own Boltzmann policy), for acting.
+    pub fn policy(&self, levels: &[usize]) -> Result<ArbiterPolicy, LearnerError> {
+        let n = self.trainers.len();
+        if let Some(&bad) = levels.iter().find(|&&l| l >= n) {
+            return Err(LearnerError::NoLevel(bad + 1, n));
+        }
+        let qs: Vec<Mlp> = levels
+            .iter()
+            .map(|&l| self.trainers[l].nets.q.clone())
+            .collect();
+        let eps: Vec<f32> = levels[..levels.len().saturating_sub(1)]
+            .iter()
+            .map(|&l| self.cfg.eps[l])
+            .collect();
+        let proposals = match self.cfg.sampler.kind {
+            SamplerKind::Grid => Proposals::Grid(self.cfg.sampler.grid),
+            SamplerKind::Asvgd => Proposals::Asvgd {
+                samplers: levels
+                    .iter()
+                    .filter_map(|&l| self.trainers[l].sampler().cloned())
+                    .collect(),
+                particles: self.cfg.sampler.value_particles,
+            },
+        };
+        Ok(ArbiterPolicy::new(
+            qs,
+            eps,
+            self.spec.obs_dim,
+            self.spec.action_dim,
+            proposals,
+        )?)
+    }
+
+    /// Every net (`q/<subtask>`, `sampler/<subtask>`) at snapshot `version`.
+    pub fn snapshot(&self, version: u64) -> WeightsSnapshot {
+        let mut nets = Vec::new();
+        for t in &self.trainers {
+            nets.push((format!("q/{}", t.name), t.nets.q.clone()));
+            if let Some(s) = t.sampler() {
+                nets.push((format!("sampler/{}", t.name), s.clone()));
+            }
+        }
+        WeightsSnapshot { version, nets }
+    }
+
+    /// Loads the nets of a snapshot (targets are reset to the loaded nets; optimiser state
+    /// starts afresh). Shapes must match this learner's config.
+    pub fn load_snapshot(&mut self, snap: &WeightsSnapshot) -> Result<(), LearnerError> {
+        for t in &mut self.trainers {
+            let name = format!("q/{}", t.name);
+            let q = snap
+                .get(&name)
+                .ok_or_else(|| LearnerError::MissingNet(name.clone()))?;
+            if q.spec() != t.nets.q.spec() {
+                return Err(LearnerError::NetShape {
+                    name,
+                    expected: Box::new(t.nets.q.spec().clone()),
+                    got: Box::new(q.spec().clone()),
+                });
+            }
+            t.nets.q = q.clone();
+            t.nets.target = q.clone();
+            if let Updater::Asvgd(_, s) = &mut t.updater {
+                let name = format!("sampler/{}", t.name);
+                let net = snap
+                    .get(&name)
+                    .ok_or_else(|| LearnerError::MissingNet(name.clone()))?;
+                if net.spec() != s.net.spec() {
+                    return Err(LearnerError::NetShape {
+                        name,
+                        expected: Box::new(s.net.spec().clone()),
+                        got: Box::new(net.spec().clone()),
+                    });
+                }
+                s.net = net.clone();
+            }
+        }
+        Ok(())
+    }
+
+    /// Offline data filtering before adapting level `k`: keeps the transitions whose action lies
+    /// inside the indifference spaces of `Q_1..Q_{k−1}`, estimated against
+    /// `filter_particles` uniformly sampled actions (the transition's own action is a candidate
+    /// too, so `max` is over both).
+    pub fn filter_offline(
+        &self,
+        buffer: &ReplayBuffer,
+        k: usize,
+        rng: &mut Rng,
+    ) -> Result<ReplayBuffer, LearnerError> {
+        let n = self.trainers.len();
+        if !(2..=n).contains(&k) {
+            return Err(LearnerError::NoLevel(k, n));
+        }
+        let (ds, da) = (self.spec.obs_dim, self.spec.action_dim);
+        let m = self.cfg.filter_particles + 1;
+        let mut inputs = vec![0.0f32; m * (ds + da)];
+        let mut qs = vec![vec![0.0f32; m]; k - 1];
+        let mut allowed = vec![false; m];
+        let mut cache = psqd_core::nn::MlpCache::default();
+        let mut keep = Vec::new();
+        for i in 0..buffer.len() {
+            let (s, a) = buffer.obs_action(i);
+            for (r, row) in inputs.chunks_exact_mut(ds + da).enumerate() {
+                row[..ds].copy_from_slice(s);
+                if r == 0 {
+                    row[ds..].copy_from_slice(a);
+                } else {
+                    row[ds..]
+                        .iter_mut()
+                        .for_each(|x| *x = rng.uniform_range(-1.0, 1.0));
+                }
+            }
+            for (l, q) in qs.iter_mut().enumerate() {
+                q.copy_from_slice(self.trainers[l].nets.q.forward(&inputs, m, &mut cache));
+            }
+            let refs: Vec<&[f32]> = qs.iter().map(Vec::as_slice).collect();
+            priority_mask(&refs, &self.cfg.eps[..k - 1], &mut allowed);
+            if allowed[0] {
+                keep.push(i);
+            }
+        }
+        Ok(buffer.retain(&keep))
+    }
+}
