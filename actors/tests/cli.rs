@@ -1,0 +1,169 @@
+//! The `actor` binary as people and scripts use it.
+
+use std::io::Write;
+use std::process::{Command, Output, Stdio};
+
+fn actor(args: &[&str], stdin: &str) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_actor"))
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("actor binary starts");
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(stdin.as_bytes())
+        .unwrap();
+    child.wait_with_output().unwrap()
+}
+
+fn json_lines(out: &Output) -> Vec<serde_json::Value> {
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn env_info_prints_the_spec() {
+    let out = actor(&["env-info", "--env", "point-nav"], "");
+    assert!(out.status.success());
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        info,
+        serde_json::json!({"obs_dim": 2, "action_dim": 2,
+            "subtasks": ["obstacle", "top_reach", "side_reach"], "horizon": 101})
+    );
+    let out = actor(&["env-info", "--env", "planar-arm"], "");
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(info["subtasks"], serde_json::json!(["avoid", "reach"]));
+    assert_eq!(info["obs_dim"], 6);
+}
+
+#[test]
+fn rollout_from_stdin_truncates_at_the_horizon() {
+    let actions = "[0.0, 0.0]\n".repeat(120);
+    let out = actor(
+        &[
+            "rollout",
+            "--env",
+            "point-nav",
+            "--start",
+            "-8,-9",
+            "--actions",
+            "-",
+        ],
+        &actions,
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines = json_lines(&out);
+    assert_eq!(lines.len(), 101);
+    assert!(lines[..100].iter().all(|l| l["truncated"] == false));
+    assert_eq!(lines[100]["t"], 101);
+    assert_eq!(lines[100]["truncated"], true);
+    assert_eq!(lines[100]["obs"], serde_json::json!([-8.0, -9.0]));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("remaining action lines were not used"));
+}
+
+#[test]
+fn rollout_reads_actions_from_a_file_and_is_deterministic_per_seed() {
+    let dir = std::env::temp_dir().join(format!("psqd-actor-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("actions.jsonl");
+    std::fs::write(&file, "[0.5, 0.5, 0.5]\n[-0.5, 0.2, 0.9]\n").unwrap();
+    let path = file.to_str().unwrap();
+    let a = actor(
+        &[
+            "rollout",
+            "--env",
+            "planar-arm",
+            "--seed",
+            "3",
+            "--actions",
+            path,
+        ],
+        "",
+    );
+    let b = actor(
+        &[
+            "rollout",
+            "--env",
+            "planar-arm",
+            "--seed",
+            "3",
+            "--actions",
+            path,
+        ],
+        "",
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert!(a.status.success(), "{}", String::from_utf8_lossy(&a.stderr));
+    assert_eq!(a.stdout, b.stdout, "same seed, same bytes");
+    assert_eq!(json_lines(&a).len(), 2);
+}
+
+#[test]
+fn invalid_input_is_a_clear_error() {
+    let cases: [(&[&str], &str, &str); 5] = [
+        (
+            &[
+                "rollout",
+                "--env",
+                "point-nav",
+                "--start",
+                "0,4",
+                "--actions",
+                "-",
+            ],
+            "",
+            "inside the obstacle",
+        ),
+        (
+            &[
+                "rollout",
+                "--env",
+                "planar-arm",
+                "--start",
+                "0.785,0,0",
+                "--actions",
+                "-",
+            ],
+            "",
+            "forbidden zone",
+        ),
+        (
+            &["rollout", "--env", "point-nav", "--actions", "-"],
+            "[1, 2, 3]\n",
+            "action has 3 values, expected 2",
+        ),
+        (
+            &[
+                "rollout",
+                "--env",
+                "point-nav",
+                "--actions",
+                "/nonexistent/actions",
+            ],
+            "",
+            "cannot open the actions file",
+        ),
+        (
+            &["env-info", "--env", "mujoco"],
+            "",
+            "unknown environment \"mujoco\"",
+        ),
+    ];
+    for (args, stdin, message) in cases {
+        let out = actor(args, stdin);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} must fail");
+        assert!(stderr.contains(message), "{args:?}: {stderr}");
+    }
+}
