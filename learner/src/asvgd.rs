@@ -528,4 +528,104 @@ mod tests {
         );
         assert!(dlog.is_finite() && dlog > 0.0);
     }
+
+    /// The sampler learns a known 2-D density: Q(a) fitted to a correlated Gaussian log-density,
+    /// target p(a) ∝ exp Q(a)·Π_d(1 − a_d² + 1e−6) (the squash correction), whose mean and
+    /// covariance are computed by quadrature on a 200 × 200 grid with the fitted net itself.
+    #[test]
+    fn asvgd_sampler_learns_a_known_2d_density() {
+        let mu = [0.2f32, -0.3];
+        let (sxx, sxy, syy) = (0.09f32, 0.03f32, 0.04f32);
+        let det = sxx * syy - sxy * sxy;
+        let logp = |a: &[f32]| {
+            let (dx, dy) = (a[0] - mu[0], a[1] - mu[1]);
+            -0.5 * (syy * dx * dx - 2.0 * sxy * dx * dy + sxx * dy * dy) / det
+        };
+        let mut cfg = LearnerConfig::default();
+        cfg.hidden = vec![64, 64];
+        cfg.q_lr = 3e-3;
+        cfg.sampler.hidden = vec![64, 64];
+        cfg.sampler.lr = 2e-3;
+        cfg.sampler.svgd_particles = 32;
+        let mut rng = Rng::new(21);
+        // Fit Q(s = 0, a) ≈ logp(a) by regression.
+        let mut nets = QNets::new(1, 2, &cfg, &mut rng).unwrap();
+        let (mut x, mut y, mut cache, mut d_out) =
+            (Vec::new(), Vec::new(), MlpCache::default(), Vec::new());
+        for _ in 0..3000 {
+            x.clear();
+            y.clear();
+            for _ in 0..128 {
+                let a = [rng.uniform_range(-1.0, 1.0), rng.uniform_range(-1.0, 1.0)];
+                x.extend_from_slice(&[0.0, a[0], a[1]]);
+                y.push(logp(&a));
+            }
+            nets.regress(&x, &y, &mut cache, &mut d_out).unwrap();
+        }
+        // Reference moments of the target by quadrature with the fitted net.
+        let n = 200;
+        let mut pts = Vec::with_capacity(3 * n * n);
+        for i in 0..n {
+            for j in 0..n {
+                let f = |k: usize| -1.0 + (2.0 * k as f32 + 1.0) / n as f32;
+                pts.extend_from_slice(&[0.0, f(i), f(j)]);
+            }
+        }
+        let q = nets.q.forward(&pts, n * n, &mut cache).to_vec();
+        let qmax = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let (mut z, mut m, mut c) = (0.0f64, [0.0f64; 2], [0.0f64; 3]);
+        for (r, &qr) in pts.chunks_exact(3).zip(&q) {
+            let (a0, a1) = (r[1] as f64, r[2] as f64);
+            let w = ((qr - qmax) as f64).exp() * (1.0 - a0 * a0 + 1e-6) * (1.0 - a1 * a1 + 1e-6);
+            z += w;
+            m[0] += w * a0;
+            m[1] += w * a1;
+            c[0] += w * a0 * a0;
+            c[1] += w * a0 * a1;
+            c[2] += w * a1 * a1;
+        }
+        let mean = [m[0] / z, m[1] / z];
+        let cov = [
+            c[0] / z - mean[0] * mean[0],
+            c[1] / z - mean[0] * mean[1],
+            c[2] / z - mean[1] * mean[1],
+        ];
+        // Train the sampler alone against the fitted Q.
+        let mut sampler = SamplerNets::new(1, 2, &cfg, &mut rng).unwrap();
+        let mut u = AsvgdUpdater::new(1, 2, &cfg);
+        let obs = vec![0.0f32; 8];
+        for step in 1..=1500 {
+            u.sampler_step(&nets.q, &mut sampler, &[], &obs, &mut rng, step)
+                .unwrap();
+        }
+        let (mut inputs, mut out) = (Vec::new(), Vec::new());
+        sampler.sample(&[0.0], 20_000, &mut rng, &mut inputs, &mut cache, &mut out);
+        let k = out.len() as f64 / 2.0;
+        let sm = [
+            out.iter().step_by(2).map(|&v| v as f64).sum::<f64>() / k,
+            out.iter()
+                .skip(1)
+                .step_by(2)
+                .map(|&v| v as f64)
+                .sum::<f64>()
+                / k,
+        ];
+        let (mut sc0, mut sc1, mut sc2) = (0.0, 0.0, 0.0);
+        for a in out.chunks_exact(2) {
+            let (d0, d1) = (a[0] as f64 - sm[0], a[1] as f64 - sm[1]);
+            sc0 += d0 * d0 / k;
+            sc1 += d0 * d1 / k;
+            sc2 += d1 * d1 / k;
+        }
+        let msg = format!(
+            "sampler mean {sm:?} cov [{sc0:.4}, {sc1:.4}, {sc2:.4}] vs target mean {mean:?} cov {cov:?}"
+        );
+        assert!(
+            (sm[0] - mean[0]).abs() < 0.05 && (sm[1] - mean[1]).abs() < 0.05,
+            "{msg}"
+        );
+        for (got, want) in [sc0, sc1, sc2].iter().zip(cov) {
+            assert!((got - want).abs() < 0.3 * cov[0].max(cov[2]), "{msg}");
+        }
+    }
 }

@@ -419,3 +419,137 @@ impl Learner {
         Ok(buffer.retain(&keep))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(n: usize) -> EnvSpec {
+        EnvSpec {
+            name: "toy".into(),
+            obs_dim: 2,
+            action_dim: 2,
+            subtasks: (0..n).map(|i| format!("t{i}")).collect(),
+            horizon: 10,
+        }
+    }
+
+    fn buffer(n_sub: usize, reward: f32) -> ReplayBuffer {
+        let mut rng = Rng::new(3);
+        let mut b = ReplayBuffer::new(2, 2, n_sub, 1000).unwrap();
+        for _ in 0..300 {
+            let s = [rng.normal_f32(), rng.normal_f32()];
+            let a = [rng.uniform_range(-1.0, 1.0), rng.uniform_range(-1.0, 1.0)];
+            b.push(
+                &s,
+                &a,
+                &vec![reward * a[0]; n_sub],
+                &vec![false; n_sub],
+                &[s[0] + a[0], s[1] + a[1]],
+            )
+            .unwrap();
+        }
+        b
+    }
+
+    fn small_cfg(n: usize) -> LearnerConfig {
+        let mut cfg = LearnerConfig {
+            hidden: vec![16, 16],
+            batch_size: 16,
+            eps: vec![1.0; n - 1],
+            ..LearnerConfig::default()
+        };
+        cfg.sampler.grid.side = 8;
+        cfg
+    }
+
+    #[test]
+    fn parallel_training_is_deterministic_and_independent_of_other_subtasks() {
+        let buf = buffer(3, 1.0);
+        let mut a = Learner::new(small_cfg(3), spec(3)).unwrap();
+        let mut b = a.clone();
+        for r in a.train(&buf, 20) {
+            assert_eq!(r.unwrap().total_steps, 20);
+        }
+        b.train(&buf, 20)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        assert_eq!(a.snapshot(1).encode(), b.snapshot(1).encode());
+        // Subtask 2 trained alone (adaptation of level 3) changes only Q_3.
+        let before = a.snapshot(0);
+        a.begin_adaptation(3).unwrap();
+        assert_eq!(a.active(), vec![2]);
+        let r = a.train(&buf, 5);
+        assert_eq!(r.len(), 1);
+        let stats = r.into_iter().next().unwrap().unwrap().last;
+        assert!((2.0..=3.0).contains(&stats.mean_level));
+        let after = a.snapshot(0);
+        assert_eq!(before.nets[0], after.nets[0]);
+        assert_eq!(before.nets[1], after.nets[1]);
+        assert_ne!(before.nets[2], after.nets[2]);
+        assert!(matches!(
+            a.begin_adaptation(1),
+            Err(LearnerError::NoLevel(1, 3))
+        ));
+    }
+
+    /// A reward scale of 1e38 overflows the TD target to infinity: the subtask stops with an
+    /// error naming it, its nets stay at the last finite parameters, and it stays stopped.
+    #[test]
+    fn non_finite_update_stops_the_subtask_and_keeps_finite_nets() {
+        let mut cfg = small_cfg(2);
+        cfg.reward_scale = 1e38;
+        let buf = buffer(2, 10.0);
+        let mut l = Learner::new(cfg, spec(2)).unwrap();
+        let before = l.snapshot(0);
+        let results = l.train(&buf, 3);
+        for r in &results {
+            let err = r.as_ref().unwrap_err().to_string();
+            assert!(
+                err.contains("stopped") && err.contains("non-finite q loss"),
+                "{err}"
+            );
+        }
+        assert_eq!(l.snapshot(0), before);
+        assert!(
+            l.trainers()
+                .iter()
+                .all(|t| t.failure().is_some() && t.q().first_non_finite().is_none())
+        );
+        assert!(l.train(&buf, 1)[0].is_err());
+        // The snapshot of a stopped learner still decodes (every parameter finite).
+        WeightsSnapshot::decode(&l.snapshot(1).encode()).unwrap();
+    }
+
+    /// Q₁ trained with γ = 0 on r₁ = 10·a₀ learns Q₁ ≈ 10·a₀; with ε = 1 a retained action must
+    /// satisfy 10·a₀ ≥ max over the candidates − 1, i.e. a₀ ≥ (best candidate a₀) − 0.1: only
+    /// actions near the right edge survive, every one of them above 0.7.
+    #[test]
+    fn offline_filtering_keeps_only_indifferent_actions() {
+        let mut cfg = small_cfg(2);
+        cfg.gamma = 0.0;
+        cfg.batch_size = 64;
+        cfg.q_lr = 1e-2;
+        let mut l = Learner::new(cfg, spec(2)).unwrap();
+        let buf = buffer(2, 10.0);
+        l.train(&buf, 800)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        let kept = l.filter_offline(&buf, 2, &mut Rng::new(1)).unwrap();
+        let frac = kept.len() as f64 / buf.len() as f64;
+        assert!(
+            frac > 0.02 && frac < 0.25,
+            "kept {} of {}",
+            kept.len(),
+            buf.len()
+        );
+        for i in 0..kept.len() {
+            let a0 = kept.obs_action(i).1[0];
+            assert!(a0 > 0.7, "kept action with a0 = {a0}");
+        }
+        assert!(matches!(
+            l.filter_offline(&buf, 3, &mut Rng::new(1)),
+            Err(LearnerError::NoLevel(3, 2))
+        ));
+    }
+}
