@@ -233,9 +233,17 @@ impl Transition {
     pub fn new(dims: WireDims, parts: TransitionParts<'_>) -> Result<Self, WireError> {
         let mut t = Self::zeroed(dims);
         copy_exact("obs", &mut t.obs[..dims.obs_dim()], parts.obs)?;
-        copy_exact("next_obs", &mut t.next_obs[..dims.obs_dim()], parts.next_obs)?;
+        copy_exact(
+            "next_obs",
+            &mut t.next_obs[..dims.obs_dim()],
+            parts.next_obs,
+        )?;
         copy_exact("action", &mut t.action[..dims.action_dim()], parts.action)?;
-        copy_exact("rewards", &mut t.rewards[..dims.n_subtasks()], parts.rewards)?;
+        copy_exact(
+            "rewards",
+            &mut t.rewards[..dims.n_subtasks()],
+            parts.rewards,
+        )?;
         if parts.terminals.len() != dims.n_subtasks() {
             return Err(WireError::SliceLen {
                 field: "terminals",
@@ -481,7 +489,7 @@ mod tests {
                 action: &[0.5, 0.25],
                 rewards: &[-1.0, 0.0, -0.5],
                 terminals: &[true, false, false],
-                truncated: step % 2 == 0,
+                truncated: step.is_multiple_of(2),
                 actor_id: 7,
                 episode_id: 42,
                 step,

@@ -1,1 +1,359 @@
-//! psqd-transport (being written in this session).
+//! Transitions (actors → learner) and weight snapshots (learner → actors), behind one interface
+//! with two implementations chosen by config ([`TransportKind`]):
+//!
+//! - [`shm`]: iceoryx2 shared memory, zero copy, for processes on one host;
+//! - [`grpc`]: tonic streams with packed batches, for processes on other hosts.
+//!
+//! The traits are synchronous: actors and the learner call them from plain threads in their
+//! hot loops; the gRPC implementation runs its own small tokio runtime inside.
+//!
+//! ```no_run
+//! # use psqd_transport::*;
+//! # fn main() -> Result<(), TransportError> {
+//! # let spec = psqd_core::EnvSpec { name: "point-nav".into(), obs_dim: 2, action_dim: 2,
+//! #     subtasks: vec!["a".into(), "b".into(), "c".into()], horizon: 101 };
+//! let cfg = TransportConfig::new("run1", &spec, TransportKind::Shm)?;
+//! let mut learner = open_learner(&cfg)?; // learner process
+//! let mut actor = open_actor(&cfg, 0)?; // each actor process
+//! # Ok(()) }
+//! ```
+
+pub mod error;
+pub mod grpc;
+pub mod serve;
+pub mod shm;
+pub mod testing;
+
+use std::net::SocketAddr;
+use std::str::FromStr;
+use std::time::Duration;
+
+use psqd_core::EnvSpec;
+use psqd_core::wire::{Transition, WireDims};
+
+pub use error::TransportError;
+pub use grpc::GrpcOptions;
+pub use serve::add_health_and_reflection;
+pub use shm::ShmOptions;
+
+/// Sends one actor's transitions to the learner.
+pub trait TransitionSink: Send + std::fmt::Debug {
+    /// Sends one batch (at most `Limits::max_batch` transitions, all of this actor and the
+    /// run's dimensions, finite). Blocks while the learner is behind (backpressure); never drops.
+    fn send(&mut self, batch: &[Transition]) -> Result<(), TransportError>;
+
+    /// Waits until the learner has accepted everything sent, then disconnects.
+    fn close(self: Box<Self>) -> Result<SinkStats, TransportError>;
+}
+
+/// The learner's end of every actor's transitions.
+pub trait TransitionSource: Send + std::fmt::Debug {
+    /// Appends the transitions that arrived to `out` (whole batches, each actor's in order),
+    /// waiting up to `timeout` for the first one without spinning. Returns how many it appended;
+    /// 0 means the timeout passed. Malformed batches are dropped whole and counted in [`stats`].
+    ///
+    /// [`stats`]: TransitionSource::stats
+    fn recv(
+        &mut self,
+        out: &mut Vec<Transition>,
+        timeout: Duration,
+    ) -> Result<usize, TransportError>;
+
+    fn stats(&self) -> SourceStats;
+}
+
+/// The learner's end of the weights channel.
+pub trait WeightsPublisher: Send + std::fmt::Debug {
+    /// Makes this snapshot the latest; `version` must be greater than every earlier one.
+    fn publish(&mut self, version: u64, level: u32, payload: &[u8]) -> Result<(), TransportError>;
+}
+
+/// An actor's end of the weights channel (a latest-value channel: intermediate snapshots may
+/// be skipped, the newest never is).
+pub trait WeightsSubscriber: Send + std::fmt::Debug {
+    /// The newest snapshot not returned before, if one arrived; never blocks.
+    fn try_latest(&mut self) -> Result<Option<WeightsSnapshot>, TransportError>;
+
+    /// Like [`try_latest`](WeightsSubscriber::try_latest), waiting up to `timeout` for one.
+    fn wait_newer(&mut self, timeout: Duration) -> Result<Option<WeightsSnapshot>, TransportError>;
+}
+
+/// One weights snapshot as received by an actor.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WeightsSnapshot {
+    pub version: u64,
+    /// Priority level to act with (0 = pre-training).
+    pub level: u32,
+    pub payload: Vec<u8>,
+}
+
+/// What a sink sent.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SinkStats {
+    pub batches: u64,
+    pub transitions: u64,
+}
+
+/// What a source accepted and rejected.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SourceStats {
+    pub batches: u64,
+    pub transitions: u64,
+    pub rejected_batches: u64,
+    /// Why the latest rejected batch was rejected.
+    pub last_rejection: Option<String>,
+}
+
+/// Which implementation carries a run's data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TransportKind {
+    /// iceoryx2 shared memory (all processes on one host).
+    Shm,
+    /// gRPC to the learner's `psqd.v1.Learner` service.
+    Grpc,
+}
+
+impl FromStr for TransportKind {
+    type Err = TransportError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "shm" => Ok(Self::Shm),
+            "grpc" => Ok(Self::Grpc),
+            other => Err(TransportError::Config {
+                key: "transport",
+                detail: format!("{other:?} is neither \"shm\" nor \"grpc\""),
+            }),
+        }
+    }
+}
+
+impl std::fmt::Display for TransportKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Shm => "shm",
+            Self::Grpc => "grpc",
+        })
+    }
+}
+
+/// Sizes every buffer and message is bounded by.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Limits {
+    /// Most transitions in one batch.
+    pub max_batch: usize,
+    /// Largest weights snapshot payload in bytes.
+    pub max_weights_bytes: usize,
+    /// Most actors that send at the same time.
+    pub max_actors: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_batch: 1024,
+            max_weights_bytes: 8 << 20,
+            max_actors: 16,
+        }
+    }
+}
+
+/// Everything a process needs to open its ports of one run's data plane.
+#[derive(Debug, Clone)]
+pub struct TransportConfig {
+    pub run_id: String,
+    pub dims: WireDims,
+    pub kind: TransportKind,
+    pub limits: Limits,
+    pub shm: ShmOptions,
+    pub grpc: GrpcOptions,
+}
+
+/// Longest run id: it becomes part of file and service names.
+pub const MAX_RUN_ID_LEN: usize = 48;
+
+impl TransportConfig {
+    /// The defaults for a run of this environment; the run id must be 1..=48 characters of
+    /// `[A-Za-z0-9_-]` (it names files).
+    pub fn new(run_id: &str, spec: &EnvSpec, kind: TransportKind) -> Result<Self, TransportError> {
+        validate_run_id(run_id)?;
+        Ok(Self {
+            run_id: run_id.to_string(),
+            dims: WireDims::from_spec(spec)?,
+            kind,
+            limits: Limits::default(),
+            shm: ShmOptions::default(),
+            grpc: GrpcOptions::default(),
+        })
+    }
+}
+
+fn validate_run_id(run_id: &str) -> Result<(), TransportError> {
+    let ok = !run_id.is_empty()
+        && run_id.len() <= MAX_RUN_ID_LEN
+        && run_id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(TransportError::Config {
+            key: "run_id",
+            detail: format!("{run_id:?} is not 1..={MAX_RUN_ID_LEN} characters of [A-Za-z0-9_-]"),
+        })
+    }
+}
+
+/// An actor's two ports.
+#[derive(Debug)]
+pub struct ActorPorts {
+    pub sink: Box<dyn TransitionSink>,
+    pub weights: Box<dyn WeightsSubscriber>,
+}
+
+/// The learner's two ports.
+#[derive(Debug)]
+pub struct LearnerPorts {
+    pub source: Box<dyn TransitionSource>,
+    pub weights: Box<dyn WeightsPublisher>,
+    /// Where the gRPC `Learner` service listens (gRPC only; the real port when `listen` had 0).
+    pub grpc_addr: Option<SocketAddr>,
+}
+
+/// Opens the learner's ports of a run. Over shm this creates the services (or joins them);
+/// over gRPC it starts the `Learner` server on `cfg.grpc.listen`.
+pub fn open_learner(cfg: &TransportConfig) -> Result<LearnerPorts, TransportError> {
+    match cfg.kind {
+        TransportKind::Shm => Ok(LearnerPorts {
+            source: Box::new(shm::ShmSource::open(cfg)?),
+            weights: Box::new(shm::ShmWeightsPublisher::open(cfg)?),
+            grpc_addr: None,
+        }),
+        TransportKind::Grpc => {
+            let (source, weights, addr) = grpc::open_learner(cfg)?;
+            Ok(LearnerPorts {
+                source: Box::new(source),
+                weights: Box::new(weights),
+                grpc_addr: Some(addr),
+            })
+        }
+    }
+}
+
+/// Opens an actor's ports; returns once the learner is there to receive (ready-handshake).
+pub fn open_actor(cfg: &TransportConfig, actor_id: u32) -> Result<ActorPorts, TransportError> {
+    Ok(ActorPorts {
+        sink: open_sink(cfg, actor_id)?,
+        weights: open_weights_subscriber(cfg, actor_id)?,
+    })
+}
+
+/// An actor's transition sink alone.
+pub fn open_sink(
+    cfg: &TransportConfig,
+    actor_id: u32,
+) -> Result<Box<dyn TransitionSink>, TransportError> {
+    Ok(match cfg.kind {
+        TransportKind::Shm => Box::new(shm::ShmSink::open(cfg, actor_id)?),
+        TransportKind::Grpc => Box::new(grpc::GrpcSink::open(cfg, actor_id)?),
+    })
+}
+
+/// An actor's weights subscriber alone.
+pub fn open_weights_subscriber(
+    cfg: &TransportConfig,
+    actor_id: u32,
+) -> Result<Box<dyn WeightsSubscriber>, TransportError> {
+    Ok(match cfg.kind {
+        TransportKind::Shm => Box::new(shm::ShmWeightsSubscriber::open(cfg)?),
+        TransportKind::Grpc => Box::new(grpc::GrpcWeightsSubscriber::open(cfg, actor_id)?),
+    })
+}
+
+/// The check every batch passes on both ends: size, actor, dimensions, values.
+pub(crate) fn validate_batch(
+    dims: WireDims,
+    actor_id: u32,
+    max_batch: usize,
+    batch: &[Transition],
+) -> Result<(), TransportError> {
+    if batch.is_empty() {
+        return Err(TransportError::EmptyBatch);
+    }
+    if batch.len() > max_batch {
+        return Err(TransportError::BatchTooLarge {
+            max: max_batch,
+            found: batch.len(),
+        });
+    }
+    for t in batch {
+        if t.actor_id != actor_id {
+            return Err(TransportError::ActorMismatch {
+                batch: actor_id,
+                record: t.actor_id,
+            });
+        }
+        t.validate(dims)?;
+    }
+    Ok(())
+}
+
+/// The check every weights snapshot passes on both ends: size and increasing version.
+pub(crate) fn check_weights(
+    last: Option<u64>,
+    max_bytes: usize,
+    version: u64,
+    len: usize,
+) -> Result<(), TransportError> {
+    if len > max_bytes {
+        return Err(TransportError::WeightsTooLarge {
+            max: max_bytes,
+            found: len,
+        });
+    }
+    match last {
+        Some(last) if version <= last => Err(TransportError::StaleVersion {
+            last,
+            found: version,
+        }),
+        _ => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transport_kind_parses_its_two_names_only() {
+        assert_eq!("shm".parse::<TransportKind>().unwrap(), TransportKind::Shm);
+        assert_eq!(
+            "grpc".parse::<TransportKind>().unwrap(),
+            TransportKind::Grpc
+        );
+        let err = "tcp".parse::<TransportKind>().unwrap_err();
+        assert!(err.to_string().contains("\"tcp\""), "{err}");
+    }
+
+    #[test]
+    fn run_ids_that_cannot_name_files_are_rejected() {
+        for bad in ["", "a/b", "with space", &"x".repeat(MAX_RUN_ID_LEN + 1)] {
+            assert!(validate_run_id(bad).is_err(), "{bad:?}");
+        }
+        validate_run_id("run-2024_01").unwrap();
+    }
+
+    #[test]
+    fn weights_versions_must_increase() {
+        check_weights(None, 10, 0, 10).unwrap();
+        check_weights(Some(3), 10, 4, 1).unwrap();
+        assert!(matches!(
+            check_weights(Some(3), 10, 3, 1),
+            Err(TransportError::StaleVersion { last: 3, found: 3 })
+        ));
+        assert!(matches!(
+            check_weights(None, 10, 1, 11),
+            Err(TransportError::WeightsTooLarge { max: 10, found: 11 })
+        ));
+    }
+}

@@ -1,0 +1,173 @@
+//! A real actor or weights-subscriber process for the conformance suite (SIGKILL and restart)
+//! and the benchmarks (several processes). Not a user tool: flags are `--key value` pairs.
+//!
+//! `psqd-transport-helper actor --kind shm --run R [--addr URL] --actor 0 --generation 1
+//!     --batches 100 (0 = until killed) --batch-size 64 [--pause-us 0] [--stamp]`
+//! `psqd-transport-helper weights --kind shm --run R [--addr URL] --until-version 50`
+//!
+//! Prints one JSON line with what it did on stdout, and `ready` on stderr once connected.
+
+use std::collections::HashMap;
+use std::process::ExitCode;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use psqd_core::EnvSpec;
+use psqd_transport::{TransportConfig, TransportError, TransportKind, testing};
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("psqd-transport-helper: {err}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+struct Args {
+    mode: String,
+    flags: HashMap<String, String>,
+}
+
+impl Args {
+    fn parse() -> Result<Self, String> {
+        let mut it = std::env::args().skip(1);
+        let mode = it.next().ok_or("missing mode (actor | weights)")?;
+        let mut flags = HashMap::new();
+        while let Some(key) = it.next() {
+            let key = key
+                .strip_prefix("--")
+                .ok_or_else(|| format!("expected --flag, got {key:?}"))?
+                .to_string();
+            if key == "stamp" {
+                flags.insert(key, "1".into());
+                continue;
+            }
+            let value = it.next().ok_or_else(|| format!("--{key} needs a value"))?;
+            flags.insert(key, value);
+        }
+        Ok(Self { mode, flags })
+    }
+
+    fn get<T: std::str::FromStr>(&self, key: &str, default: Option<T>) -> Result<T, String> {
+        match self.flags.get(key) {
+            Some(v) => v
+                .parse()
+                .map_err(|_| format!("--{key}: cannot parse {v:?}")),
+            None => default.ok_or_else(|| format!("--{key} is required")),
+        }
+    }
+
+    fn config(&self) -> Result<TransportConfig, String> {
+        let kind: TransportKind = self.get("kind", None)?;
+        let spec = EnvSpec {
+            name: "helper".into(),
+            obs_dim: self.get("obs", Some(2))?,
+            action_dim: self.get("act", Some(2))?,
+            subtasks: (0..self.get("subtasks", Some(3usize))?)
+                .map(|i| format!("s{i}"))
+                .collect(),
+            horizon: 101,
+        };
+        let run: String = self.get("run", None)?;
+        let mut cfg = TransportConfig::new(&run, &spec, kind).map_err(|e| e.to_string())?;
+        cfg.limits.max_actors = self.get("max-actors", Some(cfg.limits.max_actors))?;
+        cfg.limits.max_batch = self.get("max-batch", Some(cfg.limits.max_batch))?;
+        cfg.limits.max_weights_bytes =
+            self.get("max-weights-bytes", Some(cfg.limits.max_weights_bytes))?;
+        cfg.shm.buffer_batches = self.get("buffer-batches", Some(cfg.shm.buffer_batches))?;
+        cfg.grpc.queue_batches = self.get("queue-batches", Some(cfg.grpc.queue_batches))?;
+        cfg.grpc.learner_addr = self.get("addr", Some(String::new()))?;
+        Ok(cfg)
+    }
+}
+
+fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+fn run() -> Result<(), String> {
+    let args = Args::parse()?;
+    let cfg = args.config()?;
+    match args.mode.as_str() {
+        "actor" => actor(&args, &cfg).map_err(|e| e.to_string()),
+        "weights" => weights(&args, &cfg).map_err(|e| e.to_string()),
+        other => Err(format!("unknown mode {other:?}")),
+    }
+}
+
+fn actor(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
+    let flag = |k: &str, d: u64| args.get(k, Some(d)).map_err(config_err);
+    let actor_id = flag("actor", 0)? as u32;
+    let generation = flag("generation", 0)?;
+    let batches = flag("batches", 0)?;
+    let batch_size = flag("batch-size", 64)? as usize;
+    let pause = Duration::from_micros(flag("pause-us", 0)?);
+    let stamp = args.flags.contains_key("stamp");
+    let mut sink = psqd_transport::open_sink(cfg, actor_id)?;
+    eprintln!("ready");
+    let mut batch = Vec::with_capacity(batch_size);
+    let mut sent = 0u64;
+    while batches == 0 || sent < batches {
+        testing::fill_batch(
+            cfg.dims,
+            actor_id,
+            generation,
+            sent * batch_size as u64,
+            batch_size,
+            &mut batch,
+        );
+        if stamp {
+            // Benchmarks: the send time rides in the first record, for batch latency.
+            batch[0].episode_id = now_ns();
+        }
+        sink.send(&batch)?;
+        sent += 1;
+        if !pause.is_zero() {
+            std::thread::sleep(pause);
+        }
+    }
+    let stats = sink.close()?;
+    println!(
+        "{{\"actor\":{actor_id},\"batches\":{},\"transitions\":{}}}",
+        stats.batches, stats.transitions
+    );
+    Ok(())
+}
+
+fn weights(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
+    let until: u64 = args.get("until-version", None).map_err(config_err)?;
+    let mut sub = psqd_transport::open_weights_subscriber(cfg, 0)?;
+    eprintln!("ready");
+    let mut last = 0;
+    while last < until {
+        if let Some(snapshot) = sub.wait_newer(Duration::from_secs(30))? {
+            // Benchmarks: the publish time rides in the payload's first 8 bytes.
+            let mut sent = [0u8; 8];
+            let n = snapshot.payload.len().min(8);
+            sent[..n].copy_from_slice(&snapshot.payload[..n]);
+            let latency_ns = now_ns().saturating_sub(u64::from_le_bytes(sent));
+            println!(
+                "{{\"version\":{},\"bytes\":{},\"latency_ns\":{latency_ns}}}",
+                snapshot.version,
+                snapshot.payload.len()
+            );
+            last = snapshot.version;
+        } else {
+            return Err(TransportError::NotReady {
+                what: "weights snapshot",
+                waited_ms: 30_000,
+            });
+        }
+    }
+    Ok(())
+}
+
+fn config_err(detail: String) -> TransportError {
+    TransportError::Config {
+        key: "helper flag",
+        detail,
+    }
+}

@@ -1,0 +1,751 @@
+//! The cross-host transport: the learner serves `psqd.v1.Learner`; actors stream packed
+//! transition batches to it (client streaming) and watch its weights (server streaming).
+//!
+//! Memory stays bounded end to end: an actor's sink queues at most `queue_batches` encoded
+//! batches; the server hands decoded batches to the learner through a queue of the same depth
+//! and stops reading the stream while it is full, so HTTP/2 flow control pushes back to the
+//! actor, whose `send` then blocks. Message sizes are limited explicitly on both ends.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use prost::bytes::Bytes;
+use psqd_core::wire::{self, MAX_ACTION_DIM, MAX_OBS_DIM, MAX_SUBTASKS, Transition, WireDims};
+use psqd_proto::v1;
+use psqd_proto::v1::learner_client::LearnerClient;
+use psqd_proto::v1::learner_server::{Learner, LearnerServer};
+use tokio::runtime::Runtime;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio_stream::{Stream, StreamExt};
+use tonic::metadata::MetadataMap;
+use tonic::transport::{Channel, Endpoint, Server};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::error::decode_status_to_invalid;
+use crate::{
+    SinkStats, SourceStats, TransitionSink, TransitionSource, TransportConfig, TransportError,
+    WeightsPublisher, WeightsSnapshot, WeightsSubscriber, check_weights, validate_batch,
+};
+
+/// Metadata entry that carries the run's token.
+pub const TOKEN_METADATA: &str = "psqd-token";
+
+/// gRPC endpoints and queue depths.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GrpcOptions {
+    /// Where the learner listens (port 0: any free port, reported in `LearnerPorts`).
+    pub listen: SocketAddr,
+    /// Where actors find the learner, e.g. `http://10.0.0.2:50052`.
+    pub learner_addr: String,
+    /// Shared secret of the run; `None` accepts any caller (loopback only).
+    pub token: Option<String>,
+    /// Encoded batches an actor queues before `send` blocks; decoded batches the server
+    /// queues before it stops reading.
+    pub queue_batches: usize,
+    /// How long an actor keeps retrying to reach the learner.
+    pub connect_timeout: Duration,
+    /// HTTP/2 stream and connection window (bytes in flight per stream / connection).
+    pub window_bytes: u32,
+}
+
+impl Default for GrpcOptions {
+    fn default() -> Self {
+        Self {
+            listen: SocketAddr::from(([127, 0, 0, 1], 0)),
+            learner_addr: String::new(),
+            token: None,
+            queue_batches: 8,
+            connect_timeout: Duration::from_secs(30),
+            window_bytes: 4 << 20,
+        }
+    }
+}
+
+/// Framing headroom on top of the payload in one message.
+const MESSAGE_OVERHEAD: usize = 4096;
+
+/// Largest `TransitionBatch` message this run accepts (header + max_batch packed records).
+pub fn max_batch_message(cfg: &TransportConfig) -> usize {
+    let widest = WireDims::new(MAX_OBS_DIM, MAX_ACTION_DIM, MAX_SUBTASKS)
+        .map(|d| d.packed_record_bytes())
+        .unwrap_or(256);
+    cfg.limits.max_batch * widest + MESSAGE_OVERHEAD
+}
+
+/// Largest `WeightsSnapshot` message this run accepts.
+pub fn max_weights_message(cfg: &TransportConfig) -> usize {
+    cfg.limits.max_weights_bytes + MESSAGE_OVERHEAD
+}
+
+fn runtime(threads: usize, name: &str) -> Result<Runtime, TransportError> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(threads)
+        .thread_name(name)
+        .enable_all()
+        .build()
+        .map_err(|e| TransportError::grpc("start runtime", e))
+}
+
+fn check_token(expected: &Option<String>, metadata: &MetadataMap) -> Result<(), TransportError> {
+    let Some(expected) = expected else {
+        return Ok(());
+    };
+    match metadata.get(TOKEN_METADATA).map(|v| v.to_str()) {
+        Some(Ok(found)) if found == expected => Ok(()),
+        _ => Err(TransportError::Unauthenticated),
+    }
+}
+
+fn with_token<T>(message: T, token: &Option<String>) -> Result<Request<T>, TransportError> {
+    let mut request = Request::new(message);
+    if let Some(token) = token {
+        let value = token.parse().map_err(|_| TransportError::Config {
+            key: "grpc.token",
+            detail: "the token is not valid ASCII metadata".into(),
+        })?;
+        request.metadata_mut().insert(TOKEN_METADATA, value);
+    }
+    Ok(request)
+}
+
+type Latest = Option<Arc<v1::WeightsSnapshot>>;
+
+/// The learner's `Learner` service: validates, then queues for the learner thread.
+struct LearnerService {
+    run_id: String,
+    dims: WireDims,
+    max_batch: usize,
+    token: Option<String>,
+    batches: mpsc::Sender<Vec<Transition>>,
+    weights: watch::Receiver<Latest>,
+    rejected: Arc<Mutex<SourceStats>>,
+}
+
+impl LearnerService {
+    /// Checks one batch completely and decodes it; nothing of a bad batch is kept.
+    fn decode(
+        &self,
+        batch: &v1::TransitionBatch,
+        next_seq: &mut HashMap<u32, u64>,
+    ) -> Result<Vec<Transition>, TransportError> {
+        if batch.run_id != self.run_id {
+            return Err(TransportError::UnknownRun {
+                expected: self.run_id.clone(),
+                found: batch.run_id.clone(),
+            });
+        }
+        let layout = batch
+            .layout
+            .as_ref()
+            .ok_or(TransportError::MissingField("layout"))?;
+        if layout.layout_version != wire::PACKED_LAYOUT_VERSION {
+            return Err(wire::WireError::UnknownLayout(layout.layout_version).into());
+        }
+        let claimed = WireDims::new(
+            layout.obs_dim as usize,
+            layout.action_dim as usize,
+            layout.n_subtasks as usize,
+        )?;
+        self.dims.expect_equal(&claimed)?;
+        let count = batch.count as usize;
+        if count == 0 {
+            return Err(TransportError::EmptyBatch);
+        }
+        if count > self.max_batch {
+            return Err(TransportError::BatchTooLarge {
+                max: self.max_batch,
+                found: count,
+            });
+        }
+        let expected_seq = next_seq.get(&batch.actor_id).copied().unwrap_or(0);
+        if batch.batch_seq != expected_seq {
+            return Err(TransportError::OutOfOrder {
+                actor: batch.actor_id,
+                expected: expected_seq,
+                found: batch.batch_seq,
+            });
+        }
+        let mut records = Vec::with_capacity(count);
+        wire::decode_packed(
+            self.dims,
+            layout.record_bytes as usize,
+            count,
+            &batch.records,
+            &mut records,
+        )?;
+        validate_batch(self.dims, batch.actor_id, self.max_batch, &records)?;
+        next_seq.insert(batch.actor_id, expected_seq + 1);
+        Ok(records)
+    }
+
+    fn reject(&self, err: TransportError) -> Status {
+        tracing::warn!(%err, "rejected a transition batch");
+        let mut stats = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+        stats.rejected_batches += 1;
+        stats.last_rejection = Some(err.to_string());
+        err.into()
+    }
+}
+
+type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::WeightsSnapshot, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn push_transitions(
+        &self,
+        request: Request<Streaming<v1::TransitionBatch>>,
+    ) -> Result<Response<v1::PushTransitionsResponse>, Status> {
+        check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
+        let mut stream = request.into_inner();
+        let mut next_seq = HashMap::new();
+        let mut summary = v1::PushTransitionsResponse::default();
+        loop {
+            let batch = match stream.message().await {
+                Ok(Some(batch)) => batch,
+                Ok(None) => break,
+                // A message over the size limit or not decodable: bad input, say so. (A
+                // killed actor's stream ends with another code: no rejection, just gone.)
+                Err(status) if crate::error::is_decode_failure(&status) => {
+                    let status = decode_status_to_invalid(status);
+                    let mut stats = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+                    stats.rejected_batches += 1;
+                    stats.last_rejection = Some(status.message().to_string());
+                    return Err(status);
+                }
+                Err(status) => return Err(status),
+            };
+            let records = self
+                .decode(&batch, &mut next_seq)
+                .map_err(|e| self.reject(e))?;
+            summary.batches += 1;
+            summary.transitions += records.len() as u64;
+            // Waits while the learner is behind; meanwhile nothing is read from the stream.
+            self.batches
+                .send(records)
+                .await
+                .map_err(|_| Status::unavailable("the learner stopped receiving"))?;
+        }
+        Ok(Response::new(summary))
+    }
+
+    type WatchWeightsStream = WeightsStream;
+
+    async fn watch_weights(
+        &self,
+        request: Request<v1::WatchWeightsRequest>,
+    ) -> Result<Response<Self::WatchWeightsStream>, Status> {
+        check_token(&self.token, request.metadata())?;
+        let request = request.into_inner();
+        if request.run_id != self.run_id {
+            return Err(TransportError::UnknownRun {
+                expected: self.run_id.clone(),
+                found: request.run_id,
+            }
+            .into());
+        }
+        let min_version = request.min_version;
+        // The current value first, then every change (intermediate ones may be skipped).
+        let stream = tokio_stream::wrappers::WatchStream::new(self.weights.clone()).filter_map(
+            move |latest: Latest| {
+                latest
+                    .filter(|s| s.version >= min_version)
+                    .map(|s| Ok((*s).clone()))
+            },
+        );
+        Ok(Response::new(Box::pin(stream)))
+    }
+}
+
+/// Keeps the learner's server (and its runtime) alive while either of its ports lives.
+struct ServerGuard {
+    runtime: Runtime,
+    shutdown: Mutex<Option<oneshot::Sender<()>>>,
+}
+
+impl Drop for ServerGuard {
+    fn drop(&mut self) {
+        if let Some(tx) = self
+            .shutdown
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
+        {
+            let _ = tx.send(());
+        }
+    }
+}
+
+impl std::fmt::Debug for ServerGuard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ServerGuard").finish_non_exhaustive()
+    }
+}
+
+/// Starts the `Learner` server (with health and reflection) and returns its two ports.
+pub fn open_learner(
+    cfg: &TransportConfig,
+) -> Result<(GrpcSource, GrpcWeightsPublisher, SocketAddr), TransportError> {
+    let runtime = runtime(2, "psqd-learner-grpc")?;
+    let (batches_tx, batches_rx) = mpsc::channel(cfg.grpc.queue_batches.max(1));
+    let (weights_tx, weights_rx) = watch::channel(None);
+    let rejected = Arc::new(Mutex::new(SourceStats::default()));
+    let service = LearnerService {
+        run_id: cfg.run_id.clone(),
+        dims: cfg.dims,
+        max_batch: cfg.limits.max_batch,
+        token: cfg.grpc.token.clone(),
+        batches: batches_tx,
+        weights: weights_rx,
+        rejected: Arc::clone(&rejected),
+    };
+    let server = LearnerServer::new(service)
+        .max_decoding_message_size(max_batch_message(cfg))
+        .max_encoding_message_size(max_weights_message(cfg));
+    let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
+    let window = cfg.grpc.window_bytes;
+    let listen = cfg.grpc.listen;
+    let addr = runtime.block_on(async move {
+        let incoming = tonic::transport::server::TcpIncoming::bind(listen)
+            .map_err(|e| TransportError::grpc("bind learner address", e))?
+            .with_nodelay(Some(true));
+        let addr = incoming
+            .local_addr()
+            .map_err(|e| TransportError::grpc("learner address", e))?;
+        let router = Server::builder()
+            .initial_stream_window_size(window)
+            .initial_connection_window_size(window.saturating_mul(4))
+            .add_service(server);
+        let (router, _health) =
+            crate::serve::add_health_and_reflection(router, &[psqd_proto::LEARNER_SERVICE]).await?;
+        tokio::spawn(async move {
+            let shutdown = async {
+                let _ = shutdown_rx.await;
+            };
+            if let Err(err) = router
+                .serve_with_incoming_shutdown(incoming, shutdown)
+                .await
+            {
+                tracing::error!(%err, "learner gRPC server failed");
+            }
+        });
+        Ok::<_, TransportError>(addr)
+    })?;
+    let guard = Arc::new(ServerGuard {
+        runtime,
+        shutdown: Mutex::new(Some(shutdown_tx)),
+    });
+    let source = GrpcSource {
+        guard: Arc::clone(&guard),
+        batches: batches_rx,
+        stats: SourceStats::default(),
+        rejected,
+    };
+    let publisher = GrpcWeightsPublisher {
+        _guard: guard,
+        latest: weights_tx,
+        last_version: None,
+        max_bytes: cfg.limits.max_weights_bytes,
+        run_id: cfg.run_id.clone(),
+    };
+    Ok((source, publisher, addr))
+}
+
+/// Learner side: batches the server accepted, in arrival order.
+#[derive(Debug)]
+pub struct GrpcSource {
+    guard: Arc<ServerGuard>,
+    batches: mpsc::Receiver<Vec<Transition>>,
+    stats: SourceStats,
+    rejected: Arc<Mutex<SourceStats>>,
+}
+
+impl GrpcSource {
+    fn take(&mut self, batch: Vec<Transition>, out: &mut Vec<Transition>) -> usize {
+        self.stats.batches += 1;
+        self.stats.transitions += batch.len() as u64;
+        let n = batch.len();
+        out.extend_from_slice(&batch);
+        n
+    }
+}
+
+impl TransitionSource for GrpcSource {
+    fn recv(
+        &mut self,
+        out: &mut Vec<Transition>,
+        timeout: Duration,
+    ) -> Result<usize, TransportError> {
+        let mut received = 0;
+        if let Ok(batch) = self.batches.try_recv() {
+            received += self.take(batch, out);
+        } else {
+            let waited = self
+                .guard
+                .runtime
+                .block_on(async { tokio::time::timeout(timeout, self.batches.recv()).await });
+            match waited {
+                Ok(Some(batch)) => received += self.take(batch, out),
+                Ok(None) => return Err(TransportError::Disconnected("learner server".into())),
+                Err(_elapsed) => return Ok(0),
+            }
+        }
+        while let Ok(batch) = self.batches.try_recv() {
+            received += self.take(batch, out);
+        }
+        Ok(received)
+    }
+
+    fn stats(&self) -> SourceStats {
+        let rejected = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+        SourceStats {
+            rejected_batches: rejected.rejected_batches,
+            last_rejection: rejected.last_rejection.clone(),
+            ..self.stats.clone()
+        }
+    }
+}
+
+/// Learner side: the latest snapshot, streamed to every watching actor.
+#[derive(Debug)]
+pub struct GrpcWeightsPublisher {
+    _guard: Arc<ServerGuard>,
+    latest: watch::Sender<Latest>,
+    last_version: Option<u64>,
+    max_bytes: usize,
+    run_id: String,
+}
+
+impl WeightsPublisher for GrpcWeightsPublisher {
+    fn publish(&mut self, version: u64, level: u32, payload: &[u8]) -> Result<(), TransportError> {
+        check_weights(self.last_version, self.max_bytes, version, payload.len())?;
+        self.latest.send_replace(Some(Arc::new(v1::WeightsSnapshot {
+            run_id: self.run_id.clone(),
+            version,
+            level,
+            payload: Bytes::copy_from_slice(payload),
+        })));
+        self.last_version = Some(version);
+        Ok(())
+    }
+}
+
+/// Connects to the learner, retrying until `connect_timeout` (the learner may start later).
+async fn connect(cfg: &TransportConfig) -> Result<LearnerClient<Channel>, TransportError> {
+    let endpoint = Endpoint::from_shared(cfg.grpc.learner_addr.clone())
+        .map_err(|e| TransportError::Config {
+            key: "grpc.learner_addr",
+            detail: format!("{:?}: {e}", cfg.grpc.learner_addr),
+        })?
+        .tcp_nodelay(true)
+        .connect_timeout(Duration::from_secs(2))
+        .initial_stream_window_size(cfg.grpc.window_bytes)
+        .initial_connection_window_size(cfg.grpc.window_bytes.saturating_mul(4));
+    let started = Instant::now();
+    let mut backoff = Duration::from_millis(5);
+    let channel = loop {
+        match endpoint.connect().await {
+            Ok(channel) => break channel,
+            Err(err) if started.elapsed() < cfg.grpc.connect_timeout => {
+                tracing::debug!(%err, "learner not reachable yet");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_millis(200));
+            }
+            Err(_) => {
+                return Err(TransportError::NotReady {
+                    what: "learner gRPC server",
+                    waited_ms: started.elapsed().as_millis(),
+                });
+            }
+        }
+    };
+    Ok(LearnerClient::new(channel)
+        .max_encoding_message_size(max_batch_message(cfg))
+        .max_decoding_message_size(max_weights_message(cfg)))
+}
+
+type PushCall = tokio::task::JoinHandle<Result<v1::PushTransitionsResponse, Status>>;
+
+/// Actor side: one client stream of packed batches for the sink's lifetime.
+#[derive(Debug)]
+pub struct GrpcSink {
+    runtime: Runtime,
+    queue: Option<mpsc::Sender<v1::TransitionBatch>>,
+    call: Option<PushCall>,
+    run_id: String,
+    dims: WireDims,
+    actor_id: u32,
+    max_batch: usize,
+    stats: SinkStats,
+}
+
+impl GrpcSink {
+    pub fn open(cfg: &TransportConfig, actor_id: u32) -> Result<Self, TransportError> {
+        let runtime = runtime(1, "psqd-actor-grpc")?;
+        let mut client = runtime.block_on(connect(cfg))?;
+        let (queue, rx) = mpsc::channel(cfg.grpc.queue_batches.max(1));
+        let request = with_token(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+            &cfg.grpc.token,
+        )?;
+        let call = runtime.spawn(async move {
+            client
+                .push_transitions(request)
+                .await
+                .map(Response::into_inner)
+        });
+        Ok(Self {
+            runtime,
+            queue: Some(queue),
+            call: Some(call),
+            run_id: cfg.run_id.clone(),
+            dims: cfg.dims,
+            actor_id,
+            max_batch: cfg.limits.max_batch,
+            stats: SinkStats::default(),
+        })
+    }
+
+    /// The call's outcome once it has ended (the server rejected a batch or went away).
+    fn finish(&mut self) -> Result<v1::PushTransitionsResponse, TransportError> {
+        self.queue = None;
+        let call = self
+            .call
+            .take()
+            .ok_or_else(|| TransportError::Disconnected("stream already closed".into()))?;
+        match self.runtime.block_on(call) {
+            Ok(Ok(summary)) => Ok(summary),
+            Ok(Err(status)) => Err(TransportError::from_status(&status)),
+            Err(join) => Err(TransportError::grpc("push stream task", join)),
+        }
+    }
+}
+
+impl TransitionSink for GrpcSink {
+    fn send(&mut self, batch: &[Transition]) -> Result<(), TransportError> {
+        validate_batch(self.dims, self.actor_id, self.max_batch, batch)?;
+        let mut records = Vec::with_capacity(batch.len() * self.dims.packed_record_bytes());
+        wire::encode_packed(self.dims, batch, &mut records);
+        let message = v1::TransitionBatch {
+            run_id: self.run_id.clone(),
+            actor_id: self.actor_id,
+            batch_seq: self.stats.batches,
+            layout: Some(v1::TransitionLayout {
+                layout_version: wire::PACKED_LAYOUT_VERSION,
+                obs_dim: self.dims.obs_dim() as u32,
+                action_dim: self.dims.action_dim() as u32,
+                n_subtasks: self.dims.n_subtasks() as u32,
+                record_bytes: self.dims.packed_record_bytes() as u32,
+            }),
+            count: batch.len() as u32,
+            records: records.into(),
+        };
+        let queue = self
+            .queue
+            .as_ref()
+            .ok_or_else(|| TransportError::Disconnected("stream already closed".into()))?;
+        // Blocks while the queue is full: the learner (or the network) is behind.
+        if queue.blocking_send(message).is_err()
+            || self.call.as_ref().is_some_and(|c| c.is_finished())
+        {
+            // The stream ended early: report why (e.g. the learner rejected a batch).
+            return match self.finish() {
+                Ok(_) => Err(TransportError::Disconnected(
+                    "the learner ended the stream".into(),
+                )),
+                Err(err) => Err(err),
+            };
+        }
+        self.stats.batches += 1;
+        self.stats.transitions += batch.len() as u64;
+        Ok(())
+    }
+
+    fn close(mut self: Box<Self>) -> Result<SinkStats, TransportError> {
+        let summary = self.finish()?;
+        if summary.transitions != self.stats.transitions || summary.batches != self.stats.batches {
+            return Err(TransportError::Disconnected(format!(
+                "the learner accepted {} of {} transitions",
+                summary.transitions, self.stats.transitions
+            )));
+        }
+        Ok(self.stats)
+    }
+}
+
+#[derive(Debug, Default)]
+struct Slot {
+    latest: Option<WeightsSnapshot>,
+    error: Option<String>,
+}
+
+type SharedSlot = Arc<(Mutex<Slot>, Condvar)>;
+
+/// Actor side: a background task keeps the newest snapshot; reconnects if the learner restarts.
+#[derive(Debug)]
+pub struct GrpcWeightsSubscriber {
+    /// Drives the watch task; dropped (and the task with it) with the subscriber.
+    _runtime: Runtime,
+    slot: SharedSlot,
+    last_version: Option<u64>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl GrpcWeightsSubscriber {
+    /// Connects and starts watching; returns once the learner answered (ready-handshake).
+    pub fn open(cfg: &TransportConfig, actor_id: u32) -> Result<Self, TransportError> {
+        let runtime = runtime(1, "psqd-weights-grpc")?;
+        let stream = runtime.block_on(watch(cfg, actor_id, 0))?;
+        let slot: SharedSlot = Arc::default();
+        let task = runtime.spawn(follow(cfg.clone(), actor_id, stream, Arc::clone(&slot)));
+        Ok(Self {
+            _runtime: runtime,
+            slot,
+            last_version: None,
+            task,
+        })
+    }
+
+    fn take_newer(&mut self, slot: &Slot) -> Result<Option<WeightsSnapshot>, TransportError> {
+        if let Some(error) = &slot.error {
+            return Err(TransportError::Disconnected(error.clone()));
+        }
+        match &slot.latest {
+            Some(s) if self.last_version.is_none_or(|last| s.version > last) => {
+                self.last_version = Some(s.version);
+                Ok(Some(s.clone()))
+            }
+            _ => Ok(None),
+        }
+    }
+}
+
+impl Drop for GrpcWeightsSubscriber {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+async fn watch(
+    cfg: &TransportConfig,
+    actor_id: u32,
+    min_version: u64,
+) -> Result<Streaming<v1::WeightsSnapshot>, TransportError> {
+    let mut client = connect(cfg).await?;
+    let request = with_token(
+        v1::WatchWeightsRequest {
+            run_id: cfg.run_id.clone(),
+            actor_id,
+            min_version,
+        },
+        &cfg.grpc.token,
+    )?;
+    client
+        .watch_weights(request)
+        .await
+        .map(Response::into_inner)
+        .map_err(|s| TransportError::from_status(&s))
+}
+
+/// Copies each arriving snapshot into the slot; on a broken stream reconnects and asks for
+/// anything newer than what it has.
+async fn follow(
+    cfg: TransportConfig,
+    actor_id: u32,
+    mut stream: Streaming<v1::WeightsSnapshot>,
+    slot: SharedSlot,
+) {
+    let (lock, ready) = &*slot;
+    let mut last: Option<u64> = None;
+    loop {
+        match stream.message().await {
+            Ok(Some(snapshot)) => {
+                let checked = if snapshot.run_id != cfg.run_id {
+                    Err(TransportError::UnknownRun {
+                        expected: cfg.run_id.clone(),
+                        found: snapshot.run_id.clone(),
+                    })
+                } else {
+                    check_weights(
+                        last,
+                        cfg.limits.max_weights_bytes,
+                        snapshot.version,
+                        snapshot.payload.len(),
+                    )
+                };
+                if let Err(err) = checked {
+                    tracing::warn!(%err, "ignored a weights snapshot");
+                    continue;
+                }
+                last = Some(snapshot.version);
+                let mut guard = lock.lock().unwrap_or_else(|p| p.into_inner());
+                guard.latest = Some(WeightsSnapshot {
+                    version: snapshot.version,
+                    level: snapshot.level,
+                    payload: snapshot.payload.to_vec(),
+                });
+                ready.notify_all();
+            }
+            Ok(None) | Err(_) => {
+                // The learner went away (restart, shutdown): try again until it is back.
+                let min_version = last.map_or(0, |v| v + 1);
+                match watch(&cfg, actor_id, min_version).await {
+                    Ok(next) => stream = next,
+                    Err(err) => {
+                        let mut guard = lock.lock().unwrap_or_else(|p| p.into_inner());
+                        guard.error = Some(err.to_string());
+                        ready.notify_all();
+                        return;
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl WeightsSubscriber for GrpcWeightsSubscriber {
+    fn try_latest(&mut self) -> Result<Option<WeightsSnapshot>, TransportError> {
+        let slot = Arc::clone(&self.slot);
+        let guard = slot.0.lock().unwrap_or_else(|p| p.into_inner());
+        self.take_newer(&guard)
+    }
+
+    fn wait_newer(&mut self, timeout: Duration) -> Result<Option<WeightsSnapshot>, TransportError> {
+        let slot = Arc::clone(&self.slot);
+        let (lock, ready) = &*slot;
+        let deadline = Instant::now() + timeout;
+        let mut guard = lock.lock().unwrap_or_else(|p| p.into_inner());
+        loop {
+            if let Some(snapshot) = self.take_newer(&guard)? {
+                return Ok(Some(snapshot));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            guard = ready
+                .wait_timeout(guard, deadline - now)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn token_is_checked_when_the_run_has_one() {
+        let mut md = MetadataMap::new();
+        assert!(check_token(&None, &md).is_ok());
+        assert!(matches!(
+            check_token(&Some("s3cret".into()), &md),
+            Err(TransportError::Unauthenticated)
+        ));
+        md.insert(TOKEN_METADATA, "s3cret".parse().unwrap());
+        assert!(check_token(&Some("s3cret".into()), &md).is_ok());
+    }
+}

@@ -1,0 +1,840 @@
+//! The same-host transport: iceoryx2 shared memory.
+//!
+//! Every run lives under its own iceoryx2 file prefix (`psqd_<run_id>_`), so two runs on one host
+//! never see each other's services and cleaning one up never touches another. Per run:
+//!
+//! | service                       | pattern            | purpose                                   |
+//! |-------------------------------|--------------------|-------------------------------------------|
+//! | `psqd/<run>/transitions`      | pub-sub `[Transition]` + [`BatchHeader`] | batches, zero copy, no overflow |
+//! | `psqd/<run>/transitions.ready`| event              | wakes the learner when a batch was sent   |
+//! | `psqd/<run>/transitions.closed`| event (id = actor) | the learner has everything a closing sink sent |
+//! | `psqd/<run>/weights`          | pub-sub `[u8]` + [`WeightsHeader`], history 1 | latest weights       |
+//! | `psqd/<run>/weights.joined`   | event              | a new subscriber asks for the latest      |
+//! | `psqd/<run>/weights.published`| event              | wakes actors waiting for new weights      |
+//!
+//! The run's dimensions are service attributes: a process built for other dimensions fails to
+//! open the service (checked on connect), and the record type name pins the layout.
+//!
+//! Guarantees and how they are met:
+//! - no silent drops: transitions use `enable_safe_overflow(false)` and the publishers
+//!   `RetryUntilDelivered`: a full learner queue blocks the actor (backpressure, adaptive
+//!   yield/sleep, no spinning);
+//! - nothing lost at start-up: a sink only returns from `open` once the learner's subscriber is
+//!   connected (iceoryx2 drops samples published before that);
+//! - latest value: weights keep a history of one; a joining subscriber notifies `weights.joined`
+//!   and a small thread in the publisher hands it the history at once;
+//! - stale resources: every port opens with `try_cleanup_dead_nodes`, which frees what killed
+//!   processes left (publisher slots, segments, node files).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use iceoryx2::config::Config;
+use iceoryx2::node::{Node, NodeBuilder};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use psqd_core::wire::{Transition, WireDims};
+
+use crate::{
+    SinkStats, SourceStats, TransitionSink, TransitionSource, TransportConfig, TransportError,
+    WeightsPublisher, WeightsSnapshot, WeightsSubscriber, check_weights, validate_batch,
+};
+
+/// Thread-safe iceoryx2 ports, so sinks and sources can move to the thread that uses them.
+type Svc = ipc_threadsafe::Service;
+
+/// Per-sample header of a transition batch.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BatchHeader {
+    /// Per-actor batch counter, from 0.
+    pub batch_seq: u64,
+    pub actor_id: u32,
+    /// Number of transitions in the slice (must equal the slice length).
+    pub count: u32,
+    /// [`BatchHeader::CLOSE`] on the empty sample a closing sink sends last.
+    pub flags: u32,
+    pub reserved: u32,
+}
+
+impl BatchHeader {
+    /// The sender is closing: the learner answers on `transitions.closed` once it got here.
+    pub const CLOSE: u32 = 1;
+}
+
+// SAFETY: `#[repr(C)]`, plain integers, no padding (8 + 4 + 4 + 4 + 4 bytes).
+unsafe impl ZeroCopySend for BatchHeader {
+    unsafe fn type_name() -> &'static str {
+        "psqd.BatchHeader.v1"
+    }
+}
+
+/// Per-sample header of a weights snapshot.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WeightsHeader {
+    pub version: u64,
+    pub level: u32,
+    pub reserved: u32,
+}
+
+// SAFETY: `#[repr(C)]`, plain integers, no padding (8 + 4 + 4 bytes).
+unsafe impl ZeroCopySend for WeightsHeader {
+    unsafe fn type_name() -> &'static str {
+        "psqd.WeightsHeader.v1"
+    }
+}
+
+/// Capacities of the shared-memory services; every process of a run must use the same.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShmOptions {
+    /// Batches each publisher may have queued at the learner before it blocks.
+    pub buffer_batches: usize,
+    /// How long a sink waits for the learner's subscriber before giving up.
+    pub ready_timeout: Duration,
+}
+
+impl Default for ShmOptions {
+    fn default() -> Self {
+        Self {
+            buffer_batches: 16,
+            ready_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// The iceoryx2 file prefix of a run: everything the run creates starts with it.
+pub fn run_prefix(run_id: &str) -> String {
+    format!("psqd_{run_id}_")
+}
+
+/// Names of the run's services.
+#[derive(Debug, Clone)]
+pub struct ServiceNames {
+    pub transitions: String,
+    pub transitions_ready: String,
+    pub transitions_closed: String,
+    pub weights: String,
+    pub weights_joined: String,
+    pub weights_published: String,
+}
+
+impl ServiceNames {
+    pub fn for_run(run_id: &str) -> Self {
+        let base = format!("psqd/{run_id}");
+        Self {
+            transitions: format!("{base}/transitions"),
+            transitions_ready: format!("{base}/transitions.ready"),
+            transitions_closed: format!("{base}/transitions.closed"),
+            weights: format!("{base}/weights"),
+            weights_joined: format!("{base}/weights.joined"),
+            weights_published: format!("{base}/weights.published"),
+        }
+    }
+}
+
+/// Largest actor id over shm: close acknowledgements are event ids.
+pub const MAX_SHM_ACTOR_ID: u32 = 4095;
+
+/// Publisher slots beyond `max_actors`: a restarted actor may connect before the slot of the
+/// killed one is reclaimed.
+const SPARE_PORTS: usize = 4;
+
+/// The iceoryx2 config of a run: the default one with the run's prefix.
+pub fn run_config(run_id: &str) -> Result<Config, TransportError> {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(run_prefix(run_id).as_bytes())
+        .map_err(|e| TransportError::shm("run prefix", e))?;
+    Ok(config)
+}
+
+/// A node of this run, after removing what dead processes of the run left behind.
+pub fn open_node(cfg: &TransportConfig) -> Result<Node<Svc>, TransportError> {
+    let config = run_config(&cfg.run_id)?;
+    let node = NodeBuilder::new()
+        .config(&config)
+        // Signals belong to the process (the binaries' shutdown handling), not to a library.
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| TransportError::shm("create node", e))?;
+    let cleanup = node.try_cleanup_dead_nodes();
+    if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
+        tracing::info!(
+            run_id = cfg.run_id,
+            cleaned = cleanup.cleanups,
+            failed = cleanup.failed_cleanups,
+            "removed stale shared-memory resources of dead processes"
+        );
+    }
+    Ok(node)
+}
+
+fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+    ServiceName::new(name).map_err(|e| TransportError::shm("service name", e))
+}
+
+/// The run's dimensions as service attributes (checked by every process that opens).
+fn dims_attributes(dims: WireDims) -> Result<AttributeVerifier, TransportError> {
+    let pairs = [
+        ("psqd.obs_dim", dims.obs_dim()),
+        ("psqd.action_dim", dims.action_dim()),
+        ("psqd.n_subtasks", dims.n_subtasks()),
+    ];
+    let mut verifier = AttributeVerifier::new();
+    for (key, value) in pairs {
+        let key = key
+            .try_into()
+            .map_err(|e| TransportError::shm("attribute key", e))?;
+        let value = value
+            .to_string()
+            .as_str()
+            .try_into()
+            .map_err(|e| TransportError::shm("attribute value", e))?;
+        verifier = verifier
+            .require(&key, &value)
+            .map_err(|e| TransportError::shm("attribute", e))?;
+    }
+    Ok(verifier)
+}
+
+fn transitions_service(
+    node: &Node<Svc>,
+    cfg: &TransportConfig,
+) -> Result<PubSubFactory<Svc, [Transition], BatchHeader>, TransportError> {
+    let names = ServiceNames::for_run(&cfg.run_id);
+    node.service_builder(&service_name(&names.transitions)?)
+        .publish_subscribe::<[Transition]>()
+        .user_header::<BatchHeader>()
+        .enable_safe_overflow(false)
+        .history_size(0)
+        .subscriber_max_buffer_size(cfg.shm.buffer_batches)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(cfg.limits.max_actors + SPARE_PORTS)
+        // One learner; a second slot for a restarted learner whose predecessor is being cleaned.
+        .max_subscribers(2)
+        .max_nodes(cfg.limits.max_actors + SPARE_PORTS + 2)
+        .open_or_create_with_attributes(&dims_attributes(cfg.dims)?)
+        .map_err(|e| dims_or_shm_error(cfg, "open transitions service", e))
+}
+
+/// Attribute mismatches are the run's dimensions disagreeing: say so plainly.
+fn dims_or_shm_error(
+    cfg: &TransportConfig,
+    what: &'static str,
+    err: impl std::fmt::Debug,
+) -> TransportError {
+    let detail = format!("{err:?}");
+    if detail.contains("IncompatibleAttributes") {
+        TransportError::Shm {
+            what,
+            detail: format!(
+                "the run's service has other dimensions than obs_dim {} action_dim {} n_subtasks {}",
+                cfg.dims.obs_dim(),
+                cfg.dims.action_dim(),
+                cfg.dims.n_subtasks()
+            ),
+        }
+    } else {
+        TransportError::Shm { what, detail }
+    }
+}
+
+fn event_service(
+    node: &Node<Svc>,
+    name: &str,
+    cfg: &TransportConfig,
+) -> Result<EventFactory<Svc>, TransportError> {
+    let ports = cfg.limits.max_actors + SPARE_PORTS + 2;
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(ports)
+        .max_listeners(ports)
+        .max_nodes(ports + 2)
+        .event_id_max_value(MAX_SHM_ACTOR_ID as usize)
+        .open_or_create()
+        .map_err(|e| TransportError::shm("open event service", e))
+}
+
+fn weights_service(
+    node: &Node<Svc>,
+    cfg: &TransportConfig,
+) -> Result<PubSubFactory<Svc, [u8], WeightsHeader>, TransportError> {
+    let names = ServiceNames::for_run(&cfg.run_id);
+    node.service_builder(&service_name(&names.weights)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<WeightsHeader>()
+        // Latest-value channel: a superseded snapshot may be overwritten in a slow actor's
+        // queue (that is the point); transitions never are.
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
+        .max_publishers(2)
+        .max_subscribers(cfg.limits.max_actors + SPARE_PORTS)
+        .max_nodes(cfg.limits.max_actors + SPARE_PORTS + 2)
+        .open_or_create()
+        .map_err(|e| TransportError::shm("open weights service", e))
+}
+
+/// Actor side: sends transition batches into the learner's queue.
+pub struct ShmSink {
+    publisher: Publisher<Svc, [Transition], BatchHeader>,
+    notifier: Notifier<Svc>,
+    closed: Listener<Svc>,
+    close_timeout: Duration,
+    dims: WireDims,
+    actor_id: u32,
+    max_batch: usize,
+    stats: SinkStats,
+    // Ports borrow nothing from these, but they must outlive the ports.
+    _service: PubSubFactory<Svc, [Transition], BatchHeader>,
+    _event: EventFactory<Svc>,
+    _closed_event: EventFactory<Svc>,
+    _node: Node<Svc>,
+}
+
+impl std::fmt::Debug for ShmSink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShmSink")
+            .field("actor_id", &self.actor_id)
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ShmSink {
+    /// Connects to the run's transition service and waits until the learner's subscriber is
+    /// there (the ready-handshake), so no batch is dropped for want of a receiver.
+    pub fn open(cfg: &TransportConfig, actor_id: u32) -> Result<Self, TransportError> {
+        if actor_id > MAX_SHM_ACTOR_ID {
+            return Err(TransportError::Config {
+                key: "actor_id",
+                detail: format!("{actor_id} exceeds the shared-memory maximum {MAX_SHM_ACTOR_ID}"),
+            });
+        }
+        let node = open_node(cfg)?;
+        let service = transitions_service(&node, cfg)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(cfg.limits.max_batch)
+            .allocation_strategy(AllocationStrategy::Static)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| TransportError::shm("create publisher", e))?;
+        let names = ServiceNames::for_run(&cfg.run_id);
+        let event = event_service(&node, &names.transitions_ready, cfg)?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create notifier", e))?;
+        let closed_event = event_service(&node, &names.transitions_closed, cfg)?;
+        let closed = closed_event
+            .listener_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create close listener", e))?;
+        let started = Instant::now();
+        while service.dynamic_config().number_of_subscribers() == 0 {
+            if started.elapsed() > cfg.shm.ready_timeout {
+                return Err(TransportError::NotReady {
+                    what: "learner subscriber",
+                    waited_ms: started.elapsed().as_millis(),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        publisher
+            .update_connections()
+            .map_err(|e| TransportError::shm("connect to learner", e))?;
+        Ok(Self {
+            publisher,
+            notifier,
+            closed,
+            close_timeout: cfg.shm.ready_timeout,
+            dims: cfg.dims,
+            actor_id,
+            max_batch: cfg.limits.max_batch,
+            stats: SinkStats::default(),
+            _service: service,
+            _event: event,
+            _closed_event: closed_event,
+            _node: node,
+        })
+    }
+}
+
+impl TransitionSink for ShmSink {
+    fn send(&mut self, batch: &[Transition]) -> Result<(), TransportError> {
+        validate_batch(self.dims, self.actor_id, self.max_batch, batch)?;
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(batch.len())
+            .map_err(|e| TransportError::shm("loan batch", e))?;
+        *sample.user_header_mut() = BatchHeader {
+            batch_seq: self.stats.batches,
+            actor_id: self.actor_id,
+            count: batch.len() as u32,
+            flags: 0,
+            reserved: 0,
+        };
+        let sample = sample.write_from_slice(batch);
+        sample
+            .send()
+            .map_err(|e| TransportError::shm("send batch", e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| TransportError::shm("notify learner", e))?;
+        self.stats.batches += 1;
+        self.stats.transitions += batch.len() as u64;
+        Ok(())
+    }
+
+    fn close(self: Box<Self>) -> Result<SinkStats, TransportError> {
+        // iceoryx2 discards what a publisher queued if it goes away before the subscriber has
+        // connected to it; so send a close marker and stay until the learner confirms it.
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(0)
+            .map_err(|e| TransportError::shm("loan close marker", e))?;
+        *sample.user_header_mut() = BatchHeader {
+            batch_seq: self.stats.batches,
+            actor_id: self.actor_id,
+            count: 0,
+            flags: BatchHeader::CLOSE,
+            reserved: 0,
+        };
+        sample
+            .write_from_slice(&[])
+            .send()
+            .map_err(|e| TransportError::shm("send close marker", e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| TransportError::shm("notify learner", e))?;
+        let started = Instant::now();
+        let mut acked = false;
+        while !acked {
+            let waited = started.elapsed();
+            if waited >= self.close_timeout {
+                return Err(TransportError::NotReady {
+                    what: "learner close acknowledgement",
+                    waited_ms: waited.as_millis(),
+                });
+            }
+            self.closed
+                .timed_wait(
+                    |event| acked |= event.id.as_value() == self.actor_id as usize,
+                    self.close_timeout - waited,
+                )
+                .map_err(|e| TransportError::shm("wait for close acknowledgement", e))?;
+        }
+        Ok(self.stats)
+    }
+}
+
+/// Learner side: receives every actor's batches, woken by events (no busy polling).
+pub struct ShmSource {
+    subscriber: Subscriber<Svc, [Transition], BatchHeader>,
+    listener: Listener<Svc>,
+    closed: Notifier<Svc>,
+    dims: WireDims,
+    max_batch: usize,
+    stats: SourceStats,
+    _service: PubSubFactory<Svc, [Transition], BatchHeader>,
+    _event: EventFactory<Svc>,
+    _closed_event: EventFactory<Svc>,
+    _node: Node<Svc>,
+}
+
+impl std::fmt::Debug for ShmSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShmSource")
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ShmSource {
+    pub fn open(cfg: &TransportConfig) -> Result<Self, TransportError> {
+        let node = open_node(cfg)?;
+        let service = transitions_service(&node, cfg)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(cfg.shm.buffer_batches)
+            .create()
+            .map_err(|e| TransportError::shm("create subscriber", e))?;
+        let names = ServiceNames::for_run(&cfg.run_id);
+        let event = event_service(&node, &names.transitions_ready, cfg)?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create listener", e))?;
+        let closed_event = event_service(&node, &names.transitions_closed, cfg)?;
+        let closed = closed_event
+            .notifier_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create close notifier", e))?;
+        Ok(Self {
+            subscriber,
+            listener,
+            closed,
+            dims: cfg.dims,
+            max_batch: cfg.limits.max_batch,
+            stats: SourceStats::default(),
+            _service: service,
+            _event: event,
+            _closed_event: closed_event,
+            _node: node,
+        })
+    }
+
+    /// Moves every queued batch into `out`; a malformed one is counted and dropped whole.
+    fn drain(&mut self, out: &mut Vec<Transition>) -> Result<usize, TransportError> {
+        let mut received = 0;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| TransportError::shm("receive batch", e))?
+        {
+            let header = *sample.user_header();
+            let records = sample.payload();
+            if header.flags & BatchHeader::CLOSE != 0 && records.is_empty() {
+                // Everything this actor sent before is in `out` now (per-publisher order).
+                self.closed
+                    .notify_with_custom_event_id(EventId::new(header.actor_id as usize))
+                    .map_err(|e| TransportError::shm("acknowledge close", e))?;
+                continue;
+            }
+            let checked = if header.count as usize != records.len() {
+                Err(TransportError::CountMismatch {
+                    header: header.count as usize,
+                    payload: records.len(),
+                })
+            } else {
+                validate_batch(self.dims, header.actor_id, self.max_batch, records)
+            };
+            match checked {
+                Ok(()) => {
+                    out.extend_from_slice(records);
+                    received += records.len();
+                    self.stats.batches += 1;
+                    self.stats.transitions += records.len() as u64;
+                }
+                Err(err) => {
+                    tracing::warn!(actor_id = header.actor_id, %err, "rejected a transition batch");
+                    self.stats.rejected_batches += 1;
+                    self.stats.last_rejection = Some(err.to_string());
+                }
+            }
+        }
+        Ok(received)
+    }
+}
+
+impl TransitionSource for ShmSource {
+    fn recv(
+        &mut self,
+        out: &mut Vec<Transition>,
+        timeout: Duration,
+    ) -> Result<usize, TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            // Consume the pending notifications first: a batch sent after this point notifies
+            // again, so the wait below never sleeps through data.
+            self.listener
+                .try_wait(|_| {})
+                .map_err(|e| TransportError::shm("listener", e))?;
+            let received = self.drain(out)?;
+            if received > 0 {
+                return Ok(received);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(0);
+            }
+            self.listener
+                .timed_wait(|_| {}, deadline - now)
+                .map_err(|e| TransportError::shm("wait for batches", e))?;
+            let received = self.drain(out)?;
+            if received > 0 {
+                return Ok(received);
+            }
+        }
+    }
+
+    fn stats(&self) -> SourceStats {
+        self.stats.clone()
+    }
+}
+
+/// Learner side: the latest-value weights channel.
+pub struct ShmWeightsPublisher {
+    publisher: Arc<Publisher<Svc, [u8], WeightsHeader>>,
+    notifier: Notifier<Svc>,
+    last_version: Option<u64>,
+    max_bytes: usize,
+    stop: Arc<AtomicBool>,
+    joiner: Option<JoinHandle<()>>,
+    _service: PubSubFactory<Svc, [u8], WeightsHeader>,
+    _published: EventFactory<Svc>,
+    _node: Arc<Node<Svc>>,
+}
+
+impl std::fmt::Debug for ShmWeightsPublisher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShmWeightsPublisher")
+            .field("last_version", &self.last_version)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ShmWeightsPublisher {
+    pub fn open(cfg: &TransportConfig) -> Result<Self, TransportError> {
+        let node = Arc::new(open_node(cfg)?);
+        let service = weights_service(&node, cfg)?;
+        let publisher = Arc::new(
+            service
+                .publisher_builder()
+                .initial_max_slice_len(cfg.limits.max_weights_bytes)
+                .allocation_strategy(AllocationStrategy::Static)
+                .max_loaned_samples(1)
+                .create()
+                .map_err(|e| TransportError::shm("create weights publisher", e))?,
+        );
+        let names = ServiceNames::for_run(&cfg.run_id);
+        let published = event_service(&node, &names.weights_published, cfg)?;
+        let notifier = published
+            .notifier_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create weights notifier", e))?;
+        let joined = event_service(&node, &names.weights_joined, cfg)?;
+        let listener = joined
+            .listener_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create join listener", e))?;
+        let history_notifier = published
+            .notifier_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create weights notifier", e))?;
+        let stop = Arc::new(AtomicBool::new(false));
+        // Hands the history (the latest snapshot) to every subscriber as soon as it joins;
+        // iceoryx2 delivers history only when the publisher updates its connections.
+        let joiner = {
+            let publisher = Arc::clone(&publisher);
+            let stop = Arc::clone(&stop);
+            std::thread::Builder::new()
+                .name("psqd-weights-join".into())
+                .spawn(move || {
+                    let _joined = joined;
+                    while !stop.load(Ordering::Acquire) {
+                        match listener.timed_wait(|_| {}, Duration::from_millis(50)) {
+                            Ok(0) => {}
+                            Ok(_) => {
+                                if let Err(e) = publisher.update_connections() {
+                                    tracing::warn!(?e, "weights publisher could not connect");
+                                }
+                                // Wake the new subscriber: its history sample is there now.
+                                if let Err(e) = history_notifier.notify() {
+                                    tracing::warn!(?e, "weights notifier failed");
+                                }
+                            }
+                            Err(e) => {
+                                tracing::warn!(?e, "weights join listener failed");
+                                break;
+                            }
+                        }
+                    }
+                })
+                .map_err(|e| TransportError::shm("spawn join thread", e))?
+        };
+        Ok(Self {
+            publisher,
+            notifier,
+            last_version: None,
+            max_bytes: cfg.limits.max_weights_bytes,
+            stop,
+            joiner: Some(joiner),
+            _service: service,
+            _published: published,
+            _node: node,
+        })
+    }
+}
+
+impl WeightsPublisher for ShmWeightsPublisher {
+    fn publish(&mut self, version: u64, level: u32, payload: &[u8]) -> Result<(), TransportError> {
+        check_weights(self.last_version, self.max_bytes, version, payload.len())?;
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(payload.len())
+            .map_err(|e| TransportError::shm("loan weights", e))?;
+        *sample.user_header_mut() = WeightsHeader {
+            version,
+            level,
+            reserved: 0,
+        };
+        sample
+            .write_from_slice(payload)
+            .send()
+            .map_err(|e| TransportError::shm("send weights", e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| TransportError::shm("notify weights", e))?;
+        self.last_version = Some(version);
+        Ok(())
+    }
+}
+
+impl Drop for ShmWeightsPublisher {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(joiner) = self.joiner.take() {
+            let _ = joiner.join();
+        }
+    }
+}
+
+/// Actor side: gets the latest snapshot at once, then each newer one.
+pub struct ShmWeightsSubscriber {
+    subscriber: Subscriber<Svc, [u8], WeightsHeader>,
+    listener: Listener<Svc>,
+    last_version: Option<u64>,
+    max_bytes: usize,
+    _service: PubSubFactory<Svc, [u8], WeightsHeader>,
+    _published: EventFactory<Svc>,
+    _node: Node<Svc>,
+}
+
+impl std::fmt::Debug for ShmWeightsSubscriber {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShmWeightsSubscriber")
+            .field("last_version", &self.last_version)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ShmWeightsSubscriber {
+    pub fn open(cfg: &TransportConfig) -> Result<Self, TransportError> {
+        let node = open_node(cfg)?;
+        let service = weights_service(&node, cfg)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(1)
+            .history_request(1)
+            .create()
+            .map_err(|e| TransportError::shm("create weights subscriber", e))?;
+        let names = ServiceNames::for_run(&cfg.run_id);
+        let published = event_service(&node, &names.weights_published, cfg)?;
+        let listener = published
+            .listener_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create weights listener", e))?;
+        // Ask the publisher for the history now (the latest snapshot); the event service lives
+        // only as long as this call needs it.
+        let joined = event_service(&node, &names.weights_joined, cfg)?;
+        let announcer = joined
+            .notifier_builder()
+            .create()
+            .map_err(|e| TransportError::shm("create join notifier", e))?;
+        announcer
+            .notify()
+            .map_err(|e| TransportError::shm("announce weights subscriber", e))?;
+        Ok(Self {
+            subscriber,
+            listener,
+            last_version: None,
+            max_bytes: cfg.limits.max_weights_bytes,
+            _service: service,
+            _published: published,
+            _node: node,
+        })
+    }
+}
+
+impl WeightsSubscriber for ShmWeightsSubscriber {
+    fn try_latest(&mut self) -> Result<Option<WeightsSnapshot>, TransportError> {
+        let mut newest = None;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| TransportError::shm("receive weights", e))?
+        {
+            let header = *sample.user_header();
+            if let Err(err) = check_weights(
+                self.last_version,
+                self.max_bytes,
+                header.version,
+                sample.payload().len(),
+            ) {
+                tracing::warn!(%err, "ignored a weights snapshot");
+                continue;
+            }
+            self.last_version = Some(header.version);
+            newest = Some(WeightsSnapshot {
+                version: header.version,
+                level: header.level,
+                payload: sample.payload().to_vec(),
+            });
+        }
+        Ok(newest)
+    }
+
+    fn wait_newer(&mut self, timeout: Duration) -> Result<Option<WeightsSnapshot>, TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.listener
+                .try_wait(|_| {})
+                .map_err(|e| TransportError::shm("weights listener", e))?;
+            if let Some(snapshot) = self.try_latest()? {
+                return Ok(Some(snapshot));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            self.listener
+                .timed_wait(|_| {}, deadline - now)
+                .map_err(|e| TransportError::shm("wait for weights", e))?;
+        }
+    }
+}
+
+/// Removes the last file a run leaves in shared memory (iceoryx2's per-prefix node counter,
+/// which outlives every node on purpose) after cleaning up dead nodes. Refuses while any
+/// process of the run is alive; call it when the run is over (the coordinator does at exit).
+pub fn remove_run_domain(run_id: &str) -> Result<(), TransportError> {
+    let config = run_config(run_id)?;
+    let mut alive = 0usize;
+    let mut dead = Vec::new();
+    Node::<Svc>::list(&config, |state| {
+        match state {
+            NodeState::Alive(_) => alive += 1,
+            NodeState::Dead(view) => dead.push(view),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => alive += 1,
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| TransportError::shm("list nodes", e))?;
+    if alive > 0 {
+        return Err(TransportError::Shm {
+            what: "remove run domain",
+            detail: format!("{alive} nodes of run {run_id:?} are still in use"),
+        });
+    }
+    for view in dead {
+        view.try_remove_stale_resources()
+            .map_err(|e| TransportError::shm("remove stale node", e))?;
+    }
+    // SAFETY: no node of this run's domain is alive (checked above), so no process uses
+    // the segment; a process that joins later creates it anew.
+    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(&config) }
+        .map_err(|e| TransportError::shm("remove node counter", e))?;
+    Ok(())
+}

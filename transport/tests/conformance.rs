@@ -1,0 +1,551 @@
+//! The transport conformance suite: every property is written once, generic over the
+//! transport, and instantiated for shared memory and for gRPC (`conformance!` at the bottom).
+//! Each test uses its own run id (so its own iceoryx2 prefix) and port 0.
+
+use std::collections::HashMap;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use psqd_core::EnvSpec;
+use psqd_core::wire::{Transition, WireDims};
+use psqd_transport::{
+    LearnerPorts, TransitionSource, TransportConfig, TransportError, TransportKind, open_learner,
+    open_sink, open_weights_subscriber, testing,
+};
+
+const HELPER: &str = env!("CARGO_BIN_EXE_psqd-transport-helper");
+const RECV_TIMEOUT: Duration = Duration::from_millis(200);
+/// A test that has not seen everything after this long has lost data.
+const DEADLINE: Duration = Duration::from_secs(60);
+
+fn spec() -> EnvSpec {
+    EnvSpec {
+        name: "point-nav".into(),
+        obs_dim: 2,
+        action_dim: 2,
+        subtasks: vec!["obstacle".into(), "top_reach".into(), "side_reach".into()],
+        horizon: 101,
+    }
+}
+
+fn dims() -> WireDims {
+    WireDims::from_spec(&spec()).unwrap()
+}
+
+/// A run of its own for one test.
+fn run_config(kind: TransportKind, test: &str) -> TransportConfig {
+    static SEQ: AtomicU32 = AtomicU32::new(0);
+    let run_id = format!(
+        "c{}-{}-{}-{}",
+        std::process::id(),
+        SEQ.fetch_add(1, Ordering::Relaxed),
+        test,
+        kind
+    );
+    let mut cfg = TransportConfig::new(&run_id, &spec(), kind).unwrap();
+    cfg.shm.ready_timeout = Duration::from_secs(20);
+    cfg.grpc.connect_timeout = Duration::from_secs(20);
+    cfg
+}
+
+/// Starts the learner's ports and points the actors' config at them.
+fn learner(cfg: &mut TransportConfig) -> LearnerPorts {
+    let ports = open_learner(cfg).unwrap();
+    if let Some(addr) = ports.grpc_addr {
+        cfg.grpc.learner_addr = format!("http://{addr}");
+    }
+    ports
+}
+
+/// Receives until `expected` transitions arrived and `done()` (the senders have finished,
+/// which over shm needs the learner to keep receiving to confirm their close), then a little
+/// more to catch duplicates; optionally sleeps after each receive (a slow learner).
+fn collect(
+    source: &mut dyn TransitionSource,
+    expected: usize,
+    slow: Option<Duration>,
+    done: impl Fn() -> bool,
+) -> Vec<Transition> {
+    let mut out = Vec::new();
+    let started = Instant::now();
+    while (out.len() < expected || !done()) && started.elapsed() < DEADLINE {
+        source
+            .recv(&mut out, RECV_TIMEOUT.min(Duration::from_millis(20)))
+            .unwrap();
+        if let Some(pause) = slow {
+            std::thread::sleep(pause);
+        }
+    }
+    // Anything beyond `expected` is a duplicate; give it a chance to show up.
+    source.recv(&mut out, Duration::from_millis(50)).unwrap();
+    out
+}
+
+type ActorThread = std::thread::JoinHandle<Result<psqd_transport::SinkStats, TransportError>>;
+
+fn all_finished(threads: &[ActorThread]) -> impl Fn() -> bool + '_ {
+    || threads.iter().all(|t| t.is_finished())
+}
+
+/// Each actor's transitions arrived exactly once, in order, bit for bit as sent.
+fn assert_exact(received: &[Transition], actors: u32, per_actor: u64, generation: u64) {
+    let mut next: HashMap<u32, u64> = HashMap::new();
+    for t in received {
+        let index = next.entry(t.actor_id).or_insert(0);
+        assert_eq!(
+            *t,
+            testing::numbered(dims(), t.actor_id, generation, *index),
+            "actor {} record {} is lost, duplicated, reordered or corrupt",
+            t.actor_id,
+            index
+        );
+        *index += 1;
+    }
+    for actor in 0..actors {
+        assert_eq!(
+            next.get(&actor).copied().unwrap_or(0),
+            per_actor,
+            "actor {actor}: wrong count"
+        );
+    }
+    assert_eq!(received.len() as u64, u64::from(actors) * per_actor);
+}
+
+/// Sends `batches` numbered batches from `actor` on its own thread.
+fn spawn_actor(cfg: &TransportConfig, actor: u32, batches: u64, batch_size: usize) -> ActorThread {
+    let cfg = cfg.clone();
+    std::thread::spawn(move || {
+        let mut sink = open_sink(&cfg, actor)?;
+        let mut batch = Vec::new();
+        for b in 0..batches {
+            testing::fill_batch(
+                dims(),
+                actor,
+                0,
+                b * batch_size as u64,
+                batch_size,
+                &mut batch,
+            );
+            sink.send(&batch)?;
+        }
+        sink.close()
+    })
+}
+
+/// No file of this run is left in shared memory or iceoryx2's directory.
+fn assert_no_leftovers(cfg: &TransportConfig) {
+    if cfg.kind != TransportKind::Shm {
+        return;
+    }
+    psqd_transport::shm::remove_run_domain(&cfg.run_id).unwrap();
+    let prefix = psqd_transport::shm::run_prefix(&cfg.run_id);
+    let mut left = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2"] {
+        walk(std::path::Path::new(dir), &prefix, &mut left);
+    }
+    assert!(
+        left.is_empty(),
+        "run {} left files behind: {left:?}",
+        cfg.run_id
+    );
+}
+
+fn walk(dir: &std::path::Path, prefix: &str, left: &mut Vec<String>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            walk(&path, prefix, left);
+        } else if entry.file_name().to_string_lossy().contains(prefix) {
+            left.push(path.display().to_string());
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The properties, each generic over the transport.
+
+fn exact_counts_and_per_actor_order(kind: TransportKind) {
+    let mut cfg = run_config(kind, "exact");
+    let mut ports = learner(&mut cfg);
+    let (actors, batches, size) = (4u32, 40u64, 64usize);
+    let threads: Vec<_> = (0..actors)
+        .map(|a| spawn_actor(&cfg, a, batches, size))
+        .collect();
+    let expected = (actors as usize) * (batches as usize) * size;
+    let received = collect(
+        ports.source.as_mut(),
+        expected,
+        None,
+        all_finished(&threads),
+    );
+    for t in threads {
+        let stats = t.join().unwrap().unwrap();
+        assert_eq!(stats.transitions, batches * size as u64);
+    }
+    assert_exact(&received, actors, batches * size as u64, 0);
+    assert_eq!(ports.source.stats().rejected_batches, 0);
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+fn slow_learner_applies_backpressure_without_loss(kind: TransportKind) {
+    let mut cfg = run_config(kind, "slow");
+    cfg.shm.buffer_batches = 2;
+    cfg.grpc.queue_batches = 1;
+    cfg.grpc.window_bytes = 64 * 1024;
+    let mut ports = learner(&mut cfg);
+    let (actors, batches, size) = (3u32, 60u64, 256usize);
+    let threads: Vec<_> = (0..actors)
+        .map(|a| spawn_actor(&cfg, a, batches, size))
+        .collect();
+    // Far slower than the actors: their queues fill up and they must wait, not drop.
+    let received = collect(
+        ports.source.as_mut(),
+        (actors as usize) * (batches as usize) * size,
+        Some(Duration::from_millis(3)),
+        all_finished(&threads),
+    );
+    for t in threads {
+        t.join().unwrap().unwrap();
+    }
+    assert_exact(&received, actors, batches * size as u64, 0);
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+fn learner_starting_after_the_actors_loses_nothing(kind: TransportKind) {
+    let mut cfg = run_config(kind, "late");
+    if kind == TransportKind::Grpc {
+        // The actors need the address before the learner exists: take a free port now.
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        cfg.grpc.listen = ([127, 0, 0, 1], port).into();
+        cfg.grpc.learner_addr = format!("http://127.0.0.1:{port}");
+    }
+    let (actors, batches, size) = (2u32, 20u64, 32usize);
+    let threads: Vec<_> = (0..actors)
+        .map(|a| spawn_actor(&cfg, a, batches, size))
+        .collect();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut ports = open_learner(&cfg).unwrap();
+    let expected = (actors as usize) * (batches as usize) * size;
+    let received = collect(
+        ports.source.as_mut(),
+        expected,
+        None,
+        all_finished(&threads),
+    );
+    for t in threads {
+        t.join().unwrap().unwrap();
+    }
+    assert_exact(&received, actors, batches * size as u64, 0);
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+fn payload(version: u64, len: usize) -> Vec<u8> {
+    (0..len).map(|i| (version as usize + i) as u8).collect()
+}
+
+fn late_weights_subscriber_gets_the_latest_at_once(kind: TransportKind) {
+    let mut cfg = run_config(kind, "wlate");
+    let mut ports = learner(&mut cfg);
+    for version in 1..=5 {
+        ports
+            .weights
+            .publish(version, 0, &payload(version, 1000))
+            .unwrap();
+    }
+    let mut sub = open_weights_subscriber(&cfg, 0).unwrap();
+    let got = sub
+        .wait_newer(Duration::from_secs(5))
+        .unwrap()
+        .expect("latest snapshot");
+    assert_eq!(
+        got.version, 5,
+        "a late subscriber gets the latest, not an older one"
+    );
+    assert_eq!(got.payload, payload(5, 1000));
+    assert_eq!(sub.try_latest().unwrap(), None, "nothing newer yet");
+    ports.weights.publish(6, 2, &payload(6, 3000)).unwrap();
+    let got = sub
+        .wait_newer(Duration::from_secs(5))
+        .unwrap()
+        .expect("next snapshot");
+    assert_eq!((got.version, got.level), (6, 2));
+    assert_eq!(got.payload, payload(6, 3000));
+    drop(sub);
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+fn weights_versions_only_increase(kind: TransportKind) {
+    let mut cfg = run_config(kind, "wver");
+    let mut ports = learner(&mut cfg);
+    ports.weights.publish(10, 0, b"ten").unwrap();
+    let err = ports.weights.publish(10, 0, b"again").unwrap_err();
+    assert!(
+        matches!(
+            err,
+            TransportError::StaleVersion {
+                last: 10,
+                found: 10
+            }
+        ),
+        "{err}"
+    );
+    assert!(ports.weights.publish(3, 0, b"older").is_err());
+    let mut subs: Vec<_> = (0..3)
+        .map(|a| open_weights_subscriber(&cfg, a).unwrap())
+        .collect();
+    let publisher = std::thread::spawn(move || {
+        for version in 11..=200u64 {
+            ports
+                .weights
+                .publish(version, 1, &payload(version, 64))
+                .unwrap();
+            if version % 20 == 0 {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        ports
+    });
+    for sub in &mut subs {
+        let mut seen = Vec::new();
+        let started = Instant::now();
+        while seen.last() != Some(&200) && started.elapsed() < DEADLINE {
+            if let Some(s) = sub.wait_newer(RECV_TIMEOUT).unwrap() {
+                if s.version > 10 {
+                    assert_eq!(s.payload, payload(s.version, 64));
+                }
+                seen.push(s.version);
+            }
+        }
+        assert!(
+            seen.windows(2).all(|w| w[0] < w[1]),
+            "versions went back: {seen:?}"
+        );
+        assert_eq!(seen.last(), Some(&200), "the newest version always arrives");
+    }
+    let ports = publisher.join().unwrap();
+    drop(subs);
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+fn helper_actor(cfg: &TransportConfig, actor: u32, generation: u64, batches: u64) -> Child {
+    Command::new(HELPER)
+        .args([
+            "actor",
+            "--kind",
+            &cfg.kind.to_string(),
+            "--run",
+            &cfg.run_id,
+        ])
+        .args(["--addr", &cfg.grpc.learner_addr])
+        .args(["--max-actors", &cfg.limits.max_actors.to_string()])
+        .args(["--actor", &actor.to_string()])
+        .args(["--generation", &generation.to_string()])
+        .args(["--batches", &batches.to_string(), "--batch-size", "32"])
+        .args(["--pause-us", if batches == 0 { "500" } else { "0" }])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn killed_actor_process_rejoins_cleanly(kind: TransportKind) {
+    let mut cfg = run_config(kind, "kill");
+    // Few publisher slots: a kill that leaked its slot would soon lock the restarts out.
+    cfg.limits.max_actors = 1;
+    let mut ports = learner(&mut cfg);
+    let mut received = Vec::new();
+    let kills = 6u64;
+    for generation in 0..kills {
+        let mut child = helper_actor(&cfg, 0, generation, 0);
+        // Let it deliver something, then kill it in the middle of sending.
+        let started = Instant::now();
+        let before = received.len();
+        while received.len() < before + 200 && started.elapsed() < DEADLINE {
+            ports.source.recv(&mut received, RECV_TIMEOUT).unwrap();
+        }
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+    }
+    let (batches, size) = (50u64, 32u64);
+    let last = helper_actor(&cfg, 0, kills, batches);
+    let started = Instant::now();
+    while received
+        .iter()
+        .filter(|t| testing::generation_of(t) == kills)
+        .count()
+        < (batches * size) as usize
+        && started.elapsed() < DEADLINE
+    {
+        ports.source.recv(&mut received, RECV_TIMEOUT).unwrap();
+    }
+    // Keep receiving while it closes (over shm the learner confirms the close).
+    let mut last = last;
+    while last.try_wait().unwrap().is_none() && started.elapsed() < DEADLINE {
+        ports
+            .source
+            .recv(&mut received, Duration::from_millis(20))
+            .unwrap();
+    }
+    let output = last.wait_with_output().unwrap();
+    assert!(
+        output.status.success(),
+        "restarted actor failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    ports
+        .source
+        .recv(&mut received, Duration::from_millis(50))
+        .unwrap();
+    // Every generation delivered whole batches from its start, in order, uncorrupted; the
+    // last one (not killed) delivered everything.
+    let mut by_generation: HashMap<u64, Vec<Transition>> = HashMap::new();
+    for t in received {
+        by_generation
+            .entry(testing::generation_of(&t))
+            .or_default()
+            .push(t);
+    }
+    for generation in 0..=kills {
+        let got = by_generation.remove(&generation).unwrap_or_default();
+        assert!(!got.is_empty(), "generation {generation} delivered nothing");
+        assert_eq!(
+            got.len() % size as usize,
+            0,
+            "a torn batch from generation {generation}"
+        );
+        for (i, t) in got.iter().enumerate() {
+            assert_eq!(*t, testing::numbered(dims(), 0, generation, i as u64));
+        }
+        if generation == kills {
+            assert_eq!(got.len() as u64, batches * size);
+        }
+    }
+    assert!(by_generation.is_empty());
+    assert_eq!(ports.source.stats().rejected_batches, 0);
+    if kind == TransportKind::Shm {
+        assert_no_dead_nodes(&cfg);
+    }
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+/// The killed processes' nodes were found and cleaned by their successors.
+fn assert_no_dead_nodes(cfg: &TransportConfig) {
+    use iceoryx2::prelude::*;
+    let config = psqd_transport::shm::run_config(&cfg.run_id).unwrap();
+    let mut dead = 0;
+    Node::<ipc_threadsafe::Service>::list(&config, |state| {
+        if matches!(state, NodeState::Dead(_)) {
+            dead += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .unwrap();
+    assert_eq!(dead, 0, "stale nodes of killed actors remain");
+}
+
+fn malformed_batches_are_rejected_before_sending(kind: TransportKind) {
+    let mut cfg = run_config(kind, "bad");
+    let mut ports = learner(&mut cfg);
+    let mut sink = open_sink(&cfg, 1).unwrap();
+    let good = testing::numbered(dims(), 1, 0, 0);
+
+    let mut nan = good;
+    nan.rewards[2] = f32::NAN;
+    let err = sink.send(&[good, nan]).unwrap_err();
+    assert!(
+        err.is_invalid_input() && err.to_string().contains("rewards[2]"),
+        "{err}"
+    );
+
+    let mut other_dims = testing::numbered(WireDims::new(3, 2, 3).unwrap(), 1, 0, 0);
+    other_dims.obs[2] = 0.0;
+    let err = sink.send(&[other_dims]).unwrap_err();
+    assert!(err.to_string().contains("obs_dim is 3"), "{err}");
+
+    let err = sink
+        .send(&[testing::numbered(dims(), 2, 0, 0)])
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            TransportError::ActorMismatch {
+                batch: 1,
+                record: 2
+            }
+        ),
+        "{err}"
+    );
+
+    let too_many = vec![good; cfg.limits.max_batch + 1];
+    let err = sink.send(&too_many).unwrap_err();
+    assert!(matches!(err, TransportError::BatchTooLarge { .. }), "{err}");
+
+    // The sink still works, and only the good batch arrives.
+    sink.send(&[good]).unwrap();
+    let closer = std::thread::spawn(move || sink.close());
+    let received = collect(ports.source.as_mut(), 1, None, || closer.is_finished());
+    closer.join().unwrap().unwrap();
+    assert_eq!(received, vec![good]);
+    assert_eq!(ports.source.stats().rejected_batches, 0);
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+fn actor_with_other_dimensions_is_refused(kind: TransportKind) {
+    let mut cfg = run_config(kind, "dims");
+    let mut ports = learner(&mut cfg);
+    let mut other = cfg.clone();
+    other.dims = WireDims::new(6, 3, 2).unwrap();
+    let attempt = std::thread::spawn(move || {
+        open_sink(&other, 0).and_then(|mut sink| {
+            // gRPC learns the learner's dimensions from its first answer.
+            sink.send(&[testing::numbered(other.dims, 0, 0, 0)])?;
+            sink.close().map(|_| ())
+        })
+    });
+    let out = collect(ports.source.as_mut(), 0, None, || attempt.is_finished());
+    let err = attempt
+        .join()
+        .unwrap()
+        .expect_err("a sink of other dimensions must be refused");
+    assert!(err.to_string().contains("obs_dim"), "{err}");
+    assert!(out.is_empty());
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+macro_rules! conformance {
+    ($($name:ident),* $(,)?) => {
+        mod shm {
+            $( #[test] fn $name() { super::$name(psqd_transport::TransportKind::Shm) } )*
+        }
+        mod grpc {
+            $( #[test] fn $name() { super::$name(psqd_transport::TransportKind::Grpc) } )*
+        }
+    };
+}
+
+conformance!(
+    exact_counts_and_per_actor_order,
+    slow_learner_applies_backpressure_without_loss,
+    learner_starting_after_the_actors_loses_nothing,
+    late_weights_subscriber_gets_the_latest_at_once,
+    weights_versions_only_increase,
+    killed_actor_process_rejoins_cleanly,
+    malformed_batches_are_rejected_before_sending,
+    actor_with_other_dimensions_is_refused,
+);
