@@ -247,6 +247,16 @@ impl Learner {
             .collect()
     }
 
+    /// Trains only `subtasks` from now on (e.g. one subtask's pre-training on its own).
+    pub fn set_active(&mut self, subtasks: &[usize]) -> Result<(), LearnerError> {
+        let n = self.trainers.len();
+        if let Some(&bad) = subtasks.iter().find(|&&i| i >= n) {
+            return Err(LearnerError::NoLevel(bad + 1, n));
+        }
+        self.active = (0..n).map(|i| subtasks.contains(&i)).collect();
+        Ok(())
+    }
+
     /// Adaptation of level `k` (1-based, `2..=n`): `Q_1..Q_{k−1}` are frozen as constraints
     /// (their current online nets, with `ε` from the config) and only `Q_k` is trained from now on.
     pub fn begin_adaptation(&mut self, k: usize) -> Result<(), LearnerError> {

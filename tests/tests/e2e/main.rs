@@ -1,0 +1,3 @@
+//! psqd end-to-end tests: one binary, one module per scenario.
+
+mod obstacle_pretrain;
