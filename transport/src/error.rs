@@ -115,13 +115,15 @@ impl From<TransportError> for tonic::Status {
 /// Whether tonic produced this status because a request message was malformed (too large or
 /// not decodable), as opposed to the connection breaking.
 pub(crate) fn is_decode_failure(status: &tonic::Status) -> bool {
-    matches!(
-        status.code(),
-        tonic::Code::OutOfRange
-            | tonic::Code::ResourceExhausted
-            | tonic::Code::Internal
-            | tonic::Code::InvalidArgument
-    )
+    match status.code() {
+        tonic::Code::OutOfRange | tonic::Code::ResourceExhausted | tonic::Code::InvalidArgument => {
+            true
+        }
+        // tonic's protobuf decode error; a broken HTTP/2 stream is `Internal` too, but is the
+        // connection going away (e.g. a killed actor), not bad input.
+        tonic::Code::Internal => status.message().starts_with("failed to decode"),
+        _ => false,
+    }
 }
 
 /// A status produced by tonic itself while decoding a request (e.g. a message over the size

@@ -549,3 +549,316 @@ conformance!(
     malformed_batches_are_rejected_before_sending,
     actor_with_other_dimensions_is_refused,
 );
+
+// ---------------------------------------------------------------------------------------------
+// Checks that only make sense for one transport: input that bypasses the sink.
+
+/// Over shm a process could write a batch without going through `ShmSink` (a bug or an old
+/// build): the learner still validates and drops it whole.
+#[test]
+fn shm_learner_rejects_a_corrupt_batch_written_directly() {
+    use psqd_transport::shm::{BatchHeader, ServiceNames};
+    let mut cfg = run_config(TransportKind::Shm, "raw");
+    let mut ports = learner(&mut cfg);
+    {
+        let node = psqd_transport::shm::open_node(&cfg).unwrap();
+        let names = ServiceNames::for_run(&cfg.run_id);
+        let service = node
+            .service_builder(&names.transitions.as_str().try_into().unwrap())
+            .publish_subscribe::<[Transition]>()
+            .user_header::<BatchHeader>()
+            .open()
+            .unwrap();
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(4)
+            .create()
+            .unwrap();
+        let good = testing::numbered(dims(), 3, 0, 0);
+        let mut bad = good;
+        bad.next_obs[1] = f32::INFINITY;
+        let mut garbage_in_padding = good;
+        garbage_in_padding.action[3] = 7.0;
+        let batches: [(&[Transition], u32); 4] = [
+            (&[good, bad], 2),
+            (&[garbage_in_padding], 1),
+            (&[good], 5), // header claims more than the slice holds
+            (&[good, good], 2),
+        ];
+        for (records, count) in batches {
+            let mut sample = publisher.loan_slice_uninit(records.len()).unwrap();
+            *sample.user_header_mut() = BatchHeader {
+                batch_seq: 0,
+                actor_id: 3,
+                count,
+                flags: 0,
+                reserved: 0,
+            };
+            sample.write_from_slice(records).send().unwrap();
+        }
+        let mut out = Vec::new();
+        let started = Instant::now();
+        while out.len() < 2 && started.elapsed() < DEADLINE {
+            ports.source.recv(&mut out, RECV_TIMEOUT).unwrap();
+        }
+        assert_eq!(
+            out,
+            vec![good, good],
+            "only the last, valid batch is ingested"
+        );
+    }
+    let stats = ports.source.stats();
+    assert_eq!(stats.rejected_batches, 3);
+    assert!(
+        stats
+            .last_rejection
+            .as_deref()
+            .unwrap_or("")
+            .contains("5 transitions"),
+        "{stats:?}"
+    );
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+#[test]
+fn shm_runs_do_not_cross_talk() {
+    let mut a = run_config(TransportKind::Shm, "runa");
+    let mut b = run_config(TransportKind::Shm, "runb");
+    let mut learner_a = learner(&mut a);
+    let mut learner_b = learner(&mut b);
+    let sender = spawn_actor(&a, 0, 5, 8);
+    let got_a = collect(learner_a.source.as_mut(), 40, None, || sender.is_finished());
+    sender.join().unwrap().unwrap();
+    let mut got_b = Vec::new();
+    learner_b
+        .source
+        .recv(&mut got_b, Duration::from_millis(100))
+        .unwrap();
+    assert_eq!(got_a.len(), 40);
+    assert!(got_b.is_empty(), "run b received run a's data");
+    drop(learner_a);
+    drop(learner_b);
+    assert_no_leftovers(&a);
+    assert_no_leftovers(&b);
+}
+
+mod grpc_raw {
+    use super::*;
+    use psqd_proto::v1;
+    use psqd_proto::v1::learner_client::LearnerClient;
+
+    fn runtime() -> tokio::runtime::Runtime {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap()
+    }
+
+    fn packed(records: &[Transition]) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        psqd_core::wire::encode_packed(dims(), records, &mut bytes);
+        bytes
+    }
+
+    fn batch(run_id: &str, records: &[Transition]) -> v1::TransitionBatch {
+        v1::TransitionBatch {
+            run_id: run_id.to_string(),
+            actor_id: 0,
+            batch_seq: 0,
+            layout: Some(v1::TransitionLayout {
+                layout_version: 1,
+                obs_dim: 2,
+                action_dim: 2,
+                n_subtasks: 3,
+                record_bytes: dims().packed_record_bytes() as u32,
+            }),
+            count: records.len() as u32,
+            records: packed(records).into(),
+        }
+    }
+
+    /// Pushes one batch on a fresh stream and returns the outcome.
+    fn push(
+        rt: &tokio::runtime::Runtime,
+        addr: &str,
+        message: v1::TransitionBatch,
+        token: Option<&str>,
+        client_limit: usize,
+    ) -> Result<v1::PushTransitionsResponse, tonic::Status> {
+        rt.block_on(async {
+            let mut client = LearnerClient::connect(addr.to_string())
+                .await
+                .unwrap()
+                .max_encoding_message_size(client_limit);
+            let mut request = tonic::Request::new(tokio_stream::iter(vec![message]));
+            if let Some(token) = token {
+                request
+                    .metadata_mut()
+                    .insert("psqd-token", token.parse().unwrap());
+            }
+            client
+                .push_transitions(request)
+                .await
+                .map(|r| r.into_inner())
+        })
+    }
+
+    #[test]
+    fn grpc_learner_rejects_malformed_batches_with_invalid_argument() {
+        let mut cfg = run_config(TransportKind::Grpc, "raw");
+        cfg.grpc.token = Some("s3cret".into());
+        let mut ports = learner(&mut cfg);
+        let addr = cfg.grpc.learner_addr.clone();
+        let rt = runtime();
+        let good = testing::numbered(dims(), 0, 0, 0);
+        let token = Some("s3cret");
+        let big = usize::MAX;
+
+        let status = push(&rt, &addr, batch("other-run", &[good]), token, big).unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+        assert!(status.message().contains("\"other-run\""), "{status:?}");
+
+        let mut wrong_dims = batch(&cfg.run_id, &[good]);
+        wrong_dims.layout.as_mut().unwrap().obs_dim = 3;
+        let status = push(&rt, &addr, wrong_dims, token, big).unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+        assert!(status.message().contains("obs_dim is 3"), "{status:?}");
+
+        let mut truncated = batch(&cfg.run_id, &[good, good]);
+        truncated.records.truncate(truncated.records.len() - 3);
+        let status = push(&rt, &addr, truncated, token, big).unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+        assert!(status.message().contains("2 records need"), "{status:?}");
+
+        let mut nan = good;
+        nan.obs[0] = f32::NAN;
+        let mut with_nan = batch(&cfg.run_id, &[good]);
+        with_nan.records = packed(&[nan]).into();
+        let status = push(&rt, &addr, with_nan, token, big).unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+        assert!(status.message().contains("non-finite obs[0]"), "{status:?}");
+
+        let mut no_layout = batch(&cfg.run_id, &[good]);
+        no_layout.layout = None;
+        let status = push(&rt, &addr, no_layout, token, big).unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+
+        // Bigger than the server's explicit limit: refused before it is decoded.
+        let oversized = vec![good; cfg.limits.max_batch * 3];
+        let status = push(&rt, &addr, batch(&cfg.run_id, &oversized), token, big).unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+        assert!(status.message().contains("too large"), "{status:?}");
+
+        // Within the message limit but more records than a batch may hold.
+        let too_many = vec![good; cfg.limits.max_batch + 1];
+        let status = push(&rt, &addr, batch(&cfg.run_id, &too_many), token, big).unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+
+        let status = push(&rt, &addr, batch(&cfg.run_id, &[good]), Some("wrong"), big).unwrap_err();
+        assert_eq!(status.code(), tonic::Code::Unauthenticated);
+
+        // The client's own limit stops an oversized message before it leaves.
+        let status = push(&rt, &addr, batch(&cfg.run_id, &[good; 8]), token, 64).unwrap_err();
+        assert_ne!(status.code(), tonic::Code::Ok, "{status:?}");
+
+        // Nothing of the above was ingested; a good batch still is.
+        let ok = push(&rt, &addr, batch(&cfg.run_id, &[good]), token, big).unwrap();
+        assert_eq!(ok.transitions, 1);
+        let mut out = Vec::new();
+        ports.source.recv(&mut out, Duration::from_secs(5)).unwrap();
+        ports
+            .source
+            .recv(&mut out, Duration::from_millis(50))
+            .unwrap();
+        assert_eq!(out, vec![good]);
+        assert_eq!(ports.source.stats().rejected_batches, 8);
+    }
+
+    /// One reflection call (v1 or v1alpha share the wire shape for `list_services`).
+    fn list_services(rt: &tokio::runtime::Runtime, addr: &str, version: &str) -> Vec<String> {
+        use tonic_reflection::pb::v1 as r;
+        rt.block_on(async {
+            let channel = tonic::transport::Endpoint::from_shared(addr.to_string())
+                .unwrap()
+                .connect()
+                .await
+                .unwrap();
+            let mut grpc = tonic::client::Grpc::new(channel);
+            grpc.ready().await.unwrap();
+            let path = format!("/grpc.reflection.{version}.ServerReflection/ServerReflectionInfo");
+            let request = r::ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(r::server_reflection_request::MessageRequest::ListServices(
+                    String::new(),
+                )),
+            };
+            let codec = tonic_prost::ProstCodec::<
+                r::ServerReflectionRequest,
+                r::ServerReflectionResponse,
+            >::default();
+            let mut stream = grpc
+                .streaming(
+                    tonic::Request::new(tokio_stream::iter(vec![request])),
+                    path.parse().unwrap(),
+                    codec,
+                )
+                .await
+                .unwrap()
+                .into_inner();
+            let response = stream.message().await.unwrap().unwrap();
+            match response.message_response {
+                Some(r::server_reflection_response::MessageResponse::ListServicesResponse(l)) => {
+                    l.service.into_iter().map(|s| s.name).collect()
+                }
+                other => panic!("unexpected reflection answer {other:?}"),
+            }
+        })
+    }
+
+    #[test]
+    fn grpc_learner_serves_health_and_reflection() {
+        use tonic_health::pb::health_check_response::ServingStatus;
+        use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+        let mut cfg = run_config(TransportKind::Grpc, "health");
+        let _ports = learner(&mut cfg);
+        let addr = cfg.grpc.learner_addr.clone();
+        let rt = runtime();
+        for service in ["", psqd_proto::LEARNER_SERVICE] {
+            let status = rt.block_on(async {
+                let channel = tonic::transport::Endpoint::from_shared(addr.clone())
+                    .unwrap()
+                    .connect()
+                    .await
+                    .unwrap();
+                let mut client = HealthClient::new(channel);
+                client
+                    .check(HealthCheckRequest {
+                        service: service.to_string(),
+                    })
+                    .await
+                    .unwrap()
+                    .into_inner()
+                    .status
+            });
+            assert_eq!(
+                status,
+                ServingStatus::Serving as i32,
+                "health of {service:?}"
+            );
+        }
+        for version in ["v1", "v1alpha"] {
+            let services = list_services(&rt, &addr, version);
+            for expected in [
+                "psqd.v1.Learner",
+                "psqd.v1.Coordinator",
+                "grpc.health.v1.Health",
+            ] {
+                assert!(
+                    services.iter().any(|s| s == expected),
+                    "reflection {version} lacks {expected}: {services:?}"
+                );
+            }
+        }
+    }
+}
