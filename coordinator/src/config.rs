@@ -1,0 +1,397 @@
+//! The run configuration: one TOML file, every default written once (in the `Default` impls),
+//! unknown keys rejected, every value validated with a message naming its key.
+//!
+//! `deploy/point-nav.toml` is the commented reference of every key; it equals the embedded
+//! default (a test keeps the two in step). `--set key=value` overrides any key by its dotted
+//! path before validation.
+
+use psqd_actors::env::env_spec;
+use psqd_core::EnvSpec;
+use psqd_learner::config::LearnerConfig;
+use psqd_transport::TransportKind;
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+
+/// A configuration that cannot run, naming the key.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config: {0}")]
+    Parse(String),
+    #[error("config key {key}: {message}")]
+    Invalid { key: String, message: String },
+    #[error("--set {0:?}: expected key=value (e.g. --set budgets.pretrain_env_steps=20000)")]
+    BadOverride(String),
+}
+
+fn invalid(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid { key: key.into(), message: message.into() }
+}
+
+/// One subtask of the task, in priority order (the first is the most important).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SubtaskConfig {
+    /// A subtask of the environment (`actor env-info` lists them).
+    pub name: String,
+    /// Slack ε of this subtask as a constraint; required for all but the last subtask.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epsilon: Option<f32>,
+}
+
+/// When each training phase ends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BudgetConfig {
+    /// Episodes of uniform random actions each actor plays at the start of pre-training.
+    pub warmup_episodes: u64,
+    /// Environment steps of pre-training, all actors together.
+    pub pretrain_env_steps: u64,
+    /// Environment steps of online adaptation per priority level.
+    pub adapt_env_steps: u64,
+    /// Adapt offline: from the retained replay only (filtered), no new interaction.
+    pub adapt_offline: bool,
+    /// Gradient steps of offline adaptation per priority level.
+    pub adapt_gradient_steps: u64,
+}
+
+impl Default for BudgetConfig {
+    fn default() -> Self {
+        Self {
+            warmup_episodes: 10,
+            pretrain_env_steps: 30_000,
+            adapt_env_steps: 15_000,
+            adapt_offline: false,
+            adapt_gradient_steps: 15_000,
+        }
+    }
+}
+
+/// How agents are evaluated between phases.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Episodes from random starts, in addition to the fixed starts (point-nav's ten).
+    pub random_starts: usize,
+    /// Seed of the random starts and of the policy's sampling.
+    pub seed: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self { random_starts: 20, seed: 12345 }
+    }
+}
+
+/// Actor process settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// Transitions per batch sent to the learner.
+    pub batch_size: usize,
+    /// Period of the actor's heartbeat to the coordinator, in milliseconds.
+    pub heartbeat_ms: u64,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self { batch_size: 32, heartbeat_ms: 200 }
+    }
+}
+
+/// How children are supervised.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisionConfig {
+    /// Restarts of one child before the run fails.
+    pub max_restarts: u32,
+    /// First restart delay; doubles with each restart of the same child.
+    pub backoff_ms: u64,
+    /// A child silent for this long is considered dead and restarted.
+    pub heartbeat_timeout_ms: u64,
+    /// Seconds between the learner's periodic mid-phase checkpoints (0 = only at phase ends).
+    pub checkpoint_every_s: u64,
+}
+
+impl Default for SupervisionConfig {
+    fn default() -> Self {
+        Self { max_restarts: 5, backoff_ms: 250, heartbeat_timeout_ms: 10_000, checkpoint_every_s: 30 }
+    }
+}
+
+/// The file as written: every key optional, defaults from `Default`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfigFile {
+    /// `point-nav` or `planar-arm`.
+    pub env: String,
+    /// Seed of the whole run (actors, learner, evaluation derive theirs from it).
+    pub seed: u64,
+    /// Actor processes on this host.
+    pub actors: usize,
+    /// `shm` (iceoryx2, one host) or `grpc`.
+    pub transport: String,
+    /// Where the coordinator's gRPC API listens.
+    pub listen: String,
+    /// Where the learner's gRPC data service listens (transport = grpc); port 0 = any free one.
+    pub learner_listen: String,
+    /// Subtasks in priority order.
+    pub subtasks: Vec<SubtaskConfig>,
+    pub budgets: BudgetConfig,
+    pub eval: EvalConfig,
+    pub actor: ActorConfig,
+    pub supervision: SupervisionConfig,
+    /// Learner hyper-parameters; its `eps` comes from `subtasks[].epsilon`.
+    pub learner: LearnerConfig,
+}
+
+impl Default for RunConfigFile {
+    fn default() -> Self {
+        let mut learner = LearnerConfig::default();
+        // Tuned for a ≤ 10 min default run on 2 cores (DESIGN.md §5 has the paper's values):
+        // a 10×10 grid with the one-pass grid value estimator.
+        learner.sampler.grid.side = 10;
+        learner.sampler.grid.jitter_std = 0.1;
+        Self {
+            env: "point-nav".into(),
+            seed: 0,
+            actors: 2,
+            transport: "shm".into(),
+            listen: "127.0.0.1:50051".into(),
+            learner_listen: "127.0.0.1:0".into(),
+            subtasks: vec![
+                SubtaskConfig { name: "obstacle".into(), epsilon: Some(1.0) },
+                SubtaskConfig { name: "top_reach".into(), epsilon: Some(1.0) },
+                SubtaskConfig { name: "side_reach".into(), epsilon: None },
+            ],
+            budgets: BudgetConfig::default(),
+            eval: EvalConfig::default(),
+            actor: ActorConfig::default(),
+            supervision: SupervisionConfig::default(),
+            learner,
+        }
+    }
+}
+
+/// A validated configuration, with what follows from it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunConfig {
+    pub file: RunConfigFile,
+    /// The run's spec: the environment's dims with the subtasks in the run's priority order.
+    pub spec: EnvSpec,
+    /// For each run subtask, its index in the environment's reward vector.
+    pub reward_index: Vec<usize>,
+    pub transport: TransportKind,
+    pub listen: SocketAddr,
+    pub learner_listen: SocketAddr,
+}
+
+impl RunConfig {
+    /// Parses TOML text, applies `--set` overrides, validates.
+    pub fn from_toml(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
+        let mut value: toml::Table = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        for o in overrides {
+            apply_override(&mut value, o)?;
+        }
+        if value.get("learner").and_then(|l| l.get("eps")).is_some() {
+            return Err(invalid("learner.eps", "set each constraint's slack as subtasks[].epsilon instead"));
+        }
+        let file: RunConfigFile =
+            toml::Value::Table(value).try_into().map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
+        Self::validate(file)
+    }
+
+    /// The embedded default, with overrides.
+    pub fn default_with(overrides: &[String]) -> Result<Self, ConfigError> {
+        Self::from_toml("", overrides)
+    }
+
+    /// The resolved configuration as TOML (written to the run directory and sent to children).
+    pub fn to_toml(&self) -> String {
+        let mut value = toml::Table::try_from(&self.file).expect("a run config always serialises");
+        // ε lives in `subtasks[].epsilon`; the learner's copy is derived on load.
+        if let Some(learner) = value.get_mut("learner").and_then(toml::Value::as_table_mut) {
+            learner.remove("eps");
+        }
+        toml::to_string(&value).expect("a toml table always serialises")
+    }
+
+    /// Checks every value and derives the run's spec.
+    pub fn validate(mut file: RunConfigFile) -> Result<Self, ConfigError> {
+        let env = env_spec(&file.env).map_err(|e| invalid("env", e.to_string()))?;
+        if file.subtasks.len() < 2 {
+            return Err(invalid("subtasks", format!("need at least 2 subtasks in priority order, got {}", file.subtasks.len())));
+        }
+        let mut reward_index = Vec::new();
+        for (i, s) in file.subtasks.iter().enumerate() {
+            let key = format!("subtasks[{i}].name");
+            let idx = env.subtask_index(&s.name).ok_or_else(|| {
+                invalid(&key, format!("{:?} is not a subtask of {} (it has {:?})", s.name, env.name, env.subtasks))
+            })?;
+            if reward_index.contains(&idx) {
+                return Err(invalid(key, format!("{:?} is listed twice", s.name)));
+            }
+            reward_index.push(idx);
+            let last = i + 1 == file.subtasks.len();
+            match (s.epsilon, last) {
+                (None, false) => return Err(invalid(format!("subtasks[{i}].epsilon"), "required for every subtask but the last")),
+                (Some(_), true) => return Err(invalid(format!("subtasks[{i}].epsilon"), "the last subtask is not a constraint; remove its epsilon")),
+                (Some(e), false) if !(e.is_finite() && e >= 0.0) => {
+                    return Err(invalid(format!("subtasks[{i}].epsilon"), format!("{e} must be finite and ≥ 0")));
+                }
+                _ => {}
+            }
+        }
+        file.learner.eps = file.subtasks.iter().filter_map(|s| s.epsilon).collect();
+        let spec = EnvSpec { subtasks: file.subtasks.iter().map(|s| s.name.clone()).collect(), ..env };
+        file.learner.validate_for(&spec).map_err(|e| invalid("learner", e.to_string()))?;
+        let transport: TransportKind = file.transport.parse().map_err(|_| {
+            invalid("transport", format!("{:?} is neither \"shm\" nor \"grpc\"", file.transport))
+        })?;
+        let listen: SocketAddr =
+            file.listen.parse().map_err(|e| invalid("listen", format!("{:?}: {e}", file.listen)))?;
+        let learner_listen: SocketAddr = file
+            .learner_listen
+            .parse()
+            .map_err(|e| invalid("learner_listen", format!("{:?}: {e}", file.learner_listen)))?;
+        if !(1..=16).contains(&file.actors) {
+            return Err(invalid("actors", format!("{} is not in 1..=16", file.actors)));
+        }
+        let b = &file.budgets;
+        if b.pretrain_env_steps == 0 {
+            return Err(invalid("budgets.pretrain_env_steps", "must be > 0"));
+        }
+        if !b.adapt_offline && b.adapt_env_steps == 0 {
+            return Err(invalid("budgets.adapt_env_steps", "must be > 0 for online adaptation"));
+        }
+        if b.adapt_offline && b.adapt_gradient_steps == 0 {
+            return Err(invalid("budgets.adapt_gradient_steps", "must be > 0 for offline adaptation"));
+        }
+        if !(1..=1024).contains(&file.actor.batch_size) {
+            return Err(invalid("actor.batch_size", format!("{} is not in 1..=1024", file.actor.batch_size)));
+        }
+        if !(10..=10_000).contains(&file.actor.heartbeat_ms) {
+            return Err(invalid("actor.heartbeat_ms", format!("{} is not in 10..=10000", file.actor.heartbeat_ms)));
+        }
+        if file.supervision.heartbeat_timeout_ms < 4 * file.actor.heartbeat_ms {
+            return Err(invalid("supervision.heartbeat_timeout_ms", "must be at least 4 × actor.heartbeat_ms"));
+        }
+        Ok(Self { file, spec, reward_index, transport, listen, learner_listen })
+    }
+
+    /// Number of subtasks `n`.
+    pub fn n(&self) -> usize {
+        self.spec.n_subtasks()
+    }
+}
+
+/// Sets `a.b.c = value` in a TOML table; the value is parsed as TOML (numbers, booleans,
+/// arrays, quoted strings) and taken as a bare string otherwise.
+fn apply_override(table: &mut toml::Table, spec: &str) -> Result<(), ConfigError> {
+    let (key, raw) = spec.split_once('=').ok_or_else(|| ConfigError::BadOverride(spec.to_owned()))?;
+    let key = key.trim();
+    if key.is_empty() || key.split('.').any(str::is_empty) {
+        return Err(ConfigError::BadOverride(spec.to_owned()));
+    }
+    let raw = raw.trim();
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().expect("split yields at least one part");
+    let mut cur = table;
+    for p in parts {
+        cur = cur
+            .entry(p)
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| invalid(key, format!("{p} is not a table")))?;
+    }
+    cur.insert(last.to_owned(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_point_nav_with_three_prioritised_subtasks() {
+        let c = RunConfig::default_with(&[]).unwrap();
+        assert_eq!(c.spec.subtasks, ["obstacle", "top_reach", "side_reach"]);
+        assert_eq!(c.reward_index, [0, 1, 2]);
+        assert_eq!(c.file.learner.eps, [1.0, 1.0]);
+        assert_eq!(c.transport, TransportKind::Shm);
+        assert_eq!(c.listen, "127.0.0.1:50051".parse().unwrap());
+    }
+
+    #[test]
+    fn deploy_examples_parse_and_point_nav_equals_the_default() {
+        let point_nav = RunConfig::from_toml(include_str!("../../deploy/point-nav.toml"), &[]).unwrap();
+        assert_eq!(point_nav, RunConfig::default_with(&[]).unwrap(), "deploy/point-nav.toml drifted from Default");
+        let arm = RunConfig::from_toml(include_str!("../../deploy/planar-arm.toml"), &[]).unwrap();
+        assert_eq!(arm.spec.subtasks, ["avoid", "reach"]);
+        assert_eq!(arm.spec.action_dim, 3);
+    }
+
+    #[test]
+    fn resolved_config_round_trips() {
+        let c = RunConfig::default_with(&["budgets.pretrain_env_steps=123".into()]).unwrap();
+        assert_eq!(RunConfig::from_toml(&c.to_toml(), &[]).unwrap(), c);
+    }
+
+    #[test]
+    fn priority_order_can_be_permuted_and_maps_rewards() {
+        let c = RunConfig::from_toml(
+            r#"
+            [[subtasks]]
+            name = "obstacle"
+            epsilon = 0.5
+            [[subtasks]]
+            name = "side_reach"
+            "#,
+            &[],
+        )
+        .unwrap();
+        assert_eq!(c.spec.subtasks, ["obstacle", "side_reach"]);
+        assert_eq!(c.reward_index, [0, 2]);
+        assert_eq!(c.file.learner.eps, [0.5]);
+    }
+
+    #[test]
+    fn overrides_set_dotted_keys() {
+        let c = RunConfig::default_with(&[
+            "budgets.pretrain_env_steps=777".into(),
+            "transport=grpc".into(),
+            "learner.sampler.grid.side = 12".into(),
+        ])
+        .unwrap();
+        assert_eq!(c.file.budgets.pretrain_env_steps, 777);
+        assert_eq!(c.transport, TransportKind::Grpc);
+        assert_eq!(c.file.learner.sampler.grid.side, 12);
+        assert!(matches!(RunConfig::default_with(&["nokey".into()]), Err(ConfigError::BadOverride(_))));
+    }
+
+    /// Every bad config names the offending key.
+    #[test]
+    fn errors_name_the_key() {
+        let cases: [(&str, &str); 10] = [
+            ("actorz = 3", "actorz"),
+            ("[budgets]\npretrain_steps = 5", "pretrain_steps"),
+            ("[learner]\nq_lrr = 1.0", "q_lrr"),
+            ("env = \"cartpole\"", "env"),
+            ("actors = 0", "actors"),
+            ("transport = \"udp\"", "transport"),
+            ("listen = \"localhost\"", "listen"),
+            ("[learner]\ngamma = 1.5", "gamma"),
+            ("[[subtasks]]\nname = \"obstacle\"\nepsilon = 1.0\n[[subtasks]]\nname = \"fly\"", "subtasks[1].name"),
+            ("[[subtasks]]\nname = \"obstacle\"\n[[subtasks]]\nname = \"top_reach\"", "subtasks[0].epsilon"),
+        ];
+        for (text, key) in cases {
+            let err = RunConfig::from_toml(text, &[]).unwrap_err().to_string();
+            assert!(err.contains(key), "{text:?} → {err}");
+        }
+        let err = RunConfig::from_toml("[learner]\neps = [1.0]", &[]).unwrap_err().to_string();
+        assert!(err.contains("learner.eps") && err.contains("subtasks[].epsilon"), "{err}");
+    }
+}
