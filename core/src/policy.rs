@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 /// The jittered uniform grid of candidate actions (2-D actions only).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct GridSpec {
     /// Points per side (20 → 400 candidates).
     pub side: usize,
