@@ -1,6 +1,7 @@
 //! What every psqd process needs: seeding, the environment spec, and (as they land) the
 //! model, the priority math and the wire types.
 
+pub mod acting;
 pub mod nn;
 pub mod policy;
 pub mod priority;
