@@ -2,3 +2,4 @@
 
 pub mod env;
 pub mod rollout;
+pub mod run;

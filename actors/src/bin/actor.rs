@@ -4,6 +4,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use psqd_actors::env::{env_spec, make_env};
 use psqd_actors::rollout::{Start, rollout};
+use psqd_actors::run::{ActorArgs, run_actor};
 use serde::Serialize;
 use std::io::{self, BufReader};
 use std::process::ExitCode;
@@ -37,6 +38,24 @@ enum Command {
         /// File of actions, or - for standard input.
         #[arg(long)]
         actions: String,
+    },
+    /// Join a run: register with the coordinator, then act and stream transitions until told to stop.
+    Run {
+        /// The coordinator's gRPC address.
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        coordinator: String,
+        /// The run to join (default: the coordinator's current run).
+        #[arg(long)]
+        run_id: Option<String>,
+        /// The run's shared token.
+        #[arg(long, env = "PSQD_TOKEN", default_value = "", hide_env_values = true)]
+        token: String,
+        /// Rejoin under this actor id.
+        #[arg(long)]
+        actor_id: Option<u32>,
+        /// Seconds without an answer from the coordinator before giving up.
+        #[arg(long, default_value_t = 15)]
+        coordinator_timeout_s: u64,
     },
 }
 
@@ -92,6 +111,28 @@ fn run(cli: Cli) -> Result<()> {
                     summary.steps
                 );
             }
+        }
+        Command::Run {
+            coordinator,
+            run_id,
+            token,
+            actor_id,
+            coordinator_timeout_s,
+        } => {
+            tracing_subscriber::fmt()
+                .with_env_filter(
+                    tracing_subscriber::EnvFilter::try_from_default_env()
+                        .unwrap_or_else(|_| "info".into()),
+                )
+                .with_writer(io::stderr)
+                .init();
+            run_actor(ActorArgs {
+                coordinator,
+                run_id,
+                token,
+                actor_id,
+                coordinator_timeout: std::time::Duration::from_secs(coordinator_timeout_s),
+            })?;
         }
     }
     Ok(())

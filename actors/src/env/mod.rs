@@ -64,6 +64,9 @@ pub trait Env: Send {
 
     /// Steps taken in the current episode.
     fn t(&self) -> u32;
+
+    /// The episode cannot continue (truncated, or ended by the environment); reset next.
+    fn is_over(&self) -> bool;
 }
 
 /// Builds an environment by its CLI/config name.

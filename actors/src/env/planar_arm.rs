@@ -406,6 +406,10 @@ impl Env for PlanarArm {
     fn t(&self) -> u32 {
         self.t
     }
+
+    fn is_over(&self) -> bool {
+        self.t >= HORIZON || self.reached
+    }
 }
 
 #[cfg(test)]

@@ -216,6 +216,10 @@ impl Env for PointNav {
     fn t(&self) -> u32 {
         self.t
     }
+
+    fn is_over(&self) -> bool {
+        self.t >= HORIZON
+    }
 }
 
 #[cfg(test)]

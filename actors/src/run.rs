@@ -1,0 +1,484 @@
+//! `actor run`: the actor process of a psqd run.
+//!
+//! It registers with the coordinator, opens its transition sink and weights subscriber, and then
+//! steps its environment for as long as the run lasts: acting uniformly at random for the
+//! warm-up episodes, then with the policy the coordinator names (one subtask's Boltzmann policy
+//! in pre-training, the level-k arbiter in adaptation) built from the newest weights snapshot.
+//! Every transition carries the whole reward vector in the run's priority order.
+//!
+//! The environment loop runs on the main thread; a heartbeat thread reports progress and
+//! fetches the current [`ActorControl`]. An actor that loses its coordinator for longer than
+//! the heartbeat timeout exits, so no actor outlives its run.
+
+use crate::env::{Env, make_env};
+use anyhow::{Context, Result, bail};
+use psqd_core::acting::{PolicyRecipe, ProposalKind};
+use psqd_core::policy::{ArbiterPolicy, GridSpec};
+use psqd_core::weights::WeightsSnapshot;
+use psqd_core::wire::TransitionParts;
+use psqd_core::{EnvSpec, Rng, Transition, WireDims};
+use psqd_proto::v1::coordinator_client::CoordinatorClient;
+use psqd_proto::v1::{self as pb, ActorControl, ActorReport, RegisterActorRequest};
+use psqd_transport::{TransitionSink, TransportConfig, TransportKind, WeightsSubscriber};
+use serde::Deserialize;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// How to reach the run.
+#[derive(Debug, Clone)]
+pub struct ActorArgs {
+    /// The coordinator's address, `HOST:PORT` or a URL.
+    pub coordinator: String,
+    /// The run to join; asked from the coordinator when absent.
+    pub run_id: Option<String>,
+    pub token: String,
+    /// Rejoin under this id (a restarted actor).
+    pub actor_id: Option<u32>,
+    /// Give up when the coordinator has not answered for this long.
+    pub coordinator_timeout: Duration,
+}
+
+/// The part of the run's resolved config an actor needs (the coordinator validated the rest).
+#[derive(Debug, Deserialize)]
+struct ConfigView {
+    env: String,
+    subtasks: Vec<SubtaskView>,
+    #[serde(default)]
+    budgets: BudgetsView,
+    learner: LearnerView,
+}
+
+#[derive(Debug, Deserialize)]
+struct SubtaskView {
+    name: String,
+    epsilon: Option<f32>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+struct BudgetsView {
+    #[serde(default)]
+    warmup_episodes: u64,
+}
+
+#[derive(Debug, Deserialize)]
+struct LearnerView {
+    sampler: SamplerView,
+}
+
+#[derive(Debug, Deserialize)]
+struct SamplerView {
+    kind: String,
+    grid: GridSpec,
+    value_particles: usize,
+}
+
+/// Progress shared between the environment loop and the heartbeat thread.
+#[derive(Debug, Default)]
+struct Shared {
+    env_steps: AtomicU64,
+    episodes: AtomicU64,
+    weights_version: AtomicU64,
+    stop: AtomicBool,
+    /// Sum and count of finished episodes' returns per subtask since the last report.
+    returns: Mutex<(Vec<f64>, u64)>,
+    control: Mutex<ActorControl>,
+}
+
+fn endpoint(addr: &str) -> String {
+    if addr.contains("://") {
+        addr.to_owned()
+    } else {
+        format!("http://{addr}")
+    }
+}
+
+/// Runs the actor until the coordinator says stop (exit 0) or an error ends it.
+pub fn run_actor(args: ActorArgs) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let url = endpoint(&args.coordinator);
+    let mut client = rt
+        .block_on(connect(&url, args.coordinator_timeout))
+        .with_context(|| format!("cannot reach the coordinator at {url}"))?;
+    let run_id = match &args.run_id {
+        Some(id) => id.clone(),
+        None => {
+            rt.block_on(client.get_status(pb::GetStatusRequest {}))?
+                .into_inner()
+                .run_id
+        }
+    };
+    let reg = rt
+        .block_on(client.register_actor(RegisterActorRequest {
+            run_id: run_id.clone(),
+            token: args.token.clone(),
+            actor_id: args.actor_id,
+            pid: std::process::id(),
+            host: hostname(),
+            transports: vec![
+                pb::TransportKind::Shm as i32,
+                pb::TransportKind::Grpc as i32,
+            ],
+        }))
+        .context("the coordinator refused to register this actor")?
+        .into_inner();
+    let actor_id = reg.actor_id;
+    let view: ConfigView =
+        toml::from_str(&reg.config_toml).context("the run's config is not readable")?;
+    let mut env = make_env(&view.env)?;
+    let run_spec = run_spec(env.spec(), &view)?;
+    let reward_index: Vec<usize> = run_spec
+        .subtasks
+        .iter()
+        .map(|s| {
+            env.spec()
+                .subtask_index(s)
+                .expect("run_spec checked every name")
+        })
+        .collect();
+    let kind = match pb::TransportKind::try_from(reg.transport) {
+        Ok(pb::TransportKind::Shm) => TransportKind::Shm,
+        Ok(pb::TransportKind::Grpc) => TransportKind::Grpc,
+        _ => bail!("the coordinator named no transport"),
+    };
+    let mut tcfg = TransportConfig::new(&run_id, &run_spec, kind)?;
+    if kind == TransportKind::Grpc {
+        tcfg.grpc.learner_addr = endpoint(&reg.learner_addr);
+        tcfg.grpc.token = (!args.token.is_empty()).then(|| args.token.clone());
+    }
+    let ports = psqd_transport::open_actor(&tcfg, actor_id).context("opening the transport")?;
+    tracing::info!(actor_id, run_id, transport = %kind, env = view.env, "actor joined the run");
+
+    let shared = Arc::new(Shared::default());
+    *shared.control.lock().expect("fresh mutex") = reg.control.unwrap_or_default();
+    let heartbeat = {
+        let shared = shared.clone();
+        let (run_id, token) = (run_id.clone(), args.token.clone());
+        let period = Duration::from_millis(heartbeat_ms(&reg.config_toml));
+        let timeout = args.coordinator_timeout;
+        std::thread::Builder::new()
+            .name("heartbeat".into())
+            .spawn(move || {
+                heartbeat_loop(
+                    rt, client, &run_id, &token, actor_id, &shared, period, timeout,
+                )
+            })?
+    };
+    let recipe = PolicyRecipe {
+        subtasks: run_spec.subtasks.clone(),
+        eps: view.subtasks.iter().filter_map(|s| s.epsilon).collect(),
+        proposals: if view.learner.sampler.kind == "asvgd" {
+            ProposalKind::Asvgd {
+                particles: view.learner.sampler.value_particles,
+            }
+        } else {
+            ProposalKind::Grid(view.learner.sampler.grid)
+        },
+        obs_dim: run_spec.obs_dim,
+        action_dim: run_spec.action_dim,
+    };
+    let mut actor = ActorLoop {
+        actor_id,
+        env: env.as_mut(),
+        dims: WireDims::from_spec(&run_spec)?,
+        reward_index,
+        recipe,
+        warmup_episodes: view.budgets.warmup_episodes,
+        rng: Rng::derive(reg.seed, u64::from(actor_id)),
+        seed: reg.seed,
+        batch: Vec::with_capacity(reg.batch_size.max(1) as usize),
+        batch_size: reg.batch_size.max(1) as usize,
+    };
+    let result = actor.run(ports.sink, ports.weights, &shared);
+    shared.stop.store(true, Ordering::SeqCst);
+    let _ = heartbeat.join();
+    result
+}
+
+async fn connect(
+    url: &str,
+    timeout: Duration,
+) -> Result<CoordinatorClient<tonic::transport::Channel>> {
+    let start = Instant::now();
+    loop {
+        match CoordinatorClient::connect(url.to_owned()).await {
+            Ok(c) => return Ok(c),
+            Err(e) if start.elapsed() > timeout => return Err(e.into()),
+            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_owned())
+        .unwrap_or_default()
+}
+
+fn heartbeat_ms(config_toml: &str) -> u64 {
+    #[derive(Deserialize)]
+    struct A {
+        actor: Option<B>,
+    }
+    #[derive(Deserialize)]
+    struct B {
+        heartbeat_ms: Option<u64>,
+    }
+    toml::from_str::<A>(config_toml)
+        .ok()
+        .and_then(|a| a.actor?.heartbeat_ms)
+        .unwrap_or(200)
+}
+
+/// The environment's spec with the subtasks in the run's priority order.
+fn run_spec(env: &EnvSpec, view: &ConfigView) -> Result<EnvSpec> {
+    for s in &view.subtasks {
+        if env.subtask_index(&s.name).is_none() {
+            bail!(
+                "the run names subtask {:?}, which {} does not have",
+                s.name,
+                env.name
+            );
+        }
+    }
+    Ok(EnvSpec {
+        subtasks: view.subtasks.iter().map(|s| s.name.clone()).collect(),
+        ..env.clone()
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn heartbeat_loop(
+    rt: tokio::runtime::Runtime,
+    mut client: CoordinatorClient<tonic::transport::Channel>,
+    run_id: &str,
+    token: &str,
+    actor_id: u32,
+    shared: &Shared,
+    period: Duration,
+    timeout: Duration,
+) {
+    let mut last_ok = Instant::now();
+    while !shared.stop.load(Ordering::SeqCst) {
+        let recent_returns = {
+            let mut r = shared.returns.lock().expect("returns lock");
+            let (sums, count) = &mut *r;
+            let out = if *count > 0 {
+                sums.iter().map(|s| s / *count as f64).collect()
+            } else {
+                Vec::new()
+            };
+            sums.iter_mut().for_each(|s| *s = 0.0);
+            *count = 0;
+            out
+        };
+        let report = ActorReport {
+            run_id: run_id.to_owned(),
+            token: token.to_owned(),
+            actor_id,
+            env_steps: shared.env_steps.load(Ordering::Relaxed),
+            episodes: shared.episodes.load(Ordering::Relaxed),
+            weights_version: shared.weights_version.load(Ordering::Relaxed),
+            recent_returns,
+        };
+        match rt.block_on(async {
+            tokio::time::timeout(
+                period.max(Duration::from_secs(1)),
+                client.actor_heartbeat(report),
+            )
+            .await
+        }) {
+            Ok(Ok(reply)) => {
+                last_ok = Instant::now();
+                *shared.control.lock().expect("control lock") = reply.into_inner();
+            }
+            Ok(Err(status))
+                if status.code() == tonic::Code::InvalidArgument
+                    || status.code() == tonic::Code::Unauthenticated =>
+            {
+                tracing::error!(actor_id, %status, "the coordinator rejected this actor; stopping");
+                shared.control.lock().expect("control lock").stop = true;
+            }
+            _ => {}
+        }
+        if last_ok.elapsed() > timeout {
+            tracing::error!(actor_id, "no coordinator for {timeout:?}; stopping");
+            shared.control.lock().expect("control lock").stop = true;
+        }
+        std::thread::sleep(period);
+    }
+}
+
+/// What the actor acts with right now.
+#[derive(Debug, Clone, PartialEq)]
+enum Acting {
+    Uniform,
+    /// Subtask indices whose nets form the arbiter (`[j]` or `[0, …, k−1]`).
+    Levels(Vec<usize>),
+}
+
+struct ActorLoop<'a> {
+    actor_id: u32,
+    env: &'a mut dyn Env,
+    dims: WireDims,
+    reward_index: Vec<usize>,
+    recipe: PolicyRecipe,
+    warmup_episodes: u64,
+    rng: Rng,
+    seed: u64,
+    batch: Vec<Transition>,
+    batch_size: usize,
+}
+
+impl ActorLoop<'_> {
+    fn run(
+        &mut self,
+        mut sink: Box<dyn TransitionSink>,
+        mut weights: Box<dyn WeightsSubscriber>,
+        shared: &Shared,
+    ) -> Result<()> {
+        let n = self.recipe.subtasks.len();
+        let obs_dim = self.dims.obs_dim();
+        let action_dim = self.dims.action_dim();
+        let mut snapshot: Option<WeightsSnapshot> = None;
+        let mut policy: Option<(Acting, ArbiterPolicy)> = None;
+        let mut obs = vec![0.0f32; obs_dim];
+        let mut action = vec![0.0f32; action_dim];
+        let mut rewards = vec![0.0f32; n];
+        let mut terminals = vec![false; n];
+        let mut returns = vec![0.0f64; n];
+        let mut episode: u64 = 0;
+        let mut episode_started = false;
+        let mut env_steps = 0u64;
+        loop {
+            let control = shared.control.lock().expect("control lock").clone();
+            if control.stop {
+                break;
+            }
+            if let Some(s) = weights.try_latest()? {
+                match WeightsSnapshot::decode(&s.payload) {
+                    Ok(snap) => {
+                        shared
+                            .weights_version
+                            .store(snap.version, Ordering::Relaxed);
+                        snapshot = Some(snap);
+                        policy = None;
+                    }
+                    Err(e) => {
+                        tracing::warn!(actor_id = self.actor_id, error = %e, "ignoring a corrupt weights snapshot")
+                    }
+                }
+            }
+            let training = matches!(
+                pb::Phase::try_from(control.phase),
+                Ok(pb::Phase::Pretrain | pb::Phase::Adapt)
+            );
+            if !training || control.paused {
+                // Whatever was collected belongs to the phase that is ending: deliver it now.
+                self.flush(sink.as_mut())?;
+                std::thread::sleep(Duration::from_millis(10));
+                continue;
+            }
+            // Which policy, and which terminal ends an episode (DESIGN.md §3–4).
+            let (acting, end_on) = if control.uniform_random
+                || episode < self.warmup_episodes && control.phase == pb::Phase::Pretrain as i32
+            {
+                (
+                    Acting::Uniform,
+                    control.acting_subtask.map_or(0, |j| j as usize).min(n - 1),
+                )
+            } else if let Some(j) = control.acting_subtask {
+                let j = (j as usize).min(n - 1);
+                (Acting::Levels(vec![j]), j)
+            } else {
+                (
+                    Acting::Levels((0..(control.level as usize).clamp(1, n)).collect()),
+                    0,
+                )
+            };
+            if !episode_started {
+                obs.copy_from_slice(
+                    self.env
+                        .reset(self.seed ^ (u64::from(self.actor_id) << 40) ^ episode),
+                );
+                returns.iter_mut().for_each(|r| *r = 0.0);
+                episode_started = true;
+            }
+            let version = snapshot.as_ref().map_or(0, |s| s.version);
+            match (&acting, &snapshot) {
+                (Acting::Levels(levels), Some(snap)) => {
+                    if policy.as_ref().map(|(a, _)| a) != Some(&acting) {
+                        policy = Some((acting.clone(), self.recipe.build(snap, levels)?));
+                    }
+                    let (_, p) = policy.as_mut().expect("just built");
+                    p.act(&obs, &mut self.rng, &mut action)?;
+                }
+                // No weights yet (or warm-up): uniform over the action box.
+                _ => action
+                    .iter_mut()
+                    .for_each(|a| *a = self.rng.uniform_range(-1.0, 1.0)),
+            }
+            let step_index = self.env.t();
+            let step = self.env.step(&action)?;
+            for (i, &e) in self.reward_index.iter().enumerate() {
+                rewards[i] = step.rewards[e];
+                terminals[i] = step.terminals[e];
+                returns[i] += f64::from(step.rewards[e]);
+            }
+            let truncated = step.truncated;
+            let t = Transition::new(
+                self.dims,
+                TransitionParts {
+                    obs: &obs,
+                    next_obs: step.obs,
+                    action: &action,
+                    rewards: &rewards,
+                    terminals: &terminals,
+                    truncated,
+                    actor_id: self.actor_id,
+                    episode_id: episode,
+                    step: step_index,
+                    weights_version: version,
+                },
+            )?;
+            obs.copy_from_slice(step.obs);
+            self.batch.push(t);
+            env_steps += 1;
+            shared.env_steps.store(env_steps, Ordering::Relaxed);
+            if self.batch.len() >= self.batch_size {
+                self.flush(sink.as_mut())?;
+            }
+            if truncated || terminals[end_on] || self.env.is_over() {
+                episode += 1;
+                episode_started = false;
+                shared.episodes.store(episode, Ordering::Relaxed);
+                let mut r = shared.returns.lock().expect("returns lock");
+                if r.0.len() != n {
+                    r.0 = vec![0.0; n];
+                }
+                r.0.iter_mut().zip(&returns).for_each(|(s, x)| *s += x);
+                r.1 += 1;
+            }
+        }
+        self.flush(sink.as_mut())?;
+        let stats = sink.close()?;
+        tracing::info!(
+            actor_id = self.actor_id,
+            batches = stats.batches,
+            transitions = stats.transitions,
+            "actor stopped"
+        );
+        Ok(())
+    }
+
+    fn flush(&mut self, sink: &mut dyn TransitionSink) -> Result<()> {
+        if !self.batch.is_empty() {
+            sink.send(&self.batch)
+                .context("sending transitions to the learner")?;
+            self.batch.clear();
+        }
+        Ok(())
+    }
+}
