@@ -4,7 +4,9 @@
 //! [`trainer::Learner`] runs one update stream per active subtask on its own thread.
 
 pub mod asvgd;
+pub mod checkpoint;
 pub mod config;
+pub mod process;
 pub mod replay;
 pub mod sql;
 pub mod trainer;

@@ -20,6 +20,28 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
+    /// Join a run: register with the coordinator, ingest transitions, train, publish weights,
+    /// checkpoint when asked, until told to stop.
+    Run {
+        /// The coordinator's gRPC address.
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        coordinator: String,
+        /// The run to join (default: the coordinator's current run).
+        #[arg(long)]
+        run_id: Option<String>,
+        /// The run's shared token.
+        #[arg(long, env = "PSQD_TOKEN", default_value = "", hide_env_values = true)]
+        token: String,
+        /// Where checkpoints are written.
+        #[arg(long, default_value = "psqd-checkpoints")]
+        checkpoint_dir: PathBuf,
+        /// Where the gRPC data service listens (transport = grpc; default: the run's learner_listen).
+        #[arg(long)]
+        listen: Option<std::net::SocketAddr>,
+        /// Seconds without an answer from the coordinator before giving up.
+        #[arg(long, default_value_t = 15)]
+        coordinator_timeout_s: u64,
+    },
     /// Print the default learner config as TOML (`--preset planar-arm` for the arm).
     DefaultConfig {
         #[arg(long, default_value = "point-nav")]
@@ -66,9 +88,23 @@ fn load_config(path: Option<&PathBuf>) -> Result<LearnerConfig> {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
+        Cmd::Run { coordinator, run_id, token, checkpoint_dir, listen, coordinator_timeout_s } => {
+            psqd_learner::process::run_learner(psqd_learner::process::LearnerArgs {
+                coordinator,
+                run_id,
+                token,
+                checkpoint_dir,
+                listen,
+                coordinator_timeout: std::time::Duration::from_secs(coordinator_timeout_s),
+            })?;
+        }
         Cmd::DefaultConfig { preset } => {
             let cfg = match preset.as_str() {
                 "point-nav" => LearnerConfig::default(),

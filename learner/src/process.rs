@@ -1,0 +1,447 @@
+//! The learner process of a run: registers with the coordinator, ingests every actor's
+//! transitions into the one replay buffer, trains the subtasks the coordinator names (all of
+//! them in pre-training, `Q_k` alone in `adapt[k]`), publishes versioned weights, and writes the
+//! checkpoints the coordinator asks for. A heartbeat thread carries progress up and control
+//! down; the training loop itself never waits on the network.
+//!
+//! Ratio: each ingested transition buys `updates_per_env_step` gradient steps for every trained
+//! subtask. The loop only reads new transitions after spending them, so when the learner is the
+//! bottleneck the transport's backpressure slows the actors down instead of the ratio drifting.
+
+use crate::checkpoint::{self, CHECKPOINT_FORMAT, CheckpointState};
+use crate::config::LearnerConfig;
+use crate::replay::ReplayBuffer;
+use crate::trainer::Learner;
+use anyhow::{Context, Result, bail};
+use psqd_core::{EnvSpec, Rng, Transition};
+use psqd_proto::v1::coordinator_client::CoordinatorClient;
+use psqd_proto::v1::{self as pb, LearnerControl, LearnerReport, RegisterLearnerRequest, SubtaskProgress};
+use psqd_transport::{TransportConfig, TransportKind};
+use serde::Deserialize;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// How to reach the run.
+#[derive(Debug, Clone)]
+pub struct LearnerArgs {
+    pub coordinator: String,
+    pub run_id: Option<String>,
+    pub token: String,
+    /// Where checkpoints are written (the run directory's `checkpoints/` when spawned by `up`).
+    pub checkpoint_dir: PathBuf,
+    /// Where the gRPC data service listens (transport = grpc).
+    pub listen: Option<std::net::SocketAddr>,
+    pub coordinator_timeout: Duration,
+}
+
+/// The parts of the run config the learner reads (the coordinator validated all of it).
+#[derive(Debug, Deserialize)]
+struct ConfigView {
+    subtasks: Vec<SubtaskView>,
+    learner: toml::Value,
+    #[serde(default)]
+    supervision: SupervisionView,
+    #[serde(default)]
+    learner_listen: Option<String>,
+}
+
+#[derive(Debug, Deserialize)]
+struct SubtaskView {
+    epsilon: Option<f32>,
+}
+
+#[derive(Debug, Deserialize)]
+struct SupervisionView {
+    #[serde(default)]
+    checkpoint_every_s: u64,
+}
+
+impl Default for SupervisionView {
+    fn default() -> Self {
+        Self { checkpoint_every_s: 30 }
+    }
+}
+
+fn endpoint(addr: &str) -> String {
+    if addr.contains("://") { addr.to_owned() } else { format!("http://{addr}") }
+}
+
+fn unix_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+fn spec_from(pb: &pb::EnvSpec) -> EnvSpec {
+    EnvSpec {
+        name: pb.name.clone(),
+        obs_dim: pb.obs_dim as usize,
+        action_dim: pb.action_dim as usize,
+        subtasks: pb.subtasks.clone(),
+        horizon: pb.horizon,
+    }
+}
+
+/// What the training loop tells the heartbeat thread, and what it hears back.
+#[derive(Debug, Default)]
+struct Shared {
+    report: Mutex<LearnerReport>,
+    control: Mutex<LearnerControl>,
+    stop: AtomicBool,
+}
+
+/// Runs the learner until told to stop; returns an error when training or I/O fails.
+pub fn run_learner(args: LearnerArgs) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let url = endpoint(&args.coordinator);
+    let mut client = rt.block_on(async {
+        let start = Instant::now();
+        loop {
+            match CoordinatorClient::connect(url.clone()).await {
+                Ok(c) => return Ok(c),
+                Err(e) if start.elapsed() > args.coordinator_timeout => return Err(e),
+                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        }
+    })
+    .with_context(|| format!("cannot reach the coordinator at {url}"))?;
+    let run_id = match &args.run_id {
+        Some(id) => id.clone(),
+        None => rt.block_on(client.get_status(pb::GetStatusRequest {}))?.into_inner().run_id,
+    };
+
+    // The data plane first, so the learner's address can be registered (gRPC transport).
+    let reg_probe = rt
+        .block_on(client.register_learner(RegisterLearnerRequest {
+            run_id: run_id.clone(),
+            token: args.token.clone(),
+            pid: std::process::id(),
+            host: String::new(),
+            listen_addr: String::new(),
+        }))
+        .context("the coordinator refused to register this learner")?
+        .into_inner();
+    let view: ConfigView = toml::from_str(&reg_probe.config_toml).context("the run's config is not readable")?;
+    let mut cfg: LearnerConfig = view.learner.clone().try_into().context("the run's [learner] table")?;
+    cfg.eps = view.subtasks.iter().filter_map(|s| s.epsilon).collect();
+    let spec = spec_from(reg_probe.env.as_ref().context("registration lacks the environment spec")?);
+    let kind = match pb::TransportKind::try_from(reg_probe.transport) {
+        Ok(pb::TransportKind::Shm) => TransportKind::Shm,
+        Ok(pb::TransportKind::Grpc) => TransportKind::Grpc,
+        _ => bail!("the coordinator named no transport"),
+    };
+    let mut tcfg = TransportConfig::new(&run_id, &spec, kind)?;
+    if kind == TransportKind::Grpc {
+        let listen = match (args.listen, &view.learner_listen) {
+            (Some(a), _) => a,
+            (None, Some(s)) => s.parse().with_context(|| format!("learner_listen {s:?}"))?,
+            (None, None) => "127.0.0.1:0".parse().expect("literal address"),
+        };
+        tcfg.grpc.listen = listen;
+        tcfg.grpc.token = (!args.token.is_empty()).then(|| args.token.clone());
+    }
+    let ports = psqd_transport::open_learner(&tcfg).context("opening the transport")?;
+    // Register again with the real address of the data service (the call is idempotent).
+    let reg = if let Some(addr) = ports.grpc_addr {
+        rt.block_on(client.register_learner(RegisterLearnerRequest {
+            run_id: run_id.clone(),
+            token: args.token.clone(),
+            pid: std::process::id(),
+            host: String::new(),
+            listen_addr: addr.to_string(),
+        }))?
+        .into_inner()
+    } else {
+        reg_probe
+    };
+
+    let mut learner = Learner::new(cfg.clone(), spec.clone())?;
+    let mut replay = ReplayBuffer::new(spec.obs_dim, spec.action_dim, spec.n_subtasks(), cfg.replay_capacity)?;
+    let mut version = reg.min_weights_version;
+    let mut phase = PhaseState::default();
+    if let Some(dir) = &reg.resume_checkpoint {
+        let ck = checkpoint::read(std::path::Path::new(dir))?;
+        learner.load_snapshot(&ck.weights)?;
+        replay = ck.replay;
+        version = version.max(ck.state.weights_version);
+        phase = PhaseState {
+            name: ck.state.phase.clone(),
+            env_steps: ck.state.phase_env_steps,
+            updates: ck.state.phase_updates,
+            entered: !ck.state.phase_complete,
+        };
+        if phase.entered {
+            enter_phase(&mut learner, &mut replay, &phase.name, &cfg, false)?;
+        }
+        tracing::info!(checkpoint = dir, phase = phase.name, replay = replay.len(), "learner resumed");
+    }
+
+    let shared = Arc::new(Shared::default());
+    *shared.control.lock().expect("fresh") = reg.control.clone().unwrap_or_default();
+    let heartbeat = {
+        let shared = shared.clone();
+        let (run_id, token, timeout) = (run_id.clone(), args.token.clone(), args.coordinator_timeout);
+        std::thread::Builder::new().name("heartbeat".into()).spawn(move || {
+            let mut last_ok = Instant::now();
+            while !shared.stop.load(Ordering::SeqCst) {
+                let mut report = shared.report.lock().expect("report").clone();
+                report.run_id = run_id.clone();
+                report.token = token.clone();
+                match rt.block_on(async {
+                    tokio::time::timeout(Duration::from_secs(2), client.learner_heartbeat(report)).await
+                }) {
+                    Ok(Ok(reply)) => {
+                        last_ok = Instant::now();
+                        *shared.control.lock().expect("control") = reply.into_inner();
+                    }
+                    Ok(Err(status)) if matches!(status.code(), tonic::Code::InvalidArgument | tonic::Code::Unauthenticated) => {
+                        tracing::error!(%status, "the coordinator rejected this learner; stopping");
+                        shared.control.lock().expect("control").stop = true;
+                    }
+                    _ => {}
+                }
+                if last_ok.elapsed() > timeout {
+                    tracing::error!("no coordinator for {timeout:?}; stopping");
+                    shared.control.lock().expect("control").stop = true;
+                }
+                std::thread::sleep(Duration::from_millis(200));
+            }
+        })?
+    };
+
+    let result = train_loop(TrainLoop {
+        learner: &mut learner,
+        replay: &mut replay,
+        cfg: &cfg,
+        ports,
+        shared: &shared,
+        version: &mut version,
+        phase: &mut phase,
+        checkpoint_root: args.checkpoint_dir.clone(),
+        checkpoint_every: Duration::from_secs(view.supervision.checkpoint_every_s),
+    });
+    if let Err(e) = &result {
+        // Tell the coordinator why before going (it restarts the learner or fails the run).
+        shared.report.lock().expect("report").error = Some(format!("{e:#}"));
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    shared.stop.store(true, Ordering::SeqCst);
+    let _ = heartbeat.join();
+    result
+}
+
+/// The learner's view of the phase it trains in.
+#[derive(Debug, Default, Clone)]
+struct PhaseState {
+    name: String,
+    env_steps: u64,
+    updates: u64,
+    /// Training for `name` was set up (constraints frozen, data filtered).
+    entered: bool,
+}
+
+fn phase_name(control: &LearnerControl) -> String {
+    match pb::Phase::try_from(control.phase).unwrap_or(pb::Phase::Unspecified) {
+        pb::Phase::Pretrain => "pretrain".into(),
+        pb::Phase::Adapt => format!("adapt[{}]", control.level),
+        pb::Phase::ZeroShotEval => "zero_shot_eval".into(),
+        pb::Phase::Eval => format!("eval[{}]", control.level),
+        pb::Phase::FinalEval => "final_eval".into(),
+        pb::Phase::Done => "done".into(),
+        _ => String::new(),
+    }
+}
+
+/// Sets the learner up for a training phase: all subtasks in pre-training; in `adapt[k]`, the
+/// higher levels frozen as constraints and (offline) the data filtered to their indifference spaces.
+fn enter_phase(learner: &mut Learner, replay: &mut ReplayBuffer, name: &str, cfg: &LearnerConfig, offline: bool) -> Result<()> {
+    if name == "pretrain" {
+        let all: Vec<usize> = (0..learner.spec().n_subtasks()).collect();
+        learner.set_active(&all)?;
+    } else if let Some(k) = name.strip_prefix("adapt[").and_then(|s| s.strip_suffix(']')).and_then(|s| s.parse::<usize>().ok()) {
+        learner.begin_adaptation(k)?;
+        if offline {
+            let before = replay.len();
+            *replay = learner.filter_offline(replay, k, &mut Rng::derive(cfg.seed, 1000 + k as u64))?;
+            tracing::info!(level = k, before, kept = replay.len(), "offline data filtered");
+        }
+    }
+    Ok(())
+}
+
+struct TrainLoop<'a> {
+    learner: &'a mut Learner,
+    replay: &'a mut ReplayBuffer,
+    cfg: &'a LearnerConfig,
+    ports: psqd_transport::LearnerPorts,
+    shared: &'a Shared,
+    version: &'a mut u64,
+    phase: &'a mut PhaseState,
+    checkpoint_root: PathBuf,
+    checkpoint_every: Duration,
+}
+
+fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
+    let n = s.learner.spec().n_subtasks();
+    let mut inbox: Vec<Transition> = Vec::with_capacity(4096);
+    let mut pending: u64 = 0;
+    let mut losses: Vec<Option<f64>> = vec![None; n];
+    let mut env_steps_per_subtask = vec![0u64; n];
+    let mut last_publish = Instant::now() - Duration::from_secs(1);
+    let mut published_updates = u64::MAX;
+    let mut last_periodic = Instant::now();
+    let mut written: Option<String> = None;
+    let mut rate = RateMeter::default();
+    let (mut obs, mut next_obs) = (Vec::new(), Vec::new());
+    loop {
+        let control = s.shared.control.lock().expect("control").clone();
+        let name = phase_name(&control);
+        if control.stop {
+            break;
+        }
+        let training = matches!(pb::Phase::try_from(control.phase), Ok(pb::Phase::Pretrain | pb::Phase::Adapt));
+        if !name.is_empty() && name != s.phase.name {
+            *s.phase = PhaseState { name: name.clone(), ..PhaseState::default() };
+            pending = 0;
+            tracing::info!(phase = name, "learner entered phase");
+        }
+        if training && !s.phase.entered {
+            enter_phase(s.learner, s.replay, &name, s.cfg, control.offline)?;
+            s.phase.entered = true;
+        }
+        // A checkpoint the coordinator asked for (the phase's budget is spent).
+        if let Some(tag) = &control.checkpoint {
+            if written.as_deref() != Some(tag.as_str()) {
+                let complete = tag == &s.phase.name;
+                let info = write_checkpoint(&mut s, tag, complete)?;
+                s.shared.report.lock().expect("report").checkpoint_written = Some(info);
+                written = Some(tag.clone());
+            }
+        } else if training && !s.checkpoint_every.is_zero() && last_periodic.elapsed() >= s.checkpoint_every {
+            let info = write_checkpoint(&mut s, "periodic", false)?;
+            tracing::debug!(path = info.path, "periodic checkpoint");
+            last_periodic = Instant::now();
+        }
+
+        // Ingest what arrived (wait a little when there is nothing to train).
+        let wait = if pending > 0 { Duration::ZERO } else { Duration::from_millis(20) };
+        inbox.clear();
+        let got = s.ports.source.recv(&mut inbox, wait)?;
+        for t in &inbox[..got] {
+            let dims = t.dims()?;
+            let (od, ad, ns) = (dims.obs_dim(), dims.action_dim(), dims.n_subtasks());
+            obs.clear();
+            obs.extend_from_slice(&t.obs[..od]);
+            next_obs.clear();
+            next_obs.extend_from_slice(&t.next_obs[..od]);
+            let terminals: [bool; psqd_core::wire::MAX_SUBTASKS] = t.terminals.map(|x| x != 0);
+            s.replay.push(&obs, &t.action[..ad], &t.rewards[..ns], &terminals[..ns], &next_obs)?;
+        }
+        if training {
+            s.phase.env_steps += got as u64;
+            for i in s.learner.active() {
+                env_steps_per_subtask[i] += got as u64;
+            }
+            pending += if control.offline { 0 } else { got as u64 * u64::from(s.cfg.updates_per_env_step) };
+            if control.offline && s.replay.len() >= s.cfg.batch_size {
+                pending = pending.max(64);
+            }
+        }
+        // Spend the budget in slices, so control and publishing stay responsive.
+        if training && pending > 0 && s.replay.len() >= s.cfg.batch_size {
+            let steps = pending.min(256);
+            let t0 = Instant::now();
+            for r in s.learner.train(s.replay, steps) {
+                let r = r?;
+                losses[r.subtask] = Some(f64::from(r.mean_q_loss));
+            }
+            rate.add(steps, t0.elapsed());
+            pending -= steps;
+            s.phase.updates += steps;
+        }
+        // Weights out at most every 200 ms, when they changed.
+        let total_updates: u64 = s.learner.trainers().iter().map(|t| t.steps()).sum();
+        if last_publish.elapsed() >= Duration::from_millis(200) && total_updates != published_updates {
+            *s.version += 1;
+            let payload = s.learner.snapshot(*s.version).encode();
+            s.ports.weights.publish(*s.version, control.level, &payload)?;
+            last_publish = Instant::now();
+            published_updates = total_updates;
+        }
+        // The report the heartbeat sends next.
+        let active = s.learner.active();
+        let mut report = s.shared.report.lock().expect("report");
+        report.replay_size = s.replay.len() as u64;
+        report.weights_version = *s.version;
+        report.updates_per_sec = rate.per_sec();
+        report.phase_name = s.phase.name.clone();
+        report.phase_env_steps = s.phase.env_steps;
+        report.phase_updates = s.phase.updates;
+        report.subtasks = s
+            .learner
+            .trainers()
+            .iter()
+            .enumerate()
+            .map(|(i, t)| SubtaskProgress {
+                name: t.name().to_owned(),
+                priority: i as u32,
+                epsilon: s.cfg.eps.get(i).map(|&e| f64::from(e)),
+                env_steps: env_steps_per_subtask[i],
+                updates: t.steps(),
+                loss: losses[i],
+                last_eval_return: None,
+                frozen: training && !active.contains(&i),
+            })
+            .collect();
+    }
+    Ok(())
+}
+
+fn write_checkpoint(s: &mut TrainLoop<'_>, tag: &str, complete: bool) -> Result<pb::CheckpointInfo> {
+    *s.version += 1;
+    let weights = s.learner.snapshot(*s.version);
+    let state = CheckpointState {
+        format: CHECKPOINT_FORMAT,
+        phase: s.phase.name.clone(),
+        phase_complete: complete,
+        phase_env_steps: s.phase.env_steps,
+        phase_updates: s.phase.updates,
+        updates: s.learner.trainers().iter().map(|t| t.steps()).collect(),
+        weights_version: *s.version,
+        unix_ms: unix_ms(),
+    };
+    let dir = checkpoint::write(&s.checkpoint_root, tag, &state, &weights, s.replay)?;
+    tracing::info!(tag, path = %dir.display(), replay = s.replay.len(), "checkpoint written");
+    Ok(pb::CheckpointInfo {
+        phase_name: tag.to_owned(),
+        path: dir.display().to_string(),
+        unix_ms: state.unix_ms,
+        weights_version: *s.version,
+    })
+}
+
+/// Gradient steps per second over the last few seconds.
+#[derive(Debug, Default)]
+struct RateMeter {
+    window: std::collections::VecDeque<(Instant, u64)>,
+}
+
+impl RateMeter {
+    fn add(&mut self, steps: u64, _took: Duration) {
+        let now = Instant::now();
+        self.window.push_back((now, steps));
+        while self.window.front().is_some_and(|(t, _)| now.duration_since(*t) > Duration::from_secs(5)) {
+            self.window.pop_front();
+        }
+    }
+
+    fn per_sec(&self) -> f64 {
+        match (self.window.front(), self.window.back()) {
+            (Some((a, _)), Some((b, _))) if b > a => {
+                let steps: u64 = self.window.iter().skip(1).map(|(_, s)| s).sum();
+                steps as f64 / b.duration_since(*a).as_secs_f64()
+            }
+            _ => 0.0,
+        }
+    }
+}
