@@ -296,6 +296,36 @@ impl Transition {
     /// The one check every received record passes before it is ingested: the run's
     /// dimensions, finite values in used slots, zero in unused slots, flags 0 or 1.
     pub fn validate(&self, dims: WireDims) -> Result<(), WireError> {
+        // The branch-free check runs at tens of millions of records per second; only a record
+        // it refuses goes through the slow path that names the offending field.
+        if self.is_valid(dims) {
+            return Ok(());
+        }
+        self.explain_invalid(dims)
+    }
+
+    /// Whether [`validate`](Transition::validate) accepts the record, without saying why not.
+    #[inline]
+    pub fn is_valid(&self, dims: WireDims) -> bool {
+        let dims_ok = self.obs_dim == dims.obs_dim
+            && self.action_dim == dims.action_dim
+            && self.n_subtasks == dims.n_subtasks;
+        let floats_ok = floats_ok(&self.obs, dims.obs_dim())
+            & floats_ok(&self.next_obs, dims.obs_dim())
+            & floats_ok(&self.action, dims.action_dim())
+            & floats_ok(&self.rewards, dims.n_subtasks());
+        // Used terminal bytes may be 0 or 1, unused ones must be 0.
+        let allowed = u32::from_le_bytes([
+            u8::from(dims.n_subtasks() > 0),
+            u8::from(dims.n_subtasks() > 1),
+            u8::from(dims.n_subtasks() > 2),
+            u8::from(dims.n_subtasks() > 3),
+        ]);
+        let terminals_ok = u32::from_le_bytes(self.terminals) & !allowed == 0;
+        dims_ok & floats_ok & terminals_ok & (self.truncated <= 1)
+    }
+
+    fn explain_invalid(&self, dims: WireDims) -> Result<(), WireError> {
         dims.expect_equal(&self.dims()?)?;
         check_floats("obs", &self.obs, dims.obs_dim())?;
         check_floats("next_obs", &self.next_obs, dims.obs_dim())?;
@@ -323,6 +353,21 @@ impl Transition {
         }
         Ok(())
     }
+}
+
+/// Used slots finite, unused slots all-zero bits; no early exit, so it vectorises.
+#[inline]
+fn floats_ok<const N: usize>(values: &[f32; N], used: usize) -> bool {
+    const EXPONENT: u32 = 0x7f80_0000;
+    let mut bad = 0u32;
+    for (i, v) in values.iter().enumerate() {
+        let bits = v.to_bits();
+        let is_used = u32::from(i < used);
+        let non_finite = u32::from(bits & EXPONENT == EXPONENT);
+        let non_zero = u32::from(bits != 0);
+        bad |= (is_used & non_finite) | ((1 - is_used) & non_zero);
+    }
+    bad == 0
 }
 
 fn copy_exact(field: &'static str, dst: &mut [f32], src: &[f32]) -> Result<(), WireError> {
@@ -627,6 +672,35 @@ mod tests {
     }
 
     proptest! {
+        /// The fast check and the explaining one agree on every record, valid or not.
+        #[test]
+        fn fast_and_explaining_checks_agree(
+            floats in proptest::collection::vec(
+                prop_oneof![
+                    Just(0.0f32), Just(1.5f32), Just(f32::NAN), Just(f32::INFINITY),
+                    Just(-0.0f32), Just(f32::MIN_POSITIVE / 2.0)
+                ],
+                24,
+            ),
+            terminals in proptest::array::uniform4(0u8..3),
+            truncated in 0u8..3,
+            obs_dim in 1u8..=8,
+            n_subtasks in 1u8..=4,
+        ) {
+            let mut t = Transition::zeroed(dims());
+            t.obs.copy_from_slice(&floats[0..8]);
+            t.next_obs.copy_from_slice(&floats[8..16]);
+            t.action.copy_from_slice(&floats[16..20]);
+            t.rewards.copy_from_slice(&floats[20..24]);
+            t.terminals = terminals;
+            t.truncated = truncated;
+            t.obs_dim = obs_dim;
+            t.n_subtasks = n_subtasks;
+            for d in [dims(), WireDims::new(8, 4, 4).unwrap(), WireDims::new(1, 1, 1).unwrap()] {
+                prop_assert_eq!(t.is_valid(d), t.explain_invalid(d).is_ok());
+            }
+        }
+
         #[test]
         fn packed_roundtrip_any_finite_values(
             vals in proptest::collection::vec(-1e6f32..1e6, 9),

@@ -33,6 +33,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::config::Config;
 use iceoryx2::node::{Node, NodeBuilder};
+use iceoryx2::port::ReceiveError;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -216,7 +217,8 @@ fn transitions_service(
         .enable_safe_overflow(false)
         .history_size(0)
         .subscriber_max_buffer_size(cfg.shm.buffer_batches)
-        .subscriber_max_borrowed_samples(2)
+        // One per publisher: what makes `ShmSource::drain` fair across actors.
+        .subscriber_max_borrowed_samples(1)
         .max_publishers(cfg.limits.max_actors + SPARE_PORTS)
         // One learner; a second slot for a restarted learner whose predecessor is being cleaned.
         .max_subscribers(2)
@@ -495,48 +497,76 @@ impl ShmSource {
         })
     }
 
-    /// Moves every queued batch into `out`; a malformed one is counted and dropped whole.
+    /// Moves queued batches into `out`, fairly across actors; a malformed batch is counted and
+    /// dropped whole.
+    ///
+    /// iceoryx2's `receive` always serves the first publisher that has data, which lets one
+    /// fast actor starve the others while the learner is saturated. Each subscriber may borrow
+    /// only one sample per publisher, so holding the samples of a round makes `receive` move
+    /// on to the next publisher: every round takes at most one batch from each actor.
     fn drain(&mut self, out: &mut Vec<Transition>) -> Result<usize, TransportError> {
         let mut received = 0;
-        while let Some(sample) = self
-            .subscriber
-            .receive()
-            .map_err(|e| TransportError::shm("receive batch", e))?
-        {
-            let header = *sample.user_header();
-            let records = sample.payload();
-            if header.flags & BatchHeader::CLOSE != 0 && records.is_empty() {
-                // Everything this actor sent before is in `out` now (per-publisher order).
-                self.closed
-                    .notify_with_custom_event_id(EventId::new(header.actor_id as usize))
-                    .map_err(|e| TransportError::shm("acknowledge close", e))?;
-                continue;
+        let mut held = Vec::new();
+        for _round in 0..MAX_ROUNDS_PER_RECV {
+            loop {
+                match self.subscriber.receive() {
+                    Ok(Some(sample)) => held.push(sample),
+                    Ok(None) | Err(ReceiveError::ExceedsMaxBorrows) => break,
+                    Err(e) => return Err(TransportError::shm("receive batch", e)),
+                }
             }
-            let checked = if header.count as usize != records.len() {
-                Err(TransportError::CountMismatch {
-                    header: header.count as usize,
-                    payload: records.len(),
-                })
-            } else {
-                validate_batch(self.dims, header.actor_id, self.max_batch, records)
-            };
-            match checked {
-                Ok(()) => {
-                    out.extend_from_slice(records);
-                    received += records.len();
-                    self.stats.batches += 1;
-                    self.stats.transitions += records.len() as u64;
-                }
-                Err(err) => {
-                    tracing::warn!(actor_id = header.actor_id, %err, "rejected a transition batch");
-                    self.stats.rejected_batches += 1;
-                    self.stats.last_rejection = Some(err.to_string());
-                }
+            if held.is_empty() {
+                break;
+            }
+            for sample in held.drain(..) {
+                received += self.accept(sample.user_header(), sample.payload(), out)?;
             }
         }
         Ok(received)
     }
+
+    /// Validates one batch and appends it (or, for a close marker, confirms the close).
+    fn accept(
+        &mut self,
+        header: &BatchHeader,
+        records: &[Transition],
+        out: &mut Vec<Transition>,
+    ) -> Result<usize, TransportError> {
+        if header.flags & BatchHeader::CLOSE != 0 && records.is_empty() {
+            // Everything this actor sent before is in `out` now (per-publisher order).
+            self.closed
+                .notify_with_custom_event_id(EventId::new(header.actor_id as usize))
+                .map_err(|e| TransportError::shm("acknowledge close", e))?;
+            return Ok(0);
+        }
+        let checked = if header.count as usize != records.len() {
+            Err(TransportError::CountMismatch {
+                header: header.count as usize,
+                payload: records.len(),
+            })
+        } else {
+            validate_batch(self.dims, header.actor_id, self.max_batch, records)
+        };
+        match checked {
+            Ok(()) => {
+                out.extend_from_slice(records);
+                self.stats.batches += 1;
+                self.stats.transitions += records.len() as u64;
+                Ok(records.len())
+            }
+            Err(err) => {
+                tracing::warn!(actor_id = header.actor_id, %err, "rejected a transition batch");
+                self.stats.rejected_batches += 1;
+                self.stats.last_rejection = Some(err.to_string());
+                Ok(0)
+            }
+        }
+    }
 }
+
+/// Rounds (one batch per actor each) one `recv` takes at most, so it returns while actors keep
+/// sending.
+const MAX_ROUNDS_PER_RECV: usize = 8;
 
 impl TransitionSource for ShmSource {
     fn recv(

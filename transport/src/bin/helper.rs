@@ -2,7 +2,7 @@
 //! and the benchmarks (several processes). Not a user tool: flags are `--key value` pairs.
 //!
 //! `psqd-transport-helper actor --kind shm --run R [--addr URL] --actor 0 --generation 1
-//!     --batches 100 (0 = until killed) --batch-size 64 [--pause-us 0] [--stamp]`
+//!     --batches 100 (0 = until killed) [--seconds 0] --batch-size 64 [--pause-us 0] [--stamp]`
 //! `psqd-transport-helper weights --kind shm --run R [--addr URL] --until-version 50`
 //!
 //! Prints one JSON line with what it did on stdout, and `ready` on stderr once connected.
@@ -103,25 +103,34 @@ fn actor(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
     let actor_id = flag("actor", 0)? as u32;
     let generation = flag("generation", 0)?;
     let batches = flag("batches", 0)?;
+    let seconds = flag("seconds", 0)?;
     let batch_size = flag("batch-size", 64)? as usize;
     let pause = Duration::from_micros(flag("pause-us", 0)?);
     let stamp = args.flags.contains_key("stamp");
     let mut sink = psqd_transport::open_sink(cfg, actor_id)?;
     eprintln!("ready");
+    let started = std::time::Instant::now();
     let mut batch = Vec::with_capacity(batch_size);
     let mut sent = 0u64;
-    while batches == 0 || sent < batches {
-        testing::fill_batch(
-            cfg.dims,
-            actor_id,
-            generation,
-            sent * batch_size as u64,
-            batch_size,
-            &mut batch,
-        );
+    while (batches == 0 || sent < batches)
+        && (seconds == 0 || started.elapsed() < Duration::from_secs(seconds))
+    {
         if stamp {
-            // Benchmarks: the send time rides in the first record, for batch latency.
+            // Benchmarks: one batch made once and resent (building records is the actor's
+            // cost, not the transport's); the send time rides in the first record.
+            if batch.is_empty() {
+                testing::fill_batch(cfg.dims, actor_id, generation, 0, batch_size, &mut batch);
+            }
             batch[0].episode_id = now_ns();
+        } else {
+            testing::fill_batch(
+                cfg.dims,
+                actor_id,
+                generation,
+                sent * batch_size as u64,
+                batch_size,
+                &mut batch,
+            );
         }
         sink.send(&batch)?;
         sent += 1;

@@ -1,0 +1,264 @@
+//! Transport benchmarks, shared memory and gRPC side by side in one run, one JSON line each:
+//!
+//! - `transitions`: N actor *processes* (the test helper) send 1024-transition batches to a
+//!   learner in this process, as fast as backpressure lets them (`saturated`) and paced at one
+//!   batch per millisecond per actor (`paced`); transitions/s and the batch latency from the
+//!   actor's `send` to the learner's `recv` (p50/p99; saturated latency includes queueing).
+//! - `weights`: snapshots of 300 KB and 3 MB published to 1 and 8 subscriber processes; latency
+//!   from `publish` to the payload being in the subscriber's hands.
+//!
+//! `cargo bench -p psqd-transport --bench transport [-- FILTER]` (FILTER matches the line's
+//! name, e.g. `weights` or `shm`).
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use psqd_core::EnvSpec;
+use psqd_transport::{TransportConfig, TransportKind, open_learner, testing};
+use serde_json::json;
+
+const HELPER: &str = env!("CARGO_BIN_EXE_psqd-transport-helper");
+const BATCH: usize = 1024;
+const SECONDS: u64 = 3;
+
+fn spec() -> EnvSpec {
+    EnvSpec {
+        name: "point-nav".into(),
+        obs_dim: 2,
+        action_dim: 2,
+        subtasks: vec!["obstacle".into(), "top_reach".into(), "side_reach".into()],
+        horizon: 101,
+    }
+}
+
+fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .split_whitespace()
+        .next()
+        .unwrap_or("?")
+        .to_string()
+}
+
+/// p50, p99 and max of latencies in nanoseconds, as microseconds.
+fn percentiles(mut ns: Vec<u64>) -> serde_json::Value {
+    if ns.is_empty() {
+        return json!(null);
+    }
+    ns.sort_unstable();
+    let at = |q: f64| ns[((ns.len() as f64 - 1.0) * q).round() as usize] as f64 / 1000.0;
+    json!({"p50": at(0.5), "p99": at(0.99), "max": at(1.0), "samples": ns.len()})
+}
+
+fn config(kind: TransportKind, name: &str) -> TransportConfig {
+    let run = format!("b{}-{name}", std::process::id());
+    let mut cfg = TransportConfig::new(&run, &spec(), kind).expect("bench config");
+    cfg.limits.max_batch = BATCH;
+    cfg.limits.max_actors = 8;
+    cfg.limits.max_weights_bytes = 4_000_000;
+    cfg
+}
+
+fn helper(cfg: &TransportConfig, mode: &str, extra: &[String]) -> Child {
+    Command::new(HELPER)
+        .args([mode, "--kind", &cfg.kind.to_string(), "--run", &cfg.run_id])
+        .args(["--addr", &cfg.grpc.learner_addr])
+        .args(["--max-actors", &cfg.limits.max_actors.to_string()])
+        .args(["--max-batch", &cfg.limits.max_batch.to_string()])
+        .args([
+            "--max-weights-bytes",
+            &cfg.limits.max_weights_bytes.to_string(),
+        ])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start the transport helper")
+}
+
+/// Waits for the helper's `ready` line, then drains the rest of its stderr in the background.
+fn wait_ready(child: &mut Child) {
+    let stderr = child.stderr.take().expect("piped stderr");
+    let mut lines = BufReader::new(stderr).lines();
+    for line in lines.by_ref() {
+        match line {
+            Ok(l) if l == "ready" => break,
+            Ok(l) => eprintln!("helper: {l}"),
+            Err(_) => break,
+        }
+    }
+    std::thread::spawn(move || {
+        for line in lines.map_while(Result::ok) {
+            eprintln!("helper: {line}");
+        }
+    });
+}
+
+fn transitions(kind: TransportKind, actors: u32, paced: bool) -> serde_json::Value {
+    let mode = if paced { "paced" } else { "saturated" };
+    let mut cfg = config(kind, &format!("t{actors}{mode}{kind}"));
+    let mut ports = open_learner(&cfg).expect("open learner");
+    if let Some(addr) = ports.grpc_addr {
+        cfg.grpc.learner_addr = format!("http://{addr}");
+    }
+    let pause = if paced { "1000" } else { "0" };
+    let mut children: Vec<Child> = (0..actors)
+        .map(|a| {
+            let extra: Vec<String> = [
+                "--actor",
+                &a.to_string(),
+                "--seconds",
+                &SECONDS.to_string(),
+                "--batch-size",
+                &BATCH.to_string(),
+                "--pause-us",
+                pause,
+                "--stamp",
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+            helper(&cfg, "actor", &extra)
+        })
+        .collect();
+    let mut out = Vec::with_capacity(64 * BATCH);
+    let mut latencies = Vec::new();
+    let (mut total, mut first, mut last) = (0u64, None, Instant::now());
+    let mut running = children.len();
+    while running > 0 {
+        out.clear();
+        let n = ports
+            .source
+            .recv(&mut out, Duration::from_millis(50))
+            .expect("receive");
+        if n > 0 {
+            let now = now_ns();
+            last = Instant::now();
+            first.get_or_insert(last);
+            total += n as u64;
+            // A batch's first record carries its send time (see the helper's `--stamp`).
+            latencies.extend(
+                out.iter()
+                    .filter(|t| testing::index_of(t) == 0)
+                    .map(|t| now.saturating_sub(t.episode_id)),
+            );
+        } else {
+            running = 0;
+            for c in &mut children {
+                if c.try_wait().ok().flatten().is_none() {
+                    running += 1;
+                }
+            }
+        }
+    }
+    for mut c in children {
+        let _ = c.wait();
+    }
+    let stats = ports.source.stats();
+    drop(ports);
+    if kind == TransportKind::Shm {
+        let _ = psqd_transport::shm::remove_run_domain(&cfg.run_id);
+    }
+    let seconds = first.map_or(0.0, |f| (last - f).as_secs_f64());
+    json!({
+        "bench": "transitions", "transport": kind.to_string(), "actors": actors, "mode": mode,
+        "batch": BATCH, "transitions": total, "seconds": seconds,
+        "transitions_per_s": if seconds > 0.0 { total as f64 / seconds } else { 0.0 },
+        "batch_latency_us": percentiles(latencies), "rejected": stats.rejected_batches,
+    })
+}
+
+fn weights(kind: TransportKind, bytes: usize, subscribers: usize) -> serde_json::Value {
+    let mut cfg = config(kind, &format!("w{bytes}x{subscribers}{kind}"));
+    let mut ports = open_learner(&cfg).expect("open learner");
+    if let Some(addr) = ports.grpc_addr {
+        cfg.grpc.learner_addr = format!("http://{addr}");
+    }
+    let versions = 40u64;
+    let interval = Duration::from_millis(if bytes > 1_000_000 { 60 } else { 20 });
+    let mut children: Vec<Child> = (0..subscribers)
+        .map(|_| {
+            helper(
+                &cfg,
+                "weights",
+                &["--until-version".to_string(), versions.to_string()],
+            )
+        })
+        .collect();
+    for c in &mut children {
+        wait_ready(c);
+    }
+    let mut payload = vec![0u8; bytes];
+    for (i, b) in payload.iter_mut().enumerate() {
+        *b = i as u8;
+    }
+    for version in 1..=versions {
+        payload[..8].copy_from_slice(&now_ns().to_le_bytes());
+        ports
+            .weights
+            .publish(version, 0, &payload)
+            .expect("publish weights");
+        std::thread::sleep(interval);
+    }
+    let mut latencies = Vec::new();
+    for c in children {
+        let output = c.wait_with_output().expect("subscriber output");
+        for line in String::from_utf8_lossy(&output.stdout).lines() {
+            if let Ok(v) = serde_json::from_str::<serde_json::Value>(line)
+                && let Some(ns) = v["latency_ns"].as_u64()
+            {
+                latencies.push(ns);
+            }
+        }
+    }
+    drop(ports);
+    if kind == TransportKind::Shm {
+        let _ = psqd_transport::shm::remove_run_domain(&cfg.run_id);
+    }
+    let received = latencies.len();
+    json!({
+        "bench": "weights", "transport": kind.to_string(), "bytes": bytes,
+        "subscribers": subscribers, "published": versions, "received": received,
+        "latency_us": percentiles(latencies),
+    })
+}
+
+fn main() {
+    let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with("--"));
+    let wanted = |name: &str| filter.as_deref().is_none_or(|f| name.contains(f));
+    let emit = |mut line: serde_json::Value| {
+        line["loadavg_1m"] = json!(loadavg());
+        println!("{line}");
+    };
+    emit(json!({
+        "bench": "machine",
+        "cpus": std::thread::available_parallelism().map_or(0, |n| n.get()),
+    }));
+    for actors in [1, 4] {
+        for paced in [false, true] {
+            for kind in [TransportKind::Shm, TransportKind::Grpc] {
+                let name = format!("transitions {kind} {actors}");
+                if wanted(&name) {
+                    emit(transitions(kind, actors, paced));
+                }
+            }
+        }
+    }
+    for bytes in [300_000, 3_000_000] {
+        for subscribers in [1, 8] {
+            for kind in [TransportKind::Shm, TransportKind::Grpc] {
+                let name = format!("weights {kind} {bytes} {subscribers}");
+                if wanted(&name) {
+                    emit(weights(kind, bytes, subscribers));
+                }
+            }
+        }
+    }
+}
