@@ -302,11 +302,7 @@ impl ArbiterPolicy {
             }
         }
         let levels = self.qs.len();
-        let cons: Vec<&[f32]> = self.q_values[..levels - 1]
-            .iter()
-            .map(Vec::as_slice)
-            .collect();
-        let m = priority_mask(&cons, &self.eps, &mut self.allowed);
+        let m = priority_mask(&self.q_values[..levels - 1], &self.eps, &mut self.allowed);
         masked_log_weights(&self.q_values[m], &self.allowed, &mut self.logw);
         let j = sample_log_categorical(&self.logw, rng);
         action.copy_from_slice(&self.candidates[j * da..(j + 1) * da]);

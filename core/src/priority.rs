@@ -37,10 +37,11 @@ pub fn logmeanexp(xs: &[f32]) -> f32 {
 /// result is that prefix's length `m`: the state's priority level is `m + 1` (1-based), and the
 /// arbiter uses `Q_{m+1}` masked by `allowed`. The best candidate of `Q_0` is always allowed, so
 /// `m ≥ 1` whenever there is a constraint.
-pub fn priority_mask(q_cons: &[&[f32]], eps: &[f32], allowed: &mut [bool]) -> usize {
+pub fn priority_mask<Q: AsRef<[f32]>>(q_cons: &[Q], eps: &[f32], allowed: &mut [bool]) -> usize {
     debug_assert_eq!(q_cons.len(), eps.len());
     allowed.fill(true);
     for (i, (q, &e)) in q_cons.iter().zip(eps).enumerate() {
+        let q = q.as_ref();
         debug_assert_eq!(q.len(), allowed.len());
         let best = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let threshold = best - e;

@@ -168,7 +168,7 @@ impl WeightsSnapshot {
             let raw = take(
                 body,
                 &mut at,
-                nh.params.checked_mul(4).unwrap_or(usize::MAX),
+                nh.params.saturating_mul(4),
             )?;
             let params = raw
                 .chunks_exact(4)

@@ -97,6 +97,7 @@ struct Scratch {
     d_out: Vec<f32>,
     grads_tmp: Vec<f32>,
     grads: Vec<f32>,
+    eps: Vec<f32>,
     phi_sq: f64,
 }
 
@@ -193,10 +194,10 @@ impl Shared<'_> {
             out.clear();
             out.extend_from_slice(c.q.forward(&scr.inputs, n, &mut scr.cache));
         }
-        let refs: Vec<&[f32]> = scr.q_cons.iter().map(Vec::as_slice).collect();
-        let eps: Vec<f32> = self.cons.iter().map(|c| c.eps).collect();
+        scr.eps.clear();
+        scr.eps.extend(self.cons.iter().map(|c| c.eps));
         scr.allowed.resize(n, true);
-        let level = priority_mask(&refs, &eps, &mut scr.allowed) as u32 + 1;
+        let level = priority_mask(&scr.q_cons, &scr.eps, &mut scr.allowed) as u32 + 1;
         scr.logw.resize(n, 0.0);
         masked_log_weights(&scr.q, &scr.allowed, &mut scr.logw);
         (logmeanexp(&scr.logw), level)
@@ -541,9 +542,11 @@ mod tests {
             let (dx, dy) = (a[0] - mu[0], a[1] - mu[1]);
             -0.5 * (syy * dx * dx - 2.0 * sxy * dx * dy + sxx * dy * dy) / det
         };
-        let mut cfg = LearnerConfig::default();
-        cfg.hidden = vec![64, 64];
-        cfg.q_lr = 3e-3;
+        let mut cfg = LearnerConfig {
+            hidden: vec![64, 64],
+            q_lr: 3e-3,
+            ..LearnerConfig::default()
+        };
         cfg.sampler.hidden = vec![64, 64];
         cfg.sampler.lr = 2e-3;
         cfg.sampler.svgd_particles = 32;

@@ -123,7 +123,7 @@ impl QNets {
         if tau > 0.0 {
             self.target.polyak_from(&self.q, tau);
         }
-        if hard_every > 0 && self.steps % hard_every == 0 {
+        if hard_every > 0 && self.steps.is_multiple_of(hard_every) {
             self.target.copy_from(&self.q);
         }
     }
@@ -175,6 +175,8 @@ pub struct GridUpdater {
     parts: Vec<Vec<f32>>,
     values: Vec<f32>,
     levels: Vec<u32>,
+    eps: Vec<f32>,
+    seeds: Vec<u64>,
     scratch: Vec<StateScratch>,
     x: Vec<f32>,
     y: Vec<f32>,
@@ -220,6 +222,8 @@ impl GridUpdater {
             parts: Vec::new(),
             values: Vec::new(),
             levels: Vec::new(),
+            eps: Vec::new(),
+            seeds: Vec::new(),
             scratch: vec![StateScratch::default(); cfg.threads_per_update],
             x: Vec::new(),
             y: Vec::new(),
@@ -249,31 +253,30 @@ impl GridUpdater {
         let (ds, bsz, kk) = (self.obs_dim, batch.size, self.grid.len());
         // 1. One jittered grid for the whole batch.
         self.grid.fill(rng, &mut self.candidates);
-        // 2. Per-action parts of the first layer, once per update.
+        // 2. Per-action parts of the first layer, once per update: [target, online, constraints…].
         let sampled = self.estimator == ValueEstimator::Sampled;
-        let nets_for_parts: Vec<&Mlp> = [&nets.target, &nets.q]
-            .into_iter()
-            .chain(cons.iter().map(|c| &*c.q))
-            .collect();
-        self.parts.resize(nets_for_parts.len(), Vec::new());
-        for (i, (net, part)) in nets_for_parts.iter().zip(&mut self.parts).enumerate() {
-            if i == 1 && !sampled {
-                continue;
-            }
+        self.parts.resize(2 + cons.len(), Vec::new());
+        for (i, part) in self.parts.iter_mut().enumerate() {
+            let net: &Mlp = match i {
+                0 => &nets.target,
+                1 if !sampled => continue,
+                1 => &nets.q,
+                _ => &cons[i - 2].q,
+            };
             part.resize(kk * net.first_width(), 0.0);
             net.action_part(&self.candidates, kk, part);
         }
         self.values.resize(bsz, 0.0);
         self.levels.resize(bsz, 1);
-        let eps: Vec<f32> = cons.iter().map(|c| c.eps).collect();
-        let cons_q: Vec<&Mlp> = cons.iter().map(|c| &*c.q).collect();
+        self.eps.clear();
+        self.eps.extend(cons.iter().map(|c| c.eps));
         let job = StateJob {
             ds,
             kk,
             target: &nets.target,
             online: &nets.q,
-            cons: &cons_q,
-            eps: &eps,
+            cons,
+            eps: &self.eps,
             parts: &self.parts,
             next_obs: &batch.next_obs,
             estimator: self.estimator,
@@ -294,7 +297,9 @@ impl GridUpdater {
             //    result depends on the seed and the thread count only.
             let threads = self.threads.min(bsz).max(1);
             let chunk = bsz.div_ceil(threads);
-            let seeds: Vec<u64> = (0..threads).map(|_| rng.next_u64()).collect();
+            self.seeds.clear();
+            self.seeds.extend((0..threads).map(|_| rng.next_u64()));
+            let seeds = &self.seeds;
             if threads == 1 {
                 job.run(
                     0,
@@ -367,7 +372,7 @@ struct StateJob<'a> {
     kk: usize,
     target: &'a Mlp,
     online: &'a Mlp,
-    cons: &'a [&'a Mlp],
+    cons: &'a [Constraint],
     eps: &'a [f32],
     parts: &'a [Vec<f32>],
     next_obs: &'a [f32],
@@ -417,19 +422,16 @@ impl StateJob<'_> {
                 &mut scr.cache,
             );
         }
-        for (i, net) in self.cons.iter().enumerate() {
-            let mut out = std::mem::take(&mut scr.q_cons[i]);
+        for (i, c) in self.cons.iter().enumerate() {
             eval(
-                net,
+                &c.q,
                 &self.parts[2 + i],
-                &mut out,
+                &mut scr.q_cons[i],
                 &mut scr.state_part,
                 &mut scr.cache,
             );
-            scr.q_cons[i] = out;
         }
-        let refs: Vec<&[f32]> = scr.q_cons.iter().map(Vec::as_slice).collect();
-        priority_mask(&refs, self.eps, &mut scr.allowed) as u32 + 1
+        priority_mask(&scr.q_cons, self.eps, &mut scr.allowed) as u32 + 1
     }
 
     /// Target Q of next state `b` at the grid rows `scr.idx`, plus `ln C`, into `scr.vals`.

@@ -420,8 +420,7 @@ impl Learner {
             for (l, q) in qs.iter_mut().enumerate() {
                 q.copy_from_slice(self.trainers[l].nets.q.forward(&inputs, m, &mut cache));
             }
-            let refs: Vec<&[f32]> = qs.iter().map(Vec::as_slice).collect();
-            priority_mask(&refs, &self.cfg.eps[..k - 1], &mut allowed);
+            priority_mask(&qs, &self.cfg.eps[..k - 1], &mut allowed);
             if allowed[0] {
                 keep.push(i);
             }

@@ -81,3 +81,157 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         )
     }
 }
+
+/// `c (m×n) = a (m×k) · w (k×n) + bias` (bias broadcast over rows).
+///
+/// For the narrow layers of the point-nav nets (n ≤ 64) sgemm spends more time packing its
+/// operands than multiplying (inner dimension 32), so those shapes use a register-blocked
+/// kernel that reads `a` and `w` in place: R rows × n columns of accumulators (2 rows measured fastest here), one broadcast of
+/// `a[r][i]` against row `i` of `w`. Wider layers go to sgemm.
+pub fn dense(m: usize, k: usize, n: usize, a: &[f32], w: &[f32], bias: &[f32], c: &mut [f32]) {
+    assert!(
+        a.len() >= m * k && w.len() >= k * n && bias.len() >= n && c.len() >= m * n,
+        "dense: buffer too short"
+    );
+    match n {
+        1 => dense_dispatch::<1>(m, k, a, w, bias, c),
+        8 => dense_dispatch::<8>(m, k, a, w, bias, c),
+        16 => dense_dispatch::<16>(m, k, a, w, bias, c),
+        32 => dense_dispatch::<32>(m, k, a, w, bias, c),
+        64 => dense_dispatch::<64>(m, k, a, w, bias, c),
+        _ => {
+            for row in c[..m * n].chunks_exact_mut(n) {
+                row.copy_from_slice(&bias[..n]);
+            }
+            gemm_nn(m, k, n, a, w, 1.0, c);
+        }
+    }
+}
+
+fn dense_dispatch<const N: usize>(
+    m: usize,
+    k: usize,
+    a: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    c: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { dense_avx2::<N>(m, k, a, w, bias, c) };
+            return;
+        }
+    }
+    dense_kernel::<N>(m, k, a, w, bias, c)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn dense_avx2<const N: usize>(
+    m: usize,
+    k: usize,
+    a: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    c: &mut [f32],
+) {
+    dense_kernel::<N>(m, k, a, w, bias, c)
+}
+
+#[inline(always)]
+fn dense_kernel<const N: usize>(
+    m: usize,
+    k: usize,
+    a: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    c: &mut [f32],
+) {
+    let bias: &[f32; N] = bias[..N].try_into().expect("bias has N entries");
+    if N == 1 {
+        // Dot products: 8 explicit partial sums so the loop vectorises without reassociation.
+        let w = &w[..k];
+        for (r, out) in c[..m].iter_mut().enumerate() {
+            let row = &a[r * k..(r + 1) * k];
+            let mut acc = [0.0f32; 8];
+            let mut chunks = row.chunks_exact(8).zip(w.chunks_exact(8));
+            for (x, y) in &mut chunks {
+                for j in 0..8 {
+                    acc[j] = x[j].mul_add(y[j], acc[j]);
+                }
+            }
+            let tail: f32 = row[k - k % 8..]
+                .iter()
+                .zip(&w[k - k % 8..])
+                .map(|(x, y)| x * y)
+                .sum();
+            *out = bias[0] + tail + acc.iter().sum::<f32>();
+        }
+        return;
+    }
+    const R: usize = 2;
+    let full = m - m % R;
+    let mut r = 0;
+    while r < full {
+        let mut acc = [*bias; R];
+        for i in 0..k {
+            let wi: &[f32; N] = w[i * N..(i + 1) * N].try_into().expect("row of w");
+            for (rr, acc_r) in acc.iter_mut().enumerate() {
+                let x = a[(r + rr) * k + i];
+                for o in 0..N {
+                    acc_r[o] = x.mul_add(wi[o], acc_r[o]);
+                }
+            }
+        }
+        for (rr, acc_r) in acc.iter().enumerate() {
+            c[(r + rr) * N..(r + rr + 1) * N].copy_from_slice(acc_r);
+        }
+        r += R;
+    }
+    for r in full..m {
+        let mut acc = *bias;
+        for i in 0..k {
+            let x = a[r * k + i];
+            for o in 0..N {
+                acc[o] = x.mul_add(w[i * N + o], acc[o]);
+            }
+        }
+        c[r * N..(r + 1) * N].copy_from_slice(&acc);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dense_kernels_match_sgemm_for_every_width() {
+        let mut rng = crate::Rng::new(2);
+        for n in [1usize, 3, 8, 16, 32, 64, 100] {
+            for (m, k) in [(1usize, 1usize), (7, 5), (13, 32), (400, 34), (9, 9)] {
+                let mut a = vec![0.0; m * k];
+                let mut w = vec![0.0; k * n];
+                let mut b = vec![0.0; n];
+                rng.fill_normal(&mut a);
+                rng.fill_normal(&mut w);
+                rng.fill_normal(&mut b);
+                let mut c = vec![0.0; m * n];
+                dense(m, k, n, &a, &w, &b, &mut c);
+                for r in 0..m {
+                    for o in 0..n {
+                        let want: f64 = b[o] as f64
+                            + (0..k)
+                                .map(|i| a[r * k + i] as f64 * w[i * n + o] as f64)
+                                .sum::<f64>();
+                        assert!(
+                            (c[r * n + o] as f64 - want).abs() < 1e-4 * (1.0 + want.abs()),
+                            "m {m} k {k} n {n}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

@@ -12,7 +12,7 @@
 //!   `[s‖a]` over K candidates shared by many states, `x·W₀ = s·W₀[s-rows] + a·W₀[a-rows]`, so the
 //!   per-action part is computed once per update and the per-state part once per state.
 
-use super::gemm::{gemm_nn, gemm_nt, gemm_tn};
+use super::gemm::{dense, gemm_nn, gemm_nt, gemm_tn};
 use super::tanh::tanh_inplace;
 use crate::Rng;
 use serde::{Deserialize, Serialize};
@@ -280,10 +280,7 @@ impl Mlp {
         let (w, b) = self.layer(0);
         let l0 = self.layers[0];
         let out = &mut cache.acts[0][..rows * l0.fan_out];
-        for row in out.chunks_exact_mut(l0.fan_out) {
-            row.copy_from_slice(b);
-        }
-        gemm_nn(rows, l0.fan_in, l0.fan_out, x, w, 1.0, out);
+        dense(rows, l0.fan_in, l0.fan_out, x, w, b, out);
         self.finish_forward(rows, cache)
     }
 
@@ -298,10 +295,7 @@ impl Mlp {
                 let (done, rest) = cache.acts.split_at_mut(l);
                 let input = &done[l - 1][..rows * ly.fan_in];
                 let out = &mut rest[0][..rows * ly.fan_out];
-                for row in out.chunks_exact_mut(ly.fan_out) {
-                    row.copy_from_slice(b);
-                }
-                gemm_nn(rows, ly.fan_in, ly.fan_out, input, w, 1.0, out);
+                dense(rows, ly.fan_in, ly.fan_out, input, w, b, out);
             }
             if l + 1 < n {
                 self.spec
