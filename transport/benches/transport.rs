@@ -1,9 +1,10 @@
 //! Transport benchmarks, shared memory and gRPC side by side in one run, one JSON line each:
 //!
-//! - `transitions`: N actor *processes* (the test helper) send 1024-transition batches to a
-//!   learner in this process, as fast as backpressure lets them (`saturated`) and paced at one
-//!   batch per millisecond per actor (`paced`); transitions/s and the batch latency from the
-//!   actor's `send` to the learner's `recv` (p50/p99; saturated latency includes queueing).
+//! - `transitions`: N actor *processes* (the test helper) send batches to a learner in this
+//!   process, as fast as backpressure lets them (`saturated`, 1024 per batch) and paced at one
+//!   batch per millisecond per actor (`paced`, 1024 and 64 per batch); transitions/s and the
+//!   batch latency from just before the actor's `send` to the learner's `recv` returning with
+//!   it (p50/p99; saturated latency is mostly queueing behind the other batches).
 //! - `weights`: snapshots of 300 KB and 3 MB published to 1 and 8 subscriber processes; latency
 //!   from `publish` to the payload being in the subscriber's hands.
 //!
@@ -101,9 +102,9 @@ fn wait_ready(child: &mut Child) {
     });
 }
 
-fn transitions(kind: TransportKind, actors: u32, paced: bool) -> serde_json::Value {
+fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> serde_json::Value {
     let mode = if paced { "paced" } else { "saturated" };
-    let mut cfg = config(kind, &format!("t{actors}{mode}{kind}"));
+    let mut cfg = config(kind, &format!("t{actors}{mode}{batch}{kind}"));
     let mut ports = open_learner(&cfg).expect("open learner");
     if let Some(addr) = ports.grpc_addr {
         cfg.grpc.learner_addr = format!("http://{addr}");
@@ -117,7 +118,7 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool) -> serde_json::Val
                 "--seconds",
                 &SECONDS.to_string(),
                 "--batch-size",
-                &BATCH.to_string(),
+                &batch.to_string(),
                 "--pause-us",
                 pause,
                 "--stamp",
@@ -169,7 +170,7 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool) -> serde_json::Val
     let seconds = first.map_or(0.0, |f| (last - f).as_secs_f64());
     json!({
         "bench": "transitions", "transport": kind.to_string(), "actors": actors, "mode": mode,
-        "batch": BATCH, "transitions": total, "seconds": seconds,
+        "batch": batch, "transitions": total, "seconds": seconds,
         "transitions_per_s": if seconds > 0.0 { total as f64 / seconds } else { 0.0 },
         "batch_latency_us": percentiles(latencies), "rejected": stats.rejected_batches,
     })
@@ -241,12 +242,14 @@ fn main() {
         "bench": "machine",
         "cpus": std::thread::available_parallelism().map_or(0, |n| n.get()),
     }));
+    // Saturated: throughput (latency there is queueing). Paced: latency of a lone batch.
+    let runs = [(false, BATCH), (true, BATCH), (true, 64)];
     for actors in [1, 4] {
-        for paced in [false, true] {
+        for (paced, batch) in runs {
             for kind in [TransportKind::Shm, TransportKind::Grpc] {
                 let name = format!("transitions {kind} {actors}");
                 if wanted(&name) {
-                    emit(transitions(kind, actors, paced));
+                    emit(transitions(kind, actors, paced, batch));
                 }
             }
         }

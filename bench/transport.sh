@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Transport benchmarks (issue 4): shared memory vs gRPC side by side, one JSON line per
+# measurement, then the same as a Markdown table for BENCHMARKS.md.
+#
+#   bench/transport.sh [FILTER]        e.g. `bench/transport.sh weights`
+#
+# Writes bench/transport-results.jsonl. Set CARGO_TARGET_DIR as you build; run it on a quiet
+# machine (the JSON lines carry the 1-minute load average so noisy runs are recognisable).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=bench/transport-results.jsonl
+cargo bench -p psqd-transport --bench transport -- "${1:-}" | tee "$out"
+python3 - "$out" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
+lat = lambda d: "—" if not d else f"{d['p50']:.0f} / {d['p99']:.0f}"
+print("\n| transitions | actors | mode | batch | transitions/s | batch latency p50 / p99 (µs) | load |")
+print("|---|---|---|---|---|---|---|")
+for d in rows:
+    if d["bench"] == "transitions":
+        print(f"| {d['transport']} | {d['actors']} | {d['mode']} | {d['batch']} | "
+              f"{d['transitions_per_s'] / 1e6:.2f} M | {lat(d['batch_latency_us'])} | {d['loadavg_1m']} |")
+print("\n| weights | bytes | subscribers | received | latency p50 / p99 (µs) | load |")
+print("|---|---|---|---|---|---|")
+for d in rows:
+    if d["bench"] == "weights":
+        print(f"| {d['transport']} | {d['bytes']:,} | {d['subscribers']} | "
+              f"{d['received']}/{d['published'] * d['subscribers']} | {lat(d['latency_us'])} | {d['loadavg_1m']} |")
+PY
