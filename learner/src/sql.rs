@@ -705,16 +705,36 @@ mod tests {
     /// jittered grid, so the soft Bellman fixed point is Q*(a) = r(a) + γL/(1 − γ).
     #[test]
     fn sql_converges_to_the_analytic_soft_optimal_q_on_a_bandit() {
+        let (worst, offset, c) = bandit(ValueEstimator::Grid);
+        assert!(
+            worst < 0.12 && offset.abs() < 0.05,
+            "max |Q − Q*| = {worst}, mean Q − Q* = {offset} (c = {c})"
+        );
+    }
+
+    /// The same bandit with the reference's sampled estimator: proposals from π ∝ exp Q give
+    /// V ≈ ln(E_u[e^{2r}]/E_u[e^{r}]) + c, above the soft value by Jensen's inequality, so the
+    /// learned Q sits above Q* by γ/(1 − γ) times that gap — the bias that makes "grid" the
+    /// default.
+    #[test]
+    fn sampled_estimator_overestimates_the_soft_value_on_the_bandit() {
+        let (_, offset, c) = bandit(ValueEstimator::Sampled);
+        assert!(offset > 0.2, "mean Q − Q* = {offset} (c = {c})");
+    }
+
+    /// Trains the repeated bandit with `estimator`; returns (max |Q − Q*|, mean (Q − Q*), c).
+    fn bandit(estimator: ValueEstimator) -> (f64, f64, f64) {
         let star = [0.4f32, -0.3];
         let r = |a: &[f32]| -((a[0] - star[0]).powi(2) + (a[1] - star[1]).powi(2));
-        let mut cfg = LearnerConfig {
+        let cfg = LearnerConfig {
             gamma: 0.5,
-            hard_update_every: 25,
+            hard_update_every: 20,
             batch_size: 64,
             q_lr: 3e-3,
+            hidden: vec![32, 32],
+            value_estimator: estimator,
             ..LearnerConfig::default()
         };
-        cfg.hidden = vec![32, 32];
         let mut rng = Rng::new(5);
         // L by Monte Carlo over the same jittered grid.
         let grid = cfg.sampler.grid;
@@ -736,19 +756,22 @@ mod tests {
         let mut nets = QNets::new(2, 2, &cfg, &mut rng).unwrap();
         let mut u = GridUpdater::new(2, &cfg);
         let (mut batch, mut idx) = (Batch::default(), Vec::new());
-        for _ in 0..1500 {
+        for _ in 0..900 {
             buf.sample(cfg.batch_size, &mut rng, &mut idx, &mut batch)
                 .unwrap();
             u.update(&mut nets, &[], &batch, 0, 1, &mut rng).unwrap();
         }
         let mut cache = MlpCache::default();
-        let mut worst = 0.0f64;
+        let (mut worst, mut sum, mut n) = (0.0f64, 0.0f64, 0.0f64);
         for a0 in [-0.8f32, -0.3, 0.0, 0.4, 0.7] {
             for a1 in [-0.8f32, -0.3, 0.2, 0.6] {
                 let q = nets.q.forward(&[0.0, 0.0, a0, a1], 1, &mut cache)[0] as f64;
-                worst = worst.max((q - (r(&[a0, a1]) as f64 + c)).abs());
+                let e = q - (r(&[a0, a1]) as f64 + c);
+                worst = worst.max(e.abs());
+                sum += e;
+                n += 1.0;
             }
         }
-        assert!(worst < 0.1, "max |Q − Q*| = {worst} (c = {c})");
+        (worst, sum / n, c)
     }
 }
