@@ -24,7 +24,10 @@ pub enum ConfigError {
 }
 
 fn invalid(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
-    ConfigError::Invalid { key: key.into(), message: message.into() }
+    ConfigError::Invalid {
+        key: key.into(),
+        message: message.into(),
+    }
 }
 
 /// One subtask of the task, in priority order (the first is the most important).
@@ -78,7 +81,10 @@ pub struct EvalConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self { random_starts: 20, seed: 12345 }
+        Self {
+            random_starts: 20,
+            seed: 12345,
+        }
     }
 }
 
@@ -94,7 +100,10 @@ pub struct ActorConfig {
 
 impl Default for ActorConfig {
     fn default() -> Self {
-        Self { batch_size: 32, heartbeat_ms: 200 }
+        Self {
+            batch_size: 32,
+            heartbeat_ms: 200,
+        }
     }
 }
 
@@ -114,7 +123,12 @@ pub struct SupervisionConfig {
 
 impl Default for SupervisionConfig {
     fn default() -> Self {
-        Self { max_restarts: 5, backoff_ms: 250, heartbeat_timeout_ms: 10_000, checkpoint_every_s: 30 }
+        Self {
+            max_restarts: 5,
+            backoff_ms: 250,
+            heartbeat_timeout_ms: 10_000,
+            checkpoint_every_s: 30,
+        }
     }
 }
 
@@ -159,9 +173,18 @@ impl Default for RunConfigFile {
             listen: "127.0.0.1:50051".into(),
             learner_listen: "127.0.0.1:0".into(),
             subtasks: vec![
-                SubtaskConfig { name: "obstacle".into(), epsilon: Some(1.0) },
-                SubtaskConfig { name: "top_reach".into(), epsilon: Some(1.0) },
-                SubtaskConfig { name: "side_reach".into(), epsilon: None },
+                SubtaskConfig {
+                    name: "obstacle".into(),
+                    epsilon: Some(1.0),
+                },
+                SubtaskConfig {
+                    name: "top_reach".into(),
+                    epsilon: Some(1.0),
+                },
+                SubtaskConfig {
+                    name: "side_reach".into(),
+                    epsilon: None,
+                },
             ],
             budgets: BudgetConfig::default(),
             eval: EvalConfig::default(),
@@ -188,15 +211,20 @@ pub struct RunConfig {
 impl RunConfig {
     /// Parses TOML text, applies `--set` overrides, validates.
     pub fn from_toml(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
-        let mut value: toml::Table = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        let mut value: toml::Table =
+            toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
         for o in overrides {
             apply_override(&mut value, o)?;
         }
         if value.get("learner").and_then(|l| l.get("eps")).is_some() {
-            return Err(invalid("learner.eps", "set each constraint's slack as subtasks[].epsilon instead"));
+            return Err(invalid(
+                "learner.eps",
+                "set each constraint's slack as subtasks[].epsilon instead",
+            ));
         }
-        let file: RunConfigFile =
-            toml::Value::Table(value).try_into().map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
+        let file: RunConfigFile = toml::Value::Table(value)
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
         Self::validate(file)
     }
 
@@ -219,13 +247,25 @@ impl RunConfig {
     pub fn validate(mut file: RunConfigFile) -> Result<Self, ConfigError> {
         let env = env_spec(&file.env).map_err(|e| invalid("env", e.to_string()))?;
         if file.subtasks.len() < 2 {
-            return Err(invalid("subtasks", format!("need at least 2 subtasks in priority order, got {}", file.subtasks.len())));
+            return Err(invalid(
+                "subtasks",
+                format!(
+                    "need at least 2 subtasks in priority order, got {}",
+                    file.subtasks.len()
+                ),
+            ));
         }
         let mut reward_index = Vec::new();
         for (i, s) in file.subtasks.iter().enumerate() {
             let key = format!("subtasks[{i}].name");
             let idx = env.subtask_index(&s.name).ok_or_else(|| {
-                invalid(&key, format!("{:?} is not a subtask of {} (it has {:?})", s.name, env.name, env.subtasks))
+                invalid(
+                    &key,
+                    format!(
+                        "{:?} is not a subtask of {} (it has {:?})",
+                        s.name, env.name, env.subtasks
+                    ),
+                )
             })?;
             if reward_index.contains(&idx) {
                 return Err(invalid(key, format!("{:?} is listed twice", s.name)));
@@ -233,49 +273,97 @@ impl RunConfig {
             reward_index.push(idx);
             let last = i + 1 == file.subtasks.len();
             match (s.epsilon, last) {
-                (None, false) => return Err(invalid(format!("subtasks[{i}].epsilon"), "required for every subtask but the last")),
-                (Some(_), true) => return Err(invalid(format!("subtasks[{i}].epsilon"), "the last subtask is not a constraint; remove its epsilon")),
+                (None, false) => {
+                    return Err(invalid(
+                        format!("subtasks[{i}].epsilon"),
+                        "required for every subtask but the last",
+                    ));
+                }
+                (Some(_), true) => {
+                    return Err(invalid(
+                        format!("subtasks[{i}].epsilon"),
+                        "the last subtask is not a constraint; remove its epsilon",
+                    ));
+                }
                 (Some(e), false) if !(e.is_finite() && e >= 0.0) => {
-                    return Err(invalid(format!("subtasks[{i}].epsilon"), format!("{e} must be finite and ≥ 0")));
+                    return Err(invalid(
+                        format!("subtasks[{i}].epsilon"),
+                        format!("{e} must be finite and ≥ 0"),
+                    ));
                 }
                 _ => {}
             }
         }
         file.learner.eps = file.subtasks.iter().filter_map(|s| s.epsilon).collect();
-        let spec = EnvSpec { subtasks: file.subtasks.iter().map(|s| s.name.clone()).collect(), ..env };
-        file.learner.validate_for(&spec).map_err(|e| invalid("learner", e.to_string()))?;
+        let spec = EnvSpec {
+            subtasks: file.subtasks.iter().map(|s| s.name.clone()).collect(),
+            ..env
+        };
+        file.learner
+            .validate_for(&spec)
+            .map_err(|e| invalid("learner", e.to_string()))?;
         let transport: TransportKind = file.transport.parse().map_err(|_| {
-            invalid("transport", format!("{:?} is neither \"shm\" nor \"grpc\"", file.transport))
+            invalid(
+                "transport",
+                format!("{:?} is neither \"shm\" nor \"grpc\"", file.transport),
+            )
         })?;
-        let listen: SocketAddr =
-            file.listen.parse().map_err(|e| invalid("listen", format!("{:?}: {e}", file.listen)))?;
+        let listen: SocketAddr = file
+            .listen
+            .parse()
+            .map_err(|e| invalid("listen", format!("{:?}: {e}", file.listen)))?;
         let learner_listen: SocketAddr = file
             .learner_listen
             .parse()
             .map_err(|e| invalid("learner_listen", format!("{:?}: {e}", file.learner_listen)))?;
         if !(1..=16).contains(&file.actors) {
-            return Err(invalid("actors", format!("{} is not in 1..=16", file.actors)));
+            return Err(invalid(
+                "actors",
+                format!("{} is not in 1..=16", file.actors),
+            ));
         }
         let b = &file.budgets;
         if b.pretrain_env_steps == 0 {
             return Err(invalid("budgets.pretrain_env_steps", "must be > 0"));
         }
         if !b.adapt_offline && b.adapt_env_steps == 0 {
-            return Err(invalid("budgets.adapt_env_steps", "must be > 0 for online adaptation"));
+            return Err(invalid(
+                "budgets.adapt_env_steps",
+                "must be > 0 for online adaptation",
+            ));
         }
         if b.adapt_offline && b.adapt_gradient_steps == 0 {
-            return Err(invalid("budgets.adapt_gradient_steps", "must be > 0 for offline adaptation"));
+            return Err(invalid(
+                "budgets.adapt_gradient_steps",
+                "must be > 0 for offline adaptation",
+            ));
         }
         if !(1..=1024).contains(&file.actor.batch_size) {
-            return Err(invalid("actor.batch_size", format!("{} is not in 1..=1024", file.actor.batch_size)));
+            return Err(invalid(
+                "actor.batch_size",
+                format!("{} is not in 1..=1024", file.actor.batch_size),
+            ));
         }
         if !(10..=10_000).contains(&file.actor.heartbeat_ms) {
-            return Err(invalid("actor.heartbeat_ms", format!("{} is not in 10..=10000", file.actor.heartbeat_ms)));
+            return Err(invalid(
+                "actor.heartbeat_ms",
+                format!("{} is not in 10..=10000", file.actor.heartbeat_ms),
+            ));
         }
         if file.supervision.heartbeat_timeout_ms < 4 * file.actor.heartbeat_ms {
-            return Err(invalid("supervision.heartbeat_timeout_ms", "must be at least 4 × actor.heartbeat_ms"));
+            return Err(invalid(
+                "supervision.heartbeat_timeout_ms",
+                "must be at least 4 × actor.heartbeat_ms",
+            ));
         }
-        Ok(Self { file, spec, reward_index, transport, listen, learner_listen })
+        Ok(Self {
+            file,
+            spec,
+            reward_index,
+            transport,
+            listen,
+            learner_listen,
+        })
     }
 
     /// Number of subtasks `n`.
@@ -287,7 +375,9 @@ impl RunConfig {
 /// Sets `a.b.c = value` in a TOML table; the value is parsed as TOML (numbers, booleans,
 /// arrays, quoted strings) and taken as a bare string otherwise.
 fn apply_override(table: &mut toml::Table, spec: &str) -> Result<(), ConfigError> {
-    let (key, raw) = spec.split_once('=').ok_or_else(|| ConfigError::BadOverride(spec.to_owned()))?;
+    let (key, raw) = spec
+        .split_once('=')
+        .ok_or_else(|| ConfigError::BadOverride(spec.to_owned()))?;
     let key = key.trim();
     if key.is_empty() || key.split('.').any(str::is_empty) {
         return Err(ConfigError::BadOverride(spec.to_owned()));
@@ -327,8 +417,13 @@ mod tests {
 
     #[test]
     fn deploy_examples_parse_and_point_nav_equals_the_default() {
-        let point_nav = RunConfig::from_toml(include_str!("../../deploy/point-nav.toml"), &[]).unwrap();
-        assert_eq!(point_nav, RunConfig::default_with(&[]).unwrap(), "deploy/point-nav.toml drifted from Default");
+        let point_nav =
+            RunConfig::from_toml(include_str!("../../deploy/point-nav.toml"), &[]).unwrap();
+        assert_eq!(
+            point_nav,
+            RunConfig::default_with(&[]).unwrap(),
+            "deploy/point-nav.toml drifted from Default"
+        );
         let arm = RunConfig::from_toml(include_str!("../../deploy/planar-arm.toml"), &[]).unwrap();
         assert_eq!(arm.spec.subtasks, ["avoid", "reach"]);
         assert_eq!(arm.spec.action_dim, 3);
@@ -369,7 +464,10 @@ mod tests {
         assert_eq!(c.file.budgets.pretrain_env_steps, 777);
         assert_eq!(c.transport, TransportKind::Grpc);
         assert_eq!(c.file.learner.sampler.grid.side, 12);
-        assert!(matches!(RunConfig::default_with(&["nokey".into()]), Err(ConfigError::BadOverride(_))));
+        assert!(matches!(
+            RunConfig::default_with(&["nokey".into()]),
+            Err(ConfigError::BadOverride(_))
+        ));
     }
 
     /// Every bad config names the offending key.
@@ -384,14 +482,25 @@ mod tests {
             ("transport = \"udp\"", "transport"),
             ("listen = \"localhost\"", "listen"),
             ("[learner]\ngamma = 1.5", "gamma"),
-            ("[[subtasks]]\nname = \"obstacle\"\nepsilon = 1.0\n[[subtasks]]\nname = \"fly\"", "subtasks[1].name"),
-            ("[[subtasks]]\nname = \"obstacle\"\n[[subtasks]]\nname = \"top_reach\"", "subtasks[0].epsilon"),
+            (
+                "[[subtasks]]\nname = \"obstacle\"\nepsilon = 1.0\n[[subtasks]]\nname = \"fly\"",
+                "subtasks[1].name",
+            ),
+            (
+                "[[subtasks]]\nname = \"obstacle\"\n[[subtasks]]\nname = \"top_reach\"",
+                "subtasks[0].epsilon",
+            ),
         ];
         for (text, key) in cases {
             let err = RunConfig::from_toml(text, &[]).unwrap_err().to_string();
             assert!(err.contains(key), "{text:?} → {err}");
         }
-        let err = RunConfig::from_toml("[learner]\neps = [1.0]", &[]).unwrap_err().to_string();
-        assert!(err.contains("learner.eps") && err.contains("subtasks[].epsilon"), "{err}");
+        let err = RunConfig::from_toml("[learner]\neps = [1.0]", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("learner.eps") && err.contains("subtasks[].epsilon"),
+            "{err}"
+        );
     }
 }

@@ -1,5 +1,13 @@
 //! The psqd coordinator: drives a run through its phases (pure logic in [`phase`]), supervises
-//! the learner and actor processes, evaluates, and serves the status API.
+//! the learner and actor processes ([`supervisor`]), evaluates ([`eval`]), and serves the status
+//! API ([`service`] over the shared [`hub`]). [`up`] puts it together.
 
 pub mod config;
+pub mod eval;
+pub mod hub;
 pub mod phase;
+pub mod report;
+pub mod service;
+pub mod status;
+pub mod supervisor;
+pub mod up;

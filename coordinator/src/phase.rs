@@ -43,7 +43,10 @@ impl Phase {
 
     /// Whether the coordinator evaluates in this phase.
     pub fn is_eval(self) -> bool {
-        matches!(self, Phase::ZeroShotEval | Phase::Eval(_) | Phase::FinalEval)
+        matches!(
+            self,
+            Phase::ZeroShotEval | Phase::Eval(_) | Phase::FinalEval
+        )
     }
 
     /// The priority level whose arbiter acts in this phase (1 = pre-training's own policies).
@@ -63,14 +66,20 @@ impl Phase {
     /// Parses [`name`](Self::name).
     pub fn parse(s: &str) -> Option<Phase> {
         let level = |prefix: &str| {
-            s.strip_prefix(prefix)?.strip_suffix(']')?.parse::<usize>().ok().filter(|&k| k >= 2)
+            s.strip_prefix(prefix)?
+                .strip_suffix(']')?
+                .parse::<usize>()
+                .ok()
+                .filter(|&k| k >= 2)
         };
         match s {
             "pretrain" => Some(Phase::Pretrain),
             "zero_shot_eval" => Some(Phase::ZeroShotEval),
             "final_eval" => Some(Phase::FinalEval),
             "done" => Some(Phase::Done),
-            _ => level("adapt[").map(Phase::Adapt).or_else(|| level("eval[").map(Phase::Eval)),
+            _ => level("adapt[")
+                .map(Phase::Adapt)
+                .or_else(|| level("eval[").map(Phase::Eval)),
         }
     }
 }
@@ -110,12 +119,18 @@ pub struct RunState {
 
 impl RunState {
     pub fn start() -> Self {
-        Self { phase: Phase::Pretrain, awaiting_checkpoint: false }
+        Self {
+            phase: Phase::Pretrain,
+            awaiting_checkpoint: false,
+        }
     }
 
     /// Where a resumed run continues after the checkpoint that ended `phase` was written.
     pub fn resume_after(phase: Phase, n: usize) -> Self {
-        Self { phase: successor(phase, n), awaiting_checkpoint: false }
+        Self {
+            phase: successor(phase, n),
+            awaiting_checkpoint: false,
+        }
     }
 }
 
@@ -171,7 +186,13 @@ pub fn next(state: RunState, event: &Event, budgets: &PhaseBudgets) -> (RunState
                 _ => env_steps >= budgets.adapt_steps,
             };
             if spent {
-                (RunState { awaiting_checkpoint: true, ..state }, Decision::Checkpoint(state.phase))
+                (
+                    RunState {
+                        awaiting_checkpoint: true,
+                        ..state
+                    },
+                    Decision::Checkpoint(state.phase),
+                )
             } else {
                 stay
             }
@@ -181,15 +202,31 @@ pub fn next(state: RunState, event: &Event, budgets: &PhaseBudgets) -> (RunState
                 return stay;
             }
             let to = successor(phase, n);
-            (RunState { phase: to, awaiting_checkpoint: false }, Decision::Enter(to))
+            (
+                RunState {
+                    phase: to,
+                    awaiting_checkpoint: false,
+                },
+                Decision::Enter(to),
+            )
         }
         Event::EvalFinished { phase } => {
             if !state.phase.is_eval() || phase != state.phase {
                 return stay;
             }
             let to = successor(phase, n);
-            let decision = if to == Phase::Done { Decision::Finish } else { Decision::Enter(to) };
-            (RunState { phase: to, awaiting_checkpoint: false }, decision)
+            let decision = if to == Phase::Done {
+                Decision::Finish
+            } else {
+                Decision::Enter(to)
+            };
+            (
+                RunState {
+                    phase: to,
+                    awaiting_checkpoint: false,
+                },
+                decision,
+            )
         }
     }
 }
@@ -200,7 +237,12 @@ mod tests {
     use proptest::prelude::*;
 
     fn budgets(n: usize) -> PhaseBudgets {
-        PhaseBudgets { subtasks: n, pretrain_env_steps: 100, adapt_steps: 50, adapt_offline: false }
+        PhaseBudgets {
+            subtasks: n,
+            pretrain_env_steps: 100,
+            adapt_steps: 50,
+            adapt_offline: false,
+        }
     }
 
     /// Drives a run to the end with the events a healthy run produces; returns the phases.
@@ -213,7 +255,10 @@ mod tests {
                 if s.awaiting_checkpoint {
                     Event::CheckpointWritten { phase: s.phase }
                 } else {
-                    Event::Progress { env_steps: 1000, updates: 1000 }
+                    Event::Progress {
+                        env_steps: 1000,
+                        updates: 1000,
+                    }
                 }
             } else {
                 Event::EvalFinished { phase: s.phase }
@@ -235,26 +280,79 @@ mod tests {
         let names: Vec<String> = happy_path(3).into_iter().map(Phase::name).collect();
         assert_eq!(
             names,
-            ["pretrain", "zero_shot_eval", "adapt[2]", "eval[2]", "adapt[3]", "final_eval", "done"]
+            [
+                "pretrain",
+                "zero_shot_eval",
+                "adapt[2]",
+                "eval[2]",
+                "adapt[3]",
+                "final_eval",
+                "done"
+            ]
         );
         let names: Vec<String> = happy_path(2).into_iter().map(Phase::name).collect();
-        assert_eq!(names, ["pretrain", "zero_shot_eval", "adapt[2]", "final_eval", "done"]);
+        assert_eq!(
+            names,
+            [
+                "pretrain",
+                "zero_shot_eval",
+                "adapt[2]",
+                "final_eval",
+                "done"
+            ]
+        );
     }
 
     #[test]
     fn budgets_end_phases_by_env_steps_or_gradient_steps() {
         let mut b = budgets(3);
         let s = RunState::start();
-        let (s1, d) = next(s, &Event::Progress { env_steps: 99, updates: 10_000 }, &b);
+        let (s1, d) = next(
+            s,
+            &Event::Progress {
+                env_steps: 99,
+                updates: 10_000,
+            },
+            &b,
+        );
         assert_eq!((s1, d), (s, Decision::Continue));
-        let (s1, d) = next(s, &Event::Progress { env_steps: 100, updates: 0 }, &b);
+        let (s1, d) = next(
+            s,
+            &Event::Progress {
+                env_steps: 100,
+                updates: 0,
+            },
+            &b,
+        );
         assert_eq!(d, Decision::Checkpoint(Phase::Pretrain));
         assert!(s1.awaiting_checkpoint);
         b.adapt_offline = true;
-        let adapt = RunState { phase: Phase::Adapt(2), awaiting_checkpoint: false };
-        assert_eq!(next(adapt, &Event::Progress { env_steps: 1_000, updates: 49 }, &b).1, Decision::Continue);
+        let adapt = RunState {
+            phase: Phase::Adapt(2),
+            awaiting_checkpoint: false,
+        };
         assert_eq!(
-            next(adapt, &Event::Progress { env_steps: 0, updates: 50 }, &b).1,
+            next(
+                adapt,
+                &Event::Progress {
+                    env_steps: 1_000,
+                    updates: 49
+                },
+                &b
+            )
+            .1,
+            Decision::Continue
+        );
+        assert_eq!(
+            next(
+                adapt,
+                &Event::Progress {
+                    env_steps: 0,
+                    updates: 50
+                },
+                &b
+            )
+            .1,
             Decision::Checkpoint(Phase::Adapt(2))
         );
     }
@@ -270,9 +368,18 @@ mod tests {
 
     #[test]
     fn resume_lands_after_the_checkpointed_phase() {
-        assert_eq!(RunState::resume_after(Phase::Pretrain, 3).phase, Phase::ZeroShotEval);
-        assert_eq!(RunState::resume_after(Phase::Adapt(2), 3).phase, Phase::Eval(2));
-        assert_eq!(RunState::resume_after(Phase::Adapt(3), 3).phase, Phase::FinalEval);
+        assert_eq!(
+            RunState::resume_after(Phase::Pretrain, 3).phase,
+            Phase::ZeroShotEval
+        );
+        assert_eq!(
+            RunState::resume_after(Phase::Adapt(2), 3).phase,
+            Phase::Eval(2)
+        );
+        assert_eq!(
+            RunState::resume_after(Phase::Adapt(3), 3).phase,
+            Phase::FinalEval
+        );
     }
 
     fn arb_event() -> impl Strategy<Value = Event> {
@@ -284,8 +391,13 @@ mod tests {
             Just(Phase::FinalEval),
         ];
         prop_oneof![
-            (0u64..300, 0u64..300).prop_map(|(e, u)| Event::Progress { env_steps: e, updates: u }),
-            phase.clone().prop_map(|p| Event::CheckpointWritten { phase: p }),
+            (0u64..300, 0u64..300).prop_map(|(e, u)| Event::Progress {
+                env_steps: e,
+                updates: u
+            }),
+            phase
+                .clone()
+                .prop_map(|p| Event::CheckpointWritten { phase: p }),
             phase.prop_map(|p| Event::EvalFinished { phase: p }),
         ]
     }

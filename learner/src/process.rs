@@ -349,7 +349,7 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         }
         // Spend the budget in slices, so control and publishing stay responsive.
         if training && pending > 0 && s.replay.len() >= s.cfg.batch_size {
-            let steps = pending.min(256);
+            let steps = pending.min(64);
             let t0 = Instant::now();
             for r in s.learner.train(s.replay, steps) {
                 let r = r?;

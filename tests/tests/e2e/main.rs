@@ -1,3 +1,5 @@
 //! psqd end-to-end tests: one binary, one module per scenario.
 
+mod coordinator_up;
+mod harness;
 mod obstacle_pretrain;

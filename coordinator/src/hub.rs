@@ -1,0 +1,502 @@
+//! The coordinator's shared view of the run: what the phase machine decided, what actors and
+//! the learner last reported, and the controls each of them gets back. The gRPC handlers and
+//! the phase loop both go through it; everything here is plain data behind one mutex, with no
+//! I/O, so it is tested without processes.
+
+use crate::config::RunConfig;
+use crate::phase::{Phase, RunState};
+use psqd_proto::v1 as pb;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// One actor as the coordinator knows it.
+#[derive(Debug, Clone)]
+pub struct ActorEntry {
+    pub pid: u32,
+    pub host: String,
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub weights_version: u64,
+    pub restarts: u32,
+    pub last_seen: Instant,
+    /// Env steps of this actor process before its latest restart (its counter starts at 0 again).
+    pub steps_before_restart: u64,
+}
+
+/// The learner as the coordinator knows it.
+#[derive(Debug, Clone)]
+pub struct LearnerEntry {
+    pub pid: u32,
+    pub listen_addr: String,
+    pub last_seen: Instant,
+    pub report: pb::LearnerReport,
+}
+
+/// Everything that changes during a run.
+#[derive(Debug)]
+pub struct HubState {
+    pub run: RunState,
+    pub actors: BTreeMap<u32, ActorEntry>,
+    pub learner: Option<LearnerEntry>,
+    /// Checkpoint a (re)started learner resumes from.
+    pub resume_checkpoint: Option<String>,
+    pub last_checkpoint: Option<pb::CheckpointInfo>,
+    /// Mean return per subtask in the latest evaluation.
+    pub eval_returns: Vec<Option<f64>>,
+    /// Children are told to stop (the run is over or drained).
+    pub stop: bool,
+    /// A user asked to stop (StopRun, Ctrl-C): checkpoint, then stop.
+    pub stop_requested: bool,
+    /// Checkpoint to write now under this tag, outside the phase machine (an interrupted run).
+    pub checkpoint_tag: Option<String>,
+    /// Highest weights version seen, so a restarted learner continues above it.
+    pub max_weights_version: u64,
+    env_rate: Rate,
+}
+
+/// Env steps per second from cumulative counts.
+#[derive(Debug, Default)]
+struct Rate {
+    samples: std::collections::VecDeque<(Instant, u64)>,
+}
+
+impl Rate {
+    fn push(&mut self, total: u64) {
+        let now = Instant::now();
+        self.samples.push_back((now, total));
+        while self
+            .samples
+            .front()
+            .is_some_and(|(t, _)| now.duration_since(*t) > Duration::from_secs(5))
+        {
+            self.samples.pop_front();
+        }
+    }
+
+    fn per_sec(&self) -> f64 {
+        match (self.samples.front(), self.samples.back()) {
+            (Some((t0, a)), Some((t1, b))) if t1 > t0 && b >= a => {
+                (b - a) as f64 / t1.duration_since(*t0).as_secs_f64()
+            }
+            _ => 0.0,
+        }
+    }
+}
+
+/// The run's shared state and its fixed facts.
+#[derive(Debug)]
+pub struct Hub {
+    pub run_id: String,
+    pub token: String,
+    pub config: RunConfig,
+    pub config_toml: String,
+    pub run_dir: PathBuf,
+    pub started: Instant,
+    pub state: Mutex<HubState>,
+}
+
+/// Why a join or heartbeat was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum HubError {
+    #[error("unknown run id {0:?}")]
+    UnknownRun(String),
+    #[error("wrong token")]
+    BadToken,
+    #[error("unknown actor id {0} (register first)")]
+    UnknownActor(u32),
+    #[error("actor id {id} is out of range (the run has {max} actor slots)")]
+    ActorIdRange { id: u32, max: u32 },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+pub fn phase_to_pb(p: Phase) -> (pb::Phase, u32) {
+    match p {
+        Phase::Pretrain => (pb::Phase::Pretrain, 0),
+        Phase::ZeroShotEval => (pb::Phase::ZeroShotEval, 0),
+        Phase::Adapt(k) => (pb::Phase::Adapt, k as u32),
+        Phase::Eval(k) => (pb::Phase::Eval, k as u32),
+        Phase::FinalEval => (pb::Phase::FinalEval, 0),
+        Phase::Done => (pb::Phase::Done, 0),
+    }
+}
+
+/// Most actors one run takes (matches the transport's publisher limit).
+pub const MAX_ACTORS: u32 = 16;
+
+impl Hub {
+    pub fn new(
+        run_id: String,
+        token: String,
+        config: RunConfig,
+        run_dir: PathBuf,
+        run: RunState,
+    ) -> Self {
+        let n = config.n();
+        let config_toml = config.to_toml();
+        Self {
+            run_id,
+            token,
+            config,
+            config_toml,
+            run_dir,
+            started: Instant::now(),
+            state: Mutex::new(HubState {
+                run,
+                actors: BTreeMap::new(),
+                learner: None,
+                resume_checkpoint: None,
+                last_checkpoint: None,
+                eval_returns: vec![None; n],
+                stop: false,
+                stop_requested: false,
+                checkpoint_tag: None,
+                max_weights_version: 0,
+                env_rate: Rate::default(),
+            }),
+        }
+    }
+
+    pub fn lock(&self) -> std::sync::MutexGuard<'_, HubState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Checks run id and token of a join or heartbeat.
+    pub fn authorize(&self, run_id: &str, token: &str) -> Result<(), HubError> {
+        if run_id != self.run_id {
+            return Err(HubError::UnknownRun(run_id.to_owned()));
+        }
+        if token != self.token {
+            return Err(HubError::BadToken);
+        }
+        Ok(())
+    }
+
+    /// What an actor should do now.
+    pub fn actor_control(&self, s: &HubState, actor_id: u32) -> pb::ActorControl {
+        let n = self.config.n();
+        let (phase, _) = phase_to_pb(s.run.phase);
+        let training = s.run.phase.is_training();
+        let offline =
+            self.config.file.budgets.adapt_offline && matches!(s.run.phase, Phase::Adapt(_));
+        pb::ActorControl {
+            phase: phase as i32,
+            level: s.run.phase.level(n) as u32,
+            acting_subtask: (s.run.phase == Phase::Pretrain).then_some(actor_id % n as u32),
+            uniform_random: false,
+            min_weights_version: 0,
+            stop: s.stop || s.run.phase == Phase::Done,
+            paused: !training || s.run.awaiting_checkpoint || offline || s.checkpoint_tag.is_some(),
+        }
+    }
+
+    /// What the learner should do now.
+    pub fn learner_control(&self, s: &HubState) -> pb::LearnerControl {
+        let n = self.config.n();
+        let (phase, _) = phase_to_pb(s.run.phase);
+        let active = match s.run.phase {
+            Phase::Pretrain => (0..n as u32).collect(),
+            Phase::Adapt(k) => vec![k as u32 - 1],
+            _ => Vec::new(),
+        };
+        pb::LearnerControl {
+            phase: phase as i32,
+            level: s.run.phase.level(n) as u32,
+            active_subtasks: active,
+            offline: self.config.file.budgets.adapt_offline
+                && matches!(s.run.phase, Phase::Adapt(_)),
+            checkpoint: s
+                .checkpoint_tag
+                .clone()
+                .or_else(|| s.run.awaiting_checkpoint.then(|| s.run.phase.name())),
+            stop: s.stop || s.run.phase == Phase::Done,
+        }
+    }
+
+    /// Registers (or re-registers) an actor; returns its id.
+    pub fn register_actor(
+        &self,
+        wanted: Option<u32>,
+        pid: u32,
+        host: String,
+    ) -> Result<u32, HubError> {
+        let mut s = self.lock();
+        let id = match wanted {
+            Some(id) if id >= MAX_ACTORS => {
+                return Err(HubError::ActorIdRange {
+                    id,
+                    max: MAX_ACTORS,
+                });
+            }
+            Some(id) => id,
+            None => (0..MAX_ACTORS)
+                .find(|i| !s.actors.contains_key(i))
+                .ok_or_else(|| {
+                    HubError::Invalid(format!("the run already has {MAX_ACTORS} actors"))
+                })?,
+        };
+        let now = Instant::now();
+        match s.actors.get_mut(&id) {
+            Some(a) => {
+                a.steps_before_restart += a.env_steps;
+                a.env_steps = 0;
+                a.pid = pid;
+                a.host = host;
+                a.last_seen = now;
+            }
+            None => {
+                s.actors.insert(
+                    id,
+                    ActorEntry {
+                        pid,
+                        host,
+                        env_steps: 0,
+                        episodes: 0,
+                        weights_version: 0,
+                        restarts: 0,
+                        last_seen: now,
+                        steps_before_restart: 0,
+                    },
+                );
+            }
+        }
+        Ok(id)
+    }
+
+    /// Records an actor's heartbeat.
+    pub fn actor_heartbeat(&self, r: &pb::ActorReport) -> Result<pb::ActorControl, HubError> {
+        let mut s = self.lock();
+        let a = s
+            .actors
+            .get_mut(&r.actor_id)
+            .ok_or(HubError::UnknownActor(r.actor_id))?;
+        a.env_steps = r.env_steps;
+        a.episodes = r.episodes;
+        a.weights_version = r.weights_version;
+        a.last_seen = Instant::now();
+        let total: u64 = s
+            .actors
+            .values()
+            .map(|a| a.env_steps + a.steps_before_restart)
+            .sum();
+        s.env_rate.push(total);
+        Ok(self.actor_control(&s, r.actor_id))
+    }
+
+    /// Records the learner's heartbeat.
+    pub fn learner_heartbeat(&self, r: pb::LearnerReport) -> pb::LearnerControl {
+        let mut s = self.lock();
+        s.max_weights_version = s.max_weights_version.max(r.weights_version);
+        if let Some(ck) = &r.checkpoint_written {
+            s.last_checkpoint = Some(ck.clone());
+        }
+        let now = Instant::now();
+        match &mut s.learner {
+            Some(l) => {
+                l.report = r;
+                l.last_seen = now;
+            }
+            None => {
+                s.learner = Some(LearnerEntry {
+                    pid: 0,
+                    listen_addr: String::new(),
+                    last_seen: now,
+                    report: r,
+                })
+            }
+        }
+        self.learner_control(&s)
+    }
+
+    /// The status API's answer.
+    pub fn status(&self) -> pb::RunStatus {
+        let s = self.lock();
+        let n = self.config.n();
+        let (phase, level) = phase_to_pb(s.run.phase);
+        let report = s.learner.as_ref().map(|l| &l.report);
+        let latest = report.map_or(0, |r| r.weights_version);
+        let heartbeat_timeout =
+            Duration::from_millis(self.config.file.supervision.heartbeat_timeout_ms);
+        let subtasks = (0..n)
+            .map(|i| {
+                let from_learner = report.and_then(|r| r.subtasks.get(i));
+                pb::SubtaskProgress {
+                    name: self.config.spec.subtasks[i].clone(),
+                    priority: i as u32,
+                    epsilon: self.config.file.subtasks[i].epsilon.map(f64::from),
+                    env_steps: from_learner.map_or(0, |p| p.env_steps),
+                    updates: from_learner.map_or(0, |p| p.updates),
+                    loss: from_learner.and_then(|p| p.loss),
+                    last_eval_return: s.eval_returns[i],
+                    frozen: match s.run.phase {
+                        Phase::Adapt(k) | Phase::Eval(k) => i + 1 < k,
+                        Phase::FinalEval | Phase::Done => true,
+                        _ => false,
+                    },
+                }
+            })
+            .collect();
+        pb::RunStatus {
+            run_id: self.run_id.clone(),
+            phase: phase as i32,
+            level,
+            phase_name: if s.run.awaiting_checkpoint {
+                format!("{} (checkpointing)", s.run.phase)
+            } else {
+                s.run.phase.name()
+            },
+            wall_seconds: self.started.elapsed().as_secs_f64(),
+            subtasks,
+            learner_updates_per_sec: report.map_or(0.0, |r| r.updates_per_sec),
+            env_steps_per_sec: s.env_rate.per_sec(),
+            replay_size: report.map_or(0, |r| r.replay_size),
+            weights_version: latest,
+            actors: s
+                .actors
+                .iter()
+                .map(|(&id, a)| pb::ActorStatus {
+                    actor_id: id,
+                    alive: a.last_seen.elapsed() < heartbeat_timeout,
+                    pid: a.pid,
+                    host: a.host.clone(),
+                    env_steps: a.env_steps + a.steps_before_restart,
+                    episodes: a.episodes,
+                    weights_version: a.weights_version,
+                    weights_lag: latest.saturating_sub(a.weights_version),
+                    restarts: a.restarts,
+                })
+                .collect(),
+            last_checkpoint: s.last_checkpoint.clone(),
+            run_dir: self.run_dir.display().to_string(),
+            phase_eta_seconds: self.phase_eta(&s),
+        }
+    }
+
+    /// Seconds left in the current training phase at the current rate, when known.
+    fn phase_eta(&self, s: &HubState) -> Option<f64> {
+        let r = &s.learner.as_ref()?.report;
+        if r.phase_name != s.run.phase.name() || !s.run.phase.is_training() {
+            return None;
+        }
+        let b = &self.config.file.budgets;
+        let (done, budget, rate) = match s.run.phase {
+            Phase::Pretrain => (
+                r.phase_env_steps,
+                b.pretrain_env_steps,
+                s.env_rate.per_sec(),
+            ),
+            _ if b.adapt_offline => (r.phase_updates, b.adapt_gradient_steps, r.updates_per_sec),
+            _ => (r.phase_env_steps, b.adapt_env_steps, s.env_rate.per_sec()),
+        };
+        (rate > 0.0).then(|| budget.saturating_sub(done) as f64 / rate)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn hub() -> Hub {
+        let cfg = RunConfig::default_with(&[]).unwrap();
+        Hub::new(
+            "r1".into(),
+            "tok".into(),
+            cfg,
+            PathBuf::from("/tmp/x"),
+            RunState::start(),
+        )
+    }
+
+    #[test]
+    fn actors_explore_with_their_own_subtask_in_pretraining_then_the_level_arbiter() {
+        let h = hub();
+        let a0 = h.register_actor(None, 1, "h".into()).unwrap();
+        let a1 = h.register_actor(None, 2, "h".into()).unwrap();
+        let a3 = h.register_actor(Some(3), 3, "h".into()).unwrap();
+        assert_eq!((a0, a1, a3), (0, 1, 3));
+        let s = h.lock();
+        assert_eq!(h.actor_control(&s, 1).acting_subtask, Some(1));
+        assert_eq!(
+            h.actor_control(&s, 3).acting_subtask,
+            Some(0),
+            "3 mod 3 subtasks"
+        );
+        assert!(!h.actor_control(&s, 0).paused);
+        drop(s);
+        h.lock().run = RunState {
+            phase: Phase::Adapt(3),
+            awaiting_checkpoint: false,
+        };
+        let s = h.lock();
+        let c = h.actor_control(&s, 0);
+        assert_eq!((c.acting_subtask, c.level, c.paused), (None, 3, false));
+        let l = h.learner_control(&s);
+        assert_eq!(l.active_subtasks, [2]);
+        assert_eq!(l.checkpoint, None);
+    }
+
+    #[test]
+    fn a_spent_budget_pauses_actors_and_asks_the_learner_for_a_checkpoint() {
+        let h = hub();
+        h.lock().run = RunState {
+            phase: Phase::Pretrain,
+            awaiting_checkpoint: true,
+        };
+        let s = h.lock();
+        assert!(h.actor_control(&s, 0).paused);
+        assert_eq!(
+            h.learner_control(&s).checkpoint.as_deref(),
+            Some("pretrain")
+        );
+    }
+
+    #[test]
+    fn joins_are_checked() {
+        let h = hub();
+        assert_eq!(
+            h.authorize("r2", "tok"),
+            Err(HubError::UnknownRun("r2".into()))
+        );
+        assert_eq!(h.authorize("r1", "nope"), Err(HubError::BadToken));
+        assert!(h.authorize("r1", "tok").is_ok());
+        assert_eq!(
+            h.register_actor(Some(99), 1, String::new()),
+            Err(HubError::ActorIdRange {
+                id: 99,
+                max: MAX_ACTORS
+            })
+        );
+        let r = pb::ActorReport {
+            actor_id: 5,
+            ..Default::default()
+        };
+        assert_eq!(
+            h.actor_heartbeat(&r).unwrap_err(),
+            HubError::UnknownActor(5)
+        );
+    }
+
+    #[test]
+    fn a_restarted_actor_keeps_its_counted_steps() {
+        let h = hub();
+        let id = h.register_actor(None, 1, String::new()).unwrap();
+        h.actor_heartbeat(&pb::ActorReport {
+            actor_id: id,
+            env_steps: 500,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(h.register_actor(Some(id), 2, String::new()).unwrap(), id);
+        h.actor_heartbeat(&pb::ActorReport {
+            actor_id: id,
+            env_steps: 20,
+            ..Default::default()
+        })
+        .unwrap();
+        let st = h.status();
+        assert_eq!(st.actors[0].env_steps, 520);
+        assert_eq!(st.actors[0].pid, 2);
+    }
+}

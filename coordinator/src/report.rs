@@ -1,0 +1,222 @@
+//! What a run tells people: the progress line, metrics lines, and the result files
+//! (`summary.json`, `report.md`).
+
+use crate::config::RunConfig;
+use crate::eval::EvalResult;
+use crate::phase::PhaseBudgets;
+use anyhow::{Context, Result};
+use psqd_proto::v1 as pb;
+use serde_json::{Value, json};
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// One line of progress: phase, steps, rates, losses, ETA.
+pub fn progress_line(s: &pb::RunStatus, b: &PhaseBudgets) -> String {
+    let steps: u64 = s.actors.iter().map(|a| a.env_steps).sum();
+    let losses: Vec<String> = s
+        .subtasks
+        .iter()
+        .map(|t| {
+            format!(
+                "{}={}",
+                t.name,
+                t.loss.map_or("-".into(), |l| format!("{l:.3}"))
+            )
+        })
+        .collect();
+    let alive = s.actors.iter().filter(|a| a.alive).count();
+    let eta = s
+        .phase_eta_seconds
+        .map_or(String::new(), |e| format!(" eta {e:.0}s"));
+    format!(
+        "[{:>5.0}s] {:<16} env {:>8} steps ({:>6.0}/s) | learner {:>6.0} upd/s | replay {:>7} | actors {}/{} | loss {}{} (budget pretrain {})",
+        s.wall_seconds,
+        s.phase_name,
+        steps,
+        s.env_steps_per_sec,
+        s.learner_updates_per_sec,
+        s.replay_size,
+        alive,
+        s.actors.len(),
+        losses.join(" "),
+        eta,
+        b.pretrain_env_steps
+    )
+}
+
+/// A status as one JSON object (metrics.jsonl, `coordinator status --json`).
+pub fn status_json(s: &pb::RunStatus) -> Value {
+    json!({
+        "run_id": s.run_id,
+        "phase": s.phase_name,
+        "level": s.level,
+        "wall_seconds": s.wall_seconds,
+        "env_steps_per_sec": s.env_steps_per_sec,
+        "learner_updates_per_sec": s.learner_updates_per_sec,
+        "replay_size": s.replay_size,
+        "weights_version": s.weights_version,
+        "phase_eta_seconds": s.phase_eta_seconds,
+        "run_dir": s.run_dir,
+        "subtasks": s.subtasks.iter().map(|t| json!({
+            "name": t.name, "priority": t.priority, "epsilon": t.epsilon, "env_steps": t.env_steps,
+            "updates": t.updates, "loss": t.loss, "last_eval_return": t.last_eval_return, "frozen": t.frozen,
+        })).collect::<Vec<_>>(),
+        "actors": s.actors.iter().map(|a| json!({
+            "actor_id": a.actor_id, "alive": a.alive, "pid": a.pid, "host": a.host, "env_steps": a.env_steps,
+            "episodes": a.episodes, "weights_version": a.weights_version, "weights_lag": a.weights_lag,
+            "restarts": a.restarts,
+        })).collect::<Vec<_>>(),
+        "last_checkpoint": s.last_checkpoint.as_ref().map(|c| json!({
+            "phase": c.phase_name, "path": c.path, "unix_ms": c.unix_ms, "weights_version": c.weights_version,
+        })),
+    })
+}
+
+/// One line summarising an evaluation.
+pub fn eval_line(e: &EvalResult) -> String {
+    let returns: Vec<String> = e
+        .returns
+        .0
+        .iter()
+        .map(|(k, v)| format!("{k} {v:.1}"))
+        .collect();
+    format!(
+        "psqd: {} (level {}): {} episodes, {} with violations ({} steps); mean returns: {}",
+        e.phase,
+        e.level,
+        e.episodes,
+        e.violation_episodes,
+        e.violation_steps,
+        returns.join(", ")
+    )
+}
+
+/// Writes `summary.json` and `report.md`.
+pub fn write_results(
+    dir: &Path,
+    cfg: &RunConfig,
+    run_id: &str,
+    wall_seconds: f64,
+    evals: &[EvalResult],
+    completed: bool,
+) -> Result<()> {
+    let find = |phase: &str| evals.iter().find(|e| e.phase == phase);
+    let summary = json!({
+        "run_id": run_id,
+        "env": cfg.file.env,
+        "subtasks": cfg.spec.subtasks,
+        "epsilon": cfg.file.learner.eps,
+        "completed": completed,
+        "wall_seconds": wall_seconds,
+        "zero_shot_eval": find("zero_shot_eval"),
+        "final_eval": find("final_eval"),
+        "evals": evals,
+        "budgets": {
+            "pretrain_env_steps": cfg.file.budgets.pretrain_env_steps,
+            "adapt_env_steps": cfg.file.budgets.adapt_env_steps,
+            "adapt_offline": cfg.file.budgets.adapt_offline,
+            "adapt_gradient_steps": cfg.file.budgets.adapt_gradient_steps,
+        },
+    });
+    std::fs::write(
+        dir.join("summary.json"),
+        serde_json::to_vec_pretty(&summary)?,
+    )
+    .with_context(|| format!("writing {}/summary.json", dir.display()))?;
+    std::fs::write(
+        dir.join("report.md"),
+        markdown(cfg, run_id, wall_seconds, evals, completed),
+    )
+    .with_context(|| format!("writing {}/report.md", dir.display()))?;
+    Ok(())
+}
+
+fn markdown(
+    cfg: &RunConfig,
+    run_id: &str,
+    wall: f64,
+    evals: &[EvalResult],
+    completed: bool,
+) -> String {
+    let mut md = String::new();
+    let _ = writeln!(md, "# psqd run {run_id}\n");
+    let order: Vec<String> = cfg
+        .file
+        .subtasks
+        .iter()
+        .map(|s| match s.epsilon {
+            Some(e) => format!("`{}` (ε = {e})", s.name),
+            None => format!("`{}`", s.name),
+        })
+        .collect();
+    let _ = writeln!(
+        md,
+        "Environment `{}`, priorities {}.",
+        cfg.file.env,
+        order.join(" ≻ ")
+    );
+    let _ = writeln!(
+        md,
+        "{} in {wall:.0} s; pre-training {} env steps, adaptation {} per level{}.\n",
+        if completed {
+            "Completed"
+        } else {
+            "Stopped (resumable)"
+        },
+        cfg.file.budgets.pretrain_env_steps,
+        if cfg.file.budgets.adapt_offline {
+            cfg.file.budgets.adapt_gradient_steps
+        } else {
+            cfg.file.budgets.adapt_env_steps
+        },
+        if cfg.file.budgets.adapt_offline {
+            " gradient steps (offline)"
+        } else {
+            " env steps (online)"
+        },
+    );
+    let _ = writeln!(md, "## Evaluations\n");
+    let mut header =
+        "| phase | level | episodes | violation episodes | violation steps |".to_owned();
+    let mut rule = "|---|---|---|---|---|".to_owned();
+    for s in &cfg.spec.subtasks {
+        let _ = write!(header, " {s} return |");
+        rule.push_str("---|");
+    }
+    let _ = writeln!(md, "{header}\n{rule}");
+    for e in evals {
+        let _ = write!(
+            md,
+            "| {} | {} | {} | {} | {} |",
+            e.phase, e.level, e.episodes, e.violation_episodes, e.violation_steps
+        );
+        for (_, v) in &e.returns.0 {
+            let _ = write!(md, " {v:.2} |");
+        }
+        let _ = writeln!(md);
+    }
+    if let Some(last) = evals.last() {
+        let _ = writeln!(md, "\n## Fixed starts ({})\n", last.phase);
+        let _ = writeln!(
+            md,
+            "| start | steps | violation steps | final observation |\n|---|---|---|---|"
+        );
+        for f in &last.fixed_starts {
+            let fmt = |v: &[f32]| {
+                v.iter()
+                    .map(|x| format!("{x:.2}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            let _ = writeln!(
+                md,
+                "| ({}) | {} | {} | ({}) |",
+                fmt(&f.start),
+                f.steps,
+                f.violation_steps,
+                fmt(&f.final_obs)
+            );
+        }
+    }
+    md
+}

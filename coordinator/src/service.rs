@@ -1,0 +1,233 @@
+//! The `psqd.v1.Coordinator` gRPC service: the status API for users and stock clients, and the
+//! control plane through which actors and the learner join and heartbeat. Handlers only read
+//! and update the [`Hub`]; the phase loop does the rest.
+
+use crate::hub::{Hub, HubError};
+use psqd_core::WireDims;
+use psqd_core::wire::PACKED_LAYOUT_VERSION;
+use psqd_proto::v1 as pb;
+use psqd_proto::v1::coordinator_server::Coordinator;
+use psqd_transport::TransportKind;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+
+/// The one place hub errors become gRPC status codes.
+fn to_status(e: HubError) -> Status {
+    match e {
+        HubError::BadToken => Status::unauthenticated(e.to_string()),
+        HubError::UnknownRun(_)
+        | HubError::UnknownActor(_)
+        | HubError::ActorIdRange { .. }
+        | HubError::Invalid(_) => Status::invalid_argument(e.to_string()),
+    }
+}
+
+/// The service over a run's hub.
+#[derive(Debug, Clone)]
+pub struct CoordinatorService {
+    hub: Arc<Hub>,
+}
+
+impl CoordinatorService {
+    pub fn new(hub: Arc<Hub>) -> Self {
+        Self { hub }
+    }
+
+    fn env_spec(&self) -> pb::EnvSpec {
+        let s = &self.hub.config.spec;
+        pb::EnvSpec {
+            name: s.name.clone(),
+            obs_dim: s.obs_dim as u32,
+            action_dim: s.action_dim as u32,
+            subtasks: s.subtasks.clone(),
+            horizon: s.horizon,
+        }
+    }
+
+    fn layout(&self) -> Result<pb::TransitionLayout, Status> {
+        let dims = WireDims::from_spec(&self.hub.config.spec)
+            .map_err(|e| Status::internal(e.to_string()))?;
+        Ok(pb::TransitionLayout {
+            layout_version: PACKED_LAYOUT_VERSION,
+            obs_dim: dims.obs_dim() as u32,
+            action_dim: dims.action_dim() as u32,
+            n_subtasks: dims.n_subtasks() as u32,
+            record_bytes: dims.packed_record_bytes() as u32,
+        })
+    }
+
+    fn transport(&self) -> pb::TransportKind {
+        match self.hub.config.transport {
+            TransportKind::Shm => pb::TransportKind::Shm,
+            TransportKind::Grpc => pb::TransportKind::Grpc,
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl Coordinator for CoordinatorService {
+    async fn get_status(
+        &self,
+        _: Request<pb::GetStatusRequest>,
+    ) -> Result<Response<pb::RunStatus>, Status> {
+        Ok(Response::new(self.hub.status()))
+    }
+
+    type WatchStatusStream = ReceiverStream<Result<pb::RunStatus, Status>>;
+
+    async fn watch_status(
+        &self,
+        request: Request<pb::WatchStatusRequest>,
+    ) -> Result<Response<Self::WatchStatusStream>, Status> {
+        let ms = match request.into_inner().interval_ms {
+            0 => 1000,
+            ms => ms.clamp(50, 60_000),
+        };
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let hub = self.hub.clone();
+        tokio::spawn(async move {
+            let mut last_phase = None;
+            let mut tick = tokio::time::interval(Duration::from_millis(u64::from(ms)));
+            loop {
+                tick.tick().await;
+                let status = hub.status();
+                let done = status.phase == pb::Phase::Done as i32
+                    || status.phase == pb::Phase::Failed as i32;
+                let changed = last_phase != Some(status.phase_name.clone());
+                last_phase = Some(status.phase_name.clone());
+                if (changed || !done) && tx.send(Ok(status)).await.is_err() {
+                    break;
+                }
+                if done {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn register_actor(
+        &self,
+        request: Request<pb::RegisterActorRequest>,
+    ) -> Result<Response<pb::RegisterActorResponse>, Status> {
+        let r = request.into_inner();
+        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        let wanted = self.transport();
+        if !r.transports.is_empty() && !r.transports.contains(&(wanted as i32)) {
+            return Err(Status::failed_precondition(format!(
+                "the run uses transport {}, which this actor does not offer",
+                self.hub.config.transport
+            )));
+        }
+        let actor_id = self
+            .hub
+            .register_actor(r.actor_id, r.pid, r.host)
+            .map_err(to_status)?;
+        let (control, learner_addr) = {
+            let s = self.hub.lock();
+            let addr = s
+                .learner
+                .as_ref()
+                .map(|l| l.listen_addr.clone())
+                .unwrap_or_default();
+            (self.hub.actor_control(&s, actor_id), addr)
+        };
+        if wanted == pb::TransportKind::Grpc && learner_addr.is_empty() {
+            return Err(Status::unavailable(
+                "the learner has not registered yet; retry shortly",
+            ));
+        }
+        tracing::info!(actor_id, pid = r.pid, "actor registered");
+        Ok(Response::new(pb::RegisterActorResponse {
+            actor_id,
+            env: Some(self.env_spec()),
+            layout: Some(self.layout()?),
+            transport: wanted as i32,
+            learner_addr,
+            shm_prefix: psqd_transport::shm::run_prefix(&self.hub.run_id),
+            seed: self.hub.config.file.seed,
+            config_toml: self.hub.config_toml.clone(),
+            batch_size: self.hub.config.file.actor.batch_size as u32,
+            control: Some(control),
+        }))
+    }
+
+    async fn register_learner(
+        &self,
+        request: Request<pb::RegisterLearnerRequest>,
+    ) -> Result<Response<pb::RegisterLearnerResponse>, Status> {
+        let r = request.into_inner();
+        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        let mut s = self.hub.lock();
+        let now = std::time::Instant::now();
+        let entry = s.learner.get_or_insert_with(|| crate::hub::LearnerEntry {
+            pid: r.pid,
+            listen_addr: String::new(),
+            last_seen: now,
+            report: pb::LearnerReport::default(),
+        });
+        if entry.pid != r.pid {
+            // A restarted learner: its predecessor's report no longer describes the run.
+            entry.report = pb::LearnerReport::default();
+        }
+        entry.pid = r.pid;
+        entry.last_seen = now;
+        if !r.listen_addr.is_empty() {
+            entry.listen_addr = r.listen_addr.clone();
+        }
+        tracing::info!(pid = r.pid, listen = r.listen_addr, "learner registered");
+        let control = self.hub.learner_control(&s);
+        Ok(Response::new(pb::RegisterLearnerResponse {
+            env: Some(self.env_spec()),
+            layout: Some(self.layout()?),
+            transport: self.transport() as i32,
+            shm_prefix: psqd_transport::shm::run_prefix(&self.hub.run_id),
+            config_toml: self.hub.config_toml.clone(),
+            // The newest checkpoint on disk: a phase end, or a periodic one mid-phase.
+            resume_checkpoint: psqd_learner::checkpoint::latest(
+                &self.hub.run_dir.join("checkpoints"),
+            )
+            .map(|p| p.display().to_string())
+            .or_else(|| s.resume_checkpoint.clone()),
+            control: Some(control),
+            // Room above anything the previous learner may have published after its last report.
+            min_weights_version: if s.max_weights_version > 0 {
+                s.max_weights_version + 1000
+            } else {
+                0
+            },
+        }))
+    }
+
+    async fn actor_heartbeat(
+        &self,
+        request: Request<pb::ActorReport>,
+    ) -> Result<Response<pb::ActorControl>, Status> {
+        let r = request.into_inner();
+        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        Ok(Response::new(
+            self.hub.actor_heartbeat(&r).map_err(to_status)?,
+        ))
+    }
+
+    async fn learner_heartbeat(
+        &self,
+        request: Request<pb::LearnerReport>,
+    ) -> Result<Response<pb::LearnerControl>, Status> {
+        let r = request.into_inner();
+        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        Ok(Response::new(self.hub.learner_heartbeat(r)))
+    }
+
+    async fn stop_run(
+        &self,
+        request: Request<pb::StopRunRequest>,
+    ) -> Result<Response<pb::StopRunResponse>, Status> {
+        let r = request.into_inner();
+        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        self.hub.lock().stop_requested = true;
+        Ok(Response::new(pb::StopRunResponse {}))
+    }
+}

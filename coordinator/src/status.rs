@@ -1,0 +1,105 @@
+//! `coordinator status`: asks a running coordinator for its status and prints it as a table or
+//! as JSON (the same object `metrics.jsonl` holds).
+
+use crate::report::status_json;
+use anyhow::{Context, Result};
+use psqd_proto::v1 as pb;
+use psqd_proto::v1::coordinator_client::CoordinatorClient;
+use std::fmt::Write as _;
+use std::time::Duration;
+
+/// Fetches the status from `addr` (`HOST:PORT` or a URL).
+pub fn fetch(addr: &str, timeout: Duration) -> Result<pb::RunStatus> {
+    let url = if addr.contains("://") {
+        addr.to_owned()
+    } else {
+        format!("http://{addr}")
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(url.clone())
+            .with_context(|| format!("bad address {addr:?}"))?
+            .connect_timeout(timeout)
+            .timeout(timeout)
+            .connect()
+            .await
+            .with_context(|| format!("no coordinator answers at {addr}"))?;
+        let status = CoordinatorClient::new(channel)
+            .get_status(pb::GetStatusRequest {})
+            .await
+            .with_context(|| format!("GetStatus at {addr}"))?;
+        Ok(status.into_inner())
+    })
+}
+
+/// The status as JSON text.
+pub fn to_json(s: &pb::RunStatus) -> String {
+    serde_json::to_string_pretty(&status_json(s)).expect("json values serialise")
+}
+
+/// The status as a table for people.
+pub fn to_table(s: &pb::RunStatus) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "run {}   phase {}   {:.0} s   dir {}",
+        s.run_id, s.phase_name, s.wall_seconds, s.run_dir
+    );
+    let _ = writeln!(
+        out,
+        "env {:.0} steps/s   learner {:.0} updates/s   replay {}   weights v{}{}",
+        s.env_steps_per_sec,
+        s.learner_updates_per_sec,
+        s.replay_size,
+        s.weights_version,
+        s.phase_eta_seconds
+            .map_or(String::new(), |e| format!("   phase ETA {e:.0} s"))
+    );
+    let _ = writeln!(
+        out,
+        "\n{:<12} {:>4} {:>6} {:>10} {:>10} {:>10} {:>12} {:>7}",
+        "subtask", "prio", "eps", "env steps", "updates", "loss", "eval return", "frozen"
+    );
+    for t in &s.subtasks {
+        let _ = writeln!(
+            out,
+            "{:<12} {:>4} {:>6} {:>10} {:>10} {:>10} {:>12} {:>7}",
+            t.name,
+            t.priority + 1,
+            t.epsilon.map_or("-".into(), |e| format!("{e}")),
+            t.env_steps,
+            t.updates,
+            t.loss.map_or("-".into(), |l| format!("{l:.4}")),
+            t.last_eval_return.map_or("-".into(), |r| format!("{r:.2}")),
+            if t.frozen { "yes" } else { "" }
+        );
+    }
+    let _ = writeln!(
+        out,
+        "\n{:<6} {:>6} {:>8} {:>10} {:>9} {:>8} {:>9}",
+        "actor", "alive", "pid", "env steps", "episodes", "lag", "restarts"
+    );
+    for a in &s.actors {
+        let _ = writeln!(
+            out,
+            "{:<6} {:>6} {:>8} {:>10} {:>9} {:>8} {:>9}",
+            a.actor_id,
+            if a.alive { "yes" } else { "no" },
+            a.pid,
+            a.env_steps,
+            a.episodes,
+            a.weights_lag,
+            a.restarts
+        );
+    }
+    if let Some(c) = &s.last_checkpoint {
+        let _ = writeln!(
+            out,
+            "\nlast checkpoint: {} at {} (weights v{})",
+            c.phase_name, c.path, c.weights_version
+        );
+    }
+    out
+}

@@ -1,0 +1,244 @@
+//! `coordinator up` with tiny budgets, as real processes: complete runs over shared memory and
+//! over gRPC, the status API during a run (our CLI and a stock client through reflection),
+//! recovery from `kill -9` of an actor and of the learner, and a bad config that starts nothing.
+//! Every run must leave no process and no shared-memory file behind.
+
+use crate::harness::*;
+use std::process::Command;
+use std::time::Duration;
+
+const SUBTASKS: [&str; 3] = ["obstacle", "top_reach", "side_reach"];
+
+fn assert_complete_run(dir: &std::path::Path) {
+    let s = summary(dir);
+    assert_eq!(s["completed"], true, "{s}");
+    assert!(s["wall_seconds"].as_f64().unwrap() > 0.0);
+    assert_eval_shape(&s["zero_shot_eval"], &SUBTASKS, 10);
+    assert_eval_shape(&s["final_eval"], &SUBTASKS, 10);
+    let phases: Vec<&str> = s["evals"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["phase"].as_str().unwrap())
+        .collect();
+    assert_eq!(phases, ["zero_shot_eval", "eval[2]", "final_eval"]);
+    for ck in ["pretrain", "adapt[2]", "adapt[3]"] {
+        assert!(
+            dir.join("checkpoints")
+                .join(ck)
+                .join("weights.psqw")
+                .is_file(),
+            "checkpoint {ck}"
+        );
+    }
+    assert!(dir.join("report.md").is_file() && dir.join("config.toml").is_file());
+    assert!(
+        std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count()
+            >= 1
+    );
+}
+
+#[test]
+fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
+    let tmp = TempDir::new("shm");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(&dir, &["--actors", "2", "--transport", "shm"], &tiny(&[]));
+    // Our CLI, while the run trains.
+    c.wait_for(|l| l.contains("pretrain"), Duration::from_secs(60));
+    let out = Command::new(bin("coordinator"))
+        .args(["status", "--json", "--addr", &c.addr])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let st: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(st["subtasks"].as_array().unwrap().len(), 3);
+    assert_eq!(st["subtasks"][0]["name"], "obstacle");
+    assert!(st["run_id"].as_str().unwrap().starts_with('r'));
+    let table = Command::new(bin("coordinator"))
+        .args(["status", "--addr", &c.addr])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&table.stdout).contains("top_reach"));
+    // A stock client: Python grpcio resolving the service through server reflection.
+    if let Some(reply) = stock_client_get_status(&c.addr) {
+        assert!(
+            reply.contains("runId") || reply.contains("run_id"),
+            "{reply}"
+        );
+        assert!(reply.contains("obstacle"), "{reply}");
+    }
+    let (ok, log) = c.finish(Duration::from_secs(240));
+    assert!(ok, "{}", log.join("\n"));
+    assert_complete_run(&dir);
+    assert_clean(&dir);
+}
+
+/// GetStatus through reflection with Python's grpcio, the way a stock client does it. `None`
+/// when grpcio is not installed here (CI installs it, see .ci/run).
+fn stock_client_get_status(addr: &str) -> Option<String> {
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../bench/grpc_reflection_client.py"
+    );
+    let out = Command::new("python3")
+        .arg(script)
+        .arg(addr)
+        .output()
+        .ok()?;
+    if out.status.code() == Some(3) {
+        eprintln!(
+            "skipping the stock-client check: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        return None;
+    }
+    assert!(
+        out.status.success(),
+        "stock client failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Some(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+#[test]
+fn full_run_over_grpc_on_loopback() {
+    let tmp = TempDir::new("grpc");
+    let dir = tmp.0.join("run");
+    let c = Coordinator::up(&dir, &["--actors", "2", "--transport", "grpc"], &tiny(&[]));
+    let (ok, log) = c.finish(Duration::from_secs(240));
+    assert!(ok, "{}", log.join("\n"));
+    assert_complete_run(&dir);
+    assert_clean(&dir);
+}
+
+fn pid_of(log_line: &str) -> u32 {
+    log_line
+        .split("pid=")
+        .nth(1)
+        .and_then(|s| s.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no pid in {log_line:?}"))
+}
+
+#[test]
+fn killed_actor_is_restarted_and_the_run_completes() {
+    let tmp = TempDir::new("kill-actor");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(
+        &dir,
+        &["--actors", "2"],
+        &tiny(&["budgets.pretrain_env_steps=6000"]),
+    );
+    let line = c.wait_for(
+        |l| l.contains("started") && l.contains("actor 1"),
+        Duration::from_secs(30),
+    );
+    let pid = pid_of(&line);
+    c.wait_for(
+        |l| l.contains("env") && l.contains("steps") && !l.contains("env        0"),
+        Duration::from_secs(60),
+    );
+    // SAFETY: plain syscall on a child of the coordinator.
+    assert_eq!(unsafe { libc_kill(pid, 9) }, 0);
+    c.wait_for(|l| l.contains("actor restarted"), Duration::from_secs(30));
+    let (ok, log) = c.finish(Duration::from_secs(240));
+    assert!(ok, "{}", log.join("\n"));
+    assert_complete_run(&dir);
+    assert_clean(&dir);
+}
+
+#[test]
+fn killed_learner_resumes_from_its_checkpoint_and_the_run_completes() {
+    let tmp = TempDir::new("kill-learner");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(
+        &dir,
+        &["--actors", "2"],
+        &tiny(&["budgets.pretrain_env_steps=8000"]),
+    );
+    let line = c.wait_for(
+        |l| l.contains("started") && l.contains("role=learner"),
+        Duration::from_secs(30),
+    );
+    let pid = pid_of(&line);
+    // Let it write a periodic checkpoint first.
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while !dir.join("checkpoints/LATEST").exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no checkpoint within 60 s"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(unsafe { libc_kill(pid, 9) }, 0);
+    c.wait_for(
+        |l| l.contains("learner restarted from the latest checkpoint"),
+        Duration::from_secs(30),
+    );
+    let (ok, log) = c.finish(Duration::from_secs(240));
+    assert!(ok, "{}", log.join("\n"));
+    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(learner_log.contains("learner resumed"), "{learner_log}");
+    assert_complete_run(&dir);
+    assert_clean(&dir);
+}
+
+#[test]
+fn invalid_config_names_the_key_and_starts_nothing() {
+    let tmp = TempDir::new("bad-config");
+    let cfg = tmp.0.join("bad.toml");
+    std::fs::write(
+        &cfg,
+        "env = \"point-nav\"\n[budgets]\npretrain_env_stepz = 5\n",
+    )
+    .unwrap();
+    let dir = tmp.0.join("run");
+    let out = Command::new(bin("coordinator"))
+        .args(["up", "--config"])
+        .arg(&cfg)
+        .arg("--run-dir")
+        .arg(&dir)
+        .args(["--listen", "127.0.0.1:0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("pretrain_env_stepz"), "{err}");
+    assert!(
+        !dir.exists(),
+        "nothing may be started or written for a bad config"
+    );
+    let out = Command::new(bin("coordinator"))
+        .args([
+            "up",
+            "--set",
+            "subtasks=[]",
+            "--listen",
+            "127.0.0.1:0",
+            "--run-dir",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("subtasks"));
+    assert!(!dir.exists());
+}
+
+unsafe extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill_raw(pid: i32, sig: i32) -> i32;
+}
+
+/// `kill(2)`.
+unsafe fn libc_kill(pid: u32, sig: i32) -> i32 {
+    // SAFETY: forwards to the C library's kill.
+    unsafe { libc_kill_raw(pid as i32, sig) }
+}

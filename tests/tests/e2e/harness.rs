@@ -1,0 +1,282 @@
+//! Starting the real binaries from tests: locating them, a coordinator process with its
+//! address, and checks that nothing is left behind.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// The directory holding the workspace's binaries of this build (the test binary lives in
+/// its `deps/`).
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>/deps/<test>")
+        .to_owned();
+    for name in ["coordinator", "actor", "learner"] {
+        assert!(
+            dir.join(name).is_file(),
+            "{} missing: run the suite with `cargo test --workspace` so the binaries are built",
+            dir.join(name).display()
+        );
+    }
+    dir
+}
+
+pub fn bin(name: &str) -> PathBuf {
+    bin_dir().join(name)
+}
+
+/// A fresh directory under the system temp dir, removed on drop.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(tag: &str) -> Self {
+        let p = std::env::temp_dir().join(format!("psqd-e2e-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).expect("temp dir");
+        Self(p)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A running `coordinator up`, its stderr lines collected in the background.
+pub struct Coordinator {
+    pub child: Child,
+    pub addr: String,
+    lines: mpsc::Receiver<String>,
+    pub log: Vec<String>,
+}
+
+/// Tiny budgets for tests: a full run in seconds.
+pub fn tiny(extra: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = [
+        "budgets.warmup_episodes=2",
+        "budgets.pretrain_env_steps=3000",
+        "budgets.adapt_env_steps=1000",
+        "eval.random_starts=2",
+        "supervision.checkpoint_every_s=1",
+        "supervision.backoff_ms=100",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    v.extend(extra.iter().map(|s| s.to_string()));
+    v
+}
+
+impl Coordinator {
+    /// Starts `coordinator up` on a free port with `--set` overrides; waits for its address.
+    pub fn up(run_dir: &Path, args: &[&str], sets: &[String]) -> Self {
+        let mut cmd = Command::new(bin("coordinator"));
+        cmd.arg("up")
+            .arg("--run-dir")
+            .arg(run_dir)
+            .arg("--listen")
+            .arg("127.0.0.1:0")
+            .arg("--progress")
+            .arg("lines");
+        cmd.args(args);
+        for s in sets {
+            cmd.arg("--set").arg(s);
+        }
+        Self::spawn(cmd)
+    }
+
+    pub fn spawn(mut cmd: Command) -> Self {
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
+        cmd.env("RUST_LOG", "info");
+        let mut child = cmd.spawn().expect("coordinator starts");
+        let stderr = child.stderr.take().expect("piped");
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut c = Self {
+            child,
+            addr: String::new(),
+            lines: rx,
+            log: Vec::new(),
+        };
+        let line = c.wait_for(|l| l.contains("status API on "), Duration::from_secs(30));
+        c.addr = line
+            .rsplit("status API on ")
+            .next()
+            .expect("address")
+            .trim()
+            .to_owned();
+        c
+    }
+
+    /// Waits for a stderr line matching `pred` (panics with the log on timeout).
+    pub fn wait_for(&mut self, pred: impl Fn(&str) -> bool, timeout: Duration) -> String {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self
+                .lines
+                .recv_timeout(left.min(Duration::from_millis(200)))
+            {
+                Ok(l) => {
+                    let hit = pred(&l);
+                    self.log.push(l.clone());
+                    if hit {
+                        return l;
+                    }
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) if Instant::now() < deadline => {}
+                Err(_) => panic!(
+                    "no matching line within {timeout:?}; log:\n{}",
+                    self.log.join("\n")
+                ),
+            }
+        }
+    }
+
+    /// Waits for the coordinator to exit; returns its success and the full log.
+    pub fn finish(mut self, timeout: Duration) -> (bool, Vec<String>) {
+        let deadline = Instant::now() + timeout;
+        loop {
+            while let Ok(l) = self.lines.try_recv() {
+                self.log.push(l);
+            }
+            if let Some(status) = self.child.try_wait().expect("wait") {
+                std::thread::sleep(Duration::from_millis(100));
+                while let Ok(l) = self.lines.try_recv() {
+                    self.log.push(l);
+                }
+                return (status.success(), std::mem::take(&mut self.log));
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!(
+                    "coordinator did not finish within {timeout:?}; log:\n{}",
+                    self.log.join("\n")
+                );
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Drop for Coordinator {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Pids of live `actor`/`learner` processes whose command line names `run_id`.
+pub fn processes_of(run_id: &str) -> Vec<u32> {
+    let mut out = Vec::new();
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return out;
+    };
+    for e in dir.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        let zombie = stat.split(") ").nth(1).is_some_and(|s| s.starts_with('Z'));
+        if !zombie
+            && cmdline.contains(run_id)
+            && (cmdline.contains("actor run") || cmdline.contains("learner run"))
+        {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// iceoryx2 files of a run left anywhere it writes.
+pub fn shm_files_of(run_id: &str) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for root in ["/dev/shm", "/tmp/iceoryx2"] {
+        let mut stack = vec![PathBuf::from(root)];
+        while let Some(d) = stack.pop() {
+            let Ok(rd) = std::fs::read_dir(&d) else {
+                continue;
+            };
+            for e in rd.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if p.to_string_lossy().contains(run_id) {
+                    out.push(p);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The run id a run directory's state names.
+pub fn run_id(run_dir: &Path) -> String {
+    let v: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(run_dir.join("run_state.json")).expect("run_state.json"),
+    )
+    .expect("json");
+    v["run_id"].as_str().expect("run_id").to_owned()
+}
+
+/// Asserts that a finished run left no processes and no shared-memory files.
+pub fn assert_clean(run_dir: &Path) {
+    let id = run_id(run_dir);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !processes_of(&id).is_empty() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(
+        processes_of(&id),
+        Vec::<u32>::new(),
+        "children of run {id} outlived the coordinator"
+    );
+    assert_eq!(
+        shm_files_of(&id),
+        Vec::<PathBuf>::new(),
+        "shared-memory files of run {id} left behind"
+    );
+}
+
+pub fn summary(run_dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(run_dir.join("summary.json")).expect("summary.json"))
+        .expect("summary json")
+}
+
+/// Checks the `E` objects of DESIGN.md §7.
+pub fn assert_eval_shape(e: &serde_json::Value, subtasks: &[&str], fixed: usize) {
+    for k in ["episodes", "violation_episodes", "violation_steps"] {
+        assert!(e[k].is_u64(), "{k} in {e}");
+    }
+    for s in subtasks {
+        assert!(e["returns"][s].is_number(), "returns.{s} in {e}");
+    }
+    let f = e["fixed_starts"].as_array().expect("fixed_starts");
+    assert_eq!(f.len(), fixed);
+    for x in f {
+        assert!(
+            x["start"].is_array() && x["final_obs"].is_array() && x["violation_steps"].is_u64(),
+            "{x}"
+        );
+    }
+}
