@@ -13,8 +13,10 @@
 //! # let spec = psqd_core::EnvSpec { name: "point-nav".into(), obs_dim: 2, action_dim: 2,
 //! #     subtasks: vec!["a".into(), "b".into(), "c".into()], horizon: 101 };
 //! let cfg = TransportConfig::new("run1", &spec, TransportKind::Shm)?;
-//! let mut learner = open_learner(&cfg)?; // learner process
-//! let mut actor = open_actor(&cfg, 0)?; // each actor process
+//! let mut learner = open_learner(&cfg)?; // in the learner process, which then keeps calling
+//!                                        // `learner.source.recv(..)` on its ingest thread
+//! let mut actor = open_actor(&cfg, 0)?; // in each actor process (returns once the learner
+//!                                       // has acknowledged it)
 //! # Ok(()) }
 //! ```
 
@@ -240,7 +242,9 @@ pub fn open_learner(cfg: &TransportConfig) -> Result<LearnerPorts, TransportErro
     }
 }
 
-/// Opens an actor's ports; returns once the learner is there to receive (ready-handshake).
+/// Opens an actor's ports; returns once the learner is there to receive (ready-handshake:
+/// over shm the learner's `recv` acknowledges the sink, so the learner must be receiving;
+/// waits up to `shm.ready_timeout` / `grpc.connect_timeout`).
 pub fn open_actor(cfg: &TransportConfig, actor_id: u32) -> Result<ActorPorts, TransportError> {
     Ok(ActorPorts {
         sink: open_sink(cfg, actor_id)?,

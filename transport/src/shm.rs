@@ -7,7 +7,7 @@
 //! |-------------------------------|--------------------|-------------------------------------------|
 //! | `psqd/<run>/transitions`      | pub-sub `[Transition]` + [`BatchHeader`] | batches, zero copy, no overflow |
 //! | `psqd/<run>/transitions.ready`| event              | wakes the learner when a batch was sent   |
-//! | `psqd/<run>/transitions.closed`| event (id = actor) | the learner has everything a closing sink sent |
+//! | `psqd/<run>/transitions.acks` | event (id = actor) | the learner got a sink's hello / close marker |
 //! | `psqd/<run>/weights`          | pub-sub `[u8]` + [`WeightsHeader`], history 1 | latest weights       |
 //! | `psqd/<run>/weights.joined`   | event              | a new subscriber asks for the latest      |
 //! | `psqd/<run>/weights.published`| event              | wakes actors waiting for new weights      |
@@ -19,8 +19,10 @@
 //! - no silent drops: transitions use `enable_safe_overflow(false)` and the publishers
 //!   `RetryUntilDelivered`: a full learner queue blocks the actor (backpressure, adaptive
 //!   yield/sleep, no spinning);
-//! - nothing lost at start-up: a sink only returns from `open` once the learner's subscriber is
-//!   connected (iceoryx2 drops samples published before that);
+//! - nothing lost at start-up: a sink only returns from `open` once the learner has received
+//!   its hello marker, i.e. is attached to the sink's connection (before that iceoryx2 drops
+//!   samples: with no subscriber at all, and beyond a full queue the subscriber has not yet
+//!   attached to); the learner must therefore be calling `recv` while actors open;
 //! - latest value: weights keep a history of one; a joining subscriber notifies `weights.joined`
 //!   and a small thread in the publisher hands it the history at once;
 //! - stale resources: every port opens with `try_cleanup_dead_nodes`, which frees what killed
@@ -61,14 +63,16 @@ pub struct BatchHeader {
     pub actor_id: u32,
     /// Number of transitions in the slice (must equal the slice length).
     pub count: u32,
-    /// [`BatchHeader::CLOSE`] on the empty sample a closing sink sends last.
+    /// [`BatchHeader::HELLO`] / [`BatchHeader::CLOSE`] on a sink's empty marker samples.
     pub flags: u32,
     pub reserved: u32,
 }
 
 impl BatchHeader {
-    /// The sender is closing: the learner answers on `transitions.closed` once it got here.
+    /// The sender is closing: the learner acknowledges on `transitions.acks` once it got here.
     pub const CLOSE: u32 = 1;
+    /// The sender is new: the learner acknowledges once it is connected to the sender.
+    pub const HELLO: u32 = 2;
 }
 
 // SAFETY: `#[repr(C)]`, plain integers, no padding (8 + 4 + 4 + 4 + 4 bytes).
@@ -122,7 +126,7 @@ pub fn run_prefix(run_id: &str) -> String {
 pub struct ServiceNames {
     pub transitions: String,
     pub transitions_ready: String,
-    pub transitions_closed: String,
+    pub transitions_acks: String,
     pub weights: String,
     pub weights_joined: String,
     pub weights_published: String,
@@ -134,7 +138,7 @@ impl ServiceNames {
         Self {
             transitions: format!("{base}/transitions"),
             transitions_ready: format!("{base}/transitions.ready"),
-            transitions_closed: format!("{base}/transitions.closed"),
+            transitions_acks: format!("{base}/transitions.acks"),
             weights: format!("{base}/weights"),
             weights_joined: format!("{base}/weights.joined"),
             weights_published: format!("{base}/weights.published"),
@@ -290,8 +294,8 @@ fn weights_service(
 pub struct ShmSink {
     publisher: Publisher<Svc, [Transition], BatchHeader>,
     notifier: Notifier<Svc>,
-    closed: Listener<Svc>,
-    close_timeout: Duration,
+    acks: Listener<Svc>,
+    ack_timeout: Duration,
     dims: WireDims,
     actor_id: u32,
     max_batch: usize,
@@ -299,7 +303,7 @@ pub struct ShmSink {
     // Ports borrow nothing from these, but they must outlive the ports.
     _service: PubSubFactory<Svc, [Transition], BatchHeader>,
     _event: EventFactory<Svc>,
-    _closed_event: EventFactory<Svc>,
+    _acks_event: EventFactory<Svc>,
     _node: Node<Svc>,
 }
 
@@ -313,8 +317,8 @@ impl std::fmt::Debug for ShmSink {
 }
 
 impl ShmSink {
-    /// Connects to the run's transition service and waits until the learner's subscriber is
-    /// there (the ready-handshake), so no batch is dropped for want of a receiver.
+    /// Connects to the run's transition service and returns once the learner is connected to
+    /// this sink (the ready-handshake, see [`ShmSink::handshake`]).
     pub fn open(cfg: &TransportConfig, actor_id: u32) -> Result<Self, TransportError> {
         if actor_id > MAX_SHM_ACTOR_ID {
             return Err(TransportError::Config {
@@ -338,11 +342,11 @@ impl ShmSink {
             .notifier_builder()
             .create()
             .map_err(|e| TransportError::shm("create notifier", e))?;
-        let closed_event = event_service(&node, &names.transitions_closed, cfg)?;
-        let closed = closed_event
+        let acks_event = event_service(&node, &names.transitions_acks, cfg)?;
+        let acks = acks_event
             .listener_builder()
             .create()
-            .map_err(|e| TransportError::shm("create close listener", e))?;
+            .map_err(|e| TransportError::shm("create ack listener", e))?;
         let started = Instant::now();
         while service.dynamic_config().number_of_subscribers() == 0 {
             if started.elapsed() > cfg.shm.ready_timeout {
@@ -356,20 +360,80 @@ impl ShmSink {
         publisher
             .update_connections()
             .map_err(|e| TransportError::shm("connect to learner", e))?;
-        Ok(Self {
+        let sink = Self {
             publisher,
             notifier,
-            closed,
-            close_timeout: cfg.shm.ready_timeout,
+            acks,
+            ack_timeout: cfg.shm.ready_timeout.saturating_sub(started.elapsed()),
             dims: cfg.dims,
             actor_id,
             max_batch: cfg.limits.max_batch,
             stats: SinkStats::default(),
             _service: service,
             _event: event,
-            _closed_event: closed_event,
+            _acks_event: acks_event,
             _node: node,
-        })
+        };
+        sink.handshake()?;
+        Ok(sink)
+    }
+
+    /// iceoryx2 silently discards a sample that finds the subscriber's queue full while the
+    /// subscriber has not yet attached to this publisher's connection (it attaches on its next
+    /// `receive`). So before the first batch: send a hello marker and wait until the learner
+    /// has received it; from then on a full queue blocks instead (backpressure).
+    fn handshake(&self) -> Result<(), TransportError> {
+        let started = Instant::now();
+        loop {
+            self.send_marker(BatchHeader::HELLO)?;
+            if self.wait_ack(Duration::from_millis(200))? {
+                return Ok(());
+            }
+            if started.elapsed() >= self.ack_timeout {
+                return Err(TransportError::NotReady {
+                    what: "learner hello acknowledgement",
+                    waited_ms: started.elapsed().as_millis(),
+                });
+            }
+        }
+    }
+
+    /// An empty sample carrying only `flags`, for the learner to acknowledge.
+    fn send_marker(&self, flags: u32) -> Result<(), TransportError> {
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(0)
+            .map_err(|e| TransportError::shm("loan marker", e))?;
+        *sample.user_header_mut() = BatchHeader {
+            batch_seq: self.stats.batches,
+            actor_id: self.actor_id,
+            count: 0,
+            flags,
+            reserved: 0,
+        };
+        sample
+            .write_from_slice(&[])
+            .send()
+            .map_err(|e| TransportError::shm("send marker", e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| TransportError::shm("notify learner", e))?;
+        Ok(())
+    }
+
+    /// Waits up to `timeout` for the learner's acknowledgement of this actor's marker.
+    fn wait_ack(&self, timeout: Duration) -> Result<bool, TransportError> {
+        let started = Instant::now();
+        let mut acked = false;
+        while !acked && started.elapsed() < timeout {
+            self.acks
+                .timed_wait(
+                    |event| acked |= event.id.as_value() == self.actor_id as usize,
+                    timeout.saturating_sub(started.elapsed()),
+                )
+                .map_err(|e| TransportError::shm("wait for acknowledgement", e))?;
+        }
+        Ok(acked)
     }
 }
 
@@ -400,42 +464,14 @@ impl TransitionSink for ShmSink {
     }
 
     fn close(self: Box<Self>) -> Result<SinkStats, TransportError> {
-        // iceoryx2 discards what a publisher queued if it goes away before the subscriber has
-        // connected to it; so send a close marker and stay until the learner confirms it.
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(0)
-            .map_err(|e| TransportError::shm("loan close marker", e))?;
-        *sample.user_header_mut() = BatchHeader {
-            batch_seq: self.stats.batches,
-            actor_id: self.actor_id,
-            count: 0,
-            flags: BatchHeader::CLOSE,
-            reserved: 0,
-        };
-        sample
-            .write_from_slice(&[])
-            .send()
-            .map_err(|e| TransportError::shm("send close marker", e))?;
-        self.notifier
-            .notify()
-            .map_err(|e| TransportError::shm("notify learner", e))?;
-        let started = Instant::now();
-        let mut acked = false;
-        while !acked {
-            let waited = started.elapsed();
-            if waited >= self.close_timeout {
-                return Err(TransportError::NotReady {
-                    what: "learner close acknowledgement",
-                    waited_ms: waited.as_millis(),
-                });
-            }
-            self.closed
-                .timed_wait(
-                    |event| acked |= event.id.as_value() == self.actor_id as usize,
-                    self.close_timeout - waited,
-                )
-                .map_err(|e| TransportError::shm("wait for close acknowledgement", e))?;
+        // What a publisher has queued is discarded when it goes away before the learner
+        // attached to it: send a close marker and stay until the learner has received it.
+        self.send_marker(BatchHeader::CLOSE)?;
+        if !self.wait_ack(self.ack_timeout)? {
+            return Err(TransportError::NotReady {
+                what: "learner close acknowledgement",
+                waited_ms: self.ack_timeout.as_millis(),
+            });
         }
         Ok(self.stats)
     }
@@ -445,13 +481,13 @@ impl TransitionSink for ShmSink {
 pub struct ShmSource {
     subscriber: Subscriber<Svc, [Transition], BatchHeader>,
     listener: Listener<Svc>,
-    closed: Notifier<Svc>,
+    acks: Notifier<Svc>,
     dims: WireDims,
     max_batch: usize,
     stats: SourceStats,
     _service: PubSubFactory<Svc, [Transition], BatchHeader>,
     _event: EventFactory<Svc>,
-    _closed_event: EventFactory<Svc>,
+    _acks_event: EventFactory<Svc>,
     _node: Node<Svc>,
 }
 
@@ -478,21 +514,21 @@ impl ShmSource {
             .listener_builder()
             .create()
             .map_err(|e| TransportError::shm("create listener", e))?;
-        let closed_event = event_service(&node, &names.transitions_closed, cfg)?;
-        let closed = closed_event
+        let acks_event = event_service(&node, &names.transitions_acks, cfg)?;
+        let acks = acks_event
             .notifier_builder()
             .create()
-            .map_err(|e| TransportError::shm("create close notifier", e))?;
+            .map_err(|e| TransportError::shm("create ack notifier", e))?;
         Ok(Self {
             subscriber,
             listener,
-            closed,
+            acks,
             dims: cfg.dims,
             max_batch: cfg.limits.max_batch,
             stats: SourceStats::default(),
             _service: service,
             _event: event,
-            _closed_event: closed_event,
+            _acks_event: acks_event,
             _node: node,
         })
     }
@@ -525,18 +561,19 @@ impl ShmSource {
         Ok(received)
     }
 
-    /// Validates one batch and appends it (or, for a close marker, confirms the close).
+    /// Validates one batch and appends it (or acknowledges a sink's hello / close marker).
     fn accept(
         &mut self,
         header: &BatchHeader,
         records: &[Transition],
         out: &mut Vec<Transition>,
     ) -> Result<usize, TransportError> {
-        if header.flags & BatchHeader::CLOSE != 0 && records.is_empty() {
-            // Everything this actor sent before is in `out` now (per-publisher order).
-            self.closed
+        if header.flags & (BatchHeader::HELLO | BatchHeader::CLOSE) != 0 && records.is_empty() {
+            // Hello: the subscriber is attached to this sink now. Close: everything the actor
+            // sent before is in `out` (per-publisher order).
+            self.acks
                 .notify_with_custom_event_id(EventId::new(header.actor_id as usize))
-                .map_err(|e| TransportError::shm("acknowledge close", e))?;
+                .map_err(|e| TransportError::shm("acknowledge marker", e))?;
             return Ok(0);
         }
         let checked = if header.count as usize != records.len() {

@@ -250,6 +250,31 @@ fn learner_starting_after_the_actors_loses_nothing(kind: TransportKind) {
     assert_no_leftovers(&cfg);
 }
 
+/// Regression: over shm, batches that found the learner's queue full before the learner's
+/// first `receive` (its subscriber not yet attached to the actor) were silently discarded.
+fn learner_slow_to_start_receiving_loses_nothing(kind: TransportKind) {
+    let mut cfg = run_config(kind, "idle");
+    cfg.shm.buffer_batches = 2;
+    cfg.grpc.queue_batches = 1;
+    let mut ports = learner(&mut cfg);
+    let (batches, size) = (30u64, 64usize);
+    let threads = vec![spawn_actor(&cfg, 0, batches, size)];
+    std::thread::sleep(Duration::from_millis(300));
+    let expected = batches as usize * size;
+    let received = collect(
+        ports.source.as_mut(),
+        expected,
+        None,
+        all_finished(&threads),
+    );
+    for t in threads {
+        t.join().unwrap().unwrap();
+    }
+    assert_exact(&received, 1, expected as u64, 0);
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
 fn payload(version: u64, len: usize) -> Vec<u8> {
     (0..len).map(|i| (version as usize + i) as u8).collect()
 }
@@ -460,7 +485,14 @@ fn assert_no_dead_nodes(cfg: &TransportConfig) {
 fn malformed_batches_are_rejected_before_sending(kind: TransportKind) {
     let mut cfg = run_config(kind, "bad");
     let mut ports = learner(&mut cfg);
-    let mut sink = open_sink(&cfg, 1).unwrap();
+    // The learner acknowledges a new sink from `recv` (the handshake): keep receiving.
+    let opener = {
+        let cfg = cfg.clone();
+        std::thread::spawn(move || open_sink(&cfg, 1))
+    };
+    let nothing = collect(ports.source.as_mut(), 0, None, || opener.is_finished());
+    assert!(nothing.is_empty());
+    let mut sink = opener.join().unwrap().unwrap();
     let good = testing::numbered(dims(), 1, 0, 0);
 
     let mut nan = good;
@@ -543,6 +575,7 @@ conformance!(
     exact_counts_and_per_actor_order,
     slow_learner_applies_backpressure_without_loss,
     learner_starting_after_the_actors_loses_nothing,
+    learner_slow_to_start_receiving_loses_nothing,
     late_weights_subscriber_gets_the_latest_at_once,
     weights_versions_only_increase,
     killed_actor_process_rejoins_cleanly,
