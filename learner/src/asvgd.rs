@@ -116,6 +116,7 @@ pub struct AsvgdUpdater {
     threads: usize,
     values: Vec<f32>,
     levels: Vec<u32>,
+    seeds: Vec<u64>,
     scratch: Vec<Scratch>,
     x: Vec<f32>,
     y: Vec<f32>,
@@ -329,6 +330,7 @@ impl AsvgdUpdater {
             threads: cfg.threads_per_update,
             values: Vec::new(),
             levels: Vec::new(),
+            seeds: Vec::new(),
             scratch: vec![Scratch::default(); cfg.threads_per_update],
             x: Vec::new(),
             y: Vec::new(),
@@ -351,7 +353,9 @@ impl AsvgdUpdater {
     {
         let threads = self.threads.min(bsz).max(1);
         let chunk = bsz.div_ceil(threads);
-        let seeds: Vec<u64> = (0..threads).map(|_| rng.next_u64()).collect();
+        self.seeds.clear();
+        self.seeds.extend((0..threads).map(|_| rng.next_u64()));
+        let seeds = std::mem::take(&mut self.seeds);
         self.values.resize(bsz, 0.0);
         self.levels.resize(bsz, 1);
         let run = |t: usize, vals: &mut [f32], lv: &mut [u32], scr: &mut Scratch, seed: u64| {
@@ -382,6 +386,8 @@ impl AsvgdUpdater {
                 }
             });
         }
+        // Hand the buffer back so the next update reuses its allocation.
+        self.seeds = seeds;
     }
 
     /// One Stein step of the sampler for the states `obs` (`B × obs_dim`) against the online

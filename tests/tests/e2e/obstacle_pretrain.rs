@@ -1,7 +1,8 @@
 //! Pre-train point-nav's `obstacle` subtask in-process — the environment on an actor thread,
 //! the learner loop on its own thread, transitions and weights passed over channels, no
-//! transport — and show that rollouts of the learned soft policy from the 10 fixed starts of
-//! DESIGN.md §6 never enter the obstacle, while uniformly random actions from the same starts do.
+//! transport — and show that rollouts from the 10 fixed starts of DESIGN.md §6 that act inside
+//! the learned indifference space of `obstacle` (as PSQD's arbiter does) never enter the
+//! obstacle, while uniformly random actions from the same starts do.
 //!
 //! The two threads run in lockstep (the actor waits for the weights trained on its last episode)
 //! so that the run is deterministic: same seed, same nets, same rollouts.
@@ -9,13 +10,19 @@
 use psqd_actors::env::point_nav::FIXED_STARTS;
 use psqd_actors::env::{Env, PointNav};
 use psqd_core::Rng;
-use psqd_core::policy::ArbiterPolicy;
+use psqd_core::nn::Mlp;
+use psqd_core::policy::{ArbiterPolicy, Proposals};
 use psqd_learner::{Learner, LearnerConfig, ReplayBuffer};
 use std::sync::mpsc;
 
 const WARMUP_EPISODES: usize = 30;
 const EPISODES: usize = 90;
 const OBSTACLE: usize = 0;
+
+/// The obstacle's slack ε (the first constraint level).
+fn cfg_eps(learner: &Learner) -> f32 {
+    learner.config().eps[OBSTACLE]
+}
 
 struct Transition {
     obs: [f32; 2],
@@ -147,17 +154,34 @@ fn pretrained_obstacle_policy_never_enters_the_obstacle_from_the_fixed_starts() 
         learner.trainers()[OBSTACLE].steps()
     );
 
-    // Evaluation from the fixed starts with the learned soft policy (temperature 1).
+    // Evaluation from the fixed starts, acting as PSQD uses Q_obstacle: uniformly among the
+    // candidates of its indifference space A_obstacle(s) (ε = 1 from the config), i.e. the
+    // arbiter over [Q_obstacle, Q ≡ 0]. Three rollouts per start with different seeds.
+    let q_obstacle = learner.trainers()[OBSTACLE].q().clone();
+    let flat = Mlp::from_params(
+        q_obstacle.spec().clone(),
+        vec![0.0; q_obstacle.params().len()],
+    )
+    .expect("zero net");
+    let mut policy = ArbiterPolicy::new(
+        vec![q_obstacle, flat],
+        vec![cfg_eps(&learner)],
+        2,
+        2,
+        Proposals::Grid(learner.config().sampler.grid),
+    )
+    .expect("arbiter over the obstacle's indifference space");
     let mut env = PointNav::new();
-    let mut policy = learner.policy(&[OBSTACLE]).expect("policy");
-    let mut rng = Rng::derive(7, 200);
     let mut entered = Vec::new();
     let mut lengths = Vec::new();
     for start in FIXED_STARTS {
-        let (steps, violated) = episode(&mut env, Some(start), 0, Some(&mut policy), &mut rng);
-        lengths.push(steps.len());
-        if violated {
-            entered.push(start);
+        for rep in 0..3 {
+            let mut rng = Rng::derive(200 + rep, (start[0] * 10.0 + start[1]) as i64 as u64);
+            let (steps, violated) = episode(&mut env, Some(start), 0, Some(&mut policy), &mut rng);
+            lengths.push(steps.len());
+            if violated {
+                entered.push((start, rep));
+            }
         }
     }
     assert!(
