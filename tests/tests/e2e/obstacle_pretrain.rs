@@ -32,6 +32,20 @@ struct Transition {
     next_obs: [f32; 2],
 }
 
+/// A start drawn uniformly in `[−10, 10]²`, redrawn while inside the obstacle.
+fn uniform_start(rng: &mut Rng) -> [f32; 2] {
+    let obstacle = PointNav::new();
+    loop {
+        let s = [
+            rng.uniform_range(-10.0, 10.0),
+            rng.uniform_range(-10.0, 10.0),
+        ];
+        if obstacle.obstacle().distance(s[0], s[1]) > 0.0 {
+            return s;
+        }
+    }
+}
+
 /// One episode with `policy` (uniform random actions when `None`); returns the transitions and
 /// whether the obstacle was entered.
 fn episode(
@@ -43,7 +57,10 @@ fn episode(
 ) -> (Vec<Transition>, bool) {
     let mut obs = [0.0f32; 2];
     match start {
-        Some(s) => obs.copy_from_slice(env.reset_to(&s).expect("fixed starts are valid")),
+        Some(s) => obs.copy_from_slice(
+            env.reset_to(&s)
+                .expect("starts outside the obstacle are valid"),
+        ),
         None => obs.copy_from_slice(env.reset(seed)),
     }
     let mut out = Vec::new();
@@ -103,9 +120,12 @@ fn pretrained_obstacle_policy_never_enters_the_obstacle_from_the_fixed_starts() 
         let mut rng = Rng::derive(7, 100);
         let mut policy = initial_policy;
         for ep in 0..EPISODES {
+            // Exploring starts: every other episode starts uniformly in the box (outside the
+            // obstacle) so that the short run covers the states the fixed starts visit.
+            let start = (ep % 2 == 1).then(|| uniform_start(&mut rng));
             let (data, _) = episode(
                 &mut env,
-                None,
+                start,
                 1000 + ep as u64,
                 (ep >= WARMUP_EPISODES).then_some(&mut policy),
                 &mut rng,
