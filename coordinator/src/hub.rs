@@ -45,8 +45,10 @@ pub struct HubState {
     pub last_checkpoint: Option<pb::CheckpointInfo>,
     /// Mean return per subtask in the latest evaluation.
     pub eval_returns: Vec<Option<f64>>,
-    /// Children are told to stop (the run is over or drained).
+    /// Actors are told to stop (the run is over or drained).
     pub stop: bool,
+    /// The learner is told to stop (after the actors are gone, so it receives all they sent).
+    pub stop_learner: bool,
     /// A user asked to stop (StopRun, Ctrl-C): checkpoint, then stop.
     pub stop_requested: bool,
     /// Checkpoint to write now under this tag, outside the phase machine (an interrupted run).
@@ -151,6 +153,7 @@ impl Hub {
                 last_checkpoint: None,
                 eval_returns: vec![None; n],
                 stop: false,
+                stop_learner: false,
                 stop_requested: false,
                 checkpoint_tag: None,
                 max_weights_version: 0,
@@ -211,7 +214,7 @@ impl Hub {
                 .checkpoint_tag
                 .clone()
                 .or_else(|| s.run.awaiting_checkpoint.then(|| s.run.phase.name())),
-            stop: s.stop || s.run.phase == Phase::Done,
+            stop: s.stop_learner,
         }
     }
 

@@ -226,6 +226,17 @@ impl Supervisor {
             .map(Child::id)
     }
 
+    /// Whether any actor child is still running.
+    pub fn actors_running(&mut self) -> bool {
+        self.slots
+            .iter_mut()
+            .filter(|s| matches!(s.role, Role::Actor(_)))
+            .any(|s| match &mut s.child {
+                Some(c) => matches!(c.try_wait(), Ok(None)),
+                None => false,
+            })
+    }
+
     /// Restarts so far per role.
     pub fn restarts(&self, role: Role) -> u32 {
         self.slots

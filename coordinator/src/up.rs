@@ -187,9 +187,22 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         .map(|s| s.evals.clone())
         .unwrap_or_default();
     let wall_before = resumed.as_ref().map_or(0.0, |s| s.wall_seconds_before);
+    let token = random_token();
+    {
+        // For actors joining by hand from other hosts; readable by the run's owner only.
+        use std::os::unix::fs::OpenOptionsExt;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(run_dir.join("token"))
+            .context("writing the run's token file")?;
+        f.write_all(token.as_bytes())?;
+    }
     let hub = Arc::new(Hub::new(
         run_id.clone(),
-        random_token(),
+        token,
         cfg.clone(),
         run_dir.clone(),
         start_state,
@@ -292,6 +305,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     let mut last_tick = Instant::now() - Duration::from_secs(10);
     let mut phase_started = Instant::now();
     let mut interrupted = false;
+    let mut stop_since: Option<Instant> = None;
     let save_state = |phase: Phase, checkpoint: &Option<String>, evals: &[EvalResult]| {
         let st = RunStateFile {
             run_id: run_id.clone(),
@@ -337,7 +351,14 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
             }
         }
         if stopping {
-            return Ok(!interrupted);
+            // Actors first: they flush and close; then the learner, which has received it all.
+            if !sup.actors_running()
+                || stop_since.get_or_insert_with(Instant::now).elapsed() > Duration::from_secs(5)
+            {
+                hub.lock().stop_learner = true;
+                return Ok(!interrupted);
+            }
+            continue;
         }
         // A user's stop: checkpoint where we are, then stop (resume continues here).
         if SIGNALLED.load(Ordering::SeqCst) || hub.lock().stop_requested {
@@ -446,7 +467,11 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         eprintln!();
     }
     // Drain: children were told to stop (or the run failed); give them a moment, then make sure.
-    hub.lock().stop = true;
+    {
+        let mut s = hub.lock();
+        s.stop = true;
+        s.stop_learner = true;
+    }
     sup.shutdown(Duration::from_secs(5));
     let _ = shutdown_tx.send(());
     let _ = rt.block_on(server);

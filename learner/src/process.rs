@@ -303,7 +303,8 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         if !name.is_empty() && name != s.phase.name {
             *s.phase = PhaseState { name: name.clone(), ..PhaseState::default() };
             pending = 0;
-            tracing::info!(phase = name, "learner entered phase");
+            let st = s.ports.source.stats();
+            tracing::info!(phase = name, batches = st.batches, transitions = st.transitions, rejected = st.rejected_batches, replay = s.replay.len(), "learner entered phase");
         }
         if training && !s.phase.entered {
             enter_phase(s.learner, s.replay, &name, s.cfg, control.offline)?;
@@ -323,10 +324,16 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             last_periodic = Instant::now();
         }
 
-        // Ingest what arrived (wait a little when there is nothing to train).
-        let wait = if pending > 0 { Duration::ZERO } else { Duration::from_millis(20) };
+        // Ingest what arrived (wait a little when there is nothing to train) — but only once the
+        // updates the earlier data bought are spent: unread batches fill the transport's queue,
+        // which blocks the actors, so the update ratio holds however slow training is.
         inbox.clear();
-        let got = s.ports.source.recv(&mut inbox, wait)?;
+        let got = if !training || pending < 64 {
+            let wait = if pending > 0 { Duration::ZERO } else { Duration::from_millis(20) };
+            s.ports.source.recv(&mut inbox, wait)?
+        } else {
+            0
+        };
         for t in &inbox[..got] {
             let dims = t.dims()?;
             let (od, ad, ns) = (dims.obs_dim(), dims.action_dim(), dims.n_subtasks());
