@@ -165,11 +165,7 @@ impl WeightsSnapshot {
                     },
                 });
             }
-            let raw = take(
-                body,
-                &mut at,
-                nh.params.saturating_mul(4),
-            )?;
+            let raw = take(body, &mut at, nh.params.saturating_mul(4))?;
             let params = raw
                 .chunks_exact(4)
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
