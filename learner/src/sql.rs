@@ -700,6 +700,59 @@ mod tests {
         }
     }
 
+    /// `sampler.batch_mixing` draws the sampled estimator's proposals from one categorical over
+    /// all (state, grid point) pairs. With Q(s,a) = 4·s₀·a₀ the policies of the next states
+    /// s₀ = +1 and s₀ = −1 favour opposite edges, so per-state sampling finds each state's
+    /// high-Q edge (V near the max) while mixing hands each state about half of the other
+    /// state's proposals (V clearly lower); both are deterministic for a seed.
+    #[test]
+    fn batch_mixing_mixes_proposals_across_states() {
+        // Four relu units: Q = relu(4s₀+4a₀−4) + relu(−4s₀−4a₀−4) − relu(4s₀−4a₀−4)
+        // − relu(−4s₀+4a₀−4), which is 4a₀ at s₀ = 1 and −4a₀ at s₀ = −1 for |a₀| < 2.
+        let spec = MlpSpec {
+            input_dim: 4,
+            hidden: vec![4],
+            output_dim: 1,
+            activation: Activation::Relu,
+        };
+        #[rustfmt::skip]
+        let w0 = [
+            4.0, -4.0, 4.0, -4.0,   // s0
+            0.0, 0.0, 0.0, 0.0,     // s1
+            4.0, -4.0, -4.0, 4.0,   // a0
+            0.0, 0.0, 0.0, 0.0,     // a1
+        ];
+        let mut params = w0.to_vec();
+        params.extend([-4.0, -4.0, -4.0, -4.0]);
+        params.extend([1.0, 1.0, -1.0, -1.0, 0.0]);
+        let q = Mlp::from_params(spec, params).unwrap();
+        let mut batch = batch_at([1.0, 0.0], 2);
+        batch.next_obs = vec![1.0, 0.0, -1.0, 0.0];
+        let run = |mixing: bool, seed: u64| {
+            let mut c = cfg(0.1);
+            c.value_estimator = ValueEstimator::Sampled;
+            c.sampler.batch_mixing = mixing;
+            let mut u = GridUpdater::new(2, &c);
+            u.update(
+                &mut qnets(q.clone()),
+                &[],
+                &batch,
+                0,
+                1,
+                &mut Rng::new(seed),
+            )
+            .unwrap()
+            .mean_value
+        };
+        let (per_state, mixed) = (run(false, 3), run(true, 3));
+        assert_eq!(mixed, run(true, 3));
+        assert!(mixed.is_finite() && per_state.is_finite());
+        assert!(
+            per_state > mixed + 0.5,
+            "per-state {per_state} vs mixed {mixed}"
+        );
+    }
+
     /// A repeated continuous bandit: one state that returns to itself, r(a) = −‖a − a*‖²,
     /// γ = 0.5. With Q = r + c the grid value is V = c + L, L = E[logmeanexp_j r(a'_j)] over the
     /// jittered grid, so the soft Bellman fixed point is Q*(a) = r(a) + γL/(1 − γ).
