@@ -327,6 +327,38 @@ mod tests {
     }
 
     #[test]
+    fn environment_checks_name_the_mismatch() {
+        let spec = |action_dim, n: usize| psqd_core::EnvSpec {
+            name: "x".into(),
+            obs_dim: 2,
+            action_dim,
+            subtasks: (0..n).map(|i| i.to_string()).collect(),
+            horizon: 10,
+        };
+        let c = LearnerConfig::default();
+        c.validate_for(&spec(2, 3)).unwrap();
+        assert_eq!(
+            c.validate_for(&spec(2, 2)).unwrap_err(),
+            ConfigError::EpsCount {
+                subtasks: 2,
+                got: 2
+            }
+        );
+        assert_eq!(
+            c.validate_for(&spec(3, 3)).unwrap_err(),
+            ConfigError::GridDims(3)
+        );
+        LearnerConfig::planar_arm()
+            .validate_for(&spec(3, 2))
+            .unwrap();
+        let partial = LearnerConfig::from_toml("[sampler.grid]\nside = 10\n").unwrap();
+        assert_eq!(
+            (partial.sampler.grid.side, partial.sampler.grid.jitter_std),
+            (10, 0.1)
+        );
+    }
+
+    #[test]
     fn toml_roundtrip_and_unknown_keys() {
         let c = LearnerConfig::from_toml(
             "gamma = 0.9\nvalue_estimator = \"sampled\"\n[sampler]\nbatch_mixing = true\n",
