@@ -561,4 +561,64 @@ mod tests {
             Err(LearnerError::NoLevel(3, 2))
         ));
     }
+
+    /// The ASVGD path end to end at the library level: pre-train both subtasks, adapt level 2
+    /// (the sampler now sees the smooth constraint), act with the two-level arbiter, and round-trip
+    /// the weights (q and sampler nets) through the snapshot format.
+    #[test]
+    fn asvgd_learner_trains_adapts_acts_and_snapshots() {
+        let spec = EnvSpec {
+            name: "toy3".into(),
+            obs_dim: 2,
+            action_dim: 3,
+            subtasks: vec!["a".into(), "b".into()],
+            horizon: 10,
+        };
+        let mut cfg = LearnerConfig::planar_arm();
+        cfg.hidden = vec![16, 16];
+        cfg.sampler.hidden = vec![16, 16];
+        cfg.batch_size = 8;
+        cfg.sampler.svgd_particles = 8;
+        cfg.sampler.value_particles = 8;
+        let mut rng = Rng::new(2);
+        let mut buf = ReplayBuffer::new(2, 3, 2, 500).unwrap();
+        for _ in 0..100 {
+            let s = [rng.normal_f32(), rng.normal_f32()];
+            let a = [
+                rng.uniform_range(-1.0, 1.0),
+                rng.uniform_range(-1.0, 1.0),
+                rng.uniform_range(-1.0, 1.0),
+            ];
+            buf.push(&s, &a, &[-a[0].abs(), -a[1].abs()], &[false, false], &s)
+                .unwrap();
+        }
+        let mut l = Learner::new(cfg, spec).unwrap();
+        let before = l.snapshot(0);
+        assert_eq!(before.nets.len(), 4);
+        for r in l.train(&buf, 10) {
+            assert_eq!(r.unwrap().total_steps, 10);
+        }
+        let mid = l.snapshot(0);
+        l.begin_adaptation(2).unwrap();
+        let r = l.train(&buf, 5).pop().unwrap().unwrap();
+        assert!(
+            r.last.q_loss.is_finite()
+                && r.last.sampler_loss.is_finite()
+                && r.last.mean_level >= 2.0
+        );
+        let after = l.snapshot(7);
+        // Adapting level 2 leaves subtask a (net and sampler) alone and moves b's sampler.
+        assert_ne!(before.get("q/a"), mid.get("q/a"));
+        assert_eq!(mid.get("q/a"), after.get("q/a"));
+        assert_eq!(mid.get("sampler/a"), after.get("sampler/a"));
+        assert_ne!(mid.get("sampler/b"), after.get("sampler/b"));
+        let mut policy = l.policy(&[0, 1]).unwrap();
+        let mut a = [0.0; 3];
+        let info = policy.act(&[0.2, -0.1], &mut rng, &mut a).unwrap();
+        assert!(a.iter().all(|x| x.abs() <= 1.0) && info.level == 2);
+        let decoded = WeightsSnapshot::decode(&after.encode()).unwrap();
+        let mut fresh = Learner::new(l.config().clone(), l.spec().clone()).unwrap();
+        fresh.load_snapshot(&decoded).unwrap();
+        assert_eq!(fresh.snapshot(7), after);
+    }
 }
