@@ -307,24 +307,11 @@ impl Transition {
     /// Whether [`validate`](Transition::validate) accepts the record, without saying why not.
     #[inline]
     pub fn is_valid(&self, dims: WireDims) -> bool {
-        let dims_ok = self.obs_dim == dims.obs_dim
-            && self.action_dim == dims.action_dim
-            && self.n_subtasks == dims.n_subtasks;
-        let floats_ok = floats_ok(&self.obs, dims.obs_dim())
-            & floats_ok(&self.next_obs, dims.obs_dim())
-            & floats_ok(&self.action, dims.action_dim())
-            & floats_ok(&self.rewards, dims.n_subtasks());
-        // Used terminal bytes may be 0 or 1, unused ones must be 0.
-        let allowed = u32::from_le_bytes([
-            u8::from(dims.n_subtasks() > 0),
-            u8::from(dims.n_subtasks() > 1),
-            u8::from(dims.n_subtasks() > 2),
-            u8::from(dims.n_subtasks() > 3),
-        ]);
-        let terminals_ok = u32::from_le_bytes(self.terminals) & !allowed == 0;
-        dims_ok & floats_ok & terminals_ok & (self.truncated <= 1)
+        RecordCheck::new(dims).accepts(self)
     }
 
+    #[cold]
+    #[inline(never)]
     fn explain_invalid(&self, dims: WireDims) -> Result<(), WireError> {
         dims.expect_equal(&self.dims()?)?;
         check_floats("obs", &self.obs, dims.obs_dim())?;
@@ -355,19 +342,62 @@ impl Transition {
     }
 }
 
-/// Used slots finite, unused slots all-zero bits; no early exit, so it vectorises.
-#[inline]
-fn floats_ok<const N: usize>(values: &[f32; N], used: usize) -> bool {
-    const EXPONENT: u32 = 0x7f80_0000;
-    let mut bad = 0u32;
-    for (i, v) in values.iter().enumerate() {
-        let bits = v.to_bits();
-        let is_used = u32::from(i < used);
-        let non_finite = u32::from(bits & EXPONENT == EXPONENT);
-        let non_zero = u32::from(bits != 0);
-        bad |= (is_used & non_finite) | ((1 - is_used) & non_zero);
+/// The float slots (`obs`, `next_obs`, `action`, `rewards`) are contiguous: bytes 0..96.
+const FLOAT_SLOTS: usize = 2 * MAX_OBS_DIM + MAX_ACTION_DIM + MAX_SUBTASKS;
+const _: () = assert!(core::mem::offset_of!(Transition, episode_id) == 4 * FLOAT_SLOTS);
+
+/// [`Transition::is_valid`] with the run's masks computed once, for checking whole batches:
+/// branch-free over the 24 float slots as one array, so the compiler vectorises it.
+#[derive(Debug, Clone, Copy)]
+pub struct RecordCheck {
+    dims: WireDims,
+    /// All ones in used float slots, zero in unused ones.
+    used: [u32; FLOAT_SLOTS],
+    /// Bits terminal bytes may have set (0x01 in each used byte).
+    terminals_allowed: u32,
+}
+
+impl RecordCheck {
+    pub fn new(dims: WireDims) -> Self {
+        let (o, a, n) = (dims.obs_dim(), dims.action_dim(), dims.n_subtasks());
+        let used = std::array::from_fn(|i| {
+            let slot_used = match i {
+                i if i < MAX_OBS_DIM => i < o,
+                i if i < 2 * MAX_OBS_DIM => i - MAX_OBS_DIM < o,
+                i if i < 2 * MAX_OBS_DIM + MAX_ACTION_DIM => i - 2 * MAX_OBS_DIM < a,
+                i => i - 2 * MAX_OBS_DIM - MAX_ACTION_DIM < n,
+            };
+            if slot_used { u32::MAX } else { 0 }
+        });
+        let terminals_allowed = u32::from_le_bytes(std::array::from_fn(|i| u8::from(i < n)));
+        Self {
+            dims,
+            used,
+            terminals_allowed,
+        }
     }
-    bad == 0
+
+    /// Whether `t` passes [`Transition::validate`] for these dimensions.
+    #[inline]
+    pub fn accepts(&self, t: &Transition) -> bool {
+        const EXPONENT: u32 = 0x7f80_0000;
+        // SAFETY: `Transition` is `#[repr(C)]` with its four f32 arrays back to back from
+        // offset 0 (asserted above), so its first 96 bytes are 24 initialised f32s, which
+        // have the size, alignment and validity of u32s; the borrow lives as long as `t`.
+        let floats: &[u32; FLOAT_SLOTS] =
+            unsafe { &*(t as *const Transition).cast::<[u32; FLOAT_SLOTS]>() };
+        let mut bad = 0u32;
+        for (&bits, &used) in floats.iter().zip(&self.used) {
+            // Used: not NaN/inf (exponent all ones). Unused: no bit set.
+            let non_finite = 0u32.wrapping_sub(u32::from(bits & EXPONENT == EXPONENT));
+            bad |= (used & non_finite) | (!used & bits);
+        }
+        let dims_ok = (t.obs_dim == self.dims.obs_dim)
+            & (t.action_dim == self.dims.action_dim)
+            & (t.n_subtasks == self.dims.n_subtasks);
+        let terminals_ok = u32::from_le_bytes(t.terminals) & !self.terminals_allowed == 0;
+        dims_ok & (bad == 0) & terminals_ok & (t.truncated <= 1)
+    }
 }
 
 fn copy_exact(field: &'static str, dst: &mut [f32], src: &[f32]) -> Result<(), WireError> {

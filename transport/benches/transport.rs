@@ -5,6 +5,8 @@
 //!   batch per millisecond per actor (`paced`, 1024 and 64 per batch); transitions/s and the
 //!   batch latency from just before the actor's `send` to the learner's `recv` returning with
 //!   it (p50/p99; saturated latency is mostly queueing behind the other batches).
+//! - `shm_path`: the shared-memory data path alone (send, wake-up event, receive, both checks
+//!   and copies) on one thread: the transport's own cost without any scheduling delay.
 //! - `weights`: snapshots of 300 KB and 3 MB published to 1 and 8 subscriber processes; latency
 //!   from `publish` to the payload being in the subscriber's hands.
 //!
@@ -176,6 +178,58 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
     })
 }
 
+/// The shared-memory data path alone: one thread sends a batch and receives it back, so no
+/// process waits for a CPU or a wake-up; what is left is validation, copies and iceoryx2.
+fn shm_path(batch: usize) -> serde_json::Value {
+    let cfg = config(TransportKind::Shm, &format!("p{batch}"));
+    let mut ports = open_learner(&cfg).expect("open learner");
+    let opener = {
+        let cfg = cfg.clone();
+        std::thread::spawn(move || psqd_transport::open_sink(&cfg, 0))
+    };
+    let mut out = Vec::with_capacity(2 * batch);
+    while !opener.is_finished() {
+        ports
+            .source
+            .recv(&mut out, Duration::from_millis(5))
+            .expect("receive");
+    }
+    let mut sink = opener.join().expect("opener").expect("open sink");
+    let mut records = Vec::new();
+    testing::fill_batch(cfg.dims, 0, 0, 0, batch, &mut records);
+    let iterations = (4_000_000 / batch).clamp(2_000, 100_000);
+    let mut latencies = Vec::with_capacity(iterations);
+    let started = Instant::now();
+    for _ in 0..iterations {
+        let t0 = Instant::now();
+        sink.send(&records).expect("send");
+        out.clear();
+        while out.len() < batch {
+            ports
+                .source
+                .recv(&mut out, Duration::from_secs(1))
+                .expect("receive");
+        }
+        latencies.push(t0.elapsed().as_nanos() as u64);
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let closer = std::thread::spawn(move || sink.close());
+    while !closer.is_finished() {
+        ports
+            .source
+            .recv(&mut out, Duration::from_millis(5))
+            .expect("receive");
+    }
+    let _ = closer.join();
+    drop(ports);
+    let _ = psqd_transport::shm::remove_run_domain(&cfg.run_id);
+    json!({
+        "bench": "shm_path", "transport": "shm", "batch": batch, "batches": iterations,
+        "transitions_per_s": (iterations * batch) as f64 / seconds,
+        "batch_latency_us": percentiles(latencies),
+    })
+}
+
 fn weights(kind: TransportKind, bytes: usize, subscribers: usize) -> serde_json::Value {
     let mut cfg = config(kind, &format!("w{bytes}x{subscribers}{kind}"));
     let mut ports = open_learner(&cfg).expect("open learner");
@@ -252,6 +306,11 @@ fn main() {
                     emit(transitions(kind, actors, paced, batch));
                 }
             }
+        }
+    }
+    for batch in [64, 1024] {
+        if wanted(&format!("shm_path {batch}")) {
+            emit(shm_path(batch));
         }
     }
     for bytes in [300_000, 3_000_000] {

@@ -31,7 +31,7 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use psqd_core::EnvSpec;
-use psqd_core::wire::{Transition, WireDims};
+use psqd_core::wire::{RecordCheck, Transition, WireDims};
 
 pub use error::TransportError;
 pub use grpc::GrpcOptions;
@@ -290,6 +290,7 @@ pub(crate) fn validate_batch(
             found: batch.len(),
         });
     }
+    let check = RecordCheck::new(dims);
     for t in batch {
         if t.actor_id != actor_id {
             return Err(TransportError::ActorMismatch {
@@ -297,7 +298,10 @@ pub(crate) fn validate_batch(
                 record: t.actor_id,
             });
         }
-        t.validate(dims)?;
+        if !check.accepts(t) {
+            // The slow path names the offending field.
+            t.validate(dims)?;
+        }
     }
     Ok(())
 }

@@ -253,10 +253,15 @@ fn dims_or_shm_error(
     }
 }
 
+/// Event ids of the wake-up services: one is enough. Every wait resets the listener's whole id
+/// range (one atomic per id), so a large range costs on every `recv`.
+const WAKE_EVENT_IDS: usize = 1;
+
 fn event_service(
     node: &Node<Svc>,
     name: &str,
     cfg: &TransportConfig,
+    max_event_id: usize,
 ) -> Result<EventFactory<Svc>, TransportError> {
     let ports = cfg.limits.max_actors + SPARE_PORTS + 2;
     node.service_builder(&service_name(name)?)
@@ -264,7 +269,7 @@ fn event_service(
         .max_notifiers(ports)
         .max_listeners(ports)
         .max_nodes(ports + 2)
-        .event_id_max_value(MAX_SHM_ACTOR_ID as usize)
+        .event_id_max_value(max_event_id)
         .open_or_create()
         .map_err(|e| TransportError::shm("open event service", e))
 }
@@ -337,12 +342,17 @@ impl ShmSink {
             .create()
             .map_err(|e| TransportError::shm("create publisher", e))?;
         let names = ServiceNames::for_run(&cfg.run_id);
-        let event = event_service(&node, &names.transitions_ready, cfg)?;
+        let event = event_service(&node, &names.transitions_ready, cfg, WAKE_EVENT_IDS)?;
         let notifier = event
             .notifier_builder()
             .create()
             .map_err(|e| TransportError::shm("create notifier", e))?;
-        let acks_event = event_service(&node, &names.transitions_acks, cfg)?;
+        let acks_event = event_service(
+            &node,
+            &names.transitions_acks,
+            cfg,
+            MAX_SHM_ACTOR_ID as usize,
+        )?;
         let acks = acks_event
             .listener_builder()
             .create()
@@ -509,12 +519,17 @@ impl ShmSource {
             .create()
             .map_err(|e| TransportError::shm("create subscriber", e))?;
         let names = ServiceNames::for_run(&cfg.run_id);
-        let event = event_service(&node, &names.transitions_ready, cfg)?;
+        let event = event_service(&node, &names.transitions_ready, cfg, WAKE_EVENT_IDS)?;
         let listener = event
             .listener_builder()
             .create()
             .map_err(|e| TransportError::shm("create listener", e))?;
-        let acks_event = event_service(&node, &names.transitions_acks, cfg)?;
+        let acks_event = event_service(
+            &node,
+            &names.transitions_acks,
+            cfg,
+            MAX_SHM_ACTOR_ID as usize,
+        )?;
         let acks = acks_event
             .notifier_builder()
             .create()
@@ -676,12 +691,12 @@ impl ShmWeightsPublisher {
                 .map_err(|e| TransportError::shm("create weights publisher", e))?,
         );
         let names = ServiceNames::for_run(&cfg.run_id);
-        let published = event_service(&node, &names.weights_published, cfg)?;
+        let published = event_service(&node, &names.weights_published, cfg, WAKE_EVENT_IDS)?;
         let notifier = published
             .notifier_builder()
             .create()
             .map_err(|e| TransportError::shm("create weights notifier", e))?;
-        let joined = event_service(&node, &names.weights_joined, cfg)?;
+        let joined = event_service(&node, &names.weights_joined, cfg, WAKE_EVENT_IDS)?;
         let listener = joined
             .listener_builder()
             .create()
@@ -798,14 +813,14 @@ impl ShmWeightsSubscriber {
             .create()
             .map_err(|e| TransportError::shm("create weights subscriber", e))?;
         let names = ServiceNames::for_run(&cfg.run_id);
-        let published = event_service(&node, &names.weights_published, cfg)?;
+        let published = event_service(&node, &names.weights_published, cfg, WAKE_EVENT_IDS)?;
         let listener = published
             .listener_builder()
             .create()
             .map_err(|e| TransportError::shm("create weights listener", e))?;
         // Ask the publisher for the history now (the latest snapshot); the event service lives
         // only as long as this call needs it.
-        let joined = event_service(&node, &names.weights_joined, cfg)?;
+        let joined = event_service(&node, &names.weights_joined, cfg, WAKE_EVENT_IDS)?;
         let announcer = joined
             .notifier_builder()
             .create()
