@@ -20,6 +20,12 @@ for d in rows:
     if d["bench"] == "transitions":
         print(f"| {d['transport']} | {d['actors']} | {d['mode']} | {d['batch']} | "
               f"{d['transitions_per_s'] / 1e6:.2f} M | {lat(d['batch_latency_us'])} | {d['loadavg_1m']} |")
+print("\n| shm data path, one thread | batch | transitions/s | round trip p50 / p99 (µs) | load |")
+print("|---|---|---|---|---|")
+for d in rows:
+    if d["bench"] == "shm_path":
+        print(f"| shm | {d['batch']} | {d['transitions_per_s'] / 1e6:.2f} M | "
+              f"{lat(d['batch_latency_us'])} | {d['loadavg_1m']} |")
 print("\n| weights | bytes | subscribers | received | latency p50 / p99 (µs) | load |")
 print("|---|---|---|---|---|---|")
 for d in rows:
