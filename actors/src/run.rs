@@ -353,7 +353,7 @@ impl ActorLoop<'_> {
         let mut episode_started = false;
         let mut env_steps = 0u64;
         loop {
-            let control = shared.control.lock().expect("control lock").clone();
+            let control = *shared.control.lock().expect("control lock");
             if control.stop {
                 break;
             }

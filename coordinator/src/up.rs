@@ -398,10 +398,12 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
                     updates: r.phase_updates,
                 });
             }
-            if let Some(ck) = &r.checkpoint_written {
-                if let Some(p) = Phase::parse(&ck.phase_name) {
-                    events.push(Event::CheckpointWritten { phase: p });
-                }
+            if let Some(p) = r
+                .checkpoint_written
+                .as_ref()
+                .and_then(|ck| Phase::parse(&ck.phase_name))
+            {
+                events.push(Event::CheckpointWritten { phase: p });
             }
         }
         if state.phase.is_eval() {
@@ -475,10 +477,10 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     sup.shutdown(Duration::from_secs(5));
     let _ = shutdown_tx.send(());
     let _ = rt.block_on(server);
-    if cfg.transport == psqd_transport::TransportKind::Shm {
-        if let Err(e) = psqd_transport::shm::remove_run_domain(&run_id) {
-            tracing::warn!(error = %e, "shared-memory cleanup");
-        }
+    if cfg.transport == psqd_transport::TransportKind::Shm
+        && let Err(e) = psqd_transport::shm::remove_run_domain(&run_id)
+    {
+        tracing::warn!(error = %e, "shared-memory cleanup");
     }
     let completed = result?;
     let wall = wall_before + started.elapsed().as_secs_f64();

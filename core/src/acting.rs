@@ -42,25 +42,47 @@ pub struct PolicyRecipe {
 
 impl PolicyRecipe {
     /// The arbiter over `levels` with the nets of `snap`.
-    pub fn build(&self, snap: &WeightsSnapshot, levels: &[usize]) -> Result<ArbiterPolicy, ActingError> {
+    pub fn build(
+        &self,
+        snap: &WeightsSnapshot,
+        levels: &[usize],
+    ) -> Result<ArbiterPolicy, ActingError> {
         let n = self.subtasks.len();
         let net = |prefix: &str, l: usize| {
             let name = format!("{prefix}/{}", self.subtasks[l]);
-            snap.get(&name).cloned().ok_or(ActingError::MissingNet { version: snap.version, name })
+            snap.get(&name).cloned().ok_or(ActingError::MissingNet {
+                version: snap.version,
+                name,
+            })
         };
         if let Some(&index) = levels.iter().find(|&&l| l >= n) {
             return Err(ActingError::NoSubtask { index, n });
         }
-        let qs = levels.iter().map(|&l| net("q", l)).collect::<Result<Vec<_>, _>>()?;
-        let eps = levels[..levels.len().saturating_sub(1)].iter().map(|&l| self.eps[l]).collect();
+        let qs = levels
+            .iter()
+            .map(|&l| net("q", l))
+            .collect::<Result<Vec<_>, _>>()?;
+        let eps = levels[..levels.len().saturating_sub(1)]
+            .iter()
+            .map(|&l| self.eps[l])
+            .collect();
         let proposals = match self.proposals {
             ProposalKind::Grid(grid) => Proposals::Grid(grid),
             ProposalKind::Asvgd { particles } => Proposals::Asvgd {
-                samplers: levels.iter().map(|&l| net("sampler", l)).collect::<Result<Vec<_>, _>>()?,
+                samplers: levels
+                    .iter()
+                    .map(|&l| net("sampler", l))
+                    .collect::<Result<Vec<_>, _>>()?,
                 particles,
             },
         };
-        Ok(ArbiterPolicy::new(qs, eps, self.obs_dim, self.action_dim, proposals)?)
+        Ok(ArbiterPolicy::new(
+            qs,
+            eps,
+            self.obs_dim,
+            self.action_dim,
+            proposals,
+        )?)
     }
 }
 
@@ -72,11 +94,20 @@ mod tests {
 
     fn snapshot() -> WeightsSnapshot {
         let mut rng = Rng::new(1);
-        let spec = MlpSpec { input_dim: 4, hidden: vec![8], output_dim: 1, activation: Activation::Tanh };
+        let spec = MlpSpec {
+            input_dim: 4,
+            hidden: vec![8],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
         let q = |rng: &mut Rng| Mlp::new(spec.clone(), rng).unwrap();
         WeightsSnapshot {
             version: 7,
-            nets: vec![("q/a".into(), q(&mut rng)), ("q/b".into(), q(&mut rng)), ("q/c".into(), q(&mut rng))],
+            nets: vec![
+                ("q/a".into(), q(&mut rng)),
+                ("q/b".into(), q(&mut rng)),
+                ("q/c".into(), q(&mut rng)),
+            ],
         }
     }
 
@@ -108,8 +139,14 @@ mod tests {
         snap.nets.remove(1);
         assert_eq!(
             recipe().build(&snap, &[0, 1]).unwrap_err(),
-            ActingError::MissingNet { version: 7, name: "q/b".into() }
+            ActingError::MissingNet {
+                version: 7,
+                name: "q/b".into()
+            }
         );
-        assert_eq!(recipe().build(&snapshot(), &[3]).unwrap_err(), ActingError::NoSubtask { index: 3, n: 3 });
+        assert_eq!(
+            recipe().build(&snapshot(), &[3]).unwrap_err(),
+            ActingError::NoSubtask { index: 3, n: 3 }
+        );
     }
 }

@@ -15,7 +15,10 @@ pub const CHECKPOINT_FORMAT: u32 = 1;
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     #[error("checkpoint {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("checkpoint {path}: {message}")]
     Corrupt { path: PathBuf, message: String },
 }
@@ -46,7 +49,10 @@ pub struct Checkpoint {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
-    move |source| CheckpointError::Io { path: path.to_owned(), source }
+    move |source| CheckpointError::Io {
+        path: path.to_owned(),
+        source,
+    }
 }
 
 /// Writes checkpoint `name` under `root` and points `LATEST` at it; returns its directory.
@@ -65,7 +71,12 @@ pub fn write(
     }
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     std::fs::write(tmp.join("weights.psqw"), weights.encode()).map_err(io(&tmp))?;
-    replay.save(&tmp.join("replay.bin")).map_err(|e| CheckpointError::Corrupt { path: tmp.clone(), message: e.to_string() })?;
+    replay
+        .save(&tmp.join("replay.bin"))
+        .map_err(|e| CheckpointError::Corrupt {
+            path: tmp.clone(),
+            message: e.to_string(),
+        })?;
     let json = serde_json::to_vec_pretty(state).expect("plain data serialises");
     std::fs::write(tmp.join("state.json"), json).map_err(io(&tmp))?;
     if dir.exists() {
@@ -80,16 +91,30 @@ pub fn write(
 
 /// Reads the checkpoint in `dir`, checking every part.
 pub fn read(dir: &Path) -> Result<Checkpoint, CheckpointError> {
-    let corrupt = |message: String| CheckpointError::Corrupt { path: dir.to_owned(), message };
-    let state: CheckpointState = serde_json::from_slice(&std::fs::read(dir.join("state.json")).map_err(io(dir))?)
-        .map_err(|e| corrupt(format!("state.json: {e}")))?;
+    let corrupt = |message: String| CheckpointError::Corrupt {
+        path: dir.to_owned(),
+        message,
+    };
+    let state: CheckpointState =
+        serde_json::from_slice(&std::fs::read(dir.join("state.json")).map_err(io(dir))?)
+            .map_err(|e| corrupt(format!("state.json: {e}")))?;
     if state.format != CHECKPOINT_FORMAT {
-        return Err(corrupt(format!("format {} (this build reads {CHECKPOINT_FORMAT})", state.format)));
+        return Err(corrupt(format!(
+            "format {} (this build reads {CHECKPOINT_FORMAT})",
+            state.format
+        )));
     }
-    let weights = WeightsSnapshot::decode(&std::fs::read(dir.join("weights.psqw")).map_err(io(dir))?)
-        .map_err(|e| corrupt(format!("weights.psqw: {e}")))?;
-    let replay = ReplayBuffer::load(&dir.join("replay.bin")).map_err(|e| corrupt(format!("replay.bin: {e}")))?;
-    Ok(Checkpoint { dir: dir.to_owned(), state, weights, replay })
+    let weights =
+        WeightsSnapshot::decode(&std::fs::read(dir.join("weights.psqw")).map_err(io(dir))?)
+            .map_err(|e| corrupt(format!("weights.psqw: {e}")))?;
+    let replay = ReplayBuffer::load(&dir.join("replay.bin"))
+        .map_err(|e| corrupt(format!("replay.bin: {e}")))?;
+    Ok(Checkpoint {
+        dir: dir.to_owned(),
+        state,
+        weights,
+        replay,
+    })
 }
 
 /// The directory `LATEST` names under `root`, if any.
@@ -101,8 +126,12 @@ pub fn latest(root: &Path) -> Option<PathBuf> {
 
 /// Reads only the nets of the checkpoint in `dir` (evaluation needs nothing else).
 pub fn read_weights(dir: &Path) -> Result<WeightsSnapshot, CheckpointError> {
-    WeightsSnapshot::decode(&std::fs::read(dir.join("weights.psqw")).map_err(io(dir))?)
-        .map_err(|e| CheckpointError::Corrupt { path: dir.to_owned(), message: format!("weights.psqw: {e}") })
+    WeightsSnapshot::decode(&std::fs::read(dir.join("weights.psqw")).map_err(io(dir))?).map_err(
+        |e| CheckpointError::Corrupt {
+            path: dir.to_owned(),
+            message: format!("weights.psqw: {e}"),
+        },
+    )
 }
 
 #[cfg(test)]
@@ -128,10 +157,20 @@ mod tests {
     fn round_trip_latest_and_corruption() {
         let root = std::env::temp_dir().join(format!("psqd-ckpt-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
-        let spec = MlpSpec { input_dim: 3, hidden: vec![4], output_dim: 1, activation: Activation::Tanh };
-        let weights = WeightsSnapshot { version: 3, nets: vec![("q/a".into(), Mlp::new(spec, &mut Rng::new(1)).unwrap())] };
+        let spec = MlpSpec {
+            input_dim: 3,
+            hidden: vec![4],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
+        let weights = WeightsSnapshot {
+            version: 3,
+            nets: vec![("q/a".into(), Mlp::new(spec, &mut Rng::new(1)).unwrap())],
+        };
         let mut replay = ReplayBuffer::new(1, 2, 2, 10).unwrap();
-        replay.push(&[0.5], &[0.1, 0.2], &[-1.0, 0.0], &[false, true], &[0.6]).unwrap();
+        replay
+            .push(&[0.5], &[0.1, 0.2], &[-1.0, 0.0], &[false, true], &[0.6])
+            .unwrap();
         assert_eq!(latest(&root), None);
         let dir = write(&root, "pretrain", &state("pretrain"), &weights, &replay).unwrap();
         write(&root, "adapt[2]", &state("adapt[2]"), &weights, &replay).unwrap();

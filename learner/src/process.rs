@@ -15,7 +15,9 @@ use crate::trainer::Learner;
 use anyhow::{Context, Result, bail};
 use psqd_core::{EnvSpec, Rng, Transition};
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
-use psqd_proto::v1::{self as pb, LearnerControl, LearnerReport, RegisterLearnerRequest, SubtaskProgress};
+use psqd_proto::v1::{
+    self as pb, LearnerControl, LearnerReport, RegisterLearnerRequest, SubtaskProgress,
+};
 use psqd_transport::{TransportConfig, TransportKind};
 use serde::Deserialize;
 use std::path::PathBuf;
@@ -60,16 +62,24 @@ struct SupervisionView {
 
 impl Default for SupervisionView {
     fn default() -> Self {
-        Self { checkpoint_every_s: 30 }
+        Self {
+            checkpoint_every_s: 30,
+        }
     }
 }
 
 fn endpoint(addr: &str) -> String {
-    if addr.contains("://") { addr.to_owned() } else { format!("http://{addr}") }
+    if addr.contains("://") {
+        addr.to_owned()
+    } else {
+        format!("http://{addr}")
+    }
 }
 
 fn unix_ms() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
 }
 
 fn spec_from(pb: &pb::EnvSpec) -> EnvSpec {
@@ -92,22 +102,29 @@ struct Shared {
 
 /// Runs the learner until told to stop; returns an error when training or I/O fails.
 pub fn run_learner(args: LearnerArgs) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     let url = endpoint(&args.coordinator);
-    let mut client = rt.block_on(async {
-        let start = Instant::now();
-        loop {
-            match CoordinatorClient::connect(url.clone()).await {
-                Ok(c) => return Ok(c),
-                Err(e) if start.elapsed() > args.coordinator_timeout => return Err(e),
-                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+    let mut client = rt
+        .block_on(async {
+            let start = Instant::now();
+            loop {
+                match CoordinatorClient::connect(url.clone()).await {
+                    Ok(c) => return Ok(c),
+                    Err(e) if start.elapsed() > args.coordinator_timeout => return Err(e),
+                    Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+                }
             }
-        }
-    })
-    .with_context(|| format!("cannot reach the coordinator at {url}"))?;
+        })
+        .with_context(|| format!("cannot reach the coordinator at {url}"))?;
     let run_id = match &args.run_id {
         Some(id) => id.clone(),
-        None => rt.block_on(client.get_status(pb::GetStatusRequest {}))?.into_inner().run_id,
+        None => {
+            rt.block_on(client.get_status(pb::GetStatusRequest {}))?
+                .into_inner()
+                .run_id
+        }
     };
 
     // The data plane first, so the learner's address can be registered (gRPC transport).
@@ -121,10 +138,20 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         }))
         .context("the coordinator refused to register this learner")?
         .into_inner();
-    let view: ConfigView = toml::from_str(&reg_probe.config_toml).context("the run's config is not readable")?;
-    let mut cfg: LearnerConfig = view.learner.clone().try_into().context("the run's [learner] table")?;
+    let view: ConfigView =
+        toml::from_str(&reg_probe.config_toml).context("the run's config is not readable")?;
+    let mut cfg: LearnerConfig = view
+        .learner
+        .clone()
+        .try_into()
+        .context("the run's [learner] table")?;
     cfg.eps = view.subtasks.iter().filter_map(|s| s.epsilon).collect();
-    let spec = spec_from(reg_probe.env.as_ref().context("registration lacks the environment spec")?);
+    let spec = spec_from(
+        reg_probe
+            .env
+            .as_ref()
+            .context("registration lacks the environment spec")?,
+    );
     let kind = match pb::TransportKind::try_from(reg_probe.transport) {
         Ok(pb::TransportKind::Shm) => TransportKind::Shm,
         Ok(pb::TransportKind::Grpc) => TransportKind::Grpc,
@@ -156,7 +183,12 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     };
 
     let mut learner = Learner::new(cfg.clone(), spec.clone())?;
-    let mut replay = ReplayBuffer::new(spec.obs_dim, spec.action_dim, spec.n_subtasks(), cfg.replay_capacity)?;
+    let mut replay = ReplayBuffer::new(
+        spec.obs_dim,
+        spec.action_dim,
+        spec.n_subtasks(),
+        cfg.replay_capacity,
+    )?;
     let mut version = reg.min_weights_version;
     let mut phase = PhaseState::default();
     if let Some(dir) = &reg.resume_checkpoint {
@@ -173,14 +205,20 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         if phase.entered {
             enter_phase(&mut learner, &mut replay, &phase.name, &cfg, false)?;
         }
-        tracing::info!(checkpoint = dir, phase = phase.name, replay = replay.len(), "learner resumed");
+        tracing::info!(
+            checkpoint = dir,
+            phase = phase.name,
+            replay = replay.len(),
+            "learner resumed"
+        );
     }
 
     let shared = Arc::new(Shared::default());
     *shared.control.lock().expect("fresh") = reg.control.clone().unwrap_or_default();
     let heartbeat = {
         let shared = shared.clone();
-        let (run_id, token, timeout) = (run_id.clone(), args.token.clone(), args.coordinator_timeout);
+        let (run_id, token, timeout) =
+            (run_id.clone(), args.token.clone(), args.coordinator_timeout);
         std::thread::Builder::new().name("heartbeat".into()).spawn(move || {
             let mut last_ok = Instant::now();
             while !shared.stop.load(Ordering::SeqCst) {
@@ -254,16 +292,32 @@ fn phase_name(control: &LearnerControl) -> String {
 
 /// Sets the learner up for a training phase: all subtasks in pre-training; in `adapt[k]`, the
 /// higher levels frozen as constraints and (offline) the data filtered to their indifference spaces.
-fn enter_phase(learner: &mut Learner, replay: &mut ReplayBuffer, name: &str, cfg: &LearnerConfig, offline: bool) -> Result<()> {
+fn enter_phase(
+    learner: &mut Learner,
+    replay: &mut ReplayBuffer,
+    name: &str,
+    cfg: &LearnerConfig,
+    offline: bool,
+) -> Result<()> {
     if name == "pretrain" {
         let all: Vec<usize> = (0..learner.spec().n_subtasks()).collect();
         learner.set_active(&all)?;
-    } else if let Some(k) = name.strip_prefix("adapt[").and_then(|s| s.strip_suffix(']')).and_then(|s| s.parse::<usize>().ok()) {
+    } else if let Some(k) = name
+        .strip_prefix("adapt[")
+        .and_then(|s| s.strip_suffix(']'))
+        .and_then(|s| s.parse::<usize>().ok())
+    {
         learner.begin_adaptation(k)?;
         if offline {
             let before = replay.len();
-            *replay = learner.filter_offline(replay, k, &mut Rng::derive(cfg.seed, 1000 + k as u64))?;
-            tracing::info!(level = k, before, kept = replay.len(), "offline data filtered");
+            *replay =
+                learner.filter_offline(replay, k, &mut Rng::derive(cfg.seed, 1000 + k as u64))?;
+            tracing::info!(
+                level = k,
+                before,
+                kept = replay.len(),
+                "offline data filtered"
+            );
         }
     }
     Ok(())
@@ -299,12 +353,25 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         if control.stop {
             break;
         }
-        let training = matches!(pb::Phase::try_from(control.phase), Ok(pb::Phase::Pretrain | pb::Phase::Adapt));
+        let training = matches!(
+            pb::Phase::try_from(control.phase),
+            Ok(pb::Phase::Pretrain | pb::Phase::Adapt)
+        );
         if !name.is_empty() && name != s.phase.name {
-            *s.phase = PhaseState { name: name.clone(), ..PhaseState::default() };
+            *s.phase = PhaseState {
+                name: name.clone(),
+                ..PhaseState::default()
+            };
             pending = 0;
             let st = s.ports.source.stats();
-            tracing::info!(phase = name, batches = st.batches, transitions = st.transitions, rejected = st.rejected_batches, replay = s.replay.len(), "learner entered phase");
+            tracing::info!(
+                phase = name,
+                batches = st.batches,
+                transitions = st.transitions,
+                rejected = st.rejected_batches,
+                replay = s.replay.len(),
+                "learner entered phase"
+            );
         }
         if training && !s.phase.entered {
             enter_phase(s.learner, s.replay, &name, s.cfg, control.offline)?;
@@ -318,7 +385,10 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
                 s.shared.report.lock().expect("report").checkpoint_written = Some(info);
                 written = Some(tag.clone());
             }
-        } else if training && !s.checkpoint_every.is_zero() && last_periodic.elapsed() >= s.checkpoint_every {
+        } else if training
+            && !s.checkpoint_every.is_zero()
+            && last_periodic.elapsed() >= s.checkpoint_every
+        {
             let info = write_checkpoint(&mut s, "periodic", false)?;
             tracing::debug!(path = info.path, "periodic checkpoint");
             last_periodic = Instant::now();
@@ -329,7 +399,11 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         // which blocks the actors, so the update ratio holds however slow training is.
         inbox.clear();
         let got = if !training || pending < 64 {
-            let wait = if pending > 0 { Duration::ZERO } else { Duration::from_millis(20) };
+            let wait = if pending > 0 {
+                Duration::ZERO
+            } else {
+                Duration::from_millis(20)
+            };
             s.ports.source.recv(&mut inbox, wait)?
         } else {
             0
@@ -342,14 +416,24 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             next_obs.clear();
             next_obs.extend_from_slice(&t.next_obs[..od]);
             let terminals: [bool; psqd_core::wire::MAX_SUBTASKS] = t.terminals.map(|x| x != 0);
-            s.replay.push(&obs, &t.action[..ad], &t.rewards[..ns], &terminals[..ns], &next_obs)?;
+            s.replay.push(
+                &obs,
+                &t.action[..ad],
+                &t.rewards[..ns],
+                &terminals[..ns],
+                &next_obs,
+            )?;
         }
         if training {
             s.phase.env_steps += got as u64;
             for i in s.learner.active() {
                 env_steps_per_subtask[i] += got as u64;
             }
-            pending += if control.offline { 0 } else { got as u64 * u64::from(s.cfg.updates_per_env_step) };
+            pending += if control.offline {
+                0
+            } else {
+                got as u64 * u64::from(s.cfg.updates_per_env_step)
+            };
             if control.offline && s.replay.len() >= s.cfg.batch_size {
                 pending = pending.max(64);
             }
@@ -368,10 +452,14 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         }
         // Weights out at most every 200 ms, when they changed.
         let total_updates: u64 = s.learner.trainers().iter().map(|t| t.steps()).sum();
-        if last_publish.elapsed() >= Duration::from_millis(200) && total_updates != published_updates {
+        if last_publish.elapsed() >= Duration::from_millis(200)
+            && total_updates != published_updates
+        {
             *s.version += 1;
             let payload = s.learner.snapshot(*s.version).encode();
-            s.ports.weights.publish(*s.version, control.level, &payload)?;
+            s.ports
+                .weights
+                .publish(*s.version, control.level, &payload)?;
             last_publish = Instant::now();
             published_updates = total_updates;
         }
@@ -404,7 +492,11 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
     Ok(())
 }
 
-fn write_checkpoint(s: &mut TrainLoop<'_>, tag: &str, complete: bool) -> Result<pb::CheckpointInfo> {
+fn write_checkpoint(
+    s: &mut TrainLoop<'_>,
+    tag: &str,
+    complete: bool,
+) -> Result<pb::CheckpointInfo> {
     *s.version += 1;
     let weights = s.learner.snapshot(*s.version);
     let state = CheckpointState {
@@ -437,7 +529,11 @@ impl RateMeter {
     fn add(&mut self, steps: u64, _took: Duration) {
         let now = Instant::now();
         self.window.push_back((now, steps));
-        while self.window.front().is_some_and(|(t, _)| now.duration_since(*t) > Duration::from_secs(5)) {
+        while self
+            .window
+            .front()
+            .is_some_and(|(t, _)| now.duration_since(*t) > Duration::from_secs(5))
+        {
             self.window.pop_front();
         }
     }

@@ -89,13 +89,19 @@ fn load_config(path: Option<&PathBuf>) -> Result<LearnerConfig> {
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
-        Cmd::Run { coordinator, run_id, token, checkpoint_dir, listen, coordinator_timeout_s } => {
+        Cmd::Run {
+            coordinator,
+            run_id,
+            token,
+            checkpoint_dir,
+            listen,
+            coordinator_timeout_s,
+        } => {
             psqd_learner::process::run_learner(psqd_learner::process::LearnerArgs {
                 coordinator,
                 run_id,

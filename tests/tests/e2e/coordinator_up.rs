@@ -242,3 +242,52 @@ unsafe fn libc_kill(pid: u32, sig: i32) -> i32 {
     // SAFETY: forwards to the C library's kill.
     unsafe { libc_kill_raw(pid as i32, sig) }
 }
+
+#[test]
+fn sigint_checkpoints_and_exits_zero_and_resume_completes_the_run() {
+    let tmp = TempDir::new("resume");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(
+        &dir,
+        &["--actors", "2"],
+        &tiny(&["budgets.pretrain_env_steps=8000"]),
+    );
+    c.wait_for(
+        |l| l.contains("pretrain") && l.contains("env") && !l.contains("env        0"),
+        Duration::from_secs(60),
+    );
+    // SAFETY: plain syscall on our child.
+    assert_eq!(unsafe { libc_kill(c.child.id(), 2) }, 0);
+    let (ok, log) = c.finish(Duration::from_secs(60));
+    assert!(
+        ok,
+        "Ctrl-C must exit 0 after checkpointing:\n{}",
+        log.join("\n")
+    );
+    assert!(
+        log.iter().any(|l| l.contains("--resume")),
+        "{}",
+        log.join("\n")
+    );
+    assert!(dir.join("checkpoints/interrupted/weights.psqw").is_file());
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("run_state.json")).unwrap()).unwrap();
+    assert_eq!(state["phase"], "pretrain", "stopped mid pre-training");
+    assert_eq!(summary(&dir)["completed"], false);
+    assert_clean(&dir);
+
+    let mut cmd = Command::new(bin("coordinator"));
+    cmd.arg("up").arg("--resume").arg(&dir).args([
+        "--listen",
+        "127.0.0.1:0",
+        "--progress",
+        "lines",
+    ]);
+    let c = Coordinator::spawn(cmd);
+    let (ok, log) = c.finish(Duration::from_secs(240));
+    assert!(ok, "{}", log.join("\n"));
+    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(learner_log.contains("learner resumed"), "{learner_log}");
+    assert_complete_run(&dir);
+    assert_clean(&dir);
+}

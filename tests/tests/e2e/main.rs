@@ -2,4 +2,5 @@
 
 mod coordinator_up;
 mod harness;
+mod learning_result;
 mod obstacle_pretrain;

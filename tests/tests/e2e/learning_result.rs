@@ -1,0 +1,69 @@
+//! The learning result of DESIGN.md §6 with the embedded default config, as a user runs it:
+//! `coordinator up` with no overrides. Minutes on 2 cores, so it is `#[ignore]`d in the suite;
+//! run it with `cargo test --profile ci -p psqd-tests -- --ignored default_run`.
+
+use crate::harness::*;
+use std::time::Duration;
+
+#[test]
+#[ignore = "a full default run takes about 5 minutes on 2 cores"]
+fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corner() {
+    let tmp = TempDir::new("default-run");
+    let dir = tmp.0.join("run");
+    let c = Coordinator::up(&dir, &[], &[]);
+    let (ok, log) = c.finish(Duration::from_secs(1800));
+    assert!(ok, "{}", log.join("\n"));
+    let s = summary(&dir);
+    let fixed = |phase: &str| -> Vec<serde_json::Value> {
+        let e = s["evals"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|e| e["phase"] == phase)
+            .expect(phase)
+            .clone();
+        e["fixed_starts"].as_array().unwrap().clone()
+    };
+    let viol = |fs: &[serde_json::Value]| {
+        fs.iter()
+            .map(|f| f["violation_steps"].as_u64().unwrap())
+            .sum::<u64>()
+    };
+    let end = |f: &serde_json::Value| {
+        (
+            f["final_obs"][0].as_f64().unwrap(),
+            f["final_obs"][1].as_f64().unwrap(),
+        )
+    };
+    let (zero_shot, level2, level3) = (
+        fixed("zero_shot_eval"),
+        fixed("eval[2]"),
+        fixed("final_eval"),
+    );
+    assert_eq!(
+        viol(&level3),
+        0,
+        "the adapted agent never enters the obstacle: {level3:?}"
+    );
+    assert!(
+        viol(&zero_shot) <= viol(&level3),
+        "zero-shot violates no more than the adapted agent"
+    );
+    assert_eq!(viol(&level2), 0);
+    for f in level2.iter().chain(&level3) {
+        assert!(end(f).1 >= 7.0, "every trajectory ends at the top: {f}");
+    }
+    let corner = level3
+        .iter()
+        .filter(|f| end(f).0 >= 7.0 && end(f).1 >= 7.0)
+        .count();
+    assert!(
+        corner >= 8,
+        "the level-3 agent ends in the top-right corner from {corner}/10 starts"
+    );
+    eprintln!(
+        "default run: {:.0} s, corner from {corner}/10 fixed starts",
+        s["wall_seconds"].as_f64().unwrap()
+    );
+    assert_clean(&dir);
+}
