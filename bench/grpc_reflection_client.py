@@ -28,23 +28,30 @@ def main(addr: str) -> None:
     services = [s.name for s in ask(list_services="").list_services_response.service]
     if SERVICE not in services:
         raise SystemExit(f"{SERVICE} not listed by reflection: {services}")
-    files = ask(file_containing_symbol=SERVICE).file_descriptor_response.file_descriptor_proto
+    # The file defining the service, then every file it imports, as reflection serves them.
+    protos = {}
+    todo = [("symbol", SERVICE)]
+    while todo:
+        kind, name = todo.pop()
+        reply = ask(file_containing_symbol=name) if kind == "symbol" else ask(file_by_filename=name)
+        for raw in reply.file_descriptor_response.file_descriptor_proto:
+            fd = descriptor_pb2.FileDescriptorProto.FromString(raw)
+            if fd.name not in protos:
+                protos[fd.name] = fd
+                todo.extend(("file", dep) for dep in fd.dependency if dep not in protos)
     pool = descriptor_pool.DescriptorPool()
-    pending = [descriptor_pb2.FileDescriptorProto.FromString(b) for b in files]
-    # Add files once their dependencies are in the pool.
-    while pending:
-        progressed = False
-        for fd in list(pending):
-            try:
-                pool.Add(fd)
-                pending.remove(fd)
-                progressed = True
-            except TypeError:
-                pass
-        if not progressed:
-            for fd in pending:
-                pool.Add(fd)
-            break
+    added = set()
+
+    def add(name):
+        if name in added:
+            return
+        for dep in protos[name].dependency:
+            add(dep)
+        pool.Add(protos[name])
+        added.add(name)
+
+    for name in protos:
+        add(name)
     method = pool.FindServiceByName(SERVICE).FindMethodByName("GetStatus")
     request_cls = message_factory.GetMessageClass(method.input_type)
     reply_cls = message_factory.GetMessageClass(method.output_type)

@@ -125,6 +125,7 @@ fn run(cli: Cli) -> Result<()> {
                         .unwrap_or_else(|_| "info".into()),
                 )
                 .with_writer(io::stderr)
+                .with_ansi(std::io::IsTerminal::is_terminal(&io::stderr()))
                 .init();
             run_actor(ActorArgs {
                 coordinator,
