@@ -19,6 +19,7 @@ use psqd_core::wire::TransitionParts;
 use psqd_core::{EnvSpec, Rng, Transition, WireDims};
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use psqd_proto::v1::{self as pb, ActorControl, ActorReport, RegisterActorRequest};
+use psqd_transport::control::{connect_coordinator, endpoint};
 use psqd_transport::{TransitionSink, TransportConfig, TransportKind, WeightsSubscriber};
 use serde::Deserialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -85,23 +86,17 @@ struct Shared {
     control: Mutex<ActorControl>,
 }
 
-fn endpoint(addr: &str) -> String {
-    if addr.contains("://") {
-        addr.to_owned()
-    } else {
-        format!("http://{addr}")
-    }
-}
-
 /// Runs the actor until the coordinator says stop (exit 0) or an error ends it.
 pub fn run_actor(args: ActorArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let url = endpoint(&args.coordinator);
     let mut client = rt
-        .block_on(connect(&url, args.coordinator_timeout))
-        .with_context(|| format!("cannot reach the coordinator at {url}"))?;
+        .block_on(connect_coordinator(
+            &args.coordinator,
+            args.coordinator_timeout,
+        ))
+        .with_context(|| format!("cannot reach the coordinator at {}", args.coordinator))?;
     let run_id = match &args.run_id {
         Some(id) => id.clone(),
         None => {
@@ -195,20 +190,6 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     shared.stop.store(true, Ordering::SeqCst);
     let _ = heartbeat.join();
     result
-}
-
-async fn connect(
-    url: &str,
-    timeout: Duration,
-) -> Result<CoordinatorClient<tonic::transport::Channel>> {
-    let start = Instant::now();
-    loop {
-        match CoordinatorClient::connect(url.to_owned()).await {
-            Ok(c) => return Ok(c),
-            Err(e) if start.elapsed() > timeout => return Err(e.into()),
-            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-        }
-    }
 }
 
 fn hostname() -> String {

@@ -20,6 +20,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod control;
 pub mod error;
 pub mod grpc;
 pub mod serve;

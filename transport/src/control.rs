@@ -1,0 +1,59 @@
+//! Joining a run's control plane: actors and the learner reach the coordinator the same way,
+//! retrying while it starts up.
+
+use psqd_proto::v1::coordinator_client::CoordinatorClient;
+use std::time::{Duration, Instant};
+use tonic::transport::Channel;
+
+/// `HOST:PORT` as an `http://` URL; full URLs pass through.
+pub fn endpoint(addr: &str) -> String {
+    if addr.contains("://") {
+        addr.to_owned()
+    } else {
+        format!("http://{addr}")
+    }
+}
+
+/// Connects to the coordinator at `addr`, retrying every 100 ms for up to `timeout`.
+pub async fn connect_coordinator(
+    addr: &str,
+    timeout: Duration,
+) -> Result<CoordinatorClient<Channel>, tonic::transport::Error> {
+    let url = endpoint(addr);
+    let start = Instant::now();
+    loop {
+        match CoordinatorClient::connect(url.clone()).await {
+            Ok(c) => return Ok(c),
+            Err(e) if start.elapsed() > timeout => return Err(e),
+            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn endpoints_get_a_scheme_once() {
+        assert_eq!(endpoint("127.0.0.1:50051"), "http://127.0.0.1:50051");
+        assert_eq!(endpoint("https://h:1"), "https://h:1");
+    }
+
+    #[test]
+    fn connecting_to_nothing_gives_up_after_the_timeout() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let t0 = Instant::now();
+        assert!(
+            rt.block_on(connect_coordinator(
+                "127.0.0.1:1",
+                Duration::from_millis(300)
+            ))
+            .is_err()
+        );
+        assert!(t0.elapsed() >= Duration::from_millis(300));
+    }
+}
