@@ -231,3 +231,87 @@ impl Coordinator for CoordinatorService {
         Ok(Response::new(pb::StopRunResponse {}))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::RunConfig;
+    use crate::phase::{Phase, RunState};
+    use tokio_stream::StreamExt;
+
+    fn service() -> (CoordinatorService, Arc<Hub>) {
+        let cfg = RunConfig::default_with(&[]).unwrap();
+        let hub = Arc::new(Hub::new(
+            "r1".into(),
+            "tok".into(),
+            cfg,
+            "/tmp/x".into(),
+            RunState::start(),
+        ));
+        (CoordinatorService::new(hub.clone()), hub)
+    }
+
+    #[tokio::test]
+    async fn watch_status_streams_until_the_run_is_done() {
+        let (svc, hub) = service();
+        let mut stream = svc
+            .watch_status(Request::new(pb::WatchStatusRequest { interval_ms: 50 }))
+            .await
+            .unwrap()
+            .into_inner();
+        let first = stream.next().await.unwrap().unwrap();
+        assert_eq!(first.phase_name, "pretrain");
+        assert_eq!(first.subtasks.len(), 3);
+        hub.lock().run = RunState {
+            phase: Phase::Done,
+            awaiting_checkpoint: false,
+        };
+        let mut last = first;
+        while let Some(s) = stream.next().await {
+            last = s.unwrap();
+        }
+        assert_eq!(
+            last.phase,
+            pb::Phase::Done as i32,
+            "the stream ends after reporting done"
+        );
+    }
+
+    #[tokio::test]
+    async fn joins_with_a_wrong_token_or_run_are_refused_with_the_right_codes() {
+        let (svc, _) = service();
+        let req = |run: &str, token: &str| pb::RegisterActorRequest {
+            run_id: run.into(),
+            token: token.into(),
+            ..Default::default()
+        };
+        let e = svc
+            .register_actor(Request::new(req("r1", "bad")))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated);
+        let e = svc
+            .register_actor(Request::new(req("r9", "tok")))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        let ok = svc
+            .register_actor(Request::new(req("r1", "tok")))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(ok.actor_id, 0);
+        assert_eq!(
+            ok.env.unwrap().subtasks,
+            ["obstacle", "top_reach", "side_reach"]
+        );
+        let hb = pb::ActorReport {
+            run_id: "r1".into(),
+            token: "tok".into(),
+            actor_id: 7,
+            ..Default::default()
+        };
+        let e = svc.actor_heartbeat(Request::new(hb)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "unknown actor");
+    }
+}
