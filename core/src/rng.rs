@@ -44,6 +44,45 @@ impl Rng {
         Self::new(splitmix64(&mut x))
     }
 
+    /// Bytes in [`to_bytes`](Self::to_bytes): the four state words, a flag and the spare normal.
+    pub const STATE_BYTES: usize = 41;
+
+    /// The whole generator state (little endian), so a checkpoint can resume the exact stream.
+    pub fn to_bytes(&self) -> [u8; Self::STATE_BYTES] {
+        let mut out = [0u8; Self::STATE_BYTES];
+        for (chunk, w) in out[..32].chunks_exact_mut(8).zip(self.s) {
+            chunk.copy_from_slice(&w.to_le_bytes());
+        }
+        if let Some(bits) = self.spare_normal {
+            out[32] = 1;
+            out[33..].copy_from_slice(&bits.to_le_bytes());
+        }
+        out
+    }
+
+    /// The generator [`to_bytes`](Self::to_bytes) wrote; `None` for a wrong length, a flag other
+    /// than 0/1, or the all-zero state (a fixed point xoshiro never reaches).
+    pub fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        if bytes.len() != Self::STATE_BYTES {
+            return None;
+        }
+        let word = |i: usize| {
+            let mut w = [0u8; 8];
+            w.copy_from_slice(&bytes[i..i + 8]);
+            u64::from_le_bytes(w)
+        };
+        let s = [word(0), word(8), word(16), word(24)];
+        if s == [0; 4] {
+            return None;
+        }
+        let spare_normal = match bytes[32] {
+            0 if bytes[33..].iter().all(|&b| b == 0) => None,
+            1 => Some(word(33)),
+            _ => return None,
+        };
+        Some(Self { s, spare_normal })
+    }
+
     /// Next 64 uniformly distributed bits.
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
@@ -126,6 +165,26 @@ mod tests {
         }
         assert_ne!(Rng::new(1).next_u64(), Rng::new(2).next_u64());
         assert_ne!(Rng::derive(7, 0).next_u64(), Rng::derive(7, 1).next_u64());
+    }
+
+    /// Mid-stream (with and without a spare normal) the bytes restore the exact generator.
+    #[test]
+    fn state_bytes_round_trip_and_reject_bad_input() {
+        let mut r = Rng::new(11);
+        for _ in 0..2 {
+            r.normal_f64();
+            let mut back = Rng::from_bytes(&r.to_bytes()).unwrap();
+            assert_eq!(back, r);
+            for _ in 0..10 {
+                assert_eq!(back.normal_f64().to_bits(), r.normal_f64().to_bits());
+            }
+        }
+        let bytes = r.to_bytes();
+        assert!(Rng::from_bytes(&bytes[..40]).is_none());
+        assert!(Rng::from_bytes(&[0u8; Rng::STATE_BYTES]).is_none());
+        let mut flag = bytes;
+        flag[32] = 2;
+        assert!(Rng::from_bytes(&flag).is_none());
     }
 
     #[test]

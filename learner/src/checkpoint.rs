@@ -1,6 +1,8 @@
 //! Learner checkpoints on disk: one directory per checkpoint with the nets (`weights.psqw`, the
 //! checksummed weights format), the replay buffer (`replay.bin`) and where the run was
-//! (`state.json`). A checkpoint is written to a temporary directory and renamed into place, so a
+//! (`state.json`), and the complete training state (`learner_state.bin`, see
+//! [`Learner::save_state`](crate::trainer::Learner::save_state): targets, optimisers, counters,
+//! RNG streams, constraints) so a killed learner resumes exactly where it was. A checkpoint is written to a temporary directory and renamed into place, so a
 //! crash mid-write never leaves a torn checkpoint behind; `LATEST` names the newest one.
 
 use crate::replay::ReplayBuffer;
@@ -46,7 +48,13 @@ pub struct Checkpoint {
     pub state: CheckpointState,
     pub weights: WeightsSnapshot,
     pub replay: ReplayBuffer,
+    /// `learner_state.bin`, for `Learner::restore_state`; `None` in checkpoints written before
+    /// the file existed (they resume from the nets alone).
+    pub learner_state: Option<Vec<u8>>,
 }
+
+/// The file holding the complete training state in a checkpoint directory.
+pub const LEARNER_STATE_FILE: &str = "learner_state.bin";
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io {
@@ -56,12 +64,14 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
 }
 
 /// Writes checkpoint `name` under `root` and points `LATEST` at it; returns its directory.
+/// `learner_state` is the blob of `Learner::save_state`.
 pub fn write(
     root: &Path,
     name: &str,
     state: &CheckpointState,
     weights: &WeightsSnapshot,
     replay: &ReplayBuffer,
+    learner_state: &[u8],
 ) -> Result<PathBuf, CheckpointError> {
     std::fs::create_dir_all(root).map_err(io(root))?;
     let dir = root.join(name);
@@ -71,6 +81,7 @@ pub fn write(
     }
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     std::fs::write(tmp.join("weights.psqw"), weights.encode()).map_err(io(&tmp))?;
+    std::fs::write(tmp.join(LEARNER_STATE_FILE), learner_state).map_err(io(&tmp))?;
     replay
         .save(&tmp.join("replay.bin"))
         .map_err(|e| CheckpointError::Corrupt {
@@ -89,7 +100,8 @@ pub fn write(
     Ok(dir)
 }
 
-/// Reads the checkpoint in `dir`, checking every part.
+/// Reads the checkpoint in `dir`, checking every part (`learner_state.bin` is checked when it is
+/// restored, against the learner it goes into).
 pub fn read(dir: &Path) -> Result<Checkpoint, CheckpointError> {
     let corrupt = |message: String| CheckpointError::Corrupt {
         path: dir.to_owned(),
@@ -109,11 +121,18 @@ pub fn read(dir: &Path) -> Result<Checkpoint, CheckpointError> {
             .map_err(|e| corrupt(format!("weights.psqw: {e}")))?;
     let replay = ReplayBuffer::load(&dir.join("replay.bin"))
         .map_err(|e| corrupt(format!("replay.bin: {e}")))?;
+    let state_path = dir.join(LEARNER_STATE_FILE);
+    let learner_state = match std::fs::read(&state_path) {
+        Ok(bytes) => Some(bytes),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => return Err(io(&state_path)(e)),
+    };
     Ok(Checkpoint {
         dir: dir.to_owned(),
         state,
         weights,
         replay,
+        learner_state,
     })
 }
 
@@ -171,14 +190,24 @@ mod tests {
         replay
             .push(&[0.5], &[0.1, 0.2], &[-1.0, 0.0], &[false, true], &[0.6])
             .unwrap();
+        let learner_state = b"opaque learner state".to_vec();
         assert_eq!(latest(&root), None);
-        let dir = write(&root, "pretrain", &state("pretrain"), &weights, &replay).unwrap();
-        write(&root, "adapt[2]", &state("adapt[2]"), &weights, &replay).unwrap();
+        let w = |name: &str| {
+            write(&root, name, &state(name), &weights, &replay, &learner_state).unwrap()
+        };
+        let dir = w("pretrain");
+        let older = w("adapt[2]");
         assert_eq!(latest(&root), Some(root.join("adapt[2]")));
         let back = read(&dir).unwrap();
         assert_eq!(back.state, state("pretrain"));
         assert_eq!(back.weights, weights);
         assert_eq!(back.replay.len(), 1);
+        assert_eq!(back.learner_state.as_deref(), Some(&learner_state[..]));
+        // A checkpoint from before `learner_state.bin` existed still reads, without it.
+        std::fs::remove_file(older.join(LEARNER_STATE_FILE)).unwrap();
+        let old = read(&older).unwrap();
+        assert_eq!(old.learner_state, None);
+        assert_eq!(old.weights, weights);
         // A flipped byte in the nets is caught by the checksum.
         let path = dir.join("weights.psqw");
         let mut bytes = std::fs::read(&path).unwrap();
@@ -186,6 +215,61 @@ mod tests {
         bytes[mid] ^= 0xFF;
         std::fs::write(&path, bytes).unwrap();
         assert!(matches!(read(&dir), Err(CheckpointError::Corrupt { .. })));
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// A real learner's state goes through a checkpoint on disk and restores exactly.
+    #[test]
+    fn learner_state_round_trips_through_a_checkpoint() {
+        use crate::config::LearnerConfig;
+        use crate::trainer::Learner;
+        let root = std::env::temp_dir().join(format!("psqd-ckpt-state-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let spec = psqd_core::EnvSpec {
+            name: "toy".into(),
+            obs_dim: 1,
+            action_dim: 2,
+            subtasks: vec!["a".into(), "b".into()],
+            horizon: 10,
+        };
+        let mut cfg = LearnerConfig {
+            hidden: vec![8],
+            batch_size: 4,
+            eps: vec![1.0],
+            ..LearnerConfig::default()
+        };
+        cfg.sampler.grid.side = 4;
+        let mut replay = ReplayBuffer::new(1, 2, 2, 10).unwrap();
+        for i in 0..6 {
+            let x = i as f32 * 0.1;
+            replay
+                .push(&[x], &[x, -x], &[-1.0, x], &[false, false], &[x + 0.1])
+                .unwrap();
+        }
+        let mut l = Learner::new(cfg.clone(), spec.clone()).unwrap();
+        l.train(&replay, 3)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        l.begin_adaptation(2).unwrap();
+        l.train(&replay, 2)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        let dir = write(
+            &root,
+            "adapt[2]",
+            &state("adapt[2]"),
+            &l.snapshot(3),
+            &replay,
+            &l.save_state(),
+        )
+        .unwrap();
+        let back = read(&dir).unwrap();
+        let mut fresh = Learner::new(cfg, spec).unwrap();
+        fresh
+            .restore_state(back.learner_state.as_deref().unwrap())
+            .unwrap();
+        assert_eq!(fresh.save_state(), l.save_state());
+        assert_eq!(fresh.active(), vec![1]);
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

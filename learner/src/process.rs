@@ -14,10 +14,10 @@ use crate::replay::ReplayBuffer;
 use crate::trainer::Learner;
 use anyhow::{Context, Result, bail};
 use psqd_core::{EnvSpec, Rng, Transition};
-use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use psqd_proto::v1::{
     self as pb, LearnerControl, LearnerReport, RegisterLearnerRequest, SubtaskProgress,
 };
+use psqd_transport::control::connect_coordinator;
 use psqd_transport::{TransportConfig, TransportKind};
 use serde::Deserialize;
 use std::path::PathBuf;
@@ -68,14 +68,6 @@ impl Default for SupervisionView {
     }
 }
 
-fn endpoint(addr: &str) -> String {
-    if addr.contains("://") {
-        addr.to_owned()
-    } else {
-        format!("http://{addr}")
-    }
-}
-
 fn unix_ms() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -105,19 +97,12 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let url = endpoint(&args.coordinator);
     let mut client = rt
-        .block_on(async {
-            let start = Instant::now();
-            loop {
-                match CoordinatorClient::connect(url.clone()).await {
-                    Ok(c) => return Ok(c),
-                    Err(e) if start.elapsed() > args.coordinator_timeout => return Err(e),
-                    Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-                }
-            }
-        })
-        .with_context(|| format!("cannot reach the coordinator at {url}"))?;
+        .block_on(connect_coordinator(
+            &args.coordinator,
+            args.coordinator_timeout,
+        ))
+        .with_context(|| format!("cannot reach the coordinator at {}", args.coordinator))?;
     let run_id = match &args.run_id {
         Some(id) => id.clone(),
         None => {
@@ -193,7 +178,21 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let mut phase = PhaseState::default();
     if let Some(dir) = &reg.resume_checkpoint {
         let ck = checkpoint::read(std::path::Path::new(dir))?;
-        learner.load_snapshot(&ck.weights)?;
+        match &ck.learner_state {
+            // The complete training state: targets, optimisers, counters, RNG streams, the
+            // active set and the installed constraints continue exactly.
+            Some(bytes) => learner
+                .restore_state(bytes)
+                .with_context(|| format!("restoring the learner state of checkpoint {dir}"))?,
+            None => {
+                tracing::warn!(
+                    checkpoint = dir,
+                    "checkpoint has no learner_state.bin (older format): resuming from the nets \
+                     only; target nets, optimiser state and RNG streams start afresh"
+                );
+                learner.load_snapshot(&ck.weights)?;
+            }
+        }
         replay = ck.replay;
         version = version.max(ck.state.weights_version);
         phase = PhaseState {
@@ -509,7 +508,15 @@ fn write_checkpoint(
         weights_version: *s.version,
         unix_ms: unix_ms(),
     };
-    let dir = checkpoint::write(&s.checkpoint_root, tag, &state, &weights, s.replay)?;
+    let learner_state = s.learner.save_state();
+    let dir = checkpoint::write(
+        &s.checkpoint_root,
+        tag,
+        &state,
+        &weights,
+        s.replay,
+        &learner_state,
+    )?;
     tracing::info!(tag, path = %dir.display(), replay = s.replay.len(), "checkpoint written");
     Ok(pb::CheckpointInfo {
         phase_name: tag.to_owned(),

@@ -11,11 +11,13 @@ use crate::asvgd::{AsvgdUpdater, SamplerNets};
 use crate::config::{ConfigError, LearnerConfig, SamplerKind};
 use crate::replay::{Batch, ReplayBuffer, ReplayError};
 use crate::sql::{Constraint, GridUpdater, QNets, UpdateError, UpdateStats};
-use psqd_core::nn::{Mlp, MlpError};
+use psqd_core::nn::adam::{AdamState, AdamStateError};
+use psqd_core::nn::{Adam, Mlp, MlpError};
 use psqd_core::policy::{ArbiterPolicy, PolicyError, Proposals};
 use psqd_core::priority::priority_mask;
-use psqd_core::weights::{WeightsError, WeightsSnapshot};
+use psqd_core::weights::{WeightsError, WeightsSnapshot, fnv1a64};
 use psqd_core::{EnvSpec, Rng};
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 /// Errors of the learner loop; each names the subtask and what went wrong.
@@ -43,12 +45,180 @@ pub enum LearnerError {
     Weights(#[from] WeightsError),
     #[error("weights lack net {0:?}")]
     MissingNet(String),
+    #[error("learner state: {0}")]
+    State(#[from] StateError),
     #[error("net {name:?} in weights has shape {got:?}, expected {expected:?}")]
     NetShape {
         name: String,
         expected: Box<psqd_core::nn::MlpSpec>,
         got: Box<psqd_core::nn::MlpSpec>,
     },
+}
+
+/// Why a learner state blob ([`Learner::save_state`]) cannot be restored; the learner is left
+/// unchanged whenever one of these is returned.
+#[derive(Debug, thiserror::Error)]
+pub enum StateError {
+    #[error("not a psqd learner state (magic {0:?})")]
+    BadMagic(Vec<u8>),
+    #[error("unsupported learner state format {0} (this build reads {STATE_FORMAT})")]
+    UnsupportedFormat(u32),
+    #[error("truncated: need {need} bytes, have {have}")]
+    Truncated { need: usize, have: usize },
+    #[error("header of {0} bytes is larger than the {MAX_STATE_HEADER}-byte limit")]
+    HeaderTooLarge(usize),
+    #[error("checksum mismatch: stored {stored:#018x}, computed {computed:#018x}")]
+    Checksum { stored: u64, computed: u64 },
+    #[error("bad header: {0}")]
+    Header(String),
+    #[error("nets: {0}")]
+    Weights(#[from] WeightsError),
+    #[error("saved with {what} {saved}, but this learner has {current}")]
+    Mismatch {
+        what: String,
+        saved: String,
+        current: String,
+    },
+    #[error("{net}: {source}")]
+    Adam { net: String, source: AdamStateError },
+    #[error("subtask {0:?}: bad rng state")]
+    Rng(String),
+    #[error("{0} trailing bytes")]
+    Trailing(usize),
+}
+
+/// First bytes of every learner state blob.
+pub const STATE_MAGIC: &[u8; 8] = b"PSQDLST1";
+/// The learner state layout this code writes and reads.
+pub const STATE_FORMAT: u32 = 1;
+const MAX_STATE_HEADER: usize = 1 << 20;
+
+/// The JSON header of a learner state: what the learner was built for, plus per subtask the
+/// scalars of its training state. Nets travel in an embedded weights blob, Adam moments after it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StateHeader {
+    env: String,
+    obs_dim: usize,
+    action_dim: usize,
+    subtasks: Vec<String>,
+    sampler: SamplerKind,
+    /// Subtasks being trained (indices).
+    active: Vec<usize>,
+    trainers: Vec<TrainerHeader>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrainerHeader {
+    /// Gradient steps of Q (drives the hard target copy).
+    steps: u64,
+    /// `Rng::to_bytes` of the subtask's sampling stream.
+    rng: Vec<u8>,
+    /// Adam steps of Q and (ASVGD) of the sampler; moments follow in the payload.
+    q_adam_t: u64,
+    sampler_adam_t: Option<u64>,
+    /// ε of each installed constraint (nets `constraint/<subtask>/<j>` in the weights blob).
+    constraint_eps: Vec<f32>,
+}
+
+/// Sequential reader over a state blob that never reads past its end.
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], StateError> {
+        let have = self.bytes.len();
+        let need = self.at.checked_add(n).ok_or(StateError::Truncated {
+            need: usize::MAX,
+            have,
+        })?;
+        let s = self
+            .bytes
+            .get(self.at..need)
+            .ok_or(StateError::Truncated { need, have })?;
+        self.at = need;
+        Ok(s)
+    }
+    fn u32(&mut self) -> Result<u32, StateError> {
+        let b = self.take(4)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+    fn u64(&mut self) -> Result<u64, StateError> {
+        let mut w = [0u8; 8];
+        w.copy_from_slice(self.take(8)?);
+        Ok(u64::from_le_bytes(w))
+    }
+    fn f32s(&mut self, n: usize) -> Result<Vec<f32>, StateError> {
+        let raw = self.take(n.checked_mul(4).ok_or(StateError::Truncated {
+            need: usize::MAX,
+            have: self.bytes.len(),
+        })?)?;
+        Ok(raw
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
+    }
+}
+
+fn put_f32s(out: &mut Vec<u8>, xs: &[f32]) {
+    for x in xs {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+}
+
+/// Fails with a [`StateError::Mismatch`] naming `what` unless `saved == current`.
+fn same<T: PartialEq + std::fmt::Debug>(
+    what: &str,
+    saved: T,
+    current: T,
+) -> Result<(), StateError> {
+    if saved == current {
+        Ok(())
+    } else {
+        Err(StateError::Mismatch {
+            what: what.to_owned(),
+            saved: format!("{saved:?}"),
+            current: format!("{current:?}"),
+        })
+    }
+}
+
+/// The net `name` of `snap`, with the shape of `current`.
+fn state_net(snap: &WeightsSnapshot, name: &str, current: &Mlp) -> Result<Mlp, StateError> {
+    let net = snap.get(name).ok_or_else(|| StateError::Mismatch {
+        what: format!(
+            "no net {name:?} (nets {:?})",
+            snap.nets.iter().map(|(n, _)| n).collect::<Vec<_>>()
+        ),
+        saved: "-".into(),
+        current: format!("one of shape {:?}", current.spec()),
+    })?;
+    same(
+        &format!("net {name:?} of shape"),
+        net.spec(),
+        current.spec(),
+    )?;
+    Ok(net.clone())
+}
+
+/// Restores `adam` from moments read off `payload` (lengths checked before reading).
+fn restore_adam(
+    adam: &mut Adam,
+    net: &str,
+    t: u64,
+    payload: &mut Reader<'_>,
+) -> Result<(), StateError> {
+    let n = adam.state().m.len();
+    let m = payload.f32s(n)?;
+    let v = payload.f32s(n)?;
+    adam.restore(AdamState { m, v, t })
+        .map_err(|source| StateError::Adam {
+            net: net.to_owned(),
+            source,
+        })
 }
 
 /// What a subtask's round of training did.
@@ -384,6 +554,177 @@ impl Learner {
         Ok(())
     }
 
+    /// The complete training state — per subtask the online and target Q, Q's Adam, the
+    /// gradient-step counter, the sampler net and its Adam (ASVGD), the RNG stream and the
+    /// installed constraints, plus the active set — as a versioned, checksummed blob:
+    ///
+    /// ```text
+    /// magic "PSQDLST1" | format u32 | header_len u32 | header (JSON) | weights_len u64
+    ///   | weights blob (q/, target/, sampler/, constraint/<subtask>/<j>) | Adam m, v (f32 LE,
+    ///   per subtask: Q then sampler) | checksum u64 (FNV-1a 64 over every byte before it)
+    /// ```
+    /// [`restore_state`](Self::restore_state) into a learner built from the same config
+    /// continues bit for bit. A subtask stopped by a non-finite update is saved as it stands
+    /// (finite nets) and resumes unstopped.
+    pub fn save_state(&self) -> Vec<u8> {
+        let mut nets = Vec::new();
+        let mut payload = Vec::new();
+        let mut trainers = Vec::with_capacity(self.trainers.len());
+        for t in &self.trainers {
+            nets.push((format!("q/{}", t.name), t.nets.q.clone()));
+            nets.push((format!("target/{}", t.name), t.nets.target.clone()));
+            let q_adam = t.nets.adam.state();
+            put_f32s(&mut payload, &q_adam.m);
+            put_f32s(&mut payload, &q_adam.v);
+            let sampler_adam_t = match &t.updater {
+                Updater::Asvgd(_, s) => {
+                    nets.push((format!("sampler/{}", t.name), s.net.clone()));
+                    let a = s.adam.state();
+                    put_f32s(&mut payload, &a.m);
+                    put_f32s(&mut payload, &a.v);
+                    Some(a.t)
+                }
+                Updater::Grid(_) => None,
+            };
+            for (j, c) in t.constraints.iter().enumerate() {
+                nets.push((format!("constraint/{}/{j}", t.name), (*c.q).clone()));
+            }
+            trainers.push(TrainerHeader {
+                steps: t.nets.steps,
+                rng: t.rng.to_bytes().to_vec(),
+                q_adam_t: q_adam.t,
+                sampler_adam_t,
+                constraint_eps: t.constraints.iter().map(|c| c.eps).collect(),
+            });
+        }
+        let header = StateHeader {
+            env: self.spec.name.clone(),
+            obs_dim: self.spec.obs_dim,
+            action_dim: self.spec.action_dim,
+            subtasks: self.spec.subtasks.clone(),
+            sampler: self.cfg.sampler.kind,
+            active: self.active(),
+            trainers,
+        };
+        // Plain structs of strings, integers and finite floats always serialise.
+        let json = serde_json::to_vec(&header).unwrap_or_default();
+        let weights = WeightsSnapshot { version: 0, nets }.encode();
+        let mut out = Vec::with_capacity(32 + json.len() + weights.len() + payload.len());
+        out.extend_from_slice(STATE_MAGIC);
+        out.extend_from_slice(&STATE_FORMAT.to_le_bytes());
+        out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        out.extend_from_slice(&json);
+        out.extend_from_slice(&(weights.len() as u64).to_le_bytes());
+        out.extend_from_slice(&weights);
+        out.extend_from_slice(&payload);
+        let sum = fnv1a64(&out);
+        out.extend_from_slice(&sum.to_le_bytes());
+        out
+    }
+
+    /// Restores a blob written by [`save_state`](Self::save_state). Everything is checked
+    /// (magic, format, checksum, environment, subtasks, sampler kind, every net's shape, Adam
+    /// moments, RNG state, constraint ε against this config) before anything changes: on error
+    /// the learner is as it was.
+    pub fn restore_state(&mut self, bytes: &[u8]) -> Result<(), LearnerError> {
+        Ok(self.restore_state_inner(bytes)?)
+    }
+
+    fn restore_state_inner(&mut self, bytes: &[u8]) -> Result<(), StateError> {
+        let mut r = Reader { bytes, at: 0 };
+        let magic = r.take(8)?;
+        if magic != STATE_MAGIC {
+            return Err(StateError::BadMagic(magic.to_vec()));
+        }
+        let format = r.u32()?;
+        if format != STATE_FORMAT {
+            return Err(StateError::UnsupportedFormat(format));
+        }
+        let min = 8 + 4 + 4 + 8 + 8;
+        if bytes.len() < min {
+            return Err(StateError::Truncated {
+                need: min,
+                have: bytes.len(),
+            });
+        }
+        let (body, tail) = bytes.split_at(bytes.len() - 8);
+        let mut stored = [0u8; 8];
+        stored.copy_from_slice(tail);
+        let stored = u64::from_le_bytes(stored);
+        let computed = fnv1a64(body);
+        if stored != computed {
+            return Err(StateError::Checksum { stored, computed });
+        }
+        let mut r = Reader {
+            bytes: body,
+            at: r.at,
+        };
+        let header_len = r.u32()? as usize;
+        if header_len > MAX_STATE_HEADER {
+            return Err(StateError::HeaderTooLarge(header_len));
+        }
+        let h: StateHeader = serde_json::from_slice(r.take(header_len)?)
+            .map_err(|e| StateError::Header(e.to_string()))?;
+        same("environment", &h.env, &self.spec.name)?;
+        same("obs_dim", h.obs_dim, self.spec.obs_dim)?;
+        same("action_dim", h.action_dim, self.spec.action_dim)?;
+        same("subtasks", &h.subtasks, &self.spec.subtasks)?;
+        same("sampler", h.sampler, self.cfg.sampler.kind)?;
+        same("trainer count", h.trainers.len(), self.trainers.len())?;
+        let n = self.trainers.len();
+        if let Some(&bad) = h.active.iter().find(|&&i| i >= n) {
+            return Err(StateError::Header(format!(
+                "active subtask {bad} out of range (0..{n})"
+            )));
+        }
+        let weights_len = usize::try_from(r.u64()?).unwrap_or(usize::MAX);
+        let snap = WeightsSnapshot::decode(r.take(weights_len)?)?;
+
+        let mut next = self.clone();
+        let q_spec = self.trainers[0].nets.q.clone();
+        for (t, th) in next.trainers.iter_mut().zip(&h.trainers) {
+            let name = t.name.clone();
+            t.nets.q = state_net(&snap, &format!("q/{name}"), &t.nets.q)?;
+            t.nets.target = state_net(&snap, &format!("target/{name}"), &t.nets.target)?;
+            t.nets.steps = th.steps;
+            t.rng = Rng::from_bytes(&th.rng).ok_or_else(|| StateError::Rng(name.clone()))?;
+            restore_adam(&mut t.nets.adam, &format!("q/{name}"), th.q_adam_t, &mut r)?;
+            if let Updater::Asvgd(_, s) = &mut t.updater {
+                let net = format!("sampler/{name}");
+                s.net = state_net(&snap, &net, &s.net)?;
+                let at = th.sampler_adam_t.ok_or_else(|| StateError::Mismatch {
+                    what: format!("no sampler optimiser for {name:?}"),
+                    saved: "none".into(),
+                    current: "an asvgd sampler".into(),
+                })?;
+                restore_adam(&mut s.adam, &net, at, &mut r)?;
+            }
+            if th.constraint_eps.len() >= n {
+                return Err(StateError::Header(format!(
+                    "subtask {name:?} has {} constraints (at most {})",
+                    th.constraint_eps.len(),
+                    n - 1
+                )));
+            }
+            t.constraints = Vec::with_capacity(th.constraint_eps.len());
+            for (j, &eps) in th.constraint_eps.iter().enumerate() {
+                same(&format!("eps of constraint {j}"), eps, self.cfg.eps[j])?;
+                let q = state_net(&snap, &format!("constraint/{name}/{j}"), &q_spec)?;
+                t.constraints.push(Constraint {
+                    q: Arc::new(q),
+                    eps,
+                });
+            }
+            t.failed = None;
+        }
+        if r.at != body.len() {
+            return Err(StateError::Trailing(body.len() - r.at));
+        }
+        next.active = (0..n).map(|i| h.active.contains(&i)).collect();
+        *self = next;
+        Ok(())
+    }
+
     /// Offline data filtering before adapting level `k`: keeps the transitions whose action lies
     /// inside the indifference spaces of `Q_1..Q_{k−1}`, estimated against
     /// `filter_particles` uniformly sampled actions (the transition's own action is a candidate
@@ -500,6 +841,174 @@ mod tests {
             a.begin_adaptation(1),
             Err(LearnerError::NoLevel(1, 3))
         ));
+    }
+
+    /// Saves `l` mid-training, restores into a fresh learner built from the same config (no
+    /// `begin_adaptation` on it: the state carries the active set and the constraints), then
+    /// trains both on: every byte of the state, nets, targets, optimisers, counters and RNG
+    /// streams included, must agree.
+    fn assert_resume_is_exact(l: &mut Learner, buf: &ReplayBuffer, steps: u64) {
+        let saved = l.save_state();
+        let mut fresh = Learner::new(l.config().clone(), l.spec().clone()).unwrap();
+        assert_ne!(fresh.save_state(), saved);
+        fresh.restore_state(&saved).unwrap();
+        assert_eq!(fresh.save_state(), saved);
+        assert_eq!(fresh.active(), l.active());
+        for (a, b) in l.train(buf, steps).into_iter().zip(fresh.train(buf, steps)) {
+            assert_eq!(a.unwrap(), b.unwrap());
+        }
+        assert_eq!(fresh.snapshot(1).encode(), l.snapshot(1).encode());
+        assert_eq!(fresh.save_state(), l.save_state());
+        assert_ne!(l.save_state(), saved);
+    }
+
+    fn resumable_cfg(n: usize) -> LearnerConfig {
+        let mut cfg = small_cfg(n);
+        cfg.tau = 0.1;
+        cfg.hard_update_every = 7;
+        cfg
+    }
+
+    #[test]
+    fn restored_state_continues_pretraining_bit_for_bit() {
+        let buf = buffer(3, 1.0);
+        let mut l = Learner::new(resumable_cfg(3), spec(3)).unwrap();
+        l.train(&buf, 10)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        assert_resume_is_exact(&mut l, &buf, 10);
+    }
+
+    #[test]
+    fn restored_state_continues_adaptation_bit_for_bit() {
+        let buf = buffer(3, 1.0);
+        let mut l = Learner::new(resumable_cfg(3), spec(3)).unwrap();
+        l.train(&buf, 6)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        l.begin_adaptation(2).unwrap();
+        l.train(&buf, 5)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        assert_resume_is_exact(&mut l, &buf, 8);
+        assert_eq!(l.active(), vec![1]);
+        // A state written before the constraints existed restores without them.
+        let mut pre = Learner::new(resumable_cfg(3), spec(3)).unwrap();
+        pre.restore_state(
+            &Learner::new(resumable_cfg(3), spec(3))
+                .unwrap()
+                .save_state(),
+        )
+        .unwrap();
+        assert!(pre.trainers.iter().all(|t| t.constraints.is_empty()));
+    }
+
+    fn asvgd_setup() -> (Learner, ReplayBuffer) {
+        let spec = EnvSpec {
+            name: "toy3".into(),
+            obs_dim: 2,
+            action_dim: 3,
+            subtasks: vec!["a".into(), "b".into()],
+            horizon: 10,
+        };
+        let mut cfg = LearnerConfig::planar_arm();
+        cfg.hidden = vec![8, 8];
+        cfg.sampler.hidden = vec![8, 8];
+        cfg.batch_size = 8;
+        cfg.sampler.svgd_particles = 6;
+        cfg.sampler.value_particles = 6;
+        cfg.hard_update_every = 7;
+        let mut rng = Rng::new(2);
+        let mut buf = ReplayBuffer::new(2, 3, 2, 500).unwrap();
+        for _ in 0..60 {
+            let s = [rng.normal_f32(), rng.normal_f32()];
+            let a = [
+                rng.uniform_range(-1.0, 1.0),
+                rng.uniform_range(-1.0, 1.0),
+                rng.uniform_range(-1.0, 1.0),
+            ];
+            buf.push(&s, &a, &[-a[0].abs(), -a[1].abs()], &[false, false], &s)
+                .unwrap();
+        }
+        (Learner::new(cfg, spec).unwrap(), buf)
+    }
+
+    #[test]
+    fn restored_asvgd_state_continues_bit_for_bit() {
+        let (mut l, buf) = asvgd_setup();
+        l.train(&buf, 5)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        assert_resume_is_exact(&mut l, &buf, 4);
+        l.begin_adaptation(2).unwrap();
+        l.train(&buf, 3)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        assert_resume_is_exact(&mut l, &buf, 4);
+    }
+
+    #[test]
+    fn corrupt_truncated_and_foreign_states_are_rejected_and_change_nothing() {
+        let buf = buffer(2, 1.0);
+        let mut l = Learner::new(resumable_cfg(2), spec(2)).unwrap();
+        l.train(&buf, 3)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        let bytes = l.save_state();
+        let mut target = Learner::new(resumable_cfg(2), spec(2)).unwrap();
+        let untouched = target.save_state();
+        let err = |t: &mut Learner, b: &[u8]| t.restore_state(b).unwrap_err().to_string();
+        for cut in [0, 5, 12, 30, bytes.len() / 2, bytes.len() - 1] {
+            let e = err(&mut target, &bytes[..cut]);
+            assert!(e.starts_with("learner state:"), "cut at {cut}: {e}");
+        }
+        let mut flipped = bytes.clone();
+        let mid = flipped.len() / 2;
+        flipped[mid] ^= 0x04;
+        assert!(err(&mut target, &flipped).contains("checksum mismatch"));
+        let mut magic = bytes.clone();
+        magic[0] = b'X';
+        assert!(err(&mut target, &magic).contains("not a psqd learner state"));
+        let mut fmt = bytes.clone();
+        fmt[8] = 7;
+        assert!(err(&mut target, &fmt).contains("unsupported learner state format 7"));
+        // A valid checksum over a bad header is still refused.
+        let mut bad = bytes[..bytes.len() - 8].to_vec();
+        bad[16] = b'[';
+        let sum = fnv1a64(&bad);
+        bad.extend_from_slice(&sum.to_le_bytes());
+        assert!(err(&mut target, &bad).contains("bad header"));
+        // Random bytes never panic.
+        let mut rng = Rng::new(9);
+        for len in [0usize, 8, 40, 400] {
+            let junk: Vec<u8> = (0..len).map(|_| rng.next_u64() as u8).collect();
+            assert!(target.restore_state(&junk).is_err());
+        }
+        assert_eq!(target.save_state(), untouched);
+
+        // Different hidden widths, subtasks or sampler: a clear mismatch error.
+        let mut cfg = resumable_cfg(2);
+        cfg.hidden = vec![8, 8];
+        let e = err(&mut Learner::new(cfg, spec(2)).unwrap(), &bytes);
+        assert!(
+            e.contains("net \"q/t0\" of shape") && e.contains("[16, 16]"),
+            "{e}"
+        );
+        let e = err(
+            &mut Learner::new(resumable_cfg(3), spec(3)).unwrap(),
+            &bytes,
+        );
+        assert!(e.contains("saved with subtasks"), "{e}");
+        let (mut asvgd, _) = asvgd_setup();
+        let e = err(&mut asvgd, &bytes);
+        assert!(e.contains("saved with environment"), "{e}");
+        // A constraint ε that differs from this config.
+        l.begin_adaptation(2).unwrap();
+        let adapting = l.save_state();
+        let mut cfg = resumable_cfg(2);
+        cfg.eps = vec![0.5];
+        let e = err(&mut Learner::new(cfg, spec(2)).unwrap(), &adapting);
+        assert!(e.contains("eps of constraint 0"), "{e}");
     }
 
     /// A reward scale of 1e38 overflows the TD target to infinity: the subtask stops with an

@@ -38,6 +38,32 @@ impl AdamConfig {
     }
 }
 
+/// Adam's moments and step count, exported for checkpoints so a restarted learner continues
+/// with the same optimiser trajectory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdamState {
+    pub m: Vec<f32>,
+    pub v: Vec<f32>,
+    pub t: u64,
+}
+
+/// Why an [`AdamState`] cannot be restored; nothing is changed when this is returned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AdamStateError {
+    #[error("adam {what} has {got} values, the parameters have {expected}")]
+    Length {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("adam {what}[{index}] is {value}, not a valid moment (m finite, v finite and >= 0)")]
+    BadValue {
+        what: &'static str,
+        index: usize,
+        value: f32,
+    },
+}
+
 /// Adam state for one flat parameter vector.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Adam {
@@ -60,6 +86,42 @@ impl Adam {
     /// Steps taken so far.
     pub fn steps(&self) -> u64 {
         self.t
+    }
+
+    /// A copy of the moments and step count (see [`restore`](Self::restore)).
+    pub fn state(&self) -> AdamState {
+        AdamState {
+            m: self.m.clone(),
+            v: self.v.clone(),
+            t: self.t,
+        }
+    }
+
+    /// Replaces the moments and step count with `state`, after checking that both moments have
+    /// one value per parameter, `m` is finite and `v` finite and non-negative. The config
+    /// (learning rate, betas) is kept.
+    pub fn restore(&mut self, state: AdamState) -> Result<(), AdamStateError> {
+        let n = self.m.len();
+        for (what, vals) in [("m", &state.m), ("v", &state.v)] {
+            if vals.len() != n {
+                return Err(AdamStateError::Length {
+                    what,
+                    expected: n,
+                    got: vals.len(),
+                });
+            }
+            if let Some((index, &value)) = vals
+                .iter()
+                .enumerate()
+                .find(|(_, x)| !x.is_finite() || (what == "v" && **x < 0.0))
+            {
+                return Err(AdamStateError::BadValue { what, index, value });
+            }
+        }
+        self.m = state.m;
+        self.v = state.v;
+        self.t = state.t;
+        Ok(())
     }
 
     /// One step: `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`,
@@ -127,5 +189,62 @@ mod tests {
             p[1]
         );
         assert_eq!(adam.steps(), 2);
+    }
+
+    /// Saving after two steps and restoring into a fresh optimiser gives bit-identical third and
+    /// fourth steps; bad states are refused and leave the optimiser unchanged.
+    #[test]
+    fn state_round_trip_continues_identically_and_bad_states_are_refused() {
+        let grads = [
+            [0.5f32, -1.0, 0.3],
+            [-0.2, 0.4, 0.1],
+            [0.7, 0.0, -0.9],
+            [0.1, 0.2, 0.3],
+        ];
+        let mut p = vec![1.0f32, -2.0, 0.5];
+        let mut a = Adam::new(AdamConfig::with_lr(0.01), 3);
+        a.step(&mut p, &grads[0]);
+        a.step(&mut p, &grads[1]);
+        let mut b = Adam::new(AdamConfig::with_lr(0.01), 3);
+        b.restore(a.state()).unwrap();
+        assert_eq!(a, b);
+        let mut q = p.clone();
+        for g in &grads[2..] {
+            a.step(&mut p, g);
+            b.step(&mut q, g);
+        }
+        assert_eq!(
+            p.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            q.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
+        assert_eq!(b.steps(), 4);
+
+        let fresh = Adam::new(AdamConfig::with_lr(0.01), 3);
+        let mut c = fresh.clone();
+        let mut short = a.state();
+        short.v.pop();
+        let err = c.restore(short).unwrap_err();
+        assert!(err.to_string().contains("v has 2 values"), "{err}");
+        let mut nan = a.state();
+        nan.m[1] = f32::NAN;
+        assert!(matches!(
+            c.restore(nan),
+            Err(AdamStateError::BadValue {
+                what: "m",
+                index: 1,
+                ..
+            })
+        ));
+        let mut neg = a.state();
+        neg.v[2] = -1.0;
+        assert!(matches!(
+            c.restore(neg),
+            Err(AdamStateError::BadValue {
+                what: "v",
+                index: 2,
+                ..
+            })
+        ));
+        assert_eq!(c, fresh);
     }
 }
