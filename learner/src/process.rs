@@ -433,6 +433,10 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             } else {
                 got as u64 * u64::from(s.cfg.updates_per_env_step)
             };
+            // Updates start once the buffer holds a batch; nothing is owed for the data before.
+            if s.replay.len() < s.cfg.batch_size {
+                pending = 0;
+            }
             if control.offline && s.replay.len() >= s.cfg.batch_size {
                 pending = pending.max(64);
             }
