@@ -338,6 +338,7 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
     let n = s.learner.spec().n_subtasks();
     let mut inbox: Vec<Transition> = Vec::with_capacity(4096);
     let mut pending: u64 = 0;
+    let mut slice: u64 = 16;
     let mut losses: Vec<Option<f64>> = vec![None; n];
     let mut env_steps_per_subtask = vec![0u64; n];
     let mut last_publish = Instant::now() - Duration::from_secs(1);
@@ -441,15 +442,22 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
                 pending = pending.max(64);
             }
         }
-        // Spend the budget in slices, so control and publishing stay responsive.
+        // Spend the budget in slices of about 100 ms, so control and publishing stay
+        // responsive whether an update takes 2 ms (point-nav) or 200 ms (a 256-wide arm net).
         if training && pending > 0 && s.replay.len() >= s.cfg.batch_size {
-            let steps = pending.min(64);
+            let steps = pending.min(slice);
             let t0 = Instant::now();
             for r in s.learner.train(s.replay, steps) {
                 let r = r?;
                 losses[r.subtask] = Some(f64::from(r.mean_q_loss));
             }
-            rate.add(steps, t0.elapsed());
+            let took = t0.elapsed();
+            if took > Duration::from_millis(200) {
+                slice = (slice / 2).max(1);
+            } else if took < Duration::from_millis(50) && steps == slice {
+                slice = (slice * 2).min(256);
+            }
+            rate.add(steps, took);
             pending -= steps;
             s.phase.updates += steps;
         }
