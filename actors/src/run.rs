@@ -19,7 +19,7 @@ use psqd_core::wire::TransitionParts;
 use psqd_core::{EnvSpec, Rng, Transition, WireDims};
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use psqd_proto::v1::{self as pb, ActorControl, ActorReport, RegisterActorRequest};
-use psqd_transport::control::{connect_coordinator, endpoint};
+use psqd_transport::control::{endpoint, join_run};
 use psqd_transport::{TransitionSink, TransportConfig, TransportKind, WeightsSubscriber};
 use serde::Deserialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -91,20 +91,11 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let mut client = rt
-        .block_on(connect_coordinator(
-            &args.coordinator,
-            args.coordinator_timeout,
-        ))
-        .with_context(|| format!("cannot reach the coordinator at {}", args.coordinator))?;
-    let run_id = match &args.run_id {
-        Some(id) => id.clone(),
-        None => {
-            rt.block_on(client.get_status(pb::GetStatusRequest {}))?
-                .into_inner()
-                .run_id
-        }
-    };
+    let (mut client, run_id) = rt.block_on(join_run(
+        &args.coordinator,
+        args.run_id.as_deref(),
+        args.coordinator_timeout,
+    ))?;
     let reg = rt
         .block_on(client.register_actor(RegisterActorRequest {
             run_id: run_id.clone(),

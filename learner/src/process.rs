@@ -17,7 +17,7 @@ use psqd_core::{EnvSpec, Rng, Transition};
 use psqd_proto::v1::{
     self as pb, LearnerControl, LearnerReport, RegisterLearnerRequest, SubtaskProgress,
 };
-use psqd_transport::control::connect_coordinator;
+use psqd_transport::control::join_run;
 use psqd_transport::{TransportConfig, TransportKind};
 use serde::Deserialize;
 use std::path::PathBuf;
@@ -97,20 +97,11 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let mut client = rt
-        .block_on(connect_coordinator(
-            &args.coordinator,
-            args.coordinator_timeout,
-        ))
-        .with_context(|| format!("cannot reach the coordinator at {}", args.coordinator))?;
-    let run_id = match &args.run_id {
-        Some(id) => id.clone(),
-        None => {
-            rt.block_on(client.get_status(pb::GetStatusRequest {}))?
-                .into_inner()
-                .run_id
-        }
-    };
+    let (mut client, run_id) = rt.block_on(join_run(
+        &args.coordinator,
+        args.run_id.as_deref(),
+        args.coordinator_timeout,
+    ))?;
 
     // The data plane first, so the learner's address can be registered (gRPC transport).
     let reg_probe = rt

@@ -30,6 +30,49 @@ pub async fn connect_coordinator(
     }
 }
 
+/// Why joining a run's control plane failed.
+#[derive(Debug, thiserror::Error)]
+pub enum JoinError {
+    #[error("cannot reach the coordinator at {addr}: {source}")]
+    Connect {
+        addr: String,
+        source: tonic::transport::Error,
+    },
+    #[error("the coordinator at {addr} did not tell its run id: {source}")]
+    RunId { addr: String, source: tonic::Status },
+}
+
+/// Connects to the coordinator and settles the run to join: `run_id`, or else the
+/// coordinator's current run (a process started by hand on another host).
+pub async fn join_run(
+    addr: &str,
+    run_id: Option<&str>,
+    timeout: Duration,
+) -> Result<(CoordinatorClient<Channel>, String), JoinError> {
+    let mut client =
+        connect_coordinator(addr, timeout)
+            .await
+            .map_err(|source| JoinError::Connect {
+                addr: addr.to_owned(),
+                source,
+            })?;
+    let run_id = match run_id {
+        Some(id) => id.to_owned(),
+        None => {
+            client
+                .get_status(psqd_proto::v1::GetStatusRequest {})
+                .await
+                .map_err(|source| JoinError::RunId {
+                    addr: addr.to_owned(),
+                    source,
+                })?
+                .into_inner()
+                .run_id
+        }
+    };
+    Ok((client, run_id))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
