@@ -10,6 +10,8 @@
 //!
 //! [`Transition::validate`] is the single check both transports run before anything is ingested.
 
+use std::mem::MaybeUninit;
+
 use crate::EnvSpec;
 
 /// Largest observation the shared-memory record holds (planar arm: 6).
@@ -346,58 +348,120 @@ impl Transition {
 const FLOAT_SLOTS: usize = 2 * MAX_OBS_DIM + MAX_ACTION_DIM + MAX_SUBTASKS;
 const _: () = assert!(core::mem::offset_of!(Transition, episode_id) == 4 * FLOAT_SLOTS);
 
-/// [`Transition::is_valid`] with the run's masks computed once, for checking whole batches:
-/// branch-free over the 24 float slots as one array, so the compiler vectorises it.
+/// A record seen as the 32 four-byte words it is made of (every byte is a field, no padding).
+const WORDS: usize = core::mem::size_of::<Transition>() / 4;
+/// Word of `actor_id`, of `terminals`, and of `truncated, obs_dim, action_dim, n_subtasks`.
+const ACTOR_WORD: usize = core::mem::offset_of!(Transition, actor_id) / 4;
+const TERMINALS_WORD: usize = core::mem::offset_of!(Transition, terminals) / 4;
+const FLAGS_WORD: usize = core::mem::offset_of!(Transition, truncated) / 4;
+// `scan` relies on this layout: floats in words 0..24, words 24..28 unchecked, 28..32 checked.
+const _: () = assert!(WORDS == 32 && ACTOR_WORD == 28 && TERMINALS_WORD == 30 && FLAGS_WORD == 31);
+const _: () = assert!(FLOAT_SLOTS == 24);
+
+/// [`Transition::validate`]'s verdict with the run's masks computed once, for whole batches.
+///
+/// Every rule is a rule on the record's words: a float word must not have an all-ones exponent
+/// (NaN, inf), and `(word ^ expected) & checked` must be zero for every word (unused slots zero,
+/// the dims bytes equal to the run's, flags 0 or 1, the batch's actor id). The batch loops
+/// OR those into per-word accumulators and decide once at the end: no branch per record, the
+/// same operation on every word, so the compiler vectorises it (and fuses it with a copy).
 #[derive(Debug, Clone, Copy)]
 pub struct RecordCheck {
-    dims: WireDims,
-    /// All ones in used float slots, zero in unused ones.
-    used: [u32; FLOAT_SLOTS],
-    /// Bits terminal bytes may have set (0x01 in each used byte).
-    terminals_allowed: u32,
+    expected: [u32; WORDS],
+    checked: [u32; WORDS],
 }
+
+/// Bits of an f32 that are all set for NaN and the infinities only.
+const EXPONENT: u32 = 0x7f80_0000;
 
 impl RecordCheck {
     pub fn new(dims: WireDims) -> Self {
         let (o, a, n) = (dims.obs_dim(), dims.action_dim(), dims.n_subtasks());
-        let used = std::array::from_fn(|i| {
-            let slot_used = match i {
+        let mut checked = [0u32; WORDS];
+        for (i, word) in checked.iter_mut().take(FLOAT_SLOTS).enumerate() {
+            let used = match i {
                 i if i < MAX_OBS_DIM => i < o,
                 i if i < 2 * MAX_OBS_DIM => i - MAX_OBS_DIM < o,
                 i if i < 2 * MAX_OBS_DIM + MAX_ACTION_DIM => i - 2 * MAX_OBS_DIM < a,
                 i => i - 2 * MAX_OBS_DIM - MAX_ACTION_DIM < n,
             };
-            if slot_used { u32::MAX } else { 0 }
-        });
-        let terminals_allowed = u32::from_le_bytes(std::array::from_fn(|i| u8::from(i < n)));
-        Self {
-            dims,
-            used,
-            terminals_allowed,
+            // A used slot may hold any finite value; an unused one must be zero.
+            *word = if used { 0 } else { u32::MAX };
         }
+        // Terminal bytes: 0 or 1 in used ones, 0 in the rest. Native byte order throughout:
+        // the words are read in native order too.
+        checked[TERMINALS_WORD] = !u32::from_ne_bytes(std::array::from_fn(|i| u8::from(i < n)));
+        // `truncated` 0 or 1, then the three dims bytes exactly.
+        checked[FLAGS_WORD] = u32::from_ne_bytes([0xfe, 0xff, 0xff, 0xff]);
+        let mut expected = [0u32; WORDS];
+        expected[FLAGS_WORD] =
+            u32::from_ne_bytes([0, dims.obs_dim, dims.action_dim, dims.n_subtasks]);
+        Self { expected, checked }
     }
 
-    /// Whether `t` passes [`Transition::validate`] for these dimensions.
+    /// The same check, also requiring `actor_id` in every record (one sender per batch).
+    pub fn for_actor(mut self, actor_id: u32) -> Self {
+        self.expected[ACTOR_WORD] = actor_id;
+        self.checked[ACTOR_WORD] = u32::MAX;
+        self
+    }
+
+    /// Whether `t` passes [`Transition::validate`] for these dimensions (and the actor id, if
+    /// [`for_actor`](RecordCheck::for_actor) set one).
     #[inline]
     pub fn accepts(&self, t: &Transition) -> bool {
-        const EXPONENT: u32 = 0x7f80_0000;
-        // SAFETY: `Transition` is `#[repr(C)]` with its four f32 arrays back to back from
-        // offset 0 (asserted above), so its first 96 bytes are 24 initialised f32s, which
-        // have the size, alignment and validity of u32s; the borrow lives as long as `t`.
-        let floats: &[u32; FLOAT_SLOTS] =
-            unsafe { &*(t as *const Transition).cast::<[u32; FLOAT_SLOTS]>() };
-        let mut bad = 0u32;
-        for (&bits, &used) in floats.iter().zip(&self.used) {
-            // Used: not NaN/inf (exponent all ones). Unused: no bit set.
-            let non_finite = 0u32.wrapping_sub(u32::from(bits & EXPONENT == EXPONENT));
-            bad |= (used & non_finite) | (!used & bits);
-        }
-        let dims_ok = (t.obs_dim == self.dims.obs_dim)
-            & (t.action_dim == self.dims.action_dim)
-            & (t.n_subtasks == self.dims.n_subtasks);
-        let terminals_ok = u32::from_le_bytes(t.terminals) & !self.terminals_allowed == 0;
-        dims_ok & (bad == 0) & terminals_ok & (t.truncated <= 1)
+        self.accepts_all(std::slice::from_ref(t))
     }
+
+    /// Whether every record of `batch` is accepted.
+    pub fn accepts_all(&self, batch: &[Transition]) -> bool {
+        self.scan(batch, |_, _| {})
+    }
+
+    /// Copies `src` into `dst` (same length) and says whether every record is accepted, in
+    /// one pass over the data. `dst` is fully written either way; on `false` the caller
+    /// discards it.
+    ///
+    /// # Panics
+    /// If the lengths differ.
+    pub fn copy_checked(&self, src: &[Transition], dst: &mut [MaybeUninit<Transition>]) -> bool {
+        assert_eq!(src.len(), dst.len(), "copy_checked: slice lengths differ");
+        self.scan(src, |i, t| {
+            dst[i].write(*t);
+        })
+    }
+
+    #[inline(always)]
+    fn scan(&self, batch: &[Transition], mut each: impl FnMut(usize, &Transition)) -> bool {
+        // One 4-word accumulator for everything, fed 4 words at a time: what fits the 16
+        // vector registers of baseline x86-64 along with the masks (wider accumulators spill).
+        // Words 24..28 (`episode_id`, `weights_version`) take any value and are skipped.
+        let mut bad = [0u32; 4];
+        for (i, t) in batch.iter().enumerate() {
+            let words = words(t);
+            let floats = words[..FLOAT_SLOTS].chunks_exact(4);
+            for (ws, cs) in floats.zip(self.checked[..FLOAT_SLOTS].chunks_exact(4)) {
+                for ((acc, &w), &c) in bad.iter_mut().zip(ws).zip(cs) {
+                    *acc |= (w & c) | 0u32.wrapping_sub(u32::from(w & EXPONENT == EXPONENT));
+                }
+            }
+            let tail = words[ACTOR_WORD..].iter().zip(&self.expected[ACTOR_WORD..]);
+            for ((acc, (&w, &e)), &c) in bad.iter_mut().zip(tail).zip(&self.checked[ACTOR_WORD..]) {
+                *acc |= (w ^ e) & c;
+            }
+            each(i, t);
+        }
+        bad == [0; 4]
+    }
+}
+
+/// The record's bytes as native-order words.
+#[inline(always)]
+fn words(t: &Transition) -> &[u32; WORDS] {
+    // SAFETY: `Transition` is `#[repr(C)]`, 128 bytes with every byte belonging to a field
+    // (offsets asserted above), so all its bytes are initialised; its alignment (8) covers
+    // u32's; any bit pattern is a valid u32; the borrow lives as long as `t`.
+    unsafe { &*(t as *const Transition).cast::<[u32; WORDS]>() }
 }
 
 fn copy_exact(field: &'static str, dst: &mut [f32], src: &[f32]) -> Result<(), WireError> {
@@ -729,6 +793,51 @@ mod tests {
             for d in [dims(), WireDims::new(8, 4, 4).unwrap(), WireDims::new(1, 1, 1).unwrap()] {
                 prop_assert_eq!(t.is_valid(d), t.explain_invalid(d).is_ok());
             }
+        }
+
+        /// The batch check (one verdict, copying or not) agrees with checking every record on
+        /// its own, whatever the corruption and wherever it sits; words that take any value
+        /// (episode id, weights version, step) never make it refuse. The copy is exact.
+        #[test]
+        fn batch_check_agrees_with_record_by_record(
+            len in 1usize..40,
+            corruptions in proptest::collection::vec((0usize..40, 0usize..9, any::<u32>()), 0..3),
+            free in proptest::collection::vec((0usize..40, any::<u64>(), any::<u64>(), any::<u32>()), 0..4),
+        ) {
+            let d = dims();
+            let mut batch: Vec<Transition> = (0..len as u32).map(sample).collect();
+            for (at, episode_id, weights_version, step) in free {
+                let t = &mut batch[at % len];
+                (t.episode_id, t.weights_version, t.step) = (episode_id, weights_version, step);
+            }
+            for (at, kind, value) in corruptions {
+                let t = &mut batch[at % len];
+                let slot = value as usize;
+                match kind {
+                    0 => t.obs[slot % 2] = f32::NAN,
+                    1 => t.rewards[slot % 3] = f32::NEG_INFINITY,
+                    2 => t.next_obs[2 + slot % 6] = f32::from_bits(value | 1),
+                    3 => t.terminals[slot % 4] = 2 + (value % 250) as u8,
+                    4 => t.terminals[3] = 1,
+                    5 => t.truncated = 2 + (value % 250) as u8,
+                    6 => t.obs_dim = 3,
+                    7 => t.actor_id = 8 + value % 100,
+                    _ => t.action[slot % 4] = f32::from_bits(value), // often still valid
+                }
+            }
+            let each = batch.iter().all(|t| t.actor_id == 7 && t.validate(d).is_ok());
+            let check = RecordCheck::new(d).for_actor(7);
+            prop_assert_eq!(check.accepts_all(&batch), each);
+            let mut copy = vec![MaybeUninit::<Transition>::uninit(); len];
+            prop_assert_eq!(check.copy_checked(&batch, &mut copy), each);
+            for (c, t) in copy.iter().zip(&batch) {
+                // SAFETY: `copy_checked` writes every slot.
+                let c = unsafe { c.assume_init_ref() };
+                prop_assert_eq!(words(c), words(t));
+            }
+            // Without an actor id the check ignores it.
+            let any_actor = batch.iter().all(|t| t.validate(d).is_ok());
+            prop_assert_eq!(RecordCheck::new(d).accepts_all(&batch), any_actor);
         }
 
         #[test]

@@ -282,29 +282,64 @@ pub(crate) fn validate_batch(
     max_batch: usize,
     batch: &[Transition],
 ) -> Result<(), TransportError> {
-    if batch.is_empty() {
+    check_batch_len(max_batch, batch.len())?;
+    if RecordCheck::new(dims)
+        .for_actor(actor_id)
+        .accepts_all(batch)
+    {
+        return Ok(());
+    }
+    Err(explain_rejection(dims, actor_id, batch))
+}
+
+/// [`validate_batch`] while copying the batch to `dst` (as long as `batch`), in one pass over
+/// the data; on an error `dst` holds garbage the caller must not use.
+pub(crate) fn validate_copy(
+    dims: WireDims,
+    actor_id: u32,
+    max_batch: usize,
+    batch: &[Transition],
+    dst: &mut [std::mem::MaybeUninit<Transition>],
+) -> Result<(), TransportError> {
+    check_batch_len(max_batch, batch.len())?;
+    if RecordCheck::new(dims)
+        .for_actor(actor_id)
+        .copy_checked(batch, dst)
+    {
+        return Ok(());
+    }
+    Err(explain_rejection(dims, actor_id, batch))
+}
+
+fn check_batch_len(max_batch: usize, len: usize) -> Result<(), TransportError> {
+    if len == 0 {
         return Err(TransportError::EmptyBatch);
     }
-    if batch.len() > max_batch {
+    if len > max_batch {
         return Err(TransportError::BatchTooLarge {
             max: max_batch,
-            found: batch.len(),
+            found: len,
         });
     }
-    let check = RecordCheck::new(dims);
+    Ok(())
+}
+
+/// The slow path of a refused batch: names the first offending record's problem.
+#[cold]
+#[inline(never)]
+fn explain_rejection(dims: WireDims, actor_id: u32, batch: &[Transition]) -> TransportError {
     for t in batch {
         if t.actor_id != actor_id {
-            return Err(TransportError::ActorMismatch {
+            return TransportError::ActorMismatch {
                 batch: actor_id,
                 record: t.actor_id,
-            });
+            };
         }
-        if !check.accepts(t) {
-            // The slow path names the offending field.
-            t.validate(dims)?;
+        if let Err(err) = t.validate(dims) {
+            return err.into();
         }
     }
-    Ok(())
+    unreachable!("the fast check refused a batch the explaining one accepts")
 }
 
 /// The check every weights snapshot passes on both ends: size and increasing version.

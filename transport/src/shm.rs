@@ -42,13 +42,14 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use psqd_core::wire::{Transition, WireDims};
 
 use crate::{
     SinkStats, SourceStats, TransitionSink, TransitionSource, TransportConfig, TransportError,
-    WeightsPublisher, WeightsSnapshot, WeightsSubscriber, check_weights, validate_batch,
+    WeightsPublisher, WeightsSnapshot, WeightsSubscriber, check_weights, validate_copy,
 };
 
 /// Thread-safe iceoryx2 ports, so sinks and sources can move to the thread that uses them.
@@ -449,7 +450,13 @@ impl ShmSink {
 
 impl TransitionSink for ShmSink {
     fn send(&mut self, batch: &[Transition]) -> Result<(), TransportError> {
-        validate_batch(self.dims, self.actor_id, self.max_batch, batch)?;
+        // Checked before the loan so an oversized batch never asks for more than a slot holds.
+        if batch.len() > self.max_batch {
+            return Err(TransportError::BatchTooLarge {
+                max: self.max_batch,
+                found: batch.len(),
+            });
+        }
         let mut sample = self
             .publisher
             .loan_slice_uninit(batch.len())
@@ -461,7 +468,17 @@ impl TransitionSink for ShmSink {
             flags: 0,
             reserved: 0,
         };
-        let sample = sample.write_from_slice(batch);
+        // Checked while copying into shared memory (one pass); a refused batch is never sent:
+        // the loan goes back to the pool when `sample` drops.
+        validate_copy(
+            self.dims,
+            self.actor_id,
+            self.max_batch,
+            batch,
+            sample.payload_mut(),
+        )?;
+        // SAFETY: `validate_copy` wrote every element of the payload.
+        let sample = unsafe { sample.assume_init() };
         sample
             .send()
             .map_err(|e| TransportError::shm("send batch", e))?;
@@ -491,6 +508,10 @@ impl TransitionSink for ShmSink {
 pub struct ShmSource {
     subscriber: Subscriber<Svc, [Transition], BatchHeader>,
     listener: Listener<Svc>,
+    /// The listener's socket, polled directly (see [`ShmSource::recv`]).
+    listener_fd: i32,
+    /// Reused by [`ShmSource::drain`].
+    held: Vec<Sample<Svc, [Transition], BatchHeader>>,
     acks: Notifier<Svc>,
     dims: WireDims,
     max_batch: usize,
@@ -534,9 +555,14 @@ impl ShmSource {
             .notifier_builder()
             .create()
             .map_err(|e| TransportError::shm("create ack notifier", e))?;
+        // SAFETY: the descriptor is only polled, never closed or read here; it stays valid as
+        // long as the listener, which the source owns.
+        let listener_fd = unsafe { listener.file_descriptor().native_handle() };
         Ok(Self {
             subscriber,
             listener,
+            listener_fd,
+            held: Vec::with_capacity(cfg.limits.max_actors + SPARE_PORTS),
             acks,
             dims: cfg.dims,
             max_batch: cfg.limits.max_batch,
@@ -557,7 +583,8 @@ impl ShmSource {
     /// on to the next publisher: every round takes at most one batch from each actor.
     fn drain(&mut self, out: &mut Vec<Transition>) -> Result<usize, TransportError> {
         let mut received = 0;
-        let mut held = Vec::new();
+        // The samples of one round; the vector is kept between calls (no allocation per recv).
+        let mut held = std::mem::take(&mut self.held);
         for _round in 0..MAX_ROUNDS_PER_RECV {
             loop {
                 match self.subscriber.receive() {
@@ -573,6 +600,7 @@ impl ShmSource {
                 received += self.accept(sample.user_header(), sample.payload(), out)?;
             }
         }
+        self.held = held;
         Ok(received)
     }
 
@@ -596,12 +624,23 @@ impl ShmSource {
                 header: header.count as usize,
                 payload: records.len(),
             })
+        } else if records.len() > self.max_batch {
+            Err(TransportError::BatchTooLarge {
+                max: self.max_batch,
+                found: records.len(),
+            })
         } else {
-            validate_batch(self.dims, header.actor_id, self.max_batch, records)
+            // Checked while copying out of shared memory (one pass over the data).
+            out.reserve(records.len());
+            let spare = &mut out.spare_capacity_mut()[..records.len()];
+            validate_copy(self.dims, header.actor_id, self.max_batch, records, spare).map(|()| {
+                // SAFETY: `validate_copy` wrote the `records.len()` slots past the old length
+                // (reserved above); on an error the length stays and the slots are ignored.
+                unsafe { out.set_len(out.len() + records.len()) }
+            })
         };
         match checked {
             Ok(()) => {
-                out.extend_from_slice(records);
                 self.stats.batches += 1;
                 self.stats.transitions += records.len() as u64;
                 Ok(records.len())
@@ -621,6 +660,14 @@ impl ShmSource {
 const MAX_ROUNDS_PER_RECV: usize = 8;
 
 impl TransitionSource for ShmSource {
+    /// Returns what is queued at once; only when nothing is does it consume the pending
+    /// wake-ups and block until a sink notifies (or `timeout` passes).
+    ///
+    /// The blocking is a `poll` on the listener's socket, which leaves the wake-up datagram
+    /// unread: between a sink's notification and this returning its batch there is no system
+    /// call but `poll` itself (iceoryx2's own wait reads and drains the socket first, three
+    /// more). The datagram is consumed by the next call that finds the queue empty, off the
+    /// latency path; while data keeps coming it stays unread, and sinks skip their `sendto`.
     fn recv(
         &mut self,
         out: &mut Vec<Transition>,
@@ -628,8 +675,12 @@ impl TransitionSource for ShmSource {
     ) -> Result<usize, TransportError> {
         let deadline = Instant::now() + timeout;
         loop {
-            // Consume the pending notifications first: a batch sent after this point notifies
-            // again, so the wait below never sleeps through data.
+            let received = self.drain(out)?;
+            if received > 0 {
+                return Ok(received);
+            }
+            // Consume the notifications of what was already drained, then look again: a
+            // batch published in between may have notified before the consumption.
             self.listener
                 .try_wait(|_| {})
                 .map_err(|e| TransportError::shm("listener", e))?;
@@ -641,18 +692,49 @@ impl TransitionSource for ShmSource {
             if now >= deadline {
                 return Ok(0);
             }
-            self.listener
-                .timed_wait(|_| {}, deadline - now)
-                .map_err(|e| TransportError::shm("wait for batches", e))?;
-            let received = self.drain(out)?;
-            if received > 0 {
-                return Ok(received);
-            }
+            // Anything published from here on notifies the emptied socket, which wakes this.
+            wait_readable(self.listener_fd, deadline - now)?;
         }
     }
 
     fn stats(&self) -> SourceStats {
         self.stats.clone()
+    }
+}
+
+/// Blocks until `fd` is readable or `timeout` passed (whichever first); retries on signals.
+/// Spurious returns are fine: every caller looks again and loops.
+fn wait_readable(fd: i32, timeout: Duration) -> Result<(), TransportError> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        // Round up: a 0 ms poll for a 300 µs remainder would spin.
+        let ms = left.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid `pollfd` for the duration of the call; callers pass the socket of
+        // a listener they own, open for as long as it lives.
+        let rc = unsafe { libc::poll(&mut pfd, 1, ms) };
+        if rc >= 0 {
+            if pfd.revents & (libc::POLLERR | libc::POLLNVAL) != 0 {
+                // Would return at once forever: fail instead of spinning until the deadline.
+                return Err(TransportError::Shm {
+                    what: "wait for wake-up",
+                    detail: format!(
+                        "listener socket in error state (revents {:#x})",
+                        pfd.revents
+                    ),
+                });
+            }
+            return Ok(());
+        }
+        let err = std::io::Error::last_os_error();
+        if err.kind() != std::io::ErrorKind::Interrupted {
+            return Err(TransportError::shm("wait for wake-up", err));
+        }
     }
 }
 
@@ -787,6 +869,7 @@ impl Drop for ShmWeightsPublisher {
 pub struct ShmWeightsSubscriber {
     subscriber: Subscriber<Svc, [u8], WeightsHeader>,
     listener: Listener<Svc>,
+    listener_fd: i32,
     last_version: Option<u64>,
     max_bytes: usize,
     _service: PubSubFactory<Svc, [u8], WeightsHeader>,
@@ -828,9 +911,12 @@ impl ShmWeightsSubscriber {
         announcer
             .notify()
             .map_err(|e| TransportError::shm("announce weights subscriber", e))?;
+        // SAFETY: as in `ShmSource::open`: only polled, valid as long as the listener.
+        let listener_fd = unsafe { listener.file_descriptor().native_handle() };
         Ok(Self {
             subscriber,
             listener,
+            listener_fd,
             last_version: None,
             max_bytes: cfg.limits.max_weights_bytes,
             _service: service,
@@ -868,9 +954,14 @@ impl WeightsSubscriber for ShmWeightsSubscriber {
         Ok(newest)
     }
 
+    /// Like [`ShmSource::recv`]: look first, consume stale wake-ups only when there is
+    /// nothing, then poll the listener's socket.
     fn wait_newer(&mut self, timeout: Duration) -> Result<Option<WeightsSnapshot>, TransportError> {
         let deadline = Instant::now() + timeout;
         loop {
+            if let Some(snapshot) = self.try_latest()? {
+                return Ok(Some(snapshot));
+            }
             self.listener
                 .try_wait(|_| {})
                 .map_err(|e| TransportError::shm("weights listener", e))?;
@@ -881,9 +972,7 @@ impl WeightsSubscriber for ShmWeightsSubscriber {
             if now >= deadline {
                 return Ok(None);
             }
-            self.listener
-                .timed_wait(|_| {}, deadline - now)
-                .map_err(|e| TransportError::shm("wait for weights", e))?;
+            wait_readable(self.listener_fd, deadline - now)?;
         }
     }
 }
