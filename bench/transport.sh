@@ -26,10 +26,11 @@ for d in rows:
     if d["bench"] == "shm_path":
         print(f"| shm | {d['batch']} | {d['transitions_per_s'] / 1e6:.2f} M | "
               f"{lat(d['batch_latency_us'])} | {d['loadavg_1m']} |")
-print("\n| weights | bytes | subscribers | received | latency p50 / p99 (µs) | load |")
-print("|---|---|---|---|---|---|")
+print("\n| weights | bytes | subscribers | received | latency p50 / p99 (µs) | first version, worst (µs) | load |")
+print("|---|---|---|---|---|---|---|")
 for d in rows:
     if d["bench"] == "weights":
         print(f"| {d['transport']} | {d['bytes']:,} | {d['subscribers']} | "
-              f"{d['received']}/{d['published'] * d['subscribers']} | {lat(d['latency_us'])} | {d['loadavg_1m']} |")
+              f"{d['received']}/{d['published'] * d['subscribers']} | {lat(d['latency_us'])} | "
+              f"{d.get('first_version_max_us') or 0:.0f} | {d['loadavg_1m']} |")
 PY

@@ -2,13 +2,14 @@
 //!
 //! - `transitions`: N actor *processes* (the test helper) send batches to a learner in this
 //!   process, as fast as backpressure lets them (`saturated`, 1024 per batch) and paced at one
-//!   batch per millisecond per actor (`paced`, 1024 and 64 per batch); transitions/s and the
+//!   batch per millisecond per actor on average (`paced`, 1024, 64 and 32 per batch; Poisson
+//!   arrivals, so independent actors collide by chance only); transitions/s and the
 //!   batch latency from just before the actor's `send` to the learner's `recv` returning with
 //!   it (p50/p99; saturated latency is mostly queueing behind the other batches).
 //! - `shm_path`: the shared-memory data path alone (send, wake-up event, receive, both checks
 //!   and copies) on one thread: the transport's own cost without any scheduling delay.
-//! - `weights`: snapshots of 300 KB and 3 MB published to 1 and 8 subscriber processes; latency
-//!   from `publish` to the payload being in the subscriber's hands.
+//! - `weights`: snapshots of 300 KB and 3 MB published to 1 and 8 subscriber processes (200
+//!   and 100 versions); latency from `publish` to the payload being in the subscriber's hands.
 //!
 //! `cargo bench -p psqd-transport --bench transport [-- FILTER]` (FILTER matches the line's
 //! name, e.g. `weights` or `shm`).
@@ -60,6 +61,18 @@ fn percentiles(mut ns: Vec<u64>) -> serde_json::Value {
     json!({"p50": at(0.5), "p99": at(0.99), "max": at(1.0), "samples": ns.len()})
 }
 
+/// Share of batches sent within `window_ns` of another one (any actor): how often batches
+/// compete for the learner and the two cores.
+fn crowded_share(mut sent_ns: Vec<u64>, window_ns: u64) -> f64 {
+    sent_ns.sort_unstable();
+    let near = |i: usize| {
+        (i > 0 && sent_ns[i] - sent_ns[i - 1] < window_ns)
+            || (i + 1 < sent_ns.len() && sent_ns[i + 1] - sent_ns[i] < window_ns)
+    };
+    let crowded = (0..sent_ns.len()).filter(|&i| near(i)).count();
+    crowded as f64 / sent_ns.len().max(1) as f64
+}
+
 fn config(kind: TransportKind, name: &str) -> TransportConfig {
     let run = format!("b{}-{name}", std::process::id());
     let mut cfg = TransportConfig::new(&run, &spec(), kind).expect("bench config");
@@ -80,6 +93,7 @@ fn helper(cfg: &TransportConfig, mode: &str, extra: &[String]) -> Child {
             &cfg.limits.max_weights_bytes.to_string(),
         ])
         .args(extra)
+        .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -123,6 +137,8 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
                 &batch.to_string(),
                 "--pause-us",
                 pause,
+                "--arrivals",
+                "poisson",
                 "--stamp",
             ]
             .iter()
@@ -132,7 +148,7 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
         })
         .collect();
     let mut out = Vec::with_capacity(64 * BATCH);
-    let mut latencies = Vec::new();
+    let (mut latencies, mut sent_at) = (Vec::new(), Vec::new());
     let (mut total, mut first, mut last) = (0u64, None, Instant::now());
     let mut running = children.len();
     while running > 0 {
@@ -147,11 +163,10 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
             first.get_or_insert(last);
             total += n as u64;
             // A batch's first record carries its send time (see the helper's `--stamp`).
-            latencies.extend(
-                out.iter()
-                    .filter(|t| testing::index_of(t) == 0)
-                    .map(|t| now.saturating_sub(t.episode_id)),
-            );
+            for t in out.iter().filter(|t| testing::index_of(t) == 0) {
+                latencies.push(now.saturating_sub(t.episode_id));
+                sent_at.push(t.episode_id);
+            }
         } else {
             running = 0;
             for c in &mut children {
@@ -175,6 +190,7 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
         "batch": batch, "transitions": total, "seconds": seconds,
         "transitions_per_s": if seconds > 0.0 { total as f64 / seconds } else { 0.0 },
         "batch_latency_us": percentiles(latencies), "rejected": stats.rejected_batches,
+        "sent_within_60us_of_another": crowded_share(sent_at, 60_000),
     })
 }
 
@@ -236,14 +252,24 @@ fn weights(kind: TransportKind, bytes: usize, subscribers: usize) -> serde_json:
     if let Some(addr) = ports.grpc_addr {
         cfg.grpc.learner_addr = format!("http://{addr}");
     }
-    let versions = 40u64;
-    let interval = Duration::from_millis(if bytes > 1_000_000 { 60 } else { 20 });
+    // A learner publishes every few hundred updates: many versions per run, each delivered
+    // while the actors are up (subscribers `--hold` until all are done, so one finishing and
+    // tearing down does not compete with the others still receiving).
+    let (versions, interval) = if bytes > 1_000_000 {
+        (100u64, Duration::from_millis(30))
+    } else {
+        (200u64, Duration::from_millis(10))
+    };
     let mut children: Vec<Child> = (0..subscribers)
         .map(|_| {
             helper(
                 &cfg,
                 "weights",
-                &["--until-version".to_string(), versions.to_string()],
+                &[
+                    "--until-version".to_string(),
+                    versions.to_string(),
+                    "--hold".to_string(),
+                ],
             )
         })
         .collect();
@@ -262,7 +288,10 @@ fn weights(kind: TransportKind, bytes: usize, subscribers: usize) -> serde_json:
             .expect("publish weights");
         std::thread::sleep(interval);
     }
-    let mut latencies = Vec::new();
+    for c in &mut children {
+        drop(c.stdin.take()); // releases `--hold`
+    }
+    let (mut latencies, mut first) = (Vec::new(), Vec::new());
     for c in children {
         let output = c.wait_with_output().expect("subscriber output");
         for line in String::from_utf8_lossy(&output.stdout).lines() {
@@ -270,6 +299,9 @@ fn weights(kind: TransportKind, bytes: usize, subscribers: usize) -> serde_json:
                 && let Some(ns) = v["latency_ns"].as_u64()
             {
                 latencies.push(ns);
+                if v["version"] == 1 {
+                    first.push(ns);
+                }
             }
         }
     }
@@ -282,6 +314,9 @@ fn weights(kind: TransportKind, bytes: usize, subscribers: usize) -> serde_json:
         "bench": "weights", "transport": kind.to_string(), "bytes": bytes,
         "subscribers": subscribers, "published": versions, "received": received,
         "latency_us": percentiles(latencies),
+        // The first snapshot, included above, also maps fresh shared-memory pages in every
+        // process: its worst delivery on its own.
+        "first_version_max_us": first.iter().max().map(|&ns| ns as f64 / 1000.0),
     })
 }
 
@@ -297,7 +332,8 @@ fn main() {
         "cpus": std::thread::available_parallelism().map_or(0, |n| n.get()),
     }));
     // Saturated: throughput (latency there is queueing). Paced: latency of a lone batch.
-    let runs = [(false, BATCH), (true, BATCH), (true, 64)];
+    // 32 is what actors send by default (`[actors] batch_size`).
+    let runs = [(false, BATCH), (true, BATCH), (true, 64), (true, 32)];
     for actors in [1, 4] {
         for (paced, batch) in runs {
             for kind in [TransportKind::Shm, TransportKind::Grpc] {

@@ -2,8 +2,15 @@
 //! and the benchmarks (several processes). Not a user tool: flags are `--key value` pairs.
 //!
 //! `psqd-transport-helper actor --kind shm --run R [--addr URL] --actor 0 --generation 1
-//!     --batches 100 (0 = until killed) [--seconds 0] --batch-size 64 [--pause-us 0] [--stamp]`
-//! `psqd-transport-helper weights --kind shm --run R [--addr URL] --until-version 50`
+//!     --batches 100 (0 = until killed) [--seconds 0] --batch-size 64 [--pause-us 0] [--stamp]
+//!     [--arrivals fixed | poisson]`
+//! `psqd-transport-helper weights --kind shm --run R [--addr URL] --until-version 50 [--hold]`
+//!
+//! `--arrivals fixed` (default) sleeps `--pause-us` after each send; `poisson` sends on an
+//! open-loop schedule with exponential gaps of mean `--pause-us` (benchmarks: independent
+//! senders, so the actors' batches collide only as often as chance has them).
+//! `--hold`: after the last version, stay connected until stdin closes (benchmarks: a
+//! subscriber that is done must not tear down while the others still receive).
 //!
 //! Prints one JSON line with what it did on stdout, and `ready` on stderr once connected.
 
@@ -39,7 +46,7 @@ impl Args {
                 .strip_prefix("--")
                 .ok_or_else(|| format!("expected --flag, got {key:?}"))?
                 .to_string();
-            if key == "stamp" {
+            if key == "stamp" || key == "hold" {
                 flags.insert(key, "1".into());
                 continue;
             }
@@ -107,6 +114,20 @@ fn actor(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
     let batch_size = flag("batch-size", 64)? as usize;
     let pause = Duration::from_micros(flag("pause-us", 0)?);
     let stamp = args.flags.contains_key("stamp");
+    let poisson = match args
+        .get("arrivals", Some("fixed".to_string()))
+        .map_err(config_err)?
+        .as_str()
+    {
+        "fixed" => false,
+        "poisson" => true,
+        other => {
+            return Err(config_err(format!(
+                "--arrivals: {other:?} is not fixed | poisson"
+            )));
+        }
+    };
+    let mut arrivals = Arrivals::new(pause, poisson, actor_id);
     let mut sink = psqd_transport::open_sink(cfg, actor_id)?;
     eprintln!("ready");
     let started = std::time::Instant::now();
@@ -134,9 +155,7 @@ fn actor(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
         }
         sink.send(&batch)?;
         sent += 1;
-        if !pause.is_zero() {
-            std::thread::sleep(pause);
-        }
+        arrivals.wait_next();
     }
     let stats = sink.close()?;
     println!(
@@ -171,7 +190,52 @@ fn weights(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
             });
         }
     }
+    if args.flags.contains_key("hold") {
+        use std::io::{Read, Write};
+        std::io::stdout()
+            .flush()
+            .map_err(|e| config_err(e.to_string()))?;
+        let mut rest = Vec::new();
+        let _ = std::io::stdin().read_to_end(&mut rest);
+    }
     Ok(())
+}
+
+/// When the next batch goes out (see `--arrivals`).
+struct Arrivals {
+    mean: Duration,
+    poisson: Option<(psqd_core::rng::Rng, std::time::Instant)>,
+}
+
+impl Arrivals {
+    fn new(mean: Duration, poisson: bool, actor_id: u32) -> Self {
+        let poisson = (poisson && !mean.is_zero()).then(|| {
+            // The kernel's default timer slack (50 µs) would bunch the senders' wake-ups.
+            #[cfg(target_os = "linux")]
+            // SAFETY: PR_SET_TIMERSLACK takes one integer argument and touches no memory.
+            unsafe {
+                libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
+            }
+            let rng = psqd_core::rng::Rng::derive(0x5eed, u64::from(actor_id));
+            (rng, std::time::Instant::now())
+        });
+        Self { mean, poisson }
+    }
+
+    fn wait_next(&mut self) {
+        match &mut self.poisson {
+            None if self.mean.is_zero() => {}
+            None => std::thread::sleep(self.mean),
+            Some((rng, next)) => {
+                let gap = -(1.0 - rng.uniform_f64()).ln() * self.mean.as_secs_f64();
+                *next += Duration::from_secs_f64(gap);
+                let now = std::time::Instant::now();
+                if *next > now {
+                    std::thread::sleep(*next - now);
+                }
+            }
+        }
+    }
 }
 
 fn config_err(detail: String) -> TransportError {
