@@ -28,6 +28,7 @@
 //! - stale resources: every port opens with `try_cleanup_dead_nodes`, which frees what killed
 //!   processes left (publisher slots, segments, node files).
 
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
@@ -43,6 +44,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use psqd_core::wire::{Transition, WireDims};
@@ -54,6 +56,9 @@ use crate::{
 
 /// Thread-safe iceoryx2 ports, so sinks and sources can move to the thread that uses them.
 type Svc = ipc_threadsafe::Service;
+
+/// A loaned, not yet written transition batch.
+type BatchSlot = SampleMutUninit<Svc, [MaybeUninit<Transition>], BatchHeader>;
 
 /// Per-sample header of a transition batch.
 #[repr(C)]
@@ -299,6 +304,10 @@ fn weights_service(
 /// Actor side: sends transition batches into the learner's queue.
 pub struct ShmSink {
     publisher: Publisher<Svc, [Transition], BatchHeader>,
+    /// A slot loaned after the previous send, for the next batch of the same length: loaning
+    /// costs about 2 µs (the returned-chunk queues live in the learner's cache), which this
+    /// moves from the latency path to the time the learner is waking up anyway.
+    next: Option<BatchSlot>,
     notifier: Notifier<Svc>,
     acks: Listener<Svc>,
     ack_timeout: Duration,
@@ -339,7 +348,9 @@ impl ShmSink {
             .initial_max_slice_len(cfg.limits.max_batch)
             .allocation_strategy(AllocationStrategy::Static)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .max_loaned_samples(1)
+            // The slot loaned ahead for the next batch, and one for a batch of another length
+            // or a marker.
+            .max_loaned_samples(2)
             .create()
             .map_err(|e| TransportError::shm("create publisher", e))?;
         let names = ServiceNames::for_run(&cfg.run_id);
@@ -373,6 +384,7 @@ impl ShmSink {
             .map_err(|e| TransportError::shm("connect to learner", e))?;
         let sink = Self {
             publisher,
+            next: None,
             notifier,
             acks,
             ack_timeout: cfg.shm.ready_timeout.saturating_sub(started.elapsed()),
@@ -457,10 +469,13 @@ impl TransitionSink for ShmSink {
                 found: batch.len(),
             });
         }
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(batch.len())
-            .map_err(|e| TransportError::shm("loan batch", e))?;
+        let mut sample = match self.next.take() {
+            Some(slot) if slot.payload().len() == batch.len() => slot,
+            _ => self
+                .publisher
+                .loan_slice_uninit(batch.len())
+                .map_err(|e| TransportError::shm("loan batch", e))?,
+        };
         *sample.user_header_mut() = BatchHeader {
             batch_seq: self.stats.batches,
             actor_id: self.actor_id,
@@ -487,10 +502,14 @@ impl TransitionSink for ShmSink {
             .map_err(|e| TransportError::shm("notify learner", e))?;
         self.stats.batches += 1;
         self.stats.transitions += batch.len() as u64;
+        // Actors send batches of one length: have its slot ready. A failed loan is not this
+        // batch's error; the next send loans again and reports it.
+        self.next = self.publisher.loan_slice_uninit(batch.len()).ok();
         Ok(())
     }
 
-    fn close(self: Box<Self>) -> Result<SinkStats, TransportError> {
+    fn close(mut self: Box<Self>) -> Result<SinkStats, TransportError> {
+        self.next = None;
         // What a publisher has queued is discarded when it goes away before the learner
         // attached to it: send a close marker and stay until the learner has received it.
         self.send_marker(BatchHeader::CLOSE)?;

@@ -537,6 +537,43 @@ fn malformed_batches_are_rejected_before_sending(kind: TransportKind) {
     assert_no_leftovers(&cfg);
 }
 
+/// Batches of changing lengths, with refused batches between them, arrive exactly: what a
+/// sink prepares for the next batch (shm loans its slot ahead) never leaks into another.
+fn changing_batch_lengths_and_refusals_lose_nothing(kind: TransportKind) {
+    let mut cfg = run_config(kind, "lengths");
+    let mut ports = learner(&mut cfg);
+    let max = cfg.limits.max_batch;
+    let lengths = [5, 5, 1, max, max, 3, 64, 64, 64, 2, 5];
+    let sender = {
+        let cfg = cfg.clone();
+        std::thread::spawn(move || -> Result<u64, TransportError> {
+            let mut sink = open_sink(&cfg, 0)?;
+            let (mut batch, mut sent) = (Vec::new(), 0u64);
+            for (i, &len) in lengths.iter().enumerate() {
+                testing::fill_batch(dims(), 0, 0, sent, len, &mut batch);
+                if i % 3 == 1 {
+                    // The same length refused first (a NaN in the last record).
+                    let mut bad = batch.clone();
+                    bad[len - 1].obs[0] = f32::NAN;
+                    assert!(sink.send(&bad).unwrap_err().is_invalid_input());
+                }
+                sink.send(&batch)?;
+                sent += len as u64;
+            }
+            Ok(sink.close()?.transitions)
+        })
+    };
+    let expected: usize = lengths.iter().sum();
+    let received = collect(ports.source.as_mut(), expected, None, || {
+        sender.is_finished()
+    });
+    assert_eq!(sender.join().unwrap().unwrap(), expected as u64);
+    assert_exact(&received, 1, expected as u64, 0);
+    assert_eq!(ports.source.stats().rejected_batches, 0);
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
 fn actor_with_other_dimensions_is_refused(kind: TransportKind) {
     let mut cfg = run_config(kind, "dims");
     let mut ports = learner(&mut cfg);
@@ -580,6 +617,7 @@ conformance!(
     weights_versions_only_increase,
     killed_actor_process_rejoins_cleanly,
     malformed_batches_are_rejected_before_sending,
+    changing_batch_lengths_and_refusals_lose_nothing,
     actor_with_other_dimensions_is_refused,
 );
 
