@@ -440,6 +440,7 @@ impl ActorLoop<'_> {
             actor_id = self.actor_id,
             batches = stats.batches,
             transitions = stats.transitions,
+            undelivered = stats.undelivered,
             "actor stopped"
         );
         Ok(())

@@ -95,6 +95,10 @@ pub struct WeightsSnapshot {
 pub struct SinkStats {
     pub batches: u64,
     pub transitions: u64,
+    /// Of `transitions`, those sent while no learner was connected (shared memory, while the
+    /// learner restarts): lost, and counted and logged here rather than silently. gRPC fails
+    /// the send instead, so it is 0 there.
+    pub undelivered: u64,
 }
 
 /// What a source accepted and rejected.

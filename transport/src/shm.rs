@@ -315,8 +315,11 @@ pub struct ShmSink {
     actor_id: u32,
     max_batch: usize,
     stats: SinkStats,
+    /// The last batch found no learner: re-handshake with the next one before sending.
+    learner_gone: bool,
+    ready_timeout: Duration,
+    service: PubSubFactory<Svc, [Transition], BatchHeader>,
     // Ports borrow nothing from these, but they must outlive the ports.
-    _service: PubSubFactory<Svc, [Transition], BatchHeader>,
     _event: EventFactory<Svc>,
     _acks_event: EventFactory<Svc>,
     _node: Node<Svc>,
@@ -392,27 +395,49 @@ impl ShmSink {
             actor_id,
             max_batch: cfg.limits.max_batch,
             stats: SinkStats::default(),
-            _service: service,
+            learner_gone: false,
+            ready_timeout: cfg.shm.ready_timeout,
+            service,
             _event: event,
             _acks_event: acks_event,
             _node: node,
         };
-        sink.handshake()?;
+        sink.handshake(sink.ack_timeout)?;
         Ok(sink)
+    }
+
+    fn learner_connected(&self) -> bool {
+        self.service.dynamic_config().number_of_subscribers() > 0
+    }
+
+    /// After batches found no learner (it was restarting): once a learner subscribes again,
+    /// connect and hand-shake as on open, so its first batches are not dropped either.
+    fn rejoin(&mut self) -> Result<(), TransportError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| TransportError::shm("connect to learner", e))?;
+        self.handshake(self.ready_timeout)?;
+        self.learner_gone = false;
+        tracing::info!(
+            actor_id = self.actor_id,
+            undelivered = self.stats.undelivered,
+            "a learner is connected again"
+        );
+        Ok(())
     }
 
     /// iceoryx2 silently discards a sample that finds the subscriber's queue full while the
     /// subscriber has not yet attached to this publisher's connection (it attaches on its next
     /// `receive`). So before the first batch: send a hello marker and wait until the learner
     /// has received it; from then on a full queue blocks instead (backpressure).
-    fn handshake(&self) -> Result<(), TransportError> {
+    fn handshake(&self, timeout: Duration) -> Result<(), TransportError> {
         let started = Instant::now();
         loop {
             self.send_marker(BatchHeader::HELLO)?;
             if self.wait_ack(Duration::from_millis(200))? {
                 return Ok(());
             }
-            if started.elapsed() >= self.ack_timeout {
+            if started.elapsed() >= timeout {
                 return Err(TransportError::NotReady {
                     what: "learner hello acknowledgement",
                     waited_ms: started.elapsed().as_millis(),
@@ -469,6 +494,9 @@ impl TransitionSink for ShmSink {
                 found: batch.len(),
             });
         }
+        if self.learner_gone && self.learner_connected() {
+            self.rejoin()?;
+        }
         let mut sample = match self.next.take() {
             Some(slot) if slot.payload().len() == batch.len() => slot,
             _ => self
@@ -494,7 +522,7 @@ impl TransitionSink for ShmSink {
         )?;
         // SAFETY: `validate_copy` wrote every element of the payload.
         let sample = unsafe { sample.assume_init() };
-        sample
+        let delivered = sample
             .send()
             .map_err(|e| TransportError::shm("send batch", e))?;
         self.notifier
@@ -502,6 +530,16 @@ impl TransitionSink for ShmSink {
             .map_err(|e| TransportError::shm("notify learner", e))?;
         self.stats.batches += 1;
         self.stats.transitions += batch.len() as u64;
+        if delivered == 0 {
+            if !self.learner_gone {
+                tracing::warn!(
+                    actor_id = self.actor_id,
+                    "no learner is connected; transitions are dropped (and counted) until one is"
+                );
+                self.learner_gone = true;
+            }
+            self.stats.undelivered += batch.len() as u64;
+        }
         // Actors send batches of one length: have its slot ready. A failed loan is not this
         // batch's error; the next send loans again and reports it.
         self.next = self.publisher.loan_slice_uninit(batch.len()).ok();
@@ -510,6 +548,10 @@ impl TransitionSink for ShmSink {
 
     fn close(mut self: Box<Self>) -> Result<SinkStats, TransportError> {
         self.next = None;
+        if self.learner_gone && !self.learner_connected() {
+            // Nothing is queued anywhere, and no learner would acknowledge.
+            return Ok(self.stats);
+        }
         // What a publisher has queued is discarded when it goes away before the learner
         // attached to it: send a close marker and stay until the learner has received it.
         self.send_marker(BatchHeader::CLOSE)?;

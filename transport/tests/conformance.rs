@@ -692,6 +692,78 @@ fn shm_learner_rejects_a_corrupt_batch_written_directly() {
     assert_no_leftovers(&cfg);
 }
 
+/// A learner that goes away and comes back (the supervisor restarting it): batches sent
+/// while none is connected are counted as undelivered, never silently; once the new learner
+/// subscribes, the sink hand-shakes again and everything after arrives exactly.
+#[test]
+fn shm_sink_rejoins_a_restarted_learner_and_counts_what_found_none() {
+    let mut cfg = run_config(TransportKind::Shm, "rejoin");
+    let mut first = learner(&mut cfg);
+    let size = 16usize;
+    let (to_sender, from_test) = std::sync::mpsc::channel::<&'static str>();
+    let (to_test, from_sender) = std::sync::mpsc::channel::<u64>();
+    let sender = {
+        let cfg = cfg.clone();
+        std::thread::spawn(
+            move || -> Result<psqd_transport::SinkStats, TransportError> {
+                let mut sink = open_sink(&cfg, 0)?;
+                let mut batch = Vec::new();
+                let mut index = 0u64;
+                let mut send = |sink: &mut Box<dyn psqd_transport::TransitionSink>, n: usize| {
+                    for _ in 0..n {
+                        testing::fill_batch(dims(), 0, 0, index, size, &mut batch);
+                        sink.send(&batch)?;
+                        index += size as u64;
+                    }
+                    Ok::<u64, TransportError>(index)
+                };
+                to_test.send(send(&mut sink, 3)?).unwrap(); // to the first learner
+                assert_eq!(from_test.recv().unwrap(), "first learner gone");
+                to_test.send(send(&mut sink, 2)?).unwrap(); // to nobody
+                assert_eq!(from_test.recv().unwrap(), "second learner up");
+                send(&mut sink, 4)?; // to the second learner
+                sink.close()
+            },
+        )
+    };
+    // The learner must be receiving for the sink's hello to be acknowledged.
+    let mut out = Vec::new();
+    let started = Instant::now();
+    let mut sent = None;
+    while sent.is_none_or(|n| (out.len() as u64) < n) && started.elapsed() < DEADLINE {
+        first
+            .source
+            .recv(&mut out, Duration::from_millis(10))
+            .unwrap();
+        sent = sent.or(from_sender.try_recv().ok());
+    }
+    let sent = sent.expect("the sender reports its first batches");
+    assert_exact(&out, 1, sent, 0);
+    drop(first);
+    to_sender.send("first learner gone").unwrap();
+    let lost_from = from_sender.recv().unwrap();
+    let mut second = learner(&mut cfg);
+    to_sender.send("second learner up").unwrap();
+    let received = collect(second.source.as_mut(), 4 * size, None, || {
+        sender.is_finished()
+    });
+    let stats = sender.join().unwrap().unwrap();
+    assert_eq!(stats.transitions, 9 * size as u64);
+    assert_eq!(stats.undelivered, 2 * size as u64, "{stats:?}");
+    // The second learner got exactly the four batches sent after it subscribed.
+    let expected: Vec<Transition> = (lost_from..lost_from + 4 * size as u64)
+        .map(|i| testing::numbered(dims(), 0, 0, i))
+        .collect();
+    assert!(
+        received == expected,
+        "the second learner got {} records starting at step {:?}, expected 64 from {lost_from}",
+        received.len(),
+        received.first().map(|t| t.step)
+    );
+    drop(second);
+    assert_no_leftovers(&cfg);
+}
+
 #[test]
 fn shm_runs_do_not_cross_talk() {
     let mut a = run_config(TransportKind::Shm, "runa");
