@@ -23,6 +23,9 @@
 //!   its hello marker, i.e. is attached to the sink's connection (before that iceoryx2 drops
 //!   samples: with no subscriber at all, and beyond a full queue the subscriber has not yet
 //!   attached to); the learner must therefore be calling `recv` while actors open;
+//! - a learner that restarts: a batch that reaches no subscriber is counted
+//!   ([`SinkStats::undelivered`]) and logged, never dropped silently, and once a learner
+//!   subscribes again the sink hand-shakes anew before its next batch;
 //! - latest value: weights keep a history of one; a joining subscriber notifies `weights.joined`
 //!   and a small thread in the publisher hands it the history at once;
 //! - stale resources: every port opens with `try_cleanup_dead_nodes`, which frees what killed
