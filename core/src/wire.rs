@@ -496,28 +496,43 @@ fn check_floats(field: &'static str, values: &[f32], used: usize) -> Result<(), 
 /// Appends `records` in the packed encoding (used fields only, little-endian) to `out`.
 /// The caller has validated them against `dims`.
 pub fn encode_packed(dims: WireDims, records: &[Transition], out: &mut Vec<u8>) {
-    out.reserve(records.len() * dims.packed_record_bytes());
-    for t in records {
+    let (o, a, n) = (dims.obs_dim(), dims.action_dim(), dims.n_subtasks());
+    let record_bytes = dims.packed_record_bytes();
+    let old_len = out.len();
+    // Sized once, then every record written at fixed offsets: no capacity check per value.
+    out.resize(old_len + records.len() * record_bytes, 0);
+    for (t, dst) in records
+        .iter()
+        .zip(out[old_len..].chunks_exact_mut(record_bytes))
+    {
         debug_assert_eq!(t.dims().ok(), Some(dims));
-        for v in t.obs().iter().chain(t.next_obs()).chain(t.action()) {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-        for v in t.rewards() {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-        out.extend_from_slice(&t.episode_id.to_le_bytes());
-        out.extend_from_slice(&t.weights_version.to_le_bytes());
-        out.extend_from_slice(&t.actor_id.to_le_bytes());
-        out.extend_from_slice(&t.step.to_le_bytes());
+        let rest = put_f32s(dst, &t.obs[..o]);
+        let rest = put_f32s(rest, &t.next_obs[..o]);
+        let rest = put_f32s(rest, &t.action[..a]);
+        let rest = put_f32s(rest, &t.rewards[..n]);
+        let tail: &mut [u8; PACKED_TAIL_BYTES] = rest.try_into().expect("record length");
+        tail[0..8].copy_from_slice(&t.episode_id.to_le_bytes());
+        tail[8..16].copy_from_slice(&t.weights_version.to_le_bytes());
+        tail[16..20].copy_from_slice(&t.actor_id.to_le_bytes());
+        tail[20..24].copy_from_slice(&t.step.to_le_bytes());
         let mut flags = 0u8;
-        for i in 0..dims.n_subtasks() {
-            flags |= t.terminals[i] << i;
+        for (i, &done) in t.terminals[..n].iter().enumerate() {
+            flags |= done << i;
         }
         if t.truncated != 0 {
             flags |= TRUNCATED_BIT;
         }
-        out.push(flags);
+        tail[24] = flags;
     }
+}
+
+/// Writes `values` little-endian at the start of `dst`; returns the rest of `dst`.
+fn put_f32s<'a>(dst: &'a mut [u8], values: &[f32]) -> &'a mut [u8] {
+    let (head, rest) = dst.split_at_mut(4 * values.len());
+    for (bytes, v) in head.chunks_exact_mut(4).zip(values) {
+        bytes.copy_from_slice(&v.to_le_bytes());
+    }
+    rest
 }
 
 /// Decodes `count` packed records into `out` and validates each; on any error `out` is left
@@ -545,69 +560,62 @@ pub fn decode_packed(
         });
     }
     let start = out.len();
-    out.reserve(count);
-    let result = (|| {
-        for chunk in bytes.chunks_exact(record_bytes) {
-            let t = decode_one(dims, chunk)?;
-            t.validate(dims)?;
-            out.push(t);
-        }
-        Ok(())
-    })();
+    // Every record starts as the run's zeroed one (unused slots zero, dims set) and gets its
+    // used fields written in place.
+    out.resize(start + count, Transition::zeroed(dims));
+    let result = bytes
+        .chunks_exact(record_bytes)
+        .zip(&mut out[start..])
+        .try_for_each(|(chunk, t)| decode_into(dims, chunk, t))
+        .and_then(|()| {
+            // One vectorised pass over the whole batch; only a refused batch is looked at
+            // record by record, to name the first offending field.
+            let decoded = &out[start..];
+            if RecordCheck::new(dims).accepts_all(decoded) {
+                return Ok(());
+            }
+            decoded.iter().try_for_each(|t| t.validate(dims))
+        });
     if result.is_err() {
         out.truncate(start);
     }
     result
 }
 
-fn decode_one(dims: WireDims, chunk: &[u8]) -> Result<Transition, WireError> {
-    let mut reader = LeReader { bytes: chunk };
-    let mut t = Transition::zeroed(dims);
-    for v in &mut t.obs[..dims.obs_dim()] {
-        *v = reader.f32();
-    }
-    for v in &mut t.next_obs[..dims.obs_dim()] {
-        *v = reader.f32();
-    }
-    for v in &mut t.action[..dims.action_dim()] {
-        *v = reader.f32();
-    }
-    for v in &mut t.rewards[..dims.n_subtasks()] {
-        *v = reader.f32();
-    }
-    t.episode_id = u64::from_le_bytes(reader.take());
-    t.weights_version = u64::from_le_bytes(reader.take());
-    t.actor_id = u32::from_le_bytes(reader.take());
-    t.step = u32::from_le_bytes(reader.take());
-    let [flags] = reader.take::<1>();
-    let terminal_mask = (1u8 << dims.n_subtasks()) - 1;
+/// Writes the used fields of one packed record into `t`, a zeroed record of `dims`.
+fn decode_into(dims: WireDims, chunk: &[u8], t: &mut Transition) -> Result<(), WireError> {
+    let (o, a, n) = (dims.obs_dim(), dims.action_dim(), dims.n_subtasks());
+    let rest = take_f32s(&mut t.obs[..o], chunk);
+    let rest = take_f32s(&mut t.next_obs[..o], rest);
+    let rest = take_f32s(&mut t.action[..a], rest);
+    let rest = take_f32s(&mut t.rewards[..n], rest);
+    // The caller checked the chunk's length against the dimensions.
+    let tail: &[u8; PACKED_TAIL_BYTES] = rest.try_into().expect("record length");
+    let u64_at = |i: usize| u64::from_le_bytes(tail[i..i + 8].try_into().expect("8 bytes"));
+    let u32_at = |i: usize| u32::from_le_bytes(tail[i..i + 4].try_into().expect("4 bytes"));
+    t.episode_id = u64_at(0);
+    t.weights_version = u64_at(8);
+    t.actor_id = u32_at(16);
+    t.step = u32_at(20);
+    let flags = tail[24];
+    let terminal_mask = (1u8 << n) - 1;
     if flags & !(terminal_mask | TRUNCATED_BIT) != 0 {
         return Err(WireError::BadPackedFlags(flags));
     }
-    for i in 0..dims.n_subtasks() {
-        t.terminals[i] = (flags >> i) & 1;
+    for (i, done) in t.terminals[..n].iter_mut().enumerate() {
+        *done = (flags >> i) & 1;
     }
     t.truncated = u8::from(flags & TRUNCATED_BIT != 0);
-    Ok(t)
+    Ok(())
 }
 
-/// Reads fixed-size little-endian values from a chunk whose length was checked up front.
-struct LeReader<'a> {
-    bytes: &'a [u8],
-}
-
-impl LeReader<'_> {
-    fn take<const N: usize>(&mut self) -> [u8; N] {
-        let (head, rest) = self.bytes.split_at(N);
-        self.bytes = rest;
-        let mut out = [0u8; N];
-        out.copy_from_slice(head);
-        out
+/// Reads `dst.len()` little-endian values from the start of `src`; returns the rest of `src`.
+fn take_f32s<'a>(dst: &mut [f32], src: &'a [u8]) -> &'a [u8] {
+    let (head, rest) = src.split_at(4 * dst.len());
+    for (v, bytes) in dst.iter_mut().zip(head.chunks_exact(4)) {
+        *v = f32::from_le_bytes(bytes.try_into().expect("4 bytes"));
     }
-
-    fn f32(&mut self) -> f32 {
-        f32::from_le_bytes(self.take())
-    }
+    rest
 }
 
 #[cfg(test)]
@@ -737,6 +745,31 @@ mod tests {
         assert_eq!(out, records);
     }
 
+    /// The byte layout outside gRPC clients rely on (`proto/psqd/v1/transport.proto`), spelled
+    /// out by hand for `sample(3)`.
+    #[test]
+    fn packed_layout_matches_the_proto_description() {
+        let mut expected = Vec::new();
+        for v in [1.0f32, -2.0, 1.5, -1.0, 0.5, 0.25, -1.0, 0.0, -0.5] {
+            expected.extend_from_slice(&v.to_le_bytes());
+        }
+        expected.extend_from_slice(&[42, 0, 0, 0, 0, 0, 0, 0]); // episode_id
+        expected.extend_from_slice(&[9, 0, 0, 0, 0, 0, 0, 0]); // weights_version
+        expected.extend_from_slice(&[7, 0, 0, 0]); // actor_id
+        expected.extend_from_slice(&[3, 0, 0, 0]); // step
+        expected.push(0b0000_0001); // terminal of subtask 0; step 3 is not truncated
+        let mut bytes = vec![0xaa]; // appended after what the buffer already holds
+        encode_packed(dims(), &[sample(3)], &mut bytes);
+        assert_eq!(bytes[0], 0xaa);
+        assert_eq!(&bytes[1..], &expected[..]);
+        let mut out = Vec::new();
+        decode_packed(dims(), 61, 1, &expected, &mut out).unwrap();
+        assert_eq!(out, vec![sample(3)]);
+        // Truncated: bit 7.
+        encode_packed(dims(), &[sample(4)], &mut bytes);
+        assert_eq!(bytes.last(), Some(&0b1000_0001));
+    }
+
     #[test]
     fn truncated_or_corrupt_packed_batches_ingest_nothing() {
         let records: Vec<_> = (0..3).map(sample).collect();
@@ -761,8 +794,23 @@ mod tests {
         // A NaN in the last record's reward: the first two must not stay in `out`.
         let nan_at = 2 * 61 + 4 * 6;
         bytes[nan_at..nan_at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
-        assert!(decode_packed(dims(), 61, 3, &bytes, &mut out).is_err());
+        let err = decode_packed(dims(), 61, 3, &bytes, &mut out).unwrap_err();
+        assert!(
+            matches!(err, WireError::NonFinite { field: "rewards", index: 0, value } if value.is_nan()),
+            "{err:?}"
+        );
         assert_eq!(out, vec![sample(99)]);
+        // A flags byte with a bit no subtask owns, in the middle record.
+        bytes[nan_at..nan_at + 4].copy_from_slice(&0.5f32.to_le_bytes());
+        bytes[61 + 60] = 1 << 4;
+        assert_eq!(
+            decode_packed(dims(), 61, 3, &bytes, &mut out),
+            Err(WireError::BadPackedFlags(1 << 4))
+        );
+        assert_eq!(out, vec![sample(99)]);
+        bytes[61 + 60] = 0;
+        decode_packed(dims(), 61, 3, &bytes, &mut out).unwrap();
+        assert_eq!(out.len(), 4);
     }
 
     proptest! {

@@ -176,7 +176,13 @@ impl LearnerService {
             &batch.records,
             &mut records,
         )?;
-        validate_batch(self.dims, batch.actor_id, self.max_batch, &records)?;
+        // `decode_packed` checked every record against the run; what is left is the sender.
+        if let Some(t) = records.iter().find(|t| t.actor_id != batch.actor_id) {
+            return Err(TransportError::ActorMismatch {
+                batch: batch.actor_id,
+                record: t.actor_id,
+            });
+        }
         next_seq.insert(batch.actor_id, expected_seq + 1);
         Ok(records)
     }

@@ -882,6 +882,23 @@ mod grpc_raw {
         assert_eq!(status.code(), tonic::Code::InvalidArgument);
         assert!(status.message().contains("non-finite obs[0]"), "{status:?}");
 
+        let stranger = testing::numbered(dims(), 5, 0, 1);
+        let status = push(
+            &rt,
+            &addr,
+            batch(&cfg.run_id, &[good, stranger]),
+            token,
+            big,
+        )
+        .unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+        assert!(
+            status
+                .message()
+                .contains("record of actor 5 in a batch of actor 0"),
+            "{status:?}"
+        );
+
         let mut no_layout = batch(&cfg.run_id, &[good]);
         no_layout.layout = None;
         let status = push(&rt, &addr, no_layout, token, big).unwrap_err();
@@ -915,7 +932,7 @@ mod grpc_raw {
             .recv(&mut out, Duration::from_millis(50))
             .unwrap();
         assert_eq!(out, vec![good]);
-        assert_eq!(ports.source.stats().rejected_batches, 8);
+        assert_eq!(ports.source.stats().rejected_batches, 9);
     }
 
     /// One reflection call (v1 or v1alpha share the wire shape for `list_services`).
