@@ -21,12 +21,13 @@ python3 - "$out" <<'PY'
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
 lat = lambda d: "—" if not d else f"{d['p50']:.0f} / {d['p99']:.0f}"
-print("\n| transitions | actors | mode | batch | transitions/s | batch latency p50 / p99 (µs) | load |")
-print("|---|---|---|---|---|---|---|")
+print("\n| transitions | actors | mode | batch | transitions/s | batch latency p50 / p99 (µs) | alone: share, p50 / p99 (µs) | load |")
+print("|---|---|---|---|---|---|---|---|")
 for d in rows:
     if d["bench"] == "transitions":
+        alone = f"{d['alone_share']:.0%}, {lat(d['alone_batch_latency_us'])}"
         print(f"| {d['transport']} | {d['actors']} | {d['mode']} | {d['batch']} | "
-              f"{d['transitions_per_s'] / 1e6:.2f} M | {lat(d['batch_latency_us'])} | {d['loadavg_1m']} |")
+              f"{d['transitions_per_s'] / 1e6:.2f} M | {lat(d['batch_latency_us'])} | {alone} | {d['loadavg_1m']} |")
 print("\n| shm data path, one thread | batch | transitions/s | round trip p50 / p99 (µs) | load |")
 print("|---|---|---|---|---|")
 for d in rows:

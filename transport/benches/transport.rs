@@ -5,7 +5,8 @@
 //!   batch per millisecond per actor on average (`paced`, 1024, 64 and 32 per batch; Poisson
 //!   arrivals, so independent actors collide by chance only); transitions/s and the
 //!   batch latency from just before the actor's `send` to the learner's `recv` returning with
-//!   it (p50/p99; saturated latency is mostly queueing behind the other batches).
+//!   it (p50/p99; saturated latency is mostly queueing behind the other batches). `alone_*`:
+//!   the batches a `recv` returned by themselves, i.e. whose wake-up no other batch shared.
 //! - `shm_path`: the shared-memory data path alone (send, wake-up event, receive, both checks
 //!   and copies) on one thread: the transport's own cost without any scheduling delay.
 //! - `weights`: snapshots of 300 KB and 3 MB published to 1 and 8 subscriber processes (200
@@ -149,6 +150,8 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
         .collect();
     let mut out = Vec::with_capacity(64 * BATCH);
     let (mut latencies, mut sent_at) = (Vec::new(), Vec::new());
+    // Batches that were the only one a `recv` returned: no other batch shared their wake-up.
+    let mut alone = Vec::new();
     let (mut total, mut first, mut last) = (0u64, None, Instant::now());
     let mut running = children.len();
     while running > 0 {
@@ -163,9 +166,13 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
             first.get_or_insert(last);
             total += n as u64;
             // A batch's first record carries its send time (see the helper's `--stamp`).
+            let before = latencies.len();
             for t in out.iter().filter(|t| testing::index_of(t) == 0) {
                 latencies.push(now.saturating_sub(t.episode_id));
                 sent_at.push(t.episode_id);
+            }
+            if latencies.len() == before + 1 {
+                alone.push(latencies[before]);
             }
         } else {
             running = 0;
@@ -189,6 +196,8 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
         "bench": "transitions", "transport": kind.to_string(), "actors": actors, "mode": mode,
         "batch": batch, "transitions": total, "seconds": seconds,
         "transitions_per_s": if seconds > 0.0 { total as f64 / seconds } else { 0.0 },
+        "alone_share": alone.len() as f64 / latencies.len().max(1) as f64,
+        "alone_batch_latency_us": percentiles(alone),
         "batch_latency_us": percentiles(latencies), "rejected": stats.rejected_batches,
         "sent_within_60us_of_another": crowded_share(sent_at, 60_000),
     })
