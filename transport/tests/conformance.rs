@@ -764,6 +764,101 @@ fn shm_sink_rejoins_a_restarted_learner_and_counts_what_found_none() {
     assert_no_leftovers(&cfg);
 }
 
+/// A learner *process* killed with SIGKILL (no chance to detach) and a new one started: the
+/// actor neither fails nor stays stuck on the dead learner's full queue, and from the new
+/// learner's first record on everything arrives exactly, in order, up to the actor's last.
+/// (Batches the dead learner had queued died with it; the sink cannot see which.)
+#[test]
+fn shm_actor_survives_a_sigkilled_learner_and_feeds_its_successor() {
+    use std::io::BufRead;
+    let mut cfg = run_config(TransportKind::Shm, "learnerkill");
+    cfg.shm.buffer_batches = 4;
+    let mut dead = Command::new(HELPER)
+        .args(["learner", "--kind", "shm", "--run", &cfg.run_id])
+        .args(["--buffer-batches", &cfg.shm.buffer_batches.to_string()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(dead.stdout.take().unwrap()).lines();
+    let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
+    let (sent_tx, sent_rx) = std::sync::mpsc::channel::<u64>();
+    let size = 16usize;
+    let sender = {
+        let cfg = cfg.clone();
+        std::thread::spawn(
+            move || -> Result<(u64, psqd_transport::SinkStats), TransportError> {
+                let mut sink = open_sink(&cfg, 0)?;
+                let (mut batch, mut index) = (Vec::new(), 0u64);
+                while stop_rx.try_recv().is_err() {
+                    testing::fill_batch(dims(), 0, 0, index, size, &mut batch);
+                    sink.send(&batch)?;
+                    index += size as u64;
+                    let _ = sent_tx.send(index);
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Ok((index, sink.close()?))
+            },
+        )
+    };
+    // The first learner receives for a while, then dies without detaching.
+    let started = Instant::now();
+    for line in lines.by_ref() {
+        if line
+            .unwrap()
+            .contains(&format!("\"received\":{}", 20 * size))
+        {
+            break;
+        }
+        assert!(
+            started.elapsed() < DEADLINE,
+            "the first learner never got 20 batches"
+        );
+    }
+    dead.kill().unwrap();
+    dead.wait().unwrap();
+    // The actor fills the dead learner's queue and waits on it (backpressure, not an error).
+    let mut sent_after_kill = sent_rx.try_iter().last().unwrap_or(0);
+    std::thread::sleep(Duration::from_millis(300));
+    sent_after_kill = sent_rx.try_iter().last().unwrap_or(sent_after_kill);
+    assert!(
+        !sender.is_finished(),
+        "the actor gave up: {:?}",
+        sender.join()
+    );
+    // A new learner cleans up after the dead one; the actor goes on into it.
+    let mut second = learner(&mut cfg);
+    let mut received = Vec::new();
+    let resumed = Instant::now();
+    while received.len() < 30 * size && resumed.elapsed() < DEADLINE {
+        second.source.recv(&mut received, RECV_TIMEOUT).unwrap();
+    }
+    assert!(
+        received.len() >= 30 * size,
+        "the actor did not come back: {} records after the restart (sent {sent_after_kill} before it)",
+        received.len()
+    );
+    stop_tx.send(()).unwrap();
+    let rest = collect(second.source.as_mut(), 0, None, || sender.is_finished());
+    received.extend(rest);
+    let (sent, stats) = sender.join().unwrap().unwrap();
+    assert_eq!(stats.transitions, sent);
+    // Exact from the first record the new learner saw to the actor's last.
+    let first = testing::index_of(&received[0]);
+    assert_eq!(first % size as u64, 0, "a torn batch: {:?}", received[0]);
+    let expected: Vec<Transition> = (first..sent)
+        .map(|i| testing::numbered(dims(), 0, 0, i))
+        .collect();
+    assert!(
+        received == expected,
+        "the new learner got {} records from {first}, expected {} up to {sent}",
+        received.len(),
+        expected.len()
+    );
+    drop(second);
+    assert_no_leftovers(&cfg);
+}
+
 #[test]
 fn shm_runs_do_not_cross_talk() {
     let mut a = run_config(TransportKind::Shm, "runa");

@@ -5,6 +5,8 @@
 //!     --batches 100 (0 = until killed) [--seconds 0] --batch-size 64 [--pause-us 0] [--stamp]
 //!     [--arrivals fixed | poisson]`
 //! `psqd-transport-helper weights --kind shm --run R [--addr URL] --until-version 50 [--hold]`
+//! `psqd-transport-helper learner --kind shm --run R`: receives until killed, printing
+//! `{"received":N}` (transitions so far) after every batch that arrives.
 //!
 //! `--arrivals fixed` (default) sleeps `--pause-us` after each send; `poisson` sends on an
 //! open-loop schedule with exponential gaps of mean `--pause-us` (benchmarks: independent
@@ -39,7 +41,9 @@ struct Args {
 impl Args {
     fn parse() -> Result<Self, String> {
         let mut it = std::env::args().skip(1);
-        let mode = it.next().ok_or("missing mode (actor | weights)")?;
+        let mode = it
+            .next()
+            .ok_or("missing mode (actor | weights | learner)")?;
         let mut flags = HashMap::new();
         while let Some(key) = it.next() {
             let key = key
@@ -101,6 +105,7 @@ fn run() -> Result<(), String> {
     match args.mode.as_str() {
         "actor" => actor(&args, &cfg).map_err(|e| e.to_string()),
         "weights" => weights(&args, &cfg).map_err(|e| e.to_string()),
+        "learner" => learner(&cfg).map_err(|e| e.to_string()),
         other => Err(format!("unknown mode {other:?}")),
     }
 }
@@ -199,6 +204,25 @@ fn weights(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
         let _ = std::io::stdin().read_to_end(&mut rest);
     }
     Ok(())
+}
+
+/// A learner process to kill: receives forever, reporting its running total.
+fn learner(cfg: &TransportConfig) -> Result<(), TransportError> {
+    use std::io::Write;
+    let mut ports = psqd_transport::open_learner(cfg)?;
+    eprintln!("ready");
+    let (mut out, mut total) = (Vec::new(), 0usize);
+    let mut stdout = std::io::stdout().lock();
+    loop {
+        out.clear();
+        let n = ports.source.recv(&mut out, Duration::from_millis(100))?;
+        if n > 0 {
+            total += n;
+            writeln!(stdout, "{{\"received\":{total}}}")
+                .and_then(|()| stdout.flush())
+                .map_err(|e| config_err(format!("stdout: {e}")))?;
+        }
+    }
 }
 
 /// When the next batch goes out (see `--arrivals`).
