@@ -25,7 +25,10 @@
 //!   attached to); the learner must therefore be calling `recv` while actors open;
 //! - a learner that restarts: a batch that reaches no subscriber is counted
 //!   ([`SinkStats::undelivered`]) and logged, never dropped silently, and once a learner
-//!   subscribes again the sink hand-shakes anew before its next batch;
+//!   subscribes again the sink hand-shakes anew before its next batch. A learner killed with
+//!   SIGKILL cannot detach: the actor fills its queue and waits there until the next learner's
+//!   start clears the dead one; what the dead learner had queued (at most `buffer_batches` per
+//!   actor) died with it and is not in `undelivered` (tested with a real killed process);
 //! - latest value: weights keep a history of one; a joining subscriber notifies `weights.joined`
 //!   and a small thread in the publisher hands it the history at once;
 //! - stale resources: every port opens with `try_cleanup_dead_nodes`, which frees what killed
