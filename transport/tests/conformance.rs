@@ -89,6 +89,20 @@ fn all_finished(threads: &[ActorThread]) -> impl Fn() -> bool + '_ {
 }
 
 /// Each actor's transitions arrived exactly once, in order, bit for bit as sent.
+/// `received` is exactly actor 0's records `indices` (generation 0), in order.
+fn assert_records_of_actor_0(received: &[Transition], indices: std::ops::Range<u64>) {
+    let expected: Vec<Transition> = indices
+        .clone()
+        .map(|i| testing::numbered(dims(), 0, 0, i))
+        .collect();
+    assert!(
+        received == expected,
+        "got {} records starting at index {:?}, expected {indices:?}",
+        received.len(),
+        received.first().map(testing::index_of)
+    );
+}
+
 fn assert_exact(received: &[Transition], actors: u32, per_actor: u64, generation: u64) {
     let mut next: HashMap<u32, u64> = HashMap::new();
     for t in received {
@@ -751,15 +765,7 @@ fn shm_sink_rejoins_a_restarted_learner_and_counts_what_found_none() {
     assert_eq!(stats.transitions, 9 * size as u64);
     assert_eq!(stats.undelivered, 2 * size as u64, "{stats:?}");
     // The second learner got exactly the four batches sent after it subscribed.
-    let expected: Vec<Transition> = (lost_from..lost_from + 4 * size as u64)
-        .map(|i| testing::numbered(dims(), 0, 0, i))
-        .collect();
-    assert!(
-        received == expected,
-        "the second learner got {} records starting at step {:?}, expected 64 from {lost_from}",
-        received.len(),
-        received.first().map(|t| t.step)
-    );
+    assert_records_of_actor_0(&received, lost_from..lost_from + 4 * size as u64);
     drop(second);
     assert_no_leftovers(&cfg);
 }
@@ -846,15 +852,7 @@ fn shm_actor_survives_a_sigkilled_learner_and_feeds_its_successor() {
     // Exact from the first record the new learner saw to the actor's last.
     let first = testing::index_of(&received[0]);
     assert_eq!(first % size as u64, 0, "a torn batch: {:?}", received[0]);
-    let expected: Vec<Transition> = (first..sent)
-        .map(|i| testing::numbered(dims(), 0, 0, i))
-        .collect();
-    assert!(
-        received == expected,
-        "the new learner got {} records from {first}, expected {} up to {sent}",
-        received.len(),
-        expected.len()
-    );
+    assert_records_of_actor_0(&received, first..sent);
     drop(second);
     assert_no_leftovers(&cfg);
 }
