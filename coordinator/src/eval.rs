@@ -1,8 +1,15 @@
 //! Evaluation (DESIGN.md §6): the agent of a phase, from the fixed starts and from random
-//! starts, with per-subtask mean returns and the top subtask's violations. Runs in the
-//! coordinator's process on the nets of the checkpoint that ended the phase.
+//! starts, with per-subtask mean returns, the top subtask's violations and the success count.
+//! Runs in the coordinator's process on the nets of the checkpoint that ended the phase.
+//!
+//! Every episode is kept whole ([`EpisodeRecord`], written to `eval/<phase>.jsonl`): its start,
+//! every state and action, per-subtask returns, violation steps and the step of the first
+//! violation. The aggregates of [`EvalResult`] are computed from those records and nothing else,
+//! and [`replay_record`] re-runs a record's actions in a fresh environment, so a stored episode can
+//! be checked against the summary and a failure looked at step by step.
 
 use crate::config::RunConfig;
+use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, make_env, point_nav};
 use psqd_core::Rng;
 use psqd_core::acting::{PolicyRecipe, ProposalKind};
@@ -10,6 +17,8 @@ use psqd_core::weights::WeightsSnapshot;
 use psqd_learner::SamplerKind;
 use serde::ser::SerializeMap;
 use serde::{Deserialize, Serialize};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
 
 /// One fixed start's episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -20,6 +29,9 @@ pub struct FixedStartResult {
     pub steps: u32,
     /// Return per subtask (priority order).
     pub returns: Named,
+    /// The evaluated level's goal was reached (see [`Env::success`]).
+    #[serde(default)]
+    pub success: bool,
 }
 
 /// Values named by subtask, serialised as a JSON object in priority order.
@@ -71,12 +83,78 @@ pub struct EvalResult {
     pub level: usize,
     pub episodes: u64,
     pub violation_episodes: u64,
+    /// Episodes that reached the level's goal (point-nav: `y ≥ 7` at level 2, `x, y ≥ 7` at
+    /// level 3; planar arm: the target).
+    #[serde(default)]
+    pub success_episodes: u64,
     pub violation_steps: u64,
     /// Mean return per subtask over all episodes.
     pub returns: Named,
     pub fixed_starts: Vec<FixedStartResult>,
     /// Weights version of the evaluated nets.
     pub weights_version: u64,
+    /// Random-start episodes and the seed they were drawn from (the fixed starts come first).
+    #[serde(default)]
+    pub random_starts: usize,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+/// Where an episode started from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StartKind {
+    /// One of the environment's documented fixed starts.
+    Fixed,
+    /// `Env::reset(reset_seed)`.
+    Random,
+}
+
+/// One evaluated episode, whole: a line of `eval/<phase>.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    pub phase: String,
+    pub level: usize,
+    /// Position in the evaluation (fixed starts first).
+    pub episode: usize,
+    pub start_kind: StartKind,
+    /// The seed `reset` drew a random start from.
+    pub reset_seed: Option<u64>,
+    pub start: Vec<f32>,
+    /// `s_0 … s_T`: the start and every state after a step (`steps + 1` rows).
+    pub states: Vec<Vec<f32>>,
+    /// `a_0 … a_{T−1}`, as the policy chose them (the environment clips them itself).
+    pub actions: Vec<Vec<f32>>,
+    pub steps: u32,
+    /// Return per subtask (priority order).
+    pub returns: Named,
+    pub violation_steps: u64,
+    /// 1-based step `t` of the first violation (`states[t]` is the violating state).
+    pub first_violation_step: Option<u32>,
+    pub success: bool,
+}
+
+/// An evaluation: the aggregates and every episode they came from.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    pub result: EvalResult,
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// How many random starts, from which seed (defaults: the run config's `[eval]`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EvalOptions {
+    pub random_starts: usize,
+    pub seed: u64,
+}
+
+impl EvalOptions {
+    pub fn from_config(cfg: &RunConfig) -> Self {
+        Self {
+            random_starts: cfg.file.eval.random_starts,
+            seed: cfg.file.eval.seed,
+        }
+    }
 }
 
 /// The fixed evaluation starts of an environment.
@@ -109,89 +187,254 @@ pub fn recipe(cfg: &RunConfig) -> PolicyRecipe {
     }
 }
 
-/// Per-episode outcome.
-struct Episode {
-    returns: Vec<f64>,
-    violation_steps: u64,
-    final_obs: Vec<f32>,
-    steps: u32,
+/// Whether a step ends an evaluation episode: truncation, the environment's own end, or the
+/// highest-priority terminal (DESIGN.md §4: in evaluation the top terminal ends the episode).
+fn episode_ends(env: &dyn Env, truncated: bool, top_terminal: bool) -> bool {
+    truncated || top_terminal || env.is_over()
 }
 
-/// Evaluates the arbiter over subtasks `0..level` of `weights`.
+/// Evaluates the arbiter over subtasks `0..level` of `weights` with the run's `[eval]` settings.
 pub fn evaluate(
     cfg: &RunConfig,
     weights: &WeightsSnapshot,
     level: usize,
     phase: &str,
-) -> anyhow::Result<EvalResult> {
+) -> Result<Evaluation> {
+    evaluate_with(cfg, weights, level, phase, EvalOptions::from_config(cfg))
+}
+
+/// Evaluates the arbiter over subtasks `0..level` of `weights`: the fixed starts, then
+/// `opts.random_starts` episodes whose starts `reset` draws from seeds `opts.seed + 1, + 2, …`.
+/// The acting RNG derives from `(opts.seed, level)`, so the same options replay the same episodes.
+pub fn evaluate_with(
+    cfg: &RunConfig,
+    weights: &WeightsSnapshot,
+    level: usize,
+    phase: &str,
+    opts: EvalOptions,
+) -> Result<Evaluation> {
     let levels: Vec<usize> = (0..level).collect();
     let mut policy = recipe(cfg).build(weights, &levels)?;
     let mut env = make_env(&cfg.file.env)?;
-    let mut rng = Rng::derive(cfg.file.eval.seed, level as u64);
+    let mut rng = Rng::derive(opts.seed, level as u64);
     let n = cfg.n();
-    let mut run_episode =
-        |env: &mut dyn Env, start: Option<&[f32]>, seed: u64| -> anyhow::Result<Episode> {
-            let mut obs = match start {
-                Some(s) => env.reset_to(s)?.to_vec(),
-                None => env.reset(seed).to_vec(),
-            };
-            let mut action = vec![0.0f32; cfg.spec.action_dim];
-            let mut returns = vec![0.0f64; n];
-            let mut violation_steps = 0;
-            loop {
-                policy.act(&obs, &mut rng, &mut action)?;
-                let step = env.step(&action)?;
-                for (i, &e) in cfg.reward_index.iter().enumerate() {
-                    returns[i] += f64::from(step.rewards[e]);
-                }
-                violation_steps += u64::from(step.violation);
-                obs.copy_from_slice(step.obs);
-                // In evaluation the highest-priority terminal ends the episode (DESIGN.md §4).
-                let top_terminal = step.terminals[cfg.reward_index[0]];
-                if step.truncated || top_terminal || env.is_over() {
-                    return Ok(Episode {
-                        returns,
-                        violation_steps,
-                        final_obs: obs,
-                        steps: env.t(),
-                    });
-                }
-            }
+    let mut run_episode = |env: &mut dyn Env,
+                           episode: usize,
+                           start: Option<&[f32]>,
+                           seed: u64|
+     -> Result<EpisodeRecord> {
+        let obs = match start {
+            Some(s) => env.reset_to(s)?.to_vec(),
+            None => env.reset(seed).to_vec(),
         };
-    let mut all = Vec::new();
-    let mut fixed = Vec::new();
+        let mut rec = EpisodeRecord {
+            phase: phase.to_owned(),
+            level,
+            episode,
+            start_kind: if start.is_some() {
+                StartKind::Fixed
+            } else {
+                StartKind::Random
+            },
+            reset_seed: start.is_none().then_some(seed),
+            start: obs.clone(),
+            states: vec![obs],
+            actions: Vec::new(),
+            steps: 0,
+            returns: Named(Vec::new()),
+            violation_steps: 0,
+            first_violation_step: None,
+            success: false,
+        };
+        let mut action = vec![0.0f32; cfg.spec.action_dim];
+        let mut returns = vec![0.0f64; n];
+        loop {
+            let obs = rec.states.last().expect("the start is recorded");
+            policy.act(obs, &mut rng, &mut action)?;
+            let step = env.step(&action)?;
+            for (i, &e) in cfg.reward_index.iter().enumerate() {
+                returns[i] += f64::from(step.rewards[e]);
+            }
+            let (truncated, top_terminal, violation) = (
+                step.truncated,
+                step.terminals[cfg.reward_index[0]],
+                step.violation,
+            );
+            rec.actions.push(action.clone());
+            rec.states.push(step.obs.to_vec());
+            if violation {
+                rec.violation_steps += 1;
+                rec.first_violation_step.get_or_insert(env.t());
+            }
+            if episode_ends(env, truncated, top_terminal) {
+                rec.steps = env.t();
+                rec.returns = named(cfg, &returns);
+                rec.success = env.success(level);
+                return Ok(rec);
+            }
+        }
+    };
+    let mut episodes = Vec::new();
     for start in fixed_starts(&cfg.file.env) {
-        let ep = run_episode(env.as_mut(), Some(&start), 0)?;
-        fixed.push(FixedStartResult {
-            start,
-            violation_steps: ep.violation_steps,
-            final_obs: ep.final_obs.clone(),
-            steps: ep.steps,
-            returns: named(cfg, &ep.returns),
-        });
-        all.push(ep);
+        let i = episodes.len();
+        episodes.push(run_episode(env.as_mut(), i, Some(&start), 0)?);
     }
-    for i in 0..cfg.file.eval.random_starts {
-        all.push(run_episode(
+    for i in 0..opts.random_starts {
+        let e = episodes.len();
+        episodes.push(run_episode(
             env.as_mut(),
+            e,
             None,
-            cfg.file.eval.seed.wrapping_add(1 + i as u64),
+            opts.seed.wrapping_add(1 + i as u64),
         )?);
     }
-    let episodes = all.len() as u64;
+    let result = summarize(cfg, phase, level, weights.version, opts, &episodes);
+    Ok(Evaluation { result, episodes })
+}
+
+/// The aggregates of `summary.json` from the episode records alone.
+pub fn summarize(
+    cfg: &RunConfig,
+    phase: &str,
+    level: usize,
+    weights_version: u64,
+    opts: EvalOptions,
+    episodes: &[EpisodeRecord],
+) -> EvalResult {
+    let n = cfg.n();
+    let count = episodes.len().max(1) as f64;
     let mean: Vec<f64> = (0..n)
-        .map(|i| all.iter().map(|e| e.returns[i]).sum::<f64>() / episodes as f64)
+        .map(|i| episodes.iter().map(|e| e.returns.0[i].1).sum::<f64>() / count)
         .collect();
-    Ok(EvalResult {
+    EvalResult {
         phase: phase.to_owned(),
         level,
-        episodes,
-        violation_episodes: all.iter().filter(|e| e.violation_steps > 0).count() as u64,
-        violation_steps: all.iter().map(|e| e.violation_steps).sum(),
+        episodes: episodes.len() as u64,
+        violation_episodes: episodes.iter().filter(|e| e.violation_steps > 0).count() as u64,
+        success_episodes: episodes.iter().filter(|e| e.success).count() as u64,
+        violation_steps: episodes.iter().map(|e| e.violation_steps).sum(),
         returns: named(cfg, &mean),
-        fixed_starts: fixed,
-        weights_version: weights.version,
-    })
+        fixed_starts: episodes
+            .iter()
+            .filter(|e| e.start_kind == StartKind::Fixed)
+            .map(|e| FixedStartResult {
+                start: e.start.clone(),
+                violation_steps: e.violation_steps,
+                final_obs: e.states.last().cloned().unwrap_or_default(),
+                steps: e.steps,
+                returns: e.returns.clone(),
+                success: e.success,
+            })
+            .collect(),
+        weights_version,
+        random_starts: opts.random_starts,
+        seed: opts.seed,
+    }
+}
+
+/// Re-runs a record's actions from its start in a fresh environment and returns the episode
+/// the environment produces (states, returns, violations, success recomputed). A record whose
+/// stored states differ from the re-run's is an error naming the first differing step.
+pub fn replay_record(cfg: &RunConfig, rec: &EpisodeRecord) -> Result<EpisodeRecord> {
+    let mut env = make_env(&cfg.file.env)?;
+    let n = cfg.n();
+    let mut out = EpisodeRecord {
+        states: vec![env.reset_to(&rec.start)?.to_vec()],
+        actions: Vec::new(),
+        steps: 0,
+        returns: Named(Vec::new()),
+        violation_steps: 0,
+        first_violation_step: None,
+        success: false,
+        ..rec.clone()
+    };
+    let mut returns = vec![0.0f64; n];
+    for (t, a) in rec.actions.iter().enumerate() {
+        let step = env.step(a)?;
+        for (i, &e) in cfg.reward_index.iter().enumerate() {
+            returns[i] += f64::from(step.rewards[e]);
+        }
+        let (truncated, top_terminal, violation) = (
+            step.truncated,
+            step.terminals[cfg.reward_index[0]],
+            step.violation,
+        );
+        if rec.states.get(t + 1).map(Vec::as_slice) != Some(step.obs) {
+            bail!(
+                "episode {} of {}: step {} reaches {:?}, the record says {:?}",
+                rec.episode,
+                rec.phase,
+                t + 1,
+                step.obs,
+                rec.states.get(t + 1)
+            );
+        }
+        out.actions.push(a.clone());
+        out.states.push(step.obs.to_vec());
+        if violation {
+            out.violation_steps += 1;
+            out.first_violation_step.get_or_insert(env.t());
+        }
+        if episode_ends(env.as_ref(), truncated, top_terminal) {
+            if t + 1 != rec.actions.len() {
+                bail!(
+                    "episode {} of {}: it ends at step {} but the record has {} actions",
+                    rec.episode,
+                    rec.phase,
+                    t + 1,
+                    rec.actions.len()
+                );
+            }
+            break;
+        }
+    }
+    out.steps = env.t();
+    out.returns = named(cfg, &returns);
+    out.success = env.success(rec.level);
+    Ok(out)
+}
+
+/// `DIR/eval/<phase>.jsonl`.
+pub fn records_path(dir: &Path, phase: &str) -> PathBuf {
+    dir.join("eval").join(format!("{phase}.jsonl"))
+}
+
+/// Writes the records of one evaluation, one JSON object per line, to a new file that then
+/// replaces `eval/<phase>.jsonl` (a crash leaves the old file or the new one, never half).
+pub fn write_records(dir: &Path, phase: &str, episodes: &[EpisodeRecord]) -> Result<PathBuf> {
+    let path = records_path(dir, phase);
+    let parent = path.parent().expect("records_path has a parent");
+    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    let mut text = Vec::new();
+    for e in episodes {
+        serde_json::to_writer(&mut text, e).expect("plain data serialises");
+        text.push(b'\n');
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    let mut f =
+        std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    f.write_all(&text)
+        .and_then(|()| f.sync_all())
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+/// Reads `eval/<phase>.jsonl` back; a torn last line (a crash mid-write of an older format) is
+/// skipped, any other bad line is an error naming it.
+pub fn read_records(path: &Path) -> Result<Vec<EpisodeRecord>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    let mut out = Vec::with_capacity(lines.len());
+    for (i, line) in lines.iter().enumerate() {
+        match serde_json::from_str(line) {
+            Ok(r) => out.push(r),
+            Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => break,
+            Err(e) => bail!("{} line {}: {e}", path.display(), i + 1),
+        }
+    }
+    Ok(out)
 }
 
 fn named(cfg: &RunConfig, values: &[f64]) -> Named {
@@ -210,14 +453,22 @@ mod tests {
     use super::*;
     use psqd_learner::Learner;
 
+    fn untrained(cfg: &RunConfig) -> WeightsSnapshot {
+        Learner::new(cfg.file.learner.clone(), cfg.spec.clone())
+            .unwrap()
+            .snapshot(1)
+    }
+
     #[test]
     fn evaluates_untrained_nets_from_every_start_with_consistent_counts() {
         let cfg = RunConfig::default_with(&["eval.random_starts=3".into()]).unwrap();
-        let learner = Learner::new(cfg.file.learner.clone(), cfg.spec.clone()).unwrap();
-        let r = evaluate(&cfg, &learner.snapshot(1), 3, "zero_shot_eval").unwrap();
+        let ev = evaluate(&cfg, &untrained(&cfg), 3, "zero_shot_eval").unwrap();
+        let r = &ev.result;
         assert_eq!(r.episodes, 13);
+        assert_eq!(ev.episodes.len(), 13);
         assert_eq!(r.fixed_starts.len(), 10);
         assert!(r.violation_episodes <= r.episodes);
+        assert!(r.success_episodes <= r.episodes);
         let fixed_viol: u64 = r.fixed_starts.iter().map(|f| f.violation_steps).sum();
         assert!(fixed_viol <= r.violation_steps);
         assert_eq!(r.returns.0.len(), 3);
@@ -226,12 +477,120 @@ mod tests {
             // Top-reach return counts the steps below y = 7.
             let top = f.returns.get("top_reach").unwrap();
             assert!((-101.0..=0.0).contains(&top));
+            let [x, y] = [f.final_obs[0], f.final_obs[1]];
+            assert_eq!(f.success, x >= 7.0 && y >= 7.0);
         }
-        let json = serde_json::to_value(&r).unwrap();
+        let json = serde_json::to_value(r).unwrap();
         assert!(json["returns"]["side_reach"].is_number());
+        assert!(json["success_episodes"].is_number());
         assert_eq!(
             json["fixed_starts"][0]["start"],
             serde_json::json!([-8.0, -9.0])
         );
+    }
+
+    /// A record holds the whole episode: the start, a state after every step, an action per
+    /// step, and the first violation names the state inside the obstacle.
+    #[test]
+    fn records_hold_every_state_and_action_and_the_first_violation() {
+        let cfg = RunConfig::default_with(&["eval.random_starts=20".into()]).unwrap();
+        let ev = evaluate(&cfg, &untrained(&cfg), 2, "eval[2]").unwrap();
+        let obstacle = point_nav::Obstacle::default();
+        let mut violating = 0;
+        for (i, e) in ev.episodes.iter().enumerate() {
+            assert_eq!(e.episode, i);
+            assert_eq!(e.states.len(), e.steps as usize + 1);
+            assert_eq!(e.actions.len(), e.steps as usize);
+            assert_eq!(e.states[0], e.start);
+            assert_eq!(e.start_kind == StartKind::Fixed, i < 10);
+            let inside: Vec<usize> = (1..e.states.len())
+                .filter(|&t| obstacle.contains(e.states[t][0], e.states[t][1]))
+                .collect();
+            assert_eq!(e.violation_steps, inside.len() as u64);
+            assert_eq!(
+                e.first_violation_step.map(|t| t as usize),
+                inside.first().copied()
+            );
+            if let Some(t) = e.first_violation_step {
+                // The top terminal ends an evaluation episode at its first violation.
+                assert_eq!(t, e.steps);
+                violating += 1;
+            }
+            let last = e.states.last().unwrap();
+            assert_eq!(e.success, last[1] >= 7.0, "level 2: the top reached");
+        }
+        assert_eq!(violating as u64, ev.result.violation_episodes);
+    }
+
+    /// Re-running every stored episode's actions in a fresh environment reproduces its states,
+    /// and the aggregates recomputed from the re-runs equal the summary's.
+    #[test]
+    fn records_recomputed_from_their_actions_agree_with_the_summary() {
+        let cfg = RunConfig::default_with(&["eval.random_starts=15".into()]).unwrap();
+        let ev = evaluate(&cfg, &untrained(&cfg), 3, "final_eval").unwrap();
+        let dir = std::env::temp_dir().join(format!("psqd-eval-records-{}", std::process::id()));
+        let path = write_records(&dir, "final_eval", &ev.episodes).unwrap();
+        let back = read_records(&path).unwrap();
+        assert_eq!(back, ev.episodes);
+        let rerun: Vec<EpisodeRecord> = back
+            .iter()
+            .map(|r| replay_record(&cfg, r).unwrap())
+            .collect();
+        assert_eq!(rerun, ev.episodes);
+        let opts = EvalOptions::from_config(&cfg);
+        let again = summarize(
+            &cfg,
+            "final_eval",
+            3,
+            ev.result.weights_version,
+            opts,
+            &rerun,
+        );
+        assert_eq!(again, ev.result);
+        // A tampered record is caught at the step it was changed.
+        let mut bad = back[0].clone();
+        bad.states[3][0] += 0.5;
+        let err = replay_record(&cfg, &bad).unwrap_err().to_string();
+        assert!(err.contains("step 3"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn same_options_replay_the_same_episodes_and_another_seed_other_starts() {
+        let cfg = RunConfig::default_with(&[]).unwrap();
+        let w = untrained(&cfg);
+        let opts = EvalOptions {
+            random_starts: 4,
+            seed: 99,
+        };
+        let a = evaluate_with(&cfg, &w, 3, "final_eval", opts).unwrap();
+        let b = evaluate_with(&cfg, &w, 3, "final_eval", opts).unwrap();
+        assert_eq!(a.episodes, b.episodes);
+        let c =
+            evaluate_with(&cfg, &w, 3, "final_eval", EvalOptions { seed: 100, ..opts }).unwrap();
+        assert_ne!(a.episodes[10].start, c.episodes[10].start);
+        assert_eq!(a.result.seed, 99);
+        assert_eq!(a.result.random_starts, 4);
+    }
+
+    #[test]
+    fn a_torn_last_line_is_skipped_and_a_bad_middle_line_is_an_error() {
+        let cfg = RunConfig::default_with(&["eval.random_starts=1".into()]).unwrap();
+        let ev = evaluate(&cfg, &untrained(&cfg), 3, "final_eval").unwrap();
+        let dir = std::env::temp_dir().join(format!("psqd-eval-torn-{}", std::process::id()));
+        let path = write_records(&dir, "final_eval", &ev.episodes[..3]).unwrap();
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.push_str("{\"phase\": \"final_ev");
+        std::fs::write(&path, &text).unwrap();
+        assert_eq!(read_records(&path).unwrap().len(), 3);
+        let broken = text.replacen("{", "[", 1);
+        std::fs::write(&path, broken).unwrap();
+        assert!(
+            read_records(&path)
+                .unwrap_err()
+                .to_string()
+                .contains("line 1")
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

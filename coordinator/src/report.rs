@@ -81,12 +81,13 @@ pub fn eval_line(e: &EvalResult) -> String {
         .map(|(k, v)| format!("{k} {v:.1}"))
         .collect();
     format!(
-        "psqd: {} (level {}): {} episodes, {} with violations ({} steps); mean returns: {}",
+        "psqd: {} (level {}): {} episodes, {} with violations ({} steps), {} successful; mean returns: {}",
         e.phase,
         e.level,
         e.episodes,
         e.violation_episodes,
         e.violation_steps,
+        e.success_episodes,
         returns.join(", ")
     )
 }
@@ -177,8 +178,9 @@ fn markdown(
     );
     let _ = writeln!(md, "## Evaluations\n");
     let mut header =
-        "| phase | level | episodes | violation episodes | violation steps |".to_owned();
-    let mut rule = "|---|---|---|---|---|".to_owned();
+        "| phase | level | episodes | violation episodes | violation steps | success episodes |"
+            .to_owned();
+    let mut rule = "|---|---|---|---|---|---|".to_owned();
     for s in &cfg.spec.subtasks {
         let _ = write!(header, " {s} return |");
         rule.push_str("---|");
@@ -187,8 +189,13 @@ fn markdown(
     for e in evals {
         let _ = write!(
             md,
-            "| {} | {} | {} | {} | {} |",
-            e.phase, e.level, e.episodes, e.violation_episodes, e.violation_steps
+            "| {} | {} | {} | {} | {} | {} |",
+            e.phase,
+            e.level,
+            e.episodes,
+            e.violation_episodes,
+            e.violation_steps,
+            e.success_episodes
         );
         for (_, v) in &e.returns.0 {
             let _ = write!(md, " {v:.2} |");
@@ -199,7 +206,7 @@ fn markdown(
         let _ = writeln!(md, "\n## Fixed starts ({})\n", last.phase);
         let _ = writeln!(
             md,
-            "| start | steps | violation steps | final observation |\n|---|---|---|---|"
+            "| start | steps | violation steps | success | final observation |\n|---|---|---|---|---|"
         );
         for f in &last.fixed_starts {
             let fmt = |v: &[f32]| {
@@ -210,10 +217,11 @@ fn markdown(
             };
             let _ = writeln!(
                 md,
-                "| ({}) | {} | {} | ({}) |",
+                "| ({}) | {} | {} | {} | ({}) |",
                 fmt(&f.start),
                 f.steps,
                 f.violation_steps,
+                if f.success { "yes" } else { "no" },
                 fmt(&f.final_obs)
             );
         }

@@ -413,7 +413,9 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
                 .context("an evaluation needs the checkpoint of the phase before it")?;
             let weights = checkpoint::read_weights(Path::new(&ck))?;
             let t0 = Instant::now();
-            let result = evaluate(&cfg, &weights, level, &state.phase.name())?;
+            let evaluation = evaluate(&cfg, &weights, level, &state.phase.name())?;
+            crate::eval::write_records(&run_dir, &state.phase.name(), &evaluation.episodes)?;
+            let result = evaluation.result;
             tracing::info!(phase = %state.phase, level, episodes = result.episodes, violation_episodes = result.violation_episodes, seconds = t0.elapsed().as_secs_f64(), "evaluated");
             eprintln!("{}", report::eval_line(&result));
             {

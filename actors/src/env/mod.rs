@@ -67,6 +67,12 @@ pub trait Env: Send {
 
     /// The episode cannot continue (truncated, or ended by the environment); reset next.
     fn is_over(&self) -> bool;
+
+    /// Whether the current state achieves what the arbiter over the first `level` subtasks is
+    /// after (evaluation's success count). Point-nav: `y ≥ 7` at level 2, `x, y ≥ 7` from level
+    /// 3 on; planar arm: the target reached, from level 2 on. Level 1 (the top constraint
+    /// alone) has no goal besides avoiding violations, which are counted separately: `true`.
+    fn success(&self, level: usize) -> bool;
 }
 
 /// Builds an environment by its CLI/config name.

@@ -410,6 +410,10 @@ impl Env for PlanarArm {
     fn is_over(&self) -> bool {
         self.t >= HORIZON || self.reached
     }
+
+    fn success(&self, level: usize) -> bool {
+        level < 2 || self.reached
+    }
 }
 
 #[cfg(test)]

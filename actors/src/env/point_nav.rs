@@ -220,6 +220,15 @@ impl Env for PointNav {
     fn is_over(&self) -> bool {
         self.t >= HORIZON
     }
+
+    fn success(&self, level: usize) -> bool {
+        let [x, y] = self.obs;
+        match level {
+            0 | 1 => true,
+            2 => y >= REACH,
+            _ => x >= REACH && y >= REACH,
+        }
+    }
 }
 
 #[cfg(test)]

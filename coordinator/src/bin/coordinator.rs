@@ -4,7 +4,7 @@
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use psqd_coordinator::config::RunConfig;
-use psqd_coordinator::eval::evaluate;
+use psqd_coordinator::eval::{EvalOptions, evaluate_with, write_records};
 use psqd_coordinator::phase::Phase;
 use psqd_coordinator::up::{Progress, UpArgs, up};
 use psqd_coordinator::{report, status};
@@ -60,10 +60,27 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Evaluate the phase-end checkpoints of a run directory and rewrite its report.
+    /// Evaluate the phase-end checkpoints of a run directory again: every episode to
+    /// OUT/eval/<phase>.jsonl, the aggregates to OUT/summary.json and OUT/report.md.
     Eval {
+        /// The run directory whose checkpoints are evaluated.
         #[arg(long)]
         run_dir: PathBuf,
+        /// Random-start episodes per evaluation, besides the fixed starts (default: the run's
+        /// eval.random_starts).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Seed of the random starts and of acting (default: the run's eval.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Only the evaluations of the level-K arbiter (K = n: zero-shot and final).
+        #[arg(long, value_name = "K")]
+        level: Option<usize>,
+        /// Where results go (default: the run directory itself when no option changes what is
+        /// evaluated, else RUN_DIR/reeval/seed<S>-episodes<N>[-level<K>], so the run's own
+        /// results are never overwritten by a different evaluation).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -125,11 +142,38 @@ fn run(cli: Cli) -> Result<()> {
                 print!("{}", status::to_table(&s));
             }
         }
-        Command::Eval { run_dir } => {
+        Command::Eval {
+            run_dir,
+            episodes,
+            seed,
+            level,
+            out,
+        } => {
             let text = std::fs::read_to_string(run_dir.join("config.toml"))
                 .with_context(|| format!("{} is not a run directory", run_dir.display()))?;
             let cfg = RunConfig::from_toml(&text, &[])?;
             let n = cfg.n();
+            if let Some(k) = level
+                && !(2..=n).contains(&k)
+            {
+                bail!("--level {k}: this run has evaluations at levels 2..={n}");
+            }
+            let defaults = EvalOptions::from_config(&cfg);
+            let opts = EvalOptions {
+                random_starts: episodes.unwrap_or(defaults.random_starts),
+                seed: seed.unwrap_or(defaults.seed),
+            };
+            let changed = opts != defaults || level.is_some();
+            let out = match out {
+                Some(o) => o,
+                None if changed => run_dir.join("reeval").join(format!(
+                    "seed{}-episodes{}{}",
+                    opts.seed,
+                    opts.random_starts,
+                    level.map_or(String::new(), |k| format!("-level{k}"))
+                )),
+                None => run_dir.clone(),
+            };
             let mut evals = Vec::new();
             // pretrain → the zero-shot agent; adapt[k] → the level-k agent; the last → final.
             let mut phases = vec![(Phase::Pretrain, Phase::ZeroShotEval, n)];
@@ -144,19 +188,23 @@ fn run(cli: Cli) -> Result<()> {
                     k,
                 ));
             }
-            for (trained, eval_phase, level) in phases {
+            for (trained, eval_phase, lvl) in phases {
+                if level.is_some_and(|k| k != lvl) {
+                    continue;
+                }
                 let dir = run_dir.join("checkpoints").join(trained.name());
                 if !dir.is_dir() {
                     continue;
                 }
                 let weights = psqd_learner::checkpoint::read_weights(&dir)?;
-                let e = evaluate(&cfg, &weights, level, &eval_phase.name())?;
-                println!("{}", report::eval_line(&e));
-                evals.push(e);
+                let ev = evaluate_with(&cfg, &weights, lvl, &eval_phase.name(), opts)?;
+                let path = write_records(&out, &eval_phase.name(), &ev.episodes)?;
+                println!("{} → {}", report::eval_line(&ev.result), path.display());
+                evals.push(ev.result);
             }
             if evals.is_empty() {
                 bail!(
-                    "no phase-end checkpoints under {}/checkpoints",
+                    "no phase-end checkpoints to evaluate under {}/checkpoints",
                     run_dir.display()
                 );
             }
@@ -171,11 +219,8 @@ fn run(cli: Cli) -> Result<()> {
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_default();
             let completed = evals.iter().any(|e| e.phase == "final_eval");
-            report::write_results(&run_dir, &cfg, &run_id, wall, &evals, completed)?;
-            println!(
-                "wrote {0}/summary.json and {0}/report.md",
-                run_dir.display()
-            );
+            report::write_results(&out, &cfg, &run_id, wall, &evals, completed)?;
+            println!("wrote {0}/summary.json and {0}/report.md", out.display());
         }
     }
     Ok(())
