@@ -162,7 +162,7 @@ impl Default for RunConfigFile {
     fn default() -> Self {
         let mut learner = LearnerConfig::default();
         // Tuned for a ≤ 10 min default run on 2 cores (DESIGN.md §5 has the paper's values):
-        // a 10×10 grid with the one-pass grid value estimator.
+        // a 10×10 grid with the one-pass "expected" value estimator.
         learner.sampler.grid.side = 10;
         learner.sampler.grid.jitter_std = 0.1;
         Self {

@@ -11,8 +11,10 @@
 //! `−Σ_{b,j} (∂y_j/∂φ)ᵀ φ(y_j)`, a vector–Jacobian product through `tanh` and the net.
 //!
 //! Q step: as in [`crate::sql`], with `N` proposals per next state drawn from the sampler
-//! (`value_estimator = "sampled"`) or uniformly in `[−1,1]^D` (`"grid"`: Monte-Carlo quadrature,
-//! the continuous analogue of the grid), `V = logmeanexp(Q_target + ln C)` with the hard mask.
+//! (`value_estimator = "sampled"`: `V = logmeanexp(Q_target + ln C)`) or uniformly in
+//! `[−1,1]^D` (`"grid"`: the same `logmeanexp`, a Monte-Carlo quadrature, the continuous
+//! analogue of the grid; `"expected"`: the uniform draws self-normalised under the masked
+//! Boltzmann policy of the target Q, `V = ln Σ_j π_j exp Q_target`), always with the hard mask.
 
 use crate::config::{LearnerConfig, ValueEstimator};
 use crate::replay::Batch;
@@ -77,6 +79,7 @@ impl SamplerNets {
 #[derive(Debug, Clone, Default)]
 struct Scratch {
     inputs: Vec<f32>,
+    terms: Vec<f32>,
     z_inputs: Vec<f32>,
     actions: Vec<f32>,
     q: Vec<f32>,
@@ -179,7 +182,7 @@ impl Shared<'_> {
                 ));
                 tanh_inplace(&mut scr.actions);
             }
-            ValueEstimator::Grid => {
+            ValueEstimator::Grid | ValueEstimator::Expected => {
                 scr.actions.resize(n * da, 0.0);
                 scr.actions
                     .iter_mut()
@@ -201,6 +204,13 @@ impl Shared<'_> {
         let level = priority_mask(&scr.q_cons, &scr.eps, &mut scr.allowed) as u32 + 1;
         scr.logw.resize(n, 0.0);
         masked_log_weights(&scr.q, &scr.allowed, &mut scr.logw);
+        if self.estimator == ValueEstimator::Expected {
+            // Self-normalised importance weights of the uniform draws under the masked
+            // Boltzmann policy of the target Q: V = ln Σ_j π_j exp Q_target(s', a_j).
+            let v =
+                crate::sql::policy_weighted_value(&scr.logw, &scr.q, &scr.allowed, &mut scr.terms);
+            return (v, level);
+        }
         (logmeanexp(&scr.logw), level)
     }
 

@@ -11,13 +11,19 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "lowercase")]
 pub enum ValueEstimator {
     /// Quadrature: `logmeanexp` of the masked target Q over all proposal points (the jittered
-    /// grid for IS, uniform draws in `[−1,1]^D` for ASVGD). One pass; the textbook soft value.
-    /// The default, because it is unbiased and costs one pass instead of two.
+    /// grid for IS, uniform draws in `[−1,1]^D` for ASVGD). One pass; the textbook soft value at
+    /// temperature 1. Its fixed point makes entering point-nav's obstacle ε-optimal from inside
+    /// the U (docs/algorithm.md, "The value estimator"), so it is not the default.
     Grid,
     /// The reference's estimator: proposals drawn from the (masked) Boltzmann policy of the
     /// online Q (IS) or from the sampler net (ASVGD), then `logmeanexp` of the masked target Q at
-    /// them. Two passes for IS, and biased upwards.
+    /// them. Two passes for IS (the second over `value_particles` rows), noisy, biased upwards.
     Sampled,
+    /// The sampled estimator's expectation, computed exactly over the proposal points:
+    /// `V(s') = ln Σ_j π_j exp Q_target(s', a'_j)` with `π` the masked Boltzmann policy of the
+    /// target Q over the same points, i.e. `ln Σ C e^{2Q} − ln Σ C e^{Q}`. The fixed point of
+    /// `sampled` with many particles, without its noise and in one pass like `grid`. The default.
+    Expected,
 }
 
 /// Which proposal mechanism (DESIGN.md §1) a subtask uses.
@@ -113,7 +119,7 @@ impl Default for LearnerConfig {
             hard_update_every: 100,
             replay_capacity: 1_000_000,
             updates_per_env_step: 1,
-            value_estimator: ValueEstimator::Grid,
+            value_estimator: ValueEstimator::Expected,
             sampler: SamplerConfig::default(),
             eps: vec![1.0, 1.0],
             filter_particles: 32,

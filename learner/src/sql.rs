@@ -18,7 +18,7 @@ use psqd_core::Rng;
 use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec};
 use psqd_core::policy::GridSpec;
 use psqd_core::priority::{
-    LN_ZERO, logmeanexp, masked_log_weights, priority_mask, sample_log_categorical_n,
+    LN_ZERO, logmeanexp, logsumexp, masked_log_weights, priority_mask, sample_log_categorical_n,
 };
 use std::sync::Arc;
 
@@ -255,11 +255,12 @@ impl GridUpdater {
         self.grid.fill(rng, &mut self.candidates);
         // 2. Per-action parts of the first layer, once per update: [target, online, constraints…].
         let sampled = self.estimator == ValueEstimator::Sampled;
+        let needs_policy = sampled;
         self.parts.resize(2 + cons.len(), Vec::new());
         for (i, part) in self.parts.iter_mut().enumerate() {
             let net: &Mlp = match i {
                 0 => &nets.target,
-                1 if !sampled => continue,
+                1 if !needs_policy => continue,
                 1 => &nets.q,
                 _ => &cons[i - 2].q,
             };
@@ -487,9 +488,41 @@ impl StateJob<'_> {
                     self.sampled_target(b, scr);
                     *v = logmeanexp(&scr.vals);
                 }
+                ValueEstimator::Expected => {
+                    *lv = self.grid_q(b, scr, true, false);
+                    // π_j ∝ C(s', a'_j)·exp Q_target(s', a'_j), then
+                    // V(s') = ln Σ_j π_j exp(Q_target(s', a'_j) + ln C(s', a'_j)): one pass.
+                    scr.logw.resize(self.kk, 0.0);
+                    masked_log_weights(&scr.q_target, &scr.allowed, &mut scr.logw);
+                    *v = policy_weighted_value(
+                        &scr.logw,
+                        &scr.q_target,
+                        &scr.allowed,
+                        &mut scr.vals,
+                    );
+                }
             }
         }
     }
+}
+
+/// `ln Σ_j π_j exp q_j` over the allowed points, with `π = softmax(logw)` (`logw` at
+/// [`LN_ZERO`] for masked points): the expectation of the sampled estimator under its policy.
+pub(crate) fn policy_weighted_value(
+    logw: &[f32],
+    q_target: &[f32],
+    allowed: &[bool],
+    terms: &mut Vec<f32>,
+) -> f32 {
+    let z = logsumexp(logw);
+    terms.clear();
+    terms.extend(
+        logw.iter()
+            .zip(q_target)
+            .zip(allowed)
+            .map(|((&lw, &q), &ok)| if ok { (lw - z) + q } else { LN_ZERO }),
+    );
+    logsumexp(terms)
 }
 
 /// The reference's sampled estimator: ONE categorical over all `B × K` (state, grid point)
@@ -575,6 +608,7 @@ mod tests {
     fn cfg(jitter: f32) -> LearnerConfig {
         let mut cfg = LearnerConfig {
             hard_update_every: 0,
+            value_estimator: ValueEstimator::Grid,
             ..LearnerConfig::default()
         };
         cfg.sampler.grid.jitter_std = jitter;
@@ -653,7 +687,11 @@ mod tests {
             q: Arc::new(linear_q([4.0, 0.0])),
             eps: 1.0,
         }];
-        for estimator in [ValueEstimator::Grid, ValueEstimator::Sampled] {
+        for estimator in [
+            ValueEstimator::Grid,
+            ValueEstimator::Sampled,
+            ValueEstimator::Expected,
+        ] {
             let mut c = cfg(0.0);
             c.value_estimator = estimator;
             let mut u = GridUpdater::new(2, &c);
@@ -670,17 +708,28 @@ mod tests {
                 .unwrap();
             assert_eq!(stats.mean_level, 2.0);
             let g = |i: usize| -1.0 + 2.0 * i as f64 / 19.0;
-            let mut sum = 0.0;
+            let (mut sum, mut sum2) = (0.0, 0.0);
             for i in 0..20 {
                 for j in 0..20 {
                     if 4.0 * g(i) >= 4.0 * g(19) - 1.0 {
-                        sum += (q2[0] as f64 * g(i) + q2[1] as f64 * g(j)).exp();
+                        let q = q2[0] as f64 * g(i) + q2[1] as f64 * g(j);
+                        sum += q.exp();
+                        sum2 += (2.0 * q).exp();
                     }
                 }
             }
             match estimator {
                 ValueEstimator::Grid => {
                     let expected = (sum / 400.0).ln();
+                    assert!(
+                        (stats.mean_value as f64 - expected).abs() < 1e-5,
+                        "{} vs {expected}",
+                        stats.mean_value
+                    );
+                }
+                ValueEstimator::Expected => {
+                    // V = ln Σ_allowed (e^Q / Σ_allowed e^Q)·e^Q with the target Q.
+                    let expected = (sum2 / sum).ln();
                     assert!(
                         (stats.mean_value as f64 - expected).abs() < 1e-5,
                         "{} vs {expected}",
@@ -758,7 +807,7 @@ mod tests {
     /// jittered grid, so the soft Bellman fixed point is Q*(a) = r(a) + γL/(1 − γ).
     #[test]
     fn sql_converges_to_the_analytic_soft_optimal_q_on_a_bandit() {
-        let (worst, offset, c) = bandit(ValueEstimator::Grid);
+        let (worst, offset, c) = bandit(ValueEstimator::Grid, logmeanexp);
         assert!(
             worst < 0.12 && offset.abs() < 0.05,
             "max |Q − Q*| = {worst}, mean Q − Q* = {offset} (c = {c})"
@@ -767,19 +816,58 @@ mod tests {
 
     /// The same bandit with the reference's sampled estimator: proposals from π ∝ exp Q give
     /// V ≈ ln(E_u[e^{2r}]/E_u[e^{r}]) + c, above the soft value by Jensen's inequality, so the
-    /// learned Q sits above Q* by γ/(1 − γ) times that gap — the bias that makes "grid" the
-    /// default.
+    /// learned Q sits above the grid's Q* by γ/(1 − γ) times that gap.
     #[test]
     fn sampled_estimator_overestimates_the_soft_value_on_the_bandit() {
-        let (_, offset, c) = bandit(ValueEstimator::Sampled);
+        let (_, offset, c) = bandit(ValueEstimator::Sampled, logmeanexp);
         assert!(offset > 0.2, "mean Q − Q* = {offset} (c = {c})");
     }
 
-    /// Trains the repeated bandit with `estimator`; returns (max |Q − Q*|, mean (Q − Q*), c).
-    fn bandit(estimator: ValueEstimator) -> (f64, f64, f64) {
-        let star = [0.4f32, -0.3];
-        let r = |a: &[f32]| -((a[0] - star[0]).powi(2) + (a[1] - star[1]).powi(2));
-        let cfg = LearnerConfig {
+    /// The expected estimator is the sampled one's mean, computed exactly: with Q = r + c its
+    /// value is V = c + L₂, L₂ = E[ln(Σ_j e^{2r_j} / Σ_j e^{r_j})] over the jittered grid, so SQL
+    /// converges to Q(a) = r(a) + γL₂/(1 − γ) — and that fixed point sits above the grid one.
+    #[test]
+    fn expected_estimator_converges_to_its_own_analytic_fixed_point_on_the_bandit() {
+        let l2 = |rs: &[f32]| {
+            let doubled: Vec<f32> = rs.iter().map(|r| 2.0 * r).collect();
+            logsumexp(&doubled) - logsumexp(rs)
+        };
+        let (worst, offset, c) = bandit(ValueEstimator::Expected, l2);
+        assert!(
+            worst < 0.12 && offset.abs() < 0.05,
+            "max |Q − Q*| = {worst}, mean Q − Q* = {offset} (c = {c})"
+        );
+        let c_grid = bandit_c(&bandit_cfg(ValueEstimator::Grid), logmeanexp);
+        assert!(
+            c > c_grid + 0.2,
+            "expected fixed point {c} vs grid {c_grid}"
+        );
+    }
+
+    /// `ln Σ π_j e^{q_j}` by hand: π = (1/4, 3/4, 0) from log-weights (0, ln 3, masked) and
+    /// q = (ln 2, ln 4, 9): V = ln(2/4 + 3·4/4) = ln 3.5; the masked point counts for nothing.
+    #[test]
+    fn policy_weighted_value_by_hand() {
+        let logw = [0.0, 3.0f32.ln(), LN_ZERO];
+        let q = [2.0f32.ln(), 4.0f32.ln(), 9.0];
+        let v = policy_weighted_value(&logw, &q, &[true, true, false], &mut Vec::new());
+        assert!((v - 3.5f32.ln()).abs() < 1e-6, "{v}");
+        // It is the mean of e^q under π, so the sampled estimator's average tends to it.
+        let mut rng = Rng::new(9);
+        let (mut cdf, mut idx) = (Vec::new(), Vec::new());
+        sample_log_categorical_n(&logw, 200_000, &mut rng, &mut cdf, &mut idx);
+        let mean: f64 = idx.iter().map(|&j| (q[j] as f64).exp()).sum::<f64>() / idx.len() as f64;
+        assert!((mean.ln() as f32 - v).abs() < 1e-2, "{} vs {v}", mean.ln());
+    }
+
+    const BANDIT_STAR: [f32; 2] = [0.4, -0.3];
+
+    fn bandit_reward(a: &[f32]) -> f32 {
+        -((a[0] - BANDIT_STAR[0]).powi(2) + (a[1] - BANDIT_STAR[1]).powi(2))
+    }
+
+    fn bandit_cfg(estimator: ValueEstimator) -> LearnerConfig {
+        LearnerConfig {
             gamma: 0.5,
             hard_update_every: 20,
             batch_size: 64,
@@ -787,23 +875,34 @@ mod tests {
             hidden: vec![32, 32],
             value_estimator: estimator,
             ..LearnerConfig::default()
-        };
-        let mut rng = Rng::new(5);
-        // L by Monte Carlo over the same jittered grid.
+        }
+    }
+
+    /// `c = γL/(1 − γ)` with `L` the mean of `value(r over the jittered grid)` (Monte Carlo).
+    fn bandit_c(cfg: &LearnerConfig, value: fn(&[f32]) -> f32) -> f64 {
+        let mut rng = Rng::new(11);
         let grid = cfg.sampler.grid;
         let mut pts = vec![0.0; 2 * grid.len()];
         let mut l_sum = 0.0;
         for _ in 0..2000 {
             grid.fill(&mut rng, &mut pts);
-            let rs: Vec<f32> = pts.chunks_exact(2).map(r).collect();
-            l_sum += logmeanexp(&rs) as f64;
+            let rs: Vec<f32> = pts.chunks_exact(2).map(bandit_reward).collect();
+            l_sum += value(&rs) as f64;
         }
         let l = l_sum / 2000.0;
-        let c = cfg.gamma as f64 * l / (1.0 - cfg.gamma as f64);
+        cfg.gamma as f64 * l / (1.0 - cfg.gamma as f64)
+    }
+
+    /// Trains the repeated bandit with `estimator`; returns (max |Q − Q*|, mean (Q − Q*), c) for
+    /// the fixed point `Q* = r + c` of the backup whose per-grid value of `r` is `value`.
+    fn bandit(estimator: ValueEstimator, value: fn(&[f32]) -> f32) -> (f64, f64, f64) {
+        let cfg = bandit_cfg(estimator);
+        let c = bandit_c(&cfg, value);
+        let mut rng = Rng::new(5);
         let mut buf = ReplayBuffer::new(2, 2, 1, 10_000).unwrap();
         for _ in 0..4000 {
             let a = [rng.uniform_range(-1.0, 1.0), rng.uniform_range(-1.0, 1.0)];
-            buf.push(&[0.0, 0.0], &a, &[r(&a)], &[false], &[0.0, 0.0])
+            buf.push(&[0.0, 0.0], &a, &[bandit_reward(&a)], &[false], &[0.0, 0.0])
                 .unwrap();
         }
         let mut nets = QNets::new(2, 2, &cfg, &mut rng).unwrap();
@@ -819,7 +918,7 @@ mod tests {
         for a0 in [-0.8f32, -0.3, 0.0, 0.4, 0.7] {
             for a1 in [-0.8f32, -0.3, 0.2, 0.6] {
                 let q = nets.q.forward(&[0.0, 0.0, a0, a1], 1, &mut cache)[0] as f64;
-                let e = q - (r(&[a0, a1]) as f64 + c);
+                let e = q - (bandit_reward(&[a0, a1]) as f64 + c);
                 worst = worst.max(e.abs());
                 sum += e;
                 n += 1.0;

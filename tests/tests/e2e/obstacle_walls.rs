@@ -1,0 +1,140 @@
+//! Regression test for random starts that entered the obstacle at their first step: the cause
+//! was the value estimator, not the data or the grid. Under the `"grid"` estimator (the soft
+//! value at temperature 1, `V = ln mean_a exp Q`) the soft-optimal `Q_obstacle` itself rates
+//! entering the obstacle from just under the bar within ε = 1 of the best action: staying inside
+//! the U keeps paying the entropy cost of the walls all around, while entering ends the episode at
+//! −11. The `"expected"` estimator (the default) backs up `ln E_π[exp Q]` under the Boltzmann
+//! policy and keeps every entering action out of the indifference space along the walls.
+//!
+//! Both estimators train `obstacle` alone, in process, on the same uniform-random point-nav data
+//! (off-policy SQL), and the indifference spaces are then read at states 0.01–0.3 from the
+//! bar's underside and the legs' inner faces.
+
+use psqd_actors::env::{Env, PointNav};
+use psqd_core::Rng;
+use psqd_core::nn::Mlp;
+use psqd_core::policy::{ArbiterPolicy, Proposals};
+use psqd_core::priority::LN_ZERO;
+use psqd_learner::{Learner, LearnerConfig, ReplayBuffer, ValueEstimator};
+
+const OBSTACLE: usize = 0;
+const TRANSITIONS: usize = 40_000;
+const UPDATES: u64 = 15_000;
+
+/// Uniform-random episodes from the environment's own start distribution, each ending when the
+/// obstacle is entered or at the horizon.
+fn uniform_data(seed: u64) -> ReplayBuffer {
+    let mut env = PointNav::new();
+    let mut rng = Rng::new(seed);
+    let mut buf = ReplayBuffer::new(2, 2, 3, TRANSITIONS).expect("capacity > 0");
+    let mut episode = 0u64;
+    while buf.len() < TRANSITIONS {
+        let mut obs = [0.0f32; 2];
+        obs.copy_from_slice(env.reset(seed ^ (episode << 20)));
+        episode += 1;
+        loop {
+            let a = [rng.uniform_range(-1.0, 1.0), rng.uniform_range(-1.0, 1.0)];
+            let step = env.step(&a).expect("finite actions");
+            buf.push(&obs, &a, step.rewards, step.terminals, step.obs)
+                .expect("env output is finite");
+            obs.copy_from_slice(step.obs);
+            if step.terminals[OBSTACLE] || step.truncated || buf.len() == TRANSITIONS {
+                break;
+            }
+        }
+    }
+    buf
+}
+
+/// States a distance `d` under the bar and inside each leg.
+fn wall_states() -> Vec<[f32; 2]> {
+    let mut out = Vec::new();
+    for d in [0.01f32, 0.05, 0.1, 0.2, 0.3] {
+        for i in 0..=8 {
+            out.push([-2.8 + 5.6 * i as f32 / 8.0, 3.0 - d]);
+            let y = -4.5 + 7.0 * i as f32 / 8.0;
+            out.push([-3.0 + d, y]);
+            out.push([3.0 - d, y]);
+        }
+    }
+    out
+}
+
+/// Whether action `a` from `s` ends inside the obstacle (the env's own step).
+fn enters(s: [f32; 2], a: &[f32]) -> bool {
+    let mut env = PointNav::new();
+    env.reset_to(&s)
+        .expect("wall states are outside the obstacle");
+    env.step(a).expect("finite action").violation
+}
+
+/// Trains `obstacle` with `estimator` and returns, over the wall states and 4 jittered grids
+/// each, how many indifference spaces held an entering action, and how many were looked at.
+fn entering_in_indifference_space(estimator: ValueEstimator) -> (usize, usize) {
+    let spec = PointNav::new().spec().clone();
+    let mut cfg = LearnerConfig {
+        seed: 3,
+        value_estimator: estimator,
+        ..LearnerConfig::default()
+    };
+    // The embedded run default's grid (deploy/point-nav.toml).
+    cfg.sampler.grid.side = 10;
+    let mut learner = Learner::new(cfg.clone(), spec).expect("default config fits point-nav");
+    learner
+        .set_active(&[OBSTACLE])
+        .expect("obstacle is subtask 0");
+    let buf = uniform_data(17);
+    for r in learner.train(&buf, UPDATES) {
+        r.expect("training stays finite");
+    }
+    // PSQD's use of Q_obstacle: the arbiter over [Q_obstacle, Q ≡ 0] acts uniformly inside
+    // A_obstacle(s); its candidates at LN_ZERO are the ones outside.
+    let q = learner.trainers()[OBSTACLE].q().clone();
+    let flat = Mlp::from_params(q.spec().clone(), vec![0.0; q.params().len()]).expect("zero net");
+    let mut policy = ArbiterPolicy::new(
+        vec![q, flat],
+        vec![cfg.eps[OBSTACLE]],
+        2,
+        2,
+        Proposals::Grid(cfg.sampler.grid),
+    )
+    .expect("arbiter over the obstacle's indifference space");
+    let mut rng = Rng::new(5);
+    let (mut bad, mut looked) = (0, 0);
+    let mut a = [0.0f32; 2];
+    for s in wall_states() {
+        for _ in 0..4 {
+            policy.act(&s, &mut rng, &mut a).expect("finite state");
+            let (cands, logw) = policy.last_candidates();
+            looked += 1;
+            bad += usize::from(
+                cands
+                    .chunks_exact(2)
+                    .zip(logw)
+                    .any(|(c, &l)| l > LN_ZERO && enters(s, c)),
+            );
+        }
+    }
+    (bad, looked)
+}
+
+#[test]
+fn obstacle_indifference_space_excludes_entering_actions_along_the_walls_inside_the_u() {
+    assert_eq!(
+        LearnerConfig::default().value_estimator,
+        ValueEstimator::Expected,
+        "the default estimator is the one this test shows to be safe"
+    );
+    let (bad, looked) = entering_in_indifference_space(ValueEstimator::Expected);
+    assert_eq!(
+        bad, 0,
+        "{bad} of {looked} indifference spaces along the walls admit an entering action"
+    );
+    // The same data and budget under the "grid" estimator: its fixed point admits them (this is
+    // what let ~3% of random starts enter the obstacle), so the check above can fail.
+    let (bad_grid, _) = entering_in_indifference_space(ValueEstimator::Grid);
+    assert!(
+        bad_grid * 10 >= looked,
+        "under the grid estimator only {bad_grid} of {looked} admit an entering action"
+    );
+}
