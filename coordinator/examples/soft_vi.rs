@@ -86,9 +86,9 @@ fn main() {
     for it in 0..5000 {
         let mut delta = 0.0f32;
         for s in 0..n * n {
-            for k in 0..na {
+            for (k, qk) in q.iter_mut().enumerate() {
                 let e = s * na + k;
-                q[k] = rew[e]
+                *qk = rew[e]
                     + if cell[e] == u32::MAX {
                         0.0
                     } else {
