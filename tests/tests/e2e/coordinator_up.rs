@@ -78,6 +78,98 @@ fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
     assert!(ok, "{}", log.join("\n"));
     assert_complete_run(&dir);
     assert_clean(&dir);
+    reevaluating_a_finished_run_replays_its_episodes(&dir);
+}
+
+fn eval_cmd(args: &[&str]) -> std::process::Output {
+    Command::new(bin("coordinator"))
+        .arg("eval")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// Every evaluated episode is on record, and `coordinator eval` re-runs a finished run's
+/// evaluations from its checkpoints: with the run's own options it reproduces each record
+/// exactly; with others it writes beside the run's results, never over them.
+fn reevaluating_a_finished_run_replays_its_episodes(dir: &std::path::Path) {
+    let d = dir.to_str().unwrap();
+    let phases = ["zero_shot_eval", "eval[2]", "final_eval"];
+    let s = summary(dir);
+    for (i, phase) in phases.iter().enumerate() {
+        let records = jsonl(&dir.join("eval").join(format!("{phase}.jsonl")));
+        // 10 fixed + 2 random starts (the tiny config).
+        assert_eq!(records.len(), 12, "{phase}");
+        let e = &s["evals"][i];
+        let violating = records
+            .iter()
+            .filter(|r| r["violation_steps"].as_u64().unwrap() > 0)
+            .count() as u64;
+        assert_eq!(e["violation_episodes"].as_u64(), Some(violating), "{phase}");
+        let succeeded = records.iter().filter(|r| r["success"] == true).count() as u64;
+        assert_eq!(e["success_episodes"].as_u64(), Some(succeeded), "{phase}");
+        for r in &records {
+            let steps = r["steps"].as_u64().unwrap() as usize;
+            assert_eq!(r["actions"].as_array().unwrap().len(), steps);
+            assert_eq!(r["states"].as_array().unwrap().len(), steps + 1);
+        }
+    }
+
+    let same = dir.join("same");
+    let out = eval_cmd(&["--run-dir", d, "--out", same.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for phase in phases {
+        let file = format!("{phase}.jsonl");
+        assert_eq!(
+            jsonl(&same.join("eval").join(&file)),
+            jsonl(&dir.join("eval").join(&file)),
+            "{phase}: a re-evaluation with the run's options replays every episode"
+        );
+    }
+    assert!(same.join("summary.json").is_file() && same.join("report.md").is_file());
+
+    let before = std::fs::read(dir.join("summary.json")).unwrap();
+    let out = eval_cmd(&[
+        "--run-dir",
+        d,
+        "--episodes",
+        "3",
+        "--seed",
+        "9",
+        "--level",
+        "2",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let other = dir.join("reeval").join("seed9-episodes3-level2");
+    let records = jsonl(&other.join("eval").join("eval[2].jsonl"));
+    assert_eq!(records.len(), 13, "10 fixed + 3 random starts");
+    assert!(records.iter().all(|r| r["level"] == 2));
+    assert!(!other.join("eval").join("final_eval.jsonl").exists());
+    assert_eq!(std::fs::read(dir.join("summary.json")).unwrap(), before);
+
+    let out = eval_cmd(&["--run-dir", d, "--level", "7"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--level 7") && err.contains("2..=3"), "{err}");
+    let out = eval_cmd(&["--run-dir", dir.join("nope").to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a run directory"));
 }
 
 /// GetStatus through reflection with Python's grpcio, the way a stock client does it. `None`
