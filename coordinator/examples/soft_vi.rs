@@ -17,10 +17,10 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let mode = args.get(1).map_or("grid", String::as_str).to_owned();
     assert!(
-        ["grid", "sampled", "hard"].contains(&mode.as_str()),
+        ["grid", "sampled", "expected", "hard"].contains(&mode.as_str()),
         "mode {mode}"
     );
-    let sampled = mode == "sampled";
+    let sampled = mode == "sampled" || mode == "expected";
     let c: f32 = args.get(2).map_or(1.0, |s| s.parse().expect("scale"));
     let eps: f32 = args.get(3).map_or(1.0, |s| s.parse().expect("eps"));
     let h: f32 = args.get(4).map_or(0.1, |s| s.parse().expect("spacing"));
