@@ -168,6 +168,14 @@ fn check(
 }
 
 impl LearnerConfig {
+    /// The learner's seed for a run with seed `run_seed`: `learner.seed` mixed with the run's, so
+    /// runs that differ only in `seed` differ in their nets, minibatches and jitter too, not only
+    /// in their actors' data. Run seed 0 leaves `learner.seed` as it is.
+    pub fn seeded_by_run(mut self, run_seed: u64) -> Self {
+        self.seed ^= run_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        self
+    }
+
     /// The planar-arm preset of DESIGN.md §5: 256×256 tanh nets, ASVGD, τ 0.005, hard copy every
     /// 10,000 steps.
     pub fn planar_arm() -> Self {
@@ -310,6 +318,21 @@ impl LearnerConfig {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_run_seed_reaches_the_learner_seed() {
+        let base = super::LearnerConfig::default();
+        assert_eq!(base.clone().seeded_by_run(0).seed, base.seed);
+        let seeds: std::collections::BTreeSet<u64> = (0..5)
+            .map(|s| base.clone().seeded_by_run(s).seed)
+            .collect();
+        assert_eq!(seeds.len(), 5, "run seeds 0..5 give five learner seeds");
+        let other = super::LearnerConfig {
+            seed: 7,
+            ..base.clone()
+        };
+        assert_ne!(other.seeded_by_run(1).seed, base.seeded_by_run(1).seed);
+    }
+
     use super::*;
 
     #[test]

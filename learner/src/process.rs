@@ -41,6 +41,8 @@ pub struct LearnerArgs {
 /// The parts of the run config the learner reads (the coordinator validated all of it).
 #[derive(Debug, Deserialize)]
 struct ConfigView {
+    #[serde(default)]
+    seed: u64,
     subtasks: Vec<SubtaskView>,
     learner: toml::Value,
     #[serde(default)]
@@ -116,11 +118,12 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         .into_inner();
     let view: ConfigView =
         toml::from_str(&reg_probe.config_toml).context("the run's config is not readable")?;
-    let mut cfg: LearnerConfig = view
+    let cfg: LearnerConfig = view
         .learner
         .clone()
         .try_into()
         .context("the run's [learner] table")?;
+    let mut cfg = cfg.seeded_by_run(view.seed);
     cfg.eps = view.subtasks.iter().filter_map(|s| s.epsilon).collect();
     let spec = spec_from(
         reg_probe
