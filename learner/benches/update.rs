@@ -34,6 +34,10 @@ fn cases() -> Vec<Case> {
     c.sampler.value_particles = 100;
     c.sampler.svgd_particles = 100;
     c.value_estimator = ValueEstimator::Sampled;
+    let a_grid = LearnerConfig {
+        value_estimator: ValueEstimator::Grid,
+        ..a.clone()
+    };
     vec![
         Case {
             name: "a",
@@ -41,6 +45,14 @@ fn cases() -> Vec<Case> {
             obs_dim: 2,
             action_dim: 2,
             cfg: a.clone(),
+            constraints: 0,
+        },
+        Case {
+            name: "a-grid",
+            what: "case (a) with the plain grid value estimator instead of the default expected one",
+            obs_dim: 2,
+            action_dim: 2,
+            cfg: a_grid,
             constraints: 0,
         },
         Case {
