@@ -2,6 +2,7 @@
 //! model, the priority math and the wire types.
 
 pub mod acting;
+pub mod durable;
 pub mod nn;
 pub mod policy;
 pub mod priority;

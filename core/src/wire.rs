@@ -8,7 +8,8 @@
 //! - the *packed* encoding ([`encode_packed`] / [`decode_packed`]): the used fields only,
 //!   little-endian, for gRPC across hosts (layout described in `proto/psqd/v1/transport.proto`).
 //!
-//! [`Transition::validate`] is the single check both transports run before anything is ingested.
+//! [`Transition::validate`] is the single check both transports run before anything is ingested;
+//! [`Transition::validate_within`] adds the run's [`ValueLimits`] (bounds beyond finiteness).
 
 use std::mem::MaybeUninit;
 
@@ -68,6 +69,63 @@ pub enum WireError {
     },
     #[error("packed flags byte {0:#04x} sets bits beyond the subtasks")]
     BadPackedFlags(u8),
+    #[error("{field}[{index}] = {value:e} is beyond the run's bound ±{limit:e} ({key})")]
+    OutOfBounds {
+        field: &'static str,
+        index: usize,
+        value: f32,
+        limit: f32,
+        /// The config key that sets the bound.
+        key: &'static str,
+    },
+    #[error("invalid value bound {key} = {value} (must be positive and finite)")]
+    BadLimit { key: &'static str, value: f32 },
+}
+
+/// Bounds on a record's values beyond finiteness, checked before anything is ingested: a
+/// finite but absurd value (a reward of 3e38) overflows the loss as surely as a NaN. Actions
+/// must lie in the action box `[−max_abs_action, max_abs_action]^d`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ValueLimits {
+    /// Largest |value| of an observation component (`obs` and `next_obs`).
+    pub max_abs_obs: f32,
+    /// Half-width of the action box.
+    pub max_abs_action: f32,
+    /// Largest |reward| of any subtask.
+    pub max_abs_reward: f32,
+}
+
+impl ValueLimits {
+    /// Finiteness alone.
+    pub const FINITE: Self = Self {
+        max_abs_obs: f32::MAX,
+        max_abs_action: f32::MAX,
+        max_abs_reward: f32::MAX,
+    };
+
+    /// Errors unless every bound is positive and finite.
+    pub fn validate(&self) -> Result<(), WireError> {
+        for (key, value) in self.keyed() {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(WireError::BadLimit { key, value });
+            }
+        }
+        Ok(())
+    }
+
+    fn keyed(&self) -> [(&'static str, f32); 3] {
+        [
+            ("limits.max_abs_obs", self.max_abs_obs),
+            ("limits.max_abs_action", self.max_abs_action),
+            ("limits.max_abs_reward", self.max_abs_reward),
+        ]
+    }
+}
+
+impl Default for ValueLimits {
+    fn default() -> Self {
+        Self::FINITE
+    }
 }
 
 /// The per-run dimensions of every transition; checked on connect and on every record.
@@ -306,10 +364,43 @@ impl Transition {
         self.explain_invalid(dims)
     }
 
+    /// [`validate`](Transition::validate), and every value within `limits`.
+    pub fn validate_within(&self, dims: WireDims, limits: ValueLimits) -> Result<(), WireError> {
+        if RecordCheck::with_limits(dims, limits).accepts(self) {
+            return Ok(());
+        }
+        self.explain_invalid(dims)?;
+        self.explain_out_of_bounds(dims, limits)
+    }
+
     /// Whether [`validate`](Transition::validate) accepts the record, without saying why not.
     #[inline]
     pub fn is_valid(&self, dims: WireDims) -> bool {
         RecordCheck::new(dims).accepts(self)
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn explain_out_of_bounds(&self, dims: WireDims, limits: ValueLimits) -> Result<(), WireError> {
+        let fields: [(&'static str, &[f32], f32, &'static str); 4] = [
+            ("obs", self.obs(), limits.max_abs_obs, "limits.max_abs_obs"),
+            ("next_obs", self.next_obs(), limits.max_abs_obs, "limits.max_abs_obs"),
+            ("action", self.action(), limits.max_abs_action, "limits.max_abs_action"),
+            ("rewards", self.rewards(), limits.max_abs_reward, "limits.max_abs_reward"),
+        ];
+        debug_assert!(self.dims() == Ok(dims));
+        for (field, values, limit, key) in fields {
+            if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| v.abs() > limit) {
+                return Err(WireError::OutOfBounds {
+                    field,
+                    index,
+                    value,
+                    limit,
+                    key,
+                });
+            }
+        }
+        Ok(())
     }
 
     #[cold]
@@ -360,33 +451,61 @@ const _: () = assert!(FLOAT_SLOTS == 24);
 
 /// [`Transition::validate`]'s verdict with the run's masks computed once, for whole batches.
 ///
-/// Every rule is a rule on the record's words: a float word must not have an all-ones exponent
-/// (NaN, inf), and `(word ^ expected) & checked` must be zero for every word (unused slots zero,
-/// the dims bytes equal to the run's, flags 0 or 1, the batch's actor id). The batch loops
-/// OR those into per-word accumulators and decide once at the end: no branch per record, the
-/// same operation on every word, so the compiler vectorises it (and fuses it with a copy).
+/// Every rule is a rule on the record's words: a float word's magnitude bits must not exceed
+/// its slot's bound (for a positive finite bound `b`, `|x| ≤ b` is `bits(x) & 0x7fff_ffff ≤
+/// bits(b)`, and NaN and the infinities lie above every finite bound), and `(word ^ expected) &
+/// checked` must be zero for every word (unused slots zero, the dims bytes equal to the run's,
+/// flags 0 or 1, the batch's actor id). The batch loops OR those into per-word accumulators and
+/// decide once at the end: no branch per record, the same operation on every word, so the
+/// compiler vectorises it (and fuses it with a copy).
 #[derive(Debug, Clone, Copy)]
 pub struct RecordCheck {
     expected: [u32; WORDS],
     checked: [u32; WORDS],
+    /// Largest magnitude bits per float slot (0 for unused slots, which must be zero anyway).
+    bound: [u32; FLOAT_SLOTS],
 }
 
-/// Bits of an f32 that are all set for NaN and the infinities only.
-const EXPONENT: u32 = 0x7f80_0000;
+/// The magnitude bits of an f32 (all but the sign).
+const MAGNITUDE: u32 = 0x7fff_ffff;
 
 impl RecordCheck {
+    /// Validity for these dimensions with finiteness as the only bound on values.
     pub fn new(dims: WireDims) -> Self {
+        Self::with_limits(dims, ValueLimits::FINITE)
+    }
+
+    /// Validity for these dimensions with every value within `limits` (which must be positive;
+    /// see [`ValueLimits::validate`]).
+    pub fn with_limits(dims: WireDims, limits: ValueLimits) -> Self {
         let (o, a, n) = (dims.obs_dim(), dims.action_dim(), dims.n_subtasks());
         let mut checked = [0u32; WORDS];
-        for (i, word) in checked.iter_mut().take(FLOAT_SLOTS).enumerate() {
-            let used = match i {
-                i if i < MAX_OBS_DIM => i < o,
-                i if i < 2 * MAX_OBS_DIM => i - MAX_OBS_DIM < o,
-                i if i < 2 * MAX_OBS_DIM + MAX_ACTION_DIM => i - 2 * MAX_OBS_DIM < a,
-                i => i - 2 * MAX_OBS_DIM - MAX_ACTION_DIM < n,
+        let mut bound = [0u32; FLOAT_SLOTS];
+        // A bound that is not a positive finite number admits only the finite (NaN → finite).
+        let bits = |b: f32| {
+            if b.is_finite() && b > 0.0 {
+                b.to_bits()
+            } else {
+                f32::MAX.to_bits()
+            }
+        };
+        for (i, (word, bound)) in checked
+            .iter_mut()
+            .zip(&mut bound)
+            .take(FLOAT_SLOTS)
+            .enumerate()
+        {
+            let (used, limit) = match i {
+                i if i < MAX_OBS_DIM => (i < o, limits.max_abs_obs),
+                i if i < 2 * MAX_OBS_DIM => (i - MAX_OBS_DIM < o, limits.max_abs_obs),
+                i if i < 2 * MAX_OBS_DIM + MAX_ACTION_DIM => {
+                    (i - 2 * MAX_OBS_DIM < a, limits.max_abs_action)
+                }
+                i => (i - 2 * MAX_OBS_DIM - MAX_ACTION_DIM < n, limits.max_abs_reward),
             };
-            // A used slot may hold any finite value; an unused one must be zero.
+            // A used slot may hold any value within its bound; an unused one must be zero.
             *word = if used { 0 } else { u32::MAX };
+            *bound = if used { bits(limit) } else { 0 };
         }
         // Terminal bytes: 0 or 1 in used ones, 0 in the rest. Native byte order throughout:
         // the words are read in native order too.
@@ -396,7 +515,11 @@ impl RecordCheck {
         let mut expected = [0u32; WORDS];
         expected[FLAGS_WORD] =
             u32::from_ne_bytes([0, dims.obs_dim, dims.action_dim, dims.n_subtasks]);
-        Self { expected, checked }
+        Self {
+            expected,
+            checked,
+            bound,
+        }
     }
 
     /// The same check, also requiring `actor_id` in every record (one sender per batch).
@@ -415,44 +538,63 @@ impl RecordCheck {
 
     /// Whether every record of `batch` is accepted.
     pub fn accepts_all(&self, batch: &[Transition]) -> bool {
-        self.scan(batch, |_, _| {})
+        let mut bad = [0u32; 4];
+        for t in batch {
+            self.fold(&mut bad, t);
+        }
+        bad == [0; 4]
     }
 
     /// Copies `src` into `dst` (same length) and says whether every record is accepted, in
-    /// one pass over the data. `dst` is fully written either way; on `false` the caller
-    /// discards it.
+    /// one pass over the data. Each record of `src` is read exactly once, and the check looks
+    /// at the private copy: a sender that rewrites shared memory after sending cannot make the
+    /// copy differ from what was checked. `dst` is fully written either way; on `false` the
+    /// caller discards it (or explains it: the copy is what was refused).
     ///
     /// # Panics
     /// If the lengths differ.
     pub fn copy_checked(&self, src: &[Transition], dst: &mut [MaybeUninit<Transition>]) -> bool {
         assert_eq!(src.len(), dst.len(), "copy_checked: slice lengths differ");
-        self.scan(src, |i, t| {
-            dst[i].write(*t);
-        })
-    }
-
-    #[inline(always)]
-    fn scan(&self, batch: &[Transition], mut each: impl FnMut(usize, &Transition)) -> bool {
-        // One 4-word accumulator for everything, fed 4 words at a time: what fits the 16
-        // vector registers of baseline x86-64 along with the masks (wider accumulators spill).
-        // Words 24..28 (`episode_id`, `weights_version`) take any value and are skipped.
         let mut bad = [0u32; 4];
-        for (i, t) in batch.iter().enumerate() {
-            let words = words(t);
-            let floats = words[..FLOAT_SLOTS].chunks_exact(4);
-            for (ws, cs) in floats.zip(self.checked[..FLOAT_SLOTS].chunks_exact(4)) {
-                for ((acc, &w), &c) in bad.iter_mut().zip(ws).zip(cs) {
-                    *acc |= (w & c) | 0u32.wrapping_sub(u32::from(w & EXPONENT == EXPONENT));
-                }
-            }
-            let tail = words[ACTOR_WORD..].iter().zip(&self.expected[ACTOR_WORD..]);
-            for ((acc, (&w, &e)), &c) in bad.iter_mut().zip(tail).zip(&self.checked[ACTOR_WORD..]) {
-                *acc |= (w ^ e) & c;
-            }
-            each(i, t);
+        for (s, d) in src.iter().zip(dst.iter_mut()) {
+            // SAFETY: `s` is a valid, aligned reference to an initialised record; the volatile
+            // read only makes sure the compiler reads it once, as written here.
+            let copy = unsafe { std::ptr::read_volatile(s) };
+            self.fold(&mut bad, d.write(copy));
         }
         bad == [0; 4]
     }
+
+    /// ORs the record's violations into a 4-word accumulator (zero while all is well): what
+    /// fits the 16 vector registers of baseline x86-64 along with the masks.
+    #[inline(always)]
+    fn fold(&self, bad: &mut [u32; 4], t: &Transition) {
+        let words = words(t);
+        let floats = words[..FLOAT_SLOTS].chunks_exact(4);
+        let masks = self.checked[..FLOAT_SLOTS].chunks_exact(4);
+        for ((ws, cs), bs) in floats.zip(masks).zip(self.bound.chunks_exact(4)) {
+            for (((acc, &w), &c), &b) in bad.iter_mut().zip(ws).zip(cs).zip(bs) {
+                *acc |= (w & c) | 0u32.wrapping_sub(u32::from(w & MAGNITUDE > b));
+            }
+        }
+        // Words 24..28 (`episode_id`, `weights_version`) take any value and are skipped.
+        let tail = words[ACTOR_WORD..].iter().zip(&self.expected[ACTOR_WORD..]);
+        for ((acc, (&w, &e)), &c) in bad.iter_mut().zip(tail).zip(&self.checked[ACTOR_WORD..]) {
+            *acc |= (w ^ e) & c;
+        }
+    }
+}
+
+/// Checks `batch` against the run's dimensions and `limits`, naming the first offending value.
+pub fn validate_all(
+    dims: WireDims,
+    limits: ValueLimits,
+    batch: &[Transition],
+) -> Result<(), WireError> {
+    if RecordCheck::with_limits(dims, limits).accepts_all(batch) {
+        return Ok(());
+    }
+    batch.iter().try_for_each(|t| t.validate_within(dims, limits))
 }
 
 /// The record's bytes as native-order words.
@@ -735,6 +877,64 @@ mod tests {
     }
 
     #[test]
+    fn values_beyond_the_limits_are_refused_naming_the_key() {
+        let limits = ValueLimits {
+            max_abs_obs: 10.0,
+            max_abs_action: 1.5,
+            max_abs_reward: 100.0,
+        };
+        sample(0).validate_within(dims(), limits).unwrap();
+        let mut t = sample(0);
+        t.rewards[1] = 3e38;
+        assert_eq!(t.validate(dims()), Ok(()), "3e38 is finite");
+        let e = t.validate_within(dims(), limits).unwrap_err();
+        assert_eq!(
+            e,
+            WireError::OutOfBounds {
+                field: "rewards",
+                index: 1,
+                value: 3e38,
+                limit: 100.0,
+                key: "limits.max_abs_reward"
+            }
+        );
+        assert!(e.to_string().contains("limits.max_abs_reward"), "{e}");
+        // The action box is closed: its edge is inside, beyond it is not.
+        let mut t = sample(0);
+        t.action = [1.5, -1.5, 0.0, 0.0];
+        t.validate_within(dims(), limits).unwrap();
+        t.action[1] = -1.6;
+        assert!(matches!(
+            t.validate_within(dims(), limits),
+            Err(WireError::OutOfBounds { field: "action", index: 1, .. })
+        ));
+        let mut t = sample(0);
+        t.next_obs[0] = -10.5;
+        assert!(matches!(
+            validate_all(dims(), limits, &[sample(1), t]),
+            Err(WireError::OutOfBounds { field: "next_obs", index: 0, .. })
+        ));
+        // Finiteness is still checked first, and names the value as before.
+        let mut t = sample(0);
+        t.obs[0] = f32::NAN;
+        assert!(matches!(
+            t.validate_within(dims(), limits),
+            Err(WireError::NonFinite { field: "obs", .. })
+        ));
+        for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            let l = ValueLimits {
+                max_abs_reward: bad,
+                ..limits
+            };
+            assert!(matches!(
+                l.validate(),
+                Err(WireError::BadLimit { key: "limits.max_abs_reward", .. })
+            ));
+        }
+        limits.validate().unwrap();
+    }
+
+    #[test]
     fn packed_roundtrip_is_exact() {
         let records: Vec<_> = (0..5).map(sample).collect();
         let mut bytes = Vec::new();
@@ -840,6 +1040,14 @@ mod tests {
             t.n_subtasks = n_subtasks;
             for d in [dims(), WireDims::new(8, 4, 4).unwrap(), WireDims::new(1, 1, 1).unwrap()] {
                 prop_assert_eq!(t.is_valid(d), t.explain_invalid(d).is_ok());
+                // With bounds: 1.5 lies on the first bound and beyond the second.
+                for b in [1.5f32, 1.0] {
+                    let lim = ValueLimits { max_abs_obs: b, max_abs_action: 1.5, max_abs_reward: b };
+                    prop_assert_eq!(
+                        RecordCheck::with_limits(d, lim).accepts(&t),
+                        t.validate_within(d, lim).is_ok()
+                    );
+                }
             }
         }
 
