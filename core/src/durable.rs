@@ -23,9 +23,22 @@ fn tmp_path(path: &Path) -> std::io::Result<PathBuf> {
 /// Replaces `path` with `bytes` atomically and durably: readers (and a reboot) see the old
 /// content or the new, never a part.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    write_atomic_with_mode(path, bytes, 0o666)
+}
+
+/// [`write_atomic`] creating the file with permission bits `mode` (before the umask), e.g.
+/// `0o600` for a secret only its owner may read — from its first byte on.
+pub fn write_atomic_with_mode(path: &Path, bytes: &[u8], mode: u32) -> std::io::Result<()> {
+    use std::os::unix::fs::OpenOptionsExt;
     let tmp = tmp_path(path)?;
+    // A file with this process's id in its name can only be a dead process's leftover.
+    let _ = std::fs::remove_file(&tmp);
     let written = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(mode)
+            .open(&tmp)?;
         f.write_all(bytes)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
@@ -87,6 +100,15 @@ mod tests {
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         assert_eq!(names, ["state.json"]);
+        // A secret is private from its first byte.
+        use std::os::unix::fs::PermissionsExt;
+        write_atomic_with_mode(&dir.join("token"), b"t", 0o600).unwrap();
+        let mode = std::fs::metadata(dir.join("token"))
+            .unwrap()
+            .permissions()
+            .mode();
+        assert_eq!(mode & 0o777, 0o600);
+        std::fs::remove_file(dir.join("token")).unwrap();
         // A write into a missing directory fails and leaves nothing behind.
         assert!(write_atomic(&dir.join("missing/x"), b"x").is_err());
         // New files refuse to overwrite.
