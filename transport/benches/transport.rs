@@ -20,7 +20,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use psqd_core::EnvSpec;
-use psqd_transport::{TransportConfig, TransportKind, open_learner, testing};
+use psqd_transport::{TransportConfig, TransportKind, open_learner};
+use psqd_transport_testkit as testing;
 use serde_json::json;
 
 const HELPER: &str = env!("CARGO_BIN_EXE_psqd-transport-helper");

@@ -17,6 +17,8 @@ pub enum TransportError {
     MessageTooLarge { max: usize, found: usize },
     #[error("batch header says {header} transitions, the payload holds {payload}")]
     CountMismatch { header: usize, payload: usize },
+    #[error("actor id {actor} exceeds the maximum {max}")]
+    ActorOutOfRange { actor: u32, max: u32 },
     #[error("record of actor {record} in a batch of actor {batch}")]
     ActorMismatch { batch: u32, record: u32 },
     #[error("batch sequence {found} from actor {actor}, expected {expected}")]
@@ -80,6 +82,7 @@ impl TransportError {
             | MessageTooLarge { .. }
             | CountMismatch { .. }
             | ActorMismatch { .. }
+            | ActorOutOfRange { .. }
             | OutOfOrder { .. }
             | MissingField(_)
             | StaleVersion { .. }

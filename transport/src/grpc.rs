@@ -117,6 +117,7 @@ type Latest = Option<Arc<v1::WeightsSnapshot>>;
 struct LearnerService {
     run_id: String,
     dims: WireDims,
+    values: wire::ValueLimits,
     max_batch: usize,
     token: Option<String>,
     batches: mpsc::Sender<Vec<Transition>>,
@@ -176,13 +177,15 @@ impl LearnerService {
             &batch.records,
             &mut records,
         )?;
-        // `decode_packed` checked every record against the run; what is left is the sender.
+        // `decode_packed` checked every record against the run; what is left is the sender,
+        // and the run's bounds on values (checked on the decoded, private records).
         if let Some(t) = records.iter().find(|t| t.actor_id != batch.actor_id) {
             return Err(TransportError::ActorMismatch {
                 batch: batch.actor_id,
                 record: t.actor_id,
             });
         }
+        wire::validate_all(self.dims, self.values, &records)?;
         next_seq.insert(batch.actor_id, expected_seq + 1);
         Ok(records)
     }
@@ -301,6 +304,7 @@ pub fn open_learner(
     let service = LearnerService {
         run_id: cfg.run_id.clone(),
         dims: cfg.dims,
+        values: cfg.limits.values,
         max_batch: cfg.limits.max_batch,
         token: cfg.grpc.token.clone(),
         batches: batches_tx,

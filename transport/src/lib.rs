@@ -25,14 +25,13 @@ pub mod error;
 pub mod grpc;
 pub mod serve;
 pub mod shm;
-pub mod testing;
 
 use std::net::SocketAddr;
 use std::str::FromStr;
 use std::time::Duration;
 
 use psqd_core::EnvSpec;
-use psqd_core::wire::{RecordCheck, Transition, WireDims};
+use psqd_core::wire::{RecordCheck, Transition, ValueLimits, WireDims};
 
 pub use error::TransportError;
 pub use grpc::GrpcOptions;
@@ -145,7 +144,7 @@ impl std::fmt::Display for TransportKind {
 }
 
 /// Sizes every buffer and message is bounded by.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Limits {
     /// Most transitions in one batch.
     pub max_batch: usize,
@@ -153,6 +152,8 @@ pub struct Limits {
     pub max_weights_bytes: usize,
     /// Most actors that send at the same time.
     pub max_actors: usize,
+    /// Bounds on the values of a record the learner accepts (default: finite only).
+    pub values: ValueLimits,
 }
 
 impl Default for Limits {
@@ -161,6 +162,7 @@ impl Default for Limits {
             max_batch: 1024,
             max_weights_bytes: 8 << 20,
             max_actors: 16,
+            values: ValueLimits::FINITE,
         }
     }
 }
@@ -293,26 +295,38 @@ pub(crate) fn validate_batch(
     {
         return Ok(());
     }
-    Err(explain_rejection(dims, actor_id, batch))
+    Err(explain_rejection(
+        dims,
+        ValueLimits::FINITE,
+        actor_id,
+        batch,
+    ))
 }
 
-/// [`validate_batch`] while copying the batch to `dst` (as long as `batch`), in one pass over
-/// the data; on an error `dst` holds garbage the caller must not use.
+/// [`validate_batch`] with the value bounds `values`, while copying the batch to `dst` (as
+/// long as `batch`), in one pass over the data. Every record is read once and what is checked
+/// is the copy, so a sender rewriting shared memory meanwhile cannot slip a value past the
+/// check; a refused batch is explained from the copy too. On an error `dst` holds records the
+/// caller must not use.
 pub(crate) fn validate_copy(
     dims: WireDims,
+    values: ValueLimits,
     actor_id: u32,
     max_batch: usize,
     batch: &[Transition],
     dst: &mut [std::mem::MaybeUninit<Transition>],
 ) -> Result<(), TransportError> {
     check_batch_len(max_batch, batch.len())?;
-    if RecordCheck::new(dims)
+    if RecordCheck::with_limits(dims, values)
         .for_actor(actor_id)
         .copy_checked(batch, dst)
     {
         return Ok(());
     }
-    Err(explain_rejection(dims, actor_id, batch))
+    // SAFETY: `copy_checked` wrote every element of `dst`, accepted or not.
+    let copy =
+        unsafe { &*(dst as *const [std::mem::MaybeUninit<Transition>] as *const [Transition]) };
+    Err(explain_rejection(dims, values, actor_id, copy))
 }
 
 fn check_batch_len(max_batch: usize, len: usize) -> Result<(), TransportError> {
@@ -331,7 +345,12 @@ fn check_batch_len(max_batch: usize, len: usize) -> Result<(), TransportError> {
 /// The slow path of a refused batch: names the first offending record's problem.
 #[cold]
 #[inline(never)]
-fn explain_rejection(dims: WireDims, actor_id: u32, batch: &[Transition]) -> TransportError {
+fn explain_rejection(
+    dims: WireDims,
+    values: ValueLimits,
+    actor_id: u32,
+    batch: &[Transition],
+) -> TransportError {
     for t in batch {
         if t.actor_id != actor_id {
             return TransportError::ActorMismatch {
@@ -339,11 +358,20 @@ fn explain_rejection(dims: WireDims, actor_id: u32, batch: &[Transition]) -> Tra
                 record: t.actor_id,
             };
         }
-        if let Err(err) = t.validate(dims) {
+        if let Err(err) = t.validate_within(dims, values) {
             return err.into();
         }
     }
-    unreachable!("the fast check refused a batch the explaining one accepts")
+    // The fast check and the explaining one agree (a property test holds them to it), and
+    // both looked at the same private records; reaching here is a bug, not bad input.
+    debug_assert!(
+        false,
+        "the fast check refused a batch the explaining one accepts"
+    );
+    TransportError::Shm {
+        what: "record check",
+        detail: "a batch was refused without a reason".into(),
+    }
 }
 
 /// The check every weights snapshot passes on both ends: size and increasing version.

@@ -32,7 +32,13 @@
 //! - latest value: weights keep a history of one; a joining subscriber notifies `weights.joined`
 //!   and a small thread in the publisher hands it the history at once;
 //! - stale resources: every port opens with `try_cleanup_dead_nodes`, which frees what killed
-//!   processes left (publisher slots, segments, node files).
+//!   processes left (publisher slots, segments, node files); a run whose every process died
+//!   (its coordinator killed with SIGKILL) is removed whole by [`remove_dead_runs`] when the
+//!   next coordinator starts, while a live run is never touched: its coordinator holds a node
+//!   of the run's domain ([`RunDomain`]) for as long as it lives;
+//! - hostile input: every batch is checked on the learner's private copy (each record read out
+//!   of shared memory once), and a marker naming an actor id beyond [`MAX_SHM_ACTOR_ID`] is
+//!   refused and counted like a bad batch, never fatal to the learner.
 
 use std::mem::MaybeUninit;
 use std::sync::Arc;
@@ -41,7 +47,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use iceoryx2::config::Config;
-use iceoryx2::node::{Node, NodeBuilder};
+use iceoryx2::node::{DeadNodeView, Node, NodeBuilder};
 use iceoryx2::port::ReceiveError;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -53,11 +59,12 @@ use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use psqd_core::wire::{Transition, WireDims};
+use psqd_core::wire::{Transition, ValueLimits, WireDims};
 
 use crate::{
     SinkStats, SourceStats, TransitionSink, TransitionSource, TransportConfig, TransportError,
     WeightsPublisher, WeightsSnapshot, WeightsSubscriber, check_weights, validate_copy,
+    validate_run_id,
 };
 
 /// Thread-safe iceoryx2 ports, so sinks and sources can move to the thread that uses them.
@@ -318,6 +325,7 @@ pub struct ShmSink {
     acks: Listener<Svc>,
     ack_timeout: Duration,
     dims: WireDims,
+    values: ValueLimits,
     actor_id: u32,
     max_batch: usize,
     stats: SinkStats,
@@ -398,6 +406,7 @@ impl ShmSink {
             acks,
             ack_timeout: cfg.shm.ready_timeout.saturating_sub(started.elapsed()),
             dims: cfg.dims,
+            values: cfg.limits.values,
             actor_id,
             max_batch: cfg.limits.max_batch,
             stats: SinkStats::default(),
@@ -521,6 +530,7 @@ impl TransitionSink for ShmSink {
         // the loan goes back to the pool when `sample` drops.
         validate_copy(
             self.dims,
+            self.values,
             self.actor_id,
             self.max_batch,
             batch,
@@ -581,6 +591,7 @@ pub struct ShmSource {
     held: Vec<Sample<Svc, [Transition], BatchHeader>>,
     acks: Notifier<Svc>,
     dims: WireDims,
+    values: ValueLimits,
     max_batch: usize,
     stats: SourceStats,
     _service: PubSubFactory<Svc, [Transition], BatchHeader>,
@@ -632,6 +643,7 @@ impl ShmSource {
             held: Vec::with_capacity(cfg.limits.max_actors + SPARE_PORTS),
             acks,
             dims: cfg.dims,
+            values: cfg.limits.values,
             max_batch: cfg.limits.max_batch,
             stats: SourceStats::default(),
             _service: service,
@@ -664,7 +676,9 @@ impl ShmSource {
                 break;
             }
             for sample in held.drain(..) {
-                received += self.accept(sample.user_header(), sample.payload(), out)?;
+                // The header is copied once: what is checked is what is used.
+                let header = *sample.user_header();
+                received += self.accept(&header, sample.payload(), out)?;
             }
         }
         self.held = held;
@@ -678,7 +692,8 @@ impl ShmSource {
         records: &[Transition],
         out: &mut Vec<Transition>,
     ) -> Result<usize, TransportError> {
-        if header.flags & (BatchHeader::HELLO | BatchHeader::CLOSE) != 0 && records.is_empty() {
+        let marker = header.flags & (BatchHeader::HELLO | BatchHeader::CLOSE) != 0;
+        if marker && records.is_empty() && header.actor_id <= MAX_SHM_ACTOR_ID {
             // Hello: the subscriber is attached to this sink now. Close: everything the actor
             // sent before is in `out` (per-publisher order).
             self.acks
@@ -686,7 +701,14 @@ impl ShmSource {
                 .map_err(|e| TransportError::shm("acknowledge marker", e))?;
             return Ok(0);
         }
-        let checked = if header.count as usize != records.len() {
+        let checked = if marker && records.is_empty() {
+            // No sink of ours sends it (they refuse such ids on open): a forged marker, refused
+            // like a bad batch, never fatal to the learner.
+            Err(TransportError::ActorOutOfRange {
+                actor: header.actor_id,
+                max: MAX_SHM_ACTOR_ID,
+            })
+        } else if header.count as usize != records.len() {
             Err(TransportError::CountMismatch {
                 header: header.count as usize,
                 payload: records.len(),
@@ -700,7 +722,15 @@ impl ShmSource {
             // Checked while copying out of shared memory (one pass over the data).
             out.reserve(records.len());
             let spare = &mut out.spare_capacity_mut()[..records.len()];
-            validate_copy(self.dims, header.actor_id, self.max_batch, records, spare).map(|()| {
+            validate_copy(
+                self.dims,
+                self.values,
+                header.actor_id,
+                self.max_batch,
+                records,
+                spare,
+            )
+            .map(|()| {
                 // SAFETY: `validate_copy` wrote the `records.len()` slots past the old length
                 // (reserved above); on an error the length stays and the slots are ignored.
                 unsafe { out.set_len(out.len() + records.len()) }
@@ -1044,35 +1074,196 @@ impl WeightsSubscriber for ShmWeightsSubscriber {
     }
 }
 
-/// Removes the last file a run leaves in shared memory (iceoryx2's per-prefix node counter,
-/// which outlives every node on purpose) after cleaning up dead nodes. Refuses while any
-/// process of the run is alive; call it when the run is over (the coordinator does at exit).
-pub fn remove_run_domain(run_id: &str) -> Result<(), TransportError> {
-    let config = run_config(run_id)?;
+/// Where POSIX shared memory lives on Linux (iceoryx2's segments are files there).
+const SHM_DIR: &str = "/dev/shm";
+
+/// Nodes of a run's domain: how many are alive (or cannot be judged), and the dead ones.
+fn nodes_of(config: &Config) -> Result<(usize, Vec<DeadNodeView<Svc>>), TransportError> {
     let mut alive = 0usize;
     let mut dead = Vec::new();
-    Node::<Svc>::list(&config, |state| {
+    Node::<Svc>::list(config, |state| {
         match state {
-            NodeState::Alive(_) => alive += 1,
             NodeState::Dead(view) => dead.push(view),
-            NodeState::Inaccessible(_) | NodeState::Undefined(_) => alive += 1,
+            // Inaccessible or half-created: someone may be using it; count it as alive.
+            NodeState::Alive(_) | NodeState::Inaccessible(_) | NodeState::Undefined(_) => {
+                alive += 1
+            }
         }
         CallbackProgression::Continue
     })
     .map_err(|e| TransportError::shm("list nodes", e))?;
+    Ok((alive, dead))
+}
+
+/// iceoryx2's per-domain node counter segment(s) of a run (`/dev/shm/psqd_<run>_…_node…
+/// .global_mgmt`): the one file that outlives every node on purpose.
+fn node_counter_files(config: &Config, run_id: &str) -> Vec<std::path::PathBuf> {
+    let prefix = run_prefix(run_id);
+    let suffix = config.global.node.global_mgmt_suffix.to_string();
+    let Ok(rd) = std::fs::read_dir(SHM_DIR) else {
+        return Vec::new();
+    };
+    rd.flatten()
+        .filter(|e| {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            name.strip_prefix(&prefix).is_some_and(|rest| {
+                // `<hash>_node.<version><suffix>`: the hash has no `_`, so a run whose id
+                // extends this one (`<run>_x`) never matches.
+                rest.split_once("_node.").is_some_and(|(hash, tail)| {
+                    hash.bytes().all(|b| b.is_ascii_hexdigit()) && tail.ends_with(&suffix)
+                })
+            })
+        })
+        .map(|e| e.path())
+        .collect()
+}
+
+/// Cleans the stale resources of a run's dead nodes, then, when no node is left, the node
+/// counter. Returns whether the domain is gone.
+fn clean_domain(config: &Config, run_id: &str) -> Result<bool, TransportError> {
+    let (alive, dead) = nodes_of(config)?;
     if alive > 0 {
-        return Err(TransportError::Shm {
-            what: "remove run domain",
-            detail: format!("{alive} nodes of run {run_id:?} are still in use"),
-        });
+        return Ok(false);
     }
     for view in dead {
         view.try_remove_stale_resources()
             .map_err(|e| TransportError::shm("remove stale node", e))?;
     }
-    // SAFETY: no node of this run's domain is alive (checked above), so no process uses
-    // the segment; a process that joins later creates it anew.
-    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(&config) }
-        .map_err(|e| TransportError::shm("remove node counter", e))?;
-    Ok(())
+    // Look again: a process of the run may have started meanwhile.
+    let (alive, dead) = nodes_of(config)?;
+    if alive > 0 || !dead.is_empty() {
+        return Ok(false);
+    }
+    // No node of the domain exists, so no process uses the counter; one that starts later
+    // creates it anew (node ids carry the pid and the time, so a fresh count is harmless).
+    for file in node_counter_files(config, run_id) {
+        match std::fs::remove_file(&file) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(TransportError::shm("remove node counter", e)),
+        }
+    }
+    Ok(true)
+}
+
+/// Removes the last files a run leaves in shared memory (the resources of its dead nodes and
+/// iceoryx2's per-domain node counter). Refuses while any process of the run is alive; the
+/// coordinator calls it when the run is over.
+pub fn remove_run_domain(run_id: &str) -> Result<(), TransportError> {
+    let config = run_config(run_id)?;
+    if clean_domain(&config, run_id)? {
+        return Ok(());
+    }
+    let (alive, _) = nodes_of(&config)?;
+    Err(TransportError::Shm {
+        what: "remove run domain",
+        detail: format!("{alive} nodes of run {run_id:?} are still in use"),
+    })
+}
+
+/// A node a coordinator holds in its run's domain for as long as the run lasts: it marks the
+/// run as alive to every other psqd process ([`remove_dead_runs`] leaves a domain with a live
+/// node alone), and iceoryx2 sees it dead as soon as the coordinator dies, however it dies.
+pub struct RunDomain {
+    node: Option<Node<Svc>>,
+    run_id: String,
+}
+
+impl std::fmt::Debug for RunDomain {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunDomain")
+            .field("run_id", &self.run_id)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RunDomain {
+    /// Joins (or creates) the run's domain with a node of this process.
+    pub fn hold(run_id: &str) -> Result<Self, TransportError> {
+        validate_run_id(run_id)?;
+        let config = run_config(run_id)?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| TransportError::shm("create node", e))?;
+        Ok(Self {
+            node: Some(node),
+            run_id: run_id.to_owned(),
+        })
+    }
+
+    /// Lets go of the domain and removes what is left of it (call it once every process of
+    /// the run has exited).
+    pub fn release(mut self) -> Result<(), TransportError> {
+        drop(self.node.take());
+        remove_run_domain(&self.run_id)
+    }
+}
+
+/// What [`remove_dead_runs`] found and did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DeadRunCleanup {
+    /// Runs whose every process was dead, now removed.
+    pub removed: Vec<String>,
+    /// Runs with a live process, left alone.
+    pub alive: Vec<String>,
+    /// Runs that could not be cleaned, with why.
+    pub failed: Vec<(String, String)>,
+}
+
+/// The ids of psqd runs with iceoryx2 files on this host: from the node monitor files
+/// (`psqd_<run>_<node id>.node_monitor…`) and the node counters
+/// (`psqd_<run>_<hash>_node.….global_mgmt`).
+fn runs_on_host() -> Vec<String> {
+    let config = Config::default();
+    let mut ids = std::collections::BTreeSet::new();
+    let monitor = config.global.node.monitor_suffix.to_string();
+    let node_dir = config.global.node_dir().to_string();
+    for (dir, counter) in [(node_dir.as_str(), false), (SHM_DIR, true)] {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let name = e.file_name();
+            let Some(rest) = name.to_str().and_then(|n| n.strip_prefix("psqd_")) else {
+                continue;
+            };
+            let id = if counter {
+                rest.split_once("_node.")
+                    .and_then(|(head, _)| head.rsplit_once('_'))
+                    .filter(|(_, hash)| hash.bytes().all(|b| b.is_ascii_hexdigit()))
+                    .map(|(id, _)| id)
+            } else {
+                rest.split_once(monitor.as_str())
+                    .and_then(|(head, _)| head.rsplit_once('_'))
+                    .filter(|(_, node)| {
+                        !node.is_empty() && node.bytes().all(|b| b.is_ascii_digit())
+                    })
+                    .map(|(id, _)| id)
+            };
+            if let Some(id) = id.filter(|id| validate_run_id(id).is_ok()) {
+                ids.insert(id.to_owned());
+            }
+        }
+    }
+    ids.into_iter().collect()
+}
+
+/// Removes the iceoryx2 resources of every psqd run on this host whose processes are all dead
+/// (a coordinator killed with SIGKILL takes its children along but cannot clean up), using
+/// iceoryx2's own dead-node cleanup and then its node counter. A run with any live process —
+/// a running coordinator holds a node in its domain — is not touched.
+pub fn remove_dead_runs() -> DeadRunCleanup {
+    let mut out = DeadRunCleanup::default();
+    for id in runs_on_host() {
+        let cleaned = run_config(&id).and_then(|config| clean_domain(&config, &id));
+        match cleaned {
+            Ok(true) => out.removed.push(id),
+            Ok(false) => out.alive.push(id),
+            Err(e) => out.failed.push((id, e.to_string())),
+        }
+    }
+    out
 }

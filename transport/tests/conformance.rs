@@ -11,8 +11,9 @@ use psqd_core::EnvSpec;
 use psqd_core::wire::{Transition, WireDims};
 use psqd_transport::{
     LearnerPorts, TransitionSource, TransportConfig, TransportError, TransportKind, open_learner,
-    open_sink, open_weights_subscriber, testing,
+    open_sink, open_weights_subscriber,
 };
+use psqd_transport_testkit as testing;
 
 const HELPER: &str = env!("CARGO_BIN_EXE_psqd-transport-helper");
 const RECV_TIMEOUT: Duration = Duration::from_millis(200);
@@ -611,6 +612,69 @@ fn actor_with_other_dimensions_is_refused(kind: TransportKind) {
     assert_no_leftovers(&cfg);
 }
 
+/// Values beyond the learner's bounds — a finite but absurd reward (3e38), an action outside
+/// the action box — are refused by the learner whole, counted with the reason naming the bound,
+/// and nothing of them is ingested; a good batch after them arrives. The sinks know no bounds
+/// beyond finiteness (a forged or broken actor): the learner is where they hold.
+fn values_beyond_the_learners_limits_are_refused_and_counted(kind: TransportKind) {
+    use psqd_core::wire::ValueLimits;
+    let mut cfg = run_config(kind, "limits");
+    cfg.limits.values = ValueLimits {
+        max_abs_obs: 1e4,
+        max_abs_action: 2.0,
+        max_abs_reward: 1e4,
+    };
+    let mut ports = learner(&mut cfg);
+    let mut actor_cfg = cfg.clone();
+    actor_cfg.limits.values = ValueLimits::FINITE;
+    let good = testing::numbered(dims(), 1, 0, 0);
+    let mut huge_reward = testing::numbered(dims(), 1, 0, 1);
+    huge_reward.rewards[1] = 3e38;
+    let mut outside_the_box = testing::numbered(dims(), 1, 0, 1);
+    outside_the_box.action[0] = 5.0;
+    let cases = [
+        (vec![good, huge_reward], "limits.max_abs_reward"),
+        (vec![outside_the_box], "limits.max_abs_action"),
+        (vec![good], ""),
+    ];
+    let mut received = Vec::new();
+    for (i, (batch, key)) in cases.into_iter().enumerate() {
+        let opener = {
+            let cfg = actor_cfg.clone();
+            std::thread::spawn(move || open_sink(&cfg, 1))
+        };
+        assert!(collect(ports.source.as_mut(), 0, None, || opener.is_finished()).is_empty());
+        let mut sink = opener.join().unwrap().unwrap();
+        let sent = sink.send(&batch);
+        let closer = std::thread::spawn(move || sink.close());
+        let expected = if key.is_empty() { batch.len() } else { 0 };
+        received.extend(collect(ports.source.as_mut(), expected, None, || {
+            closer.is_finished()
+        }));
+        let closed = closer.join().unwrap();
+        let stats = ports.source.stats();
+        if key.is_empty() {
+            sent.unwrap();
+            closed.unwrap();
+            continue;
+        }
+        assert_eq!(stats.rejected_batches, i as u64 + 1, "{stats:?}");
+        let why = stats.last_rejection.unwrap_or_default();
+        assert!(why.contains(key), "{why}");
+        if kind == TransportKind::Grpc {
+            // The sender hears why, on the send or at the latest when it closes.
+            let err = sent
+                .err()
+                .or(closed.err())
+                .expect("the learner refused the batch");
+            assert!(err.to_string().contains(key), "{err}");
+        }
+    }
+    assert_eq!(received, vec![good], "only the good batch is ingested");
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
 macro_rules! conformance {
     ($($name:ident),* $(,)?) => {
         mod shm {
@@ -633,6 +697,7 @@ conformance!(
     malformed_batches_are_rejected_before_sending,
     changing_batch_lengths_and_refusals_lose_nothing,
     actor_with_other_dimensions_is_refused,
+    values_beyond_the_learners_limits_are_refused_and_counted,
 );
 
 // ---------------------------------------------------------------------------------------------

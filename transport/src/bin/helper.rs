@@ -21,7 +21,8 @@ use std::process::ExitCode;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use psqd_core::EnvSpec;
-use psqd_transport::{TransportConfig, TransportError, TransportKind, testing};
+use psqd_transport::{TransportConfig, TransportError, TransportKind};
+use psqd_transport_testkit as testing;
 
 fn main() -> ExitCode {
     match run() {
