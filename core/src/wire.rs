@@ -384,13 +384,29 @@ impl Transition {
     fn explain_out_of_bounds(&self, dims: WireDims, limits: ValueLimits) -> Result<(), WireError> {
         let fields: [(&'static str, &[f32], f32, &'static str); 4] = [
             ("obs", self.obs(), limits.max_abs_obs, "limits.max_abs_obs"),
-            ("next_obs", self.next_obs(), limits.max_abs_obs, "limits.max_abs_obs"),
-            ("action", self.action(), limits.max_abs_action, "limits.max_abs_action"),
-            ("rewards", self.rewards(), limits.max_abs_reward, "limits.max_abs_reward"),
+            (
+                "next_obs",
+                self.next_obs(),
+                limits.max_abs_obs,
+                "limits.max_abs_obs",
+            ),
+            (
+                "action",
+                self.action(),
+                limits.max_abs_action,
+                "limits.max_abs_action",
+            ),
+            (
+                "rewards",
+                self.rewards(),
+                limits.max_abs_reward,
+                "limits.max_abs_reward",
+            ),
         ];
         debug_assert!(self.dims() == Ok(dims));
         for (field, values, limit, key) in fields {
-            if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| v.abs() > limit) {
+            if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| v.abs() > limit)
+            {
                 return Err(WireError::OutOfBounds {
                     field,
                     index,
@@ -501,7 +517,10 @@ impl RecordCheck {
                 i if i < 2 * MAX_OBS_DIM + MAX_ACTION_DIM => {
                     (i - 2 * MAX_OBS_DIM < a, limits.max_abs_action)
                 }
-                i => (i - 2 * MAX_OBS_DIM - MAX_ACTION_DIM < n, limits.max_abs_reward),
+                i => (
+                    i - 2 * MAX_OBS_DIM - MAX_ACTION_DIM < n,
+                    limits.max_abs_reward,
+                ),
             };
             // A used slot may hold any value within its bound; an unused one must be zero.
             *word = if used { 0 } else { u32::MAX };
@@ -594,7 +613,9 @@ pub fn validate_all(
     if RecordCheck::with_limits(dims, limits).accepts_all(batch) {
         return Ok(());
     }
-    batch.iter().try_for_each(|t| t.validate_within(dims, limits))
+    batch
+        .iter()
+        .try_for_each(|t| t.validate_within(dims, limits))
 }
 
 /// The record's bytes as native-order words.
@@ -906,13 +927,21 @@ mod tests {
         t.action[1] = -1.6;
         assert!(matches!(
             t.validate_within(dims(), limits),
-            Err(WireError::OutOfBounds { field: "action", index: 1, .. })
+            Err(WireError::OutOfBounds {
+                field: "action",
+                index: 1,
+                ..
+            })
         ));
         let mut t = sample(0);
         t.next_obs[0] = -10.5;
         assert!(matches!(
             validate_all(dims(), limits, &[sample(1), t]),
-            Err(WireError::OutOfBounds { field: "next_obs", index: 0, .. })
+            Err(WireError::OutOfBounds {
+                field: "next_obs",
+                index: 0,
+                ..
+            })
         ));
         // Finiteness is still checked first, and names the value as before.
         let mut t = sample(0);
@@ -928,7 +957,10 @@ mod tests {
             };
             assert!(matches!(
                 l.validate(),
-                Err(WireError::BadLimit { key: "limits.max_abs_reward", .. })
+                Err(WireError::BadLimit {
+                    key: "limits.max_abs_reward",
+                    ..
+                })
             ));
         }
         limits.validate().unwrap();
