@@ -77,6 +77,9 @@ struct SamplerView {
 /// Progress shared between the environment loop and the heartbeat thread.
 #[derive(Debug, Default)]
 struct Shared {
+    /// Passes of the acting loop (stepping or paused): the heartbeat carries it, so a loop that
+    /// hangs shows as stuck even while the heartbeat thread runs.
+    progress: AtomicU64,
     env_steps: AtomicU64,
     episodes: AtomicU64,
     weights_version: AtomicU64,
@@ -250,6 +253,7 @@ fn heartbeat_loop(
             run_id: run_id.to_owned(),
             token: token.to_owned(),
             actor_id,
+            progress: shared.progress.load(Ordering::Relaxed),
             env_steps: shared.env_steps.load(Ordering::Relaxed),
             episodes: shared.episodes.load(Ordering::Relaxed),
             weights_version: shared.weights_version.load(Ordering::Relaxed),
@@ -325,6 +329,7 @@ impl ActorLoop<'_> {
         let mut episode_started = false;
         let mut env_steps = 0u64;
         loop {
+            shared.progress.fetch_add(1, Ordering::Relaxed);
             let control = *shared.control.lock().expect("control lock");
             if control.stop {
                 break;

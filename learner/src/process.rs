@@ -47,6 +47,16 @@ struct ConfigView {
     supervision: SupervisionView,
     #[serde(default)]
     learner_listen: Option<String>,
+    /// Bounds on the values of accepted transitions (absent: finiteness only).
+    #[serde(default)]
+    limits: Option<LimitsView>,
+}
+
+#[derive(Debug, Deserialize)]
+struct LimitsView {
+    max_abs_obs: f32,
+    max_abs_action: f32,
+    max_abs_reward: f32,
 }
 
 #[derive(Debug, Deserialize)]
@@ -134,6 +144,14 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         _ => bail!("the coordinator named no transport"),
     };
     let mut tcfg = TransportConfig::new(&run_id, &spec, kind)?;
+    if let Some(l) = &view.limits {
+        tcfg.limits.values = psqd_core::wire::ValueLimits {
+            max_abs_obs: l.max_abs_obs,
+            max_abs_action: l.max_abs_action,
+            max_abs_reward: l.max_abs_reward,
+        };
+        tcfg.limits.values.validate()?;
+    }
     if kind == TransportKind::Grpc {
         let listen = match (args.listen, &view.learner_listen) {
             (Some(a), _) => a,
@@ -167,8 +185,15 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     )?;
     let mut version = reg.min_weights_version;
     let mut phase = PhaseState::default();
-    if let Some(dir) = &reg.resume_checkpoint {
-        let ck = checkpoint::read(std::path::Path::new(dir))?;
+    // No other learner of this run is alive: what a predecessor left mid-write goes first.
+    let recovered = checkpoint::recover(&args.checkpoint_dir)?;
+    for path in &recovered.removed {
+        tracing::warn!(path = %path.display(), "removed an unfinished checkpoint write");
+    }
+    if let Some(hint) = &reg.resume_checkpoint {
+        let control_phase = reg.control.as_ref().map(phase_name).unwrap_or_default();
+        let ck = open_resume_checkpoint(&args.checkpoint_dir, hint, &control_phase)?;
+        let dir = ck.dir.display().to_string();
         match &ck.learner_state {
             // The complete training state: targets, optimisers, counters, RNG streams, the
             // active set and the installed constraints continue exactly.
@@ -313,6 +338,60 @@ fn enter_phase(
     Ok(())
 }
 
+/// The checkpoint a (re)started learner continues from: the newest under `root` that verifies
+/// and fits the phase the coordinator is in (a phase's end, or a mid-phase checkpoint of that
+/// very phase). Corrupt ones are set aside, and said so; finding none is an error, never a
+/// silent start from fresh nets.
+fn open_resume_checkpoint(
+    root: &std::path::Path,
+    hint: &str,
+    control_phase: &str,
+) -> Result<checkpoint::Checkpoint> {
+    let sel = checkpoint::newest_valid(root, |e| {
+        let ck = checkpoint::read(&e.dir)?;
+        let fits = ck.state.phase_complete
+            || control_phase.is_empty()
+            || ck.state.phase == control_phase
+            || e.dir == std::path::Path::new(hint);
+        if fits {
+            Ok(ck)
+        } else {
+            Err(checkpoint::CheckpointError::Unsuitable {
+                path: e.dir.clone(),
+                message: format!(
+                    "it is mid-phase {} but the run is in {control_phase}",
+                    ck.state.phase
+                ),
+            })
+        }
+    })?;
+    for (dir, why) in &sel.skipped {
+        if matches!(why, checkpoint::CheckpointError::Unsuitable { .. }) {
+            tracing::warn!(checkpoint = %dir.display(), %why, "skipping a checkpoint of another phase");
+            continue;
+        }
+        tracing::error!(checkpoint = %dir.display(), %why, "checkpoint is corrupt; falling back to an older one");
+        match checkpoint::quarantine(dir) {
+            Ok(to) => tracing::warn!(kept_as = %to.display(), "set the corrupt checkpoint aside"),
+            Err(e) => tracing::warn!(error = %e, "could not set the corrupt checkpoint aside"),
+        }
+    }
+    match sel.chosen {
+        Some((dir, ck)) => {
+            if !sel.skipped.is_empty() {
+                tracing::warn!(checkpoint = %dir.display(), asked = hint, "resuming from an older checkpoint than asked");
+            }
+            Ok(ck)
+        }
+        None => bail!(
+            "the coordinator asked to resume from {hint}, but no checkpoint under {} verifies \
+             ({} tried); refusing to start from fresh nets",
+            root.display(),
+            sel.skipped.len()
+        ),
+    }
+}
+
 struct TrainLoop<'a> {
     learner: &'a mut Learner,
     replay: &'a mut ReplayBuffer,
@@ -338,6 +417,7 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
     let mut written: Option<String> = None;
     let mut rate = RateMeter::default();
     let (mut obs, mut next_obs) = (Vec::new(), Vec::new());
+    let mut passes: u64 = 0;
     loop {
         let control = s.shared.control.lock().expect("control").clone();
         let name = phase_name(&control);
@@ -467,7 +547,14 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         }
         // The report the heartbeat sends next.
         let active = s.learner.active();
+        passes += 1;
+        let stats = s.ports.source.stats();
         let mut report = s.shared.report.lock().expect("report");
+        // The loop's own counter: it stops moving when the loop hangs, whatever the heartbeat
+        // thread does.
+        report.progress = passes;
+        report.rejected_batches = stats.rejected_batches;
+        report.last_rejection = stats.last_rejection;
         report.replay_size = s.replay.len() as u64;
         report.weights_version = *s.version;
         report.updates_per_sec = rate.per_sec();
@@ -499,6 +586,10 @@ fn write_checkpoint(
     tag: &str,
     complete: bool,
 ) -> Result<pb::CheckpointInfo> {
+    // A diverged update never reaches a checkpoint: a restart resumes from the last sound one.
+    if let Some(why) = s.learner.unsound() {
+        bail!("refusing to write checkpoint {tag:?}: {why}");
+    }
     *s.version += 1;
     let weights = s.learner.snapshot(*s.version);
     let state = CheckpointState {

@@ -445,6 +445,30 @@ impl Learner {
         Ok(())
     }
 
+    /// Why the learner's state must not be saved, if it must not: a subtask stopped by a
+    /// non-finite update, or a non-finite parameter in any net. `None` when every part is sound.
+    pub fn unsound(&self) -> Option<String> {
+        for t in &self.trainers {
+            if let Some(e) = t.failure() {
+                return Some(format!("subtask {:?} stopped: {e}", t.name));
+            }
+            let nets = [
+                ("q", Some(t.q())),
+                ("target", Some(t.target())),
+                ("sampler", t.sampler()),
+            ];
+            for (what, net) in nets {
+                if let Some((i, v)) = net.and_then(Mlp::first_non_finite) {
+                    return Some(format!(
+                        "subtask {:?}: {what} net parameter {i} is {v}",
+                        t.name
+                    ));
+                }
+            }
+        }
+        None
+    }
+
     /// `steps` gradient steps for every active subtask, in parallel (one thread each), all
     /// reading `buffer`. Returns one result per active subtask; a failed subtask stays failed.
     pub fn train(
@@ -1035,6 +1059,13 @@ mod tests {
                 .all(|t| t.failure().is_some() && t.q().first_non_finite().is_none())
         );
         assert!(l.train(&buf, 1)[0].is_err());
+        // Such a learner refuses to be checkpointed (see `process::write_checkpoint`).
+        let why = l.unsound().expect("a stopped subtask is unsound");
+        assert!(
+            why.contains("stopped") && why.contains("non-finite q loss"),
+            "{why}"
+        );
+        assert_eq!(Learner::new(small_cfg(2), spec(2)).unwrap().unsound(), None);
         // The snapshot of a stopped learner still decodes (every parameter finite).
         WeightsSnapshot::decode(&l.snapshot(1).encode()).unwrap();
     }
