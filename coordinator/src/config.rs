@@ -115,10 +115,13 @@ pub struct SupervisionConfig {
     pub max_restarts: u32,
     /// First restart delay; doubles with each restart of the same child.
     pub backoff_ms: u64,
-    /// A child silent for this long is considered dead and restarted.
+    /// A child silent, or whose loop counter has not moved, for this long is killed and
+    /// restarted (an actor only while the learner is healthy: it waits on the learner).
     pub heartbeat_timeout_ms: u64,
     /// Seconds between the learner's periodic mid-phase checkpoints (0 = only at phase ends).
     pub checkpoint_every_s: u64,
+    /// A child that ran this long before dying had recovered: its restart budget starts over.
+    pub stable_after_s: u64,
 }
 
 impl Default for SupervisionConfig {
@@ -128,6 +131,43 @@ impl Default for SupervisionConfig {
             backoff_ms: 250,
             heartbeat_timeout_ms: 10_000,
             checkpoint_every_s: 30,
+            stable_after_s: 60,
+        }
+    }
+}
+
+/// Bounds on the values the learner accepts, beyond finiteness: a record outside them is
+/// refused whole (a finite reward of 3e38 overflows the loss as surely as a NaN), counted in the
+/// status with the reason.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    /// Largest |value| of an observation component.
+    pub max_abs_obs: f32,
+    /// Half-width of the action box the recorded actions must lie in: the environments' box is
+    /// [−1, 1]^d, and the grid sampler's jitter may reach a little beyond it.
+    pub max_abs_action: f32,
+    /// Largest |reward| of any subtask.
+    pub max_abs_reward: f32,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        Self {
+            max_abs_obs: 1e4,
+            max_abs_action: 2.0,
+            max_abs_reward: 1e4,
+        }
+    }
+}
+
+impl LimitsConfig {
+    /// The same bounds as the wire check takes them.
+    pub fn values(&self) -> psqd_core::wire::ValueLimits {
+        psqd_core::wire::ValueLimits {
+            max_abs_obs: self.max_abs_obs,
+            max_abs_action: self.max_abs_action,
+            max_abs_reward: self.max_abs_reward,
         }
     }
 }
@@ -154,6 +194,7 @@ pub struct RunConfigFile {
     pub eval: EvalConfig,
     pub actor: ActorConfig,
     pub supervision: SupervisionConfig,
+    pub limits: LimitsConfig,
     /// Learner hyper-parameters; its `eps` comes from `subtasks[].epsilon`.
     pub learner: LearnerConfig,
 }
@@ -190,6 +231,7 @@ impl Default for RunConfigFile {
             eval: EvalConfig::default(),
             actor: ActorConfig::default(),
             supervision: SupervisionConfig::default(),
+            limits: LimitsConfig::default(),
             learner,
         }
     }
@@ -350,6 +392,12 @@ impl RunConfig {
                 format!("{} is not in 10..=10000", file.actor.heartbeat_ms),
             ));
         }
+        file.limits.values().validate().map_err(|e| match e {
+            psqd_core::wire::WireError::BadLimit { key, value } => {
+                invalid(key, format!("{value} must be positive and finite"))
+            }
+            other => invalid("limits", other.to_string()),
+        })?;
         if file.supervision.heartbeat_timeout_ms < 4 * file.actor.heartbeat_ms {
             return Err(invalid(
                 "supervision.heartbeat_timeout_ms",
@@ -473,8 +521,10 @@ mod tests {
     /// Every bad config names the offending key.
     #[test]
     fn errors_name_the_key() {
-        let cases: [(&str, &str); 10] = [
+        let cases: [(&str, &str); 12] = [
             ("actorz = 3", "actorz"),
+            ("[limits]\nmax_abs_reward = 0.0", "limits.max_abs_reward"),
+            ("[limits]\nmax_abs_action = nan", "limits.max_abs_action"),
             ("[budgets]\npretrain_steps = 5", "pretrain_steps"),
             ("[learner]\nq_lrr = 1.0", "q_lrr"),
             ("env = \"cartpole\"", "env"),

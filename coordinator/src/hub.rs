@@ -23,6 +23,10 @@ pub struct ActorEntry {
     pub last_seen: Instant,
     /// Env steps of this actor process before its latest restart (its counter starts at 0 again).
     pub steps_before_restart: u64,
+    /// The acting loop's pass counter as last reported, and when it last moved (`None` until
+    /// it first did: the process is still starting): what stall detection judges.
+    pub progress: u64,
+    pub progress_at: Option<Instant>,
 }
 
 /// The learner as the coordinator knows it.
@@ -32,6 +36,22 @@ pub struct LearnerEntry {
     pub listen_addr: String,
     pub last_seen: Instant,
     pub report: pb::LearnerReport,
+    /// When the training loop's pass counter (`report.progress`) last moved (`None` until it
+    /// first did: the process is still starting).
+    pub progress_at: Option<Instant>,
+}
+
+impl LearnerEntry {
+    /// A learner process that just registered.
+    pub fn registered(pid: u32, now: Instant) -> Self {
+        Self {
+            pid,
+            listen_addr: String::new(),
+            last_seen: now,
+            report: pb::LearnerReport::default(),
+            progress_at: None,
+        }
+    }
 }
 
 /// Everything that changes during a run.
@@ -55,6 +75,10 @@ pub struct HubState {
     pub checkpoint_tag: Option<String>,
     /// Highest weights version seen, so a restarted learner continues above it.
     pub max_weights_version: u64,
+    /// Batches refused by earlier learner processes of this run (each counts from 0), and the
+    /// reason of the latest refusal.
+    pub rejected_before: u64,
+    pub last_rejection: Option<String>,
     env_rate: Rate,
 }
 
@@ -157,6 +181,8 @@ impl Hub {
                 stop_requested: false,
                 checkpoint_tag: None,
                 max_weights_version: 0,
+                rejected_before: 0,
+                last_rejection: None,
                 env_rate: Rate::default(),
             }),
         }
@@ -248,6 +274,8 @@ impl Hub {
                 a.pid = pid;
                 a.host = host;
                 a.last_seen = now;
+                a.progress = 0;
+                a.progress_at = None;
             }
             None => {
                 s.actors.insert(
@@ -261,6 +289,8 @@ impl Hub {
                         restarts: 0,
                         last_seen: now,
                         steps_before_restart: 0,
+                        progress: 0,
+                        progress_at: None,
                     },
                 );
             }
@@ -279,6 +309,10 @@ impl Hub {
         a.episodes = r.episodes;
         a.weights_version = r.weights_version;
         a.last_seen = Instant::now();
+        if r.progress != a.progress {
+            a.progress = r.progress;
+            a.progress_at = Some(a.last_seen);
+        }
         let total: u64 = s
             .actors
             .values()
@@ -296,21 +330,54 @@ impl Hub {
             s.last_checkpoint = Some(ck.clone());
         }
         let now = Instant::now();
+        let l = s
+            .learner
+            .get_or_insert_with(|| LearnerEntry::registered(0, now));
+        if r.progress != l.report.progress {
+            l.progress_at = Some(now);
+        }
+        l.report = r;
+        l.last_seen = now;
+        self.learner_control(&s)
+    }
+
+    /// A learner process registered: a new process (another pid) starts its counters over,
+    /// so what the previous one reported is set aside.
+    pub fn learner_registered(&self, s: &mut HubState, pid: u32, listen_addr: &str) {
+        let now = Instant::now();
         match &mut s.learner {
-            Some(l) => {
-                l.report = r;
-                l.last_seen = now;
-            }
-            None => {
-                s.learner = Some(LearnerEntry {
-                    pid: 0,
-                    listen_addr: String::new(),
-                    last_seen: now,
-                    report: r,
-                })
+            Some(entry) if entry.pid == pid => entry.last_seen = now,
+            slot => {
+                if let Some(old) = slot.replace(LearnerEntry::registered(pid, now)) {
+                    s.rejected_before += old.report.rejected_batches;
+                    if old.report.last_rejection.is_some() {
+                        s.last_rejection = old.report.last_rejection;
+                    }
+                }
             }
         }
-        self.learner_control(&s)
+        if let Some(entry) = &mut s.learner
+            && !listen_addr.is_empty()
+        {
+            entry.listen_addr = listen_addr.to_owned();
+        }
+    }
+
+    /// When the learner process `pid` last showed progress (`None`: it has not yet, or it is
+    /// not the registered one).
+    pub fn learner_progress_at(&self, s: &HubState, pid: u32) -> Option<Instant> {
+        s.learner
+            .as_ref()
+            .filter(|l| l.pid == pid)
+            .and_then(|l| l.progress_at)
+    }
+
+    /// When actor `id`'s process `pid` last showed progress (`None`: not yet).
+    pub fn actor_progress_at(&self, s: &HubState, id: u32, pid: u32) -> Option<Instant> {
+        s.actors
+            .get(&id)
+            .filter(|a| a.pid == pid)
+            .and_then(|a| a.progress_at)
     }
 
     /// The status API's answer.
@@ -374,6 +441,10 @@ impl Hub {
             last_checkpoint: s.last_checkpoint.clone(),
             run_dir: self.run_dir.display().to_string(),
             phase_eta_seconds: self.phase_eta(&s),
+            rejected_batches: s.rejected_before + report.map_or(0, |r| r.rejected_batches),
+            last_rejection: report
+                .and_then(|r| r.last_rejection.clone())
+                .or_else(|| s.last_rejection.clone()),
         }
     }
 
@@ -479,6 +550,52 @@ mod tests {
             h.actor_heartbeat(&r).unwrap_err(),
             HubError::UnknownActor(5)
         );
+    }
+
+    /// A heartbeat thread that still runs proves nothing: only the loop's counter moving does.
+    #[test]
+    fn only_a_moving_loop_counter_counts_as_progress() {
+        let h = hub();
+        let id = h.register_actor(None, 7, String::new()).unwrap();
+        assert_eq!(h.actor_progress_at(&h.lock(), id, 7), None, "starting");
+        let beat = |progress| {
+            h.actor_heartbeat(&pb::ActorReport {
+                actor_id: id,
+                progress,
+                ..Default::default()
+            })
+            .unwrap()
+        };
+        beat(5);
+        let first = h.actor_progress_at(&h.lock(), id, 7).unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+        beat(5);
+        assert_eq!(h.actor_progress_at(&h.lock(), id, 7), Some(first));
+        beat(6);
+        assert!(h.actor_progress_at(&h.lock(), id, 7).unwrap() > first);
+        assert_eq!(
+            h.actor_progress_at(&h.lock(), id, 8),
+            None,
+            "another process"
+        );
+
+        h.learner_registered(&mut h.lock(), 42, "");
+        assert_eq!(h.learner_progress_at(&h.lock(), 42), None);
+        let report = |progress, rejected_batches| pb::LearnerReport {
+            progress,
+            rejected_batches,
+            last_rejection: (rejected_batches > 0).then(|| "rewards[1] = 3e38".to_owned()),
+            ..Default::default()
+        };
+        h.learner_heartbeat(report(1, 2));
+        assert!(h.learner_progress_at(&h.lock(), 42).is_some());
+        // A restarted learner counts its refusals from 0; the run's total goes on.
+        h.learner_registered(&mut h.lock(), 43, "");
+        assert_eq!(h.learner_progress_at(&h.lock(), 43), None);
+        h.learner_heartbeat(report(1, 1));
+        let st = h.status();
+        assert_eq!(st.rejected_batches, 3);
+        assert_eq!(st.last_rejection.as_deref(), Some("rewards[1] = 3e38"));
     }
 
     #[test]

@@ -4,9 +4,12 @@
 
 pub mod config;
 pub mod eval;
+pub mod health;
 pub mod hub;
+pub mod metrics;
 pub mod phase;
 pub mod report;
+pub mod resume;
 pub mod service;
 pub mod status;
 pub mod supervisor;

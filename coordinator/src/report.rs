@@ -69,6 +69,8 @@ pub fn status_json(s: &pb::RunStatus) -> Value {
         "last_checkpoint": s.last_checkpoint.as_ref().map(|c| json!({
             "phase": c.phase_name, "path": c.path, "unix_ms": c.unix_ms, "weights_version": c.weights_version,
         })),
+        "rejected_batches": s.rejected_batches,
+        "last_rejection": s.last_rejection,
     })
 }
 
@@ -118,14 +120,14 @@ pub fn write_results(
             "adapt_gradient_steps": cfg.file.budgets.adapt_gradient_steps,
         },
     });
-    std::fs::write(
-        dir.join("summary.json"),
-        serde_json::to_vec_pretty(&summary)?,
+    psqd_core::durable::write_atomic(
+        &dir.join("summary.json"),
+        &serde_json::to_vec_pretty(&summary)?,
     )
     .with_context(|| format!("writing {}/summary.json", dir.display()))?;
-    std::fs::write(
-        dir.join("report.md"),
-        markdown(cfg, run_id, wall_seconds, evals, completed),
+    psqd_core::durable::write_atomic(
+        &dir.join("report.md"),
+        markdown(cfg, run_id, wall_seconds, evals, completed).as_bytes(),
     )
     .with_context(|| format!("writing {}/report.md", dir.display()))?;
     Ok(())

@@ -161,22 +161,8 @@ impl Coordinator for CoordinatorService {
         let r = request.into_inner();
         self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
         let mut s = self.hub.lock();
-        let now = std::time::Instant::now();
-        let entry = s.learner.get_or_insert_with(|| crate::hub::LearnerEntry {
-            pid: r.pid,
-            listen_addr: String::new(),
-            last_seen: now,
-            report: pb::LearnerReport::default(),
-        });
-        if entry.pid != r.pid {
-            // A restarted learner: its predecessor's report no longer describes the run.
-            entry.report = pb::LearnerReport::default();
-        }
-        entry.pid = r.pid;
-        entry.last_seen = now;
-        if !r.listen_addr.is_empty() {
-            entry.listen_addr = r.listen_addr.clone();
-        }
+        // A restarted learner: its predecessor's report no longer describes the run.
+        self.hub.learner_registered(&mut s, r.pid, &r.listen_addr);
         tracing::info!(pid = r.pid, listen = r.listen_addr, "learner registered");
         let control = self.hub.learner_control(&s);
         Ok(Response::new(pb::RegisterLearnerResponse {
@@ -185,7 +171,8 @@ impl Coordinator for CoordinatorService {
             transport: self.transport() as i32,
             shm_prefix: psqd_transport::shm::run_prefix(&self.hub.run_id),
             config_toml: self.hub.config_toml.clone(),
-            // The newest checkpoint on disk: a phase end, or a periodic one mid-phase.
+            // The newest checkpoint on disk (a phase end, or a periodic one mid-phase) once the
+            // run has one; the learner verifies it and falls back past a corrupt one.
             resume_checkpoint: psqd_learner::checkpoint::latest(
                 &self.hub.run_dir.join("checkpoints"),
             )

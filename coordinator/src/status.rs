@@ -94,6 +94,14 @@ pub fn to_table(s: &pb::RunStatus) -> String {
             a.restarts
         );
     }
+    if s.rejected_batches > 0 {
+        let _ = writeln!(
+            out,
+            "\nrejected batches: {} (latest: {})",
+            s.rejected_batches,
+            s.last_rejection.as_deref().unwrap_or("-")
+        );
+    }
     if let Some(c) = &s.last_checkpoint {
         let _ = writeln!(
             out,

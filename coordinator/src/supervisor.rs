@@ -1,6 +1,8 @@
 //! The coordinator's children: the learner and the actors as real processes. A child that
-//! dies is started again after a backoff that doubles per restart (the learner resumes from
-//! the run's latest checkpoint); one that keeps dying fails the run. Every child gets
+//! dies — or that the coordinator kills because it stopped making progress
+//! ([`Supervisor::kill`]) — is started again after a backoff that doubles per restart (the
+//! learner resumes from the run's latest checkpoint); one that keeps dying fails the run, and
+//! one that ran for `stable_after` before dying gets its restart budget back. Every child gets
 //! `PR_SET_PDEATHSIG`, so none outlives the coordinator even when it is killed with SIGKILL.
 
 use anyhow::{Context, Result, bail};
@@ -29,9 +31,16 @@ impl std::fmt::Display for Role {
 struct Slot {
     role: Role,
     child: Option<Child>,
+    /// Restarts in all (shown in the status).
     restarts: u32,
+    /// Restarts since the child last ran for `stable_after` (limited by `max_restarts`).
+    recent_restarts: u32,
+    /// When the current (or last) process started.
+    started_at: Instant,
     /// When a dead child may be started again.
     restart_at: Option<Instant>,
+    /// Why the supervisor killed the running process, for the report of its death.
+    killed_for: Option<String>,
 }
 
 /// What happened to the children since the last poll.
@@ -51,6 +60,8 @@ pub struct SpawnSpec {
     pub run_dir: PathBuf,
     pub max_restarts: u32,
     pub backoff: Duration,
+    /// A child that ran this long before dying had recovered: its restart budget starts over.
+    pub stable_after: Duration,
 }
 
 /// The set of children of one run.
@@ -132,14 +143,18 @@ impl Supervisor {
         // Own process group: a Ctrl-C at the terminal reaches the coordinator, which drains the
         // children in order, instead of killing them all mid-write.
         cmd.process_group(0);
-        // SAFETY: prctl is async-signal-safe and touches no memory of the parent.
+        // Captured before the fork: the child compares its parent with this, not with 1, so the
+        // check holds when the coordinator is PID 1 (a container) and under a subreaper.
+        let parent = std::process::id() as libc::pid_t;
+        // SAFETY: prctl and getppid are async-signal-safe; the closure touches only a copied
+        // integer, no memory of the parent.
         unsafe {
-            cmd.pre_exec(|| {
+            cmd.pre_exec(move || {
                 if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
                     return Err(std::io::Error::last_os_error());
                 }
-                // The parent may have died between fork and prctl.
-                if libc::getppid() == 1 {
+                // The parent may have died between fork and prctl (the child was reparented).
+                if libc::getppid() != parent {
                     return Err(std::io::Error::other("coordinator already gone"));
                 }
                 Ok(())
@@ -157,16 +172,22 @@ impl Supervisor {
             .spawn()
             .with_context(|| format!("starting the {role}"))?;
         let pid = child.id();
+        let now = Instant::now();
         match self.slots.iter_mut().find(|s| s.role == role) {
             Some(slot) => {
                 slot.child = Some(child);
                 slot.restart_at = None;
+                slot.started_at = now;
+                slot.killed_for = None;
             }
             None => self.slots.push(Slot {
                 role,
                 child: Some(child),
                 restarts: 0,
+                recent_restarts: 0,
+                started_at: now,
                 restart_at: None,
+                killed_for: None,
             }),
         }
         tracing::info!(%role, pid, "started");
@@ -174,7 +195,8 @@ impl Supervisor {
     }
 
     /// Notices dead children and restarts them when their backoff has passed. A child that
-    /// died more than `max_restarts` times fails the run.
+    /// died more than `max_restarts` times without running for `stable_after` in between
+    /// fails the run.
     pub fn poll(&mut self, stopping: bool) -> Result<Vec<ChildEvent>> {
         let mut events = Vec::new();
         let mut to_start = Vec::new();
@@ -185,23 +207,34 @@ impl Supervisor {
                     if stopping {
                         continue;
                     }
+                    let status = match slot.killed_for.take() {
+                        Some(why) => format!("{status}, killed: {why}"),
+                        None => status.to_string(),
+                    };
+                    let ran = slot.started_at.elapsed();
+                    if ran >= self.spec.stable_after && slot.recent_restarts > 0 {
+                        tracing::info!(role = %slot.role, ran_s = ran.as_secs_f64(), "the child had recovered; its restart budget starts over");
+                        slot.recent_restarts = 0;
+                    }
                     events.push(ChildEvent::Died {
                         role: slot.role,
-                        status: status.to_string(),
+                        status: status.clone(),
                     });
-                    if slot.restarts >= self.spec.max_restarts {
+                    if slot.recent_restarts >= self.spec.max_restarts {
                         bail!(
-                            "the {} died {} times (last: {status}); giving up",
+                            "the {} died {} times in a row (last: {status}); giving up",
                             slot.role,
-                            slot.restarts + 1
+                            slot.recent_restarts + 1
                         );
                     }
-                    let delay = self.spec.backoff * 2u32.saturating_pow(slot.restarts.min(8));
+                    let delay =
+                        self.spec.backoff * 2u32.saturating_pow(slot.recent_restarts.min(8));
                     slot.restart_at = Some(Instant::now() + delay);
                     tracing::warn!(role = %slot.role, %status, ?delay, "child died; restarting");
                 }
             } else if !stopping && slot.restart_at.is_some_and(|t| Instant::now() >= t) {
                 slot.restarts += 1;
+                slot.recent_restarts += 1;
                 to_start.push((slot.role, slot.restarts));
             }
         }
@@ -214,6 +247,29 @@ impl Supervisor {
             });
         }
         Ok(events)
+    }
+
+    /// Kills the running child for `role` with SIGKILL (it stopped making progress; a stopped
+    /// process dies of it too); the next [`poll`](Self::poll) reports it dead, with `why`, and
+    /// restarts it like any other death.
+    pub fn kill(&mut self, role: Role, why: String) {
+        if let Some(slot) = self.slots.iter_mut().find(|s| s.role == role)
+            && let Some(child) = &mut slot.child
+            && slot.killed_for.is_none()
+        {
+            tracing::warn!(%role, pid = child.id(), why, "killing a child that makes no progress");
+            let _ = child.kill();
+            slot.killed_for = Some(why);
+        }
+    }
+
+    /// The running children not already being killed: role, pid, and when each started.
+    pub fn running(&self) -> Vec<(Role, u32, Instant)> {
+        self.slots
+            .iter()
+            .filter(|s| s.killed_for.is_none())
+            .filter_map(|s| Some((s.role, s.child.as_ref()?.id(), s.started_at)))
+            .collect()
     }
 
     /// Pid of the running child for `role`.
@@ -295,5 +351,102 @@ impl Drop for Supervisor {
                 let _ = child.wait();
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bin dir whose `actor` and `learner` are shell scripts with the given bodies.
+    fn fake_bins(tag: &str, actor: &str, learner: &str) -> PathBuf {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("psqd-sup-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        for (name, body) in [("actor", actor), ("learner", learner)] {
+            let path = dir.join(name);
+            std::fs::write(&path, format!("#!/bin/sh\n{body}\n")).unwrap();
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
+        }
+        dir
+    }
+
+    fn supervisor(bins: &Path, stable_after: Duration) -> Supervisor {
+        Supervisor::new(SpawnSpec {
+            bin_dir: bins.to_owned(),
+            coordinator: "127.0.0.1:1".into(),
+            run_id: "r-test".into(),
+            token: "t".into(),
+            run_dir: bins.join("run"),
+            max_restarts: 2,
+            backoff: Duration::from_millis(1),
+            stable_after,
+        })
+        .unwrap()
+    }
+
+    /// Polls for `d`, returning the events or the error that ended the polling.
+    fn poll_for(sup: &mut Supervisor, d: Duration) -> (Vec<ChildEvent>, Option<String>) {
+        let end = Instant::now() + d;
+        let mut events = Vec::new();
+        while Instant::now() < end {
+            match sup.poll(false) {
+                Ok(e) => events.extend(e),
+                Err(e) => return (events, Some(e.to_string())),
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        (events, None)
+    }
+
+    #[test]
+    fn a_child_that_keeps_dying_fails_the_run_but_one_that_ran_stably_gets_its_budget_back() {
+        let bins = fake_bins("budget", "sleep 0.25", "exit 3");
+        let mut sup = supervisor(&bins, Duration::from_millis(150));
+        sup.start(Role::Learner).unwrap();
+        let (_, err) = poll_for(&mut sup, Duration::from_secs(5));
+        let err = err.expect("a learner that dies at once fails the run");
+        assert!(err.contains("the learner died 3 times in a row"), "{err}");
+        drop(sup);
+        // Each actor process runs longer than `stable_after`: far more restarts than the
+        // budget of 2, and the run goes on.
+        let mut sup = supervisor(&bins, Duration::from_millis(150));
+        sup.start(Role::Actor(0)).unwrap();
+        let (_, err) = poll_for(&mut sup, Duration::from_millis(1500));
+        assert_eq!(err, None);
+        assert!(
+            sup.restarts(Role::Actor(0)) > 2,
+            "{}",
+            sup.restarts(Role::Actor(0))
+        );
+        std::fs::remove_dir_all(&bins).unwrap();
+    }
+
+    #[test]
+    fn a_killed_child_is_reported_with_why_and_restarted() {
+        let bins = fake_bins("kill", "sleep 30", "sleep 30");
+        let mut sup = supervisor(&bins, Duration::from_secs(60));
+        let pid = sup.start(Role::Actor(1)).unwrap();
+        assert_eq!(sup.running().len(), 1);
+        sup.kill(Role::Actor(1), "no progress for 3.0 s".into());
+        assert!(
+            sup.running().is_empty(),
+            "a child being killed is not judged again"
+        );
+        let (events, err) = poll_for(&mut sup, Duration::from_millis(300));
+        assert_eq!(err, None);
+        assert!(
+            events.iter().any(|e| matches!(e, ChildEvent::Died { status, .. } if status.contains("killed: no progress for 3.0 s"))),
+            "{events:?}"
+        );
+        assert!(
+            events
+                .iter()
+                .any(|e| matches!(e, ChildEvent::Restarted { restarts: 1, .. }))
+        );
+        assert_ne!(sup.pid(Role::Actor(1)), Some(pid));
+        sup.shutdown(Duration::from_millis(10));
+        std::fs::remove_dir_all(&bins).unwrap();
     }
 }

@@ -3,6 +3,7 @@
 //! supervises, and writes the run directory:
 //!
 //! ```text
+//! RUN_DIR/lock             held (flock) by the one coordinator that owns the run
 //! RUN_DIR/config.toml      resolved configuration
 //! RUN_DIR/run_state.json   where the run is (for --resume), the evaluations so far
 //! RUN_DIR/checkpoints/     one directory per phase end (+ periodic/interrupted), LATEST
@@ -11,23 +12,34 @@
 //! RUN_DIR/report.md        the same for people
 //! RUN_DIR/logs/            the children's logs
 //! ```
+//!
+//! In order: decide everything that can be decided without writing (config, run directory,
+//! where a resumed run continues); bind the status port; claim and lock the run directory;
+//! clean up after crashed runs; write the run's files; start the children; run the phase loop;
+//! finish. A start refused at any step before the writes leaves the disk as it was. Every file
+//! the run writes whole (`run_state.json`, `config.toml`, `token`, `summary.json`) is replaced
+//! atomically and durably (`psqd_core::durable`).
 
 use crate::config::RunConfig;
 use crate::eval::{EvalResult, evaluate};
+use crate::health::Watch;
 use crate::hub::Hub;
+use crate::metrics::MetricsLog;
 use crate::phase::{Decision, Event, Phase, PhaseBudgets, RunState, next};
 use crate::report;
+use crate::resume::{self, Continue, Verified};
 use crate::service::CoordinatorService;
 use crate::supervisor::{ChildEvent, Role, SpawnSpec, Supervisor, default_bin_dir};
 use anyhow::{Context, Result, bail};
+use psqd_core::durable;
 use psqd_learner::checkpoint;
 use psqd_proto::v1::coordinator_server::CoordinatorServer;
 use serde::{Deserialize, Serialize};
-use std::io::Write;
+use std::io::{Read, Write};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// What `up` was asked to do.
@@ -86,15 +98,29 @@ fn random_token() -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Set by SIGINT/SIGTERM; the phase loop drains and checkpoints.
-static SIGNALLED: AtomicBool = AtomicBool::new(false);
+/// SIGINT/SIGTERM received so far: the first makes the phase loop checkpoint and stop; the
+/// second exits at once.
+static SIGNALS: AtomicUsize = AtomicUsize::new(0);
 
 extern "C" fn on_signal(_: libc::c_int) {
-    SIGNALLED.store(true, Ordering::SeqCst);
+    if SIGNALS.fetch_add(1, Ordering::SeqCst) == 0 {
+        return;
+    }
+    // The user wants out now, whatever the coordinator is waiting for. The children die with
+    // it (PR_SET_PDEATHSIG); every checkpoint on disk is complete or not there at all
+    // (`checkpoint::write`), so the last good one stays, and the next start removes the
+    // shared memory left behind.
+    const MSG: &[u8] = b"\npsqd: second signal: exiting now; the last complete checkpoint stays \
+(continue with `coordinator up --resume RUN_DIR`)\n";
+    // SAFETY: write(2) and _exit(2) are async-signal-safe; MSG is a static buffer.
+    unsafe {
+        libc::write(2, MSG.as_ptr().cast(), MSG.len());
+        libc::_exit(130);
+    }
 }
 
 fn install_signal_handlers() {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    // SAFETY: the handler only touches an atomic and calls async-signal-safe functions.
     unsafe {
         libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
         libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
@@ -109,8 +135,25 @@ pub struct UpOutcome {
     pub completed: bool,
 }
 
-/// Resolves the config (fresh run) or reads it back (resume).
-fn load(args: &UpArgs) -> Result<(RunConfig, PathBuf, Option<RunStateFile>)> {
+/// What `up` will do, decided before anything is written.
+#[derive(Debug)]
+struct Plan {
+    cfg: RunConfig,
+    /// The run directory; `None`: a fresh one under `runs/`, picked when it is claimed.
+    dir: Option<PathBuf>,
+    resumed: Option<RunStateFile>,
+}
+
+fn read_state(dir: &Path) -> Result<RunStateFile> {
+    serde_json::from_slice(
+        &std::fs::read(dir.join("run_state.json"))
+            .with_context(|| format!("reading {}/run_state.json", dir.display()))?,
+    )
+    .context("run_state.json is corrupt")
+}
+
+/// Resolves the config (fresh run) or reads it back (resume); writes nothing.
+fn plan(args: &UpArgs) -> Result<Plan> {
     let mut overrides = args.set.clone();
     if let Some(n) = args.actors {
         overrides.push(format!("actors={n}"));
@@ -126,12 +169,15 @@ fn load(args: &UpArgs) -> Result<(RunConfig, PathBuf, Option<RunStateFile>)> {
             format!("{} is not a run directory (no config.toml)", dir.display())
         })?;
         let cfg = RunConfig::from_toml(&text, &overrides)?;
-        let state: RunStateFile = serde_json::from_slice(
-            &std::fs::read(dir.join("run_state.json"))
-                .with_context(|| format!("reading {}/run_state.json", dir.display()))?,
-        )
-        .context("run_state.json is corrupt")?;
-        return Ok((cfg, dir.clone(), Some(state)));
+        let state = read_state(dir)?;
+        if state.phase == Phase::Done.name() {
+            bail!("{}: {}", dir.display(), resume::ResumeError::Complete);
+        }
+        return Ok(Plan {
+            cfg,
+            dir: Some(dir.clone()),
+            resumed: Some(state),
+        });
     }
     let cfg = match &args.config {
         Some(path) => {
@@ -142,87 +188,231 @@ fn load(args: &UpArgs) -> Result<(RunConfig, PathBuf, Option<RunStateFile>)> {
         }
         None => RunConfig::default_with(&overrides)?,
     };
-    let dir = match &args.run_dir {
-        Some(d) => d.clone(),
-        None => PathBuf::from("runs").join(format!("{}-{}", cfg.file.env, unix_secs())),
-    };
-    Ok((cfg, dir, None))
+    if let Some(dir) = &args.run_dir {
+        refuse_if_it_holds_a_run(dir)?;
+    }
+    Ok(Plan {
+        cfg,
+        dir: args.run_dir.clone(),
+        resumed: None,
+    })
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+fn refuse_if_it_holds_a_run(dir: &Path) -> Result<()> {
+    if dir.join("run_state.json").exists() {
+        bail!(
+            "{} already holds a run; use --resume {0} to continue it, or another --run-dir",
+            dir.display()
+        );
+    }
     Ok(())
+}
+
+/// The run directory, locked (`flock` on `RUN_DIR/lock`) by this coordinator for as long as
+/// the value lives; the kernel releases the lock however the process ends.
+#[derive(Debug)]
+struct OwnedRunDir {
+    path: PathBuf,
+    lock: std::fs::File,
+}
+
+impl OwnedRunDir {
+    /// Creates the directory of a fresh run (a default one under `runs/` is never shared with
+    /// another run, even one started in the same second), then locks it.
+    fn claim(plan: &Plan) -> Result<Self> {
+        let path = match &plan.dir {
+            Some(d) => {
+                std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+                d.clone()
+            }
+            None => new_run_dir(Path::new("runs"), &plan.cfg.file.env, unix_secs())?,
+        };
+        let lock = lock_run_dir(&path)?;
+        if plan.resumed.is_none() {
+            // Under the lock: nobody has started a run here meanwhile.
+            refuse_if_it_holds_a_run(&path)?;
+        }
+        Ok(Self { path, lock })
+    }
+}
+
+/// Creates `base/<env>-<secs>` (or `…-<secs>-<k>` when that exists) and returns it; the
+/// creation itself is the claim, so two runs never get the same directory.
+fn new_run_dir(base: &Path, env: &str, secs: u64) -> Result<PathBuf> {
+    std::fs::create_dir_all(base).with_context(|| format!("creating {}", base.display()))?;
+    for k in 0..1000 {
+        let name = match k {
+            0 => format!("{env}-{secs}"),
+            k => format!("{env}-{secs}-{k}"),
+        };
+        let dir = base.join(name);
+        match std::fs::create_dir(&dir) {
+            Ok(()) => return Ok(dir),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e).with_context(|| format!("creating {}", dir.display())),
+        }
+    }
+    bail!("no free run directory name under {}", base.display())
+}
+
+/// Takes the run directory's lock, or says who holds it.
+fn lock_run_dir(dir: &Path) -> Result<std::fs::File> {
+    use std::os::fd::AsRawFd;
+    let path = dir.join("lock");
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    // SAFETY: flock on a descriptor this function owns.
+    if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        let err = std::io::Error::last_os_error();
+        if err.raw_os_error() == Some(libc::EWOULDBLOCK) {
+            let mut holder = String::new();
+            let _ = f.read_to_string(&mut holder);
+            let holder = match holder.trim() {
+                "" => String::new(),
+                pid => format!(" (pid {pid})"),
+            };
+            bail!(
+                "{} is in use by another coordinator{holder}; nothing was changed. Wait for it to \
+                 finish, or stop it (Ctrl-C) and then `coordinator up --resume {0}`",
+                dir.display()
+            );
+        }
+        return Err(err).with_context(|| format!("locking {}", path.display()));
+    }
+    Ok(f)
+}
+
+/// Writes this process's id into the held lock file, for the message a refused `up` prints
+/// (the lock is the flock, not the content).
+fn record_holder(lock: &mut std::fs::File) -> Result<()> {
+    lock.set_len(0)?;
+    lock.write_all(std::process::id().to_string().as_bytes())?;
+    Ok(())
+}
+
+/// The checkpoints of a run as they are on disk, verified, newest first.
+#[derive(Debug, Default)]
+struct Survey {
+    verified: Vec<Verified>,
+    corrupt: Vec<(PathBuf, String)>,
+}
+
+/// Verifies every checkpoint under `root`; changes nothing.
+fn survey_checkpoints(root: &Path) -> Result<Survey> {
+    let mut out = Survey::default();
+    for e in checkpoint::list(root)?.into_iter().rev() {
+        match checkpoint::verify(&e.dir) {
+            Ok(state) => match Phase::parse(&state.phase).filter(|p| p.is_training()) {
+                Some(phase) => out.verified.push(Verified {
+                    path: e.dir.display().to_string(),
+                    phase,
+                    complete: state.phase_complete,
+                }),
+                None => out.corrupt.push((
+                    e.dir,
+                    format!("it names no training phase ({:?})", state.phase),
+                )),
+            },
+            Err(err) => out.corrupt.push((e.dir, err.to_string())),
+        }
+    }
+    Ok(out)
+}
+
+/// Removes what crashed processes left that only this run's owner may remove: shared memory
+/// of runs whose every process is dead, the temporaries of this directory's atomic writes and
+/// of unfinished checkpoint writes, and (set aside, not deleted) the corrupt checkpoints.
+fn clean_up_after_crashes(run_dir: &Path, survey: &Survey) -> Result<()> {
+    let dead = psqd_transport::shm::remove_dead_runs();
+    if !dead.removed.is_empty() {
+        eprintln!(
+            "psqd: removed the shared memory of {} run(s) whose processes are all dead: {}",
+            dead.removed.len(),
+            dead.removed.join(", ")
+        );
+    }
+    for (run, why) in &dead.failed {
+        tracing::warn!(run, why, "could not remove a dead run's shared memory");
+    }
+    let targets = [
+        "run_state.json",
+        "config.toml",
+        "token",
+        "summary.json",
+        "report.md",
+    ];
+    for e in std::fs::read_dir(run_dir)?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if targets.iter().any(|t| durable::is_tmp_of(&name, t)) {
+            tracing::warn!(file = name, "removing an unfinished write");
+            std::fs::remove_file(e.path())?;
+        }
+    }
+    let root = run_dir.join("checkpoints");
+    for path in checkpoint::recover(&root)?.removed {
+        eprintln!(
+            "psqd: removed {}, a checkpoint write that never finished",
+            path.display()
+        );
+    }
+    for (dir, why) in &survey.corrupt {
+        let kept = checkpoint::quarantine(dir)?;
+        eprintln!(
+            "psqd: checkpoint {} is corrupt ({why}); set aside as {}",
+            dir.display(),
+            kept.display()
+        );
+    }
+    Ok(())
+}
+
+/// Where this session starts, and what the run has done before it.
+#[derive(Debug)]
+struct Start {
+    run_id: String,
+    at: Continue,
+    evals: Vec<EvalResult>,
+    wall_before: f64,
+}
+
+/// Decides where a resumed run continues (or that it cannot), from its saved state and the
+/// checkpoints that verify.
+fn resume_start(state: &RunStateFile, survey: &Survey, n: usize) -> Result<Start> {
+    let saved = Phase::parse(&state.phase)
+        .with_context(|| format!("run_state.json names an unknown phase {:?}", state.phase))?;
+    let at = resume::decide(
+        saved,
+        state.checkpoint.as_deref(),
+        &survey.verified,
+        survey.corrupt.len(),
+        n,
+    )?;
+    // Evaluations of the phases this session does again are redone.
+    let evals = state
+        .evals
+        .iter()
+        .filter(|e| Phase::parse(&e.phase).is_some_and(|p| p.ordinal() < at.phase.ordinal()))
+        .cloned()
+        .collect();
+    Ok(Start {
+        run_id: state.run_id.clone(),
+        at,
+        evals,
+        wall_before: state.wall_seconds_before,
+    })
 }
 
 /// Runs `coordinator up` to completion (or until stopped).
 pub fn up(args: UpArgs) -> Result<UpOutcome> {
-    let (cfg, run_dir, resumed) = load(&args)?;
-    if resumed.is_none() && run_dir.join("run_state.json").exists() {
-        bail!(
-            "{} already holds a run; use --resume {0} to continue it, or another --run-dir",
-            run_dir.display()
-        );
-    }
-    std::fs::create_dir_all(run_dir.join("checkpoints"))
-        .with_context(|| format!("creating {}", run_dir.display()))?;
-    let run_id = match &resumed {
-        Some(s) => s.run_id.clone(),
-        None => format!("r{}-{}", unix_secs(), std::process::id()),
-    };
-    write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-
-    let n = cfg.n();
-    let start_state = match &resumed {
-        Some(s) => RunState {
-            phase: Phase::parse(&s.phase)
-                .with_context(|| format!("run_state.json names an unknown phase {:?}", s.phase))?,
-            awaiting_checkpoint: false,
-        },
-        None => RunState::start(),
-    };
-    let mut evals: Vec<EvalResult> = resumed
-        .as_ref()
-        .map(|s| s.evals.clone())
-        .unwrap_or_default();
-    let wall_before = resumed.as_ref().map_or(0.0, |s| s.wall_seconds_before);
-    let token = random_token();
-    {
-        // For actors joining by hand from other hosts; readable by the run's owner only.
-        use std::os::unix::fs::OpenOptionsExt;
-        let mut f = std::fs::OpenOptions::new()
-            .write(true)
-            .create(true)
-            .truncate(true)
-            .mode(0o600)
-            .open(run_dir.join("token"))
-            .context("writing the run's token file")?;
-        f.write_all(token.as_bytes())?;
-    }
-    let hub = Arc::new(Hub::new(
-        run_id.clone(),
-        token,
-        cfg.clone(),
-        run_dir.clone(),
-        start_state,
-    ));
-    {
-        let mut s = hub.lock();
-        // Resume from the newest checkpoint: a phase end, or a periodic/interrupted one mid-phase.
-        s.resume_checkpoint =
-            checkpoint::latest(&run_dir.join("checkpoints")).map(|p| p.display().to_string());
-        for e in &evals {
-            for (i, name) in cfg.spec.subtasks.iter().enumerate() {
-                if let Some(v) = e.returns.get(name) {
-                    s.eval_returns[i] = Some(v);
-                }
-            }
-        }
-    }
-    let mut phase_checkpoint: Option<String> = resumed.as_ref().and_then(|s| s.checkpoint.clone());
-
-    // The status API and control plane.
+    // 1. Everything that can be decided without writing.
+    let plan = plan(&args)?;
+    let cfg = plan.cfg.clone();
+    // 2. The ports: one in use stops the start here, before anything is written.
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -231,11 +421,148 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         .block_on(tokio::net::TcpListener::bind(cfg.listen))
         .with_context(|| {
             format!(
-                "cannot listen on {} (set --listen or listen = …)",
+                "cannot listen on {} (set --listen or listen = …); nothing was started or written",
                 cfg.listen
             )
         })?;
+    if cfg.transport == psqd_transport::TransportKind::Grpc && cfg.learner_listen.port() != 0 {
+        // The learner binds it later; a taken port would only show as a learner that keeps
+        // failing. (Released at once; a fixed port is the user's to keep free.)
+        std::net::TcpListener::bind(cfg.learner_listen).with_context(|| {
+            format!(
+                "learner_listen {} is not free; nothing was started or written",
+                cfg.learner_listen
+            )
+        })?;
+    }
     let addr: SocketAddr = listener.local_addr()?;
+    // 3. The run directory, ours alone from here on.
+    let owned = OwnedRunDir::claim(&plan)?;
+    let run_dir = owned.path.clone();
+    let ck_root = run_dir.join("checkpoints");
+    // 4. Where the run continues; a resume that cannot continue changes nothing.
+    let survey = survey_checkpoints(&ck_root)?;
+    let start = match &plan.resumed {
+        Some(_) => {
+            // Read again under the lock: a coordinator that held it may have moved the run on.
+            let state = read_state(&run_dir)?;
+            resume_start(&state, &survey, cfg.n())
+                .with_context(|| format!("cannot resume {}", run_dir.display()))?
+        }
+        None => Start {
+            run_id: format!("r{}-{}", unix_secs(), std::process::id()),
+            at: Continue {
+                phase: Phase::Pretrain,
+                phase_checkpoint: None,
+                resume_checkpoint: None,
+                note: None,
+            },
+            evals: Vec::new(),
+            wall_before: 0.0,
+        },
+    };
+    // 5. Clean up after crashes, then write the run's files.
+    let mut owned = owned;
+    record_holder(&mut owned.lock)?;
+    clean_up_after_crashes(&run_dir, &survey)?;
+    if let Some(note) = &start.at.note {
+        eprintln!("psqd: {note}");
+    }
+    if let Some(ck) = &start.at.resume_checkpoint {
+        checkpoint::point_latest_at(&ck_root, Path::new(ck))?;
+        tracing::info!(checkpoint = ck, phase = %start.at.phase, "resuming");
+    }
+    std::fs::create_dir_all(&ck_root).with_context(|| format!("creating {}", ck_root.display()))?;
+    durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())
+        .context("writing config.toml")?;
+    let token = random_token();
+    // For actors joining by hand from other hosts; readable by the run's owner only.
+    durable::write_atomic_with_mode(&run_dir.join("token"), token.as_bytes(), 0o600)
+        .context("writing the run's token file")?;
+    let run_id = start.run_id.clone();
+    // Marks the run alive to other coordinators' clean-up for as long as this process lives.
+    let domain = match psqd_transport::shm::RunDomain::hold(&run_id) {
+        Ok(d) => Some(d),
+        Err(e) if cfg.transport == psqd_transport::TransportKind::Grpc => {
+            tracing::warn!(error = %e, "no shared-memory domain for this run");
+            None
+        }
+        Err(e) => return Err(e).context("joining the run's shared-memory domain"),
+    };
+    let result = run(Session {
+        cfg: &cfg,
+        args: &args,
+        run_dir: &run_dir,
+        run_id: &run_id,
+        token,
+        start,
+        rt: &rt,
+        listener,
+        addr,
+    });
+    if let Some(d) = domain
+        && let Err(e) = d.release()
+    {
+        tracing::warn!(error = %e, "shared-memory cleanup");
+    }
+    let completed = result?;
+    Ok(UpOutcome { run_dir, completed })
+}
+
+/// One session of a run, from the status API to the results.
+struct Session<'a> {
+    cfg: &'a RunConfig,
+    args: &'a UpArgs,
+    run_dir: &'a Path,
+    run_id: &'a str,
+    token: String,
+    start: Start,
+    rt: &'a tokio::runtime::Runtime,
+    listener: tokio::net::TcpListener,
+    addr: SocketAddr,
+}
+
+/// Runs the session: returns whether the run completed (false: stopped, resumable).
+fn run(ses: Session<'_>) -> Result<bool> {
+    let Session {
+        cfg,
+        args,
+        run_dir,
+        run_id,
+        token,
+        start,
+        rt,
+        listener,
+        addr,
+    } = ses;
+    let n = cfg.n();
+    let start_state = RunState {
+        phase: start.at.phase,
+        awaiting_checkpoint: false,
+    };
+    let mut evals = start.evals;
+    let wall_before = start.wall_before;
+    let mut phase_checkpoint = start.at.phase_checkpoint.clone();
+    let hub = Arc::new(Hub::new(
+        run_id.to_owned(),
+        token,
+        cfg.clone(),
+        run_dir.to_owned(),
+        start_state,
+    ));
+    {
+        let mut s = hub.lock();
+        s.resume_checkpoint = start.at.resume_checkpoint.clone();
+        for e in &evals {
+            for (i, name) in cfg.spec.subtasks.iter().enumerate() {
+                if let Some(v) = e.returns.get(name) {
+                    s.eval_returns[i] = Some(v);
+                }
+            }
+        }
+    }
+
+    // The status API and control plane.
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
     let server = {
         let svc = CoordinatorService::new(hub.clone());
@@ -265,19 +592,22 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         run_dir.display()
     );
 
+    let supervision = &cfg.file.supervision;
     let mut sup = Supervisor::new(SpawnSpec {
         bin_dir: default_bin_dir()?,
         coordinator: addr.to_string(),
-        run_id: run_id.clone(),
+        run_id: run_id.to_owned(),
         token: hub.token.clone(),
-        run_dir: run_dir.clone(),
-        max_restarts: cfg.file.supervision.max_restarts,
-        backoff: Duration::from_millis(cfg.file.supervision.backoff_ms),
+        run_dir: run_dir.to_owned(),
+        max_restarts: supervision.max_restarts,
+        backoff: Duration::from_millis(supervision.backoff_ms),
+        stable_after: Duration::from_secs(supervision.stable_after_s),
     })?;
     sup.start(Role::Learner)?;
     for id in 0..cfg.file.actors as u32 {
         sup.start(Role::Actor(id))?;
     }
+    let mut watch = Watch::new(Duration::from_millis(supervision.heartbeat_timeout_ms));
 
     let budgets = PhaseBudgets {
         subtasks: n,
@@ -296,11 +626,8 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         Progress::Auto => Progress::Lines,
         p => p,
     };
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(run_dir.join("metrics.jsonl"))
-        .context("opening metrics.jsonl")?;
+    let mut metrics =
+        MetricsLog::open(&run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
     let started = Instant::now();
     let mut last_tick = Instant::now() - Duration::from_secs(10);
     let mut phase_started = Instant::now();
@@ -308,16 +635,17 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     let mut stop_since: Option<Instant> = None;
     let save_state = |phase: Phase, checkpoint: &Option<String>, evals: &[EvalResult]| {
         let st = RunStateFile {
-            run_id: run_id.clone(),
+            run_id: run_id.to_owned(),
             phase: phase.name(),
             checkpoint: checkpoint.clone(),
             evals: evals.to_vec(),
             wall_seconds_before: wall_before + started.elapsed().as_secs_f64(),
         };
-        write_atomic(
+        durable::write_atomic(
             &run_dir.join("run_state.json"),
             &serde_json::to_vec_pretty(&st).expect("plain data"),
         )
+        .context("writing run_state.json")
     };
     save_state(start_state.phase, &phase_checkpoint, &evals)?;
 
@@ -360,11 +688,19 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
             }
             continue;
         }
+        // Children that are alive but make no progress (stopped, hung) are killed; the
+        // supervisor restarts them like any that died.
+        for (role, why) in stalled_children(&hub, &sup, &mut watch) {
+            sup.kill(role, why);
+        }
         // A user's stop: checkpoint where we are, then stop (resume continues here).
-        if SIGNALLED.load(Ordering::SeqCst) || hub.lock().stop_requested {
+        if SIGNALS.load(Ordering::SeqCst) > 0 || hub.lock().stop_requested {
             if !interrupted {
                 interrupted = true;
-                eprintln!("\npsqd: stopping — writing a checkpoint first");
+                eprintln!(
+                    "\npsqd: stopping — writing a checkpoint first (a second Ctrl-C exits at \
+                     once, keeping the last complete checkpoint)"
+                );
             }
             let s = hub.lock();
             let phase = s.run.phase;
@@ -413,7 +749,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
                 .context("an evaluation needs the checkpoint of the phase before it")?;
             let weights = checkpoint::read_weights(Path::new(&ck))?;
             let t0 = Instant::now();
-            let result = evaluate(&cfg, &weights, level, &state.phase.name())?;
+            let result = evaluate(cfg, &weights, level, &state.phase.name())?;
             tracing::info!(phase = %state.phase, level, episodes = result.episodes, violation_episodes = result.violation_episodes, seconds = t0.elapsed().as_secs_f64(), "evaluated");
             eprintln!("{}", report::eval_line(&result));
             {
@@ -454,8 +790,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         if last_tick.elapsed() >= Duration::from_secs(1) {
             last_tick = Instant::now();
             let status = hub.status();
-            let line = report::status_json(&status);
-            let _ = writeln!(metrics, "{line}");
+            metrics.append(&report::status_json(&status).to_string());
             match progress {
                 Progress::Terminal => {
                     eprint!("\r\x1b[2K{}", report::progress_line(&status, &budgets))
@@ -477,14 +812,9 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     sup.shutdown(Duration::from_secs(5));
     let _ = shutdown_tx.send(());
     let _ = rt.block_on(server);
-    if cfg.transport == psqd_transport::TransportKind::Shm
-        && let Err(e) = psqd_transport::shm::remove_run_domain(&run_id)
-    {
-        tracing::warn!(error = %e, "shared-memory cleanup");
-    }
     let completed = result?;
     let wall = wall_before + started.elapsed().as_secs_f64();
-    report::write_results(&run_dir, &cfg, &run_id, wall, &evals, completed)?;
+    report::write_results(run_dir, cfg, run_id, wall, &evals, completed)?;
     if completed {
         eprintln!(
             "psqd: run complete in {wall:.0} s — results in {}/summary.json and report.md",
@@ -496,5 +826,74 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
             run_dir.display()
         );
     }
-    Ok(UpOutcome { run_dir, completed })
+    Ok(completed)
+}
+
+/// The running children that have made no progress for too long, with why.
+fn stalled_children(hub: &Hub, sup: &Supervisor, watch: &mut Watch) -> Vec<(Role, String)> {
+    let now = Instant::now();
+    let running = sup.running();
+    let s = hub.lock();
+    let mut out = Vec::new();
+    match running.iter().find(|(role, ..)| *role == Role::Learner) {
+        Some(&(role, pid, spawned)) => {
+            if let Some(silent) =
+                watch.judge_learner(now, spawned, hub.learner_progress_at(&s, pid))
+            {
+                out.push((
+                    role,
+                    format!("no progress for {:.1} s", silent.as_secs_f64()),
+                ));
+            }
+        }
+        None => watch.learner_gone(),
+    }
+    for &(role, pid, spawned) in &running {
+        if let Role::Actor(id) = role
+            && let Some(silent) =
+                watch.judge_actor(now, spawned, hub.actor_progress_at(&s, id, pid))
+        {
+            out.push((
+                role,
+                format!("no progress for {:.1} s", silent.as_secs_f64()),
+            ));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn runs_started_in_the_same_second_get_their_own_directories() {
+        let base = std::env::temp_dir().join(format!("psqd-rundirs-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        let a = new_run_dir(&base, "point-nav", 1700000000).unwrap();
+        let b = new_run_dir(&base, "point-nav", 1700000000).unwrap();
+        assert_ne!(a, b);
+        assert_eq!(a, base.join("point-nav-1700000000"));
+        assert_eq!(b, base.join("point-nav-1700000000-1"));
+        std::fs::remove_dir_all(&base).unwrap();
+    }
+
+    #[test]
+    fn a_locked_run_directory_is_refused_with_its_holder() {
+        let dir = std::env::temp_dir().join(format!("psqd-lock-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut held = lock_run_dir(&dir).unwrap();
+        record_holder(&mut held).unwrap();
+        // flock locks belong to the open file: a second open, even in this process, is refused.
+        let err = lock_run_dir(&dir).unwrap_err().to_string();
+        assert!(
+            err.contains("in use by another coordinator")
+                && err.contains(&format!("pid {}", std::process::id())),
+            "{err}"
+        );
+        drop(held);
+        lock_run_dir(&dir).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

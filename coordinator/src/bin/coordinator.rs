@@ -145,10 +145,10 @@ fn run(cli: Cli) -> Result<()> {
                 ));
             }
             for (trained, eval_phase, level) in phases {
-                let dir = run_dir.join("checkpoints").join(trained.name());
-                if !dir.is_dir() {
+                let root = run_dir.join("checkpoints");
+                let Some(dir) = psqd_learner::checkpoint::find(&root, &trained.name())? else {
                     continue;
-                }
+                };
                 let weights = psqd_learner::checkpoint::read_weights(&dir)?;
                 let e = evaluate(&cfg, &weights, level, &eval_phase.name())?;
                 println!("{}", report::eval_line(&e));
