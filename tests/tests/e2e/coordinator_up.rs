@@ -1,7 +1,8 @@
 //! `coordinator up` with tiny budgets, as real processes: complete runs over shared memory and
 //! over gRPC, the status API during a run (our CLI and a stock client through reflection),
 //! recovery from `kill -9` of an actor and of the learner, and a bad config that starts nothing.
-//! Every run must leave no process and no shared-memory file behind.
+//! Every run must leave no process and no shared-memory file behind (checked by scans that first
+//! see the live run).
 
 use crate::harness::*;
 use std::process::Command;
@@ -23,22 +24,16 @@ fn assert_complete_run(dir: &std::path::Path) {
         .collect();
     assert_eq!(phases, ["zero_shot_eval", "eval[2]", "final_eval"]);
     for ck in ["pretrain", "adapt[2]", "adapt[3]"] {
-        assert!(
-            dir.join("checkpoints")
-                .join(ck)
-                .join("weights.psqw")
-                .is_file(),
-            "checkpoint {ck}"
-        );
+        let path = checkpoint_of(dir, ck).unwrap_or_else(|| panic!("no checkpoint {ck}"));
+        psqd_learner::checkpoint::verify(&path).unwrap();
     }
     assert!(dir.join("report.md").is_file() && dir.join("config.toml").is_file());
-    assert!(
-        std::fs::read_to_string(dir.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .count()
-            >= 1
-    );
+    assert!(!metrics_of(dir).is_empty());
+}
+
+/// The metrics lines of a run, read as a reader must (a torn last line skipped).
+fn metrics_of(dir: &std::path::Path) -> Vec<serde_json::Value> {
+    psqd_coordinator::metrics::read(&dir.join("metrics.jsonl")).unwrap()
 }
 
 #[test]
@@ -46,6 +41,7 @@ fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
     let tmp = TempDir::new("shm");
     let dir = tmp.0.join("run");
     let mut c = Coordinator::up(&dir, &["--actors", "2", "--transport", "shm"], &tiny(&[]));
+    let seen = prove_scans_see(&dir);
     // Our CLI, while the run trains.
     c.wait_for(|l| l.contains("pretrain"), Duration::from_secs(60));
     let out = Command::new(bin("coordinator"))
@@ -67,44 +63,45 @@ fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
         .unwrap();
     assert!(String::from_utf8_lossy(&table.stdout).contains("top_reach"));
     // A stock client: Python grpcio resolving the service through server reflection.
-    if let Some(reply) = stock_client_get_status(&c.addr) {
-        assert!(
-            reply.contains("runId") || reply.contains("run_id"),
-            "{reply}"
-        );
-        assert!(reply.contains("obstacle"), "{reply}");
-    }
+    let reply = stock_client_get_status(&c.addr);
+    assert!(
+        reply.contains("runId") || reply.contains("run_id"),
+        "{reply}"
+    );
+    assert!(reply.contains("obstacle"), "{reply}");
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
     assert_complete_run(&dir);
-    assert_clean(&dir);
+    assert_clean(&seen);
 }
 
-/// GetStatus through reflection with Python's grpcio, the way a stock client does it. `None`
-/// when grpcio is not installed here (CI installs it, see .ci/run).
-fn stock_client_get_status(addr: &str) -> Option<String> {
+/// GetStatus through reflection with Python's grpcio, the way a stock client does it. The
+/// interpreter is `$PSQD_PYTHON` (`.ci/run` points it at a virtual environment it installs
+/// grpcio into), else `python3`; without grpcio the test fails, it does not skip.
+fn stock_client_get_status(addr: &str) -> String {
     let script = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../bench/grpc_reflection_client.py"
     );
-    let out = Command::new("python3")
+    let python = std::env::var("PSQD_PYTHON").unwrap_or_else(|_| "python3".into());
+    let how = "install grpcio, grpcio-reflection and protobuf for it, or run .ci/run, which \
+               makes a virtual environment with them and sets PSQD_PYTHON";
+    let out = Command::new(&python)
         .arg(script)
         .arg(addr)
         .output()
-        .ok()?;
-    if out.status.code() == Some(3) {
-        eprintln!(
-            "skipping the stock-client check: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        return None;
-    }
+        .unwrap_or_else(|e| panic!("the stock-client check needs Python ({python}: {e}); {how}"));
+    assert!(
+        out.status.code() != Some(3),
+        "the stock-client check needs grpcio in {python}: {}; {how}",
+        String::from_utf8_lossy(&out.stderr).trim()
+    );
     assert!(
         out.status.success(),
         "stock client failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    Some(String::from_utf8_lossy(&out.stdout).into_owned())
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 #[test]
@@ -112,19 +109,11 @@ fn full_run_over_grpc_on_loopback() {
     let tmp = TempDir::new("grpc");
     let dir = tmp.0.join("run");
     let c = Coordinator::up(&dir, &["--actors", "2", "--transport", "grpc"], &tiny(&[]));
+    let seen = prove_scans_see(&dir);
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
     assert_complete_run(&dir);
-    assert_clean(&dir);
-}
-
-fn pid_of(log_line: &str) -> u32 {
-    log_line
-        .split("pid=")
-        .nth(1)
-        .and_then(|s| s.split(|c: char| !c.is_ascii_digit()).next())
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| panic!("no pid in {log_line:?}"))
+    assert_clean(&seen);
 }
 
 #[test]
@@ -141,17 +130,17 @@ fn killed_actor_is_restarted_and_the_run_completes() {
         Duration::from_secs(30),
     );
     let pid = pid_of(&line);
+    let seen = prove_scans_see(&dir);
     c.wait_for(
         |l| l.contains("env") && l.contains("steps") && !l.contains("env        0"),
         Duration::from_secs(60),
     );
-    // SAFETY: plain syscall on a child of the coordinator.
-    assert_eq!(unsafe { libc_kill(pid, 9) }, 0);
+    signal(pid, libc::SIGKILL);
     c.wait_for(|l| l.contains("actor restarted"), Duration::from_secs(30));
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
     assert_complete_run(&dir);
-    assert_clean(&dir);
+    assert_clean(&seen);
 }
 
 #[test]
@@ -168,16 +157,12 @@ fn killed_learner_resumes_from_its_checkpoint_and_the_run_completes() {
         Duration::from_secs(30),
     );
     let pid = pid_of(&line);
+    let seen = prove_scans_see(&dir);
     // Let it write a periodic checkpoint first.
-    let deadline = std::time::Instant::now() + Duration::from_secs(60);
-    while !dir.join("checkpoints/LATEST").exists() {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "no checkpoint within 60 s"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    assert_eq!(unsafe { libc_kill(pid, 9) }, 0);
+    wait_until("a checkpoint", Duration::from_secs(60), || {
+        dir.join("checkpoints/LATEST").exists()
+    });
+    signal(pid, libc::SIGKILL);
     c.wait_for(
         |l| l.contains("learner restarted from the latest checkpoint"),
         Duration::from_secs(30),
@@ -187,7 +172,7 @@ fn killed_learner_resumes_from_its_checkpoint_and_the_run_completes() {
     let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(learner_log.contains("learner resumed"), "{learner_log}");
     assert_complete_run(&dir);
-    assert_clean(&dir);
+    assert_clean(&seen);
 }
 
 #[test]
@@ -232,17 +217,6 @@ fn invalid_config_names_the_key_and_starts_nothing() {
     assert!(!dir.exists());
 }
 
-unsafe extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill_raw(pid: i32, sig: i32) -> i32;
-}
-
-/// `kill(2)`.
-unsafe fn libc_kill(pid: u32, sig: i32) -> i32 {
-    // SAFETY: forwards to the C library's kill.
-    unsafe { libc_kill_raw(pid as i32, sig) }
-}
-
 #[test]
 fn sigint_checkpoints_and_exits_zero_and_resume_completes_the_run() {
     let tmp = TempDir::new("resume");
@@ -252,12 +226,12 @@ fn sigint_checkpoints_and_exits_zero_and_resume_completes_the_run() {
         &["--actors", "2"],
         &tiny(&["budgets.pretrain_env_steps=8000"]),
     );
+    let seen = prove_scans_see(&dir);
     c.wait_for(
         |l| l.contains("pretrain") && l.contains("env") && !l.contains("env        0"),
         Duration::from_secs(60),
     );
-    // SAFETY: plain syscall on our child.
-    assert_eq!(unsafe { libc_kill(c.child.id(), 2) }, 0);
+    signal(c.child.id(), libc::SIGINT);
     let (ok, log) = c.finish(Duration::from_secs(60));
     assert!(
         ok,
@@ -269,25 +243,20 @@ fn sigint_checkpoints_and_exits_zero_and_resume_completes_the_run() {
         "{}",
         log.join("\n")
     );
-    assert!(dir.join("checkpoints/interrupted/weights.psqw").is_file());
+    let interrupted = checkpoint_of(&dir, "interrupted").expect("an interrupted checkpoint");
+    psqd_learner::checkpoint::verify(&interrupted).unwrap();
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("run_state.json")).unwrap()).unwrap();
     assert_eq!(state["phase"], "pretrain", "stopped mid pre-training");
     assert_eq!(summary(&dir)["completed"], false);
-    assert_clean(&dir);
+    assert_clean(&seen);
 
-    let mut cmd = Command::new(bin("coordinator"));
-    cmd.arg("up").arg("--resume").arg(&dir).args([
-        "--listen",
-        "127.0.0.1:0",
-        "--progress",
-        "lines",
-    ]);
-    let c = Coordinator::spawn(cmd);
+    let c = resume(&dir, &[]);
+    let seen = prove_scans_see(&dir);
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
     let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(learner_log.contains("learner resumed"), "{learner_log}");
     assert_complete_run(&dir);
-    assert_clean(&dir);
+    assert_clean(&seen);
 }

@@ -1,5 +1,6 @@
 //! Starting the real binaries from tests: locating them, a coordinator process with its
-//! address, and checks that nothing is left behind.
+//! address, signals, and checks that nothing is left behind — checks that first prove, on the
+//! live run, that they look where its files and processes are ([`prove_scans_see`]).
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -69,6 +70,21 @@ pub fn tiny(extra: &[&str]) -> Vec<String> {
     .iter()
     .map(|s| s.to_string())
     .collect();
+    v.extend(extra.iter().map(|s| s.to_string()));
+    v
+}
+
+/// Budgets and nets for fault-injection runs: the smallest run that still goes through every
+/// phase with real processes (what is tested is what survives a fault, not what is learned).
+pub fn fault(extra: &[&str]) -> Vec<String> {
+    let mut v = tiny(&[
+        "budgets.pretrain_env_steps=1500",
+        "budgets.adapt_env_steps=400",
+        "eval.random_starts=0",
+        "learner.hidden=[16, 16]",
+        "learner.sampler.grid.side=5",
+        "learner.batch_size=32",
+    ]);
     v.extend(extra.iter().map(|s| s.to_string()));
     v
 }
@@ -148,7 +164,13 @@ impl Coordinator {
     }
 
     /// Waits for the coordinator to exit; returns its success and the full log.
-    pub fn finish(mut self, timeout: Duration) -> (bool, Vec<String>) {
+    pub fn finish(self, timeout: Duration) -> (bool, Vec<String>) {
+        let (status, log) = self.exit_status(timeout);
+        (status.success(), log)
+    }
+
+    /// Waits for the coordinator to exit; returns how it exited and the full log.
+    pub fn exit_status(mut self, timeout: Duration) -> (std::process::ExitStatus, Vec<String>) {
         let deadline = Instant::now() + timeout;
         loop {
             while let Ok(l) = self.lines.try_recv() {
@@ -159,7 +181,7 @@ impl Coordinator {
                 while let Ok(l) = self.lines.try_recv() {
                     self.log.push(l);
                 }
-                return (status.success(), std::mem::take(&mut self.log));
+                return (status, std::mem::take(&mut self.log));
             }
             if Instant::now() > deadline {
                 let _ = self.child.kill();
@@ -230,32 +252,164 @@ pub fn shm_files_of(run_id: &str) -> Vec<PathBuf> {
     out
 }
 
-/// The run id a run directory's state names.
-pub fn run_id(run_dir: &Path) -> String {
-    let v: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(run_dir.join("run_state.json")).expect("run_state.json"),
-    )
-    .expect("json");
-    v["run_id"].as_str().expect("run_id").to_owned()
+/// Proof that the leftover scans see a live run's processes and files where they are; only
+/// [`prove_scans_see`] makes one, and [`assert_clean`] wants one, so a leftover check cannot
+/// pass because it looks in the wrong place.
+#[derive(Debug)]
+pub struct SeenLive {
+    pub run_id: String,
 }
 
-/// Asserts that a finished run left no processes and no shared-memory files.
-pub fn assert_clean(run_dir: &Path) {
-    let id = run_id(run_dir);
+/// Waits (up to 60 s) until the run in `run_dir` is live and both scans find it: its child
+/// processes, and its iceoryx2 files (the coordinator holds a node of the run's domain
+/// whatever the transport).
+pub fn prove_scans_see(run_dir: &Path) -> SeenLive {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let id = std::fs::read(run_dir.join("run_state.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .and_then(|v| v["run_id"].as_str().map(str::to_owned));
+        if let Some(id) = id {
+            let procs = processes_of(&id);
+            let files = shm_files_of(&id);
+            if !procs.is_empty() && !files.is_empty() {
+                return SeenLive { run_id: id };
+            }
+            assert!(
+                Instant::now() < deadline,
+                "the scans do not see live run {id}: processes {procs:?}, files {files:?}"
+            );
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{} never showed a live run",
+            run_dir.display()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Asserts that a run seen live left no processes and no shared-memory files.
+pub fn assert_clean(seen: &SeenLive) {
+    let id = &seen.run_id;
     let deadline = Instant::now() + Duration::from_secs(5);
-    while !processes_of(&id).is_empty() && Instant::now() < deadline {
+    while !processes_of(id).is_empty() && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(50));
     }
     assert_eq!(
-        processes_of(&id),
+        processes_of(id),
         Vec::<u32>::new(),
         "children of run {id} outlived the coordinator"
     );
     assert_eq!(
-        shm_files_of(&id),
+        shm_files_of(id),
         Vec::<PathBuf>::new(),
         "shared-memory files of run {id} left behind"
     );
+}
+
+/// Polls `ok` every 50 ms until it holds; panics naming `what` after `timeout`.
+pub fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
+    let deadline = Instant::now() + timeout;
+    while !ok() {
+        assert!(Instant::now() < deadline, "{what}: not within {timeout:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// `kill(2)`.
+pub fn signal(pid: u32, sig: i32) {
+    // SAFETY: a plain syscall; the pid belongs to a process this test started.
+    let rc = unsafe { libc::kill(pid as libc::pid_t, sig) };
+    assert_eq!(
+        rc,
+        0,
+        "kill({pid}, {sig}): {}",
+        std::io::Error::last_os_error()
+    );
+}
+
+/// The pid a supervisor log line names (`… pid=123 …`).
+pub fn pid_of(log_line: &str) -> u32 {
+    log_line
+        .split("pid=")
+        .nth(1)
+        .and_then(|s| s.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no pid in {log_line:?}"))
+}
+
+/// The checkpoints directory of a run.
+pub fn checkpoints(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoints")
+}
+
+/// The newest checkpoint written for `tag` (a phase's end, `periodic`, `interrupted`).
+pub fn checkpoint_of(run_dir: &Path, tag: &str) -> Option<PathBuf> {
+    psqd_learner::checkpoint::find(&checkpoints(run_dir), tag).expect("checkpoints readable")
+}
+
+/// `coordinator status --json` of the run at `addr`.
+pub fn status_of(addr: &str) -> serde_json::Value {
+    let out = Command::new(bin("coordinator"))
+        .args(["status", "--json", "--addr", addr])
+        .output()
+        .expect("coordinator status runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("status json")
+}
+
+/// Every file under `dir` with its bytes: two equal snapshots mean nothing was changed.
+pub fn snapshot(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![dir.to_owned()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).expect("readable dir").flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.insert(p.clone(), Vec::new());
+                stack.push(p);
+            } else {
+                out.insert(p.clone(), std::fs::read(&p).expect("readable file"));
+            }
+        }
+    }
+    out
+}
+
+/// Runs `coordinator up` with `args` to its end (a start that is refused); returns success
+/// and stderr.
+pub fn up_refused(args: &[&std::ffi::OsStr]) -> (bool, String) {
+    let out = Command::new(bin("coordinator"))
+        .arg("up")
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .expect("coordinator runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `coordinator up --resume DIR` on a free port, as a running coordinator.
+pub fn resume(run_dir: &Path, sets: &[String]) -> Coordinator {
+    let mut cmd = Command::new(bin("coordinator"));
+    cmd.arg("up").arg("--resume").arg(run_dir).args([
+        "--listen",
+        "127.0.0.1:0",
+        "--progress",
+        "lines",
+    ]);
+    for s in sets {
+        cmd.arg("--set").arg(s);
+    }
+    Coordinator::spawn(cmd)
 }
 
 pub fn summary(run_dir: &Path) -> serde_json::Value {

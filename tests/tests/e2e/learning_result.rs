@@ -1,16 +1,17 @@
-//! The learning result of DESIGN.md §6 with the embedded default config, as a user runs it:
-//! `coordinator up` with no overrides. Minutes on 2 cores, so it is `#[ignore]`d in the suite;
-//! run it with `cargo test --profile ci -p psqd-tests -- --ignored default_run`.
+//! The learning result with the embedded default config, as a user runs it: `coordinator up`
+//! with no overrides, every phase of the default point-nav run, in the suite (the README's test
+//! command and CI run it). The adapted agents must be safe from every fixed start and end at the
+//! top (level 2), and in the top-right corner (level 3).
 
 use crate::harness::*;
 use std::time::Duration;
 
 #[test]
-#[ignore = "a full default run takes about 5 minutes on 2 cores"]
 fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corner() {
     let tmp = TempDir::new("default-run");
     let dir = tmp.0.join("run");
     let c = Coordinator::up(&dir, &[], &[]);
+    let seen = prove_scans_see(&dir);
     let (ok, log) = c.finish(Duration::from_secs(1800));
     assert!(ok, "{}", log.join("\n"));
     let s = summary(&dir);
@@ -65,5 +66,5 @@ fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corne
         "default run: {:.0} s, corner from {corner}/10 fixed starts",
         s["wall_seconds"].as_f64().unwrap()
     );
-    assert_clean(&dir);
+    assert_clean(&seen);
 }

@@ -1,6 +1,7 @@
 //! psqd end-to-end tests: one binary, one module per scenario.
 
 mod coordinator_up;
+mod faults;
 mod harness;
 mod learning_result;
 mod obstacle_pretrain;

@@ -1,0 +1,705 @@
+//! Fault injection with real processes: what a crash, a hang, a second owner, a taken port or a
+//! hostile peer does to a run. Each test asserts that the run completes (or stops with a clear
+//! message), that no data is lost or silently replaced, and — with scans that first saw the
+//! live run — that nothing is left in shared memory, iceoryx2's directory or the process table.
+
+use crate::harness::*;
+use psqd_learner::checkpoint;
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+const RUN: Duration = Duration::from_secs(300);
+
+/// The run completed every phase, with its phase-end checkpoints intact.
+fn assert_completed(dir: &Path) {
+    let s = summary(dir);
+    assert_eq!(s["completed"], true, "{s}");
+    let phases: Vec<&str> = s["evals"]
+        .as_array()
+        .expect("evals")
+        .iter()
+        .map(|e| e["phase"].as_str().expect("phase"))
+        .collect();
+    assert_eq!(phases, ["zero_shot_eval", "eval[2]", "final_eval"]);
+    for tag in ["pretrain", "adapt[2]", "adapt[3]"] {
+        let ck = checkpoint_of(dir, tag).unwrap_or_else(|| panic!("no {tag} checkpoint"));
+        checkpoint::verify(&ck).unwrap();
+    }
+}
+
+/// The checkpoint `LATEST` names, verified.
+fn latest_verified(dir: &Path) -> (PathBuf, checkpoint::CheckpointState) {
+    let latest = checkpoint::latest(&checkpoints(dir)).expect("LATEST names a checkpoint");
+    let state = checkpoint::verify(&latest).expect("LATEST is sound");
+    (latest, state)
+}
+
+fn name_of(p: &Path) -> String {
+    p.file_name()
+        .expect("a name")
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// The learner's log says it resumed from `ck` (not from fresh nets).
+fn assert_resumed_from(dir: &Path, ck: &str) {
+    let log = std::fs::read_to_string(dir.join("logs/learner.log")).expect("learner log");
+    assert!(
+        log.lines()
+            .any(|l| l.contains("learner resumed") && l.contains(ck)),
+        "the learner did not resume from {ck}:\n{log}"
+    );
+}
+
+/// Starts a run and stops it with Ctrl-C mid pre-training, once it has written at least one
+/// periodic checkpoint (so a mid-phase fallback exists), leaving a resumable run directory.
+fn stopped_run(tag: &str) -> (TempDir, PathBuf) {
+    let tmp = TempDir::new(tag);
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=30000"]));
+    let seen = prove_scans_see(&dir);
+    wait_until("a periodic checkpoint", Duration::from_secs(90), || {
+        checkpoint_of(&dir, "periodic").is_some()
+    });
+    c.wait_for(|l| l.contains("env"), Duration::from_secs(30));
+    signal(c.child.id(), libc::SIGINT);
+    let (ok, log) = c.finish(Duration::from_secs(60));
+    assert!(ok, "{}", log.join("\n"));
+    assert_clean(&seen);
+    (tmp, dir)
+}
+
+#[test]
+fn killed_coordinator_resumes_and_its_shared_memory_is_removed_by_the_next_start() {
+    let tmp = TempDir::new("kill-coordinator");
+    let killed = tmp.0.join("killed");
+    let mut c = Coordinator::up(&killed, &[], &fault(&["budgets.pretrain_env_steps=30000"]));
+    let seen_killed = prove_scans_see(&killed);
+    let id = seen_killed.run_id.clone();
+    wait_until("a periodic checkpoint", Duration::from_secs(90), || {
+        checkpoint_of(&killed, "periodic").is_some()
+    });
+    c.wait_for(|l| l.contains("env"), Duration::from_secs(30));
+    signal(c.child.id(), libc::SIGKILL);
+    let (ok, _) = c.finish(Duration::from_secs(10));
+    assert!(!ok);
+    // Its children follow it (parent-death signal); its shared memory cannot clean itself.
+    wait_until("the children to die", Duration::from_secs(10), || {
+        processes_of(&id).is_empty()
+    });
+    assert!(
+        !shm_files_of(&id).is_empty(),
+        "a SIGKILLed run leaves files"
+    );
+    let (latest, state) = latest_verified(&killed);
+    assert_eq!(state.phase, "pretrain");
+
+    // Any next start removes a dead run's files ...
+    let other = tmp.0.join("other");
+    let b = Coordinator::up(&other, &[], &fault(&[]));
+    let seen_other = prove_scans_see(&other);
+    wait_until(
+        "the dead run's files to go",
+        Duration::from_secs(10),
+        || shm_files_of(&id).is_empty(),
+    );
+    // ... and never a live one's: the resumed run starts while the other one is running.
+    let a = resume(&killed, &["budgets.pretrain_env_steps=3000".into()]);
+    let seen_resumed = prove_scans_see(&killed);
+    assert!(
+        !shm_files_of(&seen_other.run_id).is_empty(),
+        "a start removed a live run's files"
+    );
+    let (ok_a, log_a) = a.finish(RUN);
+    assert!(ok_a, "{}", log_a.join("\n"));
+    let (ok_b, log_b) = b.finish(RUN);
+    assert!(ok_b, "{}", log_b.join("\n"));
+    // No data lost: the resumed learner continued from the checkpoint LATEST named.
+    assert_resumed_from(&killed, &name_of(&latest));
+    assert_completed(&killed);
+    assert_completed(&other);
+    assert_clean(&seen_resumed);
+    assert_clean(&seen_other);
+}
+
+/// Every state a crash can leave between the steps of a checkpoint write, made by hand on a
+/// stopped run: a temporary directory cut short, a complete checkpoint renamed into place but
+/// not yet named by `LATEST`, one never completed (no manifest), a temporary `LATEST`, and a
+/// torn `run_state.json` write. The resume removes the debris, sets the incomplete one aside,
+/// continues from the newest complete checkpoint, and completes.
+#[test]
+fn crash_between_checkpoint_steps_then_resume_continues_from_the_newest_complete_one() {
+    let (_tmp, dir) = stopped_run("crash-steps");
+    let root = checkpoints(&dir);
+    let (latest, _) = latest_verified(&dir);
+    let seq: u64 = name_of(&latest)[..6].parse().expect("a sequence number");
+    // Step 3 done, step 4 (LATEST) not: a complete copy under the next name.
+    let renamed = root.join(format!("{:06}-periodic", seq + 1));
+    copy_dir(&latest, &renamed);
+    // Step 1 cut short: the newest of all, without its manifest.
+    let torn = root.join(format!("{:06}-periodic", seq + 2));
+    copy_dir(&latest, &torn);
+    std::fs::remove_file(torn.join("MANIFEST.json")).unwrap();
+    // A temporary directory of a writer that died, and temporaries of two atomic writes.
+    let tmp_dir = root.join(format!(".{:06}-periodic.tmp-999999", seq + 3));
+    std::fs::create_dir(&tmp_dir).unwrap();
+    std::fs::write(tmp_dir.join("weights.psqw"), b"half").unwrap();
+    let tmp_latest = root.join("LATEST.999999.tmp");
+    std::fs::write(&tmp_latest, name_of(&torn)).unwrap();
+    let tmp_state = dir.join("run_state.json.999999.tmp");
+    std::fs::write(&tmp_state, b"{\"run_id\": \"r").unwrap();
+    let state_before = std::fs::read(dir.join("run_state.json")).unwrap();
+
+    let c = resume(&dir, &["budgets.pretrain_env_steps=3000".into()]);
+    let seen = prove_scans_see(&dir);
+    let (ok, log) = c.finish(RUN);
+    let log = log.join("\n");
+    assert!(ok, "{log}");
+    assert!(
+        log.contains(&format!("checkpoint {} is corrupt", torn.display()))
+            && log.contains("never completed"),
+        "{log}"
+    );
+    assert!(
+        log.contains("a checkpoint write that never finished"),
+        "{log}"
+    );
+    for gone in [&tmp_dir, &tmp_latest, &tmp_state] {
+        assert!(!gone.exists(), "{} was left", gone.display());
+    }
+    // Set aside for a look, not deleted.
+    assert!(root.join(format!("{}.corrupt", name_of(&torn))).is_dir());
+    assert_resumed_from(&dir, &name_of(&renamed));
+    assert_ne!(
+        std::fs::read(dir.join("run_state.json")).unwrap(),
+        state_before
+    );
+    assert_completed(&dir);
+    assert_clean(&seen);
+}
+
+/// A corrupt newest checkpoint: the resume says so, sets it aside and falls back to the one
+/// before. Before that, two refused starts that change nothing on disk: a resume with the port
+/// taken, and a resume of a copy whose every checkpoint is corrupt (no silent fresh nets).
+#[test]
+fn corrupt_newest_checkpoint_falls_back_to_the_one_before_and_says_so() {
+    let (tmp, dir) = stopped_run("corrupt");
+    let (newest, _) = latest_verified(&dir);
+    assert!(
+        name_of(&newest).ends_with("-interrupted"),
+        "{}",
+        newest.display()
+    );
+    let before = checkpoint_of(&dir, "periodic").expect("a periodic checkpoint before it");
+
+    // Refused: the port is taken. Nothing changes.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().to_string();
+    let untouched = snapshot(&dir);
+    let (ok, err) = up_refused(&[
+        OsStr::new("--resume"),
+        dir.as_os_str(),
+        OsStr::new("--listen"),
+        OsStr::new(&port),
+    ]);
+    assert!(!ok && err.contains("cannot listen on"), "{err}");
+    assert_eq!(
+        snapshot(&dir),
+        untouched,
+        "a refused start changed the run directory"
+    );
+    drop(taken);
+
+    // Refused: a copy of the run with every checkpoint corrupt has no trained nets left.
+    let copy = tmp.0.join("all-corrupt");
+    copy_dir(&dir, &copy);
+    for e in checkpoint::list(&checkpoints(&copy)).unwrap() {
+        flip_a_byte(&e.dir.join("weights.psqw"));
+    }
+    let untouched = snapshot(&copy);
+    let (ok, err) = up_refused(&[
+        OsStr::new("--resume"),
+        copy.as_os_str(),
+        OsStr::new("--listen"),
+        OsStr::new("127.0.0.1:0"),
+    ]);
+    assert!(!ok && err.contains("fresh nets"), "{err}");
+    assert_eq!(
+        snapshot(&copy),
+        untouched,
+        "a refused resume changed the run directory"
+    );
+
+    // The real one: the newest is corrupt, the one before is not.
+    flip_a_byte(&newest.join("replay.bin"));
+    let c = resume(&dir, &["budgets.pretrain_env_steps=3000".into()]);
+    let seen = prove_scans_see(&dir);
+    let (ok, log) = c.finish(RUN);
+    let log = log.join("\n");
+    assert!(ok, "{log}");
+    assert!(
+        log.contains(&format!("checkpoint {} is corrupt", newest.display()))
+            && log.contains("replay.bin: checksum"),
+        "{log}"
+    );
+    assert!(root_has(&dir, &format!("{}.corrupt", name_of(&newest))));
+    assert_resumed_from(&dir, &name_of(&before));
+    assert_completed(&dir);
+    assert_clean(&seen);
+}
+
+fn root_has(dir: &Path, name: &str) -> bool {
+    checkpoints(dir).join(name).is_dir()
+}
+
+fn flip_a_byte(path: &Path) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x5a;
+    std::fs::write(path, bytes).unwrap();
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            copy_dir(&p, &to.join(e.file_name()));
+        } else {
+            std::fs::copy(&p, to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+/// A stopped child sends no heartbeat and makes no progress: after the heartbeat timeout the
+/// coordinator kills it and starts it again. The learner resumes from its checkpoint; while it
+/// was stopped the actors (blocked on its full queue) were not blamed.
+#[test]
+fn stopped_learner_is_killed_and_restarted_from_its_checkpoint() {
+    let tmp = TempDir::new("sigstop-learner");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(
+        &dir,
+        &[],
+        &fault(&[
+            "budgets.pretrain_env_steps=4000",
+            "supervision.heartbeat_timeout_ms=3000",
+        ]),
+    );
+    let line = c.wait_for(
+        |l| l.contains("started") && l.contains("role=learner"),
+        Duration::from_secs(30),
+    );
+    let pid = pid_of(&line);
+    let seen = prove_scans_see(&dir);
+    wait_until("a checkpoint", Duration::from_secs(90), || {
+        checkpoint::latest(&checkpoints(&dir)).is_some()
+    });
+    signal(pid, libc::SIGSTOP);
+    c.wait_for(
+        |l| l.contains("learner restarted from the latest checkpoint"),
+        Duration::from_secs(60),
+    );
+    let (ok, log) = c.finish(RUN);
+    let log = log.join("\n");
+    assert!(ok, "{log}");
+    assert!(
+        log.lines()
+            .any(|l| l.contains("killing a child that makes no progress") && l.contains("learner")),
+        "{log}"
+    );
+    assert!(
+        !log.contains("actor restarted"),
+        "an actor was blamed:\n{log}"
+    );
+    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(learner_log.contains("learner resumed"), "{learner_log}");
+    assert_completed(&dir);
+    assert_clean(&seen);
+}
+
+#[test]
+fn stopped_actor_is_killed_and_restarted() {
+    let tmp = TempDir::new("sigstop-actor");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(
+        &dir,
+        &[],
+        &fault(&[
+            "budgets.pretrain_env_steps=4000",
+            "supervision.heartbeat_timeout_ms=3000",
+        ]),
+    );
+    let line = c.wait_for(
+        |l| l.contains("started") && l.contains("actor 1"),
+        Duration::from_secs(30),
+    );
+    let pid = pid_of(&line);
+    let seen = prove_scans_see(&dir);
+    c.wait_for(
+        |l| l.contains("env") && !l.contains("env        0"),
+        Duration::from_secs(60),
+    );
+    signal(pid, libc::SIGSTOP);
+    c.wait_for(|l| l.contains("actor restarted"), Duration::from_secs(60));
+    let (ok, log) = c.finish(RUN);
+    let log = log.join("\n");
+    assert!(ok, "{log}");
+    assert!(
+        log.lines()
+            .any(|l| l.contains("killing a child that makes no progress") && l.contains("actor 1")),
+        "{log}"
+    );
+    assert!(!log.contains("learner restarted"), "{log}");
+    assert_completed(&dir);
+    assert_clean(&seen);
+}
+
+/// One coordinator owns a run directory: a second `up` on it — resuming it, or starting a new
+/// run in it — is refused with a clear message, and changes nothing there.
+#[test]
+fn a_second_up_on_a_live_run_directory_is_refused_and_changes_nothing() {
+    let tmp = TempDir::new("two-ups");
+    let dir = tmp.0.join("run");
+    let c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=4000"]));
+    let seen = prove_scans_see(&dir);
+    let files = ["config.toml", "token", "lock"];
+    let before: Vec<Vec<u8>> = files
+        .iter()
+        .map(|f| std::fs::read(dir.join(f)).unwrap())
+        .collect();
+    let listen = [OsStr::new("--listen"), OsStr::new("127.0.0.1:0")];
+    let (ok, err) = up_refused(&[&[OsStr::new("--resume"), dir.as_os_str()], &listen[..]].concat());
+    assert!(
+        !ok && err.contains("in use by another coordinator")
+            && err.contains(&format!("pid {}", c.child.id())),
+        "{err}"
+    );
+    let (ok, err) =
+        up_refused(&[&[OsStr::new("--run-dir"), dir.as_os_str()], &listen[..]].concat());
+    assert!(!ok && err.contains("already holds a run"), "{err}");
+    let after: Vec<Vec<u8>> = files
+        .iter()
+        .map(|f| std::fs::read(dir.join(f)).unwrap())
+        .collect();
+    assert_eq!(
+        before, after,
+        "a refused start rewrote the live run's files"
+    );
+    let (ok, log) = c.finish(RUN);
+    assert!(ok, "{}", log.join("\n"));
+    assert_completed(&dir);
+    assert_clean(&seen);
+}
+
+#[test]
+fn up_with_its_port_taken_is_refused_and_writes_nothing() {
+    let tmp = TempDir::new("port-taken");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().to_string();
+    let dir = tmp.0.join("run");
+    let (ok, err) = up_refused(&[
+        OsStr::new("--run-dir"),
+        dir.as_os_str(),
+        OsStr::new("--listen"),
+        OsStr::new(&port),
+    ]);
+    assert!(!ok, "{err}");
+    assert!(err.contains(&format!("cannot listen on {port}")), "{err}");
+    assert!(!dir.exists(), "a refused start left {}", dir.display());
+}
+
+/// A client that registers as an actor with the run's token and pushes batches straight to the
+/// learner over gRPC: one with a finite but absurd reward, one with an action outside the box.
+#[test]
+fn grpc_batches_beyond_the_value_limits_are_refused_counted_and_never_ingested() {
+    use psqd_core::wire::{Transition, TransitionParts, WireDims};
+    let tmp = TempDir::new("grpc-limits");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(
+        &dir,
+        &["--transport", "grpc"],
+        &fault(&["budgets.pretrain_env_steps=3000"]),
+    );
+    c.wait_for(
+        |l| l.contains("started") && l.contains("role=learner"),
+        Duration::from_secs(30),
+    );
+    let seen = prove_scans_see(&dir);
+    c.wait_for(
+        |l| l.contains("env") && !l.contains("env        0"),
+        Duration::from_secs(60),
+    );
+    let dims = WireDims::new(2, 2, 3).unwrap();
+    let record = |reward: f32, action: f32| {
+        Transition::new(
+            dims,
+            TransitionParts {
+                obs: &[0.5, -0.5],
+                next_obs: &[0.6, -0.4],
+                action: &[action, 0.0],
+                rewards: &[-1.0, reward, -1.0],
+                terminals: &[false; 3],
+                truncated: false,
+                actor_id: 9,
+                episode_id: 0,
+                step: 0,
+                weights_version: 0,
+            },
+        )
+        .unwrap()
+    };
+    for (t, key) in [
+        (record(3e38, 0.1), "limits.max_abs_reward"),
+        (record(-1.0, 5.0), "limits.max_abs_action"),
+    ] {
+        let mut sink = forged_grpc_sink(&c.addr, &dir, &seen.run_id, 9);
+        let sent = sink.send(&[t]);
+        let err = sent
+            .err()
+            .or(sink.close().err())
+            .expect("the learner refused the batch");
+        assert!(err.to_string().contains(key), "{err}");
+    }
+    wait_until(
+        "the refusals in the status",
+        Duration::from_secs(10),
+        || {
+            let st = status_of(&c.addr);
+            st["rejected_batches"].as_u64() >= Some(2)
+                && st["last_rejection"]
+                    .as_str()
+                    .is_some_and(|r| r.contains("limits.max_abs_action"))
+        },
+    );
+    let (ok, log) = c.finish(RUN);
+    let log = log.join("\n");
+    assert!(ok, "{log}");
+    assert!(!log.contains("learner restarted"), "{log}");
+    assert_completed(&dir);
+    // Nothing of the refused batches reached the replay that the checkpoints keep.
+    let ck = checkpoint::read(&checkpoint_of(&dir, "adapt[3]").unwrap()).unwrap();
+    let mut batch = psqd_learner::replay::Batch::default();
+    let all: Vec<usize> = (0..ck.replay.len()).collect();
+    ck.replay.gather(&all, &mut batch);
+    assert!(batch.rewards.iter().all(|r| r.abs() <= 1e4));
+    assert!(batch.actions.iter().all(|a| a.abs() <= 2.0));
+    assert_clean(&seen);
+}
+
+/// Registers actor `id` with the run's token and opens a gRPC sink to the learner, as an
+/// actor on another host would, but without the actor's own checks beyond finiteness.
+fn forged_grpc_sink(
+    addr: &str,
+    run_dir: &Path,
+    run_id: &str,
+    id: u32,
+) -> Box<dyn psqd_transport::TransitionSink> {
+    use psqd_proto::v1 as pb;
+    let token = std::fs::read_to_string(run_dir.join("token")).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let (mut client, _) = rt
+        .block_on(psqd_transport::control::join_run(
+            addr,
+            Some(run_id),
+            Duration::from_secs(10),
+        ))
+        .unwrap();
+    let mut reg = None;
+    wait_until("the learner to register", Duration::from_secs(30), || {
+        reg = rt
+            .block_on(client.register_actor(pb::RegisterActorRequest {
+                run_id: run_id.into(),
+                token: token.clone(),
+                actor_id: Some(id),
+                pid: std::process::id(),
+                host: "forger".into(),
+                transports: vec![pb::TransportKind::Grpc as i32],
+            }))
+            .ok()
+            .map(|r| r.into_inner());
+        reg.is_some()
+    });
+    let reg = reg.unwrap();
+    let env = reg.env.unwrap();
+    let spec = psqd_core::EnvSpec {
+        name: env.name,
+        obs_dim: env.obs_dim as usize,
+        action_dim: env.action_dim as usize,
+        subtasks: env.subtasks,
+        horizon: env.horizon,
+    };
+    let mut cfg =
+        psqd_transport::TransportConfig::new(run_id, &spec, psqd_transport::TransportKind::Grpc)
+            .unwrap();
+    cfg.grpc.learner_addr = psqd_transport::control::endpoint(&reg.learner_addr);
+    cfg.grpc.token = Some(token);
+    psqd_transport::open_sink(&cfg, id).unwrap()
+}
+
+/// A process that joins the run's shared memory and sends a hello marker for actor 5000 (no
+/// sink of ours can: the limit is 4095). The learner refuses it, counts it, and trains on.
+#[test]
+fn forged_shm_hello_is_refused_and_the_learner_trains_on() {
+    let tmp = TempDir::new("forged-hello");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=3000"]));
+    let learner = pid_of(&c.wait_for(
+        |l| l.contains("started") && l.contains("role=learner"),
+        Duration::from_secs(30),
+    ));
+    let seen = prove_scans_see(&dir);
+    c.wait_for(
+        |l| l.contains("env") && !l.contains("env        0"),
+        Duration::from_secs(60),
+    );
+    {
+        let _forger = forge_shm_hello(&seen.run_id, 5000);
+        wait_until("the refusal in the status", Duration::from_secs(20), || {
+            status_of(&c.addr)["last_rejection"]
+                .as_str()
+                .is_some_and(|r| r.contains("actor id 5000"))
+        });
+        // The forger leaves the run's shared memory before the run ends.
+    }
+    let (ok, log) = c.finish(RUN);
+    let log = log.join("\n");
+    assert!(ok, "{log}");
+    assert!(!log.contains("learner restarted"), "{log}");
+    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(
+        learner_log.contains("rejected a transition batch"),
+        "{learner_log}"
+    );
+    // One learner process from start to end.
+    assert!(
+        log.lines()
+            .filter(|l| l.contains("started") && l.contains("role=learner"))
+            .all(|l| pid_of(l) == learner),
+        "{log}"
+    );
+    assert_completed(&dir);
+    assert_clean(&seen);
+}
+
+type Svc = iceoryx2::prelude::ipc_threadsafe::Service;
+type Record = [psqd_core::Transition];
+type Header = psqd_transport::shm::BatchHeader;
+
+/// The ports of a forged marker; they must outlive its delivery (the publisher first).
+type Forger = (
+    iceoryx2::port::publisher::Publisher<Svc, Record, Header>,
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, Record, Header>,
+    iceoryx2::node::Node<Svc>,
+);
+
+fn forge_shm_hello(run_id: &str, actor_id: u32) -> Forger {
+    use iceoryx2::port::update_connections::UpdateConnections;
+    use iceoryx2::prelude::*;
+    use psqd_transport::shm::{ServiceNames, run_config};
+    let config = run_config(run_id).unwrap();
+    let node = NodeBuilder::new()
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .unwrap();
+    let names = ServiceNames::for_run(run_id);
+    let service = node
+        .service_builder(&ServiceName::new(&names.transitions).unwrap())
+        .publish_subscribe::<Record>()
+        .user_header::<Header>()
+        .open()
+        .unwrap();
+    let publisher = service
+        .publisher_builder()
+        .initial_max_slice_len(1)
+        .create()
+        .unwrap();
+    publisher.update_connections().unwrap();
+    let mut sample = publisher.loan_slice_uninit(0).unwrap();
+    *sample.user_header_mut() = Header {
+        batch_seq: 0,
+        actor_id,
+        count: 0,
+        flags: Header::HELLO,
+        reserved: 0,
+    };
+    let delivered = sample.write_from_slice(&[]).send().unwrap();
+    assert!(delivered >= 1, "the learner's subscriber got the marker");
+    let ready = node
+        .service_builder(&ServiceName::new(&names.transitions_ready).unwrap())
+        .event()
+        .open()
+        .unwrap();
+    ready.notifier_builder().create().unwrap().notify().unwrap();
+    (publisher, service, node)
+}
+
+/// As PID 1 of its own PID namespace (a container's init), every child's parent is PID 1: the
+/// parent-death check must compare with the parent's pid, not with 1.
+#[test]
+fn a_run_completes_with_the_coordinator_as_pid_1() {
+    let tmp = TempDir::new("pid1");
+    let dir = tmp.0.join("run");
+    let mut cmd = std::process::Command::new("unshare");
+    cmd.args(["-fp", "--mount-proc"])
+        .arg(bin("coordinator"))
+        .arg("up")
+        .arg("--run-dir")
+        .arg(&dir)
+        .args(["--listen", "127.0.0.1:0", "--progress", "lines"]);
+    for s in fault(&[]) {
+        cmd.arg("--set").arg(s);
+    }
+    // `unshare` needs CAP_SYS_ADMIN (CI runs as root): without it the run cannot start, and the
+    // test fails rather than passing untested.
+    let c = Coordinator::spawn(cmd);
+    let seen = prove_scans_see(&dir);
+    let (ok, log) = c.finish(RUN);
+    assert!(ok, "{}", log.join("\n"));
+    assert_completed(&dir);
+    assert_clean(&seen);
+}
+
+/// A second Ctrl-C while the coordinator waits for its checkpoint exits at once; the last
+/// complete checkpoint stays, and the run resumes from it and completes.
+#[test]
+fn second_sigint_exits_at_once_and_the_last_good_checkpoint_stays() {
+    let tmp = TempDir::new("second-sigint");
+    let dir = tmp.0.join("run");
+    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=30000"]));
+    let seen = prove_scans_see(&dir);
+    wait_until("a checkpoint", Duration::from_secs(90), || {
+        checkpoint::latest(&checkpoints(&dir)).is_some()
+    });
+    c.wait_for(|l| l.contains("env"), Duration::from_secs(30));
+    signal(c.child.id(), libc::SIGINT);
+    std::thread::sleep(Duration::from_millis(20));
+    signal(c.child.id(), libc::SIGINT);
+    let (status, log) = c.exit_status(Duration::from_secs(10));
+    let log = log.join("\n");
+    assert_eq!(status.code(), Some(130), "{log}");
+    assert!(log.contains("second signal: exiting now"), "{log}");
+    wait_until("the children to die", Duration::from_secs(10), || {
+        processes_of(&seen.run_id).is_empty()
+    });
+    // The newest complete checkpoint (LATEST, or one the killed learner had just renamed into
+    // place) is what the run continues from.
+    latest_verified(&dir);
+    let newest = checkpoint::newest_valid(&checkpoints(&dir), |e| checkpoint::verify(&e.dir))
+        .unwrap()
+        .chosen
+        .expect("a complete checkpoint")
+        .0;
+    let c = resume(&dir, &["budgets.pretrain_env_steps=3000".into()]);
+    let seen = prove_scans_see(&dir);
+    let (ok, log) = c.finish(RUN);
+    assert!(ok, "{}", log.join("\n"));
+    assert_resumed_from(&dir, &name_of(&newest));
+    assert_completed(&dir);
+    assert_clean(&seen);
+}
