@@ -80,6 +80,8 @@ struct Shared {
     /// Passes of the acting loop (stepping or paused): the heartbeat carries it, so a loop that
     /// hangs shows as stuck even while the heartbeat thread runs.
     progress: AtomicU64,
+    /// The acting loop is inside a send, waiting for the learner to take the batch.
+    waiting_on_learner: AtomicBool,
     env_steps: AtomicU64,
     episodes: AtomicU64,
     weights_version: AtomicU64,
@@ -254,6 +256,7 @@ fn heartbeat_loop(
             token: token.to_owned(),
             actor_id,
             progress: shared.progress.load(Ordering::Relaxed),
+            waiting_on_learner: shared.waiting_on_learner.load(Ordering::Relaxed),
             env_steps: shared.env_steps.load(Ordering::Relaxed),
             episodes: shared.episodes.load(Ordering::Relaxed),
             weights_version: shared.weights_version.load(Ordering::Relaxed),
@@ -354,7 +357,7 @@ impl ActorLoop<'_> {
             );
             if !training || control.paused {
                 // Whatever was collected belongs to the phase that is ending: deliver it now.
-                self.flush(sink.as_mut())?;
+                self.flush(sink.as_mut(), shared)?;
                 std::thread::sleep(Duration::from_millis(10));
                 continue;
             }
@@ -425,7 +428,7 @@ impl ActorLoop<'_> {
             env_steps += 1;
             shared.env_steps.store(env_steps, Ordering::Relaxed);
             if self.batch.len() >= self.batch_size {
-                self.flush(sink.as_mut())?;
+                self.flush(sink.as_mut(), shared)?;
             }
             if truncated || terminals[end_on] || self.env.is_over() {
                 episode += 1;
@@ -439,7 +442,7 @@ impl ActorLoop<'_> {
                 r.1 += 1;
             }
         }
-        self.flush(sink.as_mut())?;
+        self.flush(sink.as_mut(), shared)?;
         let stats = sink.close()?;
         tracing::info!(
             actor_id = self.actor_id,
@@ -451,10 +454,14 @@ impl ActorLoop<'_> {
         Ok(())
     }
 
-    fn flush(&mut self, sink: &mut dyn TransitionSink) -> Result<()> {
+    fn flush(&mut self, sink: &mut dyn TransitionSink, shared: &Shared) -> Result<()> {
         if !self.batch.is_empty() {
-            sink.send(&self.batch)
-                .context("sending transitions to the learner")?;
+            // A send blocks while the learner's queue is full (its update ratio paces us).
+            shared.waiting_on_learner.store(true, Ordering::Relaxed);
+            let sent = sink.send(&self.batch);
+            shared.waiting_on_learner.store(false, Ordering::Relaxed);
+            shared.progress.fetch_add(1, Ordering::Relaxed);
+            sent.context("sending transitions to the learner")?;
             self.batch.clear();
         }
         Ok(())

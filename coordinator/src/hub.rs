@@ -23,10 +23,12 @@ pub struct ActorEntry {
     pub last_seen: Instant,
     /// Env steps of this actor process before its latest restart (its counter starts at 0 again).
     pub steps_before_restart: u64,
-    /// The acting loop's pass counter as last reported, and when it last moved (`None` until
-    /// it first did: the process is still starting): what stall detection judges.
+    /// The acting loop's pass counter as last reported, and when it last moved or reported
+    /// waiting for the learner (`None` until then: the process is still starting), and when the
+    /// latest heartbeat came: what stall detection judges.
     pub progress: u64,
     pub progress_at: Option<Instant>,
+    pub heartbeat_at: Option<Instant>,
 }
 
 /// The learner as the coordinator knows it.
@@ -37,8 +39,9 @@ pub struct LearnerEntry {
     pub last_seen: Instant,
     pub report: pb::LearnerReport,
     /// When the training loop's pass counter (`report.progress`) last moved (`None` until it
-    /// first did: the process is still starting).
+    /// first did: the process is still starting), and when the latest heartbeat came.
     pub progress_at: Option<Instant>,
+    pub heartbeat_at: Option<Instant>,
 }
 
 impl LearnerEntry {
@@ -50,6 +53,7 @@ impl LearnerEntry {
             last_seen: now,
             report: pb::LearnerReport::default(),
             progress_at: None,
+            heartbeat_at: None,
         }
     }
 }
@@ -148,6 +152,8 @@ pub fn phase_to_pb(p: Phase) -> (pb::Phase, u32) {
         Phase::Done => (pb::Phase::Done, 0),
     }
 }
+
+pub use crate::health::Seen;
 
 /// Most actors one run takes (matches the transport's publisher limit).
 pub const MAX_ACTORS: u32 = 16;
@@ -276,6 +282,7 @@ impl Hub {
                 a.last_seen = now;
                 a.progress = 0;
                 a.progress_at = None;
+                a.heartbeat_at = None;
             }
             None => {
                 s.actors.insert(
@@ -291,6 +298,7 @@ impl Hub {
                         steps_before_restart: 0,
                         progress: 0,
                         progress_at: None,
+                        heartbeat_at: None,
                     },
                 );
             }
@@ -309,7 +317,10 @@ impl Hub {
         a.episodes = r.episodes;
         a.weights_version = r.weights_version;
         a.last_seen = Instant::now();
-        if r.progress != a.progress {
+        a.heartbeat_at = Some(a.last_seen);
+        // Waiting for the learner to take a batch is where the learner's pacing holds the
+        // actor: as good as progress.
+        if r.progress != a.progress || r.waiting_on_learner {
             a.progress = r.progress;
             a.progress_at = Some(a.last_seen);
         }
@@ -336,6 +347,7 @@ impl Hub {
         if r.progress != l.report.progress {
             l.progress_at = Some(now);
         }
+        l.heartbeat_at = Some(now);
         l.report = r;
         l.last_seen = now;
         self.learner_control(&s)
@@ -363,21 +375,27 @@ impl Hub {
         }
     }
 
-    /// When the learner process `pid` last showed progress (`None`: it has not yet, or it is
-    /// not the registered one).
-    pub fn learner_progress_at(&self, s: &HubState, pid: u32) -> Option<Instant> {
+    /// What the coordinator has seen of the learner process `pid` (nothing yet, unless it is
+    /// the registered one).
+    pub fn learner_seen(&self, s: &HubState, pid: u32) -> Seen {
         s.learner
             .as_ref()
             .filter(|l| l.pid == pid)
-            .and_then(|l| l.progress_at)
+            .map_or_else(Seen::default, |l| Seen {
+                heartbeat_at: l.heartbeat_at,
+                progress_at: l.progress_at,
+            })
     }
 
-    /// When actor `id`'s process `pid` last showed progress (`None`: not yet).
-    pub fn actor_progress_at(&self, s: &HubState, id: u32, pid: u32) -> Option<Instant> {
+    /// What the coordinator has seen of actor `id`'s process `pid`.
+    pub fn actor_seen(&self, s: &HubState, id: u32, pid: u32) -> Seen {
         s.actors
             .get(&id)
             .filter(|a| a.pid == pid)
-            .and_then(|a| a.progress_at)
+            .map_or_else(Seen::default, |a| Seen {
+                heartbeat_at: a.heartbeat_at,
+                progress_at: a.progress_at,
+            })
     }
 
     /// The status API's answer.
@@ -557,7 +575,8 @@ mod tests {
     fn only_a_moving_loop_counter_counts_as_progress() {
         let h = hub();
         let id = h.register_actor(None, 7, String::new()).unwrap();
-        assert_eq!(h.actor_progress_at(&h.lock(), id, 7), None, "starting");
+        let at = |pid| h.actor_seen(&h.lock(), id, pid).progress_at;
+        assert_eq!(at(7), None, "starting");
         let beat = |progress| {
             h.actor_heartbeat(&pb::ActorReport {
                 actor_id: id,
@@ -567,20 +586,28 @@ mod tests {
             .unwrap()
         };
         beat(5);
-        let first = h.actor_progress_at(&h.lock(), id, 7).unwrap();
+        let first = at(7).unwrap();
         std::thread::sleep(Duration::from_millis(2));
         beat(5);
-        assert_eq!(h.actor_progress_at(&h.lock(), id, 7), Some(first));
+        assert_eq!(at(7), Some(first));
+        assert!(h.actor_seen(&h.lock(), id, 7).heartbeat_at > Some(first));
         beat(6);
-        assert!(h.actor_progress_at(&h.lock(), id, 7).unwrap() > first);
-        assert_eq!(
-            h.actor_progress_at(&h.lock(), id, 8),
-            None,
-            "another process"
-        );
+        assert!(at(7).unwrap() > first);
+        assert_eq!(at(8), None, "another process");
+        // Blocked in a send by the learner's pacing: not stuck.
+        let before = at(7).unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+        h.actor_heartbeat(&pb::ActorReport {
+            actor_id: id,
+            progress: 6,
+            waiting_on_learner: true,
+            ..Default::default()
+        })
+        .unwrap();
+        assert!(at(7).unwrap() > before);
 
         h.learner_registered(&mut h.lock(), 42, "");
-        assert_eq!(h.learner_progress_at(&h.lock(), 42), None);
+        assert_eq!(h.learner_seen(&h.lock(), 42), Seen::default());
         let report = |progress, rejected_batches| pb::LearnerReport {
             progress,
             rejected_batches,
@@ -588,10 +615,10 @@ mod tests {
             ..Default::default()
         };
         h.learner_heartbeat(report(1, 2));
-        assert!(h.learner_progress_at(&h.lock(), 42).is_some());
+        assert!(h.learner_seen(&h.lock(), 42).progress_at.is_some());
         // A restarted learner counts its refusals from 0; the run's total goes on.
         h.learner_registered(&mut h.lock(), 43, "");
-        assert_eq!(h.learner_progress_at(&h.lock(), 43), None);
+        assert_eq!(h.learner_seen(&h.lock(), 43).heartbeat_at, None);
         h.learner_heartbeat(report(1, 1));
         let st = h.status();
         assert_eq!(st.rejected_batches, 3);

@@ -149,17 +149,11 @@ mod tests {
             }
         );
         // The zero-shot evaluation was done: adaptation starts from pretrain's end.
-        let c = decide(Phase::Adapt(2), Some("1-pretrain"), &[pre.clone()], 0, 3).unwrap();
+        let only_pre = std::slice::from_ref(&pre);
+        let c = decide(Phase::Adapt(2), Some("1-pretrain"), only_pre, 0, 3).unwrap();
         assert_eq!((c.phase, c.note), (Phase::Adapt(2), None));
         // Saved in the evaluation: it runs again.
-        let c = decide(
-            Phase::ZeroShotEval,
-            Some("1-pretrain"),
-            &[pre.clone()],
-            0,
-            3,
-        )
-        .unwrap();
+        let c = decide(Phase::ZeroShotEval, Some("1-pretrain"), only_pre, 0, 3).unwrap();
         assert_eq!(
             (c.phase, c.phase_checkpoint.as_deref()),
             (Phase::ZeroShotEval, Some("1-pretrain"))

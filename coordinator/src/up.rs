@@ -835,28 +835,20 @@ fn stalled_children(hub: &Hub, sup: &Supervisor, watch: &mut Watch) -> Vec<(Role
     let running = sup.running();
     let s = hub.lock();
     let mut out = Vec::new();
+    // The learner first: the actors are judged by how it is doing.
     match running.iter().find(|(role, ..)| *role == Role::Learner) {
         Some(&(role, pid, spawned)) => {
-            if let Some(silent) =
-                watch.judge_learner(now, spawned, hub.learner_progress_at(&s, pid))
-            {
-                out.push((
-                    role,
-                    format!("no progress for {:.1} s", silent.as_secs_f64()),
-                ));
+            if let Some(why) = watch.judge_learner(now, spawned, hub.learner_seen(&s, pid)) {
+                out.push((role, why));
             }
         }
         None => watch.learner_gone(),
     }
     for &(role, pid, spawned) in &running {
         if let Role::Actor(id) = role
-            && let Some(silent) =
-                watch.judge_actor(now, spawned, hub.actor_progress_at(&s, id, pid))
+            && let Some(why) = watch.judge_actor(now, spawned, hub.actor_seen(&s, id, pid))
         {
-            out.push((
-                role,
-                format!("no progress for {:.1} s", silent.as_secs_f64()),
-            ));
+            out.push((role, why));
         }
     }
     out

@@ -600,6 +600,12 @@ mod tests {
         (weights, replay)
     }
 
+    /// Writes checkpoint `tag` of phase `phase` with the fixture's nets and replay.
+    fn put(root: &Path, tag: &str, phase: &str) -> PathBuf {
+        let (weights, replay) = fixture();
+        write(root, tag, &state(phase), &weights, &replay, b"s").unwrap()
+    }
+
     fn root(tag: &str) -> PathBuf {
         let root = std::env::temp_dir().join(format!("psqd-ckpt-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
@@ -687,16 +693,7 @@ mod tests {
     #[test]
     fn a_crash_between_any_two_steps_leaves_the_previous_checkpoint() {
         let root = root("crash");
-        let (weights, replay) = fixture();
-        let good = write(
-            &root,
-            "pretrain",
-            &state("pretrain"),
-            &weights,
-            &replay,
-            b"s",
-        )
-        .unwrap();
+        let good = put(&root, "pretrain", "pretrain");
         // Step 1 cut short: a temporary directory with half a file, no manifest.
         let tmp = root.join(".000002-periodic.tmp-999999");
         std::fs::create_dir(&tmp).unwrap();
@@ -730,15 +727,7 @@ mod tests {
             ["000001-pretrain", "000003-periodic.corrupt", "LATEST"]
         );
         // Renamed into place but LATEST not yet switched: complete, so it is the newest.
-        let next = write(
-            &root,
-            "periodic",
-            &state("pretrain"),
-            &weights,
-            &replay,
-            b"s",
-        )
-        .unwrap();
+        let next = put(&root, "periodic", "pretrain");
         std::fs::write(root.join("LATEST"), "000001-pretrain").unwrap();
         let sel = newest_valid(&root, |e| verify(&e.dir)).unwrap();
         assert_eq!(sel.chosen.map(|c| c.0), Some(next.clone()));
@@ -759,25 +748,9 @@ mod tests {
     #[test]
     fn a_corrupt_newest_checkpoint_is_skipped_with_its_reason() {
         let root = root("fallback");
-        let (weights, replay) = fixture();
-        let older = write(
-            &root,
-            "periodic",
-            &state("pretrain"),
-            &weights,
-            &replay,
-            b"s",
-        )
-        .unwrap();
-        let newest = write(
-            &root,
-            "interrupted",
-            &state("pretrain"),
-            &weights,
-            &replay,
-            b"s",
-        )
-        .unwrap();
+        let (weights, _) = fixture();
+        let older = put(&root, "periodic", "pretrain");
+        let newest = put(&root, "interrupted", "pretrain");
         flip_byte(&newest.join("learner_state.bin"));
         let sel = newest_valid(&root, |e| read(&e.dir)).unwrap();
         let (chosen, ck) = sel.chosen.unwrap();
@@ -801,16 +774,8 @@ mod tests {
     #[test]
     fn checkpoints_of_the_layout_before_sequence_numbers_still_read() {
         let root = root("legacy");
-        let (weights, replay) = fixture();
-        let dir = write(
-            &root,
-            "pretrain",
-            &state("pretrain"),
-            &weights,
-            &replay,
-            b"s",
-        )
-        .unwrap();
+        let (weights, _) = fixture();
+        let dir = put(&root, "pretrain", "pretrain");
         let legacy = root.join("pretrain");
         std::fs::rename(&dir, &legacy).unwrap();
         std::fs::remove_file(legacy.join(MANIFEST_FILE)).unwrap();

@@ -28,6 +28,50 @@ fn assert_completed(dir: &Path) {
     }
 }
 
+/// Waits for `c` to finish; the run must have completed, intact, leaving nothing behind.
+/// Returns its log.
+fn completes(c: Coordinator, dir: &Path, seen: &SeenLive) -> String {
+    let (ok, log) = c.finish(RUN);
+    let log = log.join("\n");
+    assert!(ok, "{log}");
+    assert_completed(dir);
+    assert_clean(seen);
+    log
+}
+
+/// A fault run in a fresh directory `<tag>/run`: the coordinator, once the scans see it live.
+fn live_run(tag: &str, args: &[&str], sets: &[&str]) -> (TempDir, PathBuf, Coordinator, SeenLive) {
+    let tmp = TempDir::new(tag);
+    let dir = tmp.0.join("run");
+    let c = Coordinator::up(&dir, args, &fault(sets));
+    let seen = prove_scans_see(&dir);
+    (tmp, dir, c, seen)
+}
+
+/// The pid of the child the supervisor started for `role` (`role=learner`, `actor 1`).
+fn child_pid(c: &mut Coordinator, role: &str) -> u32 {
+    pid_of(&c.wait_for(
+        |l| l.contains("started") && l.contains(role),
+        Duration::from_secs(30),
+    ))
+}
+
+/// Resumes the stopped run in `dir` with a small pre-training budget; it must complete.
+/// Returns its log.
+fn resume_completes(dir: &Path) -> String {
+    let c = resume(dir, &["budgets.pretrain_env_steps=3000".into()]);
+    let seen = prove_scans_see(dir);
+    completes(c, dir, &seen)
+}
+
+/// Waits until the actors have stepped the environment.
+fn wait_for_steps(c: &mut Coordinator) {
+    c.wait_for(
+        |l| l.contains("env") && !l.contains("env        0"),
+        Duration::from_secs(60),
+    );
+}
+
 /// The checkpoint `LATEST` names, verified.
 fn latest_verified(dir: &Path) -> (PathBuf, checkpoint::CheckpointState) {
     let latest = checkpoint::latest(&checkpoints(dir)).expect("LATEST names a checkpoint");
@@ -55,10 +99,7 @@ fn assert_resumed_from(dir: &Path, ck: &str) {
 /// Starts a run and stops it with Ctrl-C mid pre-training, once it has written at least one
 /// periodic checkpoint (so a mid-phase fallback exists), leaving a resumable run directory.
 fn stopped_run(tag: &str) -> (TempDir, PathBuf) {
-    let tmp = TempDir::new(tag);
-    let dir = tmp.0.join("run");
-    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=30000"]));
-    let seen = prove_scans_see(&dir);
+    let (tmp, dir, mut c, seen) = live_run(tag, &[], &["budgets.pretrain_env_steps=30000"]);
     wait_until("a periodic checkpoint", Duration::from_secs(90), || {
         checkpoint_of(&dir, "periodic").is_some()
     });
@@ -72,10 +113,11 @@ fn stopped_run(tag: &str) -> (TempDir, PathBuf) {
 
 #[test]
 fn killed_coordinator_resumes_and_its_shared_memory_is_removed_by_the_next_start() {
-    let tmp = TempDir::new("kill-coordinator");
-    let killed = tmp.0.join("killed");
-    let mut c = Coordinator::up(&killed, &[], &fault(&["budgets.pretrain_env_steps=30000"]));
-    let seen_killed = prove_scans_see(&killed);
+    let (tmp, killed, mut c, seen_killed) = live_run(
+        "kill-coordinator",
+        &[],
+        &["budgets.pretrain_env_steps=30000"],
+    );
     let id = seen_killed.run_id.clone();
     wait_until("a periodic checkpoint", Duration::from_secs(90), || {
         checkpoint_of(&killed, "periodic").is_some()
@@ -111,16 +153,10 @@ fn killed_coordinator_resumes_and_its_shared_memory_is_removed_by_the_next_start
         !shm_files_of(&seen_other.run_id).is_empty(),
         "a start removed a live run's files"
     );
-    let (ok_a, log_a) = a.finish(RUN);
-    assert!(ok_a, "{}", log_a.join("\n"));
-    let (ok_b, log_b) = b.finish(RUN);
-    assert!(ok_b, "{}", log_b.join("\n"));
+    completes(a, &killed, &seen_resumed);
+    completes(b, &other, &seen_other);
     // No data lost: the resumed learner continued from the checkpoint LATEST named.
     assert_resumed_from(&killed, &name_of(&latest));
-    assert_completed(&killed);
-    assert_completed(&other);
-    assert_clean(&seen_resumed);
-    assert_clean(&seen_other);
 }
 
 /// Every state a crash can leave between the steps of a checkpoint write, made by hand on a
@@ -151,11 +187,7 @@ fn crash_between_checkpoint_steps_then_resume_continues_from_the_newest_complete
     std::fs::write(&tmp_state, b"{\"run_id\": \"r").unwrap();
     let state_before = std::fs::read(dir.join("run_state.json")).unwrap();
 
-    let c = resume(&dir, &["budgets.pretrain_env_steps=3000".into()]);
-    let seen = prove_scans_see(&dir);
-    let (ok, log) = c.finish(RUN);
-    let log = log.join("\n");
-    assert!(ok, "{log}");
+    let log = resume_completes(&dir);
     assert!(
         log.contains(&format!("checkpoint {} is corrupt", torn.display()))
             && log.contains("never completed"),
@@ -175,8 +207,6 @@ fn crash_between_checkpoint_steps_then_resume_continues_from_the_newest_complete
         std::fs::read(dir.join("run_state.json")).unwrap(),
         state_before
     );
-    assert_completed(&dir);
-    assert_clean(&seen);
 }
 
 /// A corrupt newest checkpoint: the resume says so, sets it aside and falls back to the one
@@ -233,11 +263,7 @@ fn corrupt_newest_checkpoint_falls_back_to_the_one_before_and_says_so() {
 
     // The real one: the newest is corrupt, the one before is not.
     flip_a_byte(&newest.join("replay.bin"));
-    let c = resume(&dir, &["budgets.pretrain_env_steps=3000".into()]);
-    let seen = prove_scans_see(&dir);
-    let (ok, log) = c.finish(RUN);
-    let log = log.join("\n");
-    assert!(ok, "{log}");
+    let log = resume_completes(&dir);
     assert!(
         log.contains(&format!("checkpoint {} is corrupt", newest.display()))
             && log.contains("replay.bin: checksum"),
@@ -245,8 +271,6 @@ fn corrupt_newest_checkpoint_falls_back_to_the_one_before_and_says_so() {
     );
     assert!(root_has(&dir, &format!("{}.corrupt", name_of(&newest))));
     assert_resumed_from(&dir, &name_of(&before));
-    assert_completed(&dir);
-    assert_clean(&seen);
 }
 
 fn root_has(dir: &Path, name: &str) -> bool {
@@ -272,98 +296,68 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
-/// A stopped child sends no heartbeat and makes no progress: after the heartbeat timeout the
-/// coordinator kills it and starts it again. The learner resumes from its checkpoint; while it
-/// was stopped the actors (blocked on its full queue) were not blamed.
-#[test]
-fn stopped_learner_is_killed_and_restarted_from_its_checkpoint() {
-    let tmp = TempDir::new("sigstop-learner");
-    let dir = tmp.0.join("run");
-    let mut c = Coordinator::up(
-        &dir,
+/// Stops the child started for `role` with SIGSTOP once the run has a checkpoint: it sends no
+/// heartbeat and makes no progress, so after the heartbeat timeout the coordinator kills it and
+/// starts it again (`restarted` in its log), and the run completes. Returns the coordinator's
+/// log and the learner's.
+fn stopped_child_is_killed_and_restarted(
+    tag: &str,
+    role: &str,
+    restarted: &str,
+) -> (String, String) {
+    let (_tmp, dir, mut c, seen) = live_run(
+        tag,
         &[],
-        &fault(&[
+        &[
             "budgets.pretrain_env_steps=4000",
             "supervision.heartbeat_timeout_ms=3000",
-        ]),
+        ],
     );
-    let line = c.wait_for(
-        |l| l.contains("started") && l.contains("role=learner"),
-        Duration::from_secs(30),
-    );
-    let pid = pid_of(&line);
-    let seen = prove_scans_see(&dir);
+    let pid = child_pid(&mut c, role);
     wait_until("a checkpoint", Duration::from_secs(90), || {
         checkpoint::latest(&checkpoints(&dir)).is_some()
     });
+    wait_for_steps(&mut c);
     signal(pid, libc::SIGSTOP);
-    c.wait_for(
-        |l| l.contains("learner restarted from the latest checkpoint"),
-        Duration::from_secs(60),
-    );
-    let (ok, log) = c.finish(RUN);
-    let log = log.join("\n");
-    assert!(ok, "{log}");
+    c.wait_for(|l| l.contains(restarted), Duration::from_secs(60));
+    let log = completes(c, &dir, &seen);
     assert!(
         log.lines()
-            .any(|l| l.contains("killing a child that makes no progress") && l.contains("learner")),
+            .any(|l| l.contains("killing a child that makes no progress") && l.contains(role)),
         "{log}"
+    );
+    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    (log, learner_log)
+}
+
+/// The learner resumes from its checkpoint; while it was stopped the actors (blocked on its
+/// full queue) were not blamed.
+#[test]
+fn stopped_learner_is_killed_and_restarted_from_its_checkpoint() {
+    let (log, learner_log) = stopped_child_is_killed_and_restarted(
+        "sigstop-learner",
+        "role=learner",
+        "learner restarted from the latest checkpoint",
     );
     assert!(
         !log.contains("actor restarted"),
         "an actor was blamed:\n{log}"
     );
-    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(learner_log.contains("learner resumed"), "{learner_log}");
-    assert_completed(&dir);
-    assert_clean(&seen);
 }
 
 #[test]
 fn stopped_actor_is_killed_and_restarted() {
-    let tmp = TempDir::new("sigstop-actor");
-    let dir = tmp.0.join("run");
-    let mut c = Coordinator::up(
-        &dir,
-        &[],
-        &fault(&[
-            "budgets.pretrain_env_steps=4000",
-            "supervision.heartbeat_timeout_ms=3000",
-        ]),
-    );
-    let line = c.wait_for(
-        |l| l.contains("started") && l.contains("actor 1"),
-        Duration::from_secs(30),
-    );
-    let pid = pid_of(&line);
-    let seen = prove_scans_see(&dir);
-    c.wait_for(
-        |l| l.contains("env") && !l.contains("env        0"),
-        Duration::from_secs(60),
-    );
-    signal(pid, libc::SIGSTOP);
-    c.wait_for(|l| l.contains("actor restarted"), Duration::from_secs(60));
-    let (ok, log) = c.finish(RUN);
-    let log = log.join("\n");
-    assert!(ok, "{log}");
-    assert!(
-        log.lines()
-            .any(|l| l.contains("killing a child that makes no progress") && l.contains("actor 1")),
-        "{log}"
-    );
+    let (log, _) =
+        stopped_child_is_killed_and_restarted("sigstop-actor", "actor 1", "actor restarted");
     assert!(!log.contains("learner restarted"), "{log}");
-    assert_completed(&dir);
-    assert_clean(&seen);
 }
 
 /// One coordinator owns a run directory: a second `up` on it — resuming it, or starting a new
 /// run in it — is refused with a clear message, and changes nothing there.
 #[test]
 fn a_second_up_on_a_live_run_directory_is_refused_and_changes_nothing() {
-    let tmp = TempDir::new("two-ups");
-    let dir = tmp.0.join("run");
-    let c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=4000"]));
-    let seen = prove_scans_see(&dir);
+    let (_tmp, dir, c, seen) = live_run("two-ups", &[], &["budgets.pretrain_env_steps=4000"]);
     let files = ["config.toml", "token", "lock"];
     let before: Vec<Vec<u8>> = files
         .iter()
@@ -387,10 +381,7 @@ fn a_second_up_on_a_live_run_directory_is_refused_and_changes_nothing() {
         before, after,
         "a refused start rewrote the live run's files"
     );
-    let (ok, log) = c.finish(RUN);
-    assert!(ok, "{}", log.join("\n"));
-    assert_completed(&dir);
-    assert_clean(&seen);
+    completes(c, &dir, &seen);
 }
 
 #[test]
@@ -415,22 +406,12 @@ fn up_with_its_port_taken_is_refused_and_writes_nothing() {
 #[test]
 fn grpc_batches_beyond_the_value_limits_are_refused_counted_and_never_ingested() {
     use psqd_core::wire::{Transition, TransitionParts, WireDims};
-    let tmp = TempDir::new("grpc-limits");
-    let dir = tmp.0.join("run");
-    let mut c = Coordinator::up(
-        &dir,
+    let (_tmp, dir, mut c, seen) = live_run(
+        "grpc-limits",
         &["--transport", "grpc"],
-        &fault(&["budgets.pretrain_env_steps=3000"]),
+        &["budgets.pretrain_env_steps=3000"],
     );
-    c.wait_for(
-        |l| l.contains("started") && l.contains("role=learner"),
-        Duration::from_secs(30),
-    );
-    let seen = prove_scans_see(&dir);
-    c.wait_for(
-        |l| l.contains("env") && !l.contains("env        0"),
-        Duration::from_secs(60),
-    );
+    wait_for_steps(&mut c);
     let dims = WireDims::new(2, 2, 3).unwrap();
     let record = |reward: f32, action: f32| {
         Transition::new(
@@ -473,11 +454,8 @@ fn grpc_batches_beyond_the_value_limits_are_refused_counted_and_never_ingested()
                     .is_some_and(|r| r.contains("limits.max_abs_action"))
         },
     );
-    let (ok, log) = c.finish(RUN);
-    let log = log.join("\n");
-    assert!(ok, "{log}");
+    let log = completes(c, &dir, &seen);
     assert!(!log.contains("learner restarted"), "{log}");
-    assert_completed(&dir);
     // Nothing of the refused batches reached the replay that the checkpoints keep.
     let ck = checkpoint::read(&checkpoint_of(&dir, "adapt[3]").unwrap()).unwrap();
     let mut batch = psqd_learner::replay::Batch::default();
@@ -485,7 +463,6 @@ fn grpc_batches_beyond_the_value_limits_are_refused_counted_and_never_ingested()
     ck.replay.gather(&all, &mut batch);
     assert!(batch.rewards.iter().all(|r| r.abs() <= 1e4));
     assert!(batch.actions.iter().all(|a| a.abs() <= 2.0));
-    assert_clean(&seen);
 }
 
 /// Registers actor `id` with the run's token and opens a gRPC sink to the learner, as an
@@ -545,18 +522,10 @@ fn forged_grpc_sink(
 /// sink of ours can: the limit is 4095). The learner refuses it, counts it, and trains on.
 #[test]
 fn forged_shm_hello_is_refused_and_the_learner_trains_on() {
-    let tmp = TempDir::new("forged-hello");
-    let dir = tmp.0.join("run");
-    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=3000"]));
-    let learner = pid_of(&c.wait_for(
-        |l| l.contains("started") && l.contains("role=learner"),
-        Duration::from_secs(30),
-    ));
-    let seen = prove_scans_see(&dir);
-    c.wait_for(
-        |l| l.contains("env") && !l.contains("env        0"),
-        Duration::from_secs(60),
-    );
+    let (_tmp, dir, mut c, seen) =
+        live_run("forged-hello", &[], &["budgets.pretrain_env_steps=3000"]);
+    let learner = child_pid(&mut c, "role=learner");
+    wait_for_steps(&mut c);
     {
         let _forger = forge_shm_hello(&seen.run_id, 5000);
         wait_until("the refusal in the status", Duration::from_secs(20), || {
@@ -566,9 +535,7 @@ fn forged_shm_hello_is_refused_and_the_learner_trains_on() {
         });
         // The forger leaves the run's shared memory before the run ends.
     }
-    let (ok, log) = c.finish(RUN);
-    let log = log.join("\n");
-    assert!(ok, "{log}");
+    let log = completes(c, &dir, &seen);
     assert!(!log.contains("learner restarted"), "{log}");
     let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(
@@ -582,8 +549,6 @@ fn forged_shm_hello_is_refused_and_the_learner_trains_on() {
             .all(|l| pid_of(l) == learner),
         "{log}"
     );
-    assert_completed(&dir);
-    assert_clean(&seen);
 }
 
 type Svc = iceoryx2::prelude::ipc_threadsafe::Service;
@@ -659,20 +624,15 @@ fn a_run_completes_with_the_coordinator_as_pid_1() {
     // test fails rather than passing untested.
     let c = Coordinator::spawn(cmd);
     let seen = prove_scans_see(&dir);
-    let (ok, log) = c.finish(RUN);
-    assert!(ok, "{}", log.join("\n"));
-    assert_completed(&dir);
-    assert_clean(&seen);
+    completes(c, &dir, &seen);
 }
 
 /// A second Ctrl-C while the coordinator waits for its checkpoint exits at once; the last
 /// complete checkpoint stays, and the run resumes from it and completes.
 #[test]
 fn second_sigint_exits_at_once_and_the_last_good_checkpoint_stays() {
-    let tmp = TempDir::new("second-sigint");
-    let dir = tmp.0.join("run");
-    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=30000"]));
-    let seen = prove_scans_see(&dir);
+    let (_tmp, dir, mut c, seen) =
+        live_run("second-sigint", &[], &["budgets.pretrain_env_steps=30000"]);
     wait_until("a checkpoint", Duration::from_secs(90), || {
         checkpoint::latest(&checkpoints(&dir)).is_some()
     });
@@ -695,11 +655,6 @@ fn second_sigint_exits_at_once_and_the_last_good_checkpoint_stays() {
         .chosen
         .expect("a complete checkpoint")
         .0;
-    let c = resume(&dir, &["budgets.pretrain_env_steps=3000".into()]);
-    let seen = prove_scans_see(&dir);
-    let (ok, log) = c.finish(RUN);
-    assert!(ok, "{}", log.join("\n"));
+    resume_completes(&dir);
     assert_resumed_from(&dir, &name_of(&newest));
-    assert_completed(&dir);
-    assert_clean(&seen);
 }
