@@ -192,10 +192,10 @@ fn run(cli: Cli) -> Result<()> {
                 if level.is_some_and(|k| k != lvl) {
                     continue;
                 }
-                let dir = run_dir.join("checkpoints").join(trained.name());
-                if !dir.is_dir() {
+                let root = run_dir.join("checkpoints");
+                let Some(dir) = psqd_learner::checkpoint::find(&root, &trained.name())? else {
                     continue;
-                }
+                };
                 let weights = psqd_learner::checkpoint::read_weights(&dir)?;
                 let ev = evaluate_with(&cfg, &weights, lvl, &eval_phase.name(), opts)?;
                 let path = write_records(&out, &eval_phase.name(), &ev.episodes)?;
