@@ -553,4 +553,44 @@ mod tests {
             "{err}"
         );
     }
+
+    /// The dotted keys of a TOML document; an array of tables contributes `name[].key`.
+    fn keys(prefix: &str, v: &toml::Value, out: &mut Vec<String>) {
+        let join = |k: &str| {
+            if prefix.is_empty() {
+                k.to_owned()
+            } else {
+                format!("{prefix}.{k}")
+            }
+        };
+        match v {
+            toml::Value::Table(t) => t.iter().for_each(|(k, x)| keys(&join(k), x, out)),
+            toml::Value::Array(a) if !a.is_empty() && a.iter().all(toml::Value::is_table) => {
+                a.iter().for_each(|x| keys(&format!("{prefix}[]"), x, out))
+            }
+            _ => out.push(prefix.to_owned()),
+        }
+    }
+
+    #[test]
+    fn the_configuration_reference_lists_exactly_the_keys_of_the_default() {
+        let doc = include_str!("../../docs/configuration.md");
+        let default: toml::Value = toml::from_str(include_str!("../../deploy/point-nav.toml"))
+            .expect("the embedded default parses");
+        let mut want = Vec::new();
+        keys("", &default, &mut want);
+        want.sort();
+        want.dedup();
+        // The first column of every reference table: "| `key` | default | meaning |".
+        let mut listed: Vec<String> = doc
+            .lines()
+            .filter_map(|l| l.strip_prefix("| `"))
+            .filter_map(|l| l.split_once('`').map(|(k, _)| k.to_owned()))
+            .collect();
+        listed.sort();
+        assert_eq!(
+            listed, want,
+            "docs/configuration.md must list every key of deploy/point-nav.toml, and no other"
+        );
+    }
 }
