@@ -204,17 +204,26 @@ impl Hub {
             Phase::Adapt(k) => vec![k as u32 - 1],
             _ => Vec::new(),
         };
+        let budgets = &self.config.file.budgets;
+        let offline = budgets.adapt_offline && matches!(s.run.phase, Phase::Adapt(_));
         pb::LearnerControl {
             phase: phase as i32,
             level: s.run.phase.level(n) as u32,
             active_subtasks: active,
-            offline: self.config.file.budgets.adapt_offline
-                && matches!(s.run.phase, Phase::Adapt(_)),
+            offline,
             checkpoint: s
                 .checkpoint_tag
                 .clone()
                 .or_else(|| s.run.awaiting_checkpoint.then(|| s.run.phase.name())),
             stop: s.stop_learner,
+            // The learner takes in no more than this, so the phase ends on what training took.
+            env_step_budget: match s.run.phase {
+                Phase::Pretrain => budgets.pretrain_env_steps,
+                Phase::Adapt(_) if !offline => budgets.adapt_env_steps,
+                _ => 0,
+            },
+            // Actors are told to stop: the learner takes what they still send, so they can close.
+            drain: s.stop,
         }
     }
 
@@ -453,6 +462,27 @@ mod tests {
             h.learner_control(&s).checkpoint.as_deref(),
             Some("pretrain")
         );
+    }
+
+    #[test]
+    fn the_learner_gets_each_phase_budget_and_drains_once_actors_stop() {
+        let h = hub();
+        let b = h.config.file.budgets.clone();
+        let budget_in = |phase| {
+            h.lock().run = RunState {
+                phase,
+                awaiting_checkpoint: false,
+            };
+            let s = h.lock();
+            h.learner_control(&s).env_step_budget
+        };
+        assert_eq!(budget_in(Phase::Pretrain), b.pretrain_env_steps);
+        assert_eq!(budget_in(Phase::Adapt(2)), b.adapt_env_steps);
+        assert_eq!(budget_in(Phase::ZeroShotEval), 0);
+        assert_eq!(budget_in(Phase::FinalEval), 0);
+        assert!(!h.learner_control(&h.lock()).drain);
+        h.lock().stop = true;
+        assert!(h.learner_control(&h.lock()).drain);
     }
 
     #[test]

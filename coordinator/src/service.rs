@@ -121,24 +121,27 @@ impl Coordinator for CoordinatorService {
                 self.hub.config.transport
             )));
         }
-        let actor_id = self
-            .hub
-            .register_actor(r.actor_id, r.pid, r.host)
-            .map_err(to_status)?;
-        let (control, learner_addr) = {
+        let learner_addr = {
             let s = self.hub.lock();
-            let addr = s
-                .learner
+            s.learner
                 .as_ref()
                 .map(|l| l.listen_addr.clone())
-                .unwrap_or_default();
-            (self.hub.actor_control(&s, actor_id), addr)
+                .unwrap_or_default()
         };
+        // Refused before anything is recorded, so the actor's retry registers it once.
         if wanted == pb::TransportKind::Grpc && learner_addr.is_empty() {
             return Err(Status::unavailable(
                 "the learner has not registered yet; retry shortly",
             ));
         }
+        let actor_id = self
+            .hub
+            .register_actor(r.actor_id, r.pid, r.host)
+            .map_err(to_status)?;
+        let control = {
+            let s = self.hub.lock();
+            self.hub.actor_control(&s, actor_id)
+        };
         tracing::info!(actor_id, pid = r.pid, "actor registered");
         Ok(Response::new(pb::RegisterActorResponse {
             actor_id,
@@ -240,7 +243,12 @@ mod tests {
     use tokio_stream::StreamExt;
 
     fn service() -> (CoordinatorService, Arc<Hub>) {
-        let cfg = RunConfig::default_with(&[]).unwrap();
+        service_with(&[])
+    }
+
+    /// A service over a fresh hub of the default run with `--set` overrides.
+    fn service_with(overrides: &[String]) -> (CoordinatorService, Arc<Hub>) {
+        let cfg = RunConfig::default_with(overrides).unwrap();
         let hub = Arc::new(Hub::new(
             "r1".into(),
             "tok".into(),
@@ -275,6 +283,38 @@ mod tests {
             pb::Phase::Done as i32,
             "the stream ends after reporting done"
         );
+    }
+
+    #[tokio::test]
+    async fn a_grpc_actor_early_for_the_learner_is_told_to_retry_and_recorded_once() {
+        let (svc, hub) = service_with(&["transport=\"grpc\"".into()]);
+        let actor = || pb::RegisterActorRequest {
+            run_id: "r1".into(),
+            token: "tok".into(),
+            ..Default::default()
+        };
+        let e = svc.register_actor(Request::new(actor())).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unavailable, "{e:?}");
+        assert!(
+            hub.lock().actors.is_empty(),
+            "a refused actor is not recorded"
+        );
+        svc.register_learner(Request::new(pb::RegisterLearnerRequest {
+            run_id: "r1".into(),
+            token: "tok".into(),
+            pid: 7,
+            listen_addr: "127.0.0.1:5".into(),
+            ..Default::default()
+        }))
+        .await
+        .unwrap();
+        let ok = svc
+            .register_actor(Request::new(actor()))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!((ok.actor_id, ok.learner_addr.as_str()), (0, "127.0.0.1:5"));
+        assert_eq!(hub.lock().actors.len(), 1);
     }
 
     #[tokio::test]
