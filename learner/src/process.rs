@@ -395,7 +395,7 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             } else {
                 Duration::from_millis(20)
             };
-            s.ports.source.recv(&mut inbox, wait)?
+            s.ports.source.recv(&mut inbox, usize::MAX, wait)?
         } else {
             0
         };

@@ -158,7 +158,7 @@ fn transitions(kind: TransportKind, actors: u32, paced: bool, batch: usize) -> s
         out.clear();
         let n = ports
             .source
-            .recv(&mut out, Duration::from_millis(50))
+            .recv(&mut out, usize::MAX, Duration::from_millis(50))
             .expect("receive");
         if n > 0 {
             let now = now_ns();
@@ -216,7 +216,7 @@ fn shm_path(batch: usize) -> serde_json::Value {
     while !opener.is_finished() {
         ports
             .source
-            .recv(&mut out, Duration::from_millis(5))
+            .recv(&mut out, usize::MAX, Duration::from_millis(5))
             .expect("receive");
     }
     let mut sink = opener.join().expect("opener").expect("open sink");
@@ -232,7 +232,7 @@ fn shm_path(batch: usize) -> serde_json::Value {
         while out.len() < batch {
             ports
                 .source
-                .recv(&mut out, Duration::from_secs(1))
+                .recv(&mut out, usize::MAX, Duration::from_secs(1))
                 .expect("receive");
         }
         latencies.push(t0.elapsed().as_nanos() as u64);
@@ -242,7 +242,7 @@ fn shm_path(batch: usize) -> serde_json::Value {
     while !closer.is_finished() {
         ports
             .source
-            .recv(&mut out, Duration::from_millis(5))
+            .recv(&mut out, usize::MAX, Duration::from_millis(5))
             .expect("receive");
     }
     let _ = closer.join();

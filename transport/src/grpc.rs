@@ -1,14 +1,22 @@
 //! The cross-host transport: the learner serves `psqd.v1.Learner`; actors stream packed
-//! transition batches to it (client streaming) and watch its weights (server streaming).
+//! transition batches to it and get credit back (`StreamTransitions`), and watch its weights
+//! (server streaming).
 //!
-//! Memory stays bounded end to end: an actor's sink queues at most `queue_batches` encoded
-//! batches; the server hands decoded batches to the learner through a queue of the same depth
-//! and stops reading the stream while it is full, so HTTP/2 flow control pushes back to the
-//! actor, whose `send` then blocks. Message sizes are limited explicitly on both ends.
+//! Pacing is application-level credit, not HTTP/2 flow control, whose windows hold tens of
+//! thousands of transitions: each actor's stream has a window of `queue_batches` batches. The
+//! first message the learner sends on the stream grants the whole window; each batch the
+//! learner's `recv` has wholly taken returns one credit. A sink's `send` waits for a credit, so
+//! what an actor has sent and the learner has not taken is at most `queue_batches` batches,
+//! wherever they are buffered (the sink's queue, HTTP/2, the server). The server itself reads a
+//! stream only while it is within its window, so a client that ignores its credit is held by
+//! HTTP/2 flow control and the learner's memory stays bounded either way; the legacy
+//! `PushTransitions` (client streaming, no credit) is read the same way. Message sizes are
+//! limited explicitly on both ends.
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -18,7 +26,7 @@ use psqd_proto::v1;
 use psqd_proto::v1::learner_client::LearnerClient;
 use psqd_proto::v1::learner_server::{Learner, LearnerServer};
 use tokio::runtime::Runtime;
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{Notify, Semaphore, mpsc, oneshot, watch};
 use tokio_stream::{Stream, StreamExt};
 use tonic::metadata::MetadataMap;
 use tonic::transport::{Channel, Endpoint, Server};
@@ -42,12 +50,13 @@ pub struct GrpcOptions {
     pub learner_addr: String,
     /// Shared secret of the run; `None` accepts any caller (loopback only).
     pub token: Option<String>,
-    /// Encoded batches an actor queues before `send` blocks; decoded batches the server
-    /// queues before it stops reading.
+    /// Batches of each actor in flight: sent and not yet wholly taken by the learner's `recv`
+    /// (the stream's credit window, granted by the learner).
     pub queue_batches: usize,
     /// How long an actor keeps retrying to reach the learner.
     pub connect_timeout: Duration,
-    /// HTTP/2 stream and connection window (bytes in flight per stream / connection).
+    /// HTTP/2 stream and connection window (bytes in flight per stream / connection); sizes
+    /// the network's buffers only, pacing is the credit window above.
     pub window_bytes: u32,
 }
 
@@ -113,18 +122,57 @@ fn with_token<T>(message: T, token: &Option<String>) -> Result<Request<T>, Trans
 
 type Latest = Option<Arc<v1::WeightsSnapshot>>;
 
-/// The learner's `Learner` service: validates, then queues for the learner thread.
-struct LearnerService {
+/// One actor stream's credit: the batches it may have in flight, and what the learner took.
+#[derive(Debug)]
+struct StreamCredit {
+    /// Batches the server may still read from the stream; one is spent per batch read and
+    /// returned when the learner has wholly taken it.
+    window: Semaphore,
+    taken_batches: AtomicU64,
+    taken_transitions: AtomicU64,
+    /// Wakes the task that passes returned credit on to the actor.
+    returned: Notify,
+}
+
+impl StreamCredit {
+    fn new(window: usize) -> Self {
+        Self {
+            window: Semaphore::new(window),
+            taken_batches: AtomicU64::new(0),
+            taken_transitions: AtomicU64::new(0),
+            returned: Notify::new(),
+        }
+    }
+
+    /// The learner has wholly taken a batch of `transitions`: its credit goes back.
+    fn taken(&self, transitions: usize) {
+        self.taken_transitions
+            .fetch_add(transitions as u64, Ordering::Relaxed);
+        self.taken_batches.fetch_add(1, Ordering::Release);
+        self.window.add_permits(1);
+        self.returned.notify_one();
+    }
+}
+
+/// A decoded batch on its way to the learner, with the credit it returns once taken.
+#[derive(Debug)]
+struct Queued {
+    records: Vec<Transition>,
+    credit: Arc<StreamCredit>,
+}
+
+/// What the server's stream handlers share: the run's checks and the learner's queue.
+struct Ingest {
     run_id: String,
     dims: WireDims,
     max_batch: usize,
-    token: Option<String>,
-    batches: mpsc::Sender<Vec<Transition>>,
-    weights: watch::Receiver<Latest>,
+    /// Credit window of every stream, in batches.
+    window: usize,
+    batches: mpsc::Sender<Queued>,
     rejected: Arc<Mutex<SourceStats>>,
 }
 
-impl LearnerService {
+impl Ingest {
     /// Checks one batch completely and decodes it; nothing of a bad batch is kept.
     fn decode(
         &self,
@@ -194,21 +242,25 @@ impl LearnerService {
         stats.last_rejection = Some(err.to_string());
         err.into()
     }
-}
 
-type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::WeightsSnapshot, Status>> + Send>>;
-
-#[tonic::async_trait]
-impl Learner for LearnerService {
-    async fn push_transitions(
+    /// Reads one actor's stream into the learner's queue, never more than the stream's credit
+    /// window ahead of the learner; returns what it read once the actor closed its side.
+    async fn read(
         &self,
-        request: Request<Streaming<v1::TransitionBatch>>,
-    ) -> Result<Response<v1::PushTransitionsResponse>, Status> {
-        check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
-        let mut stream = request.into_inner();
+        mut stream: Streaming<v1::TransitionBatch>,
+        credit: Arc<StreamCredit>,
+    ) -> Result<v1::PushTransitionsResponse, Status> {
         let mut next_seq = HashMap::new();
         let mut summary = v1::PushTransitionsResponse::default();
         loop {
+            // Meanwhile nothing is read from the stream: HTTP/2 holds a client that sends
+            // without credit.
+            credit
+                .window
+                .acquire()
+                .await
+                .map_err(|_| Status::internal("credit window closed"))?
+                .forget();
             let batch = match stream.message().await {
                 Ok(Some(batch)) => batch,
                 Ok(None) => break,
@@ -228,13 +280,126 @@ impl Learner for LearnerService {
                 .map_err(|e| self.reject(e))?;
             summary.batches += 1;
             summary.transitions += records.len() as u64;
-            // Waits while the learner is behind; meanwhile nothing is read from the stream.
+            let queued = Queued {
+                records,
+                credit: Arc::clone(&credit),
+            };
             self.batches
-                .send(records)
+                .send(queued)
                 .await
                 .map_err(|_| Status::unavailable("the learner stopped receiving"))?;
         }
+        Ok(summary)
+    }
+}
+
+/// Passes the credit the learner returns on to the actor, until the actor has closed its side
+/// and the learner has taken everything read (then the stream ends with OK), or reading failed
+/// (then it ends with that status).
+async fn grant_credit(
+    reader: tokio::task::JoinHandle<Result<v1::PushTransitionsResponse, Status>>,
+    credit: Arc<StreamCredit>,
+    window: usize,
+    tx: mpsc::Sender<Result<v1::TransitionCredit, Status>>,
+) {
+    let opening = v1::TransitionCredit {
+        batches: window as u32,
+        taken_batches: 0,
+        taken_transitions: 0,
+    };
+    if tx.send(Ok(opening)).await.is_err() {
+        return;
+    }
+    let mut reader = Some(reader);
+    let mut read_in_all: Option<u64> = None;
+    let mut reported = 0u64;
+    loop {
+        let taken = credit.taken_batches.load(Ordering::Acquire);
+        if taken > reported {
+            let message = v1::TransitionCredit {
+                batches: (taken - reported) as u32,
+                taken_batches: taken,
+                taken_transitions: credit.taken_transitions.load(Ordering::Relaxed),
+            };
+            if tx.send(Ok(message)).await.is_err() {
+                return; // the actor went away
+            }
+            reported = taken;
+        }
+        if read_in_all == Some(reported) {
+            return;
+        }
+        match reader.as_mut() {
+            Some(handle) => tokio::select! {
+                _ = credit.returned.notified() => {}
+                outcome = handle => {
+                    reader = None;
+                    match outcome {
+                        Ok(Ok(summary)) => read_in_all = Some(summary.batches),
+                        Ok(Err(status)) => {
+                            let _ = tx.send(Err(status)).await;
+                            return;
+                        }
+                        Err(join) => {
+                            let _ = tx.send(Err(Status::internal(join.to_string()))).await;
+                            return;
+                        }
+                    }
+                }
+            },
+            None => credit.returned.notified().await,
+        }
+    }
+}
+
+/// The learner's `Learner` service: validates, then queues for the learner thread.
+struct LearnerService {
+    ingest: Arc<Ingest>,
+    token: Option<String>,
+    weights: watch::Receiver<Latest>,
+}
+
+impl LearnerService {
+    fn reject(&self, err: TransportError) -> Status {
+        self.ingest.reject(err)
+    }
+}
+
+type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::WeightsSnapshot, Status>> + Send>>;
+type CreditStream = tokio_stream::wrappers::ReceiverStream<Result<v1::TransitionCredit, Status>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn push_transitions(
+        &self,
+        request: Request<Streaming<v1::TransitionBatch>>,
+    ) -> Result<Response<v1::PushTransitionsResponse>, Status> {
+        check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
+        let credit = Arc::new(StreamCredit::new(self.ingest.window));
+        let summary = self.ingest.read(request.into_inner(), credit).await?;
         Ok(Response::new(summary))
+    }
+
+    type StreamTransitionsStream = CreditStream;
+
+    async fn stream_transitions(
+        &self,
+        request: Request<Streaming<v1::TransitionBatch>>,
+    ) -> Result<Response<Self::StreamTransitionsStream>, Status> {
+        check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
+        let window = self.ingest.window;
+        let credit = Arc::new(StreamCredit::new(window));
+        let reader = {
+            let ingest = Arc::clone(&self.ingest);
+            let credit = Arc::clone(&credit);
+            let stream = request.into_inner();
+            tokio::spawn(async move { ingest.read(stream, credit).await })
+        };
+        let (tx, rx) = mpsc::channel(4);
+        tokio::spawn(grant_credit(reader, credit, window, tx));
+        Ok(Response::new(tokio_stream::wrappers::ReceiverStream::new(
+            rx,
+        )))
     }
 
     type WatchWeightsStream = WeightsStream;
@@ -245,9 +410,9 @@ impl Learner for LearnerService {
     ) -> Result<Response<Self::WatchWeightsStream>, Status> {
         check_token(&self.token, request.metadata())?;
         let request = request.into_inner();
-        if request.run_id != self.run_id {
+        if request.run_id != self.ingest.run_id {
             return Err(TransportError::UnknownRun {
-                expected: self.run_id.clone(),
+                expected: self.ingest.run_id.clone(),
                 found: request.run_id,
             }
             .into());
@@ -295,17 +460,22 @@ pub fn open_learner(
     cfg: &TransportConfig,
 ) -> Result<(GrpcSource, GrpcWeightsPublisher, SocketAddr), TransportError> {
     let runtime = runtime(2, "psqd-learner-grpc")?;
-    let (batches_tx, batches_rx) = mpsc::channel(cfg.grpc.queue_batches.max(1));
+    let window = cfg.grpc.queue_batches.max(1);
+    // Every stream's window fits: within the credit, the server never waits on this queue.
+    let (batches_tx, batches_rx) = mpsc::channel(window * cfg.limits.max_actors.max(1));
     let (weights_tx, weights_rx) = watch::channel(None);
     let rejected = Arc::new(Mutex::new(SourceStats::default()));
     let service = LearnerService {
-        run_id: cfg.run_id.clone(),
-        dims: cfg.dims,
-        max_batch: cfg.limits.max_batch,
+        ingest: Arc::new(Ingest {
+            run_id: cfg.run_id.clone(),
+            dims: cfg.dims,
+            max_batch: cfg.limits.max_batch,
+            window,
+            batches: batches_tx,
+            rejected: Arc::clone(&rejected),
+        }),
         token: cfg.grpc.token.clone(),
-        batches: batches_tx,
         weights: weights_rx,
-        rejected: Arc::clone(&rejected),
     };
     let server = LearnerServer::new(service)
         .max_decoding_message_size(max_batch_message(cfg))
@@ -346,6 +516,7 @@ pub fn open_learner(
     let source = GrpcSource {
         guard: Arc::clone(&guard),
         batches: batches_rx,
+        partial: None,
         stats: SourceStats::default(),
         rejected,
     };
@@ -363,18 +534,50 @@ pub fn open_learner(
 #[derive(Debug)]
 pub struct GrpcSource {
     guard: Arc<ServerGuard>,
-    batches: mpsc::Receiver<Vec<Transition>>,
+    batches: mpsc::Receiver<Queued>,
+    /// A batch a `recv` took only part of, and how much: its credit returns once it is all taken.
+    partial: Option<(Queued, usize)>,
     stats: SourceStats,
     rejected: Arc<Mutex<SourceStats>>,
 }
 
 impl GrpcSource {
-    fn take(&mut self, batch: Vec<Transition>, out: &mut Vec<Transition>) -> usize {
-        self.stats.batches += 1;
-        self.stats.transitions += batch.len() as u64;
-        let n = batch.len();
-        out.extend_from_slice(&batch);
-        n
+    /// Moves up to `max` queued transitions into `out` without waiting; returns how many.
+    fn take_queued(&mut self, out: &mut Vec<Transition>, max: usize) -> usize {
+        let mut taken = 0;
+        while taken < max {
+            let (queued, offset) = match self.partial.take() {
+                Some(partial) => partial,
+                None => match self.batches.try_recv() {
+                    Ok(queued) => (queued, 0),
+                    Err(_) => break,
+                },
+            };
+            taken += self.take_from(queued, offset, out, max - taken);
+        }
+        taken
+    }
+
+    /// Takes up to `room` transitions of `queued` from `offset` on; keeps the rest for the next
+    /// `recv`, or returns the batch's credit once it is all taken.
+    fn take_from(
+        &mut self,
+        queued: Queued,
+        offset: usize,
+        out: &mut Vec<Transition>,
+        room: usize,
+    ) -> usize {
+        let len = queued.records.len();
+        let end = len.min(offset + room);
+        out.extend_from_slice(&queued.records[offset..end]);
+        self.stats.transitions += (end - offset) as u64;
+        if end == len {
+            self.stats.batches += 1;
+            queued.credit.taken(len);
+        } else {
+            self.partial = Some((queued, end));
+        }
+        end - offset
     }
 }
 
@@ -382,26 +585,28 @@ impl TransitionSource for GrpcSource {
     fn recv(
         &mut self,
         out: &mut Vec<Transition>,
+        max: usize,
         timeout: Duration,
     ) -> Result<usize, TransportError> {
-        let mut received = 0;
-        if let Ok(batch) = self.batches.try_recv() {
-            received += self.take(batch, out);
-        } else {
-            let waited = self
-                .guard
-                .runtime
-                .block_on(async { tokio::time::timeout(timeout, self.batches.recv()).await });
-            match waited {
-                Ok(Some(batch)) => received += self.take(batch, out),
-                Ok(None) => return Err(TransportError::Disconnected("learner server".into())),
-                Err(_elapsed) => return Ok(0),
+        if max == 0 {
+            return Ok(0);
+        }
+        let taken = self.take_queued(out, max);
+        if taken > 0 {
+            return Ok(taken);
+        }
+        let waited = self
+            .guard
+            .runtime
+            .block_on(async { tokio::time::timeout(timeout, self.batches.recv()).await });
+        match waited {
+            Ok(Some(queued)) => {
+                let taken = self.take_from(queued, 0, out, max);
+                Ok(taken + self.take_queued(out, max - taken))
             }
+            Ok(None) => Err(TransportError::Disconnected("learner server".into())),
+            Err(_elapsed) => Ok(0),
         }
-        while let Ok(batch) = self.batches.try_recv() {
-            received += self.take(batch, out);
-        }
-        Ok(received)
     }
 
     fn stats(&self) -> SourceStats {
@@ -472,14 +677,55 @@ async fn connect(cfg: &TransportConfig) -> Result<LearnerClient<Channel>, Transp
         .max_decoding_message_size(max_weights_message(cfg)))
 }
 
-type PushCall = tokio::task::JoinHandle<Result<v1::PushTransitionsResponse, Status>>;
+/// What a sink knows of its stream's credit, kept by the task that reads the learner's answers.
+#[derive(Debug, Default)]
+struct CreditState {
+    /// Batches the sink may send now.
+    available: u64,
+    /// Batches and transitions the learner has taken in.
+    taken_batches: u64,
+    taken_transitions: u64,
+    /// The learner ended the stream: with an error, or (after the sink closed) all taken.
+    ended: bool,
+    error: Option<Status>,
+}
 
-/// Actor side: one client stream of packed batches for the sink's lifetime.
+type SharedCredit = Arc<(Mutex<CreditState>, Condvar)>;
+
+/// Follows the learner's credit messages until the stream ends.
+async fn follow_credit(mut stream: Streaming<v1::TransitionCredit>, credit: SharedCredit) {
+    let (lock, changed) = &*credit;
+    loop {
+        let next = stream.message().await;
+        let mut state = lock.lock().unwrap_or_else(|p| p.into_inner());
+        match next {
+            Ok(Some(c)) => {
+                state.available += u64::from(c.batches);
+                state.taken_batches = c.taken_batches;
+                state.taken_transitions = c.taken_transitions;
+            }
+            Ok(None) => state.ended = true,
+            Err(status) => {
+                state.error = Some(status);
+                state.ended = true;
+            }
+        }
+        let ended = state.ended;
+        drop(state);
+        changed.notify_all();
+        if ended {
+            return;
+        }
+    }
+}
+
+/// Actor side: one credit-paced stream of packed batches for the sink's lifetime.
 #[derive(Debug)]
 pub struct GrpcSink {
-    runtime: Runtime,
+    /// Drives the stream and the credit task; dropped (and they with it) with the sink.
+    _runtime: Runtime,
     queue: Option<mpsc::Sender<v1::TransitionBatch>>,
-    call: Option<PushCall>,
+    credit: SharedCredit,
     run_id: String,
     dims: WireDims,
     actor_id: u32,
@@ -488,48 +734,91 @@ pub struct GrpcSink {
 }
 
 impl GrpcSink {
+    /// Connects and opens the stream; returns once the learner has granted its first credit
+    /// (the ready-handshake), within `connect_timeout`.
     pub fn open(cfg: &TransportConfig, actor_id: u32) -> Result<Self, TransportError> {
         let runtime = runtime(1, "psqd-actor-grpc")?;
+        let started = Instant::now();
         let mut client = runtime.block_on(connect(cfg))?;
+        // The window the learner grants may be larger than ours: then `send` waits here too.
         let (queue, rx) = mpsc::channel(cfg.grpc.queue_batches.max(1));
         let request = with_token(
             tokio_stream::wrappers::ReceiverStream::new(rx),
             &cfg.grpc.token,
         )?;
-        let call = runtime.spawn(async move {
-            client
-                .push_transitions(request)
-                .await
-                .map(Response::into_inner)
-        });
-        Ok(Self {
-            runtime,
+        let left = cfg.grpc.connect_timeout.saturating_sub(started.elapsed());
+        let stream = runtime.block_on(async {
+            match tokio::time::timeout(left, client.stream_transitions(request)).await {
+                Ok(Ok(response)) => Ok(response.into_inner()),
+                Ok(Err(status)) => Err(TransportError::from_status(&status)),
+                Err(_) => Err(TransportError::NotReady {
+                    what: "learner transition stream",
+                    waited_ms: started.elapsed().as_millis(),
+                }),
+            }
+        })?;
+        let credit: SharedCredit = Arc::default();
+        runtime.spawn(follow_credit(stream, Arc::clone(&credit)));
+        let sink = Self {
+            _runtime: runtime,
             queue: Some(queue),
-            call: Some(call),
+            credit,
             run_id: cfg.run_id.clone(),
             dims: cfg.dims,
             actor_id,
             max_batch: cfg.limits.max_batch,
             stats: SinkStats::default(),
-        })
+        };
+        let left = cfg.grpc.connect_timeout.saturating_sub(started.elapsed());
+        drop(sink.wait_credit(Some(left), |s| s.available > 0)?);
+        Ok(sink)
     }
 
-    /// The call's outcome once it has ended (the server rejected a batch or went away).
-    fn finish(&mut self) -> Result<v1::PushTransitionsResponse, TransportError> {
-        self.queue = None;
-        let call = self
-            .call
-            .take()
-            .ok_or_else(|| TransportError::Disconnected("stream already closed".into()))?;
-        match self.runtime.block_on(call) {
-            Ok(Ok(summary)) => Ok(summary),
-            Ok(Err(status)) => Err(TransportError::from_status(&status)),
-            Err(join) => Err(TransportError::grpc("push stream task", join)),
+    /// Waits until `ready` holds for the credit state (or the stream failed, or `timeout`
+    /// passed); returns the state locked.
+    fn wait_credit(
+        &self,
+        timeout: Option<Duration>,
+        ready: impl Fn(&CreditState) -> bool,
+    ) -> Result<std::sync::MutexGuard<'_, CreditState>, TransportError> {
+        let (lock, changed) = &*self.credit;
+        let deadline = timeout.map(|t| Instant::now() + t);
+        let mut state = lock.lock().unwrap_or_else(|p| p.into_inner());
+        loop {
+            if let Some(status) = &state.error {
+                return Err(TransportError::from_status(status));
+            }
+            if ready(&state) {
+                return Ok(state);
+            }
+            if state.ended {
+                return Err(TransportError::Disconnected(
+                    "the learner ended the stream".into(),
+                ));
+            }
+            state = match deadline {
+                None => changed.wait(state).unwrap_or_else(|p| p.into_inner()),
+                Some(deadline) => {
+                    let now = Instant::now();
+                    if now >= deadline {
+                        return Err(TransportError::NotReady {
+                            what: "learner credit",
+                            waited_ms: timeout.unwrap_or_default().as_millis(),
+                        });
+                    }
+                    changed
+                        .wait_timeout(state, deadline - now)
+                        .unwrap_or_else(|p| p.into_inner())
+                        .0
+                }
+            };
         }
     }
 }
 
 impl TransitionSink for GrpcSink {
+    /// Waits for a credit (the learner has taken enough of what this actor sent), then queues
+    /// the batch for the stream.
     fn send(&mut self, batch: &[Transition]) -> Result<(), TransportError> {
         validate_batch(self.dims, self.actor_id, self.max_batch, batch)?;
         let mut records = Vec::with_capacity(batch.len() * self.dims.packed_record_bytes());
@@ -548,35 +837,42 @@ impl TransitionSink for GrpcSink {
             count: batch.len() as u32,
             records: records.into(),
         };
+        if self.queue.is_none() {
+            return Err(TransportError::Disconnected("stream already closed".into()));
+        }
+        self.wait_credit(None, |s| s.available > 0)?.available -= 1;
         let queue = self
             .queue
             .as_ref()
             .ok_or_else(|| TransportError::Disconnected("stream already closed".into()))?;
-        // Blocks while the queue is full: the learner (or the network) is behind.
-        if queue.blocking_send(message).is_err()
-            || self.call.as_ref().is_some_and(|c| c.is_finished())
-        {
+        if queue.blocking_send(message).is_err() {
             // The stream ended early: report why (e.g. the learner rejected a batch).
-            return match self.finish() {
-                Ok(_) => Err(TransportError::Disconnected(
-                    "the learner ended the stream".into(),
-                )),
-                Err(err) => Err(err),
-            };
+            return Err(self
+                .wait_credit(Some(Duration::from_secs(1)), |s| s.ended)
+                .err()
+                .unwrap_or_else(|| {
+                    TransportError::Disconnected("the learner ended the stream".into())
+                }));
         }
         self.stats.batches += 1;
         self.stats.transitions += batch.len() as u64;
         Ok(())
     }
 
+    /// Closes its side of the stream and waits until the learner has taken everything sent
+    /// (the learner then ends the stream).
     fn close(mut self: Box<Self>) -> Result<SinkStats, TransportError> {
-        let summary = self.finish()?;
-        if summary.transitions != self.stats.transitions || summary.batches != self.stats.batches {
+        self.queue = None;
+        let state = self.wait_credit(None, |s| s.ended)?;
+        if state.taken_transitions != self.stats.transitions
+            || state.taken_batches != self.stats.batches
+        {
             return Err(TransportError::Disconnected(format!(
-                "the learner accepted {} of {} transitions",
-                summary.transitions, self.stats.transitions
+                "the learner took in {} of {} transitions",
+                state.taken_transitions, self.stats.transitions
             )));
         }
+        drop(state);
         Ok(self.stats)
     }
 }

@@ -7,6 +7,23 @@
 //! The traits are synchronous: actors and the learner call them from plain threads in their
 //! hot loops; the gRPC implementation runs its own small tokio runtime inside.
 //!
+//! # Pacing
+//!
+//! Both implementations hold the same contract, so a run paces the same over either:
+//!
+//! - **Bounded in flight.** What an actor has sent and the learner has not yet taken is at most
+//!   [`TransportConfig::in_flight_batches`] batches per actor (a few); past that the actor's
+//!   [`TransitionSink::send`] blocks until the learner takes more. Over shm that is the
+//!   subscriber's queue; over gRPC it is credit the learner grants per stream (HTTP/2's own
+//!   windows would hold tens of thousands of transitions).
+//! - **The learner asks.** [`TransitionSource::recv`] returns at most the `max` transitions it
+//!   was asked for, splitting a batch if need be (the rest comes with the next `recv`, in order;
+//!   a batch counts as taken, and frees its place in flight, once all of it was returned). A
+//!   learner that takes only what its update ratio and budget allow therefore holds the actors
+//!   at its own pace, and one that stops reading holds every actor within its bound.
+//! - **Nothing dropped.** Data the learner does not take waits; what it refuses (during an
+//!   evaluation, past a budget) is the learner's choice, written down in `psqd_learner::pacing`.
+//!
 //! ```no_run
 //! # use psqd_transport::*;
 //! # fn main() -> Result<(), TransportError> {
@@ -51,14 +68,18 @@ pub trait TransitionSink: Send + std::fmt::Debug {
 
 /// The learner's end of every actor's transitions.
 pub trait TransitionSource: Send + std::fmt::Debug {
-    /// Appends the transitions that arrived to `out` (whole batches, each actor's in order),
+    /// Appends at most `max` of the transitions that arrived to `out` (each actor's in order;
+    /// a batch that does not fit is split and its rest returned first by the next call),
     /// waiting up to `timeout` for the first one without spinning. Returns how many it appended;
-    /// 0 means the timeout passed. Malformed batches are dropped whole and counted in [`stats`].
+    /// 0 means the timeout passed (or `max` is 0). Malformed batches are dropped whole and
+    /// counted in [`stats`]. What is not taken stays queued and holds its actor (see the
+    /// crate's pacing contract).
     ///
     /// [`stats`]: TransitionSource::stats
     fn recv(
         &mut self,
         out: &mut Vec<Transition>,
+        max: usize,
         timeout: Duration,
     ) -> Result<usize, TransportError>;
 
@@ -104,7 +125,9 @@ pub struct SinkStats {
 /// What a source accepted and rejected.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct SourceStats {
+    /// Batches wholly taken by `recv`.
     pub batches: u64,
+    /// Transitions returned by `recv`.
     pub transitions: u64,
     pub rejected_batches: u64,
     /// Why the latest rejected batch was rejected.
@@ -192,6 +215,17 @@ impl TransportConfig {
             shm: ShmOptions::default(),
             grpc: GrpcOptions::default(),
         })
+    }
+}
+
+impl TransportConfig {
+    /// Most batches of one actor in flight (sent, not yet wholly taken by the learner) before
+    /// its `send` blocks: the bound of the pacing contract for this config's transport.
+    pub fn in_flight_batches(&self) -> usize {
+        match self.kind {
+            TransportKind::Shm => shm::subscriber_queue(&self.shm) + 1,
+            TransportKind::Grpc => self.grpc.queue_batches.max(1),
+        }
     }
 }
 

@@ -16,9 +16,12 @@
 //! open the service (checked on connect), and the record type name pins the layout.
 //!
 //! Guarantees and how they are met:
-//! - no silent drops: transitions use `enable_safe_overflow(false)` and the publishers
-//!   `RetryUntilDelivered`: a full learner queue blocks the actor (backpressure, adaptive
-//!   yield/sleep, no spinning);
+//! - no silent drops, bounded in flight: transitions use `enable_safe_overflow(false)` and the
+//!   publishers `RetryUntilDelivered`: a full learner queue blocks the actor (backpressure,
+//!   adaptive yield/sleep, no spinning). Each actor has `buffer_batches` batches in flight at
+//!   most: the subscriber queues all but one, and the last is a batch that `recv` returned only
+//!   part of (it asks for at most `max`), whose sample the source holds until all of it is
+//!   taken;
 //! - nothing lost at start-up: a sink only returns from `open` once the learner has received
 //!   its hello marker, i.e. is attached to the sink's connection (before that iceoryx2 drops
 //!   samples: with no subscriber at all, and beyond a full queue the subscriber has not yet
@@ -113,7 +116,8 @@ unsafe impl ZeroCopySend for WeightsHeader {
 /// Capacities of the shared-memory services; every process of a run must use the same.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ShmOptions {
-    /// Batches each publisher may have queued at the learner before it blocks.
+    /// Batches of each actor in flight (sent, not yet wholly taken by the learner's `recv`)
+    /// before its `send` blocks; at least 2 (see [`subscriber_queue`]).
     pub buffer_batches: usize,
     /// How long a sink waits for the learner's subscriber before giving up.
     pub ready_timeout: Duration,
@@ -126,6 +130,12 @@ impl Default for ShmOptions {
             ready_timeout: Duration::from_secs(30),
         }
     }
+}
+
+/// The learner's queue per actor: `buffer_batches` less the one batch a `recv` may hold
+/// partly taken (the source keeps its sample borrowed, outside the queue, until it is all taken).
+pub(crate) fn subscriber_queue(opts: &ShmOptions) -> usize {
+    opts.buffer_batches.saturating_sub(1).max(1)
 }
 
 /// The iceoryx2 file prefix of a run: everything the run creates starts with it.
@@ -232,8 +242,9 @@ fn transitions_service(
         .user_header::<BatchHeader>()
         .enable_safe_overflow(false)
         .history_size(0)
-        .subscriber_max_buffer_size(cfg.shm.buffer_batches)
-        // One per publisher: what makes `ShmSource::drain` fair across actors.
+        .subscriber_max_buffer_size(subscriber_queue(&cfg.shm))
+        // One per publisher: what makes `ShmSource::drain` fair across actors (and what holds
+        // a partly taken batch's place in its actor's flight).
         .subscriber_max_borrowed_samples(1)
         .max_publishers(cfg.limits.max_actors + SPARE_PORTS)
         // One learner; a second slot for a restarted learner whose predecessor is being cleaned.
@@ -579,6 +590,9 @@ pub struct ShmSource {
     listener_fd: i32,
     /// Reused by [`ShmSource::drain`].
     held: Vec<Sample<Svc, [Transition], BatchHeader>>,
+    /// The batch a `recv` returned only part of: its checked copy is `partial_buf`.
+    partial: Option<PartialBatch>,
+    partial_buf: Vec<Transition>,
     acks: Notifier<Svc>,
     dims: WireDims,
     max_batch: usize,
@@ -587,6 +601,14 @@ pub struct ShmSource {
     _event: EventFactory<Svc>,
     _acks_event: EventFactory<Svc>,
     _node: Node<Svc>,
+}
+
+/// A batch split by `recv`'s `max`: the rest of its checked copy is returned first by the next
+/// `recv`. The sample stays borrowed until then, so the batch keeps its place in flight.
+struct PartialBatch {
+    _sample: Sample<Svc, [Transition], BatchHeader>,
+    /// Transitions of `partial_buf` already returned.
+    offset: usize,
 }
 
 impl std::fmt::Debug for ShmSource {
@@ -603,7 +625,7 @@ impl ShmSource {
         let service = transitions_service(&node, cfg)?;
         let subscriber = service
             .subscriber_builder()
-            .buffer_size(cfg.shm.buffer_batches)
+            .buffer_size(subscriber_queue(&cfg.shm))
             .create()
             .map_err(|e| TransportError::shm("create subscriber", e))?;
         let names = ServiceNames::for_run(&cfg.run_id);
@@ -630,6 +652,8 @@ impl ShmSource {
             listener,
             listener_fd,
             held: Vec::with_capacity(cfg.limits.max_actors + SPARE_PORTS),
+            partial: None,
+            partial_buf: Vec::with_capacity(cfg.limits.max_batch),
             acks,
             dims: cfg.dims,
             max_batch: cfg.limits.max_batch,
@@ -641,21 +665,27 @@ impl ShmSource {
         })
     }
 
-    /// Moves queued batches into `out`, fairly across actors; a malformed batch is counted and
-    /// dropped whole.
+    /// Moves up to `max` queued transitions into `out`, fairly across actors; a malformed batch
+    /// is counted and dropped whole.
     ///
     /// iceoryx2's `receive` always serves the first publisher that has data, which lets one
     /// fast actor starve the others while the learner is saturated. Each subscriber may borrow
     /// only one sample per publisher, so holding the samples of a round makes `receive` move
-    /// on to the next publisher: every round takes at most one batch from each actor.
-    fn drain(&mut self, out: &mut Vec<Transition>) -> Result<usize, TransportError> {
-        let mut received = 0;
+    /// on to the next publisher: every round takes at most one batch from each actor. A round
+    /// receives only while what it holds may still fit in `max`, so only its last batch can be
+    /// split.
+    fn drain(&mut self, out: &mut Vec<Transition>, max: usize) -> Result<usize, TransportError> {
+        let mut received = self.take_partial(out, max);
         // The samples of one round; the vector is kept between calls (no allocation per recv).
         let mut held = std::mem::take(&mut self.held);
         for _round in 0..MAX_ROUNDS_PER_RECV {
-            loop {
+            let mut offered = received;
+            while offered < max {
                 match self.subscriber.receive() {
-                    Ok(Some(sample)) => held.push(sample),
+                    Ok(Some(sample)) => {
+                        offered += sample.payload().len();
+                        held.push(sample);
+                    }
                     Ok(None) | Err(ReceiveError::ExceedsMaxBorrows) => break,
                     Err(e) => return Err(TransportError::shm("receive batch", e)),
                 }
@@ -664,20 +694,44 @@ impl ShmSource {
                 break;
             }
             for sample in held.drain(..) {
-                received += self.accept(sample.user_header(), sample.payload(), out)?;
+                received += self.accept(sample, out, max - received)?;
+            }
+            if received >= max {
+                break;
             }
         }
         self.held = held;
         Ok(received)
     }
 
-    /// Validates one batch and appends it (or acknowledges a sink's hello / close marker).
+    /// Returns up to `room` more of the partly taken batch; once all of it is out, its sample
+    /// goes back (and its place in the actor's flight with it).
+    fn take_partial(&mut self, out: &mut Vec<Transition>, room: usize) -> usize {
+        let Some(partial) = &mut self.partial else {
+            return 0;
+        };
+        let end = self.partial_buf.len().min(partial.offset + room);
+        out.extend_from_slice(&self.partial_buf[partial.offset..end]);
+        let taken = end - partial.offset;
+        partial.offset = end;
+        self.stats.transitions += taken as u64;
+        if end == self.partial_buf.len() {
+            self.partial = None;
+            self.stats.batches += 1;
+        }
+        taken
+    }
+
+    /// Validates one batch and appends up to `room` of it (or acknowledges a sink's hello /
+    /// close marker); a batch longer than `room` is kept, checked whole, for the next `recv`.
     fn accept(
         &mut self,
-        header: &BatchHeader,
-        records: &[Transition],
+        sample: Sample<Svc, [Transition], BatchHeader>,
         out: &mut Vec<Transition>,
+        room: usize,
     ) -> Result<usize, TransportError> {
+        let header = *sample.user_header();
+        let records = sample.payload();
         if header.flags & (BatchHeader::HELLO | BatchHeader::CLOSE) != 0 && records.is_empty() {
             // Hello: the subscriber is attached to this sink now. Close: everything the actor
             // sent before is in `out` (per-publisher order).
@@ -686,6 +740,7 @@ impl ShmSource {
                 .map_err(|e| TransportError::shm("acknowledge marker", e))?;
             return Ok(0);
         }
+        let split = records.len() > room;
         let checked = if header.count as usize != records.len() {
             Err(TransportError::CountMismatch {
                 header: header.count as usize,
@@ -697,16 +752,31 @@ impl ShmSource {
                 found: records.len(),
             })
         } else {
-            // Checked while copying out of shared memory (one pass over the data).
-            out.reserve(records.len());
-            let spare = &mut out.spare_capacity_mut()[..records.len()];
+            // Checked while copying out of shared memory (one pass over the data), into `out`
+            // or, when it does not fit, whole into the partial copy.
+            let dst = if split {
+                debug_assert!(self.partial.is_none(), "one split batch at a time");
+                self.partial_buf.clear();
+                &mut self.partial_buf
+            } else {
+                &mut *out
+            };
+            dst.reserve(records.len());
+            let spare = &mut dst.spare_capacity_mut()[..records.len()];
             validate_copy(self.dims, header.actor_id, self.max_batch, records, spare).map(|()| {
                 // SAFETY: `validate_copy` wrote the `records.len()` slots past the old length
                 // (reserved above); on an error the length stays and the slots are ignored.
-                unsafe { out.set_len(out.len() + records.len()) }
+                unsafe { dst.set_len(dst.len() + records.len()) }
             })
         };
         match checked {
+            Ok(()) if split => {
+                self.partial = Some(PartialBatch {
+                    _sample: sample,
+                    offset: 0,
+                });
+                Ok(self.take_partial(out, room))
+            }
             Ok(()) => {
                 self.stats.batches += 1;
                 self.stats.transitions += records.len() as u64;
@@ -738,11 +808,15 @@ impl TransitionSource for ShmSource {
     fn recv(
         &mut self,
         out: &mut Vec<Transition>,
+        max: usize,
         timeout: Duration,
     ) -> Result<usize, TransportError> {
+        if max == 0 {
+            return Ok(0);
+        }
         let deadline = Instant::now() + timeout;
         loop {
-            let received = self.drain(out)?;
+            let received = self.drain(out, max)?;
             if received > 0 {
                 return Ok(received);
             }
@@ -751,7 +825,7 @@ impl TransitionSource for ShmSource {
             self.listener
                 .try_wait(|_| {})
                 .map_err(|e| TransportError::shm("listener", e))?;
-            let received = self.drain(out)?;
+            let received = self.drain(out, max)?;
             if received > 0 {
                 return Ok(received);
             }

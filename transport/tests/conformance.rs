@@ -4,7 +4,8 @@
 
 use std::collections::HashMap;
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use psqd_core::EnvSpec;
@@ -16,6 +17,8 @@ use psqd_transport::{
 
 const HELPER: &str = env!("CARGO_BIN_EXE_psqd-transport-helper");
 const RECV_TIMEOUT: Duration = Duration::from_millis(200);
+/// A `recv` limit that takes whatever arrived.
+const ALL: usize = usize::MAX;
 /// A test that has not seen everything after this long has lost data.
 const DEADLINE: Duration = Duration::from_secs(60);
 
@@ -71,14 +74,16 @@ fn collect(
     let started = Instant::now();
     while (out.len() < expected || !done()) && started.elapsed() < DEADLINE {
         source
-            .recv(&mut out, RECV_TIMEOUT.min(Duration::from_millis(20)))
+            .recv(&mut out, ALL, RECV_TIMEOUT.min(Duration::from_millis(20)))
             .unwrap();
         if let Some(pause) = slow {
             std::thread::sleep(pause);
         }
     }
     // Anything beyond `expected` is a duplicate; give it a chance to show up.
-    source.recv(&mut out, Duration::from_millis(50)).unwrap();
+    source
+        .recv(&mut out, ALL, Duration::from_millis(50))
+        .unwrap();
     out
 }
 
@@ -413,7 +418,7 @@ fn killed_actor_process_rejoins_cleanly(kind: TransportKind) {
         let started = Instant::now();
         let before = received.len();
         while received.len() < before + 200 && started.elapsed() < DEADLINE {
-            ports.source.recv(&mut received, RECV_TIMEOUT).unwrap();
+            ports.source.recv(&mut received, ALL, RECV_TIMEOUT).unwrap();
         }
         child.kill().unwrap(); // SIGKILL
         child.wait().unwrap();
@@ -428,14 +433,14 @@ fn killed_actor_process_rejoins_cleanly(kind: TransportKind) {
         < (batches * size) as usize
         && started.elapsed() < DEADLINE
     {
-        ports.source.recv(&mut received, RECV_TIMEOUT).unwrap();
+        ports.source.recv(&mut received, ALL, RECV_TIMEOUT).unwrap();
     }
     // Keep receiving while it closes (over shm the learner confirms the close).
     let mut last = last;
     while last.try_wait().unwrap().is_none() && started.elapsed() < DEADLINE {
         ports
             .source
-            .recv(&mut received, Duration::from_millis(20))
+            .recv(&mut received, ALL, Duration::from_millis(20))
             .unwrap();
     }
     let output = last.wait_with_output().unwrap();
@@ -446,7 +451,7 @@ fn killed_actor_process_rejoins_cleanly(kind: TransportKind) {
     );
     ports
         .source
-        .recv(&mut received, Duration::from_millis(50))
+        .recv(&mut received, ALL, Duration::from_millis(50))
         .unwrap();
     // Every generation delivered whole batches from its start, in order, uncorrupted; the
     // last one (not killed) delivered everything.
@@ -611,6 +616,148 @@ fn actor_with_other_dimensions_is_refused(kind: TransportKind) {
     assert_no_leftovers(&cfg);
 }
 
+/// The pacing contract's bound: a learner that stops reading holds every actor within the
+/// configured number of batches in flight (sent, not yet wholly taken), wherever they are
+/// buffered (over gRPC: the sink, HTTP/2, the server), and loses nothing once it reads on.
+fn a_learner_that_stops_reading_holds_every_actor_within_its_bound(kind: TransportKind) {
+    let mut cfg = run_config(kind, "hold");
+    cfg.shm.buffer_batches = 4;
+    cfg.grpc.queue_batches = 3;
+    let bound = cfg.in_flight_batches() as u64;
+    assert_eq!(bound, if kind == TransportKind::Shm { 4 } else { 3 });
+    let mut ports = learner(&mut cfg);
+    let (actors, size) = (3u32, 16usize);
+    let sent: Arc<Vec<AtomicU64>> = Arc::new((0..actors).map(|_| AtomicU64::new(0)).collect());
+    let stop = Arc::new(AtomicBool::new(false));
+    let threads: Vec<ActorThread> = (0..actors)
+        .map(|a| {
+            let (cfg, sent, stop) = (cfg.clone(), Arc::clone(&sent), Arc::clone(&stop));
+            std::thread::spawn(move || {
+                let mut sink = open_sink(&cfg, a)?;
+                let mut batch = Vec::new();
+                let mut b = 0u64;
+                while !stop.load(Ordering::Acquire) {
+                    testing::fill_batch(dims(), a, 0, b * size as u64, size, &mut batch);
+                    sink.send(&batch)?;
+                    b += 1;
+                    sent[a as usize].store(b, Ordering::Release);
+                }
+                sink.close()
+            })
+        })
+        .collect();
+    // Read a while in odd-sized pieces (so batches are split), until every actor got through.
+    let mut received = Vec::new();
+    let started = Instant::now();
+    let of_actor = |r: &[Transition], a: u32| r.iter().filter(|t| t.actor_id == a).count();
+    while (0..actors).any(|a| of_actor(&received, a) < 3 * size) && started.elapsed() < DEADLINE {
+        let n = ports
+            .source
+            .recv(&mut received, 7, Duration::from_millis(20))
+            .unwrap();
+        assert!(n <= 7, "recv returned {n} transitions, asked for 7 at most");
+    }
+    // Stop reading; wait until no actor gets anything more out.
+    let counts = || -> Vec<u64> { sent.iter().map(|c| c.load(Ordering::Acquire)).collect() };
+    let (mut last, mut still_since) = (counts(), Instant::now());
+    while still_since.elapsed() < Duration::from_millis(500) && started.elapsed() < DEADLINE {
+        std::thread::sleep(Duration::from_millis(50));
+        let now = counts();
+        if now != last {
+            (last, still_since) = (now, Instant::now());
+        }
+    }
+    for a in 0..actors {
+        let taken_whole = (of_actor(&received, a) / size) as u64;
+        let in_flight = last[a as usize].saturating_sub(taken_whole);
+        assert!(
+            in_flight <= bound,
+            "actor {a}: {in_flight} batches in flight ({} sent, {taken_whole} taken), bound {bound}",
+            last[a as usize]
+        );
+        assert!(
+            !threads[a as usize].is_finished(),
+            "actor {a} is not held but gone (its send failed?)"
+        );
+    }
+    // Reading on releases them; nothing was lost or duplicated.
+    stop.store(true, Ordering::Release);
+    let rest = collect(ports.source.as_mut(), 0, None, all_finished(&threads));
+    received.extend(rest);
+    let mut per_actor = Vec::new();
+    for t in threads {
+        per_actor.push(t.join().unwrap().unwrap().transitions);
+    }
+    for (a, &n) in per_actor.iter().enumerate() {
+        let mine: Vec<Transition> = received
+            .iter()
+            .filter(|t| t.actor_id == a as u32)
+            .copied()
+            .collect();
+        assert_eq!(mine.len() as u64, n, "actor {a}");
+        for (i, t) in mine.iter().enumerate() {
+            assert_eq!(
+                *t,
+                testing::numbered(dims(), a as u32, 0, i as u64),
+                "actor {a}"
+            );
+        }
+    }
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
+/// `recv` never returns more than it was asked for: batches are split, their rest comes first
+/// with the next `recv`, and every actor's transitions arrive exactly, in order.
+fn recv_returns_at_most_what_was_asked_for(kind: TransportKind) {
+    let mut cfg = run_config(kind, "atmost");
+    let mut ports = learner(&mut cfg);
+    let (actors, batches, size) = (2u32, 30u64, 64usize);
+    let threads: Vec<_> = (0..actors)
+        .map(|a| spawn_actor(&cfg, a, batches, size))
+        .collect();
+    let expected = (actors as usize) * (batches as usize) * size;
+    let mut received = Vec::new();
+    let started = Instant::now();
+    let limits = [1usize, 7, 64, 100, 3, 200];
+    let mut i = 0;
+    while (received.len() < expected || !all_finished(&threads)()) && started.elapsed() < DEADLINE {
+        let max = limits[i % limits.len()];
+        i += 1;
+        let before = received.len();
+        let n = ports
+            .source
+            .recv(&mut received, max, Duration::from_millis(20))
+            .unwrap();
+        assert!(
+            n <= max,
+            "recv returned {n} transitions, asked for {max} at most"
+        );
+        assert_eq!(
+            received.len(),
+            before + n,
+            "recv appended other than it said"
+        );
+    }
+    assert_eq!(
+        ports.source.recv(&mut received, 0, Duration::ZERO).unwrap(),
+        0
+    );
+    for t in threads {
+        t.join().unwrap().unwrap();
+    }
+    assert_exact(&received, actors, batches * size as u64, 0);
+    let stats = ports.source.stats();
+    assert_eq!(stats.transitions, expected as u64);
+    assert_eq!(
+        stats.batches,
+        u64::from(actors) * batches,
+        "batches wholly taken"
+    );
+    drop(ports);
+    assert_no_leftovers(&cfg);
+}
+
 macro_rules! conformance {
     ($($name:ident),* $(,)?) => {
         mod shm {
@@ -633,6 +780,8 @@ conformance!(
     malformed_batches_are_rejected_before_sending,
     changing_batch_lengths_and_refusals_lose_nothing,
     actor_with_other_dimensions_is_refused,
+    a_learner_that_stops_reading_holds_every_actor_within_its_bound,
+    recv_returns_at_most_what_was_asked_for,
 );
 
 // ---------------------------------------------------------------------------------------------
@@ -684,7 +833,7 @@ fn shm_learner_rejects_a_corrupt_batch_written_directly() {
         let mut out = Vec::new();
         let started = Instant::now();
         while out.len() < 2 && started.elapsed() < DEADLINE {
-            ports.source.recv(&mut out, RECV_TIMEOUT).unwrap();
+            ports.source.recv(&mut out, ALL, RECV_TIMEOUT).unwrap();
         }
         assert_eq!(
             out,
@@ -747,7 +896,7 @@ fn shm_sink_rejoins_a_restarted_learner_and_counts_what_found_none() {
     while sent.is_none_or(|n| (out.len() as u64) < n) && started.elapsed() < DEADLINE {
         first
             .source
-            .recv(&mut out, Duration::from_millis(10))
+            .recv(&mut out, ALL, Duration::from_millis(10))
             .unwrap();
         sent = sent.or(from_sender.try_recv().ok());
     }
@@ -837,7 +986,10 @@ fn shm_actor_survives_a_sigkilled_learner_and_feeds_its_successor() {
     let mut received = Vec::new();
     let resumed = Instant::now();
     while received.len() < 30 * size && resumed.elapsed() < DEADLINE {
-        second.source.recv(&mut received, RECV_TIMEOUT).unwrap();
+        second
+            .source
+            .recv(&mut received, ALL, RECV_TIMEOUT)
+            .unwrap();
     }
     assert!(
         received.len() >= 30 * size,
@@ -869,7 +1021,7 @@ fn shm_runs_do_not_cross_talk() {
     let mut got_b = Vec::new();
     learner_b
         .source
-        .recv(&mut got_b, Duration::from_millis(100))
+        .recv(&mut got_b, ALL, Duration::from_millis(100))
         .unwrap();
     assert_eq!(got_a.len(), 40);
     assert!(got_b.is_empty(), "run b received run a's data");
@@ -1019,10 +1171,13 @@ mod grpc_raw {
         let ok = push(&rt, &addr, batch(&cfg.run_id, &[good]), token, big).unwrap();
         assert_eq!(ok.transitions, 1);
         let mut out = Vec::new();
-        ports.source.recv(&mut out, Duration::from_secs(5)).unwrap();
         ports
             .source
-            .recv(&mut out, Duration::from_millis(50))
+            .recv(&mut out, ALL, Duration::from_secs(5))
+            .unwrap();
+        ports
+            .source
+            .recv(&mut out, ALL, Duration::from_millis(50))
             .unwrap();
         assert_eq!(out, vec![good]);
         assert_eq!(ports.source.stats().rejected_batches, 9);

@@ -215,7 +215,9 @@ fn learner(cfg: &TransportConfig) -> Result<(), TransportError> {
     let mut stdout = std::io::stdout().lock();
     loop {
         out.clear();
-        let n = ports.source.recv(&mut out, Duration::from_millis(100))?;
+        let n = ports
+            .source
+            .recv(&mut out, usize::MAX, Duration::from_millis(100))?;
         if n > 0 {
             total += n;
             writeln!(stdout, "{{\"received\":{total}}}")
