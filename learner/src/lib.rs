@@ -6,6 +6,7 @@
 pub mod asvgd;
 pub mod checkpoint;
 pub mod config;
+pub mod pacing;
 pub mod process;
 pub mod replay;
 pub mod sql;

@@ -4,12 +4,17 @@
 //! checkpoints the coordinator asks for. A heartbeat thread carries progress up and control
 //! down; the training loop itself never waits on the network.
 //!
-//! Ratio: each ingested transition buys `updates_per_env_step` gradient steps for every trained
-//! subtask. The loop only reads new transitions after spending them, so when the learner is the
-//! bottleneck the transport's backpressure slows the actors down instead of the ratio drifting.
+//! Pacing (see [`crate::pacing`]): each transition a training phase takes in buys
+//! `updates_per_env_step` gradient steps for every trained subtask, a phase takes in at most its
+//! budget, and outside training the learner takes nothing. The loop asks the transport for no
+//! more than that allows, so the transport's bounded queue holds the actors back, over shared
+//! memory and gRPC alike, instead of the ratio or the budget drifting. A phase's checkpoint is
+//! written once the steps it owes are spent; its `state.json` records what the phase took in
+//! (`phase_env_steps`) and the gradient steps per subtask.
 
 use crate::checkpoint::{self, CHECKPOINT_FORMAT, CheckpointState};
 use crate::config::LearnerConfig;
+use crate::pacing::{Intake, Pacer};
 use crate::replay::ReplayBuffer;
 use crate::trainer::Learner;
 use anyhow::{Context, Result, bail};
@@ -327,8 +332,8 @@ struct TrainLoop<'a> {
 
 fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
     let n = s.learner.spec().n_subtasks();
-    let mut inbox: Vec<Transition> = Vec::with_capacity(4096);
-    let mut pending: u64 = 0;
+    let mut inbox: Vec<Transition> = Vec::with_capacity(crate::pacing::DRAIN_CHUNK);
+    let mut pacer = Pacer::new(s.cfg.updates_per_env_step);
     let mut slice: u64 = 16;
     let mut losses: Vec<Option<f64>> = vec![None; n];
     let mut env_steps_per_subtask = vec![0u64; n];
@@ -349,11 +354,20 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             Ok(pb::Phase::Pretrain | pb::Phase::Adapt)
         );
         if !name.is_empty() && name != s.phase.name {
+            // Phase ends wait for the owed steps (below); anything left here is said, not lost
+            // silently.
+            let forgiven = pacer.forgive();
+            if forgiven > 0 {
+                tracing::warn!(
+                    phase = s.phase.name,
+                    forgiven,
+                    "the phase changed with gradient steps still owed for its transitions"
+                );
+            }
             *s.phase = PhaseState {
                 name: name.clone(),
                 ..PhaseState::default()
             };
-            pending = 0;
             let st = s.ports.source.stats();
             tracing::info!(
                 phase = name,
@@ -368,13 +382,26 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             enter_phase(s.learner, s.replay, &name, s.cfg, control.offline)?;
             s.phase.entered = true;
         }
-        // A checkpoint the coordinator asked for (the phase's budget is spent).
+        // A checkpoint the coordinator asked for (the phase's budget is spent, or the run
+        // stops): nothing more is taken in, and it is written once the gradient steps already
+        // bought are spent, so it holds them.
+        let can_train = training && s.replay.len() >= s.cfg.batch_size;
+        let owes = can_train && !control.offline && pacer.owed() > 0;
         if let Some(tag) = &control.checkpoint {
-            if written.as_deref() != Some(tag.as_str()) {
+            if written.as_deref() != Some(tag.as_str()) && !owes {
                 let complete = tag == &s.phase.name;
                 let info = write_checkpoint(&mut s, tag, complete)?;
                 s.shared.report.lock().expect("report").checkpoint_written = Some(info);
                 written = Some(tag.clone());
+                if complete {
+                    tracing::info!(
+                        phase = s.phase.name,
+                        transitions = s.phase.env_steps,
+                        budget = control.env_step_budget,
+                        gradient_steps = s.phase.updates,
+                        "phase finished"
+                    );
+                }
             }
         } else if training
             && !s.checkpoint_every.is_zero()
@@ -385,18 +412,35 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             last_periodic = Instant::now();
         }
 
-        // Ingest what arrived (wait a little when there is nothing to train) — but only once the
-        // updates the earlier data bought are spent: unread batches fill the transport's queue,
-        // which blocks the actors, so the update ratio holds however slow training is.
+        // Take in what pacing allows (see `crate::pacing`); whatever is declined waits in the
+        // transport's bounded queue, which holds the actors.
+        let intake = if control.drain || control.phase == pb::Phase::Done as i32 {
+            Intake::Drain
+        } else if training && !control.offline && control.checkpoint.is_none() {
+            Intake::train(control.env_step_budget, s.phase.env_steps)
+        } else {
+            Intake::Refuse
+        };
+        let room = pacer.room(intake);
+        // Offline adaptation trains until its checkpoint is asked for; online, what is owed.
+        let work = if control.offline {
+            can_train && control.checkpoint.is_none()
+        } else {
+            can_train && pacer.owed() > 0
+        };
         inbox.clear();
-        let got = if !training || pending < 64 {
-            let wait = if pending > 0 {
+        let got = if room > 0 {
+            let wait = if work {
                 Duration::ZERO
             } else {
                 Duration::from_millis(20)
             };
-            s.ports.source.recv(&mut inbox, usize::MAX, wait)?
+            s.ports.source.recv(&mut inbox, room, wait)?
         } else {
+            if !work {
+                // Nothing to take in or to train: wait for the next control.
+                std::thread::sleep(Duration::from_millis(20));
+            }
             0
         };
         for t in &inbox[..got] {
@@ -415,28 +459,31 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
                 &next_obs,
             )?;
         }
-        if training {
+        if matches!(intake, Intake::Train { .. }) {
             s.phase.env_steps += got as u64;
             for i in s.learner.active() {
                 env_steps_per_subtask[i] += got as u64;
             }
-            pending += if control.offline {
-                0
-            } else {
-                got as u64 * u64::from(s.cfg.updates_per_env_step)
-            };
+            pacer.took(got);
             // Updates start once the buffer holds a batch; nothing is owed for the data before.
             if s.replay.len() < s.cfg.batch_size {
-                pending = 0;
-            }
-            if control.offline && s.replay.len() >= s.cfg.batch_size {
-                pending = pending.max(64);
+                pacer.forgive();
             }
         }
-        // Spend the budget in slices of about 100 ms, so control and publishing stay
-        // responsive whether an update takes 2 ms (point-nav) or 200 ms (a 256-wide arm net).
-        if training && pending > 0 && s.replay.len() >= s.cfg.batch_size {
-            let steps = pending.min(slice);
+        // Spend in slices of about 100 ms, so control and publishing stay responsive whether an
+        // update takes 2 ms (point-nav) or 200 ms (a 256-wide arm net).
+        let steps = if !training || s.replay.len() < s.cfg.batch_size {
+            0
+        } else if control.offline {
+            if control.checkpoint.is_none() {
+                slice
+            } else {
+                0
+            }
+        } else {
+            pacer.owed().min(slice)
+        };
+        if steps > 0 {
             let t0 = Instant::now();
             for r in s.learner.train(s.replay, steps) {
                 let r = r?;
@@ -449,7 +496,9 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
                 slice = (slice * 2).min(256);
             }
             rate.add(steps, took);
-            pending -= steps;
+            if !control.offline {
+                pacer.spent(steps);
+            }
             s.phase.updates += steps;
         }
         // Weights out at most every 200 ms, when they changed.
