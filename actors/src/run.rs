@@ -96,20 +96,20 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         args.run_id.as_deref(),
         args.coordinator_timeout,
     ))?;
+    let request = RegisterActorRequest {
+        run_id: run_id.clone(),
+        token: args.token.clone(),
+        actor_id: args.actor_id,
+        pid: std::process::id(),
+        host: hostname(),
+        transports: vec![
+            pb::TransportKind::Shm as i32,
+            pb::TransportKind::Grpc as i32,
+        ],
+    };
     let reg = rt
-        .block_on(client.register_actor(RegisterActorRequest {
-            run_id: run_id.clone(),
-            token: args.token.clone(),
-            actor_id: args.actor_id,
-            pid: std::process::id(),
-            host: hostname(),
-            transports: vec![
-                pb::TransportKind::Shm as i32,
-                pb::TransportKind::Grpc as i32,
-            ],
-        }))
-        .context("the coordinator refused to register this actor")?
-        .into_inner();
+        .block_on(register(&mut client, request, args.coordinator_timeout))
+        .context("the coordinator refused to register this actor")?;
     let actor_id = reg.actor_id;
     let view: ConfigView =
         toml::from_str(&reg.config_toml).context("the run's config is not readable")?;
@@ -181,6 +181,31 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     shared.stop.store(true, Ordering::SeqCst);
     let _ = heartbeat.join();
     result
+}
+
+/// Registers with the coordinator. A refusal that says "retry" (`UNAVAILABLE`: over gRPC the
+/// learner, whose address the actor needs, has not registered yet) is retried with backoff until
+/// `deadline` has passed; any other refusal is final.
+async fn register(
+    client: &mut CoordinatorClient<tonic::transport::Channel>,
+    request: RegisterActorRequest,
+    deadline: Duration,
+) -> Result<pb::RegisterActorResponse, tonic::Status> {
+    let started = Instant::now();
+    let mut backoff = Duration::from_millis(20);
+    loop {
+        match client.register_actor(request.clone()).await {
+            Ok(reply) => return Ok(reply.into_inner()),
+            Err(status)
+                if status.code() == tonic::Code::Unavailable && started.elapsed() < deadline =>
+            {
+                tracing::info!(%status, "registration refused for now; retrying");
+                tokio::time::sleep(backoff.min(deadline.saturating_sub(started.elapsed()))).await;
+                backoff = (backoff * 2).min(Duration::from_secs(1));
+            }
+            Err(status) => return Err(status),
+        }
+    }
 }
 
 fn hostname() -> String {
