@@ -4,3 +4,4 @@ mod coordinator_up;
 mod harness;
 mod learning_result;
 mod obstacle_pretrain;
+mod pacing;
