@@ -19,7 +19,9 @@
 //!   every actor can close.
 //! - **Nothing forgiven silently.** A phase's checkpoint is written once the steps its
 //!   transitions bought are spent; the only steps never owed are those for the transitions a
-//!   run takes before the replay holds one batch.
+//!   run takes before the replay holds one batch. (A learner killed mid-phase resumes from its
+//!   last periodic checkpoint, which does not carry the steps then owed: about one read's
+//!   worth, [`OWE_AT_MOST`].)
 
 /// Owed gradient steps at which the learner stops taking in: it trains first.
 pub const READ_BELOW: u64 = 64;
