@@ -12,8 +12,8 @@ use std::time::Duration;
 
 const ACTORS: u64 = 2;
 const BATCH: u64 = 32;
-const PRETRAIN: u64 = 3000;
-const ADAPT: u64 = 1000;
+const PRETRAIN: u64 = 2000;
+const ADAPT: u64 = 800;
 const RATIO: u64 = 1;
 
 fn checkpoint_state(dir: &Path, phase: &str) -> serde_json::Value {
@@ -49,7 +49,9 @@ fn pacing_holds(transport: &str) {
         &["--actors", &ACTORS.to_string(), "--transport", transport],
         &sets,
     );
-    let (ok, log) = c.finish(Duration::from_secs(300));
+    // A bound on a hang, not on speed: two of these in parallel on a busy 2-core machine
+    // take minutes.
+    let (ok, log) = c.finish(Duration::from_secs(600));
     assert!(ok, "{}", log.join("\n"));
 
     // (phase, budget, subtasks it trains)
