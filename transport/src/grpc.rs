@@ -66,7 +66,7 @@ impl Default for GrpcOptions {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             learner_addr: String::new(),
             token: None,
-            queue_batches: 8,
+            queue_batches: 16,
             connect_timeout: Duration::from_secs(30),
             window_bytes: 4 << 20,
         }

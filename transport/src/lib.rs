@@ -426,6 +426,21 @@ mod tests {
     }
 
     #[test]
+    fn both_transports_bound_an_actor_to_the_same_batches_in_flight_by_default() {
+        let spec = EnvSpec {
+            name: "point-nav".into(),
+            obs_dim: 2,
+            action_dim: 2,
+            subtasks: vec!["a".into(), "b".into()],
+            horizon: 101,
+        };
+        let shm = TransportConfig::new("r", &spec, TransportKind::Shm).unwrap();
+        let grpc = TransportConfig::new("r", &spec, TransportKind::Grpc).unwrap();
+        assert_eq!(shm.in_flight_batches(), 16);
+        assert_eq!(grpc.in_flight_batches(), 16);
+    }
+
+    #[test]
     fn weights_versions_must_increase() {
         check_weights(None, 10, 0, 10).unwrap();
         check_weights(Some(3), 10, 4, 1).unwrap();
