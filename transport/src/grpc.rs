@@ -568,7 +568,7 @@ impl GrpcSource {
         room: usize,
     ) -> usize {
         let len = queued.records.len();
-        let end = len.min(offset + room);
+        let end = len.min(offset.saturating_add(room));
         out.extend_from_slice(&queued.records[offset..end]);
         self.stats.transitions += (end - offset) as u64;
         if end == len {

@@ -710,7 +710,10 @@ impl ShmSource {
         let Some(partial) = &mut self.partial else {
             return 0;
         };
-        let end = self.partial_buf.len().min(partial.offset + room);
+        let end = self
+            .partial_buf
+            .len()
+            .min(partial.offset.saturating_add(room));
         out.extend_from_slice(&self.partial_buf[partial.offset..end]);
         let taken = end - partial.offset;
         partial.offset = end;
