@@ -1,4 +1,4 @@
-//! Evaluation (DESIGN.md §6): the agent of a phase, from the fixed starts and from random
+//! Evaluation (`docs/algorithm.md`, "Evaluation"): the agent of a phase, from the fixed starts and from random
 //! starts, with per-subtask mean returns, the top subtask's violations and the success count.
 //! Runs in the coordinator's process on the nets of the checkpoint that ended the phase.
 //!
@@ -188,7 +188,7 @@ pub fn recipe(cfg: &RunConfig) -> PolicyRecipe {
 }
 
 /// Whether a step ends an evaluation episode: truncation, the environment's own end, or the
-/// highest-priority terminal (DESIGN.md §4: in evaluation the top terminal ends the episode).
+/// highest-priority terminal (in evaluation the top terminal ends the episode).
 fn episode_ends(env: &dyn Env, truncated: bool, top_terminal: bool) -> bool {
     truncated || top_terminal || env.is_over()
 }

@@ -1,4 +1,4 @@
-//! Learner update throughput (DESIGN.md §8), JSON lines on stdout:
+//! Learner update throughput, JSON lines on stdout:
 //! (a) point-nav pre-training update — batch 64, 400 IS particles, 32-32-32 tanh;
 //! (b) the constrained update of level 3 — target Q_3 plus two frozen constraint nets over the grid;
 //! (c) the planar-arm ASVGD update — 256-256 tanh nets, batch 32, 100 particles;
@@ -34,8 +34,8 @@ fn cases() -> Vec<Case> {
     c.sampler.value_particles = 100;
     c.sampler.svgd_particles = 100;
     c.value_estimator = ValueEstimator::Sampled;
-    let a_grid = LearnerConfig {
-        value_estimator: ValueEstimator::Grid,
+    let a_expected = LearnerConfig {
+        value_estimator: ValueEstimator::Expected,
         ..a.clone()
     };
     vec![
@@ -48,11 +48,11 @@ fn cases() -> Vec<Case> {
             constraints: 0,
         },
         Case {
-            name: "a-grid",
-            what: "case (a) with the plain grid value estimator instead of the default expected one",
+            name: "a-expected",
+            what: "case (a) with the expected value estimator instead of the default grid one",
             obs_dim: 2,
             action_dim: 2,
-            cfg: a_grid,
+            cfg: a_expected,
             constraints: 0,
         },
         Case {

@@ -1,4 +1,4 @@
-//! Soft Q-learning with an amortised SVGD sampler (DESIGN.md §1), for higher-dimensional
+//! Soft Q-learning with an amortised SVGD sampler (`docs/algorithm.md`), for higher-dimensional
 //! actions (planar arm). One update = one sampler step and one Q step, both from the same batch.
 //!
 //! Sampler `a = tanh(f_φ(s, ζ))`, `ζ ~ N(0, I)`. Per state: `2N` draws, the first `N` "fixed"

@@ -1,5 +1,5 @@
 //! Every hyper-parameter of the learner in one documented struct, defaults written once
-//! (DESIGN.md §5, point-nav from the paper's archived runs). The coordinator embeds
+//! (point-nav's from the paper's archived runs). The coordinator embeds
 //! [`LearnerConfig`] in its TOML config as a table; unknown keys are rejected.
 
 use psqd_core::nn::Activation;
@@ -12,8 +12,8 @@ use serde::{Deserialize, Serialize};
 pub enum ValueEstimator {
     /// Quadrature: `logmeanexp` of the masked target Q over all proposal points (the jittered
     /// grid for IS, uniform draws in `[−1,1]^D` for ASVGD). One pass; the textbook soft value at
-    /// temperature 1. Its fixed point makes entering point-nav's obstacle ε-optimal from inside
-    /// the U (docs/algorithm.md, "The value estimator"), so it is not the default.
+    /// temperature 1. The default. Its fixed point makes entering point-nav's obstacle
+    /// ε-optimal from just inside the U (docs/algorithm.md, "The value estimator").
     Grid,
     /// The reference's estimator: proposals drawn from the (masked) Boltzmann policy of the
     /// online Q (IS) or from the sampler net (ASVGD), then `logmeanexp` of the masked target Q at
@@ -22,11 +22,13 @@ pub enum ValueEstimator {
     /// The sampled estimator's expectation, computed exactly over the proposal points:
     /// `V(s') = ln Σ_j π_j exp Q_target(s', a'_j)` with `π` the masked Boltzmann policy of the
     /// target Q over the same points, i.e. `ln Σ C e^{2Q} − ln Σ C e^{Q}`. The fixed point of
-    /// `sampled` with many particles, without its noise and in one pass like `grid`. The default.
+    /// `sampled` with many particles, without its noise and in one pass like `grid`. Its fixed
+    /// point keeps every entering action out of the obstacle's indifference space, but adapted
+    /// agents reach the goals less reliably within the horizon (RESULTS.md).
     Expected,
 }
 
-/// Which proposal mechanism (DESIGN.md §1) a subtask uses.
+/// Which proposal mechanism (`docs/algorithm.md`) a subtask uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SamplerKind {
@@ -119,7 +121,7 @@ impl Default for LearnerConfig {
             hard_update_every: 100,
             replay_capacity: 1_000_000,
             updates_per_env_step: 1,
-            value_estimator: ValueEstimator::Expected,
+            value_estimator: ValueEstimator::Grid,
             sampler: SamplerConfig::default(),
             eps: vec![1.0, 1.0],
             filter_particles: 32,
@@ -176,7 +178,7 @@ impl LearnerConfig {
         self
     }
 
-    /// The planar-arm preset of DESIGN.md §5: 256×256 tanh nets, ASVGD, τ 0.005, hard copy every
+    /// The planar-arm preset: 256×256 tanh nets, ASVGD, τ 0.005, hard copy every
     /// 10,000 steps.
     pub fn planar_arm() -> Self {
         Self {
@@ -322,9 +324,8 @@ mod tests {
     fn the_run_seed_reaches_the_learner_seed() {
         let base = super::LearnerConfig::default();
         assert_eq!(base.clone().seeded_by_run(0).seed, base.seed);
-        let seeds: std::collections::BTreeSet<u64> = (0..5)
-            .map(|s| base.clone().seeded_by_run(s).seed)
-            .collect();
+        let seeds: std::collections::BTreeSet<u64> =
+            (0..5).map(|s| base.clone().seeded_by_run(s).seed).collect();
         assert_eq!(seeds.len(), 5, "run seeds 0..5 give five learner seeds");
         let other = super::LearnerConfig {
             seed: 7,

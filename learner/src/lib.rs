@@ -1,11 +1,12 @@
 //! The psqd learner: one replay buffer for every subtask, soft Q-learning with both proposal
 //! samplers (importance sampling over the jittered grid, amortised SVGD), and PSQD's
-//! prioritised adaptation (DESIGN.md §1). The update is a pure function of (nets, batch, rng);
+//! prioritised adaptation (`docs/algorithm.md`). The update is a pure function of (nets, batch, rng);
 //! [`trainer::Learner`] runs one update stream per active subtask on its own thread.
 
 pub mod asvgd;
 pub mod checkpoint;
 pub mod config;
+pub mod pacing;
 pub mod process;
 pub mod replay;
 pub mod sql;

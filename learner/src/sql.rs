@@ -1,4 +1,4 @@
-//! Soft Q-learning with importance sampling over the jittered grid (DESIGN.md §1), written out
+//! Soft Q-learning with importance sampling over the jittered grid (`docs/algorithm.md`), written out
 //! step by step; constrained by higher-priority nets when adapting (PSQD).
 //!
 //! One update, for a batch `(s, a, r, s', done)`:

@@ -2,7 +2,7 @@
 //! sampler and RNG stream), and [`Learner`], which trains every active subtask in parallel —
 //! one update stream per subtask on its own thread, all reading the one replay buffer.
 //!
-//! Phases (DESIGN.md §3) map onto two calls: pre-training trains every subtask unconstrained;
+//! Phases (`docs/algorithm.md`) map onto two calls: pre-training trains every subtask unconstrained;
 //! [`Learner::begin_adaptation`] freezes the higher-priority nets as constraints of level `k` and
 //! trains only `Q_k`. A non-finite loss, gradient or value stops that subtask with an error
 //! and leaves its nets at the last finite parameters, so no bad checkpoint can be written.

@@ -1,5 +1,5 @@
 //! `planar-arm`: a 3-link arm that must reach around a forbidden zone — the 2-D counterpart of
-//! the PSQD paper's Franka Panda experiment (DESIGN.md §4).
+//! the PSQD paper's Franka Panda experiment.
 //!
 //! ## Geometry (world units, radians)
 //! - Fixed base at the origin, no gravity (the arm lies on a table, seen from above).

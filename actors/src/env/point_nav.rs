@@ -1,4 +1,4 @@
-//! `point-nav`: the 2-D navigation task of the PSQD paper (DESIGN.md §4).
+//! `point-nav`: the 2-D navigation task of the PSQD paper.
 //!
 //! The agent is a point in `[−10, 10]²` that moves by its (norm-clipped) velocity action. An
 //! inverted U of three rectangles stands around the origin; the agent can pass through it — the
@@ -36,7 +36,7 @@ pub const RECTANGLES: [[f32; 4]; 3] = [
     [-5.0, -3.0, -5.0, 3.0],
     [3.0, 5.0, -5.0, 3.0],
 ];
-/// The fixed evaluation starts of DESIGN.md §6.
+/// The ten fixed evaluation starts (`docs/algorithm.md`, "Evaluation").
 pub const FIXED_STARTS: [[f32; 2]; 10] = [
     [-8.0, -9.0],
     [-4.0, -9.0],

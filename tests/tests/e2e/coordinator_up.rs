@@ -38,6 +38,8 @@ fn metrics_of(dir: &std::path::Path) -> Vec<serde_json::Value> {
 
 #[test]
 fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
+    // Before the run starts: making the stock client's environment may take a while.
+    let python = python_with_grpcio();
     let tmp = TempDir::new("shm");
     let dir = tmp.0.join("run");
     let mut c = Coordinator::up(&dir, &["--actors", "2", "--transport", "shm"], &tiny(&[]));
@@ -63,7 +65,7 @@ fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
         .unwrap();
     assert!(String::from_utf8_lossy(&table.stdout).contains("top_reach"));
     // A stock client: Python grpcio resolving the service through server reflection.
-    let reply = stock_client_get_status(&c.addr);
+    let reply = stock_client_get_status(&python, &c.addr);
     assert!(
         reply.contains("runId") || reply.contains("run_id"),
         "{reply}"
@@ -167,25 +169,69 @@ fn reevaluating_a_finished_run_replays_its_episodes(dir: &std::path::Path) {
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a run directory"));
 }
 
-/// GetStatus through reflection with Python's grpcio, the way a stock client does it. The
-/// interpreter is `$PSQD_PYTHON` (`.ci/run` points it at a virtual environment it installs
-/// grpcio into), else `python3`; without grpcio the test fails, it does not skip.
-fn stock_client_get_status(addr: &str) -> String {
+/// A Python interpreter with grpcio, grpcio-reflection and protobuf: `$PSQD_PYTHON` when set
+/// (`.ci/run` sets it), else a virtual environment this test makes once under the build
+/// directory and installs them into. Without one the test fails, with the reason; it never skips.
+fn python_with_grpcio() -> String {
+    if let Ok(python) = std::env::var("PSQD_PYTHON") {
+        return python;
+    }
+    let venv = bin_dir().join("test-venv");
+    let python = venv.join("bin").join("python");
+    let imports = |py: &std::path::Path| {
+        Command::new(py)
+            .args(["-c", "import grpc, grpc_reflection, google.protobuf"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if !imports(&python) {
+        let made = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&venv)
+            .status()
+            .unwrap_or_else(|e| {
+                panic!("the stock-client check needs python3 ({e}), or PSQD_PYTHON")
+            });
+        assert!(
+            made.success(),
+            "python3 -m venv {} failed (is python3-venv installed?)",
+            venv.display()
+        );
+        let installed = Command::new(&python)
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+            ])
+            .args(["grpcio", "grpcio-reflection", "protobuf"])
+            .status()
+            .expect("the virtual environment's python runs");
+        assert!(
+            installed.success() && imports(&python),
+            "cannot install grpcio, grpcio-reflection and protobuf into {}; set PSQD_PYTHON to a \
+             Python that has them",
+            venv.display()
+        );
+    }
+    python.display().to_string()
+}
+
+/// GetStatus through reflection with Python's grpcio, the way a stock client does it.
+fn stock_client_get_status(python: &str, addr: &str) -> String {
     let script = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../bench/grpc_reflection_client.py"
     );
-    let python = std::env::var("PSQD_PYTHON").unwrap_or_else(|_| "python3".into());
-    let how = "install grpcio, grpcio-reflection and protobuf for it, or run .ci/run, which \
-               makes a virtual environment with them and sets PSQD_PYTHON";
-    let out = Command::new(&python)
+    let out = Command::new(python)
         .arg(script)
         .arg(addr)
         .output()
-        .unwrap_or_else(|e| panic!("the stock-client check needs Python ({python}: {e}); {how}"));
+        .unwrap_or_else(|e| panic!("the stock-client check cannot run {python}: {e}"));
     assert!(
         out.status.code() != Some(3),
-        "the stock-client check needs grpcio in {python}: {}; {how}",
+        "the stock-client check needs grpcio in {python}: {}",
         String::from_utf8_lossy(&out.stderr).trim()
     );
     assert!(

@@ -417,7 +417,7 @@ pub fn summary(run_dir: &Path) -> serde_json::Value {
         .expect("summary json")
 }
 
-/// Checks the `E` objects of DESIGN.md §7.
+/// Checks the shape of an evaluation in `summary.json` (`zero_shot_eval`, `final_eval`, `evals[]`).
 pub fn assert_eval_shape(e: &serde_json::Value, subtasks: &[&str], fixed: usize) {
     for k in ["episodes", "violation_episodes", "violation_steps"] {
         assert!(e[k].is_u64(), "{k} in {e}");

@@ -6,3 +6,5 @@ mod harness;
 mod learning_result;
 mod obstacle_pretrain;
 mod obstacle_walls;
+mod pacing;
+mod self_contained;

@@ -3,7 +3,7 @@
 //! value at temperature 1, `V = ln mean_a exp Q`) the soft-optimal `Q_obstacle` itself rates
 //! entering the obstacle from just under the bar within ε = 1 of the best action: staying inside
 //! the U keeps paying the entropy cost of the walls all around, while entering ends the episode at
-//! −11. The `"expected"` estimator (the default) backs up `ln E_π[exp Q]` under the Boltzmann
+//! −11. The `"expected"` estimator backs up `ln E_π[exp Q]` under the Boltzmann
 //! policy and keeps every entering action out of the indifference space along the walls.
 //!
 //! Both estimators train `obstacle` alone, in process, on the same uniform-random point-nav data
@@ -120,11 +120,6 @@ fn entering_in_indifference_space(estimator: ValueEstimator) -> (usize, usize) {
 
 #[test]
 fn obstacle_indifference_space_excludes_entering_actions_along_the_walls_inside_the_u() {
-    assert_eq!(
-        LearnerConfig::default().value_estimator,
-        ValueEstimator::Expected,
-        "the default estimator is the one this test shows to be safe"
-    );
     let (bad, looked) = entering_in_indifference_space(ValueEstimator::Expected);
     assert_eq!(
         bad, 0,
