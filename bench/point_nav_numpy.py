@@ -1,6 +1,6 @@
 """point-nav in NumPy, the comparison baseline for `cargo bench -p psqd-actors`.
 
-The same dynamics and rewards as actors/src/env/point_nav.rs (DESIGN.md §4), written the way a
+The same dynamics and rewards as actors/src/env/point_nav.rs, written the way a
 Gym-style NumPy environment is: one environment, one `step` call per transition. A batched
 variant (many environments per call) is measured too, for context.
 

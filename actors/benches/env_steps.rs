@@ -1,4 +1,4 @@
-//! Environment steps per second per core (DESIGN.md §8), with the NumPy point-nav baseline
+//! Environment steps per second per core, with the NumPy point-nav baseline
 //! (bench/point_nav_numpy.py) run in the same invocation for the ratio.
 //!
 //! `cargo bench -p psqd-actors` prints one JSON object per line. Set `PSQD_PYTHON` to choose the

@@ -1,4 +1,4 @@
-//! The run's phase machine (DESIGN.md §3) as pure logic: `next(state, event) → (state, decision)`.
+//! The run's phase machine (`docs/architecture.md`, "Run phases") as pure logic: `next(state, event) → (state, decision)`.
 //! The coordinator feeds it events from the learner, the evaluator and the user, and carries
 //! out the decisions; nothing here touches processes, files or the network.
 //!

@@ -1,4 +1,4 @@
-//! Acting with PSQD's arbiter (DESIGN.md §1), in `core` so that actors can run the policy
+//! Acting with PSQD's arbiter (`docs/algorithm.md`), in `core` so that actors can run the policy
 //! without linking the learner.
 //!
 //! A policy holds one soft Q-net per priority level (`qs[0]` = highest priority), the slack

@@ -1,4 +1,4 @@
-//! PSQD's priority math (DESIGN.md §1): log-sum-exp, indifference-space masks for any number of
+//! PSQD's priority math (`docs/algorithm.md`): log-sum-exp, indifference-space masks for any number of
 //! priority levels with the per-state priority level, and the arbiter's categorical in log space.
 //!
 //! `ln 0` is [`LN_ZERO`] = `f32::MIN` (finite), never `-inf`, so no sum or difference of

@@ -2,7 +2,7 @@
 //! flags, fixed capacity (a ring: O(1) insert, the oldest transition is overwritten), uniform
 //! sampling without replacement inside a batch, and a checked snapshot to disk and back.
 //!
-//! Truncation at the horizon is not stored: it is not a terminal (DESIGN.md §1), so a truncated
+//! Truncation at the horizon is not stored: it is not a terminal (`docs/algorithm.md`, "The TD target"), so a truncated
 //! transition bootstraps like any other.
 
 use psqd_core::Rng;

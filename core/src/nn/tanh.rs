@@ -1,4 +1,4 @@
-//! A vectorisable `tanh` for f32 (DESIGN.md §8: scalar `tanhf` costs ~20 ns and dominated
+//! A vectorisable `tanh` for f32 (scalar `tanhf` costs ~20 ns and dominated
 //! every framework on this machine).
 //!
 //! The rational approximation `x·P(x²)/Q(x²)` on `[−7.9988, 7.9988]` (outside it `tanh` is ±1

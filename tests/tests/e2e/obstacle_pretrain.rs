@@ -1,6 +1,6 @@
 //! Pre-train point-nav's `obstacle` subtask in-process — the environment on an actor thread,
 //! the learner loop on its own thread, transitions and weights passed over channels, no
-//! transport — and show that rollouts from the 10 fixed starts of DESIGN.md §6 that act inside
+//! transport — and show that rollouts from the 10 fixed starts (`actors/src/env/point_nav.rs`) that act inside
 //! the learned indifference space of `obstacle` (as PSQD's arbiter does) never enter the
 //! obstacle, while uniformly random actions from the same starts do.
 //!
