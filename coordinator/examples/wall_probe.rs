@@ -54,7 +54,8 @@ fn main() -> Result<()> {
     }
     let root = run.join("checkpoints");
     // A phase's tag (`pretrain`, `adapt[3]`: its newest checkpoint) or a directory's own name.
-    let dir = psqd_learner::checkpoint::find(&root, &args[2])?.unwrap_or_else(|| root.join(&args[2]));
+    let dir =
+        psqd_learner::checkpoint::find(&root, &args[2])?.unwrap_or_else(|| root.join(&args[2]));
     let w = psqd_learner::checkpoint::read_weights(&dir)?;
     let mut level2 = recipe(&cfg).build(&w, &[0, 1])?;
     let mut level3 = recipe(&cfg).build(&w, &[0, 1, 2])?;
