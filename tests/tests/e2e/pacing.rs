@@ -4,7 +4,7 @@
 //! steps, the evaluations take in nothing, and a healthy run restarts no actor.
 //!
 //! What a phase took in and the gradient steps per subtask are read where a user finds them:
-//! the phase's checkpoint (`checkpoints/<phase>/state.json`) and the learner's log.
+//! the phase's newest checkpoint (`checkpoints/<n>-<phase>/state.json`) and the learner's log.
 
 use crate::harness::*;
 use std::path::Path;
@@ -17,7 +17,11 @@ const ADAPT: u64 = 800;
 const RATIO: u64 = 1;
 
 fn checkpoint_state(dir: &Path, phase: &str) -> serde_json::Value {
-    let path = dir.join("checkpoints").join(phase).join("state.json");
+    let root = dir.join("checkpoints");
+    let ck = psqd_learner::checkpoint::find(&root, phase)
+        .expect("the checkpoints are readable")
+        .unwrap_or_else(|| panic!("no checkpoint of {phase} under {}", root.display()));
+    let path = ck.join("state.json");
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
     serde_json::from_slice(&bytes).expect("state.json is json")
 }
