@@ -193,6 +193,33 @@ fn episode_ends(env: &dyn Env, truncated: bool, top_terminal: bool) -> bool {
     truncated || top_terminal || env.is_over()
 }
 
+/// Takes one step with `action` and writes it into `rec` (action, state, violation) and
+/// `returns`; says whether the episode ends there. Evaluation and replay share it.
+fn record_step(
+    cfg: &RunConfig,
+    env: &mut dyn Env,
+    action: &[f32],
+    rec: &mut EpisodeRecord,
+    returns: &mut [f64],
+) -> Result<bool> {
+    let step = env.step(action)?;
+    for (i, &e) in cfg.reward_index.iter().enumerate() {
+        returns[i] += f64::from(step.rewards[e]);
+    }
+    let (truncated, top_terminal, violation) = (
+        step.truncated,
+        step.terminals[cfg.reward_index[0]],
+        step.violation,
+    );
+    rec.states.push(step.obs.to_vec());
+    rec.actions.push(action.to_vec());
+    if violation {
+        rec.violation_steps += 1;
+        rec.first_violation_step.get_or_insert(env.t());
+    }
+    Ok(episode_ends(env, truncated, top_terminal))
+}
+
 /// Evaluates the arbiter over subtasks `0..level` of `weights` with the run's `[eval]` settings.
 pub fn evaluate(
     cfg: &RunConfig,
@@ -251,22 +278,7 @@ pub fn evaluate_with(
         loop {
             let obs = rec.states.last().expect("the start is recorded");
             policy.act(obs, &mut rng, &mut action)?;
-            let step = env.step(&action)?;
-            for (i, &e) in cfg.reward_index.iter().enumerate() {
-                returns[i] += f64::from(step.rewards[e]);
-            }
-            let (truncated, top_terminal, violation) = (
-                step.truncated,
-                step.terminals[cfg.reward_index[0]],
-                step.violation,
-            );
-            rec.actions.push(action.clone());
-            rec.states.push(step.obs.to_vec());
-            if violation {
-                rec.violation_steps += 1;
-                rec.first_violation_step.get_or_insert(env.t());
-            }
-            if episode_ends(env, truncated, top_terminal) {
+            if record_step(cfg, env, &action, &mut rec, &mut returns)? {
                 rec.steps = env.t();
                 rec.returns = named(cfg, &returns);
                 rec.success = env.success(level);
@@ -350,32 +362,18 @@ pub fn replay_record(cfg: &RunConfig, rec: &EpisodeRecord) -> Result<EpisodeReco
     };
     let mut returns = vec![0.0f64; n];
     for (t, a) in rec.actions.iter().enumerate() {
-        let step = env.step(a)?;
-        for (i, &e) in cfg.reward_index.iter().enumerate() {
-            returns[i] += f64::from(step.rewards[e]);
-        }
-        let (truncated, top_terminal, violation) = (
-            step.truncated,
-            step.terminals[cfg.reward_index[0]],
-            step.violation,
-        );
-        if rec.states.get(t + 1).map(Vec::as_slice) != Some(step.obs) {
+        let ends = record_step(cfg, env.as_mut(), a, &mut out, &mut returns)?;
+        if rec.states.get(t + 1) != out.states.last() {
             bail!(
                 "episode {} of {}: step {} reaches {:?}, the record says {:?}",
                 rec.episode,
                 rec.phase,
                 t + 1,
-                step.obs,
+                out.states.last(),
                 rec.states.get(t + 1)
             );
         }
-        out.actions.push(a.clone());
-        out.states.push(step.obs.to_vec());
-        if violation {
-            out.violation_steps += 1;
-            out.first_violation_step.get_or_insert(env.t());
-        }
-        if episode_ends(env.as_ref(), truncated, top_terminal) {
+        if ends {
             if t + 1 != rec.actions.len() {
                 bail!(
                     "episode {} of {}: it ends at step {} but the record has {} actions",

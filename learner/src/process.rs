@@ -375,7 +375,7 @@ fn open_resume_checkpoint(
     })?;
     for (dir, why) in &sel.skipped {
         if matches!(why, checkpoint::CheckpointError::Unsuitable { .. }) {
-            tracing::warn!(checkpoint = %dir.display(), %why, "skipping a checkpoint of another phase");
+            tracing::warn!(checkpoint = %dir.display(), %why, "not resuming from a mid-phase checkpoint of another phase");
             continue;
         }
         tracing::error!(checkpoint = %dir.display(), %why, "checkpoint is corrupt; falling back to an older one");
