@@ -17,7 +17,7 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let mode = args.get(1).map_or("grid", String::as_str).to_owned();
     assert!(
-        ["grid", "sampled", "expected", "hard"].contains(&mode.as_str()),
+        ["grid", "integral", "sampled", "expected", "hard"].contains(&mode.as_str()),
         "mode {mode}"
     );
     let sampled = mode == "sampled" || mode == "expected";
@@ -59,6 +59,9 @@ fn main() {
         } else if sampled {
             let s2: f32 = q.iter().map(|x| (2.0 * (x - m)).exp()).sum();
             m + (s2 / s1).ln()
+        } else if mode == "integral" {
+            // ln ∫ exp Q da over the action box [−1, 1]²: the quadrature times its area, 4.
+            m + (4.0 * s1 / na as f32).ln()
         } else {
             m + (s1 / na as f32).ln()
         }

@@ -7,7 +7,7 @@
 
 use psqd_actors::env::env_spec;
 use psqd_core::EnvSpec;
-use psqd_learner::config::LearnerConfig;
+use psqd_learner::config::{LearnerConfig, ValueEstimator};
 use psqd_transport::TransportKind;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
@@ -39,6 +39,10 @@ pub struct SubtaskConfig {
     /// Slack ε of this subtask as a constraint; required for all but the last subtask.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epsilon: Option<f32>,
+    /// The value estimator of this subtask's TD target, replacing `learner.value_estimator`
+    /// for it (`docs/algorithm.md`, "The value estimator").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value_estimator: Option<ValueEstimator>,
 }
 
 /// When each training phase ends.
@@ -217,14 +221,17 @@ impl Default for RunConfigFile {
                 SubtaskConfig {
                     name: "obstacle".into(),
                     epsilon: Some(1.0),
+                    value_estimator: None,
                 },
                 SubtaskConfig {
                     name: "top_reach".into(),
                     epsilon: Some(1.0),
+                    value_estimator: None,
                 },
                 SubtaskConfig {
                     name: "side_reach".into(),
                     epsilon: None,
+                    value_estimator: None,
                 },
             ],
             budgets: BudgetConfig::default(),
@@ -264,6 +271,17 @@ impl RunConfig {
                 "set each constraint's slack as subtasks[].epsilon instead",
             ));
         }
+        let per_subtask = "subtask_value_estimators";
+        if value
+            .get("learner")
+            .and_then(|l| l.get(per_subtask))
+            .is_some()
+        {
+            return Err(invalid(
+                format!("learner.{per_subtask}"),
+                "set a subtask's estimator as subtasks[].value_estimator instead",
+            ));
+        }
         let file: RunConfigFile = toml::Value::Table(value)
             .try_into()
             .map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
@@ -281,6 +299,7 @@ impl RunConfig {
         // ε lives in `subtasks[].epsilon`; the learner's copy is derived on load.
         if let Some(learner) = value.get_mut("learner").and_then(toml::Value::as_table_mut) {
             learner.remove("eps");
+            learner.remove("subtask_value_estimators");
         }
         toml::to_string(&value).expect("a toml table always serialises")
     }
@@ -337,6 +356,12 @@ impl RunConfig {
             }
         }
         file.learner.eps = file.subtasks.iter().filter_map(|s| s.epsilon).collect();
+        file.learner.subtask_value_estimators =
+            if file.subtasks.iter().any(|s| s.value_estimator.is_some()) {
+                file.subtasks.iter().map(|s| s.value_estimator).collect()
+            } else {
+                Vec::new()
+            };
         let spec = EnvSpec {
             subtasks: file.subtasks.iter().map(|s| s.name.clone()).collect(),
             ..env
@@ -421,7 +446,10 @@ impl RunConfig {
 }
 
 /// Sets `a.b.c = value` in a TOML table; the value is parsed as TOML (numbers, booleans,
-/// arrays, quoted strings) and taken as a bare string otherwise.
+/// arrays, quoted strings) and taken as a bare string otherwise. Below an array of tables, the
+/// next part picks an element by index or by its `name` (`subtasks.0.epsilon=0.5`,
+/// `subtasks.obstacle.epsilon=0.5`); an array the table does not have yet starts from the
+/// embedded default's, so the other subtasks keep their defaults.
 fn apply_override(table: &mut toml::Table, spec: &str) -> Result<(), ConfigError> {
     let (key, raw) = spec
         .split_once('=')
@@ -435,17 +463,74 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<(), ConfigError
         .ok()
         .and_then(|mut t| t.remove("v"))
         .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
-    let mut parts: Vec<&str> = key.split('.').collect();
-    let last = parts.pop().expect("split yields at least one part");
+    let defaults =
+        toml::Table::try_from(RunConfigFile::default()).expect("the default config serialises");
+    let parts: Vec<&str> = key.split('.').collect();
+    let (last, path) = parts.split_last().expect("split yields at least one part");
+    let mut default_cur = Some(&defaults);
     let mut cur = table;
-    for p in parts {
-        cur = cur
+    let mut i = 0;
+    while i < path.len() {
+        let p = path[i];
+        let default_here = default_cur.and_then(|t| t.get(p));
+        let is_array = cur.get(p).map_or_else(
+            || default_here.is_some_and(toml::Value::is_array),
+            toml::Value::is_array,
+        );
+        if !is_array {
+            if cur.get(p).is_none() && default_here.is_some_and(|d| !d.is_table()) {
+                return Err(invalid(key, format!("{p} is a value, not a table")));
+            }
+            default_cur = default_here.and_then(toml::Value::as_table);
+            cur = cur
+                .entry(p)
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                .as_table_mut()
+                .ok_or_else(|| invalid(key, format!("{p} is not a table")))?;
+            i += 1;
+            continue;
+        }
+        let array = cur
             .entry(p)
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .or_insert_with(|| default_here.cloned().expect("checked: the default has it"))
+            .as_array_mut()
+            .expect("checked: an array");
+        let Some(&pick) = path.get(i + 1) else {
+            return Err(invalid(
+                key,
+                format!("name an entry of {p} by index or name, e.g. {p}.0.{last}"),
+            ));
+        };
+        let names: Vec<String> = array
+            .iter()
+            .filter_map(|e| {
+                e.get("name")
+                    .and_then(toml::Value::as_str)
+                    .map(str::to_owned)
+            })
+            .collect();
+        let n = match pick.parse::<usize>() {
+            Ok(n) if n < array.len() => n,
+            Ok(n) => {
+                return Err(invalid(
+                    key,
+                    format!("{p} has {} entries; {n} is out of range", array.len()),
+                ));
+            }
+            Err(_) => names.iter().position(|x| x == pick).ok_or_else(|| {
+                invalid(
+                    key,
+                    format!("{p} has no entry named {pick:?} (it has {names:?})"),
+                )
+            })?,
+        };
+        default_cur = None;
+        cur = array[n]
             .as_table_mut()
-            .ok_or_else(|| invalid(key, format!("{p} is not a table")))?;
+            .ok_or_else(|| invalid(key, format!("{p}.{pick} is not a table")))?;
+        i += 2;
     }
-    cur.insert(last.to_owned(), value);
+    cur.insert((*last).to_owned(), value);
     Ok(())
 }
 
@@ -516,6 +601,60 @@ mod tests {
             RunConfig::default_with(&["nokey".into()]),
             Err(ConfigError::BadOverride(_))
         ));
+    }
+
+    #[test]
+    fn overrides_index_the_subtasks() {
+        let c = RunConfig::default_with(&[
+            "subtasks.0.epsilon=0.5".into(),
+            "subtasks.1.value_estimator=sampled".into(),
+        ])
+        .unwrap();
+        assert_eq!(c.spec.subtasks, ["obstacle", "top_reach", "side_reach"]);
+        assert_eq!(c.file.learner.eps, [0.5, 1.0]);
+        let estimators: Vec<_> = (0..3)
+            .map(|i| c.file.learner.value_estimator_of(i))
+            .collect();
+        let default = RunConfig::default_with(&[]).unwrap();
+        let obstacle = default.file.learner.value_estimator_of(0);
+        assert_eq!(
+            estimators,
+            [
+                obstacle,
+                ValueEstimator::Sampled,
+                default.file.learner.value_estimator
+            ]
+        );
+        // The same on a file that lists its own subtasks.
+        let text =
+            "[[subtasks]]\nname = \"obstacle\"\nepsilon = 1.0\n[[subtasks]]\nname = \"side_reach\"";
+        let c = RunConfig::from_toml(text, &["subtasks.0.epsilon=2".into()]).unwrap();
+        assert_eq!(c.spec.subtasks, ["obstacle", "side_reach"]);
+        assert_eq!(c.file.learner.eps, [2.0]);
+        // By name, as well as by index.
+        let c = RunConfig::default_with(&["subtasks.top_reach.epsilon=0.25".into()]).unwrap();
+        assert_eq!(c.file.learner.eps, [1.0, 0.25]);
+        // Out of range, an unknown name, no entry picked, not a table: each names the key.
+        for bad in [
+            "subtasks.3.epsilon=1",
+            "subtasks.fly.epsilon=1",
+            "subtasks.epsilon=1",
+            "subtasks=1",
+            "seed.x=1",
+        ] {
+            let err = RunConfig::default_with(&[bad.into()])
+                .unwrap_err()
+                .to_string();
+            let key = bad.split('=').next().unwrap();
+            assert!(err.contains(key), "{bad} → {err}");
+        }
+        // The resolved config carries the per-subtask estimator through its TOML.
+        let c = RunConfig::default_with(&["subtasks.2.value_estimator=expected".into()]).unwrap();
+        assert_eq!(RunConfig::from_toml(&c.to_toml(), &[]).unwrap(), c);
+        let err = RunConfig::from_toml("[learner]\nsubtask_value_estimators = []", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("subtasks[].value_estimator"), "{err}");
     }
 
     /// Every bad config names the offending key.

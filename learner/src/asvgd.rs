@@ -182,7 +182,7 @@ impl Shared<'_> {
                 ));
                 tanh_inplace(&mut scr.actions);
             }
-            ValueEstimator::Grid | ValueEstimator::Expected => {
+            ValueEstimator::Grid | ValueEstimator::Integral | ValueEstimator::Expected => {
                 scr.actions.resize(n * da, 0.0);
                 scr.actions
                     .iter_mut()
@@ -211,7 +211,12 @@ impl Shared<'_> {
                 crate::sql::policy_weighted_value(&scr.logw, &scr.q, &scr.allowed, &mut scr.terms);
             return (v, level);
         }
-        (logmeanexp(&scr.logw), level)
+        let log_volume = if self.estimator == ValueEstimator::Integral {
+            crate::sql::box_log_volume(da)
+        } else {
+            0.0
+        };
+        (logmeanexp(&scr.logw) + log_volume, level)
     }
 
     /// Adds state `b`'s sampler gradient `−(∂y/∂φ)ᵀ φ(y)` into `scr.grads`.

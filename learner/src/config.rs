@@ -15,6 +15,14 @@ pub enum ValueEstimator {
     /// temperature 1. The default. Its fixed point makes entering point-nav's obstacle
     /// ε-optimal from just inside the U (docs/algorithm.md, "The value estimator").
     Grid,
+    /// The soft value of the continuous action box: `V(s') = ln ∫_{[−1,1]^D} exp Q_target(s', a)
+    /// da`, the grid quadrature plus `D · ln 2` (the box's log volume), as in soft Q-learning
+    /// with uniform proposals. Relative to `grid` it adds the same constant to every step that
+    /// is not terminal, so it changes nothing but the trade against terminal steps: with it,
+    /// living is worth up to `D · ln 2` per step more than ending the episode, where `grid`
+    /// charges every living step the entropy it falls short of uniform. Values are larger by
+    /// up to `D · ln 2 / (1 − γ)` (docs/algorithm.md, "The value estimator").
+    Integral,
     /// The reference's estimator: proposals drawn from the (masked) Boltzmann policy of the
     /// online Q (IS) or from the sampler net (ASVGD), then `logmeanexp` of the masked target Q at
     /// them. Two passes for IS (the second over `value_particles` rows), noisy, biased upwards.
@@ -97,6 +105,11 @@ pub struct LearnerConfig {
     /// Gradient steps per environment step per subtask.
     pub updates_per_env_step: u32,
     pub value_estimator: ValueEstimator,
+    /// Per subtask in priority order, an estimator that replaces `value_estimator` for that
+    /// subtask (`None`: the shared one). Empty means none is replaced. The coordinator fills it
+    /// from `subtasks[].value_estimator`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub subtask_value_estimators: Vec<Option<ValueEstimator>>,
     pub sampler: SamplerConfig,
     /// Slack ε_i of each constraint level in priority order (`n − 1` values for `n` subtasks).
     pub eps: Vec<f32>,
@@ -122,6 +135,7 @@ impl Default for LearnerConfig {
             replay_capacity: 1_000_000,
             updates_per_env_step: 1,
             value_estimator: ValueEstimator::Grid,
+            subtask_value_estimators: Vec::new(),
             sampler: SamplerConfig::default(),
             eps: vec![1.0, 1.0],
             filter_particles: 32,
@@ -146,6 +160,8 @@ pub enum ConfigError {
     BatchMixing,
     #[error("eps has {got} values but the task has {subtasks} subtasks (need {})", subtasks.saturating_sub(1))]
     EpsCount { subtasks: usize, got: usize },
+    #[error("subtask_value_estimators has {got} entries but the task has {subtasks} subtasks")]
+    EstimatorCount { subtasks: usize, got: usize },
     #[error("the grid sampler needs 2-d actions, the environment has {0}")]
     GridDims(usize),
     #[error("bad learner config: {0}")]
@@ -176,6 +192,23 @@ impl LearnerConfig {
     pub fn seeded_by_run(mut self, run_seed: u64) -> Self {
         self.seed ^= run_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
         self
+    }
+
+    /// The value estimator of subtask `index` (priority order).
+    pub fn value_estimator_of(&self, index: usize) -> ValueEstimator {
+        self.subtask_value_estimators
+            .get(index)
+            .copied()
+            .flatten()
+            .unwrap_or(self.value_estimator)
+    }
+
+    /// This configuration as subtask `index` trains with it: its own value estimator.
+    pub fn for_subtask(&self, index: usize) -> Self {
+        Self {
+            value_estimator: self.value_estimator_of(index),
+            ..self.clone()
+        }
     }
 
     /// The planar-arm preset: 256×256 tanh nets, ASVGD, τ 0.005, hard copy every
@@ -309,6 +342,14 @@ impl LearnerConfig {
             return Err(ConfigError::EpsCount {
                 subtasks: spec.n_subtasks(),
                 got: self.eps.len(),
+            });
+        }
+        if !self.subtask_value_estimators.is_empty()
+            && self.subtask_value_estimators.len() != spec.n_subtasks()
+        {
+            return Err(ConfigError::EstimatorCount {
+                subtasks: spec.n_subtasks(),
+                got: self.subtask_value_estimators.len(),
             });
         }
         if self.sampler.kind == SamplerKind::Grid && spec.action_dim != 2 {

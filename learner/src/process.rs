@@ -69,6 +69,34 @@ struct LimitsView {
 #[derive(Debug, Deserialize)]
 struct SubtaskView {
     epsilon: Option<f32>,
+    #[serde(default)]
+    value_estimator: Option<crate::config::ValueEstimator>,
+}
+
+/// The learner's configuration from the run's: its `[learner]` table, seeded by the run, with
+/// each subtask's ε and value estimator from `[[subtasks]]`.
+fn learner_config(view: &ConfigView) -> Result<LearnerConfig> {
+    let cfg: LearnerConfig = view
+        .learner
+        .clone()
+        .try_into()
+        .context("the run's [learner] table")?;
+    let mut cfg = cfg.seeded_by_run(view.seed);
+    cfg.eps = view.subtasks.iter().filter_map(|s| s.epsilon).collect();
+    cfg.subtask_value_estimators = if view.subtasks.iter().any(|s| s.value_estimator.is_some()) {
+        view.subtasks.iter().map(|s| s.value_estimator).collect()
+    } else {
+        Vec::new()
+    };
+    for (i, s) in view.subtasks.iter().enumerate() {
+        tracing::info!(
+            subtask = i,
+            value_estimator = ?cfg.value_estimator_of(i),
+            epsilon = ?s.epsilon,
+            "subtask set-up"
+        );
+    }
+    Ok(cfg)
 }
 
 #[derive(Debug, Deserialize)]
@@ -133,13 +161,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         .into_inner();
     let view: ConfigView =
         toml::from_str(&reg_probe.config_toml).context("the run's config is not readable")?;
-    let cfg: LearnerConfig = view
-        .learner
-        .clone()
-        .try_into()
-        .context("the run's [learner] table")?;
-    let mut cfg = cfg.seeded_by_run(view.seed);
-    cfg.eps = view.subtasks.iter().filter_map(|s| s.epsilon).collect();
+    let cfg = learner_config(&view)?;
     let spec = spec_from(
         reg_probe
             .env
@@ -699,5 +721,54 @@ impl RateMeter {
             }
             _ => 0.0,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ValueEstimator;
+
+    /// The learner reads each subtask's ε and value estimator from `[[subtasks]]`, the rest from
+    /// `[learner]`, as the coordinator writes them (`RunConfig::to_toml`).
+    #[test]
+    fn learner_config_takes_each_subtasks_estimator_and_epsilon() {
+        let text = r#"
+            seed = 3
+            [[subtasks]]
+            name = "obstacle"
+            epsilon = 0.5
+            value_estimator = "expected"
+            [[subtasks]]
+            name = "top_reach"
+            epsilon = 1.0
+            [[subtasks]]
+            name = "side_reach"
+            [learner]
+            value_estimator = "grid"
+            q_lr = 0.002
+        "#;
+        let view: ConfigView = toml::from_str(text).unwrap();
+        let cfg = learner_config(&view).unwrap();
+        assert_eq!(cfg.eps, [0.5, 1.0]);
+        assert_eq!(cfg.q_lr, 0.002);
+        assert_eq!(
+            (0..3)
+                .map(|i| cfg.value_estimator_of(i))
+                .collect::<Vec<_>>(),
+            [
+                ValueEstimator::Expected,
+                ValueEstimator::Grid,
+                ValueEstimator::Grid
+            ]
+        );
+        assert_eq!(cfg.for_subtask(0).value_estimator, ValueEstimator::Expected);
+        assert_eq!(cfg.seed, LearnerConfig::default().seeded_by_run(3).seed);
+        // Without per-subtask estimators every subtask uses [learner]'s.
+        let plain: ConfigView =
+            toml::from_str(&text.replace("value_estimator = \"expected\"", "")).unwrap();
+        let cfg = learner_config(&plain).unwrap();
+        assert!(cfg.subtask_value_estimators.is_empty());
+        assert_eq!(cfg.value_estimator_of(0), ValueEstimator::Grid);
     }
 }

@@ -367,6 +367,11 @@ impl GridUpdater {
     }
 }
 
+/// `ln` of the volume of the action box `[−1, 1]^D`.
+pub(crate) fn box_log_volume(action_dim: usize) -> f32 {
+    action_dim as f32 * std::f32::consts::LN_2
+}
+
 /// Read-only inputs of the per-state soft-value computation.
 struct StateJob<'a> {
     ds: usize,
@@ -382,6 +387,16 @@ struct StateJob<'a> {
 }
 
 impl StateJob<'_> {
+    /// What the estimator adds to the quadrature: the log area of the action square for
+    /// `integral`, nothing otherwise (the grid sampler's actions are 2-D).
+    fn log_volume(&self) -> f32 {
+        if self.estimator == ValueEstimator::Integral {
+            box_log_volume(2)
+        } else {
+            0.0
+        }
+    }
+
     /// Evaluates Q at every grid point for next state `b` into `scr` and returns its priority
     /// level (1-based); leaves the mask in `scr.allowed`.
     fn grid_q(
@@ -465,12 +480,13 @@ impl StateJob<'_> {
         for (i, (v, lv)) in values.iter_mut().zip(levels.iter_mut()).enumerate() {
             let b = first + i;
             match self.estimator {
-                ValueEstimator::Grid => {
+                ValueEstimator::Grid | ValueEstimator::Integral => {
                     *lv = self.grid_q(b, scr, true, false);
-                    // V(s') = logmeanexp_j [Q_target(s', a'_j) + ln C(s', a'_j)] over all K points.
+                    // V(s') = logmeanexp_j [Q_target(s', a'_j) + ln C(s', a'_j)] over all K points;
+                    // `integral` adds the log area of the action square.
                     scr.logw.resize(self.kk, 0.0);
                     masked_log_weights(&scr.q_target, &scr.allowed, &mut scr.logw);
-                    *v = logmeanexp(&scr.logw);
+                    *v = logmeanexp(&scr.logw) + self.log_volume();
                 }
                 ValueEstimator::Sampled => {
                     *lv = self.grid_q(b, scr, false, true);
@@ -689,6 +705,7 @@ mod tests {
         }];
         for estimator in [
             ValueEstimator::Grid,
+            ValueEstimator::Integral,
             ValueEstimator::Sampled,
             ValueEstimator::Expected,
         ] {
@@ -721,6 +738,15 @@ mod tests {
             match estimator {
                 ValueEstimator::Grid => {
                     let expected = (sum / 400.0).ln();
+                    assert!(
+                        (stats.mean_value as f64 - expected).abs() < 1e-5,
+                        "{} vs {expected}",
+                        stats.mean_value
+                    );
+                }
+                ValueEstimator::Integral => {
+                    // ∫ over the square of area 4, by the same 400-point quadrature.
+                    let expected = (4.0 * sum / 400.0).ln();
                     assert!(
                         (stats.mean_value as f64 - expected).abs() < 1e-5,
                         "{} vs {expected}",

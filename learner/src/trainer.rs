@@ -372,10 +372,11 @@ impl Learner {
         for (index, name) in spec.subtasks.iter().enumerate() {
             let mut init = Rng::derive(cfg.seed, 2 * index as u64);
             let nets = QNets::new(spec.obs_dim, spec.action_dim, &cfg, &mut init)?;
+            let sub_cfg = cfg.for_subtask(index);
             let updater = match cfg.sampler.kind {
-                SamplerKind::Grid => Updater::Grid(GridUpdater::new(spec.obs_dim, &cfg)),
+                SamplerKind::Grid => Updater::Grid(GridUpdater::new(spec.obs_dim, &sub_cfg)),
                 SamplerKind::Asvgd => Updater::Asvgd(
-                    AsvgdUpdater::new(spec.obs_dim, spec.action_dim, &cfg),
+                    AsvgdUpdater::new(spec.obs_dim, spec.action_dim, &sub_cfg),
                     SamplerNets::new(spec.obs_dim, spec.action_dim, &cfg, &mut init)?,
                 ),
             };

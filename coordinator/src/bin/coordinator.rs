@@ -2,7 +2,7 @@
 //! evaluates a run directory's checkpoints again.
 
 use anyhow::{Context, Result, bail};
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
 use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::{EvalOptions, evaluate_with, write_records};
 use psqd_coordinator::phase::Phase;
@@ -23,6 +23,28 @@ struct Cli {
     command: Command,
 }
 
+/// `--transport`.
+#[derive(Clone, Copy, ValueEnum)]
+enum TransportArg {
+    /// iceoryx2 shared memory (actors on this host).
+    Shm,
+    /// gRPC streams (actors anywhere).
+    Grpc,
+}
+
+/// `--progress`.
+#[derive(Clone, Copy, ValueEnum)]
+enum ProgressArg {
+    /// A live line on a terminal, log lines otherwise.
+    Auto,
+    /// Always the live line.
+    Terminal,
+    /// Always plain log lines.
+    Lines,
+    /// Nothing but errors.
+    Off,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run PSQD end to end: learner and actors as processes, phases, evaluation, status API.
@@ -36,21 +58,25 @@ enum Command {
         /// Actor processes.
         #[arg(long)]
         actors: Option<usize>,
-        /// shm (iceoryx2) or grpc.
-        #[arg(long)]
-        transport: Option<String>,
+        /// How actors send transitions to the learner.
+        #[arg(long, value_enum)]
+        transport: Option<TransportArg>,
+        /// Seed of the whole run (the same as --set seed=N).
+        #[arg(long, conflicts_with = "resume")]
+        seed: Option<u64>,
         /// Continue the stopped run in this directory.
         #[arg(long, conflicts_with_all = ["config", "run_dir"])]
         resume: Option<PathBuf>,
         /// Where the status API listens (default 127.0.0.1:50051).
         #[arg(long)]
         listen: Option<String>,
-        /// Override a config key, e.g. --set budgets.pretrain_env_steps=20000 (repeatable).
+        /// Override a config key by its dotted path (repeatable), e.g. --set
+        /// budgets.pretrain_env_steps=20000 or --set subtasks.obstacle.epsilon=0.5.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
-        /// Progress display: auto (a live line on a terminal, log lines otherwise), lines, off.
-        #[arg(long, default_value = "auto")]
-        progress: String,
+        /// Progress display.
+        #[arg(long, value_enum, default_value_t = ProgressArg::Auto)]
+        progress: ProgressArg,
     },
     /// Print the status of a running coordinator.
     Status {
@@ -108,18 +134,25 @@ fn run(cli: Cli) -> Result<()> {
             run_dir,
             actors,
             transport,
+            seed,
             resume,
             listen,
-            set,
+            mut set,
             progress,
         } => {
-            let progress = match progress.as_str() {
-                "auto" => Progress::Auto,
-                "terminal" => Progress::Terminal,
-                "lines" => Progress::Lines,
-                "off" => Progress::Off,
-                other => bail!("--progress {other:?}: expected auto, terminal, lines or off"),
+            let progress = match progress {
+                ProgressArg::Auto => Progress::Auto,
+                ProgressArg::Terminal => Progress::Terminal,
+                ProgressArg::Lines => Progress::Lines,
+                ProgressArg::Off => Progress::Off,
             };
+            if let Some(seed) = seed {
+                set.push(format!("seed={seed}"));
+            }
+            let transport = transport.map(|t| match t {
+                TransportArg::Shm => "shm".to_owned(),
+                TransportArg::Grpc => "grpc".to_owned(),
+            });
             let out = up(UpArgs {
                 config,
                 run_dir,
