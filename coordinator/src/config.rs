@@ -718,6 +718,17 @@ mod tests {
             .expect("the embedded default parses");
         let mut want = Vec::new();
         keys("", &default, &mut want);
+        // Optional keys the default leaves unset are listed too: the default with every one set.
+        let mut full = RunConfigFile::default();
+        for s in &mut full.subtasks {
+            s.epsilon.get_or_insert(1.0);
+            s.value_estimator = Some(ValueEstimator::Grid);
+        }
+        let mut full = toml::Table::try_from(&full).expect("a config serialises");
+        if let Some(learner) = full.get_mut("learner").and_then(toml::Value::as_table_mut) {
+            learner.remove("eps"); // derived from subtasks[].epsilon, as in `to_toml`
+        }
+        keys("", &toml::Value::Table(full), &mut want);
         want.sort();
         want.dedup();
         // The first column of every reference table: "| `key` | default | meaning |".
@@ -729,7 +740,7 @@ mod tests {
         listed.sort();
         assert_eq!(
             listed, want,
-            "docs/configuration.md must list every key of deploy/point-nav.toml, and no other"
+            "docs/configuration.md must list every key of deploy/point-nav.toml and every optional key, and no other"
         );
     }
 }

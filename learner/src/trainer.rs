@@ -827,6 +827,37 @@ mod tests {
         b
     }
 
+    /// A subtask's own estimator changes that subtask's training and no other's: with
+    /// `[integral, grid]`, subtask 0 trains exactly as under a global `integral` and subtask 1
+    /// exactly as under a global `grid`.
+    #[test]
+    fn a_subtasks_own_value_estimator_trains_that_subtask_only() {
+        use crate::config::ValueEstimator;
+        let trained = |cfg: LearnerConfig| {
+            let mut l = Learner::new(cfg, spec(2)).unwrap();
+            let buf = buffer(2, 1.0);
+            for r in l.train(&buf, 20) {
+                r.unwrap();
+            }
+            (0..2)
+                .map(|i| l.trainers()[i].q().params().to_vec())
+                .collect::<Vec<_>>()
+        };
+        let with = |e: ValueEstimator| LearnerConfig {
+            value_estimator: e,
+            ..small_cfg(2)
+        };
+        let mixed = trained(LearnerConfig {
+            subtask_value_estimators: vec![Some(ValueEstimator::Integral), None],
+            ..with(ValueEstimator::Grid)
+        });
+        let grid = trained(with(ValueEstimator::Grid));
+        let integral = trained(with(ValueEstimator::Integral));
+        assert_eq!(mixed[0], integral[0]);
+        assert_eq!(mixed[1], grid[1]);
+        assert_ne!(mixed[0], grid[0], "the estimator changed nothing");
+    }
+
     fn small_cfg(n: usize) -> LearnerConfig {
         let mut cfg = LearnerConfig {
             hidden: vec![16, 16],
