@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Transport benchmarks (issue 4): shared memory vs gRPC side by side, one JSON line per
+# Transport benchmarks: shared memory vs gRPC side by side, one JSON line per
 # measurement, then the same as a Markdown table for BENCHMARKS.md.
 #
 #   bench/transport.sh [FILTER]        e.g. `bench/transport.sh weights`, `... wake_floor`

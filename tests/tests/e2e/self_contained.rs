@@ -53,3 +53,39 @@ fn no_file_refers_to_a_path_outside_the_repository() {
         found.join("\n")
     );
 }
+
+/// Whether `line` names a work item by number (the word, then a number or `#` and a number).
+fn names_an_issue(line: &str) -> bool {
+    let lower = line.to_lowercase();
+    let word = ["iss", "ue"].concat(); // in pieces, so this file does not match itself
+    lower.match_indices(&word).any(|(i, w)| {
+        let rest = lower[i + w.len()..].trim_start_matches([' ', '#']);
+        rest.starts_with(|c: char| c.is_ascii_digit())
+    })
+}
+
+#[test]
+fn no_file_speaks_of_work_items_by_number() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut all = Vec::new();
+    files(&root, &mut all);
+    assert!(names_an_issue(&["see iss", "ue 4"].concat()));
+    assert!(names_an_issue(&["(Iss", "ue #12)"].concat()));
+    assert!(!names_an_issue("a known issue with the wake-up, 4 actors"));
+    let mut found = Vec::new();
+    for path in &all {
+        let Ok(text) = std::fs::read_to_string(path) else {
+            continue;
+        };
+        for (n, line) in text.lines().enumerate() {
+            if names_an_issue(line) {
+                found.push(format!("{}:{}: {}", path.display(), n + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "code, configs and docs speak of the code, not of work items:\n{}",
+        found.join("\n")
+    );
+}
