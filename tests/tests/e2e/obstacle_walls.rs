@@ -133,10 +133,3 @@ fn obstacle_indifference_space_excludes_entering_actions_along_the_walls_inside_
         "under the grid estimator only {bad_grid} of {looked} admit an entering action"
     );
 }
-
-#[test]
-#[ignore]
-fn probe_integral() {
-    let (bad, looked) = entering_in_indifference_space(ValueEstimator::Integral);
-    eprintln!("integral: {bad} of {looked}");
-}
