@@ -152,6 +152,12 @@ fn read_state(dir: &Path) -> Result<RunStateFile> {
     .context("run_state.json is corrupt")
 }
 
+/// The configuration `up` would run with these arguments, as the TOML it writes to the run
+/// directory; starts and writes nothing.
+pub fn resolved_config(args: &UpArgs) -> Result<String> {
+    Ok(plan(args)?.cfg.to_toml())
+}
+
 /// Resolves the config (fresh run) or reads it back (resume); writes nothing.
 fn plan(args: &UpArgs) -> Result<Plan> {
     let mut overrides = args.set.clone();

@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::{EvalOptions, evaluate_with, write_records};
 use psqd_coordinator::phase::Phase;
-use psqd_coordinator::up::{Progress, UpArgs, up};
+use psqd_coordinator::up::{Progress, UpArgs, resolved_config, up};
 use psqd_coordinator::{report, status};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -77,6 +77,9 @@ enum Command {
         /// Progress display.
         #[arg(long, value_enum, default_value_t = ProgressArg::Auto)]
         progress: ProgressArg,
+        /// Print the resolved configuration (TOML, as the run would write it) and exit.
+        #[arg(long)]
+        print_config: bool,
     },
     /// Print the status of a running coordinator.
     Status {
@@ -139,6 +142,7 @@ fn run(cli: Cli) -> Result<()> {
             listen,
             mut set,
             progress,
+            print_config,
         } => {
             let progress = match progress {
                 ProgressArg::Auto => Progress::Auto,
@@ -153,7 +157,7 @@ fn run(cli: Cli) -> Result<()> {
                 TransportArg::Shm => "shm".to_owned(),
                 TransportArg::Grpc => "grpc".to_owned(),
             });
-            let out = up(UpArgs {
+            let args = UpArgs {
                 config,
                 run_dir,
                 actors,
@@ -162,7 +166,12 @@ fn run(cli: Cli) -> Result<()> {
                 listen,
                 set,
                 progress,
-            })?;
+            };
+            if print_config {
+                print!("{}", resolved_config(&args)?);
+                return Ok(());
+            }
+            let out = up(args)?;
             if !out.completed {
                 eprintln!("psqd: {} holds the stopped run", out.run_dir.display());
             }

@@ -398,3 +398,60 @@ fn sigint_checkpoints_and_exits_zero_and_resume_completes_the_run() {
     assert_complete_run(&dir);
     assert_clean(&seen);
 }
+
+/// `up --print-config` shows what a run would use — `--seed`, `--set` by a subtask's name or
+/// index — and starts and writes nothing.
+#[test]
+fn print_config_resolves_flags_and_overrides_without_starting_anything() {
+    let dir = std::env::temp_dir().join(format!("psqd-print-config-{}", std::process::id()));
+    let out = Command::new(bin("coordinator"))
+        .args(["up", "--print-config", "--seed", "7", "--transport", "grpc"])
+        .args(["--run-dir", dir.to_str().unwrap()])
+        .args(["--set", "subtasks.obstacle.epsilon=0.5"])
+        .args(["--set", "subtasks.1.value_estimator=expected"])
+        .output()
+        .expect("coordinator runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let cfg: toml::Value =
+        toml::from_str(&String::from_utf8_lossy(&out.stdout)).expect("--print-config prints TOML");
+    assert_eq!(cfg["seed"].as_integer(), Some(7));
+    assert_eq!(cfg["transport"].as_str(), Some("grpc"));
+    let subtasks = cfg["subtasks"].as_array().unwrap();
+    assert_eq!(subtasks[0]["epsilon"].as_float(), Some(0.5));
+    assert_eq!(subtasks[1]["epsilon"].as_float(), Some(1.0));
+    assert_eq!(subtasks[1]["value_estimator"].as_str(), Some("expected"));
+    assert!(subtasks[0].get("value_estimator").is_none());
+    assert!(!dir.exists(), "--print-config created {}", dir.display());
+    // A bad override names its key, and nothing starts either.
+    let out = Command::new(bin("coordinator"))
+        .args(["up", "--print-config", "--set", "subtasks.fly.epsilon=1"])
+        .output()
+        .expect("coordinator runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("subtasks.fly.epsilon"),
+        "{err}"
+    );
+    // `--help` lists the choices of the enum flags.
+    let help = Command::new(bin("coordinator"))
+        .args(["up", "--help"])
+        .output()
+        .expect("coordinator runs");
+    let help = String::from_utf8_lossy(&help.stdout);
+    for choice in [
+        "shm",
+        "grpc",
+        "auto",
+        "terminal",
+        "lines",
+        "off",
+        "--seed",
+        "--print-config",
+    ] {
+        assert!(help.contains(choice), "--help lacks {choice}:\n{help}");
+    }
+}
