@@ -6,10 +6,11 @@
 #
 # Writes bench/transport-results.jsonl. Set CARGO_TARGET_DIR as you build; run it on a quiet
 # machine (the JSON lines carry the 1-minute load average so noisy runs are recognisable).
+# PSQD_BENCH_PROFILE picks the cargo profile (default `bench`; `release` reuses a release build).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=bench/transport-results.jsonl
-cargo bench -p psqd-transport --bench transport -- "${1:-}" | tee "$out"
+cargo bench --profile "${PSQD_BENCH_PROFILE:-bench}" -p psqd-transport --bench transport -- "${1:-}" | tee "$out"
 # The machine's own floor for a woken receiver (no framework), 1 and 4 senders: context for
 # the shared-memory latency rows. Needs a C compiler; skipped without one.
 if [[ -z "${1:-}" || "wake_floor" == *"${1}"* ]] && command -v cc >/dev/null; then
