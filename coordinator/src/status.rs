@@ -9,6 +9,45 @@ use std::fmt::Write as _;
 use std::time::Duration;
 
 /// Fetches the status from `addr` (`HOST:PORT` or a URL).
+/// The file in a run directory naming where its coordinator's status API listens.
+pub const ENDPOINT_FILE: &str = "endpoint.json";
+
+/// Writes `RUN_DIR/endpoint.json`: the run's id, the coordinator's pid and the address its
+/// status API is bound to (atomically: a reader sees the old file or the new one).
+pub fn write_endpoint(
+    run_dir: &std::path::Path,
+    run_id: &str,
+    addr: std::net::SocketAddr,
+) -> std::io::Result<()> {
+    let doc = serde_json::json!({
+        "run_id": run_id,
+        "pid": std::process::id(),
+        "status_api": addr.to_string(),
+    });
+    psqd_core::durable::write_atomic(
+        &run_dir.join(ENDPOINT_FILE),
+        format!("{doc:#}\n").as_bytes(),
+    )
+}
+
+/// The status API address recorded in `RUN_DIR/endpoint.json`.
+pub fn endpoint_of(run_dir: &std::path::Path) -> Result<String> {
+    let path = run_dir.join(ENDPOINT_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "{} not found: {} is not a run directory, or its run never got as far as listening",
+            path.display(),
+            run_dir.display()
+        )
+    })?;
+    let doc: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is corrupt", path.display()))?;
+    doc["status_api"]
+        .as_str()
+        .map(str::to_owned)
+        .with_context(|| format!("{} names no status_api", path.display()))
+}
+
 pub fn fetch(addr: &str, timeout: Duration) -> Result<pb::RunStatus> {
     let url = if addr.contains("://") {
         addr.to_owned()

@@ -486,6 +486,8 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     durable::write_atomic_with_mode(&run_dir.join("token"), token.as_bytes(), 0o600)
         .context("writing the run's token file")?;
     let run_id = start.run_id.clone();
+    // Where this run answers, for `coordinator status --run-dir` (its port may be any free one).
+    crate::status::write_endpoint(&run_dir, &run_id, addr).context("writing endpoint.json")?;
     // Marks the run alive to other coordinators' clean-up for as long as this process lives.
     let domain = match psqd_transport::shm::RunDomain::hold(&run_id) {
         Ok(d) => Some(d),

@@ -83,8 +83,12 @@ enum Command {
     },
     /// Print the status of a running coordinator.
     Status {
-        #[arg(long, default_value = "127.0.0.1:50051")]
+        /// The coordinator's status API.
+        #[arg(long, default_value = "127.0.0.1:50051", conflicts_with = "run_dir")]
         addr: String,
+        /// Ask the run in this directory, wherever it listens (its endpoint.json).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
         /// JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -176,8 +180,17 @@ fn run(cli: Cli) -> Result<()> {
                 eprintln!("psqd: {} holds the stopped run", out.run_dir.display());
             }
         }
-        Command::Status { addr, json } => {
-            let s = status::fetch(&addr, Duration::from_secs(5))?;
+        Command::Status {
+            addr,
+            run_dir,
+            json,
+        } => {
+            let addr = match run_dir {
+                Some(dir) => status::endpoint_of(&dir)?,
+                None => addr,
+            };
+            let s = status::fetch(&addr, Duration::from_secs(5))
+                .with_context(|| format!("no run answers at {addr}"))?;
             if json {
                 println!("{}", status::to_json(&s));
             } else {

@@ -455,3 +455,53 @@ fn print_config_resolves_flags_and_overrides_without_starting_anything() {
         assert!(help.contains(choice), "--help lacks {choice}:\n{help}");
     }
 }
+
+/// Two runs side by side on one machine, each on a port of its own (`--listen 127.0.0.1:0`),
+/// each found by `coordinator status --run-dir` through the `endpoint.json` it wrote.
+#[test]
+fn two_runs_side_by_side_are_each_found_by_their_run_directory() {
+    let tmp = TempDir::new("side-by-side");
+    let sets = fault(&[]);
+    let dirs = [tmp.0.join("a"), tmp.0.join("b")];
+    let mut runs: Vec<Coordinator> = dirs
+        .iter()
+        .map(|d| Coordinator::up(d, &["--actors", "1"], &sets))
+        .collect();
+    assert_ne!(runs[0].addr, runs[1].addr);
+    let mut ids = Vec::new();
+    for (c, d) in runs.iter_mut().zip(&dirs) {
+        c.wait_for(|l| l.contains("pretrain"), Duration::from_secs(60));
+        let endpoint: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("endpoint.json")).unwrap())
+                .unwrap();
+        assert_eq!(endpoint["status_api"].as_str(), Some(c.addr.as_str()));
+        let out = Command::new(bin("coordinator"))
+            .args(["status", "--json", "--run-dir", d.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let st: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(st["run_id"], endpoint["run_id"], "{st}");
+        assert_eq!(st["run_dir"].as_str(), Some(d.to_str().unwrap()), "{st}");
+        ids.push(st["run_id"].as_str().unwrap().to_owned());
+    }
+    assert_ne!(ids[0], ids[1]);
+    for c in runs {
+        let (ok, log) = c.finish(Duration::from_secs(240));
+        assert!(ok, "{}", log.join("\n"));
+    }
+    // A directory without a run says so, and names the file it looked for.
+    let out = Command::new(bin("coordinator"))
+        .args(["status", "--run-dir", tmp.0.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("endpoint.json"),
+        "{err}"
+    );
+}
