@@ -8,7 +8,6 @@ use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use std::fmt::Write as _;
 use std::time::Duration;
 
-/// Fetches the status from `addr` (`HOST:PORT` or a URL).
 /// The file in a run directory naming where its coordinator's status API listens.
 pub const ENDPOINT_FILE: &str = "endpoint.json";
 
@@ -48,12 +47,54 @@ pub fn endpoint_of(run_dir: &std::path::Path) -> Result<String> {
         .with_context(|| format!("{} names no status_api", path.display()))
 }
 
-pub fn fetch(addr: &str, timeout: Duration) -> Result<pb::RunStatus> {
-    let url = if addr.contains("://") {
+/// `http://HOST:PORT` for a bare `HOST:PORT`; a URL as it is.
+fn url_of(addr: &str) -> String {
+    if addr.contains("://") {
         addr.to_owned()
     } else {
         format!("http://{addr}")
-    };
+    }
+}
+
+/// Streams `WatchStatus` from `addr`, calling `each` with every status (one per `interval`),
+/// until the run ends its stream or `each` returns an error.
+pub fn watch(
+    addr: &str,
+    interval: Duration,
+    mut each: impl FnMut(&pb::RunStatus) -> Result<()>,
+) -> Result<()> {
+    let url = url_of(addr);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(url)
+            .with_context(|| format!("bad address {addr:?}"))?
+            .connect_timeout(Duration::from_secs(5))
+            .connect()
+            .await
+            .with_context(|| format!("no coordinator answers at {addr}"))?;
+        let mut stream = CoordinatorClient::new(channel)
+            .watch_status(pb::WatchStatusRequest {
+                interval_ms: interval.as_millis().clamp(1, u128::from(u32::MAX)) as u32,
+            })
+            .await
+            .with_context(|| format!("WatchStatus at {addr}"))?
+            .into_inner();
+        while let Some(status) = stream
+            .message()
+            .await
+            .with_context(|| format!("the status stream from {addr} broke"))?
+        {
+            each(&status)?;
+        }
+        Ok(())
+    })
+}
+
+/// Fetches the status from `addr` (`HOST:PORT` or a URL).
+pub fn fetch(addr: &str, timeout: Duration) -> Result<pb::RunStatus> {
+    let url = url_of(addr);
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
@@ -76,6 +117,11 @@ pub fn fetch(addr: &str, timeout: Duration) -> Result<pb::RunStatus> {
 /// The status as JSON text.
 pub fn to_json(s: &pb::RunStatus) -> String {
     serde_json::to_string_pretty(&status_json(s)).expect("json values serialise")
+}
+
+/// The status as one line of JSON (`status --watch --json`: JSON lines).
+pub fn to_json_line(s: &pb::RunStatus) -> String {
+    serde_json::to_string(&status_json(s)).expect("json values serialise")
 }
 
 /// The status as a table for people.

@@ -89,6 +89,13 @@ enum Command {
         /// Ask the run in this directory, wherever it listens (its endpoint.json).
         #[arg(long)]
         run_dir: Option<PathBuf>,
+        /// Keep printing the status (WatchStatus) until the run ends; with --json, one JSON
+        /// line per update.
+        #[arg(long)]
+        watch: bool,
+        /// With --watch: milliseconds between updates.
+        #[arg(long, default_value_t = 1000, value_name = "MS")]
+        interval_ms: u64,
         /// JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -183,14 +190,28 @@ fn run(cli: Cli) -> Result<()> {
         Command::Status {
             addr,
             run_dir,
+            watch,
+            interval_ms,
             json,
         } => {
             let addr = match run_dir {
                 Some(dir) => status::endpoint_of(&dir)?,
                 None => addr,
             };
-            let s = status::fetch(&addr, Duration::from_secs(5))
-                .with_context(|| format!("no run answers at {addr}"))?;
+            if watch {
+                use std::io::Write as _;
+                let mut out = std::io::stdout().lock();
+                return status::watch(&addr, Duration::from_millis(interval_ms), |s| {
+                    if json {
+                        writeln!(out, "{}", status::to_json_line(s))?;
+                    } else {
+                        writeln!(out, "{}", status::to_table(s))?;
+                    }
+                    out.flush()?;
+                    Ok(())
+                });
+            }
+            let s = status::fetch(&addr, Duration::from_secs(5))?;
             if json {
                 println!("{}", status::to_json(&s));
             } else {

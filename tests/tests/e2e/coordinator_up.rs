@@ -457,11 +457,12 @@ fn print_config_resolves_flags_and_overrides_without_starting_anything() {
 }
 
 /// Two runs side by side on one machine, each on a port of its own (`--listen 127.0.0.1:0`),
-/// each found by `coordinator status --run-dir` through the `endpoint.json` it wrote.
+/// each found by `coordinator status --run-dir` through the `endpoint.json` it wrote; `status
+/// --watch` streams one of them.
 #[test]
 fn two_runs_side_by_side_are_each_found_by_their_run_directory() {
     let tmp = TempDir::new("side-by-side");
-    let sets = fault(&[]);
+    let sets = tiny(&[]);
     let dirs = [tmp.0.join("a"), tmp.0.join("b")];
     let mut runs: Vec<Coordinator> = dirs
         .iter()
@@ -490,6 +491,22 @@ fn two_runs_side_by_side_are_each_found_by_their_run_directory() {
         ids.push(st["run_id"].as_str().unwrap().to_owned());
     }
     assert_ne!(ids[0], ids[1]);
+    // `--watch` streams the status: JSON lines of the same run, more than one.
+    let mut watch = Command::new(bin("coordinator"))
+        .args(["status", "--watch", "--json", "--interval-ms", "100"])
+        .args(["--run-dir", dirs[0].to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines =
+        std::io::BufRead::lines(std::io::BufReader::new(watch.stdout.take().expect("piped")));
+    for _ in 0..3 {
+        let line = lines.next().expect("a status line").unwrap();
+        let st: serde_json::Value = serde_json::from_str(&line).expect("one JSON object per line");
+        assert_eq!(st["run_id"].as_str(), Some(ids[0].as_str()), "{st}");
+    }
+    watch.kill().unwrap();
+    watch.wait().unwrap();
     for c in runs {
         let (ok, log) = c.finish(Duration::from_secs(240));
         assert!(ok, "{}", log.join("\n"));
