@@ -134,6 +134,28 @@ pub struct EpisodeRecord {
     pub success: bool,
 }
 
+impl EpisodeRecord {
+    /// An episode at its start state `s0`, nothing played yet (an empty phase and a fixed
+    /// start until the caller names them).
+    fn unplayed(s0: Vec<f32>) -> Self {
+        Self {
+            phase: String::new(),
+            level: 0,
+            episode: 0,
+            start_kind: StartKind::Fixed,
+            reset_seed: None,
+            start: s0.clone(),
+            states: vec![s0],
+            actions: Vec::new(),
+            steps: 0,
+            returns: Named(Vec::new()),
+            violation_steps: 0,
+            first_violation_step: None,
+            success: false,
+        }
+    }
+}
+
 /// An evaluation: the aggregates and every episode they came from.
 #[derive(Debug, Clone)]
 pub struct Evaluation {
@@ -264,14 +286,7 @@ pub fn evaluate_with(
                 StartKind::Random
             },
             reset_seed: start.is_none().then_some(seed),
-            start: obs.clone(),
-            states: vec![obs],
-            actions: Vec::new(),
-            steps: 0,
-            returns: Named(Vec::new()),
-            violation_steps: 0,
-            first_violation_step: None,
-            success: false,
+            ..EpisodeRecord::unplayed(obs)
         };
         let mut action = vec![0.0f32; cfg.spec.action_dim];
         let mut returns = vec![0.0f64; n];
@@ -351,14 +366,13 @@ pub fn replay_record(cfg: &RunConfig, rec: &EpisodeRecord) -> Result<EpisodeReco
     let mut env = make_env(&cfg.file.env)?;
     let n = cfg.n();
     let mut out = EpisodeRecord {
-        states: vec![env.reset_to(&rec.start)?.to_vec()],
-        actions: Vec::new(),
-        steps: 0,
-        returns: Named(Vec::new()),
-        violation_steps: 0,
-        first_violation_step: None,
-        success: false,
-        ..rec.clone()
+        phase: rec.phase.clone(),
+        level: rec.level,
+        episode: rec.episode,
+        start_kind: rec.start_kind,
+        reset_seed: rec.reset_seed,
+        start: rec.start.clone(),
+        ..EpisodeRecord::unplayed(env.reset_to(&rec.start)?.to_vec())
     };
     let mut returns = vec![0.0f64; n];
     for (t, a) in rec.actions.iter().enumerate() {

@@ -476,16 +476,7 @@ fn two_runs_side_by_side_are_each_found_by_their_run_directory() {
             serde_json::from_str(&std::fs::read_to_string(d.join("endpoint.json")).unwrap())
                 .unwrap();
         assert_eq!(endpoint["status_api"].as_str(), Some(c.addr.as_str()));
-        let out = Command::new(bin("coordinator"))
-            .args(["status", "--json", "--run-dir", d.to_str().unwrap()])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let st: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let st = status_of_dir(d);
         assert_eq!(st["run_id"], endpoint["run_id"], "{st}");
         assert_eq!(st["run_dir"].as_str(), Some(d.to_str().unwrap()), "{st}");
         ids.push(st["run_id"].as_str().unwrap().to_owned());

@@ -352,8 +352,19 @@ pub fn checkpoint_of(run_dir: &Path, tag: &str) -> Option<PathBuf> {
 
 /// `coordinator status --json` of the run at `addr`.
 pub fn status_of(addr: &str) -> serde_json::Value {
+    status_json(&["--addr", addr])
+}
+
+/// `coordinator status --json` of the run in `run_dir`, found through its `endpoint.json`.
+pub fn status_of_dir(run_dir: &Path) -> serde_json::Value {
+    status_json(&["--run-dir", run_dir.to_str().expect("a UTF-8 path")])
+}
+
+/// `coordinator status --json ARGS`, which must succeed.
+fn status_json(args: &[&str]) -> serde_json::Value {
     let out = Command::new(bin("coordinator"))
-        .args(["status", "--json", "--addr", addr])
+        .args(["status", "--json"])
+        .args(args)
         .output()
         .expect("coordinator status runs");
     assert!(
