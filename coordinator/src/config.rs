@@ -7,7 +7,7 @@
 
 use psqd_actors::env::env_spec;
 use psqd_core::EnvSpec;
-use psqd_learner::config::{LearnerConfig, ValueEstimator};
+use psqd_learner::config::{LearnerConfig, SubtaskSettings, ValueEstimator};
 use psqd_transport::TransportKind;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
@@ -43,6 +43,10 @@ pub struct SubtaskConfig {
     /// for it (`docs/algorithm.md`, "The value estimator").
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub value_estimator: Option<ValueEstimator>,
+    /// The reward scale (inverse temperature) of this subtask's TD target, replacing
+    /// `learner.reward_scale` for it; its `epsilon` is in the units of the scaled Q.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward_scale: Option<f32>,
 }
 
 /// When each training phase ends.
@@ -222,16 +226,19 @@ impl Default for RunConfigFile {
                     name: "obstacle".into(),
                     epsilon: Some(1.0),
                     value_estimator: None,
+                    reward_scale: None,
                 },
                 SubtaskConfig {
                     name: "top_reach".into(),
                     epsilon: Some(1.0),
                     value_estimator: None,
+                    reward_scale: None,
                 },
                 SubtaskConfig {
                     name: "side_reach".into(),
                     epsilon: None,
                     value_estimator: None,
+                    reward_scale: None,
                 },
             ],
             budgets: BudgetConfig::default(),
@@ -271,16 +278,20 @@ impl RunConfig {
                 "set each constraint's slack as subtasks[].epsilon instead",
             ));
         }
-        let per_subtask = "subtask_value_estimators";
-        if value
-            .get("learner")
-            .and_then(|l| l.get(per_subtask))
-            .is_some()
-        {
-            return Err(invalid(
-                format!("learner.{per_subtask}"),
-                "set a subtask's estimator as subtasks[].value_estimator instead",
-            ));
+        for (per_subtask, instead) in [
+            ("subtask_value_estimators", "subtasks[].value_estimator"),
+            ("subtask_reward_scales", "subtasks[].reward_scale"),
+        ] {
+            if value
+                .get("learner")
+                .and_then(|l| l.get(per_subtask))
+                .is_some()
+            {
+                return Err(invalid(
+                    format!("learner.{per_subtask}"),
+                    format!("set it per subtask as {instead} instead"),
+                ));
+            }
         }
         let file: RunConfigFile = toml::Value::Table(value)
             .try_into()
@@ -300,6 +311,7 @@ impl RunConfig {
         if let Some(learner) = value.get_mut("learner").and_then(toml::Value::as_table_mut) {
             learner.remove("eps");
             learner.remove("subtask_value_estimators");
+            learner.remove("subtask_reward_scales");
         }
         toml::to_string(&value).expect("a toml table always serialises")
     }
@@ -354,14 +366,25 @@ impl RunConfig {
                 }
                 _ => {}
             }
+            if let Some(c) = s.reward_scale
+                && !(c.is_finite() && c > 0.0)
+            {
+                return Err(invalid(
+                    format!("subtasks[{i}].reward_scale"),
+                    format!("{c} must be finite and > 0"),
+                ));
+            }
         }
-        file.learner.eps = file.subtasks.iter().filter_map(|s| s.epsilon).collect();
-        file.learner.subtask_value_estimators =
-            if file.subtasks.iter().any(|s| s.value_estimator.is_some()) {
-                file.subtasks.iter().map(|s| s.value_estimator).collect()
-            } else {
-                Vec::new()
-            };
+        let settings: Vec<SubtaskSettings> = file
+            .subtasks
+            .iter()
+            .map(|s| SubtaskSettings {
+                epsilon: s.epsilon,
+                value_estimator: s.value_estimator,
+                reward_scale: s.reward_scale,
+            })
+            .collect();
+        file.learner.set_subtasks(&settings);
         let spec = EnvSpec {
             subtasks: file.subtasks.iter().map(|s| s.name.clone()).collect(),
             ..env
@@ -603,6 +626,27 @@ mod tests {
         ));
     }
 
+    /// `deploy/point-nav-strict.toml` is the embedded default but for the top constraint: the
+    /// hard value and ε = 0.5 for `obstacle`.
+    #[test]
+    fn the_strict_profile_changes_only_the_top_constraint() {
+        let strict =
+            RunConfig::from_toml(include_str!("../../deploy/point-nav-strict.toml"), &[]).unwrap();
+        assert_eq!(strict.file.learner.eps, [0.5, 1.0]);
+        assert_eq!(
+            strict.file.learner.value_estimator_of(0),
+            ValueEstimator::Max
+        );
+        assert!(strict.file.learner.bound_values);
+        let mut default = RunConfig::default_with(&[]).unwrap();
+        default.file.subtasks[0].epsilon = Some(0.5);
+        default.file.subtasks[0].value_estimator = Some(ValueEstimator::Max);
+        assert_eq!(
+            RunConfig::from_toml(&default.to_toml(), &[]).unwrap(),
+            strict
+        );
+    }
+
     #[test]
     fn overrides_index_the_subtasks() {
         let c = RunConfig::default_with(&[
@@ -655,6 +699,29 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("subtasks[].value_estimator"), "{err}");
+    }
+
+    /// A subtask's own reward scale reaches its trainer's config, survives the resolved TOML,
+    /// leaves the other subtasks at `learner.reward_scale`, and a bad one names its key.
+    #[test]
+    fn a_subtask_sets_its_own_reward_scale() {
+        let c = RunConfig::default_with(&["subtasks.obstacle.reward_scale=4".into()]).unwrap();
+        let l = &c.file.learner;
+        assert_eq!(l.for_subtask(0).reward_scale, 4.0);
+        assert_eq!(l.for_subtask(1).reward_scale, l.reward_scale);
+        assert_eq!(RunConfig::from_toml(&c.to_toml(), &[]).unwrap(), c);
+        let default = RunConfig::default_with(&[]).unwrap();
+        assert!(default.file.learner.subtask_reward_scales.is_empty());
+        for bad in ["0", "-1", "nan"] {
+            let err = RunConfig::default_with(&[format!("subtasks.1.reward_scale={bad}")])
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("subtasks[1].reward_scale"), "{bad} → {err}");
+        }
+        let err = RunConfig::from_toml("[learner]\nsubtask_reward_scales = []", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("subtasks[].reward_scale"), "{err}");
     }
 
     /// Every bad config names the offending key.
@@ -723,6 +790,7 @@ mod tests {
         for s in &mut full.subtasks {
             s.epsilon.get_or_insert(1.0);
             s.value_estimator = Some(ValueEstimator::Grid);
+            s.reward_scale = Some(1.0);
         }
         let mut full = toml::Table::try_from(&full).expect("a config serialises");
         if let Some(learner) = full.get_mut("learner").and_then(toml::Value::as_table_mut) {

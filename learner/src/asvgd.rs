@@ -114,6 +114,7 @@ pub struct AsvgdUpdater {
     svgd_particles: usize,
     gamma: f32,
     reward_scale: f32,
+    bound_values: bool,
     tau: f32,
     hard_every: u64,
     threads: usize,
@@ -182,7 +183,10 @@ impl Shared<'_> {
                 ));
                 tanh_inplace(&mut scr.actions);
             }
-            ValueEstimator::Grid | ValueEstimator::Integral | ValueEstimator::Expected => {
+            ValueEstimator::Grid
+            | ValueEstimator::Integral
+            | ValueEstimator::Expected
+            | ValueEstimator::Max => {
                 scr.actions.resize(n * da, 0.0);
                 scr.actions
                     .iter_mut()
@@ -210,6 +214,9 @@ impl Shared<'_> {
             let v =
                 crate::sql::policy_weighted_value(&scr.logw, &scr.q, &scr.allowed, &mut scr.terms);
             return (v, level);
+        }
+        if self.estimator == ValueEstimator::Max {
+            return (crate::sql::max_of(&scr.logw), level);
         }
         let log_volume = if self.estimator == ValueEstimator::Integral {
             crate::sql::box_log_volume(da)
@@ -340,6 +347,7 @@ impl AsvgdUpdater {
             svgd_particles: cfg.sampler.svgd_particles,
             gamma: cfg.gamma,
             reward_scale: cfg.reward_scale,
+            bound_values: cfg.bound_values,
             tau: cfg.tau,
             hard_every: cfg.hard_update_every,
             threads: cfg.threads_per_update,
@@ -502,6 +510,21 @@ impl AsvgdUpdater {
                 value: v,
                 step,
             });
+        }
+        if self.bound_values {
+            let log_volume = if self.estimator == ValueEstimator::Integral {
+                crate::sql::box_log_volume(da)
+            } else {
+                0.0
+            };
+            crate::sql::cap_values(
+                &mut self.values,
+                batch,
+                k,
+                self.reward_scale,
+                self.gamma,
+                log_volume,
+            );
         }
         self.y.clear();
         for b in 0..bsz {

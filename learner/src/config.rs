@@ -34,6 +34,13 @@ pub enum ValueEstimator {
     /// point keeps every entering action out of the obstacle's indifference space, but adapted
     /// agents reach the goals less reliably within the horizon (RESULTS.md).
     Expected,
+    /// The hard value: `V(s') = max_j [Q_target(s', a'_j) + ln C(s', a'_j)]` over the same
+    /// proposal points, the zero-temperature limit of `grid`. For a constraint it is the return
+    /// of the best continuation, so its indifference space keeps actions that give up at most
+    /// `ε` of the *return*: no per-step entropy charge makes ending the episode look cheap, and
+    /// the values stay on the reward's own scale. One pass, no `exp`. Meant for constraint
+    /// subtasks; the policy that acts on a subtask stays the Boltzmann policy of its Q.
+    Max,
 }
 
 /// Which proposal mechanism (`docs/algorithm.md`) a subtask uses.
@@ -96,6 +103,10 @@ pub struct LearnerConfig {
     pub gamma: f32,
     /// Multiplies every reward in the TD target.
     pub reward_scale: f32,
+    /// Caps each bootstrapped `V(s')` at the largest return the subtask's rewards allow,
+    /// `(c·r_max + log volume)/(1 − γ)` with `r_max` the largest reward in the replay: a true
+    /// value never exceeds it, and max-like estimators would otherwise drift above it.
+    pub bound_values: bool,
     pub batch_size: usize,
     /// Polyak rate τ of the target net after every step (0 disables).
     pub tau: f32,
@@ -110,6 +121,11 @@ pub struct LearnerConfig {
     /// from `subtasks[].value_estimator`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub subtask_value_estimators: Vec<Option<ValueEstimator>>,
+    /// Per subtask in priority order, a reward scale that replaces `reward_scale` for that
+    /// subtask (`None`: the shared one). Empty means none is replaced. The coordinator fills it
+    /// from `subtasks[].reward_scale`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub subtask_reward_scales: Vec<Option<f32>>,
     pub sampler: SamplerConfig,
     /// Slack ε_i of each constraint level in priority order (`n − 1` values for `n` subtasks).
     pub eps: Vec<f32>,
@@ -129,6 +145,7 @@ impl Default for LearnerConfig {
             q_lr: 1e-3,
             gamma: 0.99,
             reward_scale: 1.0,
+            bound_values: true,
             batch_size: 64,
             tau: 0.0,
             hard_update_every: 100,
@@ -136,6 +153,7 @@ impl Default for LearnerConfig {
             updates_per_env_step: 1,
             value_estimator: ValueEstimator::Grid,
             subtask_value_estimators: Vec::new(),
+            subtask_reward_scales: Vec::new(),
             sampler: SamplerConfig::default(),
             eps: vec![1.0, 1.0],
             filter_particles: 32,
@@ -143,6 +161,20 @@ impl Default for LearnerConfig {
             seed: 0,
         }
     }
+}
+
+/// What one subtask of the run's `[[subtasks]]` sets for itself, besides its name.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
+pub struct SubtaskSettings {
+    /// Its slack ε as a constraint (`None` for the last subtask).
+    #[serde(default)]
+    pub epsilon: Option<f32>,
+    /// Its own value estimator (`None`: `learner.value_estimator`).
+    #[serde(default)]
+    pub value_estimator: Option<ValueEstimator>,
+    /// Its own reward scale, the inverse of its temperature (`None`: `learner.reward_scale`).
+    #[serde(default)]
+    pub reward_scale: Option<f32>,
 }
 
 /// A configuration value that cannot be used, with the key and the value.
@@ -162,6 +194,8 @@ pub enum ConfigError {
     EpsCount { subtasks: usize, got: usize },
     #[error("subtask_value_estimators has {got} entries but the task has {subtasks} subtasks")]
     EstimatorCount { subtasks: usize, got: usize },
+    #[error("subtask_reward_scales has {got} entries but the task has {subtasks} subtasks")]
+    ScaleCount { subtasks: usize, got: usize },
     #[error("the grid sampler needs 2-d actions, the environment has {0}")]
     GridDims(usize),
     #[error("bad learner config: {0}")]
@@ -194,6 +228,33 @@ impl LearnerConfig {
         self
     }
 
+    /// Takes the per-subtask settings of the run, in priority order: `eps` from the constraints'
+    /// ε, and `subtask_value_estimators` when any subtask names its own estimator. The one place
+    /// where the run's subtask list becomes learner settings, for the coordinator's checks and
+    /// the learner alike.
+    pub fn set_subtasks(&mut self, subtasks: &[SubtaskSettings]) {
+        self.eps = subtasks.iter().filter_map(|s| s.epsilon).collect();
+        self.subtask_value_estimators = if subtasks.iter().any(|s| s.value_estimator.is_some()) {
+            subtasks.iter().map(|s| s.value_estimator).collect()
+        } else {
+            Vec::new()
+        };
+        self.subtask_reward_scales = if subtasks.iter().any(|s| s.reward_scale.is_some()) {
+            subtasks.iter().map(|s| s.reward_scale).collect()
+        } else {
+            Vec::new()
+        };
+    }
+
+    /// The reward scale of subtask `index` (priority order).
+    pub fn reward_scale_of(&self, index: usize) -> f32 {
+        self.subtask_reward_scales
+            .get(index)
+            .copied()
+            .flatten()
+            .unwrap_or(self.reward_scale)
+    }
+
     /// The value estimator of subtask `index` (priority order).
     pub fn value_estimator_of(&self, index: usize) -> ValueEstimator {
         self.subtask_value_estimators
@@ -203,10 +264,12 @@ impl LearnerConfig {
             .unwrap_or(self.value_estimator)
     }
 
-    /// This configuration as subtask `index` trains with it: its own value estimator.
+    /// This configuration as subtask `index` trains with it: its own value estimator and reward
+    /// scale.
     pub fn for_subtask(&self, index: usize) -> Self {
         Self {
             value_estimator: self.value_estimator_of(index),
+            reward_scale: self.reward_scale_of(index),
             ..self.clone()
         }
     }
@@ -261,6 +324,18 @@ impl LearnerConfig {
             self.reward_scale,
             "finite",
         )?;
+        if let Some(bad) = self
+            .subtask_reward_scales
+            .iter()
+            .flatten()
+            .find(|c| !finite_pos(**c))
+        {
+            return Err(ConfigError::OutOfRange {
+                key: "subtask_reward_scales",
+                value: bad.to_string(),
+                expected: "> 0",
+            });
+        }
         check(self.batch_size >= 1, "batch_size", self.batch_size, "≥ 1")?;
         check(
             self.tau.is_finite() && (0.0..=1.0).contains(&self.tau),
@@ -350,6 +425,14 @@ impl LearnerConfig {
             return Err(ConfigError::EstimatorCount {
                 subtasks: spec.n_subtasks(),
                 got: self.subtask_value_estimators.len(),
+            });
+        }
+        if !self.subtask_reward_scales.is_empty()
+            && self.subtask_reward_scales.len() != spec.n_subtasks()
+        {
+            return Err(ConfigError::ScaleCount {
+                subtasks: spec.n_subtasks(),
+                got: self.subtask_reward_scales.len(),
             });
         }
         if self.sampler.kind == SamplerKind::Grid && spec.action_dim != 2 {

@@ -12,7 +12,7 @@ pub mod replay;
 pub mod sql;
 pub mod trainer;
 
-pub use config::{ConfigError, LearnerConfig, SamplerKind, ValueEstimator};
+pub use config::{ConfigError, LearnerConfig, SamplerKind, SubtaskSettings, ValueEstimator};
 pub use replay::{Batch, ReplayBuffer, ReplayError};
 pub use sql::{Constraint, QNets, UpdateError, UpdateStats};
 pub use trainer::{Learner, LearnerError, TrainReport};

@@ -13,7 +13,7 @@
 //! (`phase_env_steps`) and the gradient steps per subtask.
 
 use crate::checkpoint::{self, CHECKPOINT_FORMAT, CheckpointState};
-use crate::config::LearnerConfig;
+use crate::config::{LearnerConfig, SubtaskSettings};
 use crate::pacing::{Intake, Pacer};
 use crate::replay::ReplayBuffer;
 use crate::trainer::Learner;
@@ -48,7 +48,7 @@ pub struct LearnerArgs {
 struct ConfigView {
     #[serde(default)]
     seed: u64,
-    subtasks: Vec<SubtaskView>,
+    subtasks: Vec<SubtaskSettings>,
     learner: toml::Value,
     #[serde(default)]
     supervision: SupervisionView,
@@ -66,13 +66,6 @@ struct LimitsView {
     max_abs_reward: f32,
 }
 
-#[derive(Debug, Deserialize)]
-struct SubtaskView {
-    epsilon: Option<f32>,
-    #[serde(default)]
-    value_estimator: Option<crate::config::ValueEstimator>,
-}
-
 /// The learner's configuration from the run's: its `[learner]` table, seeded by the run, with
 /// each subtask's ε and value estimator from `[[subtasks]]`.
 fn learner_config(view: &ConfigView) -> Result<LearnerConfig> {
@@ -82,16 +75,12 @@ fn learner_config(view: &ConfigView) -> Result<LearnerConfig> {
         .try_into()
         .context("the run's [learner] table")?;
     let mut cfg = cfg.seeded_by_run(view.seed);
-    cfg.eps = view.subtasks.iter().filter_map(|s| s.epsilon).collect();
-    cfg.subtask_value_estimators = if view.subtasks.iter().any(|s| s.value_estimator.is_some()) {
-        view.subtasks.iter().map(|s| s.value_estimator).collect()
-    } else {
-        Vec::new()
-    };
+    cfg.set_subtasks(&view.subtasks);
     for (i, s) in view.subtasks.iter().enumerate() {
         tracing::info!(
             subtask = i,
             value_estimator = ?cfg.value_estimator_of(i),
+            reward_scale = cfg.reward_scale_of(i),
             epsilon = ?s.epsilon,
             "subtask set-up"
         );

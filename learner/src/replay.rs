@@ -45,6 +45,8 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     /// `size × n_subtasks`, 1.0 where that subtask's terminal fired.
     pub terminals: Vec<f32>,
+    /// Per subtask, the largest reward in the buffer the batch came from (empty: unknown).
+    pub max_rewards: Vec<f32>,
 }
 
 /// Fixed-capacity ring of transitions.
@@ -61,6 +63,19 @@ pub struct ReplayBuffer {
     rewards: Vec<f32>,
     next_obs: Vec<f32>,
     terminals: Vec<u8>,
+    /// Per subtask, the largest reward pushed since the buffer was made or loaded.
+    max_rewards: Vec<f32>,
+}
+
+/// Per subtask, the largest of `rewards` (`n` per row); `−∞` where there are none.
+fn column_max(rewards: &[f32], n: usize) -> Vec<f32> {
+    let mut out = vec![f32::NEG_INFINITY; n];
+    for row in rewards.chunks_exact(n.max(1)) {
+        for (m, &r) in out.iter_mut().zip(row) {
+            *m = m.max(r);
+        }
+    }
+    out
 }
 
 fn check_finite(field: &'static str, xs: &[f32]) -> Result<(), ReplayError> {
@@ -92,7 +107,17 @@ impl ReplayBuffer {
             rewards: Vec::new(),
             next_obs: Vec::new(),
             terminals: Vec::new(),
+            max_rewards: vec![f32::NEG_INFINITY; n_subtasks],
         })
+    }
+
+    /// The largest reward of `subtask` pushed so far (`−∞` before the first push). Bounds what
+    /// any return of that subtask can be, and so its values (`learner.bound_values`).
+    pub fn max_reward(&self, subtask: usize) -> f32 {
+        self.max_rewards
+            .get(subtask)
+            .copied()
+            .unwrap_or(f32::NEG_INFINITY)
     }
 
     pub fn len(&self) -> usize {
@@ -135,6 +160,9 @@ impl ReplayBuffer {
         check_finite("action", action)?;
         check_finite("rewards", rewards)?;
         check_finite("next_obs", next_obs)?;
+        for (m, &r) in self.max_rewards.iter_mut().zip(rewards) {
+            *m = m.max(r);
+        }
         let i = self.head;
         if self.len < self.capacity {
             // Growing phase: the ring's storage is appended to until it reaches capacity.
@@ -200,6 +228,8 @@ impl ReplayBuffer {
             out.terminals
                 .extend(self.terminals[i * n..(i + 1) * n].iter().map(|&t| t as f32));
         }
+        out.max_rewards.clear();
+        out.max_rewards.extend_from_slice(&self.max_rewards);
     }
 
     /// Samples a batch without replacement.
@@ -241,6 +271,7 @@ impl ReplayBuffer {
             b.len += 1;
         }
         b.head = b.len % b.capacity;
+        b.max_rewards = column_max(&b.rewards, n);
         b
     }
 
@@ -253,6 +284,7 @@ impl ReplayBuffer {
             rewards: vec![],
             next_obs: vec![],
             terminals: vec![],
+            max_rewards: vec![f32::NEG_INFINITY; self.n_subtasks],
             ..*self
         }
     }
@@ -368,6 +400,7 @@ impl ReplayBuffer {
             head,
             obs,
             actions,
+            max_rewards: column_max(&rewards, n),
             rewards,
             next_obs,
             terminals,
@@ -411,6 +444,27 @@ mod tests {
             .unwrap();
         }
         b
+    }
+
+    /// The largest reward per subtask follows the pushes, reaches every batch, and is the same
+    /// after a snapshot round trip and after `retain`.
+    #[test]
+    fn max_reward_per_subtask_follows_pushes_and_snapshots() {
+        let empty = ReplayBuffer::new(2, 2, 3, 8).unwrap();
+        assert_eq!(empty.max_reward(0), f32::NEG_INFINITY);
+        let b = filled(8, 5); // rewards (i, 0, −1) for i = 0..5
+        assert_eq!(
+            [b.max_reward(0), b.max_reward(1), b.max_reward(2)],
+            [4.0, 0.0, -1.0]
+        );
+        assert_eq!(b.max_reward(3), f32::NEG_INFINITY);
+        let back = ReplayBuffer::from_bytes(&b.to_bytes()).unwrap();
+        assert_eq!(back, b);
+        let kept = b.retain(&[0, 2]);
+        assert_eq!(kept.max_reward(0), 2.0);
+        let mut batch = Batch::default();
+        b.gather(&[0], &mut batch);
+        assert_eq!(batch.max_rewards, vec![4.0, 0.0, -1.0]);
     }
 
     #[test]

@@ -167,6 +167,7 @@ pub struct GridUpdater {
     value_particles: usize,
     gamma: f32,
     reward_scale: f32,
+    bound_values: bool,
     tau: f32,
     hard_every: u64,
     threads: usize,
@@ -184,6 +185,33 @@ pub struct GridUpdater {
     cache: MlpCache,
     mix_logw: Vec<f32>,
     mix_allowed: Vec<bool>,
+}
+
+/// Caps every bootstrapped value at the largest return subtask `k`'s rewards allow:
+/// `(c·r_max + log_volume) / (1 − γ)`, with `r_max` the largest reward of the subtask in the
+/// buffer the batch came from and `log_volume` what the estimator adds per step (the log volume
+/// of the action box for `integral`, else 0). A true soft or hard value never exceeds it, so the
+/// cap only removes the upward drift that max-like estimators (`max`, `expected`, `sampled`)
+/// build up by bootstrapping their own positive errors. Nothing happens when the batch does not
+/// know its rewards' maximum.
+pub(crate) fn cap_values(
+    values: &mut [f32],
+    batch: &Batch,
+    k: usize,
+    reward_scale: f32,
+    gamma: f32,
+    log_volume: f32,
+) {
+    let Some(&r_max) = batch.max_rewards.get(k) else {
+        return;
+    };
+    if !r_max.is_finite() || gamma >= 1.0 {
+        return;
+    }
+    let ceiling = (reward_scale * r_max + log_volume) / (1.0 - gamma);
+    for v in values {
+        *v = v.min(ceiling);
+    }
 }
 
 /// The columns of a batch the update reads for subtask `k`.
@@ -215,6 +243,7 @@ impl GridUpdater {
             value_particles: s.value_particles,
             gamma: cfg.gamma,
             reward_scale: cfg.reward_scale,
+            bound_values: cfg.bound_values,
             tau: cfg.tau,
             hard_every: cfg.hard_update_every,
             threads: cfg.threads_per_update,
@@ -334,6 +363,21 @@ impl GridUpdater {
                 value: v,
                 step: nets.steps + 1,
             });
+        }
+        if self.bound_values {
+            let log_volume = if self.estimator == ValueEstimator::Integral {
+                box_log_volume(2)
+            } else {
+                0.0
+            };
+            cap_values(
+                &mut self.values,
+                batch,
+                k,
+                self.reward_scale,
+                self.gamma,
+                log_volume,
+            );
         }
         // 4. TD target.
         td_target(
@@ -488,6 +532,13 @@ impl StateJob<'_> {
                     masked_log_weights(&scr.q_target, &scr.allowed, &mut scr.logw);
                     *v = logmeanexp(&scr.logw) + self.log_volume();
                 }
+                ValueEstimator::Max => {
+                    *lv = self.grid_q(b, scr, true, false);
+                    // V(s') = max_j [Q_target(s', a'_j) + ln C(s', a'_j)].
+                    scr.logw.resize(self.kk, 0.0);
+                    masked_log_weights(&scr.q_target, &scr.allowed, &mut scr.logw);
+                    *v = max_of(&scr.logw);
+                }
                 ValueEstimator::Sampled => {
                     *lv = self.grid_q(b, scr, false, true);
                     // Proposals from this state's masked Boltzmann policy of the online Q …
@@ -520,6 +571,11 @@ impl StateJob<'_> {
             }
         }
     }
+}
+
+/// The largest of `xs` (masked points sit at [`LN_ZERO`], so the best allowed one wins).
+pub(crate) fn max_of(xs: &[f32]) -> f32 {
+    xs.iter().copied().fold(LN_ZERO, f32::max)
 }
 
 /// `ln Σ_j π_j exp q_j` over the allowed points, with `π = softmax(logw)` (`logw` at
@@ -612,6 +668,61 @@ mod tests {
             rewards: vec![0.0; size],
             next_obs: next.repeat(size),
             terminals: vec![0.0; size],
+            max_rewards: Vec::new(),
+        }
+    }
+
+    /// The cap by hand: r_max = −0.5, c = 2, γ = 0.9 give (2·(−0.5))/(1 − 0.9) = −10; with the
+    /// log volume 0.2 it is (−1 + 0.2)/0.1 = −8. Values below stay as they are; without a known
+    /// maximum nothing changes.
+    #[test]
+    fn values_are_capped_at_the_largest_return_the_rewards_allow() {
+        let batch = Batch {
+            max_rewards: vec![3.0, -0.5],
+            ..Batch::default()
+        };
+        let mut v = [-20.0f32, 5.0, -10.0, -9.0];
+        cap_values(&mut v, &batch, 1, 2.0, 0.9, 0.0);
+        let want = [-20.0f32, -10.0, -10.0, -10.0];
+        assert!(
+            v.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-4),
+            "{v:?}"
+        );
+        let mut v = [-20.0f32, 5.0];
+        cap_values(&mut v, &batch, 1, 2.0, 0.9, 0.2);
+        assert!((v[1] + 8.0).abs() < 1e-4 && v[0] == -20.0, "{v:?}");
+        let mut v = [5.0f32];
+        cap_values(&mut v, &Batch::default(), 1, 2.0, 0.9, 0.0);
+        assert_eq!(v, [5.0]);
+    }
+
+    /// In an update: Q(s,a) = a₀ + a₁ has the hard value 2 at the grid's corner, but with every
+    /// reward of the replay at most −0.05 and γ = 0.99 no return exceeds −5, so the `max`
+    /// estimator's value is −5 with `bound_values` and 2 without.
+    #[test]
+    fn the_update_uses_the_capped_value() {
+        for (bound, expected) in [(true, -5.0f32), (false, 2.0)] {
+            let mut c = cfg(0.0);
+            c.value_estimator = ValueEstimator::Max;
+            c.bound_values = bound;
+            let mut u = GridUpdater::new(2, &c);
+            let mut batch = batch_at([0.0, 0.0], 2);
+            batch.max_rewards = vec![-0.05];
+            let stats = u
+                .update(
+                    &mut qnets(linear_q([1.0, 1.0])),
+                    &[],
+                    &batch,
+                    0,
+                    1,
+                    &mut Rng::new(1),
+                )
+                .unwrap();
+            assert!(
+                (stats.mean_value - expected).abs() < 1e-4,
+                "bound {bound}: {} vs {expected}",
+                stats.mean_value
+            );
         }
     }
 
@@ -708,6 +819,7 @@ mod tests {
             ValueEstimator::Integral,
             ValueEstimator::Sampled,
             ValueEstimator::Expected,
+            ValueEstimator::Max,
         ] {
             let mut c = cfg(0.0);
             c.value_estimator = estimator;
@@ -725,13 +837,14 @@ mod tests {
                 .unwrap();
             assert_eq!(stats.mean_level, 2.0);
             let g = |i: usize| -1.0 + 2.0 * i as f64 / 19.0;
-            let (mut sum, mut sum2) = (0.0, 0.0);
+            let (mut sum, mut sum2, mut best) = (0.0, 0.0, f64::NEG_INFINITY);
             for i in 0..20 {
                 for j in 0..20 {
                     if 4.0 * g(i) >= 4.0 * g(19) - 1.0 {
                         let q = q2[0] as f64 * g(i) + q2[1] as f64 * g(j);
                         sum += q.exp();
                         sum2 += (2.0 * q).exp();
+                        best = best.max(q);
                     }
                 }
             }
@@ -759,6 +872,15 @@ mod tests {
                     assert!(
                         (stats.mean_value as f64 - expected).abs() < 1e-5,
                         "{} vs {expected}",
+                        stats.mean_value
+                    );
+                }
+                ValueEstimator::Max => {
+                    // The best allowed grid point: the corner (1, 1), Q = 0.5 + 1.0.
+                    assert!((best - 1.5).abs() < 1e-9);
+                    assert!(
+                        (stats.mean_value as f64 - best).abs() < 1e-5,
+                        "{} vs {best}",
                         stats.mean_value
                     );
                 }

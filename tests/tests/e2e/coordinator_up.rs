@@ -407,7 +407,7 @@ fn print_config_resolves_flags_and_overrides_without_starting_anything() {
     let out = Command::new(bin("coordinator"))
         .args(["up", "--print-config", "--seed", "7", "--transport", "grpc"])
         .args(["--run-dir", dir.to_str().unwrap()])
-        .args(["--set", "subtasks.obstacle.epsilon=0.5"])
+        .args(["--set", "subtasks.obstacle.epsilon=0.75"])
         .args(["--set", "subtasks.1.value_estimator=expected"])
         .output()
         .expect("coordinator runs");
@@ -421,7 +421,7 @@ fn print_config_resolves_flags_and_overrides_without_starting_anything() {
     assert_eq!(cfg["seed"].as_integer(), Some(7));
     assert_eq!(cfg["transport"].as_str(), Some("grpc"));
     let subtasks = cfg["subtasks"].as_array().unwrap();
-    assert_eq!(subtasks[0]["epsilon"].as_float(), Some(0.5));
+    assert_eq!(subtasks[0]["epsilon"].as_float(), Some(0.75));
     assert_eq!(subtasks[1]["epsilon"].as_float(), Some(1.0));
     assert_eq!(subtasks[1]["value_estimator"].as_str(), Some("expected"));
     assert!(subtasks[0].get("value_estimator").is_none());

@@ -3,8 +3,9 @@
 //! value at temperature 1, `V = ln mean_a exp Q`) the soft-optimal `Q_obstacle` itself rates
 //! entering the obstacle from just under the bar within ε = 1 of the best action: staying inside
 //! the U keeps paying the entropy cost of the walls all around, while entering ends the episode at
-//! −11. The `"expected"` estimator backs up `ln E_π[exp Q]` under the Boltzmann
-//! policy and keeps every entering action out of the indifference space along the walls.
+//! −11. The `"max"` estimator (the hard value, the default for `obstacle`) backs up the
+//! return of the best continuation, whose fixed point puts every entering action about 10 below
+//! the best, and keeps them out of the indifference space along the walls.
 //!
 //! Both estimators train `obstacle` alone, in process, on the same uniform-random point-nav data
 //! (off-policy SQL), and the indifference spaces are then read at states 0.01–0.3 from the
@@ -120,7 +121,7 @@ fn entering_in_indifference_space(estimator: ValueEstimator) -> (usize, usize) {
 
 #[test]
 fn obstacle_indifference_space_excludes_entering_actions_along_the_walls_inside_the_u() {
-    let (bad, looked) = entering_in_indifference_space(ValueEstimator::Expected);
+    let (bad, looked) = entering_in_indifference_space(ValueEstimator::Max);
     assert_eq!(
         bad, 0,
         "{bad} of {looked} indifference spaces along the walls admit an entering action"
