@@ -218,7 +218,12 @@ impl Shared<'_> {
         if self.estimator == ValueEstimator::Max {
             return (crate::sql::max_of(&scr.logw), level);
         }
-        (logmeanexp(&scr.logw) + self.estimator.log_volume(da), level)
+        let log_volume = if self.estimator == ValueEstimator::Integral {
+            crate::sql::box_log_volume(da)
+        } else {
+            0.0
+        };
+        (logmeanexp(&scr.logw) + log_volume, level)
     }
 
     /// Adds state `b`'s sampler gradient `−(∂y/∂φ)ᵀ φ(y)` into `scr.grads`.
@@ -507,13 +512,18 @@ impl AsvgdUpdater {
             });
         }
         if self.bound_values {
+            let log_volume = if self.estimator == ValueEstimator::Integral {
+                crate::sql::box_log_volume(da)
+            } else {
+                0.0
+            };
             crate::sql::cap_values(
                 &mut self.values,
                 batch,
                 k,
                 self.reward_scale,
                 self.gamma,
-                self.estimator.log_volume(da),
+                log_volume,
             );
         }
         self.y.clear();
