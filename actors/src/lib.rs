@@ -3,3 +3,4 @@
 pub mod env;
 pub mod rollout;
 pub mod run;
+pub mod trained;

@@ -1,7 +1,10 @@
-//! `actor rollout`: drive an environment with actions read as JSON lines, print every step as
-//! a JSON line. Used by people poking at an environment and by end-to-end tests.
+//! `actor rollout`: drive an environment with actions read as JSON lines, or with a trained
+//! arbiter ([`rollout_policy`]), and print every step as a JSON line. Used by people poking at an
+//! environment or at a trained agent, and by end-to-end tests.
 
 use crate::env::{Env, EnvError};
+use psqd_core::Rng;
+use psqd_core::policy::{ArbiterPolicy, PolicyError};
 use serde::Serialize;
 use serde::ser::SerializeMap;
 use std::io::{BufRead, Write};
@@ -20,6 +23,10 @@ pub enum RolloutError {
     StepRejected { line: usize, source: EnvError },
     #[error("i/o: {0}")]
     Io(#[from] std::io::Error),
+    #[error("the policy: {0}")]
+    Policy(#[from] PolicyError),
+    #[error("the policy's top subtask {0:?} is not one of the environment's")]
+    NotASubtask(String),
 }
 
 /// Where the episode starts.
@@ -62,6 +69,68 @@ impl<T: Serialize> Serialize for Named<'_, T> {
     }
 }
 
+fn reset(env: &mut dyn Env, start: &Start) -> Result<Vec<f32>, RolloutError> {
+    Ok(match start {
+        Start::Seed(seed) => env.reset(*seed).to_vec(),
+        Start::State(state) => env.reset_to(state)?.to_vec(),
+    })
+}
+
+fn print_step(
+    output: &mut impl Write,
+    subtasks: &[String],
+    t: u32,
+    step: &crate::env::Step<'_>,
+) -> Result<(), RolloutError> {
+    let record = StepLine {
+        t,
+        obs: step.obs,
+        rewards: Named(subtasks, step.rewards),
+        terminals: Named(subtasks, step.terminals),
+        truncated: step.truncated,
+        violation: step.violation,
+    };
+    serde_json::to_writer(&mut *output, &record).map_err(std::io::Error::from)?;
+    output.write_all(b"\n")?;
+    Ok(())
+}
+
+/// Runs one episode with a trained arbiter choosing every action (acting with `rng`), one JSON
+/// object per step out, the same lines as [`rollout`]. The episode ends as an evaluation's
+/// does: at truncation, when the environment ends it, or when the policy's top-priority
+/// subtask's terminal fires (the lower subtasks' terminals do not end it).
+pub fn rollout_policy(
+    env: &mut dyn Env,
+    start: &Start,
+    policy: &mut ArbiterPolicy,
+    top_subtask: &str,
+    rng: &mut Rng,
+    mut output: impl Write,
+) -> Result<RolloutSummary, RolloutError> {
+    let subtasks = env.spec().subtasks.clone();
+    let top = subtasks
+        .iter()
+        .position(|s| s == top_subtask)
+        .ok_or_else(|| RolloutError::NotASubtask(top_subtask.to_owned()))?;
+    let mut obs = reset(env, start)?;
+    let mut action = vec![0.0f32; env.spec().action_dim];
+    loop {
+        policy.act(&obs, rng, &mut action)?;
+        let t = env.t() + 1;
+        let step = env.step(&action)?;
+        print_step(&mut output, &subtasks, t, &step)?;
+        let ends = step.truncated || step.terminals[top];
+        obs.copy_from_slice(step.obs);
+        if ends || env.is_over() {
+            output.flush()?;
+            return Ok(RolloutSummary {
+                steps: t,
+                ended_early: false,
+            });
+        }
+    }
+}
+
 /// Runs one episode: one action per non-empty input line, one JSON object per step out. The
 /// episode ends at truncation or when any subtask's terminal fires; later lines are not read.
 pub fn rollout(
@@ -70,14 +139,7 @@ pub fn rollout(
     input: impl BufRead,
     mut output: impl Write,
 ) -> Result<RolloutSummary, RolloutError> {
-    match start {
-        Start::Seed(seed) => {
-            env.reset(*seed);
-        }
-        Start::State(state) => {
-            env.reset_to(state)?;
-        }
-    }
+    reset(env, start)?;
     let subtasks = env.spec().subtasks.clone();
     let mut lines = input.lines().enumerate();
     while let Some((index, line)) = lines.next() {
@@ -99,16 +161,7 @@ pub fn rollout(
                 source,
             })?;
         let ended = step.truncated || step.terminals.iter().any(|&t| t);
-        let record = StepLine {
-            t,
-            obs: step.obs,
-            rewards: Named(&subtasks, step.rewards),
-            terminals: Named(&subtasks, step.terminals),
-            truncated: step.truncated,
-            violation: step.violation,
-        };
-        serde_json::to_writer(&mut output, &record).map_err(std::io::Error::from)?;
-        output.write_all(b"\n")?;
+        print_step(&mut output, &subtasks, t, &step)?;
         if ended {
             output.flush()?;
             let ended_early = lines.any(|(_, l)| l.map(|l| !l.trim().is_empty()).unwrap_or(false));

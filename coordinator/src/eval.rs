@@ -11,8 +11,7 @@
 use crate::config::RunConfig;
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, make_env, point_nav};
-use psqd_core::Rng;
-use psqd_core::acting::{PolicyRecipe, ProposalKind};
+use psqd_core::acting::{PolicyRecipe, ProposalKind, episode_rng};
 use psqd_core::weights::WeightsSnapshot;
 use psqd_learner::SamplerKind;
 use serde::ser::SerializeMap;
@@ -254,7 +253,8 @@ pub fn evaluate(
 
 /// Evaluates the arbiter over subtasks `0..level` of `weights`: the fixed starts, then
 /// `opts.random_starts` episodes whose starts `reset` draws from seeds `opts.seed + 1, + 2, …`.
-/// The acting RNG derives from `(opts.seed, level)`, so the same options replay the same episodes.
+/// Each episode acts with [`episode_rng`]`(opts.seed, level, episode)`, so the same options replay the
+/// same episodes, and any one episode can be replayed alone.
 pub fn evaluate_with(
     cfg: &RunConfig,
     weights: &WeightsSnapshot,
@@ -265,7 +265,6 @@ pub fn evaluate_with(
     let levels: Vec<usize> = (0..level).collect();
     let mut policy = recipe(cfg).build(weights, &levels)?;
     let mut env = make_env(&cfg.file.env)?;
-    let mut rng = Rng::derive(opts.seed, level as u64);
     let n = cfg.n();
     let mut run_episode = |env: &mut dyn Env,
                            episode: usize,
@@ -288,6 +287,7 @@ pub fn evaluate_with(
             reset_seed: start.is_none().then_some(seed),
             ..EpisodeRecord::unplayed(obs)
         };
+        let mut rng = episode_rng(opts.seed, level, episode);
         let mut action = vec![0.0f32; cfg.spec.action_dim];
         let mut returns = vec![0.0f64; n];
         loop {

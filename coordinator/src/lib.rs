@@ -4,6 +4,7 @@
 
 pub mod config;
 pub mod eval;
+pub mod export;
 pub mod health;
 pub mod hub;
 pub mod metrics;

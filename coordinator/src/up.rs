@@ -759,6 +759,16 @@ fn run(ses: Session<'_>) -> Result<bool> {
             let t0 = Instant::now();
             let evaluation = evaluate(cfg, &weights, level, &state.phase.name())?;
             crate::eval::write_records(run_dir, &state.phase.name(), &evaluation.episodes)?;
+            let trained = if state.phase == Phase::ZeroShotEval {
+                Phase::Pretrain
+            } else {
+                Phase::Adapt(level)
+            };
+            let policy = crate::export::policy_of(cfg, &weights, level, &trained.name())?;
+            crate::export::write(
+                &policy,
+                &crate::export::phase_policy_path(run_dir, &state.phase.name()),
+            )?;
             let result = evaluation.result;
             tracing::info!(phase = %state.phase, level, episodes = result.episodes, violation_episodes = result.violation_episodes, seconds = t0.elapsed().as_secs_f64(), "evaluated");
             eprintln!("{}", report::eval_line(&result));

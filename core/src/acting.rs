@@ -5,8 +5,17 @@
 //! (priority indices, highest first) whose nets the arbiter uses: `[j]` is subtask `j`'s own
 //! Boltzmann policy (pre-training exploration), `[0, 1, …, k−1]` the level-k arbiter.
 
+use crate::Rng;
 use crate::policy::{ArbiterPolicy, GridSpec, PolicyError, Proposals};
 use crate::weights::WeightsSnapshot;
+
+/// The acting RNG of evaluation episode `episode` of the level-`level` arbiter under seed
+/// `seed`. Each episode has its own stream, so any one episode can be replayed alone (`actor
+/// rollout --policy … --seed S --episode E`) and gets the same actions as in the evaluation.
+pub fn episode_rng(seed: u64, level: usize, episode: usize) -> Rng {
+    let mut per_level = Rng::derive(seed, level as u64);
+    Rng::derive(per_level.next_u64(), episode as u64)
+}
 
 /// How the policy proposes candidate actions.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -89,7 +98,6 @@ impl PolicyRecipe {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::Rng;
     use crate::nn::{Activation, Mlp, MlpSpec};
 
     fn snapshot() -> WeightsSnapshot {

@@ -3,6 +3,7 @@
 
 pub mod acting;
 pub mod durable;
+pub mod export;
 pub mod nn;
 pub mod policy;
 pub mod priority;

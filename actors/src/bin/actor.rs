@@ -1,10 +1,12 @@
 //! The `actor` binary: inspect and drive psqd environments (and, in a run, act for the learner).
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use psqd_actors::env::{env_spec, make_env};
-use psqd_actors::rollout::{Start, rollout};
+use psqd_actors::rollout::{Start, rollout, rollout_policy};
 use psqd_actors::run::{ActorArgs, run_actor};
+use psqd_actors::trained;
+use psqd_core::acting::episode_rng;
 use serde::Serialize;
 use std::io::{self, BufReader};
 use std::process::ExitCode;
@@ -24,11 +26,12 @@ enum Command {
         #[arg(long)]
         env: String,
     },
-    /// Run one episode with actions read as JSON arrays, one per line; print each step as JSON.
+    /// Run one episode and print each step as JSON: with actions read as JSON arrays, one per
+    /// line (--actions), or with a trained arbiter choosing them (--policy).
     Rollout {
-        /// point-nav or planar-arm.
-        #[arg(long)]
-        env: String,
+        /// point-nav or planar-arm (default with --policy: the policy's environment).
+        #[arg(long, required_unless_present = "policy")]
+        env: Option<String>,
         /// Seed of the start distribution (ignored with --start).
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -36,8 +39,23 @@ enum Command {
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
         start: Option<Vec<f32>>,
         /// File of actions, or - for standard input.
-        #[arg(long)]
-        actions: String,
+        #[arg(long, required_unless_present = "policy", conflicts_with = "policy")]
+        actions: Option<String>,
+        /// Act with a trained arbiter: a run directory (its evaluated agents, RUN_DIR/policy/)
+        /// or a file written by `coordinator export`. The episode ends as in evaluation.
+        #[arg(long, value_name = "PATH")]
+        policy: Option<std::path::PathBuf>,
+        /// With --policy: the arbiter over the first K subtasks (default: all of the policy's).
+        #[arg(long, value_name = "K", requires = "policy")]
+        level: Option<usize>,
+        /// With --policy: act as evaluation episode E did (its acting random stream); with the
+        /// episode's start and the run's eval seed this replays it step for step.
+        #[arg(long, value_name = "E", default_value_t = 0, requires = "policy")]
+        episode: usize,
+        /// With --policy: the evaluation seed the acting stream derives from (default: the
+        /// run's eval.seed, kept in the policy).
+        #[arg(long, value_name = "S", requires = "policy")]
+        eval_seed: Option<u64>,
     },
     /// Join a run: register with the coordinator, then act and stream transitions until told to stop.
     Run {
@@ -94,10 +112,39 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             start,
             actions,
+            policy,
+            level,
+            episode,
+            eval_seed,
         } => {
-            let mut env = make_env(&env)?;
             let start = start.map_or(Start::Seed(seed), Start::State);
             let stdout = io::stdout().lock();
+            if let Some(path) = policy {
+                let trained = trained::load(&path, level)?;
+                if let Some(e) = env.as_deref().filter(|e| *e != trained.env) {
+                    bail!("--env {e}: the policy acts in {}", trained.env);
+                }
+                let mut env = make_env(&trained.env)?;
+                let mut arbiter = trained::arbiter(&trained)?;
+                let mut rng = episode_rng(
+                    eval_seed.unwrap_or(trained.eval_seed),
+                    trained.level(),
+                    episode,
+                );
+                rollout_policy(
+                    env.as_mut(),
+                    &start,
+                    &mut arbiter,
+                    &trained.recipe.subtasks[0],
+                    &mut rng,
+                    stdout,
+                )?;
+                return Ok(());
+            }
+            let (Some(env), Some(actions)) = (env, actions) else {
+                bail!("--env and --actions are needed without --policy");
+            };
+            let mut env = make_env(&env)?;
             let summary = if actions == "-" {
                 rollout(env.as_mut(), &start, io::stdin().lock(), stdout)?
             } else {

@@ -1,5 +1,5 @@
 //! The `coordinator` binary: `up` runs a whole PSQD run, `status` asks a running one, `eval`
-//! evaluates a run directory's checkpoints again.
+//! evaluates a run directory's checkpoints again, `export` writes a trained arbiter to a file.
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -7,7 +7,7 @@ use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::{EvalOptions, evaluate_with, write_records};
 use psqd_coordinator::phase::Phase;
 use psqd_coordinator::up::{Progress, UpArgs, resolved_config, up};
-use psqd_coordinator::{report, status};
+use psqd_coordinator::{export, report, status};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -99,6 +99,20 @@ enum Command {
         /// JSON instead of a table.
         #[arg(long)]
         json: bool,
+    },
+    /// Write a run's trained arbiter to a safetensors file (nets, priority order, slacks and
+    /// proposals in its metadata; docs/policy-export.md reads it from Python).
+    Export {
+        /// The run directory whose checkpoints hold the nets.
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// The arbiter over the first K subtasks (default: all n, the final agent). Its nets come
+        /// from the checkpoint that ended adapt[K], or from pre-training if adapt[K] has not ended.
+        #[arg(long, value_name = "K")]
+        level: Option<usize>,
+        /// The file to write (FILE.safetensors).
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
     },
     /// Evaluate the phase-end checkpoints of a run directory again: every episode to
     /// OUT/eval/<phase>.jsonl, the aggregates to OUT/summary.json and OUT/report.md.
@@ -218,6 +232,21 @@ fn run(cli: Cli) -> Result<()> {
                 print!("{}", status::to_table(&s));
             }
         }
+        Command::Export {
+            run_dir,
+            level,
+            out,
+        } => {
+            let ex = export::export_run(&run_dir, level)?;
+            export::write(&ex.policy, &out)?;
+            println!(
+                "level {} ({}) from {} → {}",
+                ex.level,
+                ex.policy.recipe.subtasks.join(" ≻ "),
+                ex.checkpoint.display(),
+                out.display()
+            );
+        }
         Command::Eval {
             run_dir,
             episodes,
@@ -275,6 +304,11 @@ fn run(cli: Cli) -> Result<()> {
                 let weights = psqd_learner::checkpoint::read_weights(&dir)?;
                 let ev = evaluate_with(&cfg, &weights, lvl, &eval_phase.name(), opts)?;
                 let path = write_records(&out, &eval_phase.name(), &ev.episodes)?;
+                let policy = export::policy_of(&cfg, &weights, lvl, &trained.name())?;
+                export::write(
+                    &policy,
+                    &export::phase_policy_path(&out, &eval_phase.name()),
+                )?;
                 println!("{} → {}", report::eval_line(&ev.result), path.display());
                 evals.push(ev.result);
             }

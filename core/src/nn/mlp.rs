@@ -264,6 +264,17 @@ impl Mlp {
         }
     }
 
+    /// Number of dense layers (hidden layers + the output layer).
+    pub fn layer_count(&self) -> usize {
+        self.layers.len()
+    }
+
+    /// Layer `l`'s weights (`fan_in × fan_out`, row-major: `y = x·W + b`) and bias
+    /// (`fan_out`), as slices of the flat parameter vector.
+    pub fn layer_params(&self, l: usize) -> (&[f32], &[f32]) {
+        self.layer(l)
+    }
+
     fn layer(&self, l: usize) -> (&[f32], &[f32]) {
         let ly = self.layers[l];
         (

@@ -39,7 +39,7 @@ fn metrics_of(dir: &std::path::Path) -> Vec<serde_json::Value> {
 #[test]
 fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
     // Before the run starts: making the stock client's environment may take a while.
-    let python = python_with_grpcio();
+    let python = python_env();
     let tmp = TempDir::new("shm");
     let dir = tmp.0.join("run");
     let mut c = Coordinator::up(&dir, &["--actors", "2", "--transport", "shm"], &tiny(&[]));
@@ -76,6 +76,7 @@ fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
     assert_complete_run(&dir);
     assert_clean(&seen);
     reevaluating_a_finished_run_replays_its_episodes(&dir);
+    crate::policy_export::the_trained_policy_leaves_its_run(&dir, &python);
 }
 
 fn eval_cmd(args: &[&str]) -> std::process::Output {
@@ -167,55 +168,6 @@ fn reevaluating_a_finished_run_replays_its_episodes(dir: &std::path::Path) {
     let out = eval_cmd(&["--run-dir", dir.join("nope").to_str().unwrap()]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a run directory"));
-}
-
-/// A Python interpreter with grpcio, grpcio-reflection and protobuf: `$PSQD_PYTHON` when set
-/// (`.ci/run` sets it), else a virtual environment this test makes once under the build
-/// directory and installs them into. Without one the test fails, with the reason; it never skips.
-fn python_with_grpcio() -> String {
-    if let Ok(python) = std::env::var("PSQD_PYTHON") {
-        return python;
-    }
-    let venv = bin_dir().join("test-venv");
-    let python = venv.join("bin").join("python");
-    let imports = |py: &std::path::Path| {
-        Command::new(py)
-            .args(["-c", "import grpc, grpc_reflection, google.protobuf"])
-            .output()
-            .is_ok_and(|o| o.status.success())
-    };
-    if !imports(&python) {
-        let made = Command::new("python3")
-            .args(["-m", "venv"])
-            .arg(&venv)
-            .status()
-            .unwrap_or_else(|e| {
-                panic!("the stock-client check needs python3 ({e}), or PSQD_PYTHON")
-            });
-        assert!(
-            made.success(),
-            "python3 -m venv {} failed (is python3-venv installed?)",
-            venv.display()
-        );
-        let installed = Command::new(&python)
-            .args([
-                "-m",
-                "pip",
-                "install",
-                "--quiet",
-                "--disable-pip-version-check",
-            ])
-            .args(["grpcio", "grpcio-reflection", "protobuf"])
-            .status()
-            .expect("the virtual environment's python runs");
-        assert!(
-            installed.success() && imports(&python),
-            "cannot install grpcio, grpcio-reflection and protobuf into {}; set PSQD_PYTHON to a \
-             Python that has them",
-            venv.display()
-        );
-    }
-    python.display().to_string()
 }
 
 /// GetStatus through reflection with Python's grpcio, the way a stock client does it.

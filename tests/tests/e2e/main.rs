@@ -7,4 +7,5 @@ mod learning_result;
 mod obstacle_pretrain;
 mod obstacle_walls;
 mod pacing;
+mod policy_export;
 mod self_contained;

@@ -1,0 +1,157 @@
+//! Taking a trained policy out of its run: the level-K arbiter of a run as a safetensors file
+//! (the format is [`psqd_core::export`]'s). `coordinator export` writes one from a run
+//! directory's checkpoints; every evaluation of `coordinator up` also leaves the agent it
+//! evaluated in `RUN_DIR/policy/<phase>.safetensors`, which `actor rollout --policy RUN_DIR`
+//! reads.
+
+use crate::config::RunConfig;
+use crate::eval::recipe;
+use anyhow::{Context, Result, bail};
+use psqd_core::durable;
+use psqd_core::export::{PolicyExport, encode};
+use psqd_core::weights::WeightsSnapshot;
+use std::path::{Path, PathBuf};
+
+/// The folder of a run directory that holds the evaluated policies.
+pub const POLICY_DIR: &str = "policy";
+
+/// The level-`level` policy of a run with the nets of `weights`, taken from checkpoint `phase`.
+pub fn policy_of(
+    cfg: &RunConfig,
+    weights: &WeightsSnapshot,
+    level: usize,
+    phase: &str,
+) -> Result<PolicyExport> {
+    let n = cfg.n();
+    if !(1..=n).contains(&level) {
+        bail!("level {level}: this run has levels 1..={n}");
+    }
+    let mut recipe = recipe(cfg);
+    recipe.subtasks.truncate(level);
+    recipe.eps.truncate(level - 1);
+    let policy = PolicyExport {
+        env: cfg.file.env.clone(),
+        recipe,
+        snapshot: weights.clone(),
+        phase: phase.to_owned(),
+        eval_seed: cfg.file.eval.seed,
+    };
+    // Only the nets the level uses go into the file.
+    let names = policy.net_names();
+    let mut snapshot = WeightsSnapshot {
+        version: weights.version,
+        nets: Vec::with_capacity(names.len()),
+    };
+    for name in &names {
+        let net = weights
+            .get(name)
+            .with_context(|| format!("checkpoint {phase} has no net {name:?}"))?;
+        snapshot.nets.push((name.clone(), net.clone()));
+    }
+    Ok(PolicyExport { snapshot, ..policy })
+}
+
+/// Writes `policy` to `out` (atomically: a reader sees the old file or the whole new one).
+pub fn write(policy: &PolicyExport, out: &Path) -> Result<()> {
+    let bytes = encode(policy)?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    durable::write_atomic(out, &bytes).with_context(|| format!("cannot write {}", out.display()))
+}
+
+/// Where `coordinator up` leaves the agent an evaluation evaluated.
+pub fn phase_policy_path(run_dir: &Path, eval_phase: &str) -> PathBuf {
+    run_dir
+        .join(POLICY_DIR)
+        .join(format!("{eval_phase}.safetensors"))
+}
+
+/// What `coordinator export` wrote.
+#[derive(Debug)]
+pub struct Exported {
+    pub level: usize,
+    /// The checkpoint directory the nets came from.
+    pub checkpoint: PathBuf,
+    pub policy: PolicyExport,
+}
+
+/// The level-`level` policy of the run in `run_dir` (default: level n, the final agent): the
+/// nets of the checkpoint that ended `adapt[level]`, or of pre-training when that phase has not
+/// ended (then the policy is the zero-shot arbiter, and `Exported::policy.phase` says so).
+pub fn export_run(run_dir: &Path, level: Option<usize>) -> Result<Exported> {
+    let text = std::fs::read_to_string(run_dir.join("config.toml"))
+        .with_context(|| format!("{} is not a run directory", run_dir.display()))?;
+    let cfg = RunConfig::from_toml(&text, &[])?;
+    let n = cfg.n();
+    let level = level.unwrap_or(n);
+    if !(1..=n).contains(&level) {
+        bail!("--level {level}: this run has levels 1..={n}");
+    }
+    let root = run_dir.join("checkpoints");
+    let adapted = format!("adapt[{level}]");
+    let mut chosen = None;
+    for tag in [adapted.as_str(), "pretrain"] {
+        if level < 2 && tag != "pretrain" {
+            continue;
+        }
+        if let Some(dir) = psqd_learner::checkpoint::find(&root, tag)? {
+            chosen = Some((tag, dir));
+            break;
+        }
+    }
+    let Some((tag, dir)) = chosen else {
+        bail!(
+            "{} holds no phase-end checkpoint yet (neither {adapted} nor pretrain)",
+            root.display()
+        );
+    };
+    let weights = psqd_learner::checkpoint::read_weights(&dir)?;
+    Ok(Exported {
+        level,
+        policy: policy_of(&cfg, &weights, level, tag)?,
+        checkpoint: dir,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use psqd_core::Rng;
+    use psqd_core::export::decode;
+    use psqd_core::nn::{Activation, Mlp, MlpSpec};
+
+    fn weights(cfg: &RunConfig) -> WeightsSnapshot {
+        let spec = MlpSpec {
+            input_dim: cfg.spec.obs_dim + cfg.spec.action_dim,
+            hidden: vec![8],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
+        let mut rng = Rng::new(3);
+        WeightsSnapshot {
+            version: 9,
+            nets: cfg
+                .spec
+                .subtasks
+                .iter()
+                .map(|s| (format!("q/{s}"), Mlp::new(spec.clone(), &mut rng).unwrap()))
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn a_level_holds_its_subtasks_their_slacks_and_only_their_nets() {
+        let cfg = RunConfig::default_with(&[]).unwrap();
+        let w = weights(&cfg);
+        let p = policy_of(&cfg, &w, 2, "adapt[2]").unwrap();
+        assert_eq!(p.recipe.subtasks, ["obstacle", "top_reach"]);
+        assert_eq!(p.recipe.eps, [cfg.file.learner.eps[0]]);
+        assert_eq!(p.snapshot.nets.len(), 2);
+        let back = decode(&encode(&p).unwrap()).unwrap();
+        assert_eq!(back, p);
+        assert_eq!(back.eval_seed, cfg.file.eval.seed);
+        let err = policy_of(&cfg, &w, 4, "adapt[4]").unwrap_err().to_string();
+        assert!(err.contains("levels 1..=3"), "{err}");
+    }
+}
