@@ -2,8 +2,11 @@
 //!
 //! ```text
 //! magic "PSQDWTS1" | format u32 | header_len u32 | header (JSON) | params (f32 LE, net by net)
-//!                  | checksum u64 (FNV-1a 64 over every byte before it)
+//!                  | checksum
 //! ```
+//! The checksum covers every byte before it: format 2 (written) has a CRC-32 (IEEE, as
+//! `crc32fast` computes it, u32 LE); format 1 (still read, e.g. from older checkpoints) had
+//! FNV-1a 64 (u64 LE), which costs a multiply per byte on every weights update of every actor.
 //! The JSON header names every net and carries its shape and activation (`MlpSpec`) and
 //! parameter count, plus the monotonically increasing snapshot `version` the learner assigns.
 //! Decoding checks everything before building a net: magic, format, lengths, checksum,
@@ -14,8 +17,10 @@ use serde::{Deserialize, Serialize};
 
 /// First bytes of every weights blob.
 pub const MAGIC: &[u8; 8] = b"PSQDWTS1";
-/// The layout version this code writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The layout version this code writes.
+pub const FORMAT_VERSION: u32 = 2;
+/// The oldest layout version this code reads.
+pub const OLDEST_FORMAT: u32 = 1;
 /// Refuse headers larger than this (a corrupt length must not allocate gigabytes).
 const MAX_HEADER: usize = 1 << 20;
 
@@ -24,7 +29,9 @@ const MAX_HEADER: usize = 1 << 20;
 pub enum WeightsError {
     #[error("not a psqd weights blob (magic {0:?})")]
     BadMagic(Vec<u8>),
-    #[error("unsupported weights format {0} (this build reads {FORMAT_VERSION})")]
+    #[error(
+        "unsupported weights format {0} (this build reads {OLDEST_FORMAT} to {FORMAT_VERSION})"
+    )]
     UnsupportedFormat(u32),
     #[error("weights blob truncated: need {need} bytes, have {have}")]
     Truncated { need: usize, have: usize },
@@ -91,8 +98,15 @@ impl WeightsSnapshot {
         self.nets.iter().find(|(n, _)| n == name).map(|(_, m)| m)
     }
 
-    /// Serialises the snapshot.
+    /// Serialises the snapshot in the current format.
     pub fn encode(&self) -> Vec<u8> {
+        self.encode_format(FORMAT_VERSION)
+    }
+
+    /// Serialises the snapshot in layout `format` (1 or 2; see the module docs), for tests and
+    /// benchmarks of the older layout. Any other value writes the current one.
+    pub fn encode_format(&self, format: u32) -> Vec<u8> {
+        let format = if format == 1 { 1 } else { FORMAT_VERSION };
         let header = Header {
             version: self.version,
             nets: self
@@ -110,7 +124,7 @@ impl WeightsSnapshot {
         let n_params: usize = self.nets.iter().map(|(_, m)| m.params().len()).sum();
         let mut out = Vec::with_capacity(16 + json.len() + 4 * n_params + 8);
         out.extend_from_slice(MAGIC);
-        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&format.to_le_bytes());
         out.extend_from_slice(&(json.len() as u32).to_le_bytes());
         out.extend_from_slice(&json);
         for (_, m) in &self.nets {
@@ -118,8 +132,13 @@ impl WeightsSnapshot {
                 out.extend_from_slice(&p.to_le_bytes());
             }
         }
-        let sum = fnv1a64(&out);
-        out.extend_from_slice(&sum.to_le_bytes());
+        if format == 1 {
+            let sum = fnv1a64(&out);
+            out.extend_from_slice(&sum.to_le_bytes());
+        } else {
+            let sum = crc32fast::hash(&out);
+            out.extend_from_slice(&sum.to_le_bytes());
+        }
         out
     }
 
@@ -131,18 +150,28 @@ impl WeightsSnapshot {
             return Err(WeightsError::BadMagic(magic.to_vec()));
         }
         let format = u32::from_le_bytes(take(bytes, &mut at, 4)?.try_into().unwrap_or_default());
-        if format != FORMAT_VERSION {
+        if !(OLDEST_FORMAT..=FORMAT_VERSION).contains(&format) {
             return Err(WeightsError::UnsupportedFormat(format));
         }
-        if bytes.len() < 8 + 4 + 4 + 8 {
+        let sum_len = if format == 1 { 8 } else { 4 };
+        if bytes.len() < 8 + 4 + 4 + sum_len {
             return Err(WeightsError::Truncated {
-                need: 24,
+                need: 16 + sum_len,
                 have: bytes.len(),
             });
         }
-        let (body, tail) = bytes.split_at(bytes.len() - 8);
-        let stored = u64::from_le_bytes(tail.try_into().unwrap_or_default());
-        let computed = fnv1a64(body);
+        let (body, tail) = bytes.split_at(bytes.len() - sum_len);
+        let (stored, computed) = if format == 1 {
+            (
+                u64::from_le_bytes(tail.try_into().unwrap_or_default()),
+                fnv1a64(body),
+            )
+        } else {
+            (
+                u64::from(u32::from_le_bytes(tail.try_into().unwrap_or_default())),
+                u64::from(crc32fast::hash(body)),
+            )
+        };
         if stored != computed {
             return Err(WeightsError::Checksum { stored, computed });
         }
@@ -252,6 +281,34 @@ mod tests {
             WeightsSnapshot::decode(&fmt),
             Err(WeightsError::UnsupportedFormat(9))
         ));
+    }
+
+    #[test]
+    fn the_older_fnv_layout_still_reads_and_is_checked() {
+        let s = snapshot();
+        let old = s.encode_format(1);
+        assert_eq!(&old[8..12], 1u32.to_le_bytes());
+        assert_eq!(
+            old.len(),
+            s.encode().len() + 4,
+            "a u64 checksum instead of a u32"
+        );
+        assert_eq!(WeightsSnapshot::decode(&old).unwrap(), s);
+        let mut flipped = old.clone();
+        flipped[30] ^= 1;
+        assert!(matches!(
+            WeightsSnapshot::decode(&flipped),
+            Err(WeightsError::Checksum { .. })
+        ));
+    }
+
+    #[test]
+    fn the_current_checksum_is_crc32_ieee() {
+        // CRC-32/IEEE of "123456789" is 0xCBF43926 (the standard check value).
+        assert_eq!(crc32fast::hash(b"123456789"), 0xCBF4_3926);
+        let bytes = snapshot().encode();
+        let (body, tail) = bytes.split_at(bytes.len() - 4);
+        assert_eq!(tail, crc32fast::hash(body).to_le_bytes());
     }
 
     #[test]

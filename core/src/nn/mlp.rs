@@ -186,21 +186,40 @@ impl Mlp {
 
     /// A net with the given parameters (checked for count and finiteness).
     pub fn from_params(spec: MlpSpec, params: Vec<f32>) -> Result<Self, MlpError> {
-        let mut net = Self::zeros(spec)?;
-        if params.len() != net.params.len() {
+        let (layers, count) = Self::layout(&spec)?;
+        if params.len() != count {
             return Err(MlpError::ParamCount {
-                expected: net.params.len(),
+                expected: count,
                 got: params.len(),
             });
         }
-        if let Some((index, &value)) = params.iter().enumerate().find(|(_, p)| !p.is_finite()) {
+        // Branch-free over the whole vector first (it vectorises); find the index only on failure.
+        if !params.iter().fold(true, |ok, p| ok & p.is_finite()) {
+            let (index, &value) = params
+                .iter()
+                .enumerate()
+                .find(|(_, p)| !p.is_finite())
+                .expect("a non-finite parameter");
             return Err(MlpError::NonFinite { index, value });
         }
-        net.params = params;
-        Ok(net)
+        Ok(Self {
+            spec,
+            layers,
+            params,
+        })
     }
 
     fn zeros(spec: MlpSpec) -> Result<Self, MlpError> {
+        let (layers, count) = Self::layout(&spec)?;
+        Ok(Self {
+            spec,
+            layers,
+            params: vec![0.0; count],
+        })
+    }
+
+    /// Where each layer's weights and bias sit in the flat parameter vector, and its length.
+    fn layout(spec: &MlpSpec) -> Result<(Vec<Layer>, usize), MlpError> {
         spec.validate()?;
         let mut layers = Vec::new();
         let mut off = 0;
@@ -214,11 +233,7 @@ impl Mlp {
             });
             off += fan_in * fan_out + fan_out;
         }
-        Ok(Self {
-            spec,
-            layers,
-            params: vec![0.0; off],
-        })
+        Ok((layers, off))
     }
 
     pub fn spec(&self) -> &MlpSpec {
