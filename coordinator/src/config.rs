@@ -196,6 +196,8 @@ pub struct RunConfigFile {
     pub listen: String,
     /// Where the learner's gRPC data service listens (transport = grpc); port 0 = any free one.
     pub learner_listen: String,
+    /// Where the Prometheus text endpoint (`GET /metrics`) listens; port 0 = any free one.
+    pub metrics_listen: String,
     /// Subtasks in priority order.
     pub subtasks: Vec<SubtaskConfig>,
     pub budgets: BudgetConfig,
@@ -221,6 +223,7 @@ impl Default for RunConfigFile {
             transport: "shm".into(),
             listen: "127.0.0.1:50051".into(),
             learner_listen: "127.0.0.1:0".into(),
+            metrics_listen: "127.0.0.1:9464".into(),
             subtasks: vec![
                 SubtaskConfig {
                     name: "obstacle".into(),
@@ -262,6 +265,7 @@ pub struct RunConfig {
     pub transport: TransportKind,
     pub listen: SocketAddr,
     pub learner_listen: SocketAddr,
+    pub metrics_listen: SocketAddr,
 }
 
 impl RunConfig {
@@ -406,6 +410,10 @@ impl RunConfig {
             .learner_listen
             .parse()
             .map_err(|e| invalid("learner_listen", format!("{:?}: {e}", file.learner_listen)))?;
+        let metrics_listen: SocketAddr = file
+            .metrics_listen
+            .parse()
+            .map_err(|e| invalid("metrics_listen", format!("{:?}: {e}", file.metrics_listen)))?;
         if !(1..=16).contains(&file.actors) {
             return Err(invalid(
                 "actors",
@@ -459,6 +467,7 @@ impl RunConfig {
             transport,
             listen,
             learner_listen,
+            metrics_listen,
         })
     }
 

@@ -29,6 +29,10 @@ pub struct ActorEntry {
     pub progress: u64,
     pub progress_at: Option<Instant>,
     pub heartbeat_at: Option<Instant>,
+    /// Mean return per subtask of the training episodes in the latest report that had any.
+    pub recent_returns: Vec<f64>,
+    /// The actor last said it waits for the learner to take its batch (backpressure).
+    pub waiting_on_learner: bool,
 }
 
 /// The learner as the coordinator knows it.
@@ -69,6 +73,8 @@ pub struct HubState {
     pub last_checkpoint: Option<pb::CheckpointInfo>,
     /// Mean return per subtask in the latest evaluation.
     pub eval_returns: Vec<Option<f64>>,
+    /// Every evaluation of the run so far (this session's and those before a resume).
+    pub evals: Vec<crate::eval::EvalResult>,
     /// Actors are told to stop (the run is over or drained).
     pub stop: bool,
     /// The learner is told to stop (after the actors are gone, so it receives all they sent).
@@ -182,6 +188,7 @@ impl Hub {
                 resume_checkpoint: None,
                 last_checkpoint: None,
                 eval_returns: vec![None; n],
+                evals: Vec::new(),
                 stop: false,
                 stop_learner: false,
                 stop_requested: false,
@@ -308,6 +315,8 @@ impl Hub {
                         progress: 0,
                         progress_at: None,
                         heartbeat_at: None,
+                        recent_returns: Vec::new(),
+                        waiting_on_learner: false,
                     },
                 );
             }
@@ -327,6 +336,10 @@ impl Hub {
         a.weights_version = r.weights_version;
         a.last_seen = Instant::now();
         a.heartbeat_at = Some(a.last_seen);
+        a.waiting_on_learner = r.waiting_on_learner;
+        if !r.recent_returns.is_empty() {
+            a.recent_returns.clone_from(&r.recent_returns);
+        }
         // Waiting for the learner to take a batch is where the learner's pacing holds the
         // actor: as good as progress.
         if r.progress != a.progress || r.waiting_on_learner {

@@ -17,11 +17,13 @@ pub fn write_endpoint(
     run_dir: &std::path::Path,
     run_id: &str,
     addr: std::net::SocketAddr,
+    metrics: std::net::SocketAddr,
 ) -> std::io::Result<()> {
     let doc = serde_json::json!({
         "run_id": run_id,
         "pid": std::process::id(),
         "status_api": addr.to_string(),
+        "metrics": format!("http://{metrics}/metrics"),
     });
     psqd_core::durable::write_atomic(
         &run_dir.join(ENDPOINT_FILE),

@@ -431,6 +431,15 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
                 cfg.listen
             )
         })?;
+    let metrics_listener = rt
+        .block_on(tokio::net::TcpListener::bind(cfg.metrics_listen))
+        .with_context(|| {
+            format!(
+                "cannot serve metrics on {} (set --metrics-listen or metrics_listen = …); nothing \
+                 was started or written",
+                cfg.metrics_listen
+            )
+        })?;
     if cfg.transport == psqd_transport::TransportKind::Grpc && cfg.learner_listen.port() != 0 {
         // The learner binds it later; a taken port would only show as a learner that keeps
         // failing. (Released at once; a fixed port is the user's to keep free.)
@@ -442,6 +451,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         })?;
     }
     let addr: SocketAddr = listener.local_addr()?;
+    let metrics_addr: SocketAddr = metrics_listener.local_addr()?;
     // 3. The run directory, ours alone from here on.
     let owned = OwnedRunDir::claim(&plan)?;
     let run_dir = owned.path.clone();
@@ -487,7 +497,8 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         .context("writing the run's token file")?;
     let run_id = start.run_id.clone();
     // Where this run answers, for `coordinator status --run-dir` (its port may be any free one).
-    crate::status::write_endpoint(&run_dir, &run_id, addr).context("writing endpoint.json")?;
+    crate::status::write_endpoint(&run_dir, &run_id, addr, metrics_addr)
+        .context("writing endpoint.json")?;
     // Marks the run alive to other coordinators' clean-up for as long as this process lives.
     let domain = match psqd_transport::shm::RunDomain::hold(&run_id) {
         Ok(d) => Some(d),
@@ -507,6 +518,8 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         rt: &rt,
         listener,
         addr,
+        metrics_listener,
+        metrics_addr,
     });
     if let Some(d) = domain
         && let Err(e) = d.release()
@@ -528,6 +541,8 @@ struct Session<'a> {
     rt: &'a tokio::runtime::Runtime,
     listener: tokio::net::TcpListener,
     addr: SocketAddr,
+    metrics_listener: tokio::net::TcpListener,
+    metrics_addr: SocketAddr,
 }
 
 /// Runs the session: returns whether the run completed (false: stopped, resumable).
@@ -542,6 +557,8 @@ fn run(ses: Session<'_>) -> Result<bool> {
         rt,
         listener,
         addr,
+        metrics_listener,
+        metrics_addr,
     } = ses;
     let n = cfg.n();
     let start_state = RunState {
@@ -568,7 +585,10 @@ fn run(ses: Session<'_>) -> Result<bool> {
                 }
             }
         }
+        s.evals.clone_from(&evals);
     }
+    // The Prometheus endpoint; it ends with the runtime.
+    rt.spawn(crate::prometheus::serve(hub.clone(), metrics_listener));
 
     // The status API and control plane.
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
@@ -599,6 +619,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
         "psqd: run {run_id} in {}; status API on {addr}",
         run_dir.display()
     );
+    eprintln!("psqd: metrics on http://{metrics_addr}/metrics");
 
     let supervision = &cfg.file.supervision;
     let mut sup = Supervisor::new(SpawnSpec {
@@ -777,6 +798,8 @@ fn run(ses: Session<'_>) -> Result<bool> {
                 for (i, name) in cfg.spec.subtasks.iter().enumerate() {
                     s.eval_returns[i] = result.returns.get(name);
                 }
+                s.evals.retain(|e| e.phase != result.phase);
+                s.evals.push(result.clone());
             }
             evals.retain(|e| e.phase != result.phase);
             evals.push(result);

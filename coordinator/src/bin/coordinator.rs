@@ -70,6 +70,10 @@ enum Command {
         /// Where the status API listens (default 127.0.0.1:50051).
         #[arg(long)]
         listen: Option<String>,
+        /// Where the Prometheus endpoint (GET /metrics) listens (default 127.0.0.1:9464; the
+        /// same as --set metrics_listen=ADDR).
+        #[arg(long, value_name = "ADDR")]
+        metrics_listen: Option<String>,
         /// Override a config key by its dotted path (repeatable), e.g. --set
         /// budgets.pretrain_env_steps=20000 or --set subtasks.obstacle.epsilon=0.5.
         #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -165,6 +169,7 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             resume,
             listen,
+            metrics_listen,
             mut set,
             progress,
             print_config,
@@ -177,6 +182,9 @@ fn run(cli: Cli) -> Result<()> {
             };
             if let Some(seed) = seed {
                 set.push(format!("seed={seed}"));
+            }
+            if let Some(addr) = metrics_listen {
+                set.push(format!("metrics_listen=\"{addr}\""));
             }
             let transport = transport.map(|t| match t {
                 TransportArg::Shm => "shm".to_owned(),

@@ -71,6 +71,30 @@ fn full_run_over_shared_memory_with_two_actors_and_status_queries() {
         "{reply}"
     );
     assert!(reply.contains("obstacle"), "{reply}");
+    // Prometheus scrapes the run while it trains.
+    let (status, text) = scrape_metrics(&dir);
+    assert_eq!(status, "HTTP/1.1 200 OK", "{text}");
+    for series in [
+        "psqd_run_info{",
+        "psqd_subtask_updates_total{subtask=\"obstacle\"",
+        "psqd_subtask_env_steps_total{",
+        "psqd_weights_version ",
+        "psqd_actor_weights_lag{actor=",
+        "psqd_transport_rejected_batches_total 0",
+    ] {
+        assert!(text.contains(series), "{series} missing from\n{text}");
+    }
+    // And the evaluations, once there is one.
+    c.wait_for(
+        |l| l.starts_with("psqd: zero_shot_eval"),
+        Duration::from_secs(120),
+    );
+    let (_, text) = scrape_metrics(&dir);
+    assert!(
+        text.contains("psqd_eval_violation_episodes{phase=\"zero_shot_eval\"}")
+            && text.contains("psqd_eval_return{phase=\"zero_shot_eval\",subtask=\"side_reach\"}"),
+        "{text}"
+    );
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
     assert_complete_run(&dir);

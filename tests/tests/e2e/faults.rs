@@ -616,7 +616,8 @@ fn a_run_completes_with_the_coordinator_as_pid_1() {
         .arg("up")
         .arg("--run-dir")
         .arg(&dir)
-        .args(["--listen", "127.0.0.1:0", "--progress", "lines"]);
+        .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
+        .args(["--progress", "lines"]);
     for s in fault(&[]) {
         cmd.arg("--set").arg(s);
     }

@@ -98,6 +98,8 @@ impl Coordinator {
             .arg(run_dir)
             .arg("--listen")
             .arg("127.0.0.1:0")
+            .arg("--metrics-listen")
+            .arg("127.0.0.1:0")
             .arg("--progress")
             .arg("lines");
         cmd.args(args);
@@ -398,6 +400,7 @@ pub fn snapshot(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
 pub fn up_refused(args: &[&std::ffi::OsStr]) -> (bool, String) {
     let out = Command::new(bin("coordinator"))
         .arg("up")
+        .args(["--metrics-listen", "127.0.0.1:0"])
         .args(args)
         .stdin(Stdio::null())
         .output()
@@ -413,6 +416,8 @@ pub fn resume(run_dir: &Path, sets: &[String]) -> Coordinator {
     let mut cmd = Command::new(bin("coordinator"));
     cmd.arg("up").arg("--resume").arg(run_dir).args([
         "--listen",
+        "127.0.0.1:0",
+        "--metrics-listen",
         "127.0.0.1:0",
         "--progress",
         "lines",
@@ -504,4 +509,30 @@ pub fn python_env() -> String {
         );
     }
     python.display().to_string()
+}
+
+/// `GET /metrics` of the run in `run_dir` (its address from `endpoint.json`): the status line
+/// and the body.
+pub fn scrape_metrics(run_dir: &Path) -> (String, String) {
+    use std::io::{Read, Write};
+    let endpoint: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("endpoint.json")).unwrap()).unwrap();
+    let url = endpoint["metrics"]
+        .as_str()
+        .expect("endpoint.json names the metrics endpoint");
+    let addr = url
+        .strip_prefix("http://")
+        .and_then(|u| u.strip_suffix("/metrics"))
+        .unwrap_or_else(|| panic!("metrics endpoint {url}"));
+    let mut conn = std::net::TcpStream::connect(addr).unwrap();
+    conn.set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    write!(conn, "GET /metrics HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
+    let mut reply = String::new();
+    conn.read_to_string(&mut reply).unwrap();
+    let (head, body) = reply.split_once("\r\n\r\n").expect("an HTTP reply");
+    (
+        head.lines().next().unwrap_or("").to_owned(),
+        body.to_owned(),
+    )
 }
