@@ -121,6 +121,18 @@ impl Rate {
     }
 }
 
+/// A training phase against its own budget.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhaseProgress {
+    /// What the phase took in so far, in `unit`s.
+    pub done: u64,
+    pub budget: u64,
+    /// `unit`s per second now.
+    pub rate: f64,
+    /// `env steps` (online phases) or `updates` (offline adaptation).
+    pub unit: &'static str,
+}
+
 /// The run's shared state and its fixed facts.
 #[derive(Debug)]
 pub struct Hub {
@@ -490,21 +502,48 @@ impl Hub {
 
     /// Seconds left in the current training phase at the current rate, when known.
     fn phase_eta(&self, s: &HubState) -> Option<f64> {
+        let p = self.phase_progress_of(s)?;
+        (p.rate > 0.0).then(|| p.budget.saturating_sub(p.done) as f64 / p.rate)
+    }
+
+    /// How far the current training phase is through its budget (`None` outside training, or
+    /// before the learner reports on this phase).
+    pub fn phase_progress(&self) -> Option<PhaseProgress> {
+        self.phase_progress_of(&self.lock())
+    }
+
+    fn phase_progress_of(&self, s: &HubState) -> Option<PhaseProgress> {
         let r = &s.learner.as_ref()?.report;
         if r.phase_name != s.run.phase.name() || !s.run.phase.is_training() {
             return None;
         }
         let b = &self.config.file.budgets;
-        let (done, budget, rate) = match s.run.phase {
+        let (done, budget, rate, unit) = match s.run.phase {
             Phase::Pretrain => (
                 r.phase_env_steps,
                 b.pretrain_env_steps,
                 s.env_rate.per_sec(),
+                "env steps",
             ),
-            _ if b.adapt_offline => (r.phase_updates, b.adapt_gradient_steps, r.updates_per_sec),
-            _ => (r.phase_env_steps, b.adapt_env_steps, s.env_rate.per_sec()),
+            _ if b.adapt_offline => (
+                r.phase_updates,
+                b.adapt_gradient_steps,
+                r.updates_per_sec,
+                "updates",
+            ),
+            _ => (
+                r.phase_env_steps,
+                b.adapt_env_steps,
+                s.env_rate.per_sec(),
+                "env steps",
+            ),
         };
-        (rate > 0.0).then(|| budget.saturating_sub(done) as f64 / rate)
+        Some(PhaseProgress {
+            done,
+            budget,
+            rate,
+            unit,
+        })
     }
 }
 

@@ -9,6 +9,7 @@ pub mod health;
 pub mod hub;
 pub mod metrics;
 pub mod phase;
+pub mod progress;
 pub mod prometheus;
 pub mod report;
 pub mod resume;

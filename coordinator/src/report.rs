@@ -3,15 +3,16 @@
 
 use crate::config::RunConfig;
 use crate::eval::EvalResult;
-use crate::phase::PhaseBudgets;
+use crate::hub::PhaseProgress;
 use anyhow::{Context, Result};
 use psqd_proto::v1 as pb;
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 use std::path::Path;
 
-/// One line of progress: phase, steps, rates, losses, ETA.
-pub fn progress_line(s: &pb::RunStatus, b: &PhaseBudgets) -> String {
+/// One line of progress (`--progress lines`): phase, steps, the phase against its own budget
+/// with its ETA, rates, losses.
+pub fn progress_line(s: &pb::RunStatus, phase: Option<&PhaseProgress>) -> String {
     let steps: u64 = s.actors.iter().map(|a| a.env_steps).sum();
     let losses: Vec<String> = s
         .subtasks
@@ -25,11 +26,14 @@ pub fn progress_line(s: &pb::RunStatus, b: &PhaseBudgets) -> String {
         })
         .collect();
     let alive = s.actors.iter().filter(|a| a.alive).count();
-    let eta = s
-        .phase_eta_seconds
-        .map_or(String::new(), |e| format!(" eta {e:.0}s"));
+    let budget = phase.map_or(String::new(), |p| {
+        let eta = s
+            .phase_eta_seconds
+            .map_or(String::new(), |e| format!(", eta {e:.0}s"));
+        format!(" | phase {}/{} {}{eta}", p.done, p.budget, p.unit)
+    });
     format!(
-        "[{:>5.0}s] {:<16} env {:>8} steps ({:>6.0}/s) | learner {:>6.0} upd/s | replay {:>7} | actors {}/{} | loss {}{} (budget pretrain {})",
+        "[{:>5.0}s] {:<16} env {:>8} steps ({:>6.0}/s){budget} | learner {:>6.0} upd/s | replay {:>7} | actors {}/{} | loss {}",
         s.wall_seconds,
         s.phase_name,
         steps,
@@ -39,8 +43,6 @@ pub fn progress_line(s: &pb::RunStatus, b: &PhaseBudgets) -> String {
         alive,
         s.actors.len(),
         losses.join(" "),
-        eta,
-        b.pretrain_env_steps
     )
 }
 

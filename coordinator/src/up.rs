@@ -655,6 +655,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
         Progress::Auto => Progress::Lines,
         p => p,
     };
+    let mut display = crate::progress::Display::new(progress);
     let mut metrics =
         MetricsLog::open(&run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
     let started = Instant::now();
@@ -726,9 +727,9 @@ fn run(ses: Session<'_>) -> Result<bool> {
         if SIGNALS.load(Ordering::SeqCst) > 0 || hub.lock().stop_requested {
             if !interrupted {
                 interrupted = true;
-                eprintln!(
-                    "\npsqd: stopping — writing a checkpoint first (a second Ctrl-C exits at \
-                     once, keeping the last complete checkpoint)"
+                display.message(
+                    "psqd: stopping — writing a checkpoint first (a second Ctrl-C exits at \
+                     once, keeping the last complete checkpoint)",
                 );
             }
             let s = hub.lock();
@@ -777,6 +778,9 @@ fn run(ses: Session<'_>) -> Result<bool> {
                 .clone()
                 .context("an evaluation needs the checkpoint of the phase before it")?;
             let weights = checkpoint::read_weights(Path::new(&ck))?;
+            if progress == Progress::Terminal {
+                display.update(&hub.status(), None);
+            }
             let t0 = Instant::now();
             let evaluation = evaluate(cfg, &weights, level, &state.phase.name())?;
             crate::eval::write_records(run_dir, &state.phase.name(), &evaluation.episodes)?;
@@ -792,7 +796,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
             )?;
             let result = evaluation.result;
             tracing::info!(phase = %state.phase, level, episodes = result.episodes, violation_episodes = result.violation_episodes, seconds = t0.elapsed().as_secs_f64(), "evaluated");
-            eprintln!("{}", report::eval_line(&result));
+            display.message(&report::eval_line(&result));
             {
                 let mut s = hub.lock();
                 for (i, name) in cfg.spec.subtasks.iter().enumerate() {
@@ -834,18 +838,10 @@ fn run(ses: Session<'_>) -> Result<bool> {
             last_tick = Instant::now();
             let status = hub.status();
             metrics.append(&report::status_json(&status).to_string());
-            match progress {
-                Progress::Terminal => {
-                    eprint!("\r\x1b[2K{}", report::progress_line(&status, &budgets))
-                }
-                Progress::Lines => eprintln!("{}", report::progress_line(&status, &budgets)),
-                _ => {}
-            }
+            display.update(&status, hub.phase_progress().as_ref());
         }
     })();
-    if progress == Progress::Terminal {
-        eprintln!();
-    }
+    display.finish();
     // Drain: children were told to stop (or the run failed); give them a moment, then make sure.
     {
         let mut s = hub.lock();
