@@ -218,12 +218,7 @@ impl Shared<'_> {
         if self.estimator == ValueEstimator::Max {
             return (crate::sql::max_of(&scr.logw), level);
         }
-        let log_volume = if self.estimator == ValueEstimator::Integral {
-            crate::sql::box_log_volume(da)
-        } else {
-            0.0
-        };
-        (logmeanexp(&scr.logw) + log_volume, level)
+        (logmeanexp(&scr.logw) + self.estimator.log_volume(da), level)
     }
 
     /// Adds state `b`'s sampler gradient `−(∂y/∂φ)ᵀ φ(y)` into `scr.grads`.
@@ -512,18 +507,13 @@ impl AsvgdUpdater {
             });
         }
         if self.bound_values {
-            let log_volume = if self.estimator == ValueEstimator::Integral {
-                crate::sql::box_log_volume(da)
-            } else {
-                0.0
-            };
             crate::sql::cap_values(
                 &mut self.values,
                 batch,
                 k,
                 self.reward_scale,
                 self.gamma,
-                log_volume,
+                self.estimator.log_volume(da),
             );
         }
         self.y.clear();

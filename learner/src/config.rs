@@ -43,6 +43,18 @@ pub enum ValueEstimator {
     Max,
 }
 
+impl ValueEstimator {
+    /// What the estimator adds to the quadrature in every step: the log volume of the action
+    /// box `[−1, 1]^D` (`D · ln 2`) for `integral`, nothing for the others.
+    pub fn log_volume(self, action_dim: usize) -> f32 {
+        if self == Self::Integral {
+            action_dim as f32 * std::f32::consts::LN_2
+        } else {
+            0.0
+        }
+    }
+}
+
 /// Which proposal mechanism (`docs/algorithm.md`) a subtask uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -365,18 +365,13 @@ impl GridUpdater {
             });
         }
         if self.bound_values {
-            let log_volume = if self.estimator == ValueEstimator::Integral {
-                box_log_volume(2)
-            } else {
-                0.0
-            };
             cap_values(
                 &mut self.values,
                 batch,
                 k,
                 self.reward_scale,
                 self.gamma,
-                log_volume,
+                self.estimator.log_volume(2),
             );
         }
         // 4. TD target.
@@ -411,11 +406,6 @@ impl GridUpdater {
     }
 }
 
-/// `ln` of the volume of the action box `[−1, 1]^D`.
-pub(crate) fn box_log_volume(action_dim: usize) -> f32 {
-    action_dim as f32 * std::f32::consts::LN_2
-}
-
 /// Read-only inputs of the per-state soft-value computation.
 struct StateJob<'a> {
     ds: usize,
@@ -431,16 +421,6 @@ struct StateJob<'a> {
 }
 
 impl StateJob<'_> {
-    /// What the estimator adds to the quadrature: the log area of the action square for
-    /// `integral`, nothing otherwise (the grid sampler's actions are 2-D).
-    fn log_volume(&self) -> f32 {
-        if self.estimator == ValueEstimator::Integral {
-            box_log_volume(2)
-        } else {
-            0.0
-        }
-    }
-
     /// Evaluates Q at every grid point for next state `b` into `scr` and returns its priority
     /// level (1-based); leaves the mask in `scr.allowed`.
     fn grid_q(
@@ -524,20 +504,18 @@ impl StateJob<'_> {
         for (i, (v, lv)) in values.iter_mut().zip(levels.iter_mut()).enumerate() {
             let b = first + i;
             match self.estimator {
-                ValueEstimator::Grid | ValueEstimator::Integral => {
+                ValueEstimator::Grid | ValueEstimator::Integral | ValueEstimator::Max => {
                     *lv = self.grid_q(b, scr, true, false);
-                    // V(s') = logmeanexp_j [Q_target(s', a'_j) + ln C(s', a'_j)] over all K points;
-                    // `integral` adds the log area of the action square.
+                    // Over w_j = Q_target(s', a'_j) + ln C(s', a'_j) at all K points:
+                    // V(s') = max_j w_j for `max`, else logmeanexp_j w_j, plus the log area of
+                    // the action square for `integral` (the grid sampler's actions are 2-D).
                     scr.logw.resize(self.kk, 0.0);
                     masked_log_weights(&scr.q_target, &scr.allowed, &mut scr.logw);
-                    *v = logmeanexp(&scr.logw) + self.log_volume();
-                }
-                ValueEstimator::Max => {
-                    *lv = self.grid_q(b, scr, true, false);
-                    // V(s') = max_j [Q_target(s', a'_j) + ln C(s', a'_j)].
-                    scr.logw.resize(self.kk, 0.0);
-                    masked_log_weights(&scr.q_target, &scr.allowed, &mut scr.logw);
-                    *v = max_of(&scr.logw);
+                    *v = if self.estimator == ValueEstimator::Max {
+                        max_of(&scr.logw)
+                    } else {
+                        logmeanexp(&scr.logw) + self.estimator.log_volume(2)
+                    };
                 }
                 ValueEstimator::Sampled => {
                     *lv = self.grid_q(b, scr, false, true);
