@@ -241,7 +241,8 @@ impl LearnerConfig {
     }
 
     /// Takes the per-subtask settings of the run, in priority order: `eps` from the constraints'
-    /// ε, and `subtask_value_estimators` when any subtask names its own estimator. The one place
+    /// ε, `subtask_value_estimators` when any subtask names its own estimator, and
+    /// `subtask_reward_scales` when any subtask names its own reward scale. The one place
     /// where the run's subtask list becomes learner settings, for the coordinator's checks and
     /// the learner alike.
     pub fn set_subtasks(&mut self, subtasks: &[SubtaskSettings]) {
