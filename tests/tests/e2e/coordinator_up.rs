@@ -111,14 +111,6 @@ fn eval_cmd(args: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
-fn jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(path)
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
 /// Every evaluated episode is on record, and `coordinator eval` re-runs a finished run's
 /// evaluations from its checkpoints: with the run's own options it reproduces each record
 /// exactly; with others it writes beside the run's results, never over them.

@@ -536,3 +536,12 @@ pub fn scrape_metrics(run_dir: &Path) -> (String, String) {
         body.to_owned(),
     )
 }
+
+/// The JSON lines of a file (an evaluation's episodes, …).
+pub fn jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}

@@ -20,14 +20,6 @@ fn run(cmd: &mut Command) -> Output {
     out
 }
 
-fn jsonl(path: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(path)
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
 fn read_policy(path: &Path) -> PolicyExport {
     decode(&std::fs::read(path).unwrap()).unwrap()
 }
