@@ -223,7 +223,7 @@ impl Default for RunConfigFile {
             transport: "shm".into(),
             listen: "127.0.0.1:50051".into(),
             learner_listen: "127.0.0.1:0".into(),
-            metrics_listen: "127.0.0.1:9464".into(),
+            metrics_listen: "127.0.0.1:0".into(),
             subtasks: vec![
                 SubtaskConfig {
                     name: "obstacle".into(),

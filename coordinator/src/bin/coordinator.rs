@@ -70,7 +70,7 @@ enum Command {
         /// Where the status API listens (default 127.0.0.1:50051).
         #[arg(long)]
         listen: Option<String>,
-        /// Where the Prometheus endpoint (GET /metrics) listens (default 127.0.0.1:9464; the
+        /// Where the Prometheus endpoint (GET /metrics) listens (default 127.0.0.1:0, any free port; the
         /// same as --set metrics_listen=ADDR).
         #[arg(long, value_name = "ADDR")]
         metrics_listen: Option<String>,

@@ -616,8 +616,7 @@ fn a_run_completes_with_the_coordinator_as_pid_1() {
         .arg("up")
         .arg("--run-dir")
         .arg(&dir)
-        .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
-        .args(["--progress", "lines"]);
+        .args(["--listen", "127.0.0.1:0", "--progress", "lines"]);
     for s in fault(&[]) {
         cmd.arg("--set").arg(s);
     }

@@ -98,8 +98,6 @@ impl Coordinator {
             .arg(run_dir)
             .arg("--listen")
             .arg("127.0.0.1:0")
-            .arg("--metrics-listen")
-            .arg("127.0.0.1:0")
             .arg("--progress")
             .arg("lines");
         cmd.args(args);
@@ -400,7 +398,6 @@ pub fn snapshot(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
 pub fn up_refused(args: &[&std::ffi::OsStr]) -> (bool, String) {
     let out = Command::new(bin("coordinator"))
         .arg("up")
-        .args(["--metrics-listen", "127.0.0.1:0"])
         .args(args)
         .stdin(Stdio::null())
         .output()
@@ -416,8 +413,6 @@ pub fn resume(run_dir: &Path, sets: &[String]) -> Coordinator {
     let mut cmd = Command::new(bin("coordinator"));
     cmd.arg("up").arg("--resume").arg(run_dir).args([
         "--listen",
-        "127.0.0.1:0",
-        "--metrics-listen",
         "127.0.0.1:0",
         "--progress",
         "lines",
