@@ -225,23 +225,27 @@ impl Default for RunConfigFile {
             learner_listen: "127.0.0.1:0".into(),
             metrics_listen: "127.0.0.1:0".into(),
             subtasks: vec![
+                // The top constraint backs up the hard value with a slack below the learned
+                // net's error at the U's corners; the goals learn at a lower temperature, so
+                // that the entropy of a small allowed set does not outweigh their rewards
+                // (docs/algorithm.md, RESULTS.md "The top priority from every start").
                 SubtaskConfig {
                     name: "obstacle".into(),
-                    epsilon: Some(1.0),
-                    value_estimator: None,
+                    epsilon: Some(0.5),
+                    value_estimator: Some(ValueEstimator::Max),
                     reward_scale: None,
                 },
                 SubtaskConfig {
                     name: "top_reach".into(),
-                    epsilon: Some(1.0),
+                    epsilon: Some(3.0),
                     value_estimator: None,
-                    reward_scale: None,
+                    reward_scale: Some(3.0),
                 },
                 SubtaskConfig {
                     name: "side_reach".into(),
                     epsilon: None,
                     value_estimator: None,
-                    reward_scale: None,
+                    reward_scale: Some(3.0),
                 },
             ],
             budgets: BudgetConfig::default(),
@@ -575,7 +579,7 @@ mod tests {
         let c = RunConfig::default_with(&[]).unwrap();
         assert_eq!(c.spec.subtasks, ["obstacle", "top_reach", "side_reach"]);
         assert_eq!(c.reward_index, [0, 1, 2]);
-        assert_eq!(c.file.learner.eps, [1.0, 1.0]);
+        assert_eq!(c.file.learner.eps, [0.5, 3.0]);
         assert_eq!(c.transport, TransportKind::Shm);
         assert_eq!(c.listen, "127.0.0.1:50051".parse().unwrap());
     }
@@ -635,36 +639,31 @@ mod tests {
         ));
     }
 
-    /// `deploy/point-nav-strict.toml` is the embedded default but for the top constraint: the
-    /// hard value and ε = 0.5 for `obstacle`.
+    /// The default's per-subtask settings reach the learner: the hard value and ε = 0.5 for
+    /// `obstacle`, reward scale 3 (and so ε = 3 in scaled units) for the goals.
     #[test]
-    fn the_strict_profile_changes_only_the_top_constraint() {
-        let strict =
-            RunConfig::from_toml(include_str!("../../deploy/point-nav-strict.toml"), &[]).unwrap();
-        assert_eq!(strict.file.learner.eps, [0.5, 1.0]);
+    fn the_default_subtask_settings_reach_the_learner() {
+        let c = RunConfig::default_with(&[]).unwrap();
+        let l = &c.file.learner;
+        assert_eq!(l.eps, [0.5, 3.0]);
+        assert_eq!(l.value_estimator_of(0), ValueEstimator::Max);
+        assert_eq!(l.value_estimator_of(1), ValueEstimator::Grid);
         assert_eq!(
-            strict.file.learner.value_estimator_of(0),
-            ValueEstimator::Max
+            (0..3).map(|i| l.reward_scale_of(i)).collect::<Vec<_>>(),
+            [1.0, 3.0, 3.0]
         );
-        assert!(strict.file.learner.bound_values);
-        let mut default = RunConfig::default_with(&[]).unwrap();
-        default.file.subtasks[0].epsilon = Some(0.5);
-        default.file.subtasks[0].value_estimator = Some(ValueEstimator::Max);
-        assert_eq!(
-            RunConfig::from_toml(&default.to_toml(), &[]).unwrap(),
-            strict
-        );
+        assert!(l.bound_values);
     }
 
     #[test]
     fn overrides_index_the_subtasks() {
         let c = RunConfig::default_with(&[
-            "subtasks.0.epsilon=0.5".into(),
+            "subtasks.0.epsilon=0.25".into(),
             "subtasks.1.value_estimator=sampled".into(),
         ])
         .unwrap();
         assert_eq!(c.spec.subtasks, ["obstacle", "top_reach", "side_reach"]);
-        assert_eq!(c.file.learner.eps, [0.5, 1.0]);
+        assert_eq!(c.file.learner.eps, [0.25, 3.0]);
         let estimators: Vec<_> = (0..3)
             .map(|i| c.file.learner.value_estimator_of(i))
             .collect();
@@ -686,7 +685,7 @@ mod tests {
         assert_eq!(c.file.learner.eps, [2.0]);
         // By name, as well as by index.
         let c = RunConfig::default_with(&["subtasks.top_reach.epsilon=0.25".into()]).unwrap();
-        assert_eq!(c.file.learner.eps, [1.0, 0.25]);
+        assert_eq!(c.file.learner.eps, [0.5, 0.25]);
         // Out of range, an unknown name, no entry picked, not a table: each names the key.
         for bad in [
             "subtasks.3.epsilon=1",
@@ -717,10 +716,19 @@ mod tests {
         let c = RunConfig::default_with(&["subtasks.obstacle.reward_scale=4".into()]).unwrap();
         let l = &c.file.learner;
         assert_eq!(l.for_subtask(0).reward_scale, 4.0);
-        assert_eq!(l.for_subtask(1).reward_scale, l.reward_scale);
+        assert_eq!(l.for_subtask(1).reward_scale, 3.0, "the default's own");
         assert_eq!(RunConfig::from_toml(&c.to_toml(), &[]).unwrap(), c);
-        let default = RunConfig::default_with(&[]).unwrap();
-        assert!(default.file.learner.subtask_reward_scales.is_empty());
+        let c = RunConfig::default_with(&["subtasks.top_reach.reward_scale=1.5".into()]).unwrap();
+        assert_eq!(
+            c.file.learner.for_subtask(0).reward_scale,
+            c.file.learner.reward_scale
+        );
+        assert_eq!(c.file.learner.for_subtask(1).reward_scale, 1.5);
+        let arm = RunConfig::from_toml(include_str!("../../deploy/planar-arm.toml"), &[]).unwrap();
+        assert!(
+            arm.file.learner.subtask_reward_scales.is_empty(),
+            "no subtask sets one"
+        );
         for bad in ["0", "-1", "nan"] {
             let err = RunConfig::default_with(&[format!("subtasks.1.reward_scale={bad}")])
                 .unwrap_err()
