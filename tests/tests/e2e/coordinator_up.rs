@@ -390,9 +390,18 @@ fn print_config_resolves_flags_and_overrides_without_starting_anything() {
     assert_eq!(cfg["transport"].as_str(), Some("grpc"));
     let subtasks = cfg["subtasks"].as_array().unwrap();
     assert_eq!(subtasks[0]["epsilon"].as_float(), Some(0.75));
-    assert_eq!(subtasks[1]["epsilon"].as_float(), Some(1.0));
+    assert_eq!(
+        subtasks[0]["value_estimator"].as_str(),
+        Some("max"),
+        "the default's"
+    );
+    assert_eq!(
+        subtasks[1]["epsilon"].as_float(),
+        Some(3.0),
+        "the default's"
+    );
     assert_eq!(subtasks[1]["value_estimator"].as_str(), Some("expected"));
-    assert!(subtasks[0].get("value_estimator").is_none());
+    assert!(subtasks[2].get("value_estimator").is_none());
     assert!(!dir.exists(), "--print-config created {}", dir.display());
     // A bad override names its key, and nothing starts either.
     let out = Command::new(bin("coordinator"))
