@@ -305,11 +305,14 @@ fn stopped_child_is_killed_and_restarted(
     role: &str,
     restarted: &str,
 ) -> (String, String) {
+    // Pre-training must outlast the stall timeout with one actor stopped: the fault config's
+    // learner takes in over 2,000 transitions a second, so 4,000 could end before the stall
+    // was seen.
     let (_tmp, dir, mut c, seen) = live_run(
         tag,
         &[],
         &[
-            "budgets.pretrain_env_steps=4000",
+            "budgets.pretrain_env_steps=40000",
             "supervision.heartbeat_timeout_ms=3000",
         ],
     );
