@@ -29,26 +29,24 @@ pub fn policy_of(
     let mut recipe = recipe(cfg);
     recipe.subtasks.truncate(level);
     recipe.eps.truncate(level - 1);
-    let policy = PolicyExport {
+    let mut policy = PolicyExport {
         env: cfg.file.env.clone(),
         recipe,
-        snapshot: weights.clone(),
+        snapshot: WeightsSnapshot {
+            version: weights.version,
+            nets: Vec::new(),
+        },
         phase: phase.to_owned(),
         eval_seed: cfg.file.eval.seed,
     };
     // Only the nets the level uses go into the file.
-    let names = policy.net_names();
-    let mut snapshot = WeightsSnapshot {
-        version: weights.version,
-        nets: Vec::with_capacity(names.len()),
-    };
-    for name in &names {
+    for name in policy.net_names() {
         let net = weights
-            .get(name)
+            .get(&name)
             .with_context(|| format!("checkpoint {phase} has no net {name:?}"))?;
-        snapshot.nets.push((name.clone(), net.clone()));
+        policy.snapshot.nets.push((name, net.clone()));
     }
-    Ok(PolicyExport { snapshot, ..policy })
+    Ok(policy)
 }
 
 /// Writes `policy` to `out` (atomically: a reader sees the old file or the whole new one).

@@ -58,6 +58,17 @@ impl Phase {
         }
     }
 
+    /// For an evaluation, the training phase whose checkpoint it evaluates: `pretrain` for the
+    /// zero-shot agent, `adapt[k]` for the level-k one (`n` for the final evaluation).
+    pub fn trained_before(self, n: usize) -> Option<Phase> {
+        match self {
+            Phase::ZeroShotEval => Some(Phase::Pretrain),
+            Phase::Eval(k) => Some(Phase::Adapt(k)),
+            Phase::FinalEval => Some(Phase::Adapt(n)),
+            _ => None,
+        }
+    }
+
     /// The name used in logs, checkpoints and the status API (`adapt[2]`).
     pub fn name(self) -> String {
         self.to_string()

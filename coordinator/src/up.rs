@@ -784,11 +784,10 @@ fn run(ses: Session<'_>) -> Result<bool> {
             let t0 = Instant::now();
             let evaluation = evaluate(cfg, &weights, level, &state.phase.name())?;
             crate::eval::write_records(run_dir, &state.phase.name(), &evaluation.episodes)?;
-            let trained = if state.phase == Phase::ZeroShotEval {
-                Phase::Pretrain
-            } else {
-                Phase::Adapt(level)
-            };
+            let trained = state
+                .phase
+                .trained_before(n)
+                .context("an evaluation phase")?;
             let policy = crate::export::policy_of(cfg, &weights, level, &trained.name())?;
             crate::export::write(
                 &policy,
