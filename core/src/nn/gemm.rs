@@ -118,6 +118,19 @@ fn dense_dispatch<const N: usize>(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
+        if matches!(N, 16 | 32 | 64) && std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F, `dense` checked the lengths, and each arm's
+            // 16·L is N. Rows per block: R·L accumulators of the 32 registers, with room for
+            // the row of `w` and the broadcast.
+            unsafe {
+                match N {
+                    16 => super::avx512::dense::<1, 8>(m, k, a, w, bias, c),
+                    32 => super::avx512::dense::<2, 8>(m, k, a, w, bias, c),
+                    _ => super::avx512::dense::<4, 6>(m, k, a, w, bias, c),
+                }
+            }
+            return;
+        }
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU supports the features the function was compiled for.
             unsafe { dense_avx2::<N>(m, k, a, w, bias, c) };
@@ -205,6 +218,33 @@ fn dense_kernel<const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Whatever kernel the CPU selects computes each output as the same chain of multiply-adds
+    /// as the portable one, so results agree to the bit (a run's numbers do not depend on the
+    /// machine's vector width).
+    #[test]
+    fn the_selected_kernel_matches_the_portable_one_to_the_bit() {
+        fn check<const N: usize>(rng: &mut crate::Rng) {
+            for (m, k) in [(1usize, 3usize), (7, 32), (8, 4), (17, 32), (100, 64)] {
+                let mut a = vec![0.0; m * k];
+                let mut w = vec![0.0; k * N];
+                let mut b = vec![0.0; N];
+                rng.fill_normal(&mut a);
+                rng.fill_normal(&mut w);
+                rng.fill_normal(&mut b);
+                let mut fast = vec![0.0; m * N];
+                let mut portable = vec![0.0; m * N];
+                dense(m, k, N, &a, &w, &b, &mut fast);
+                dense_kernel::<N>(m, k, &a, &w, &b, &mut portable);
+                assert_eq!(fast, portable, "m {m} k {k} n {N}");
+            }
+        }
+        let mut rng = crate::Rng::new(5);
+        check::<8>(&mut rng);
+        check::<16>(&mut rng);
+        check::<32>(&mut rng);
+        check::<64>(&mut rng);
+    }
 
     #[test]
     fn dense_kernels_match_sgemm_for_every_width() {

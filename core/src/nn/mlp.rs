@@ -339,15 +339,13 @@ impl Mlp {
         debug_assert!(s_dim <= l0.fan_in && out.len() == l0.fan_out);
         let (w, b) = self.layer(0);
         out.copy_from_slice(b);
-        gemm_nn(
-            1,
-            s_dim,
-            l0.fan_out,
-            state,
-            &w[..s_dim * l0.fan_out],
-            1.0,
-            out,
-        );
+        // One row against a few rows of W₀: a plain loop (sgemm would pack for a 1-row product,
+        // once per state of every update).
+        for (&x, w_i) in state.iter().zip(w.chunks_exact(l0.fan_out)) {
+            for (o, &wo) in out.iter_mut().zip(w_i) {
+                *o = x.mul_add(wo, *o);
+            }
+        }
     }
 
     /// Per-action part of the first layer for `k` candidates `actions` (`k × a_dim`, the last

@@ -1,6 +1,8 @@
 //! The numeric core: an f32 MLP over sgemm, a fast `tanh`, and Adam.
 
 pub mod adam;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 mod gemm;
 pub mod mlp;
 pub mod tanh;
