@@ -143,7 +143,8 @@ pub struct LearnerConfig {
     pub eps: Vec<f32>,
     /// Sampled actions per state for offline data filtering.
     pub filter_particles: usize,
-    /// Threads inside one update (the subtasks already run on a thread each).
+    /// Threads inside one update (the subtasks already run on a thread each); 0: the CPUs this
+    /// process may use, shared among the subtasks that train (see [`LearnerConfig::update_threads`]).
     pub threads_per_update: usize,
     /// Seed of every net initialisation and of all sampling.
     pub seed: u64,
@@ -169,7 +170,7 @@ impl Default for LearnerConfig {
             sampler: SamplerConfig::default(),
             eps: vec![1.0, 1.0],
             filter_particles: 32,
-            threads_per_update: 1,
+            threads_per_update: 0,
             seed: 0,
         }
     }
@@ -232,6 +233,18 @@ fn check(
 }
 
 impl LearnerConfig {
+    /// Threads for one update when `training` subtasks train side by side: the configured
+    /// number, or for 0 the `cpus` this process may use split evenly among them (at least 1).
+    /// With the grid family of estimators (`grid`, `integral`, `expected`, `max`) an update's
+    /// result does not depend on its thread count; the `sampled` estimator and ASVGD give each
+    /// thread's share of the batch its own random stream.
+    pub fn update_threads(&self, training: usize, cpus: usize) -> usize {
+        match self.threads_per_update {
+            0 => (cpus / training.max(1)).max(1),
+            n => n,
+        }
+    }
+
     /// The learner's seed for a run with seed `run_seed`: `learner.seed` mixed with the run's, so
     /// runs that differ only in `seed` differ in their nets, minibatches and jitter too, not only
     /// in their actors' data. Run seed 0 leaves `learner.seed` as it is.
@@ -375,10 +388,10 @@ impl LearnerConfig {
             "≥ 1",
         )?;
         check(
-            (1..=64).contains(&self.threads_per_update),
+            self.threads_per_update <= 64,
             "threads_per_update",
             self.threads_per_update,
-            "1..=64",
+            "0 (auto) ..= 64",
         )?;
         for &e in &self.eps {
             check(e.is_finite() && e >= 0.0, "eps", e, "finite, ≥ 0")?;
@@ -457,6 +470,29 @@ impl LearnerConfig {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn auto_threads_share_the_cpus_among_the_training_subtasks() {
+        let auto = LearnerConfig::default();
+        assert_eq!(auto.threads_per_update, 0);
+        assert_eq!(auto.update_threads(1, 2), 2);
+        assert_eq!(auto.update_threads(3, 2), 1);
+        assert_eq!(auto.update_threads(2, 8), 4);
+        assert_eq!(auto.update_threads(0, 1), 1);
+        let fixed = LearnerConfig {
+            threads_per_update: 3,
+            ..LearnerConfig::default()
+        };
+        assert_eq!(fixed.update_threads(1, 2), 3);
+        assert!(
+            LearnerConfig {
+                threads_per_update: 65,
+                ..LearnerConfig::default()
+            }
+            .validate()
+            .is_err()
+        );
+    }
+
     #[test]
     fn the_run_seed_reaches_the_learner_seed() {
         let base = super::LearnerConfig::default();

@@ -246,14 +246,14 @@ impl GridUpdater {
             bound_values: cfg.bound_values,
             tau: cfg.tau,
             hard_every: cfg.hard_update_every,
-            threads: cfg.threads_per_update,
+            threads: cfg.threads_per_update.max(1),
             candidates: vec![0.0; 2 * s.grid.len()],
             parts: Vec::new(),
             values: Vec::new(),
             levels: Vec::new(),
             eps: Vec::new(),
             seeds: Vec::new(),
-            scratch: vec![StateScratch::default(); cfg.threads_per_update],
+            scratch: vec![StateScratch::default(); cfg.threads_per_update.max(1)],
             x: Vec::new(),
             y: Vec::new(),
             d_out: Vec::new(),
@@ -323,12 +323,17 @@ impl GridUpdater {
                 rng,
             );
         } else {
-            // 3. Soft values, states split over threads; each chunk has its own derived RNG so the
-            //    result depends on the seed and the thread count only.
+            // 3. Soft values, states split over threads. Only the sampled estimator draws: each
+            //    chunk has its own derived RNG, so its result depends on the seed and the thread
+            //    count; every other estimator's result is the same for any thread count.
             let threads = self.threads.min(bsz).max(1);
             let chunk = bsz.div_ceil(threads);
             self.seeds.clear();
-            self.seeds.extend((0..threads).map(|_| rng.next_u64()));
+            if sampled {
+                self.seeds.extend((0..threads).map(|_| rng.next_u64()));
+            } else {
+                self.seeds.resize(threads, 0);
+            }
             let seeds = &self.seeds;
             if threads == 1 {
                 job.run(
@@ -701,6 +706,68 @@ mod tests {
                 "bound {bound}: {} vs {expected}",
                 stats.mean_value
             );
+        }
+    }
+
+    /// With the grid family of estimators the next states' values need no random numbers, so
+    /// splitting the batch over 1, 2 or 3 threads gives the same nets to the bit, through
+    /// updates with a constraint (the frozen net masks), jitter and a target copy; `sampled`
+    /// still runs on every thread count.
+    #[test]
+    fn the_grid_family_update_does_not_depend_on_the_thread_count() {
+        let spec = MlpSpec {
+            input_dim: 4,
+            hidden: vec![32, 32],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
+        let mut init = Rng::new(7);
+        let q0 = Mlp::new(spec.clone(), &mut init).unwrap();
+        let cons = [Constraint {
+            q: Arc::new(Mlp::new(spec, &mut init).unwrap()),
+            eps: 0.5,
+        }];
+        let size = 13;
+        let mut batch = batch_at([0.0, 0.0], size);
+        init.fill_normal(&mut batch.obs);
+        init.fill_normal(&mut batch.next_obs);
+        batch
+            .actions
+            .iter_mut()
+            .for_each(|a| *a = init.uniform_range(-1.0, 1.0));
+        batch
+            .rewards
+            .iter_mut()
+            .for_each(|r| *r = -init.uniform_f32());
+        for estimator in [
+            ValueEstimator::Grid,
+            ValueEstimator::Integral,
+            ValueEstimator::Expected,
+            ValueEstimator::Max,
+            ValueEstimator::Sampled,
+        ] {
+            let run = |threads: usize| {
+                let mut c = cfg(0.1);
+                c.value_estimator = estimator;
+                c.hard_update_every = 2;
+                let mut u = GridUpdater::new(2, &c);
+                u.set_threads(threads);
+                let mut nets = qnets(q0.clone());
+                let mut rng = Rng::new(3);
+                for _ in 0..5 {
+                    u.update(&mut nets, &cons, &batch, 0, 1, &mut rng).unwrap();
+                }
+                (nets.q.params().to_vec(), rng.next_u64())
+            };
+            let one = run(1);
+            for threads in [2, 3] {
+                let other = run(threads);
+                if estimator == ValueEstimator::Sampled {
+                    assert!(other.0.iter().all(|p| p.is_finite()));
+                } else {
+                    assert_eq!(one, other, "{estimator:?} with {threads} threads");
+                }
+            }
         }
     }
 

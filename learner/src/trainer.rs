@@ -326,6 +326,14 @@ impl SubtaskTrainer {
         })
     }
 
+    /// Sets the threads one update of this subtask uses.
+    pub fn set_threads(&mut self, threads: usize) {
+        match &mut self.updater {
+            Updater::Grid(u) => u.set_threads(threads),
+            Updater::Asvgd(u, _) => u.set_threads(threads),
+        }
+    }
+
     /// The online soft Q-net.
     pub fn q(&self) -> &Mlp {
         &self.nets.q
@@ -361,6 +369,8 @@ pub struct Learner {
     spec: EnvSpec,
     trainers: Vec<SubtaskTrainer>,
     active: Vec<bool>,
+    /// The CPUs this process may use, for `threads_per_update = 0`.
+    cpus: usize,
 }
 
 impl Learner {
@@ -399,6 +409,7 @@ impl Learner {
             cfg,
             spec,
             trainers,
+            cpus: std::thread::available_parallelism().map_or(1, usize::from),
         })
     }
 
@@ -483,6 +494,10 @@ impl Learner {
             .iter_mut()
             .filter(|t| active[t.index])
             .collect();
+        let threads = self.cfg.update_threads(jobs.len(), self.cpus);
+        for t in &mut jobs {
+            t.set_threads(threads);
+        }
         if jobs.len() == 1 {
             return vec![jobs[0].train(buffer, steps)];
         }
