@@ -4,20 +4,24 @@
 //! The rational approximation `x·P(x²)/Q(x²)` on `[−7.9988, 7.9988]` (outside it `tanh` is ±1
 //! to f32 precision) is the one Eigen and XNNPACK use; its maximum absolute error against the
 //! float64 `tanh` is a few 1e-7 (tested below). It has no branches, so LLVM vectorises the loop;
-//! on x86-64 an AVX2+FMA copy is selected at run time.
+//! on x86-64 an AVX2+FMA copy, or the 16-lane one of `avx512.rs`, is selected at run time.
 
-const CLAMP: f32 = 7.998_811_7;
-const A1: f32 = 4.893_524_5e-3;
-const A3: f32 = 6.372_619_3e-4;
-const A5: f32 = 1.485_722_4e-5;
-const A7: f32 = 5.122_297e-8;
-const A9: f32 = -8.604_672e-11;
-const A11: f32 = 2.000_188e-13;
-const A13: f32 = -2.760_768_5e-16;
-const B0: f32 = 4.893_525e-3;
-const B2: f32 = 2.268_434_6e-3;
-const B4: f32 = 1.185_347e-4;
-const B6: f32 = 1.198_258_4e-6;
+/// The approximation's constants, shared with the AVX-512 copy.
+pub(super) mod coef {
+    pub const CLAMP: f32 = 7.998_811_7;
+    pub const A1: f32 = 4.893_524_5e-3;
+    pub const A3: f32 = 6.372_619_3e-4;
+    pub const A5: f32 = 1.485_722_4e-5;
+    pub const A7: f32 = 5.122_297e-8;
+    pub const A9: f32 = -8.604_672e-11;
+    pub const A11: f32 = 2.000_188e-13;
+    pub const A13: f32 = -2.760_768_5e-16;
+    pub const B0: f32 = 4.893_525e-3;
+    pub const B2: f32 = 2.268_434_6e-3;
+    pub const B4: f32 = 1.185_347e-4;
+    pub const B6: f32 = 1.198_258_4e-6;
+}
+use coef::*;
 
 /// `tanh(x)` by the rational approximation (NaN in, NaN out).
 #[inline(always)]
@@ -54,6 +58,11 @@ fn tanh_loop_avx2(xs: &mut [f32]) {
 pub fn tanh_inplace(xs: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F.
+            unsafe { super::avx512::tanh_inplace(xs) };
+            return;
+        }
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU supports the features the function was compiled for.
             unsafe { tanh_loop_avx2(xs) };
@@ -92,6 +101,22 @@ mod tests {
             assert!(y.abs() <= 1.0, "tanh out of range: {y}");
         }
         assert!(worst < 5e-7, "max abs error {worst:e}");
+    }
+
+    /// The vector copy the CPU selects computes exactly the scalar function, tails included.
+    #[test]
+    fn the_selected_loop_matches_the_scalar_function_to_the_bit() {
+        let xs: Vec<f32> = (0..=4003)
+            .map(|i| -9.0 + 18.0 * i as f32 / 4003.0)
+            .chain([0.0, -0.0, 1e-30, f32::MAX, f32::MIN, f32::INFINITY])
+            .collect();
+        for len in [xs.len(), 17, 15, 1] {
+            let mut ys = xs[..len].to_vec();
+            tanh_inplace(&mut ys);
+            for (x, y) in xs.iter().zip(&ys) {
+                assert_eq!(y.to_bits(), tanh_f32(*x).to_bits(), "tanh({x})");
+            }
+        }
     }
 
     #[test]
