@@ -8,8 +8,9 @@ Same shapes and the same work per update as learner/benches/update.rs:
   b  the level-3 constrained update: as (a) plus two frozen constraint nets over the same
      B x 400 rows, indifference masks with the per-state priority level, masked logmeanexp.
   c  planar-arm ASVGD update: Q and sampler 9->256->256->{1,3} tanh, batch 32, 100 particles:
-     Stein step of the sampler (RBF kernel, median heuristic, squash correction) and a Q step
-     with V(s') from 100 sampler proposals, polyak tau 0.005.
+     Stein step of the sampler (RBF kernel, median heuristic, squash correction; the fixed
+     particles' sampler forward without a graph) and a Q step with V(s') from 100 sampler
+     proposals, polyak tau 0.005.
 Prints one JSON line per (case, threads): {"impl": "pytorch", "case", "threads", "updates_per_s"}.
 """
 import argparse
@@ -100,10 +101,14 @@ def asvgd_case():
     def step():
         s, a, r, s2, d = replay.sample(B)
         # Stein step of the sampler.
+        # The N fixed particles need no graph through the sampler: their own forward runs
+        # without one, so the backward covers only the N updated particles, as psqd's does.
         zeta = torch.randn(B, 2 * N, da)
-        acts = torch.tanh(sampler(torch.cat([s[:, None, :].expand(B, 2 * N, ds), zeta], -1)))
-        fixed = acts[:, :N].detach().requires_grad_(True)
-        updated = acts[:, N:]
+        s_n = s[:, None, :].expand(B, N, ds)
+        with torch.no_grad():
+            fixed = torch.tanh(sampler(torch.cat([s_n, zeta[:, :N]], -1)))
+        fixed.requires_grad_(True)
+        updated = torch.tanh(sampler(torch.cat([s_n, zeta[:, N:]], -1)))
         logp = q(torch.cat([s[:, None, :].expand(B, N, ds), fixed], -1)).squeeze(-1)
         logp = logp + torch.log(1 - fixed ** 2 + 1e-6).sum(-1)
         g = torch.autograd.grad(logp.sum(), fixed)[0]

@@ -4,7 +4,7 @@
 //! (c) the planar-arm ASVGD update — 256-256 tanh nets, batch 32, 100 particles;
 //! each with 1 and 2 threads, and in the same run the PyTorch CPU equivalent
 //! (`bench/pytorch_update.py`, same shapes, same thread count) for the ratio, plus achieved GFLOP/s
-//! against this CPU's peak.
+//! against this core's peak, measured in the same run (an FMA loop at the widest vector width).
 //!
 //! `cargo bench -p psqd-learner --bench update [-- --seconds S --python PATH]`; the Python
 //! interpreter defaults to `$PSQD_TORCH_PYTHON`, then `<workspace>/.venv/bin/python`.
@@ -180,24 +180,100 @@ fn measure(case: &Case, threads: usize, seconds: f64) -> (f64, f64) {
     (ups, ups * flops(case, &spec, sampler_spec.as_ref()) / 1e9)
 }
 
-/// Peak f32 FLOP/s of one core: Zen 1 issues two 128-bit FMAs per cycle (2 × 4 lanes × 2 FLOPs),
-/// at the clock `/proc/cpuinfo` reports.
-fn peak_gflops_per_core() -> (f64, f64, String) {
+/// This core's peak FLOP/s, measured: independent multiply-add chains at the widest vector
+/// width the CPU has (16 lanes with AVX-512F, 8 with AVX2+FMA), best of five. It counts what the
+/// core really issues (one or two vector FMA units, any clock), so "of peak" means the same on
+/// every machine. Also the CPU's name and nominal clock from /proc/cpuinfo.
+fn peak_gflops_per_core() -> (f64, &'static str, f64, String) {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let mhz = info
-        .lines()
-        .find(|l| l.starts_with("cpu MHz"))
-        .and_then(|l| l.split(':').nth(1))
-        .and_then(|v| v.trim().parse::<f64>().ok())
-        .unwrap_or(2000.0);
-    let model = info
-        .lines()
-        .find(|l| l.starts_with("model name"))
-        .and_then(|l| l.split(':').nth(1))
-        .unwrap_or("?")
-        .trim()
-        .to_string();
-    (16.0 * mhz / 1000.0, mhz, model)
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split(':').nth(1))
+            .map(|v| v.trim().to_string())
+    };
+    let mhz = field("cpu MHz")
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or(f64::NAN);
+    let model = field("model name").unwrap_or_else(|| "?".into());
+    let (peak, width) = (0..5)
+        .map(|_| measure_fma_peak())
+        .fold((0.0, "?"), |best, m| if m.0 > best.0 { m } else { best });
+    (peak, width, mhz, model)
+}
+
+fn measure_fma_peak() -> (f64, &'static str) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F.
+            return (unsafe { fma_loop_avx512() }, "avx512f");
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA.
+            return (unsafe { fma_loop_avx2() }, "avx2+fma");
+        }
+    }
+    (fma_loop_portable(), "scalar")
+}
+
+const FMA_STEPS: usize = 4_000_000;
+
+/// 12 independent chains of 16-lane multiply-adds (enough in flight to cover the FMA latency on
+/// two ports), 2 FLOP per lane per step; GFLOP/s.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn fma_loop_avx512() -> f64 {
+    use std::arch::x86_64::*;
+    let m = _mm512_set1_ps(std::hint::black_box(0.999_999));
+    let c = _mm512_set1_ps(std::hint::black_box(1e-7));
+    let mut acc = [_mm512_set1_ps(1.0); 12];
+    let t = Instant::now();
+    for _ in 0..FMA_STEPS {
+        for a in &mut acc {
+            *a = _mm512_fmadd_ps(*a, m, c);
+        }
+    }
+    let dt = t.elapsed().as_secs_f64();
+    std::hint::black_box(&acc);
+    (FMA_STEPS * 12 * 16 * 2) as f64 / dt / 1e9
+}
+
+/// As `fma_loop_avx512`, on 8 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn fma_loop_avx2() -> f64 {
+    use std::arch::x86_64::*;
+    let m = _mm256_set1_ps(std::hint::black_box(0.999_999));
+    let c = _mm256_set1_ps(std::hint::black_box(1e-7));
+    let mut acc = [_mm256_set1_ps(1.0); 12];
+    let t = Instant::now();
+    for _ in 0..FMA_STEPS {
+        for a in &mut acc {
+            *a = _mm256_fmadd_ps(*a, m, c);
+        }
+    }
+    let dt = t.elapsed().as_secs_f64();
+    std::hint::black_box(&acc);
+    (FMA_STEPS * 12 * 8 * 2) as f64 / dt / 1e9
+}
+
+/// Scalar multiply-adds where neither vector extension is there.
+fn fma_loop_portable() -> f64 {
+    let (m, c) = (
+        std::hint::black_box(0.999_999f32),
+        std::hint::black_box(1e-7f32),
+    );
+    let mut acc = [1.0f32; 12];
+    let t = Instant::now();
+    for _ in 0..FMA_STEPS / 4 {
+        for a in &mut acc {
+            *a = *a * m + c;
+        }
+    }
+    let dt = t.elapsed().as_secs_f64();
+    std::hint::black_box(&acc);
+    (FMA_STEPS / 4 * 12 * 2) as f64 / dt / 1e9
 }
 
 fn torch_results(python: &PathBuf, seconds: f64) -> Vec<serde_json::Value> {
@@ -246,10 +322,11 @@ fn main() {
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"));
     let only: Option<String> = arg("--cases");
-    let (peak, mhz, model) = peak_gflops_per_core();
+    let (peak, width, mhz, model) = peak_gflops_per_core();
     println!(
         "{}",
-        serde_json::json!({"cpu": model, "mhz": mhz, "peak_gflops_per_core": peak})
+        serde_json::json!({"cpu": model, "mhz": mhz, "peak_gflops_per_core": peak,
+            "peak_measured_with": width})
     );
     let mut rust = Vec::new();
     for case in cases() {
