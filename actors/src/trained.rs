@@ -12,13 +12,11 @@ use std::path::{Path, PathBuf};
 /// final agent, or the zero-shot one when the run has not got that far. A file of level L
 /// serves any level K ≤ L (the arbiter over its first K subtasks).
 pub fn load(path: &Path, level: Option<usize>) -> Result<PolicyExport> {
-    let file = if path.is_dir() {
+    let (file, mut policy) = if path.is_dir() {
         in_run_dir(path, level)?
     } else {
-        path.to_path_buf()
+        (path.to_path_buf(), read(path)?)
     };
-    let bytes = std::fs::read(&file).with_context(|| format!("cannot read {}", file.display()))?;
-    let mut policy = decode(&bytes).with_context(|| format!("{}", file.display()))?;
     if let Some(k) = level {
         let have = policy.level();
         if !(1..=have).contains(&k) {
@@ -36,15 +34,15 @@ pub fn load(path: &Path, level: Option<usize>) -> Result<PolicyExport> {
     Ok(policy)
 }
 
-fn in_run_dir(dir: &Path, level: Option<usize>) -> Result<PathBuf> {
+fn read(file: &Path) -> Result<PolicyExport> {
+    let bytes = std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?;
+    decode(&bytes).with_context(|| format!("{}", file.display()))
+}
+
+/// The run directory's policy file for `level` and its policy, each file read once.
+fn in_run_dir(dir: &Path, level: Option<usize>) -> Result<(PathBuf, PolicyExport)> {
     let policies = dir.join("policy");
     let at = |phase: &str| policies.join(format!("{phase}.safetensors"));
-    let level_of = |file: &Path| -> Option<usize> {
-        std::fs::read(file)
-            .ok()
-            .and_then(|b| decode(&b).ok())
-            .map(|p| p.level())
-    };
     let mut candidates = Vec::new();
     if let Some(k) = level {
         candidates.push(at(&format!("eval[{k}]")));
@@ -52,8 +50,22 @@ fn in_run_dir(dir: &Path, level: Option<usize>) -> Result<PathBuf> {
     candidates.push(at("final_eval"));
     candidates.push(at("zero_shot_eval"));
     for file in candidates {
-        if file.is_file() && level.is_none_or(|k| level_of(&file) == Some(k)) {
-            return Ok(file);
+        if !file.is_file() {
+            continue;
+        }
+        match level {
+            // Without a level the first file there is the answer, and a bad one an error.
+            None => {
+                let policy = read(&file)?;
+                return Ok((file, policy));
+            }
+            Some(k) => {
+                if let Ok(policy) = read(&file)
+                    && policy.level() == k
+                {
+                    return Ok((file, policy));
+                }
+            }
         }
     }
     let mut have: Vec<String> = std::fs::read_dir(&policies)

@@ -436,12 +436,27 @@ async fn answer(hub: Arc<Hub>, mut conn: tokio::net::TcpStream) -> std::io::Resu
     conn.shutdown().await
 }
 
+/// First and longest wait after a failed `accept`.
+const ACCEPT_BACKOFF_MIN: std::time::Duration = std::time::Duration::from_millis(10);
+const ACCEPT_BACKOFF_MAX: std::time::Duration = std::time::Duration::from_secs(1);
+
 /// Serves the metrics on `listener` until the task is dropped; at most 16 requests at a time.
 pub async fn serve(hub: Arc<Hub>, listener: tokio::net::TcpListener) {
     let permits = Arc::new(tokio::sync::Semaphore::new(16));
+    let mut backoff = ACCEPT_BACKOFF_MIN;
     loop {
-        let Ok((conn, _)) = listener.accept().await else {
-            continue;
+        let conn = match listener.accept().await {
+            Ok((conn, _)) => {
+                backoff = ACCEPT_BACKOFF_MIN;
+                conn
+            }
+            Err(e) => {
+                // Out of file descriptors and the like: wait instead of spinning on the error.
+                tracing::warn!(error = %e, "the metrics endpoint cannot accept; retrying in {backoff:?}");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(ACCEPT_BACKOFF_MAX);
+                continue;
+            }
         };
         let Ok(permit) = permits.clone().acquire_owned().await else {
             return;
