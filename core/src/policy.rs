@@ -44,7 +44,15 @@ impl GridSpec {
         self.side == 0
     }
 
-    /// Writes `side²` jittered points (`K × 2`, row-major) into `out`.
+    /// Writes `side²` jittered points (`K × 2`, row-major) into `out`, every one inside the
+    /// action box `[−1, 1]²`: a jittered coordinate past an edge is reflected back across it.
+    ///
+    /// The edge points sit on the box's boundary, so without the reflection half of their
+    /// jittered copies (36 of the 100 candidates of a 10 × 10 grid) would lie outside it. There a
+    /// Q-net has no data and extrapolates, and the environment does not execute the action it
+    /// was scored for: point-nav clips a step to norm 1. The arbiter then admitted entering steps
+    /// that the net rated as staying out, and the `max` backup took its maximum over
+    /// extrapolated values (`docs/algorithm.md`, "Candidates inside the action box").
     pub fn fill(&self, rng: &mut Rng, out: &mut [f32]) {
         debug_assert_eq!(out.len(), 2 * self.len());
         let step = if self.side > 1 {
@@ -55,12 +63,28 @@ impl GridSpec {
         let mut k = 0;
         for i in 0..self.side {
             for j in 0..self.side {
-                out[k] = -1.0 + step * i as f32 + self.jitter_std * rng.normal_f32();
-                out[k + 1] = -1.0 + step * j as f32 + self.jitter_std * rng.normal_f32();
+                out[k] =
+                    reflect_into_box(-1.0 + step * i as f32 + self.jitter_std * rng.normal_f32());
+                out[k + 1] =
+                    reflect_into_box(-1.0 + step * j as f32 + self.jitter_std * rng.normal_f32());
                 k += 2;
             }
         }
     }
+}
+
+/// `v` reflected into `[−1, 1]` across the edge it passed (`1.2 → 0.8`, `−1.05 → −0.95`); a
+/// value past both edges' reach (a jitter over two box widths) is clamped.
+#[inline]
+pub fn reflect_into_box(v: f32) -> f32 {
+    let r = if v > 1.0 {
+        2.0 - v
+    } else if v < -1.0 {
+        -2.0 - v
+    } else {
+        v
+    };
+    r.clamp(-1.0, 1.0)
 }
 
 /// Errors building a policy from outside nets.
@@ -326,6 +350,72 @@ mod tests {
             activation: Activation::Tanh,
         };
         Mlp::new(spec, &mut Rng::new(seed)).unwrap()
+    }
+
+    #[test]
+    fn reflection_folds_a_coordinate_back_across_the_edge_it_passed() {
+        assert_eq!(reflect_into_box(0.3), 0.3);
+        assert_eq!(reflect_into_box(1.0), 1.0);
+        assert_eq!(reflect_into_box(-1.0), -1.0);
+        assert!((reflect_into_box(1.2) - 0.8).abs() < 1e-6);
+        assert!((reflect_into_box(-1.05) + 0.95).abs() < 1e-6);
+        assert_eq!(reflect_into_box(3.5), -1.0);
+        assert_eq!(reflect_into_box(-4.0), 1.0);
+    }
+
+    #[test]
+    fn every_jittered_grid_point_is_inside_the_action_box() {
+        // A jitter as wide as the box still stays inside it; without the reflection about
+        // half the edge points' copies would fall outside.
+        for std in [0.1f32, 0.5, 2.0] {
+            let g = GridSpec {
+                side: 10,
+                jitter_std: std,
+            };
+            let mut pts = vec![0.0; 2 * g.len()];
+            let mut rng = Rng::new(3);
+            for _ in 0..50 {
+                g.fill(&mut rng, &mut pts);
+                assert!(pts.iter().all(|v| (-1.0..=1.0).contains(v)), "{pts:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_reflected_edge_point_keeps_the_folded_normal_mean() {
+        // The corner point (1, 1) with N(0, σ²) jitter, reflected: 1 − σ|z| in each coordinate,
+        // whose mean is 1 − σ·sqrt(2/π).
+        let g = GridSpec {
+            side: 2,
+            jitter_std: 0.1,
+        };
+        let mut pts = vec![0.0; 2 * g.len()];
+        let mut rng = Rng::new(11);
+        let n = 40_000;
+        let mut sum = 0.0f64;
+        for _ in 0..n {
+            g.fill(&mut rng, &mut pts);
+            sum += f64::from(pts[6]) + f64::from(pts[7]);
+        }
+        let mean = sum / (2 * n) as f64;
+        let expected = 1.0 - 0.1 * (2.0 / std::f64::consts::PI).sqrt();
+        // Standard error: 0.1 · sqrt(1 − 2/π) / sqrt(2n) ≈ 2e-4.
+        assert!((mean - expected).abs() < 1.5e-3, "{mean} vs {expected}");
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn reflection_lands_in_the_box_and_is_the_identity_inside(v in -3.0f32..3.0) {
+            let r = reflect_into_box(v);
+            proptest::prop_assert!((-1.0..=1.0).contains(&r));
+            if (-1.0..=1.0).contains(&v) {
+                proptest::prop_assert_eq!(r, v);
+            } else {
+                // One fold (|v| < 3): the distance past the edge equals the distance inside it.
+                let edge = v.signum();
+                proptest::prop_assert!(((edge - r).abs() - (v - edge).abs()).abs() < 1e-5);
+            }
+        }
     }
 
     #[test]

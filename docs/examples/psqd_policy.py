@@ -75,7 +75,10 @@ class Policy:
         side, std = self.proposals["side"], self.proposals["jitter_std"]
         ticks = np.linspace(-1.0, 1.0, side)
         g = np.stack(np.meshgrid(ticks, ticks, indexing="ij"), axis=-1).reshape(-1, 2)
-        return g + std * rng.standard_normal(g.shape)
+        g = g + std * rng.standard_normal(g.shape)
+        # A coordinate jittered past an edge of [-1, 1] is reflected back across it.
+        g = np.where(g > 1.0, 2.0 - g, np.where(g < -1.0, -2.0 - g, g))
+        return np.clip(g, -1.0, 1.0)
 
     def act(self, state, rng):
         """One action of the arbiter: pi(a|s) proportional to 1[a allowed] exp Q_level(s, a)."""

@@ -823,11 +823,47 @@ mod tests {
         );
         assert_eq!(stats.mean_level, 1.0);
 
+        // With jitter, an interior point's `exp` gains exp(c_d² σ²/2) in expectation. A point
+        // near an edge is reflected back into the box when its jitter passes the edge, so its
+        // expectation is E_z exp(c_d · r(g_i + σz)) with r(v) = 2 − v past 1 and −2 − v past −1,
+        // integrated here by the midpoint rule over z ∈ [−8, 8].
         let sigma = 0.1f64;
-        let jittered = exact
+        let expected_exp = |cd: f64, g: f64| -> f64 {
+            let (m, lo, hi) = (16_000, -8.0f64, 8.0f64);
+            let dz = (hi - lo) / m as f64;
+            (0..m)
+                .map(|k| {
+                    let z = lo + (k as f64 + 0.5) * dz;
+                    let v = g + sigma * z;
+                    let r = if v > 1.0 {
+                        2.0 - v
+                    } else if v < -1.0 {
+                        -2.0 - v
+                    } else {
+                        v
+                    };
+                    (cd * r).exp() * (-0.5 * z * z).exp() * dz
+                })
+                .sum::<f64>()
+                / (2.0 * std::f64::consts::PI).sqrt()
+        };
+        let jittered: f64 = c
+            .iter()
+            .map(|&cd| {
+                let n = 20;
+                let mean = (0..n)
+                    .map(|i| expected_exp(cd as f64, -1.0 + 2.0 * i as f64 / (n - 1) as f64))
+                    .sum::<f64>()
+                    / n as f64;
+                mean.ln()
+            })
+            .sum();
+        // The reflection matters: without it the expectation would be this much higher.
+        let unreflected = exact
             + c.iter()
                 .map(|&cd| (cd as f64).powi(2) * sigma * sigma / 2.0)
                 .sum::<f64>();
+        assert!(unreflected - jittered > 5e-3, "{unreflected} vs {jittered}");
         let mut u = GridUpdater::new(2, &cfg(sigma as f32));
         let mut sum = 0.0;
         for _ in 0..200 {
