@@ -10,6 +10,12 @@
 //! Both estimators train `obstacle` alone, in process, on the same uniform-random point-nav data
 //! (off-policy SQL), and the indifference spaces are then read at states 0.01–0.3 from the
 //! bar's underside and the legs' inner faces.
+//!
+//! The check under `"max"` also fails when the jittered grid leaves the action box: with plain
+//! jitter, 1 of the 540 indifference spaces admitted `(0.125, −1.23)` at `(2.95, −3.625)`, 0.05
+//! from the right leg's inner face. The net had never seen that action, and the environment
+//! executes it clipped to norm 1, as `(0.101, −0.993)`, which enters the leg. The reflected grid
+//! (`GridSpec::fill`) keeps every candidate inside the box.
 
 use psqd_actors::env::{Env, PointNav};
 use psqd_core::Rng;
