@@ -5,8 +5,8 @@
 //! from at least 8 of the 10 fixed starts.
 //!
 //! Why 8 and not 10: a run's result depends on how the actors' transitions interleave in the
-//! replay, which is timing, so no seed pins it. Over five seeds of the default (RESULTS.md,
-//! "Candidates inside the action box"), three reached the goals from every fixed start. On
+//! replay, which is timing, so no seed pins it. Over eight seeds of the default (RESULTS.md,
+//! "Candidates inside the action box"), six reached the goals from every fixed start. On
 //! one, a level-3 agent stayed at (10, −10). On another, two level-2 agents stayed at the
 //! bottom and under the U. The top priority held in every episode of every seed. So safety is
 //! asserted from every start, and the goals from 8 of 10.
