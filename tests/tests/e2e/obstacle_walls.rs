@@ -14,7 +14,7 @@
 //! The check under `"max"` also fails when the jittered grid leaves the action box: with plain
 //! jitter, 1 of the 540 indifference spaces admitted `(0.125, −1.23)` at `(2.95, −3.625)`, 0.05
 //! from the right leg's inner face. The net had never seen that action, and the environment
-//! executes it clipped to norm 1, as `(0.101, −0.993)`, which enters the leg. The reflected grid
+//! executes it clipped to norm 1, as `(0.101, −0.995)`, which enters the leg. The reflected grid
 //! (`GridSpec::fill`) keeps every candidate inside the box.
 
 use psqd_actors::env::{Env, PointNav};
