@@ -1,6 +1,6 @@
 """point-nav in NumPy, the comparison baseline for `cargo bench -p psqd-actors`.
 
-The same dynamics and rewards as actors/src/env/point_nav.rs, written the way a
+The same dynamics and rewards (all five subtasks) as actors/src/env/point_nav.rs, written the way a
 Gym-style NumPy environment is: one environment, one `step` call per transition. A batched
 variant (many environments per call) is measured too, for context.
 
@@ -44,15 +44,12 @@ class PointNav:
         self.state = np.clip(self.state + a, -10.0, 10.0)
         d = self.distance(self.state)
         inside = d <= 0.0
-        rewards = np.array(
-            [
-                -np.exp(-0.5 * d * d) - (10.0 if inside else 0.0),
-                -1.0 if self.state[1] < 7.0 else 0.0,
-                -1.0 if self.state[0] < 7.0 else 0.0,
-            ],
-            dtype=np.float32,
-        )
-        terminals = np.array([inside, False, False])
+        obstacle = -np.exp(-0.5 * d * d) - (10.0 if inside else 0.0)
+        top = -1.0 if self.state[1] < 7.0 else 0.0
+        side = -1.0 if self.state[0] < 7.0 else 0.0
+        left = -1.0 if self.state[0] > -7.0 else 0.0
+        rewards = np.array([obstacle, top, side, left, obstacle + top + side], dtype=np.float32)
+        terminals = np.array([inside, False, False, False, inside])
         self.t += 1
         return self.state, rewards, terminals, self.t >= HORIZON
 
@@ -64,9 +61,11 @@ def batched_step(state, actions):
     gap = np.maximum(np.maximum(RECT_LO[None] - state[:, None], state[:, None] - RECT_HI[None]), 0.0)
     d = np.sqrt((gap * gap).sum(axis=2)).min(axis=1)
     inside = d <= 0.0
-    rewards = np.stack(
-        [-np.exp(-0.5 * d * d) - 10.0 * inside, -(state[:, 1] < 7.0).astype(np.float32), -(state[:, 0] < 7.0).astype(np.float32)], axis=1
-    ).astype(np.float32)
+    obstacle = -np.exp(-0.5 * d * d) - 10.0 * inside
+    top = -(state[:, 1] < 7.0).astype(np.float32)
+    side = -(state[:, 0] < 7.0).astype(np.float32)
+    left = -(state[:, 0] > -7.0).astype(np.float32)
+    rewards = np.stack([obstacle, top, side, left, obstacle + top + side], axis=1).astype(np.float32)
     return state, rewards, inside
 
 

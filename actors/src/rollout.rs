@@ -217,7 +217,16 @@ mod tests {
             "{obs:?}"
         );
         let keys: Vec<&String> = first["rewards"].as_object().unwrap().keys().collect();
-        assert_eq!(keys.len(), 3);
+        assert_eq!(
+            keys,
+            [
+                "obstacle",
+                "top_reach",
+                "side_reach",
+                "left_reach",
+                "summed"
+            ]
+        );
         assert_eq!(first["rewards"]["top_reach"], -1.0);
         assert_eq!(first["terminals"]["obstacle"], false);
         assert_eq!(first["truncated"], false);

@@ -35,11 +35,15 @@ fn env_info_prints_the_spec() {
     assert_eq!(
         info,
         serde_json::json!({"obs_dim": 2, "action_dim": 2,
-            "subtasks": ["obstacle", "top_reach", "side_reach"], "horizon": 101})
+            "subtasks": ["obstacle", "top_reach", "side_reach", "left_reach", "summed"],
+            "horizon": 101})
     );
     let out = actor(&["env-info", "--env", "planar-arm"], "");
     let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(info["subtasks"], serde_json::json!(["avoid", "reach"]));
+    assert_eq!(
+        info["subtasks"],
+        serde_json::json!(["avoid", "reach", "summed"])
+    );
     assert_eq!(info["obs_dim"], 6);
 }
 

@@ -25,7 +25,9 @@
 //! ## Subtasks (priority order)
 //! - `avoid`: −10 for every env step in which any link collider overlaps the zone (checked after
 //!   every physics sub-step, so a fast swing cannot tunnel through); never terminal.
-//! - `reach`: −1 per step; +100 and terminal when the end effector is within tolerance.
+//! - `reach`: −1 per step; +100 and terminal when the end effector is within tolerance;
+//! - `summed`: the sum of the two, terminal with `reach`: the task scalarised, for the soft
+//!   Q-learning baseline on the summed reward (`coordinator baselines`).
 //!
 //! Observation: the three joint angles, then the three joint angular velocities.
 
@@ -68,7 +70,7 @@ pub const START_STD: f32 = 0.05;
 const SERVO_STIFFNESS: f32 = 900.0;
 const SERVO_DAMPING: f32 = 120.0;
 /// Subtask names in priority order.
-pub const SUBTASKS: [&str; 2] = ["avoid", "reach"];
+pub const SUBTASKS: [&str; 3] = ["avoid", "reach", "summed"];
 /// Reward of `avoid` in a step that overlaps the zone.
 pub const ZONE_PENALTY: f32 = -10.0;
 /// Reward of `reach` in the step that reaches the target.
@@ -98,6 +100,20 @@ pub fn end_effector(q: &[f32; 3]) -> [f32; 2] {
 /// The target position of the end effector.
 pub fn target() -> [f32; 2] {
     end_effector(&TARGET_POSE)
+}
+
+/// The endpoints of the three links for joint angles `q`: the base (the origin), the elbow, the
+/// wrist and the end effector (planar forward kinematics, as [`end_effector`]; the coordinator's
+/// plots draw the arm's poses from it).
+pub fn joint_positions(q: &[f32; 3]) -> [[f32; 2]; 4] {
+    let mut out = [[0.0f32; 2]; 4];
+    let mut angle = 0.0f32;
+    for (i, (qi, l)) in q.iter().zip(LINK_LENGTHS).enumerate() {
+        angle += qi;
+        let [x, y] = out[i];
+        out[i + 1] = [x + l * angle.cos(), y + l * angle.sin()];
+    }
+    out
 }
 
 /// Pose of each link's centre for joint angles `q` (kinematics only, no physics).
@@ -193,8 +209,8 @@ pub struct PlanarArm {
     zone: (Pose, Cuboid),
     target: [f32; 2],
     obs: [f32; 6],
-    rewards: [f32; 2],
-    terminals: [bool; 2],
+    rewards: [f32; 3],
+    terminals: [bool; 3],
     t: u32,
     /// An episode that reached the target has ended: stepping it is an error until reset.
     reached: bool,
@@ -226,8 +242,8 @@ impl PlanarArm {
             zone: zone_shape(),
             target: target(),
             obs: [0.0; 6],
-            rewards: [0.0; 2],
-            terminals: [false; 2],
+            rewards: [0.0; 3],
+            terminals: [false; 3],
             t: 0,
             reached: false,
         };
@@ -313,8 +329,8 @@ impl PlanarArm {
         // so a reused environment replays exactly what a new one does.
         (self.world, self.joints, self.colliders) = build_world();
         self.set_pose(q);
-        self.rewards = [0.0; 2];
-        self.terminals = [false; 2];
+        self.rewards = [0.0; 3];
+        self.terminals = [false; 3];
         self.t = 0;
         self.reached = false;
         &self.obs
@@ -387,11 +403,10 @@ impl Env for PlanarArm {
         self.read_obs();
         let tip = self.end_effector();
         let reached = (tip[0] - self.target[0]).hypot(tip[1] - self.target[1]) <= REACH_TOLERANCE;
-        self.rewards = [
-            if overlapped { ZONE_PENALTY } else { 0.0 },
-            if reached { REACH_BONUS } else { -1.0 },
-        ];
-        self.terminals = [false, reached];
+        let avoid = if overlapped { ZONE_PENALTY } else { 0.0 };
+        let reach = if reached { REACH_BONUS } else { -1.0 };
+        self.rewards = [avoid, reach, avoid + reach];
+        self.terminals = [false, reached, reached];
         self.reached = reached;
         self.t += 1;
         Ok(Step {
@@ -493,7 +508,8 @@ mod tests {
             (s.rewards[0], s.violation, s.rewards[1]),
             (0.0, false, -1.0)
         );
-        assert_eq!(s.terminals, &[false, false]);
+        assert_eq!(s.terminals, &[false, false, false]);
+        assert_eq!(s.rewards[2], -1.0, "summed: avoid + reach");
     }
 
     #[test]
@@ -504,8 +520,8 @@ mod tests {
         let (violations, reached, steps) = drive(&mut env, &[TARGET_POSE], 30);
         assert!(reached, "reached after {steps} steps");
         assert_eq!(violations, 0);
-        assert_eq!(env.rewards, [0.0, REACH_BONUS]);
-        assert_eq!(env.terminals, [false, true]);
+        assert_eq!(env.rewards, [0.0, REACH_BONUS, REACH_BONUS]);
+        assert_eq!(env.terminals, [false, true, true]);
         assert_eq!(env.step(&[0.0; 3]), Err(EnvError::EpisodeOver));
     }
 
@@ -550,6 +566,27 @@ mod tests {
             reached && steps <= HORIZON,
             "the detour reaches the target within the horizon ({steps} steps)"
         );
+    }
+
+    #[test]
+    fn joint_positions_chain_the_links_from_the_base_to_the_end_effector() {
+        let straight = joint_positions(&[0.0; 3]);
+        for (p, x) in straight.iter().zip([0.0, 1.0, 1.8, 2.4]) {
+            assert!((p[0] - x).abs() < 1e-6 && p[1] == 0.0, "{straight:?}");
+        }
+        for q in [TARGET_POSE, [0.3, -1.2, 2.0], [-PI, 2.8, -2.8]] {
+            let p = joint_positions(&q);
+            assert_eq!(p[0], [0.0, 0.0]);
+            for (i, l) in LINK_LENGTHS.into_iter().enumerate() {
+                let d = (p[i + 1][0] - p[i][0]).hypot(p[i + 1][1] - p[i][1]);
+                assert!((d - l).abs() < 1e-5, "link {i} of {q:?}: {d}");
+            }
+            let tip = end_effector(&q);
+            assert!((p[3][0] - tip[0]).abs() < 1e-5 && (p[3][1] - tip[1]).abs() < 1e-5);
+        }
+        // A right angle at the shoulder points the first link up.
+        let up = joint_positions(&[FRAC_PI_2, 0.0, 0.0]);
+        assert!(up[1][0].abs() < 1e-6 && (up[1][1] - 1.0).abs() < 1e-6);
     }
 
     #[test]

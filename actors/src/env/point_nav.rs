@@ -11,7 +11,12 @@
 //! nearest rectangle (0 inside or on the boundary):
 //! - `obstacle`: `−exp(−d²/2) − 10·1[d ≤ 0]`, terminal when `d ≤ 0`;
 //! - `top_reach`: `−1` while `y < 7`, else 0; never terminal;
-//! - `side_reach`: `−1` while `x < 7`, else 0; never terminal.
+//! - `side_reach`: `−1` while `x < 7`, else 0; never terminal;
+//! - `left_reach`: `−1` while `x > −7`, else 0; never terminal. It pulls the other way from
+//!   `side_reach`: the fourth priority of `deploy/point-nav-4.toml`;
+//! - `summed`: the sum of the first three rewards, terminal with `obstacle`. It is the task
+//!   scalarised, for the soft Q-learning baseline that learns one Q on the summed reward
+//!   (`coordinator baselines`).
 //!
 //! Episodes are truncated after [`HORIZON`] steps; truncation is not a terminal.
 
@@ -50,7 +55,15 @@ pub const FIXED_STARTS: [[f32; 2]; 10] = [
     [7.5, 0.0],
 ];
 /// Subtask names in priority order.
-pub const SUBTASKS: [&str; 3] = ["obstacle", "top_reach", "side_reach"];
+pub const SUBTASKS: [&str; 5] = [
+    "obstacle",
+    "top_reach",
+    "side_reach",
+    "left_reach",
+    "summed",
+];
+/// Rewards and terminals per step, one for each of [`SUBTASKS`].
+const N_SUBTASKS: usize = SUBTASKS.len();
 
 pub(crate) fn spec() -> EnvSpec {
     EnvSpec {
@@ -112,8 +125,8 @@ pub struct PointNav {
     spec: EnvSpec,
     obstacle: Obstacle,
     obs: [f32; 2],
-    rewards: [f32; 3],
-    terminals: [bool; 3],
+    rewards: [f32; N_SUBTASKS],
+    terminals: [bool; N_SUBTASKS],
     t: u32,
 }
 
@@ -129,8 +142,8 @@ impl PointNav {
             spec: spec(),
             obstacle: Obstacle::default(),
             obs: [0.0; 2],
-            rewards: [0.0; 3],
-            terminals: [false; 3],
+            rewards: [0.0; N_SUBTASKS],
+            terminals: [false; N_SUBTASKS],
             t: 0,
         }
     }
@@ -142,8 +155,8 @@ impl PointNav {
 
     fn start(&mut self, x: f32, y: f32) -> &[f32] {
         self.obs = [x, y];
-        self.rewards = [0.0; 3];
-        self.terminals = [false; 3];
+        self.rewards = [0.0; N_SUBTASKS];
+        self.terminals = [false; N_SUBTASKS];
         self.t = 0;
         &self.obs
     }
@@ -197,12 +210,19 @@ impl Env for PointNav {
         let d = self.obstacle.distance(x, y);
         let inside = d <= 0.0;
         self.obs = [x, y];
-        self.rewards = [
+        let (obstacle, top, side) = (
             obstacle_reward(d),
             if y < REACH { -1.0 } else { 0.0 },
             if x < REACH { -1.0 } else { 0.0 },
+        );
+        self.rewards = [
+            obstacle,
+            top,
+            side,
+            if x > -REACH { -1.0 } else { 0.0 },
+            obstacle + top + side,
         ];
-        self.terminals = [inside, false, false];
+        self.terminals = [inside, false, false, false, inside];
         self.t += 1;
         Ok(Step {
             obs: &self.obs,
@@ -313,6 +333,25 @@ mod tests {
     }
 
     #[test]
+    fn left_reach_pulls_the_other_way_and_summed_adds_the_first_three() {
+        let mut env = at(-6.5, 8.0);
+        let s = env.step(&[-0.49, 0.0]).unwrap();
+        assert_eq!(s.rewards[3], -1.0, "x = −6.99 is right of the line");
+        let mut env = at(-6.5, 8.0);
+        let s = env.step(&[-0.5, 0.0]).unwrap();
+        assert_eq!((s.rewards[3], s.terminals[3]), (0.0, false));
+        // Summed: at (−7, 8) the obstacle term is −exp(−d²/2) with d = √(2² + 3²) to the bar's
+        // corner (−5, 5), top_reach is 0 and side_reach −1.
+        let expected = -(-13.0f32 / 2.0).exp() - 1.0;
+        assert!((s.rewards[4] - expected).abs() < 1e-6, "{}", s.rewards[4]);
+        // Inside the obstacle it is terminal together with `obstacle`: −11 − 1 − 1.
+        let mut env = at(0.0, 2.5);
+        let s = env.step(&[0.0, 1.0]).unwrap();
+        assert_eq!(s.rewards[4], -13.0);
+        assert_eq!((s.terminals[0], s.terminals[4]), (true, true));
+    }
+
+    #[test]
     fn actions_longer_than_one_are_scaled_to_unit_norm() {
         let (obs, ..) = step_from(-8.0, -8.0, [3.0, 4.0]);
         assert!(
@@ -338,7 +377,7 @@ mod tests {
         for t in 1..=HORIZON {
             let s = env.step(&[0.0, 0.0]).unwrap();
             assert_eq!(s.truncated, t == HORIZON, "step {t}");
-            assert_eq!(s.terminals, &[false; 3]);
+            assert_eq!(s.terminals, &[false; N_SUBTASKS]);
         }
         assert_eq!(env.step(&[0.0, 0.0]), Err(EnvError::EpisodeOver));
         env.reset(0);
