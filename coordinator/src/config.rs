@@ -327,13 +327,11 @@ impl RunConfig {
     /// Checks every value and derives the run's spec.
     pub fn validate(mut file: RunConfigFile) -> Result<Self, ConfigError> {
         let env = env_spec(&file.env).map_err(|e| invalid("env", e.to_string()))?;
-        if file.subtasks.len() < 2 {
+        // One subtask is a plain soft Q-learning run (the baselines train such runs).
+        if file.subtasks.is_empty() {
             return Err(invalid(
                 "subtasks",
-                format!(
-                    "need at least 2 subtasks in priority order, got {}",
-                    file.subtasks.len()
-                ),
+                "need at least 1 subtask (in priority order), got none",
             ));
         }
         let mut reward_index = Vec::new();
@@ -773,6 +771,34 @@ mod tests {
             .to_string();
         assert!(
             err.contains("learner.eps") && err.contains("subtasks[].epsilon"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn the_four_priority_config_adds_left_reach_under_side_reach() {
+        let c = RunConfig::from_toml(include_str!("../../deploy/point-nav-4.toml"), &[]).unwrap();
+        assert_eq!(
+            c.spec.subtasks,
+            ["obstacle", "top_reach", "side_reach", "left_reach"]
+        );
+        assert_eq!(c.reward_index, [0, 1, 2, 3]);
+        assert_eq!(c.file.learner.eps, [0.5, 3.0, 3.0]);
+        let default = RunConfig::default_with(&[]).unwrap();
+        assert_eq!(c.file.budgets, default.file.budgets);
+        assert_eq!(c.file.learner.sampler, default.file.learner.sampler);
+    }
+
+    #[test]
+    fn one_subtask_is_a_plain_soft_q_learning_run_and_none_is_an_error() {
+        let c = RunConfig::from_toml("[[subtasks]]\nname = \"summed\"", &[]).unwrap();
+        assert_eq!((c.n(), c.reward_index.clone()), (1, vec![4]));
+        assert!(c.file.learner.eps.is_empty());
+        let err = RunConfig::from_toml("subtasks = []", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("subtasks") && err.contains("at least 1"),
             "{err}"
         );
     }

@@ -12,6 +12,7 @@ use crate::config::RunConfig;
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, make_env, point_nav};
 use psqd_core::acting::{PolicyRecipe, ProposalKind, episode_rng};
+use psqd_core::policy::ArbiterPolicy;
 use psqd_core::weights::WeightsSnapshot;
 use psqd_learner::SamplerKind;
 use serde::ser::SerializeMap;
@@ -264,6 +265,21 @@ pub fn evaluate_with(
 ) -> Result<Evaluation> {
     let levels: Vec<usize> = (0..level).collect();
     let mut policy = recipe(cfg).build(weights, &levels)?;
+    evaluate_policy(cfg, &mut policy, level, phase, opts, weights.version)
+}
+
+/// Evaluates any acting policy as the level-`level` agent of `cfg`'s task: the same starts,
+/// acting streams, returns (the run's subtasks), violations and success test as
+/// [`evaluate_with`]. The baselines are evaluated through it, so that they and PSQD meet
+/// exactly the same episodes.
+pub fn evaluate_policy(
+    cfg: &RunConfig,
+    policy: &mut ArbiterPolicy,
+    level: usize,
+    phase: &str,
+    opts: EvalOptions,
+    weights_version: u64,
+) -> Result<Evaluation> {
     let mut env = make_env(&cfg.file.env)?;
     let n = cfg.n();
     let mut run_episode = |env: &mut dyn Env,
@@ -315,7 +331,7 @@ pub fn evaluate_with(
             opts.seed.wrapping_add(1 + i as u64),
         )?);
     }
-    let result = summarize(cfg, phase, level, weights.version, opts, &episodes);
+    let result = summarize(cfg, phase, level, weights_version, opts, &episodes);
     Ok(Evaluation { result, episodes })
 }
 

@@ -111,7 +111,7 @@ impl fmt::Display for Phase {
 /// Budgets that end the training phases.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PhaseBudgets {
-    /// Number of subtasks `n` (≥ 2).
+    /// Number of subtasks `n` (1: plain soft Q-learning, pre-training and its evaluation).
     pub subtasks: usize,
     /// Environment steps of pre-training (all actors together).
     pub pretrain_env_steps: u64,
@@ -173,6 +173,8 @@ pub enum Decision {
 pub fn successor(phase: Phase, n: usize) -> Phase {
     match phase {
         Phase::Pretrain => Phase::ZeroShotEval,
+        // One subtask is plain soft Q-learning: nothing to adapt.
+        Phase::ZeroShotEval if n <= 1 => Phase::Done,
         Phase::ZeroShotEval => Phase::Adapt(2),
         Phase::Adapt(k) if k >= n => Phase::FinalEval,
         Phase::Adapt(k) => Phase::Eval(k),
@@ -312,6 +314,9 @@ mod tests {
                 "done"
             ]
         );
+        // One subtask: soft Q-learning alone, evaluated once.
+        let names: Vec<String> = happy_path(1).into_iter().map(Phase::name).collect();
+        assert_eq!(names, ["pretrain", "zero_shot_eval", "done"]);
     }
 
     #[test]

@@ -144,11 +144,24 @@ pub struct ActInfo {
     pub candidate: usize,
 }
 
+/// How a policy weighs its candidates from the Q-values of its levels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Combine {
+    /// PSQD's arbiter: the Q of the state's priority level, masked by the indifference spaces
+    /// above it.
+    #[default]
+    Priority,
+    /// Soft Q composition without priorities: `exp Σ_i Q_i(s,a)` over every candidate, no
+    /// masks (the baseline that trades the subtasks off against each other).
+    Sum,
+}
+
 /// The arbiter policy `π_≻(a|s) ∝ 1[a ∈ ∩A_i(s)]·exp Q_level(s,a)` over proposed candidates.
 #[derive(Debug, Clone)]
 pub struct ArbiterPolicy {
     qs: Vec<Mlp>,
     eps: Vec<f32>,
+    combine: Combine,
     obs_dim: usize,
     action_dim: usize,
     proposals: Proposals,
@@ -234,6 +247,7 @@ impl ArbiterPolicy {
         Ok(Self {
             qs,
             eps,
+            combine: Combine::Priority,
             obs_dim,
             action_dim,
             proposals,
@@ -246,6 +260,17 @@ impl ArbiterPolicy {
             action_part: Vec::new(),
             cache: MlpCache::default(),
         })
+    }
+
+    /// The same nets weighed by `combine` instead (their slacks are then unused).
+    pub fn with_combine(mut self, combine: Combine) -> Self {
+        self.combine = combine;
+        self
+    }
+
+    /// How the candidates are weighed.
+    pub fn combine(&self) -> Combine {
+        self.combine
     }
 
     /// Number of priority levels.
@@ -326,8 +351,22 @@ impl ArbiterPolicy {
             }
         }
         let levels = self.qs.len();
-        let m = priority_mask(&self.q_values[..levels - 1], &self.eps, &mut self.allowed);
-        masked_log_weights(&self.q_values[m], &self.allowed, &mut self.logw);
+        let m = match self.combine {
+            Combine::Priority => {
+                let m = priority_mask(&self.q_values[..levels - 1], &self.eps, &mut self.allowed);
+                masked_log_weights(&self.q_values[m], &self.allowed, &mut self.logw);
+                m
+            }
+            Combine::Sum => {
+                self.logw.copy_from_slice(&self.q_values[0]);
+                for q in &self.q_values[1..] {
+                    for (w, &v) in self.logw.iter_mut().zip(q) {
+                        *w += v;
+                    }
+                }
+                levels - 1
+            }
+        };
         let j = sample_log_categorical(&self.logw, rng);
         action.copy_from_slice(&self.candidates[j * da..(j + 1) * da]);
         Ok(ActInfo {
@@ -458,6 +497,37 @@ mod tests {
             ArbiterPolicy::new(qs, vec![0.1], 2, 2, Proposals::Grid(GridSpec::default())),
             Err(PolicyError::EpsCount { .. })
         ));
+    }
+
+    #[test]
+    fn the_sum_composition_weighs_every_candidate_by_the_summed_q() {
+        // ε = 0 lets the priority arbiter take only Q₁'s best candidate; the composition
+        // ignores the masks and weighs each candidate by Q₁ + Q₂.
+        let qs = vec![q(1, 4), q(2, 4)];
+        let grid = Proposals::Grid(GridSpec::default());
+        let mut sum = ArbiterPolicy::new(qs.clone(), vec![0.0], 2, 2, grid.clone())
+            .unwrap()
+            .with_combine(Combine::Sum);
+        let mut prio = ArbiterPolicy::new(qs, vec![0.0], 2, 2, grid).unwrap();
+        assert_eq!(sum.combine(), Combine::Sum);
+        let mut a = [0.0; 2];
+        let mut chosen = std::collections::HashSet::new();
+        for t in 0..40u64 {
+            let obs = [0.5, -1.0];
+            let info = sum.act(&obs, &mut Rng::new(t), &mut a).unwrap();
+            assert_eq!(info.level, 2);
+            chosen.insert(info.candidate);
+            let (_, logw) = sum.last_candidates();
+            for (j, &w) in logw.iter().enumerate() {
+                let expected = sum.q_values[0][j] + sum.q_values[1][j];
+                assert!((w - expected).abs() < 1e-5, "{w} vs {expected}");
+            }
+            let info = prio.act(&obs, &mut Rng::new(t), &mut a).unwrap();
+            let best = prio.q_values[0].iter().copied().fold(f32::MIN, f32::max);
+            assert_eq!(prio.q_values[0][info.candidate], best);
+        }
+        // Random nets give Q-values of order 1: the composition spreads over many candidates.
+        assert!(chosen.len() > 5, "{chosen:?}");
     }
 
     #[test]
