@@ -488,6 +488,7 @@ impl Hub {
                     weights_version: a.weights_version,
                     weights_lag: latest.saturating_sub(a.weights_version),
                     restarts: a.restarts,
+                    recent_returns: a.recent_returns.clone(),
                 })
                 .collect(),
             last_checkpoint: s.last_checkpoint.clone(),

@@ -66,7 +66,7 @@ pub fn status_json(s: &pb::RunStatus) -> Value {
         "actors": s.actors.iter().map(|a| json!({
             "actor_id": a.actor_id, "alive": a.alive, "pid": a.pid, "host": a.host, "env_steps": a.env_steps,
             "episodes": a.episodes, "weights_version": a.weights_version, "weights_lag": a.weights_lag,
-            "restarts": a.restarts,
+            "restarts": a.restarts, "recent_returns": a.recent_returns,
         })).collect::<Vec<_>>(),
         "last_checkpoint": s.last_checkpoint.as_ref().map(|c| json!({
             "phase": c.phase_name, "path": c.path, "unix_ms": c.unix_ms, "weights_version": c.weights_version,
@@ -128,12 +128,38 @@ pub fn write_results(
         &serde_json::to_vec_pretty(&summary)?,
     )
     .with_context(|| format!("writing {}/summary.json", dir.display()))?;
-    psqd_core::durable::write_atomic(
-        &dir.join("report.md"),
-        markdown(cfg, run_id, wall_seconds, evals, completed).as_bytes(),
-    )
-    .with_context(|| format!("writing {}/report.md", dir.display()))?;
+    let mut md = markdown(cfg, run_id, wall_seconds, evals, completed);
+    md.push_str(&crate::baselines::report_section(dir, cfg, evals)?);
+    // The figures a previous drawing left (`plots::draw_and_report` replaces this section).
+    if let Some(drawn) = crate::plots::Drawn::read(dir) {
+        md.push_str(&figures_section(&drawn));
+    }
+    psqd_core::durable::write_atomic(&dir.join("report.md"), md.as_bytes())
+        .with_context(|| format!("writing {}/report.md", dir.display()))?;
     Ok(())
+}
+
+/// Writes `summary.json` and `report.md` of the run in `dir` again from its own files (after
+/// its baselines or figures were added).
+pub fn rewrite(dir: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(dir.join("config.toml"))
+        .with_context(|| format!("{} is not a run directory", dir.display()))?;
+    let cfg = RunConfig::from_toml(&text, &[])?;
+    let path = dir.join("summary.json");
+    let summary: Value = serde_json::from_slice(
+        &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", path.display()))?;
+    let evals: Vec<EvalResult> = serde_json::from_value(summary["evals"].clone())
+        .with_context(|| format!("{}: evals", path.display()))?;
+    write_results(
+        dir,
+        &cfg,
+        summary["run_id"].as_str().unwrap_or_default(),
+        summary["wall_seconds"].as_f64().unwrap_or_default(),
+        &evals,
+        summary["completed"].as_bool().unwrap_or_default(),
+    )
 }
 
 fn markdown(
@@ -231,4 +257,42 @@ fn markdown(
         }
     }
     md
+}
+
+/// The heading of the figures section of `report.md`.
+pub const FIGURES_HEADING: &str = "## Figures";
+
+/// The "Figures" section of `report.md`: each drawn figure embedded with its caption (paths
+/// relative to the report), then a line for each figure that could not be drawn.
+pub fn figures_section(drawn: &crate::plots::Drawn) -> String {
+    let mut md = format!("\n{FIGURES_HEADING}\n\n");
+    for f in &drawn.figures {
+        let name = std::path::Path::new(&f.path)
+            .file_stem()
+            .map_or(String::new(), |s| s.to_string_lossy().into_owned());
+        let _ = writeln!(md, "![{name}]({})\n\n*{}*\n", f.path, f.caption);
+    }
+    if drawn.figures.is_empty() {
+        let _ = writeln!(md, "No figure could be drawn.\n");
+    }
+    for e in &drawn.errors {
+        let _ = writeln!(md, "- Not drawn: {e}");
+    }
+    md
+}
+
+/// `md` without its figures section (everything from the [`FIGURES_HEADING`] line to the next
+/// second-level heading or the end).
+pub fn without_figures_section(md: &str) -> String {
+    let heading = format!("\n{FIGURES_HEADING}\n");
+    let Some(start) = md.find(&heading) else {
+        return md.to_owned();
+    };
+    let rest = &md[start + heading.len()..];
+    let end = rest
+        .find("\n## ")
+        .map_or(md.len(), |i| start + heading.len() + i);
+    let mut out = md[..start].to_owned();
+    out.push_str(&md[end..]);
+    out
 }

@@ -854,6 +854,8 @@ fn run(ses: Session<'_>) -> Result<bool> {
     let wall = wall_before + started.elapsed().as_secs_f64();
     report::write_results(run_dir, cfg, run_id, wall, &evals, completed)?;
     if completed {
+        // The results are on disk; a figure that cannot be drawn is said, never fatal.
+        crate::plots::draw_and_report(run_dir, run_dir);
         eprintln!(
             "psqd: run complete in {wall:.0} s — results in {}/summary.json and report.md",
             run_dir.display()

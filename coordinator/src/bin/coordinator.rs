@@ -7,7 +7,7 @@ use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::{EvalOptions, evaluate_with, write_records};
 use psqd_coordinator::phase::Phase;
 use psqd_coordinator::up::{Progress, UpArgs, resolved_config, up};
-use psqd_coordinator::{export, report, status};
+use psqd_coordinator::{baselines, export, report, status, sweep};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -84,6 +84,21 @@ enum Command {
         /// Print the resolved configuration (TOML, as the run would write it) and exit.
         #[arg(long)]
         print_config: bool,
+        /// When the run completes, run the baselines next to it (as `coordinator baselines`).
+        #[arg(long)]
+        baselines: bool,
+    },
+    /// Run the baselines of a finished PSQD run on its budget and its evaluation episodes:
+    /// SQL on the summed reward (trained in RUN_DIR/baselines/sql_summed), the sum of the
+    /// pre-trained Qs without masks, and the lowest-priority subtask alone. Writes
+    /// RUN_DIR/baselines/ and adds the comparison table to RUN_DIR/report.md.
+    Baselines {
+        /// The finished PSQD run.
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Progress display of the summed-reward run.
+        #[arg(long, value_enum, default_value_t = ProgressArg::Auto)]
+        progress: ProgressArg,
     },
     /// Print the status of a running coordinator.
     Status {
@@ -103,6 +118,30 @@ enum Command {
         /// JSON instead of a table.
         #[arg(long)]
         json: bool,
+    },
+    /// Run N seeds one after another, optionally for each value of one config key, and
+    /// aggregate them: mean ± std of the returns and the violation episodes per value,
+    /// OUT/sweep.md, OUT/sweep.json and (for numeric values) OUT/sweep.png. Finished runs are
+    /// read, not run again, so the same command continues a sweep that stopped.
+    Sweep {
+        /// Run configuration (TOML); default: the embedded point-nav run.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seeds: a list (0,1,2) or a range (0..5, end excluded).
+        #[arg(long, default_value = "0..5")]
+        seeds: String,
+        /// The swept key and its values, e.g. subtasks.obstacle.epsilon=0,0.1,0.25,0.63,1.
+        #[arg(long, value_name = "KEY=V1,V2,…")]
+        values: Option<String>,
+        /// Override a config key in every run (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Where the runs and the aggregates go.
+        #[arg(long)]
+        out: PathBuf,
+        /// Progress display of each run.
+        #[arg(long, value_enum, default_value_t = ProgressArg::Lines)]
+        progress: ProgressArg,
     },
     /// Write a run's trained arbiter to a safetensors file (nets, priority order, slacks and
     /// proposals in its metadata; docs/policy-export.md reads it from Python).
@@ -159,6 +198,53 @@ fn main() -> ExitCode {
     }
 }
 
+/// The `--progress` value as the command line spells it.
+fn progress_name(p: ProgressArg) -> &'static str {
+    match p {
+        ProgressArg::Auto => "auto",
+        ProgressArg::Terminal => "terminal",
+        ProgressArg::Lines => "lines",
+        ProgressArg::Off => "off",
+    }
+}
+
+/// `--seeds`: `0,1,2` or `0..5`.
+fn parse_seeds(s: &str) -> Result<Vec<u64>> {
+    let bad = || anyhow::anyhow!("--seeds {s:?}: expected a list (0,1,2) or a range (0..5)");
+    let seeds: Vec<u64> = if let Some((a, b)) = s.split_once("..") {
+        let (a, b): (u64, u64) = (
+            a.trim().parse().map_err(|_| bad())?,
+            b.trim().parse().map_err(|_| bad())?,
+        );
+        (a..b).collect()
+    } else {
+        s.split(',')
+            .map(|x| x.trim().parse().map_err(|_| bad()))
+            .collect::<Result<_>>()?
+    };
+    if seeds.is_empty() {
+        return Err(bad());
+    }
+    Ok(seeds)
+}
+
+/// `coordinator baselines`: every baseline of the finished run in `run_dir`, its table
+/// printed and written into the run's report.
+fn run_baselines(run_dir: &std::path::Path, progress: ProgressArg) -> Result<()> {
+    let exe = std::env::current_exe().context("locating the coordinator binary")?;
+    let progress = progress_name(progress);
+    let results = baselines::run(&exe, run_dir, &["--progress".into(), progress.into()])?;
+    for b in &results {
+        println!("{}", report::eval_line(&b.eval));
+    }
+    report::rewrite(run_dir)?;
+    println!(
+        "wrote {0}/baselines/summary.json and the table in {0}/report.md",
+        run_dir.display()
+    );
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Up {
@@ -173,7 +259,9 @@ fn run(cli: Cli) -> Result<()> {
             mut set,
             progress,
             print_config,
+            baselines,
         } => {
+            let progress_arg = progress;
             let progress = match progress {
                 ProgressArg::Auto => Progress::Auto,
                 ProgressArg::Terminal => Progress::Terminal,
@@ -207,6 +295,8 @@ fn run(cli: Cli) -> Result<()> {
             let out = up(args)?;
             if !out.completed {
                 eprintln!("psqd: {} holds the stopped run", out.run_dir.display());
+            } else if baselines {
+                run_baselines(&out.run_dir, progress_arg)?;
             }
         }
         Command::Status {
@@ -238,6 +328,42 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{}", status::to_json(&s));
             } else {
                 print!("{}", status::to_table(&s));
+            }
+        }
+        Command::Baselines { run_dir, progress } => run_baselines(&run_dir, progress)?,
+        Command::Sweep {
+            config,
+            seeds,
+            values,
+            set,
+            out,
+            progress,
+        } => {
+            let (key, values) = match values {
+                Some(v) => {
+                    let (k, vs) = sweep::SweepSpec::parse_values(&v)?;
+                    (Some(k), vs)
+                }
+                None => (None, Vec::new()),
+            };
+            let spec = sweep::SweepSpec {
+                config,
+                seeds: parse_seeds(&seeds)?,
+                key,
+                values,
+                set,
+                out,
+            };
+            let exe = std::env::current_exe().context("locating the coordinator binary")?;
+            let outcomes = sweep::run(
+                &exe,
+                &spec,
+                &["--progress".into(), progress_name(progress).into()],
+            )?;
+            let written = sweep::write_results(&spec, &outcomes)?;
+            print!("{}", std::fs::read_to_string(&written[0])?);
+            for w in &written {
+                println!("wrote {}", w.display());
             }
         }
         Command::Export {
@@ -339,6 +465,19 @@ fn run(cli: Cli) -> Result<()> {
             let completed = evals.iter().any(|e| e.phase == "final_eval");
             report::write_results(&out, &cfg, &run_id, wall, &evals, completed)?;
             println!("wrote {0}/summary.json and {0}/report.md", out.display());
+            // After the results: a figure that cannot be drawn is said, never fatal.
+            let drawn = psqd_coordinator::plots::draw_and_report(&run_dir, &out);
+            println!(
+                "drew {} figures into {}/{}{}",
+                drawn.figures.len(),
+                out.display(),
+                psqd_coordinator::plots::PLOTS_DIR,
+                if drawn.errors.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({} could not be drawn; see stderr)", drawn.errors.len())
+                }
+            );
         }
     }
     Ok(())

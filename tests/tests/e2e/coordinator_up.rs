@@ -28,7 +28,61 @@ fn assert_complete_run(dir: &std::path::Path) {
         psqd_learner::checkpoint::verify(&path).unwrap();
     }
     assert!(dir.join("report.md").is_file() && dir.join("config.toml").is_file());
-    assert!(!metrics_of(dir).is_empty());
+    let metrics = metrics_of(dir);
+    assert!(!metrics.is_empty());
+    // The actors' training returns are in the status lines, one per subtask.
+    let returns_of_every_subtask = |a: &serde_json::Value| {
+        a["recent_returns"]
+            .as_array()
+            .is_some_and(|r| r.len() == SUBTASKS.len())
+    };
+    assert!(
+        metrics.iter().any(|l| l["actors"]
+            .as_array()
+            .is_some_and(|actors| actors.iter().any(returns_of_every_subtask))),
+        "no status line carries an actor's recent returns"
+    );
+    assert_figures(dir);
+}
+
+/// The figures of a finished run (or of `coordinator eval`'s output) are PNGs of a sensible
+/// size that are not one flat colour, and `report.md` embeds them.
+fn assert_figures(dir: &std::path::Path) {
+    let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert!(md.contains("## Figures"), "{md}");
+    assert!(!md.contains("Not drawn"), "{md}");
+    for file in [
+        "trajectories.png",
+        "learning_curves.png",
+        "q_-2_0.png",
+        "q_0_-9.png",
+        "q_2.95_-3.6_pretrain.png",
+    ] {
+        let path = dir.join("plots").join(file);
+        let (w, h, colours) = png_summary(&path);
+        assert!(w >= 600 && h >= 400, "{}: {w}×{h}", path.display());
+        assert!(colours >= 20, "{}: {colours} colours", path.display());
+        assert!(
+            md.contains(&format!("](plots/{file})")),
+            "{file} not in\n{md}"
+        );
+    }
+}
+
+/// Width, height and the number of distinct colours of the PNG at `path`.
+fn png_summary(path: &std::path::Path) -> (u32, u32, usize) {
+    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .unwrap_or_else(|e| panic!("{} is not a PNG: {e}", path.display()));
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    let mut px: Vec<&[u8]> = buf[..info.buffer_size()]
+        .chunks(info.color_type.samples())
+        .collect();
+    px.sort_unstable();
+    px.dedup();
+    (info.width, info.height, px.len())
 }
 
 /// The metrics lines of a run, read as a reader must (a torn last line skipped).
@@ -153,6 +207,8 @@ fn reevaluating_a_finished_run_replays_its_episodes(dir: &std::path::Path) {
         );
     }
     assert!(same.join("summary.json").is_file() && same.join("report.md").is_file());
+    // `coordinator eval` redraws the figures into its output.
+    assert_figures(&same);
 
     let before = std::fs::read(dir.join("summary.json")).unwrap();
     let out = eval_cmd(&[

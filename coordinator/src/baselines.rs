@@ -1,0 +1,451 @@
+//! The baselines a PSQD run is compared with (`docs/operations.md`, "Baselines"), on the same
+//! budget and the very same evaluation episodes:
+//!
+//! - `sql_summed`: soft Q-learning of one Q on the summed reward (the environment's `summed`
+//!   subtask), trained by a run of its own for as many environment steps as the PSQD run took
+//!   in all (pre-training and every online adaptation);
+//! - `sql_composition`: the PSQD run's pre-trained Qs summed, `π ∝ exp Σ_i Q_i`, no masks;
+//! - `lowest_alone`: the lowest-priority subtask's pre-trained Q alone, its Boltzmann policy.
+//!
+//! Each is evaluated as the level-`n` agent of the PSQD run's task ([`evaluate_policy`]), so the
+//! starts, the acting random streams, the returns of every subtask, the violations and the
+//! success test are exactly those of PSQD's own zero-shot and final evaluations.
+
+use crate::config::{RunConfig, RunConfigFile, SubtaskConfig};
+use crate::eval::{EpisodeRecord, EvalOptions, EvalResult, evaluate_policy, recipe, write_records};
+use crate::plots::trajectories::{Panel, draw_trajectories};
+use anyhow::{Context, Result, bail};
+use psqd_core::acting::PolicyRecipe;
+use psqd_core::policy::{ArbiterPolicy, Combine};
+use psqd_core::weights::WeightsSnapshot;
+use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// The environment subtask whose reward is the task's rewards summed.
+pub const SUMMED: &str = "summed";
+
+/// One baseline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Baseline {
+    SqlSummed,
+    SqlComposition,
+    LowestAlone,
+}
+
+impl Baseline {
+    /// Every baseline, in the order of the report's table.
+    pub const ALL: [Baseline; 3] = [
+        Baseline::SqlSummed,
+        Baseline::SqlComposition,
+        Baseline::LowestAlone,
+    ];
+
+    /// Its name in file names, `summary.json` and the report.
+    pub fn name(self) -> &'static str {
+        match self {
+            Baseline::SqlSummed => "sql_summed",
+            Baseline::SqlComposition => "sql_composition",
+            Baseline::LowestAlone => "lowest_alone",
+        }
+    }
+
+    /// One line saying what it is.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Baseline::SqlSummed => "SQL on the summed reward, same env-step budget",
+            Baseline::SqlComposition => "sum of the pre-trained Qs, no masks",
+            Baseline::LowestAlone => "the lowest-priority subtask's pre-trained Q alone",
+        }
+    }
+}
+
+/// A baseline's evaluation and where it came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BaselineResult {
+    pub name: String,
+    pub description: String,
+    /// Environment steps its nets were trained on.
+    pub env_steps: u64,
+    /// The checkpoint its nets came from.
+    pub checkpoint: PathBuf,
+    pub eval: EvalResult,
+}
+
+/// `RUN_DIR/baselines`.
+pub fn dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("baselines")
+}
+
+/// Environment steps the PSQD run trained on in all: pre-training and, when online, every
+/// adapted level.
+pub fn psqd_env_steps(cfg: &RunConfig) -> u64 {
+    let b = &cfg.file.budgets;
+    let adapt = if b.adapt_offline {
+        0
+    } else {
+        b.adapt_env_steps * (cfg.n() as u64 - 1)
+    };
+    b.pretrain_env_steps + adapt
+}
+
+/// The configuration of the summed-reward SQL run: the PSQD run's own settings with the one
+/// subtask `summed`, pre-trained for [`psqd_env_steps`]. Its temperature is that of the PSQD
+/// run's lowest-priority subtask (the goal it must reach), its value estimator the learner's
+/// default, and it listens on free loopback ports so that it can run beside anything.
+pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
+    let env = psqd_actors::env::env_spec(&cfg.file.env)?;
+    if env.subtask_index(SUMMED).is_none() {
+        bail!(
+            "environment {} has no {SUMMED:?} subtask to train the summed-reward baseline on",
+            cfg.file.env
+        );
+    }
+    let last = cfg.file.subtasks.last().expect("a run has a subtask");
+    let mut file = cfg.file.clone();
+    file.subtasks = vec![SubtaskConfig {
+        name: SUMMED.into(),
+        epsilon: None,
+        value_estimator: None,
+        reward_scale: last.reward_scale,
+    }];
+    file.budgets.pretrain_env_steps = psqd_env_steps(cfg);
+    file.listen = "127.0.0.1:0".into();
+    file.learner_listen = "127.0.0.1:0".into();
+    file.metrics_listen = "127.0.0.1:0".into();
+    Ok(file)
+}
+
+/// The nets that ended phase `tag` of the run in `run_dir`.
+pub fn phase_weights(run_dir: &Path, tag: &str) -> Result<(PathBuf, WeightsSnapshot)> {
+    let root = run_dir.join("checkpoints");
+    let Some(ck) = psqd_learner::checkpoint::find(&root, tag)? else {
+        bail!(
+            "{} has no checkpoint of phase {tag}: has that run finished it?",
+            root.display()
+        );
+    };
+    let w = psqd_learner::checkpoint::read_weights(&ck)
+        .with_context(|| format!("reading {}", ck.display()))?;
+    Ok((ck, w))
+}
+
+/// The acting policy of `baseline` from its nets: `pretrained` are the PSQD run's pre-trained
+/// nets, `summed` the summed-reward run's.
+pub fn policy(
+    cfg: &RunConfig,
+    baseline: Baseline,
+    weights: &WeightsSnapshot,
+) -> Result<ArbiterPolicy> {
+    let n = cfg.n();
+    Ok(match baseline {
+        Baseline::SqlComposition => recipe(cfg)
+            .build(weights, &(0..n).collect::<Vec<_>>())?
+            .with_combine(Combine::Sum),
+        Baseline::LowestAlone => recipe(cfg).build(weights, &[n - 1])?,
+        Baseline::SqlSummed => PolicyRecipe {
+            subtasks: vec![SUMMED.into()],
+            eps: Vec::new(),
+            ..recipe(cfg)
+        }
+        .build(weights, &[0])?,
+    })
+}
+
+/// Evaluates `baseline` from `weights` on the PSQD run's final evaluation episodes, writes its
+/// records to `RUN_DIR/baselines/eval/<name>.jsonl`, and returns its result and records.
+pub fn evaluate(
+    run_dir: &Path,
+    cfg: &RunConfig,
+    baseline: Baseline,
+    checkpoint: PathBuf,
+    weights: &WeightsSnapshot,
+    env_steps: u64,
+    opts: EvalOptions,
+) -> Result<(BaselineResult, Vec<EpisodeRecord>)> {
+    let mut p = policy(cfg, baseline, weights)?;
+    let ev = evaluate_policy(cfg, &mut p, cfg.n(), baseline.name(), opts, weights.version)?;
+    write_records(&dir(run_dir), baseline.name(), &ev.episodes)?;
+    let result = BaselineResult {
+        name: baseline.name().into(),
+        description: baseline.describe().into(),
+        env_steps,
+        checkpoint,
+        eval: ev.result,
+    };
+    Ok((result, ev.episodes))
+}
+
+/// `RUN_DIR/baselines/trajectories.png` (point-nav): PSQD's final agent and every baseline,
+/// one panel each, on the same episodes.
+pub const TRAJECTORIES: &str = "trajectories.png";
+
+/// `RUN_DIR/baselines/summary.json`: every baseline's result.
+pub fn summary_path(run_dir: &Path) -> PathBuf {
+    dir(run_dir).join("summary.json")
+}
+
+/// Writes the baselines' results (atomically).
+pub fn write_summary(run_dir: &Path, results: &[BaselineResult]) -> Result<()> {
+    let path = summary_path(run_dir);
+    std::fs::create_dir_all(dir(run_dir))?;
+    psqd_core::durable::write_atomic(&path, &serde_json::to_vec_pretty(results)?)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The baselines' results of a run, if it has any.
+pub fn read_summary(run_dir: &Path) -> Result<Option<Vec<BaselineResult>>> {
+    let path = summary_path(run_dir);
+    match std::fs::read(&path) {
+        Ok(bytes) => Ok(Some(
+            serde_json::from_slice(&bytes)
+                .with_context(|| format!("parsing {}", path.display()))?,
+        )),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
+/// The report's comparison table: PSQD's zero-shot and final agents, then every baseline, on
+/// the same episodes. `psqd` are the run's evaluations (`summary.json`'s `evals`).
+pub fn comparison_table(
+    cfg: &RunConfig,
+    psqd: &[EvalResult],
+    baselines: &[BaselineResult],
+) -> String {
+    let mut md = String::new();
+    let mut header =
+        "| agent | episodes | violation episodes | violation steps | success episodes |".to_owned();
+    let mut rule = "|---|---|---|---|---|".to_owned();
+    for s in &cfg.spec.subtasks {
+        let _ = write!(header, " {s} return |");
+        rule.push_str("---|");
+    }
+    let _ = writeln!(md, "{header}\n{rule}");
+    let row = |md: &mut String, agent: &str, e: &EvalResult| {
+        let _ = write!(
+            md,
+            "| {agent} | {} | {} | {} | {} |",
+            e.episodes, e.violation_episodes, e.violation_steps, e.success_episodes
+        );
+        for (_, v) in &e.returns.0 {
+            let _ = write!(md, " {v:.2} |");
+        }
+        let _ = writeln!(md);
+    };
+    let n = cfg.n();
+    let final_phase = if n == 1 {
+        "zero_shot_eval"
+    } else {
+        "final_eval"
+    };
+    for (phase, agent) in [
+        ("zero_shot_eval", "PSQD zero-shot"),
+        (final_phase, "PSQD adapted"),
+    ] {
+        if n == 1 && agent == "PSQD adapted" {
+            continue;
+        }
+        if let Some(e) = psqd.iter().find(|e| e.phase == phase) {
+            row(&mut md, agent, e);
+        }
+    }
+    for b in baselines {
+        row(&mut md, &format!("{} ({})", b.name, b.description), &b.eval);
+    }
+    md
+}
+
+/// The `## Baselines` section of `report.md` when the run has baseline results, else empty.
+pub fn report_section(run_dir: &Path, cfg: &RunConfig, psqd: &[EvalResult]) -> Result<String> {
+    let Some(results) = read_summary(run_dir)? else {
+        return Ok(String::new());
+    };
+    let steps = results
+        .iter()
+        .map(|b| format!("{} {}", b.name, b.env_steps))
+        .collect::<Vec<_>>()
+        .join(", ");
+    Ok(format!(
+        "\n## Baselines\n\nEvery agent met the same episodes (the ten fixed starts, then the same \
+         random starts) as the level-{} agent; env steps trained on: PSQD {}, {steps} \
+         (`coordinator baselines --run-dir DIR` made this; records in `baselines/eval/`).\n\n{}",
+        cfg.n(),
+        psqd_env_steps(cfg),
+        comparison_table(cfg, psqd, &results)
+    ) + &if dir(run_dir).join(TRAJECTORIES).is_file() {
+        format!(
+            "\n![baselines](baselines/{TRAJECTORIES})\n\n*PSQD's final agent and each baseline \
+             from the same starts; violating episodes in red*\n"
+        )
+    } else {
+        String::new()
+    })
+}
+
+/// Runs every baseline of the finished PSQD run in `run_dir`: trains the summed-reward run
+/// with the `coordinator` binary `exe` (in `RUN_DIR/baselines/sql_summed`, resumed or reused if
+/// an earlier call got that far), evaluates all three, and writes
+/// `RUN_DIR/baselines/summary.json`. The report's section follows from that file.
+pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<BaselineResult>> {
+    let text = std::fs::read_to_string(run_dir.join("config.toml"))
+        .with_context(|| format!("{} is not a run directory", run_dir.display()))?;
+    let cfg = RunConfig::from_toml(&text, &[])?;
+    let opts = EvalOptions::from_config(&cfg);
+    let (pre_ck, pre) = phase_weights(run_dir, "pretrain")?;
+    let pre_steps = cfg.file.budgets.pretrain_env_steps;
+    let summed_dir = dir(run_dir).join(Baseline::SqlSummed.name());
+    train_summed(exe, &cfg, &summed_dir, extra_up_args)?;
+    let (ck, w) = phase_weights(&summed_dir, "pretrain")?;
+    let mut evaluated = vec![evaluate(
+        run_dir,
+        &cfg,
+        Baseline::SqlSummed,
+        ck,
+        &w,
+        psqd_env_steps(&cfg),
+        opts,
+    )?];
+    for b in [Baseline::SqlComposition, Baseline::LowestAlone] {
+        evaluated.push(evaluate(
+            run_dir,
+            &cfg,
+            b,
+            pre_ck.clone(),
+            &pre,
+            pre_steps,
+            opts,
+        )?);
+    }
+    if cfg.file.env == "point-nav" {
+        let final_phase = if cfg.n() == 1 {
+            "zero_shot_eval"
+        } else {
+            "final_eval"
+        };
+        let psqd = crate::eval::read_records(&crate::eval::records_path(run_dir, final_phase))?;
+        let mut panels = vec![Panel {
+            phase: format!("PSQD {final_phase}"),
+            episodes: psqd,
+        }];
+        panels.extend(evaluated.iter().map(|(r, e)| Panel {
+            phase: r.name.clone(),
+            episodes: e.clone(),
+        }));
+        draw_trajectories(&panels, &dir(run_dir).join(TRAJECTORIES))?;
+    }
+    let results: Vec<BaselineResult> = evaluated.into_iter().map(|(r, _)| r).collect();
+    write_summary(run_dir, &results)?;
+    Ok(results)
+}
+
+/// Trains the summed-reward run in `dir` unless it is already complete: a fresh `up`, or
+/// `up --resume` of one that stopped.
+fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Result<()> {
+    let done = std::fs::read(dir.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .is_some_and(|v| v["completed"] == true);
+    if done {
+        eprintln!("psqd: {} is complete; reusing its nets", dir.display());
+        return Ok(());
+    }
+    let mut cmd = std::process::Command::new(exe);
+    cmd.arg("up");
+    if dir.join("run_state.json").exists() {
+        cmd.arg("--resume").arg(dir);
+    } else {
+        let file = summed_config(cfg)?;
+        let summed = RunConfig::validate(file).map_err(anyhow::Error::from)?;
+        if let Some(parent) = dir.parent() {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("creating {}", parent.display()))?;
+        }
+        let config = dir.with_extension("toml");
+        psqd_core::durable::write_atomic(&config, summed.to_toml().as_bytes())
+            .with_context(|| format!("writing {}", config.display()))?;
+        cmd.arg("--config").arg(&config).arg("--run-dir").arg(dir);
+    }
+    cmd.args(extra);
+    eprintln!(
+        "psqd: training the summed-reward baseline ({} env steps) in {}",
+        psqd_env_steps(cfg),
+        dir.display()
+    );
+    let status = cmd
+        .status()
+        .with_context(|| format!("starting {}", exe.display()))?;
+    if !status.success() {
+        bail!(
+            "the summed-reward baseline run in {} failed ({status}); `coordinator baselines` \
+             resumes it",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_summed_run_trains_one_subtask_for_the_whole_psqd_budget() {
+        let cfg = RunConfig::default_with(&[]).unwrap();
+        assert_eq!(psqd_env_steps(&cfg), 30_000 + 2 * 15_000);
+        let file = summed_config(&cfg).unwrap();
+        let summed = RunConfig::validate(file).unwrap();
+        assert_eq!(summed.n(), 1);
+        assert_eq!(summed.spec.subtasks, [SUMMED]);
+        assert_eq!(summed.file.budgets.pretrain_env_steps, 60_000);
+        assert_eq!(summed.file.subtasks[0].reward_scale, Some(3.0));
+        assert_eq!(summed.listen.port(), 0);
+        let offline = RunConfig::default_with(&["budgets.adapt_offline=true".into()]).unwrap();
+        assert_eq!(
+            psqd_env_steps(&offline),
+            30_000,
+            "offline adaptation steps no env"
+        );
+    }
+
+    #[test]
+    fn the_table_has_psqd_and_every_baseline_in_one_row_each() {
+        use crate::eval::Named;
+        let cfg = RunConfig::default_with(&[]).unwrap();
+        let e = |phase: &str, v: u64| EvalResult {
+            phase: phase.into(),
+            level: 3,
+            episodes: 110,
+            violation_episodes: v,
+            success_episodes: 100,
+            violation_steps: v * 2,
+            returns: Named(vec![
+                ("obstacle".into(), -1.0),
+                ("top_reach".into(), -20.0),
+                ("side_reach".into(), -30.0),
+            ]),
+            fixed_starts: Vec::new(),
+            weights_version: 1,
+            random_starts: 100,
+            seed: 1,
+        };
+        let b = BaselineResult {
+            name: "sql_composition".into(),
+            description: Baseline::SqlComposition.describe().into(),
+            env_steps: 30_000,
+            checkpoint: "c".into(),
+            eval: e("sql_composition", 7),
+        };
+        let t = comparison_table(&cfg, &[e("zero_shot_eval", 0), e("final_eval", 1)], &[b]);
+        let rows: Vec<&str> = t.lines().collect();
+        assert_eq!(rows.len(), 5, "{t}");
+        assert!(rows[2].starts_with("| PSQD zero-shot | 110 | 0 | 0 | 100 | -1.00 |"));
+        assert!(rows[3].starts_with("| PSQD adapted | 110 | 1 | 2 |"));
+        assert!(
+            rows[4].starts_with("| sql_composition (sum of the pre-trained Qs"),
+            "{t}"
+        );
+        assert!(rows[4].contains("| 7 | 14 |"));
+        assert!(rows.iter().all(|r| r.matches('|').count() == 9));
+    }
+}
