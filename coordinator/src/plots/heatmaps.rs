@@ -12,6 +12,7 @@
 
 use super::canvas::{Area, FORBIDDEN, render_png, short_number, strong, text, viridis};
 use anyhow::{Context, Result, bail};
+use plotters::coord::types::RangedCoordf32;
 use plotters::prelude::*;
 use psqd_core::nn::{Mlp, MlpCache};
 use psqd_core::priority::priority_mask;
@@ -229,19 +230,7 @@ fn q_panel(grid: &QGrid, k: usize, area: &Area<'_>) -> Result<()> {
     let (map_area, bar_area) = area.split_horizontally(PANEL.0 - BAR);
     let h = half_cell(grid);
     let r = 1.0 + h;
-    let mut chart = ChartBuilder::on(&map_area)
-        .caption(format!("Q {}", grid.subtasks[k]), text(14.0))
-        .margin(6)
-        .x_label_area_size(22)
-        .y_label_area_size(30)
-        .build_cartesian_2d(-r..r, -r..r)?;
-    chart
-        .configure_mesh()
-        .disable_mesh()
-        .x_labels(5)
-        .y_labels(5)
-        .label_style(text(11.0))
-        .draw()?;
+    let mut chart = action_square(&map_area, &format!("Q {}", grid.subtasks[k]), 14.0, r)?;
     let res = grid.resolution;
     chart.draw_series((0..res * res).map(|c| {
         let [ax, ay] = grid_action(res, c % res, c / res);
@@ -255,6 +244,29 @@ fn q_panel(grid: &QGrid, k: usize, area: &Area<'_>) -> Result<()> {
         Cross::new((bx, by), 6, BLACK.stroke_width(2)),
     ])?;
     colour_bar(&bar_area, lo, hi)
+}
+
+/// Axes over the action square `[−r, r]²` with a caption, ticks and no grid lines.
+fn action_square<'a, 'b>(
+    area: &'a Area<'b>,
+    caption: &str,
+    size: f64,
+    r: f32,
+) -> Result<ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf32, RangedCoordf32>>> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, text(size))
+        .margin(6)
+        .x_label_area_size(22)
+        .y_label_area_size(30)
+        .build_cartesian_2d(-r..r, -r..r)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_labels(5)
+        .y_labels(5)
+        .label_style(text(11.0))
+        .draw()?;
+    Ok(chart)
 }
 
 /// A vertical colour bar of `[lo, hi]` in `area`, the maximum, middle and minimum labelled on
@@ -300,19 +312,7 @@ fn set_panel(
     let (map_area, _) = area.split_horizontally(PANEL.0 - BAR);
     let h = half_cell(grid);
     let r = 1.0 + h;
-    let mut chart = ChartBuilder::on(&map_area)
-        .caption(title, text(13.0))
-        .margin(6)
-        .x_label_area_size(22)
-        .y_label_area_size(30)
-        .build_cartesian_2d(-r..r, -r..r)?;
-    chart
-        .configure_mesh()
-        .disable_mesh()
-        .x_labels(5)
-        .y_labels(5)
-        .label_style(text(11.0))
-        .draw()?;
+    let mut chart = action_square(&map_area, title, 13.0, r)?;
     let res = grid.resolution;
     chart.draw_series((0..res * res).map(|c| {
         let [ax, ay] = grid_action(res, c % res, c / res);
