@@ -783,7 +783,7 @@ mod tests {
             ["obstacle", "top_reach", "side_reach", "left_reach"]
         );
         assert_eq!(c.reward_index, [0, 1, 2, 3]);
-        assert_eq!(c.file.learner.eps, [0.5, 3.0, 3.0]);
+        assert_eq!(c.file.learner.eps, [0.5, 3.0, 1.0]);
         let default = RunConfig::default_with(&[]).unwrap();
         assert_eq!(c.file.budgets, default.file.budgets);
         assert_eq!(c.file.learner.sampler, default.file.learner.sampler);
