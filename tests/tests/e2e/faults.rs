@@ -126,14 +126,16 @@ fn killed_coordinator_resumes_and_its_shared_memory_is_removed_by_the_next_start
     signal(c.child.id(), libc::SIGKILL);
     let (ok, _) = c.finish(Duration::from_secs(10));
     assert!(!ok);
-    // Its children follow it (parent-death signal); its shared memory cannot clean itself.
-    wait_until("the children to die", Duration::from_secs(10), || {
-        processes_of(&id).is_empty()
-    });
+    // Its shared memory cannot clean itself. Looked at at once: once its children are dead
+    // too, any coordinator that starts (this suite runs others side by side) may remove it.
     assert!(
         !shm_files_of(&id).is_empty(),
         "a SIGKILLed run leaves files"
     );
+    // Its children follow it (parent-death signal).
+    wait_until("the children to die", Duration::from_secs(10), || {
+        processes_of(&id).is_empty()
+    });
     let (latest, state) = latest_verified(&killed);
     assert_eq!(state.phase, "pretrain");
 

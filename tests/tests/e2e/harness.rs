@@ -220,8 +220,10 @@ pub fn processes_of(run_id: &str) -> Vec<u32> {
         let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
         let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
         let zombie = stat.split(") ").nth(1).is_some_and(|s| s.starts_with('Z'));
+        // The run id as a whole word: `r…-1` must not match a run `r…-12136` of the same
+        // second (the id ends in the coordinator's pid).
         if !zombie
-            && cmdline.contains(run_id)
+            && format!("{cmdline} ").contains(&format!(" {run_id} "))
             && (cmdline.contains("actor run") || cmdline.contains("learner run"))
         {
             out.push(pid);
@@ -232,6 +234,9 @@ pub fn processes_of(run_id: &str) -> Vec<u32> {
 
 /// iceoryx2 files of a run left anywhere it writes.
 pub fn shm_files_of(run_id: &str) -> Vec<PathBuf> {
+    // Every file of the run starts with its prefix, `psqd_<run id>_`; the delimiter keeps `r…-1`
+    // from matching a run `r…-12136` of the same second.
+    let file_prefix = psqd_transport::shm::run_prefix(run_id);
     let mut out = Vec::new();
     for root in ["/dev/shm", "/tmp/iceoryx2"] {
         let mut stack = vec![PathBuf::from(root)];
@@ -243,7 +248,10 @@ pub fn shm_files_of(run_id: &str) -> Vec<PathBuf> {
                 let p = e.path();
                 if p.is_dir() {
                     stack.push(p);
-                } else if p.to_string_lossy().contains(run_id) {
+                } else if p
+                    .file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with(&file_prefix))
+                {
                     out.push(p);
                 }
             }
@@ -539,4 +547,17 @@ pub fn jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
+}
+
+/// Subtasks of the default point-nav task: the first three of the environment's (its
+/// `left_reach` and `summed` serve the four-priority run and the baselines).
+pub const TASK_SUBTASKS: usize = 3;
+
+/// The point-nav spec with the default task's subtasks, for tests that drive a learner
+/// directly; its rewards and terminals are the first [`TASK_SUBTASKS`] of each step's.
+pub fn task_spec() -> psqd_core::EnvSpec {
+    use psqd_actors::env::Env as _;
+    let mut spec = psqd_actors::env::PointNav::new().spec().clone();
+    spec.subtasks.truncate(TASK_SUBTASKS);
+    spec
 }
