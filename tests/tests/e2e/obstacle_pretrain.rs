@@ -7,6 +7,7 @@
 //! The two threads run in lockstep (the actor waits for the weights trained on its last episode)
 //! so that the run is deterministic: same seed, same nets, same rollouts.
 
+use crate::harness::{TASK_SUBTASKS, task_spec};
 use psqd_actors::env::point_nav::FIXED_STARTS;
 use psqd_actors::env::{Env, PointNav};
 use psqd_core::Rng;
@@ -84,8 +85,8 @@ fn episode(
         out.push(Transition {
             obs,
             action,
-            rewards: step.rewards.to_vec(),
-            terminals: step.terminals.to_vec(),
+            rewards: step.rewards[..TASK_SUBTASKS].to_vec(),
+            terminals: step.terminals[..TASK_SUBTASKS].to_vec(),
             next_obs: next,
         });
         // The acting subtask's terminal ends the episode; truncation ends it too (not terminal).
@@ -99,7 +100,7 @@ fn episode(
 
 #[test]
 fn pretrained_obstacle_policy_never_enters_the_obstacle_from_the_fixed_starts() {
-    let spec = PointNav::new().spec().clone();
+    let spec = task_spec();
     let cfg = LearnerConfig {
         seed: 7,
         ..LearnerConfig::default()

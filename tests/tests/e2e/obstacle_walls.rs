@@ -17,6 +17,7 @@
 //! executes it clipped to norm 1, as `(0.101, −0.995)`, which enters the leg. The reflected grid
 //! (`GridSpec::fill`) keeps every candidate inside the box.
 
+use crate::harness::{TASK_SUBTASKS, task_spec};
 use psqd_actors::env::{Env, PointNav};
 use psqd_core::Rng;
 use psqd_core::nn::Mlp;
@@ -33,7 +34,7 @@ const UPDATES: u64 = 15_000;
 fn uniform_data(seed: u64) -> ReplayBuffer {
     let mut env = PointNav::new();
     let mut rng = Rng::new(seed);
-    let mut buf = ReplayBuffer::new(2, 2, 3, TRANSITIONS).expect("capacity > 0");
+    let mut buf = ReplayBuffer::new(2, 2, TASK_SUBTASKS, TRANSITIONS).expect("capacity > 0");
     let mut episode = 0u64;
     while buf.len() < TRANSITIONS {
         let mut obs = [0.0f32; 2];
@@ -42,7 +43,11 @@ fn uniform_data(seed: u64) -> ReplayBuffer {
         loop {
             let a = [rng.uniform_range(-1.0, 1.0), rng.uniform_range(-1.0, 1.0)];
             let step = env.step(&a).expect("finite actions");
-            buf.push(&obs, &a, step.rewards, step.terminals, step.obs)
+            let (r, d) = (
+                &step.rewards[..TASK_SUBTASKS],
+                &step.terminals[..TASK_SUBTASKS],
+            );
+            buf.push(&obs, &a, r, d, step.obs)
                 .expect("env output is finite");
             obs.copy_from_slice(step.obs);
             if step.terminals[OBSTACLE] || step.truncated || buf.len() == TRANSITIONS {
@@ -78,7 +83,7 @@ fn enters(s: [f32; 2], a: &[f32]) -> bool {
 /// Trains `obstacle` with `estimator` and returns, over the wall states and 4 jittered grids
 /// each, how many indifference spaces held an entering action, and how many were looked at.
 fn entering_in_indifference_space(estimator: ValueEstimator) -> (usize, usize) {
-    let spec = PointNav::new().spec().clone();
+    let spec = task_spec();
     let mut cfg = LearnerConfig {
         seed: 3,
         value_estimator: estimator,
