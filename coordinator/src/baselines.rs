@@ -234,11 +234,7 @@ pub fn comparison_table(
         let _ = writeln!(md);
     };
     let n = cfg.n();
-    let final_phase = if n == 1 {
-        "zero_shot_eval"
-    } else {
-        "final_eval"
-    };
+    let final_phase = crate::phase::last_eval_name(n);
     for (phase, agent) in [
         ("zero_shot_eval", "PSQD zero-shot"),
         (final_phase, "PSQD adapted"),
@@ -318,11 +314,7 @@ pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<B
         )?);
     }
     if cfg.file.env == "point-nav" {
-        let final_phase = if cfg.n() == 1 {
-            "zero_shot_eval"
-        } else {
-            "final_eval"
-        };
+        let final_phase = crate::phase::last_eval_name(cfg.n());
         let psqd = crate::eval::read_records(&crate::eval::records_path(run_dir, final_phase))?;
         let mut panels = vec![Panel {
             phase: format!("PSQD {final_phase}"),

@@ -169,6 +169,16 @@ pub enum Decision {
     Finish,
 }
 
+/// The name of a run's last evaluation: `final_eval`, or `zero_shot_eval` in a run of one
+/// subtask, which has nothing to adapt.
+pub fn last_eval_name(n: usize) -> &'static str {
+    if n <= 1 {
+        "zero_shot_eval"
+    } else {
+        "final_eval"
+    }
+}
+
 /// The phase after `phase` in a run of `n` subtasks.
 pub fn successor(phase: Phase, n: usize) -> Phase {
     match phase {
@@ -317,6 +327,8 @@ mod tests {
         // One subtask: soft Q-learning alone, evaluated once.
         let names: Vec<String> = happy_path(1).into_iter().map(Phase::name).collect();
         assert_eq!(names, ["pretrain", "zero_shot_eval", "done"]);
+        assert_eq!(last_eval_name(1), "zero_shot_eval");
+        assert_eq!(last_eval_name(3), "final_eval");
     }
 
     #[test]

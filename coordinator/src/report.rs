@@ -114,7 +114,8 @@ pub fn write_results(
         "completed": completed,
         "wall_seconds": wall_seconds,
         "zero_shot_eval": find("zero_shot_eval"),
-        "final_eval": find("final_eval"),
+        // A run of one subtask has one evaluation, which is also its last.
+        "final_eval": find(crate::phase::last_eval_name(cfg.n())),
         "evals": evals,
         "budgets": {
             "pretrain_env_steps": cfg.file.budgets.pretrain_env_steps,

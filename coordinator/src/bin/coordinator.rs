@@ -462,7 +462,8 @@ fn run(cli: Cli) -> Result<()> {
                 .file_name()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_default();
-            let completed = evals.iter().any(|e| e.phase == "final_eval");
+            let last = psqd_coordinator::phase::last_eval_name(n);
+            let completed = evals.iter().any(|e| e.phase == last);
             report::write_results(&out, &cfg, &run_id, wall, &evals, completed)?;
             println!("wrote {0}/summary.json and {0}/report.md", out.display());
             // After the results: a figure that cannot be drawn is said, never fatal.

@@ -49,6 +49,10 @@ fn baselines_train_and_meet_psqds_episodes() {
         .map(|e| e["phase"].as_str().unwrap())
         .collect();
     assert_eq!(phases, ["zero_shot_eval"]);
+    assert_eq!(
+        s["final_eval"], s["zero_shot_eval"],
+        "a run of one subtask's last evaluation is its zero-shot one"
+    );
     assert_eq!(s["budgets"]["pretrain_env_steps"], 2300);
     let ck = checkpoint_of(&summed, "pretrain").expect("the summed run's checkpoint");
     psqd_learner::checkpoint::verify(&ck).unwrap();
