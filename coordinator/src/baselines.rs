@@ -19,7 +19,6 @@ use psqd_core::acting::PolicyRecipe;
 use psqd_core::policy::{ArbiterPolicy, Combine};
 use psqd_core::weights::WeightsSnapshot;
 use serde::{Deserialize, Serialize};
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// The environment subtask whose reward is the task's rewards summed.
@@ -213,43 +212,24 @@ pub fn comparison_table(
     psqd: &[EvalResult],
     baselines: &[BaselineResult],
 ) -> String {
-    let mut md = String::new();
-    let mut header =
-        "| agent | episodes | violation episodes | violation steps | success episodes |".to_owned();
-    let mut rule = "|---|---|---|---|---|".to_owned();
-    for s in &cfg.spec.subtasks {
-        let _ = write!(header, " {s} return |");
-        rule.push_str("---|");
+    let mut agents = vec![("zero_shot_eval", "PSQD zero-shot")];
+    if cfg.n() > 1 {
+        agents.push(("final_eval", "PSQD adapted"));
     }
-    let _ = writeln!(md, "{header}\n{rule}");
-    let row = |md: &mut String, agent: &str, e: &EvalResult| {
-        let _ = write!(
-            md,
-            "| {agent} | {} | {} | {} | {} |",
-            e.episodes, e.violation_episodes, e.violation_steps, e.success_episodes
-        );
-        for (_, v) in &e.returns.0 {
-            let _ = write!(md, " {v:.2} |");
-        }
-        let _ = writeln!(md);
-    };
-    let n = cfg.n();
-    let final_phase = crate::phase::last_eval_name(n);
-    for (phase, agent) in [
-        ("zero_shot_eval", "PSQD zero-shot"),
-        (final_phase, "PSQD adapted"),
-    ] {
-        if n == 1 && agent == "PSQD adapted" {
-            continue;
-        }
-        if let Some(e) = psqd.iter().find(|e| e.phase == phase) {
-            row(&mut md, agent, e);
-        }
-    }
-    for b in baselines {
-        row(&mut md, &format!("{} ({})", b.name, b.description), &b.eval);
-    }
-    md
+    let mut rows: Vec<(Vec<String>, &EvalResult)> = agents
+        .into_iter()
+        .filter_map(|(phase, agent)| {
+            psqd.iter()
+                .find(|e| e.phase == phase)
+                .map(|e| (vec![agent.to_owned()], e))
+        })
+        .collect();
+    rows.extend(
+        baselines
+            .iter()
+            .map(|b| (vec![format!("{} ({})", b.name, b.description)], &b.eval)),
+    );
+    crate::report::eval_table(&cfg.spec.subtasks, &["agent"], &rows)
 }
 
 /// The `## Baselines` section of `report.md` when the run has baseline results, else empty.
@@ -262,21 +242,21 @@ pub fn report_section(run_dir: &Path, cfg: &RunConfig, psqd: &[EvalResult]) -> R
         .map(|b| format!("{} {}", b.name, b.env_steps))
         .collect::<Vec<_>>()
         .join(", ");
-    Ok(format!(
+    let mut md = format!(
         "\n## Baselines\n\nEvery agent met the same episodes (the ten fixed starts, then the same \
          random starts) as the level-{} agent; env steps trained on: PSQD {}, {steps} \
          (`coordinator baselines --run-dir DIR` made this; records in `baselines/eval/`).\n\n{}",
         cfg.n(),
         psqd_env_steps(cfg),
         comparison_table(cfg, psqd, &results)
-    ) + &if dir(run_dir).join(TRAJECTORIES).is_file() {
-        format!(
+    );
+    if dir(run_dir).join(TRAJECTORIES).is_file() {
+        md.push_str(&format!(
             "\n![baselines](baselines/{TRAJECTORIES})\n\n*PSQD's final agent and each baseline \
              from the same starts; violating episodes in red*\n"
-        )
-    } else {
-        String::new()
-    })
+        ));
+    }
+    Ok(md)
 }
 
 /// Runs every baseline of the finished PSQD run in `run_dir`: trains the summed-reward run
@@ -284,9 +264,7 @@ pub fn report_section(run_dir: &Path, cfg: &RunConfig, psqd: &[EvalResult]) -> R
 /// an earlier call got that far), evaluates all three, and writes
 /// `RUN_DIR/baselines/summary.json`. The report's section follows from that file.
 pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<BaselineResult>> {
-    let text = std::fs::read_to_string(run_dir.join("config.toml"))
-        .with_context(|| format!("{} is not a run directory", run_dir.display()))?;
-    let cfg = RunConfig::from_toml(&text, &[])?;
+    let cfg = RunConfig::load(run_dir)?;
     let opts = EvalOptions::from_config(&cfg);
     let (pre_ck, pre) = phase_weights(run_dir, "pretrain")?;
     let pre_steps = cfg.file.budgets.pretrain_env_steps;
@@ -313,6 +291,7 @@ pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<B
             opts,
         )?);
     }
+    let (results, records): (Vec<BaselineResult>, Vec<_>) = evaluated.into_iter().unzip();
     if cfg.file.env == "point-nav" {
         let final_phase = crate::phase::last_eval_name(cfg.n());
         let psqd = crate::eval::read_records(&crate::eval::records_path(run_dir, final_phase))?;
@@ -320,13 +299,12 @@ pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<B
             phase: format!("PSQD {final_phase}"),
             episodes: psqd,
         }];
-        panels.extend(evaluated.iter().map(|(r, e)| Panel {
+        panels.extend(results.iter().zip(records).map(|(r, episodes)| Panel {
             phase: r.name.clone(),
-            episodes: e.clone(),
+            episodes,
         }));
         draw_trajectories(&panels, &dir(run_dir).join(TRAJECTORIES))?;
     }
-    let results: Vec<BaselineResult> = evaluated.into_iter().map(|(r, _)| r).collect();
     write_summary(run_dir, &results)?;
     Ok(results)
 }
@@ -334,11 +312,7 @@ pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<B
 /// Trains the summed-reward run in `dir` unless it is already complete: a fresh `up`, or
 /// `up --resume` of one that stopped.
 fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Result<()> {
-    let done = std::fs::read(dir.join("summary.json"))
-        .ok()
-        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-        .is_some_and(|v| v["completed"] == true);
-    if done {
+    if crate::report::is_complete(dir) {
         eprintln!("psqd: {} is complete; reusing its nets", dir.display());
         return Ok(());
     }
@@ -348,7 +322,7 @@ fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Re
         cmd.arg("--resume").arg(dir);
     } else {
         let file = summed_config(cfg)?;
-        let summed = RunConfig::validate(file).map_err(anyhow::Error::from)?;
+        let summed = RunConfig::validate(file)?;
         if let Some(parent) = dir.parent() {
             std::fs::create_dir_all(parent)
                 .with_context(|| format!("creating {}", parent.display()))?;

@@ -307,6 +307,20 @@ impl RunConfig {
         Self::validate(file)
     }
 
+    /// The resolved configuration of the run in `run_dir` (its `config.toml`).
+    pub fn load(run_dir: &std::path::Path) -> anyhow::Result<Self> {
+        use anyhow::Context as _;
+        let path = run_dir.join("config.toml");
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "{} is not a run directory (reading {})",
+                run_dir.display(),
+                path.display()
+            )
+        })?;
+        Self::from_toml(&text, &[]).with_context(|| format!("parsing {}", path.display()))
+    }
+
     /// The embedded default, with overrides.
     pub fn default_with(overrides: &[String]) -> Result<Self, ConfigError> {
         Self::from_toml("", overrides)

@@ -78,9 +78,7 @@ pub struct Exported {
 /// nets of the checkpoint that ended `adapt[level]`, or of pre-training when that phase has not
 /// ended (then the policy is the zero-shot arbiter, and `Exported::policy.phase` says so).
 pub fn export_run(run_dir: &Path, level: Option<usize>) -> Result<Exported> {
-    let text = std::fs::read_to_string(run_dir.join("config.toml"))
-        .with_context(|| format!("{} is not a run directory", run_dir.display()))?;
-    let cfg = RunConfig::from_toml(&text, &[])?;
+    let cfg = RunConfig::load(run_dir)?;
     let n = cfg.n();
     let level = level.unwrap_or(n);
     if !(1..=n).contains(&level) {

@@ -140,12 +140,59 @@ pub fn write_results(
     Ok(())
 }
 
+/// A markdown table of evaluations, one row each: the leading columns `lead` (each row brings
+/// its cells), then the episodes, violation episodes, violation steps, success episodes and
+/// each subtask's mean return.
+pub fn eval_table(
+    subtasks: &[String],
+    lead: &[&str],
+    rows: &[(Vec<String>, &EvalResult)],
+) -> String {
+    let mut md = String::new();
+    let mut header = String::from("|");
+    for c in lead.iter().chain(&[
+        "episodes",
+        "violation episodes",
+        "violation steps",
+        "success episodes",
+    ]) {
+        let _ = write!(header, " {c} |");
+    }
+    for s in subtasks {
+        let _ = write!(header, " {s} return |");
+    }
+    let columns = lead.len() + 4 + subtasks.len();
+    let _ = writeln!(md, "{header}\n|{}", "---|".repeat(columns));
+    for (cells, e) in rows {
+        let _ = write!(md, "|");
+        for c in cells {
+            let _ = write!(md, " {c} |");
+        }
+        let _ = write!(
+            md,
+            " {} | {} | {} | {} |",
+            e.episodes, e.violation_episodes, e.violation_steps, e.success_episodes
+        );
+        for (_, v) in &e.returns.0 {
+            let _ = write!(md, " {v:.2} |");
+        }
+        let _ = writeln!(md);
+    }
+    md
+}
+
+/// Whether the run in `dir` completed (its `summary.json` says so).
+pub fn is_complete(dir: &Path) -> bool {
+    std::fs::read(dir.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
+        .is_some_and(|v| v["completed"] == true)
+}
+
 /// Writes `summary.json` and `report.md` of the run in `dir` again from its own files (after
 /// its baselines or figures were added).
 pub fn rewrite(dir: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(dir.join("config.toml"))
-        .with_context(|| format!("{} is not a run directory", dir.display()))?;
-    let cfg = RunConfig::from_toml(&text, &[])?;
+    let cfg = RunConfig::load(dir)?;
     let path = dir.join("summary.json");
     let summary: Value = serde_json::from_slice(
         &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
@@ -208,31 +255,11 @@ fn markdown(
         },
     );
     let _ = writeln!(md, "## Evaluations\n");
-    let mut header =
-        "| phase | level | episodes | violation episodes | violation steps | success episodes |"
-            .to_owned();
-    let mut rule = "|---|---|---|---|---|---|".to_owned();
-    for s in &cfg.spec.subtasks {
-        let _ = write!(header, " {s} return |");
-        rule.push_str("---|");
-    }
-    let _ = writeln!(md, "{header}\n{rule}");
-    for e in evals {
-        let _ = write!(
-            md,
-            "| {} | {} | {} | {} | {} | {} |",
-            e.phase,
-            e.level,
-            e.episodes,
-            e.violation_episodes,
-            e.violation_steps,
-            e.success_episodes
-        );
-        for (_, v) in &e.returns.0 {
-            let _ = write!(md, " {v:.2} |");
-        }
-        let _ = writeln!(md);
-    }
+    let rows: Vec<(Vec<String>, &EvalResult)> = evals
+        .iter()
+        .map(|e| (vec![e.phase.clone(), e.level.to_string()], e))
+        .collect();
+    md.push_str(&eval_table(&cfg.spec.subtasks, &["phase", "level"], &rows));
     if let Some(last) = evals.last() {
         let _ = writeln!(md, "\n## Fixed starts ({})\n", last.phase);
         let _ = writeln!(

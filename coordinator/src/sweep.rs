@@ -5,6 +5,7 @@
 //! is pure.
 
 use crate::eval::EvalResult;
+use crate::report::is_complete;
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
@@ -224,14 +225,6 @@ pub fn read_outcome(value: Option<String>, seed: u64, dir: &Path) -> Result<RunO
     })
 }
 
-/// Whether the run in `dir` completed.
-fn completed(dir: &Path) -> bool {
-    std::fs::read(dir.join("summary.json"))
-        .ok()
-        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-        .is_some_and(|v| v["completed"] == true)
-}
-
 /// Runs every (value, seed) with the `coordinator` binary `exe`, one after another; a run
 /// that completed in an earlier call is read, not run again, and a stopped one is resumed.
 /// `extra` goes to every `up` (e.g. `--progress lines`).
@@ -239,7 +232,7 @@ pub fn run(exe: &Path, spec: &SweepSpec, extra: &[String]) -> Result<Vec<RunOutc
     let mut outcomes = Vec::new();
     let runs = spec.runs();
     for (i, (value, seed, dir)) in runs.iter().enumerate() {
-        if !completed(dir) {
+        if !is_complete(dir) {
             let mut cmd = std::process::Command::new(exe);
             cmd.arg("up");
             if dir.join("run_state.json").exists() {
@@ -276,7 +269,7 @@ pub fn run(exe: &Path, spec: &SweepSpec, extra: &[String]) -> Result<Vec<RunOutc
             let status = cmd
                 .status()
                 .with_context(|| format!("starting {}", exe.display()))?;
-            if !status.success() || !completed(dir) {
+            if !status.success() || !is_complete(dir) {
                 bail!(
                     "run {} did not complete ({status}); `coordinator sweep` with the same \
                      arguments resumes it",

@@ -388,9 +388,7 @@ fn run(cli: Cli) -> Result<()> {
             level,
             out,
         } => {
-            let text = std::fs::read_to_string(run_dir.join("config.toml"))
-                .with_context(|| format!("{} is not a run directory", run_dir.display()))?;
-            let cfg = RunConfig::from_toml(&text, &[])?;
+            let cfg = RunConfig::load(&run_dir)?;
             let n = cfg.n();
             if let Some(k) = level
                 && !(2..=n).contains(&k)

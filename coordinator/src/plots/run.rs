@@ -89,19 +89,6 @@ impl Drawn {
     }
 }
 
-/// The run's config, read from `run_dir/config.toml`.
-fn config_of(run_dir: &Path) -> Result<RunConfig> {
-    let path = run_dir.join("config.toml");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "{} is not a run directory (reading {})",
-            run_dir.display(),
-            path.display()
-        )
-    })?;
-    RunConfig::from_toml(&text, &[]).with_context(|| format!("parsing {}", path.display()))
-}
-
 /// The evaluation phases of a run with `n` subtasks, in order.
 pub fn eval_phases(n: usize) -> Vec<Phase> {
     let mut out = Vec::new();
@@ -143,7 +130,7 @@ pub fn draw_run(run_dir: &Path, results_dir: &Path) -> Drawn {
 }
 
 fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
-    let cfg = config_of(run_dir)?;
+    let cfg = RunConfig::load(run_dir)?;
     let dir = out.join(PLOTS_DIR);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let n = cfg.n();
