@@ -795,7 +795,8 @@ fn run(ses: Session<'_>) -> Result<bool> {
             )?;
             let result = evaluation.result;
             tracing::info!(phase = %state.phase, level, episodes = result.episodes, violation_episodes = result.violation_episodes, seconds = t0.elapsed().as_secs_f64(), "evaluated");
-            display.message(&report::eval_line(&result));
+            // Into the status first, then said: whoever acts on the line (a person, a test)
+            // finds the result in the status API and the metrics.
             {
                 let mut s = hub.lock();
                 for (i, name) in cfg.spec.subtasks.iter().enumerate() {
@@ -804,6 +805,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
                 s.evals.retain(|e| e.phase != result.phase);
                 s.evals.push(result.clone());
             }
+            display.message(&report::eval_line(&result));
             evals.retain(|e| e.phase != result.phase);
             evals.push(result);
             events.push(Event::EvalFinished { phase: state.phase });
