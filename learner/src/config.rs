@@ -141,8 +141,15 @@ pub struct LearnerConfig {
     pub sampler: SamplerConfig,
     /// Slack ε_i of each constraint level in priority order (`n − 1` values for `n` subtasks).
     pub eps: Vec<f32>,
-    /// Sampled actions per state for offline data filtering.
+    /// Sampled actions per state for the data filter (offline adaptation, and online with
+    /// `filter_online`).
     pub filter_particles: usize,
+    /// Online adaptation of level `k` also starts by dropping the retained transitions whose
+    /// action lies outside the indifference spaces of levels `1..k−1`, as offline adaptation
+    /// always does. Pre-training's explorers act unconstrained (`top_reach`'s walk straight
+    /// through the obstacle), and those transitions would keep teaching the adapted `Q_k` the
+    /// way its own arbiter can never take.
+    pub filter_online: bool,
     /// Threads inside one update (the subtasks already run on a thread each); 0: the CPUs this
     /// process may use, shared among the subtasks that train (see [`LearnerConfig::update_threads`]).
     pub threads_per_update: usize,
@@ -170,6 +177,7 @@ impl Default for LearnerConfig {
             sampler: SamplerConfig::default(),
             eps: vec![1.0, 1.0],
             filter_particles: 32,
+            filter_online: true,
             threads_per_update: 0,
             seed: 0,
         }

@@ -237,6 +237,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             entered: !ck.state.phase_complete,
         };
         if phase.entered {
+            // The checkpoint's replay was filtered when the phase was entered.
             enter_phase(&mut learner, &mut replay, &phase.name, &cfg, false)?;
         }
         tracing::info!(
@@ -325,13 +326,14 @@ fn phase_name(control: &LearnerControl) -> String {
 }
 
 /// Sets the learner up for a training phase: all subtasks in pre-training; in `adapt[k]`, the
-/// higher levels frozen as constraints and (offline) the data filtered to their indifference spaces.
+/// higher levels frozen as constraints and, with `filter`, the retained data filtered to their
+/// indifference spaces.
 fn enter_phase(
     learner: &mut Learner,
     replay: &mut ReplayBuffer,
     name: &str,
     cfg: &LearnerConfig,
-    offline: bool,
+    filter: bool,
 ) -> Result<()> {
     if name == "pretrain" {
         let all: Vec<usize> = (0..learner.spec().n_subtasks()).collect();
@@ -342,7 +344,7 @@ fn enter_phase(
         .and_then(|s| s.parse::<usize>().ok())
     {
         learner.begin_adaptation(k)?;
-        if offline {
+        if filter {
             let before = replay.len();
             *replay =
                 learner.filter_offline(replay, k, &mut Rng::derive(cfg.seed, 1000 + k as u64))?;
@@ -350,7 +352,7 @@ fn enter_phase(
                 level = k,
                 before,
                 kept = replay.len(),
-                "offline data filtered"
+                "retained data filtered"
             );
         }
     }
@@ -473,7 +475,8 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             );
         }
         if training && !s.phase.entered {
-            enter_phase(s.learner, s.replay, &name, s.cfg, control.offline)?;
+            let filter = control.offline || s.cfg.filter_online;
+            enter_phase(s.learner, s.replay, &name, s.cfg, filter)?;
             s.phase.entered = true;
         }
         // A checkpoint the coordinator asked for (the phase's budget is spent, or the run
@@ -759,5 +762,42 @@ mod tests {
         let cfg = learner_config(&plain).unwrap();
         assert!(cfg.subtask_value_estimators.is_empty());
         assert_eq!(cfg.value_estimator_of(0), ValueEstimator::Grid);
+    }
+
+    /// Entering `adapt[2]` drops the retained transitions outside `Q_1`'s indifference space
+    /// when `filter_online` is on (the default), and keeps them all when it is off; pre-training
+    /// never filters. `Q_1` is trained with γ = 0 on `r_1 = 10·a_0`, so with ε = 1 only actions
+    /// with `a_0` near the right edge are indifferent (`trainer.rs` checks the filter itself).
+    #[test]
+    fn online_adaptation_starts_from_the_filtered_replay() {
+        use crate::trainer::tests::{buffer, small_cfg, spec};
+        let mut cfg = small_cfg(2);
+        cfg.gamma = 0.0;
+        cfg.batch_size = 64;
+        cfg.q_lr = 1e-2;
+        assert!(cfg.filter_online, "the default filters");
+        let mut trained = Learner::new(cfg.clone(), spec(2)).unwrap();
+        let full = buffer(2, 10.0);
+        for r in trained.train(&full, 800) {
+            r.unwrap();
+        }
+        let enter = |name: &str, filter: bool| {
+            let mut l = trained.clone();
+            let mut replay = full.clone();
+            enter_phase(&mut l, &mut replay, name, &cfg, filter).unwrap();
+            replay
+        };
+        let filtered = enter("adapt[2]", cfg.filter_online);
+        assert!(
+            filtered.len() < full.len() / 4 && !filtered.is_empty(),
+            "kept {} of {}",
+            filtered.len(),
+            full.len()
+        );
+        for i in 0..filtered.len() {
+            assert!(filtered.obs_action(i).1[0] > 0.7);
+        }
+        assert_eq!(enter("adapt[2]", false).len(), full.len());
+        assert_eq!(enter("pretrain", cfg.filter_online).len(), full.len());
     }
 }

@@ -811,10 +811,10 @@ impl Learner {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn spec(n: usize) -> EnvSpec {
+    pub(crate) fn spec(n: usize) -> EnvSpec {
         EnvSpec {
             name: "toy".into(),
             obs_dim: 2,
@@ -824,7 +824,7 @@ mod tests {
         }
     }
 
-    fn buffer(n_sub: usize, reward: f32) -> ReplayBuffer {
+    pub(crate) fn buffer(n_sub: usize, reward: f32) -> ReplayBuffer {
         let mut rng = Rng::new(3);
         let mut b = ReplayBuffer::new(2, 2, n_sub, 1000).unwrap();
         for _ in 0..300 {
@@ -873,7 +873,7 @@ mod tests {
         assert_ne!(mixed[0], grid[0], "the estimator changed nothing");
     }
 
-    fn small_cfg(n: usize) -> LearnerConfig {
+    pub(crate) fn small_cfg(n: usize) -> LearnerConfig {
         let mut cfg = LearnerConfig {
             hidden: vec![16, 16],
             batch_size: 16,

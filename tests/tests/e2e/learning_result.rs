@@ -13,7 +13,27 @@
 //! of every run. So safety is asserted from every start, and the goals from 8 and 7 of 10.
 
 use crate::harness::*;
+use psqd_actors::env::point_nav::PointNav;
+use psqd_learner::replay::{Batch, ReplayBuffer};
+use std::path::Path;
 use std::time::Duration;
+
+/// Transitions in the replay of `dir`'s `tag` checkpoint that enter the obstacle from outside
+/// it (`obstacle`, the default's first subtask, is terminal exactly there).
+fn entering_transitions(dir: &Path, tag: &str) -> usize {
+    let ck = checkpoint_of(dir, tag).unwrap_or_else(|| panic!("no {tag} checkpoint in {dir:?}"));
+    let replay = ReplayBuffer::load(&ck.join("replay.bin")).expect("the checkpoint's replay");
+    let mut b = Batch::default();
+    replay.gather(&(0..replay.len()).collect::<Vec<_>>(), &mut b);
+    let (obs_dim, _, n) = replay.dims();
+    let env = PointNav::new();
+    (0..b.size)
+        .filter(|&i| {
+            let s = &b.obs[i * obs_dim..];
+            b.terminals[i * n] == 1.0 && !env.obstacle().contains(s[0], s[1])
+        })
+        .count()
+}
 
 #[test]
 fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corner() {
@@ -76,6 +96,21 @@ fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corne
     eprintln!(
         "default run: {:.0} s, top from {top}/10 and corner from {corner}/10 fixed starts",
         s["wall_seconds"].as_f64().unwrap()
+    );
+    // The adapted levels learn from what their own arbiters can do: pre-training's explorers
+    // walk into (and through) the obstacle, and online adaptation drops those transitions
+    // (`learner.filter_online`) instead of teaching `Q_top_reach` a way its arbiter never takes.
+    let (pretrained, adapting) = (
+        entering_transitions(&dir, "pretrain"),
+        entering_transitions(&dir, "adapt[2]"),
+    );
+    assert!(
+        pretrained >= 50,
+        "pre-training's replay holds {pretrained} transitions into the obstacle: the check must see them"
+    );
+    assert!(
+        adapting * 20 <= pretrained,
+        "level 2 adapted on {adapting} transitions into the obstacle, of pre-training's {pretrained}"
     );
     assert_clean(&seen);
 }
