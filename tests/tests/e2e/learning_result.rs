@@ -1,16 +1,18 @@
 //! The learning result with the embedded default config, as a user runs it: `coordinator up`
 //! with no overrides, every phase of the default point-nav run, in the suite (the README's test
-//! command and CI run it). The adapted agents must be safe from every fixed start, at level 2
-//! and at level 3. They must end at the top from at least 8 of the 10 fixed starts (level 2),
-//! and in the top-right corner from at least 7 (level 3).
+//! command and CI run it). The agents must be safe from every fixed start, zero-shot, at level 2
+//! and at level 3. At level 3 every fixed start must end at the top, and at least 9 of 10 in the
+//! top-right corner; at level 2 at least 9 of 10 at the top. The level-2 adaptation must have
+//! trained on (almost) none of pre-training's transitions into the obstacle: keeping them was
+//! the cause of the goal misses of earlier code (RESULTS.md, "Adapting on the arbiter's own
+//! data"), and on that code this test fails on it.
 //!
-//! Why not 10: a run's result depends on how the actors' transitions interleave in the
-//! replay, which is timing, so no seed pins it. Over eight seeds of the default (RESULTS.md,
-//! "Candidates inside the action box"), six reached the goals from every fixed start. On
-//! one, a level-3 agent stayed at (10, −10). On another, two level-2 agents stayed at the
-//! bottom and under the U. One run of this test in CI had 7 of 10 in the corner: three
-//! level-3 agents from the left stayed in the top-left. The top priority held in every episode
-//! of every run. So safety is asserted from every start, and the goals from 8 and 7 of 10.
+//! Why 9 and not 10 for two of the goals: a run's result depends on how the actors' transitions
+//! interleave in the replay, which is timing, so no seed pins it. Over ten seeds of the default
+//! with 10 fixed starts each, one level-2 episode of 100 missed: it reached the top and walked
+//! back below the line in the last steps (above `y = 7` `top_reach` pays nothing, so its
+//! Boltzmann policy wanders there, and success is judged at the last state). Asserting 10 of 10
+//! would fail about one run in ten for that alone.
 
 use crate::harness::*;
 use psqd_actors::env::point_nav::PointNav;
@@ -82,15 +84,20 @@ fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corne
     assert_eq!(viol(&level2), 0);
     let top = level2.iter().filter(|f| end(f).1 >= 7.0).count();
     assert!(
-        top >= 8,
+        top >= 9,
         "the level-2 agent ends at the top from {top}/10 starts: {level2:?}"
+    );
+    let top3 = level3.iter().filter(|f| end(f).1 >= 7.0).count();
+    assert_eq!(
+        top3, 10,
+        "the level-3 agent ends at the top from {top3}/10 starts: {level3:?}"
     );
     let corner = level3
         .iter()
         .filter(|f| end(f).0 >= 7.0 && end(f).1 >= 7.0)
         .count();
     assert!(
-        corner >= 7,
+        corner >= 9,
         "the level-3 agent ends in the top-right corner from {corner}/10 starts: {level3:?}"
     );
     eprintln!(
