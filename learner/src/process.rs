@@ -770,17 +770,10 @@ mod tests {
     /// with `a_0` near the right edge are indifferent (`trainer.rs` checks the filter itself).
     #[test]
     fn online_adaptation_starts_from_the_filtered_replay() {
-        use crate::trainer::tests::{buffer, small_cfg, spec};
-        let mut cfg = small_cfg(2);
-        cfg.gamma = 0.0;
-        cfg.batch_size = 64;
-        cfg.q_lr = 1e-2;
+        use crate::trainer::tests::trained_on_right_edge;
+        let (trained, full) = trained_on_right_edge();
+        let cfg = trained.config().clone();
         assert!(cfg.filter_online, "the default filters");
-        let mut trained = Learner::new(cfg.clone(), spec(2)).unwrap();
-        let full = buffer(2, 10.0);
-        for r in trained.train(&full, 800) {
-            r.unwrap();
-        }
         let enter = |name: &str, filter: bool| {
             let mut l = trained.clone();
             let mut replay = full.clone();

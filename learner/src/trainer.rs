@@ -884,6 +884,21 @@ pub(crate) mod tests {
         cfg
     }
 
+    /// Two subtasks whose `Q_1` is trained (800 steps, γ = 0) on [`buffer`]'s `r_1 = 10·a_0`,
+    /// so that `Q_1 ≈ 10·a_0`: with ε = 1 only actions near the right edge are indifferent.
+    pub(crate) fn trained_on_right_edge() -> (Learner, ReplayBuffer) {
+        let mut cfg = small_cfg(2);
+        cfg.gamma = 0.0;
+        cfg.batch_size = 64;
+        cfg.q_lr = 1e-2;
+        let mut l = Learner::new(cfg, spec(2)).unwrap();
+        let buf = buffer(2, 10.0);
+        for r in l.train(&buf, 800) {
+            r.unwrap();
+        }
+        (l, buf)
+    }
+
     #[test]
     fn parallel_training_is_deterministic_and_independent_of_other_subtasks() {
         let buf = buffer(3, 1.0);
@@ -1122,15 +1137,7 @@ pub(crate) mod tests {
     /// actions near the right edge survive, every one of them above 0.7.
     #[test]
     fn offline_filtering_keeps_only_indifferent_actions() {
-        let mut cfg = small_cfg(2);
-        cfg.gamma = 0.0;
-        cfg.batch_size = 64;
-        cfg.q_lr = 1e-2;
-        let mut l = Learner::new(cfg, spec(2)).unwrap();
-        let buf = buffer(2, 10.0);
-        l.train(&buf, 800)
-            .into_iter()
-            .for_each(|r| assert!(r.is_ok()));
+        let (l, buf) = trained_on_right_edge();
         let kept = l.filter_offline(&buf, 2, &mut Rng::new(1)).unwrap();
         let frac = kept.len() as f64 / buf.len() as f64;
         assert!(
