@@ -346,8 +346,11 @@ fn enter_phase(
         learner.begin_adaptation(k)?;
         if filter {
             let before = replay.len();
-            *replay =
-                learner.filter_offline(replay, k, &mut Rng::derive(cfg.seed, 1000 + k as u64))?;
+            *replay = learner.filter_to_constraints(
+                replay,
+                k,
+                &mut Rng::derive(cfg.seed, 1000 + k as u64),
+            )?;
             tracing::info!(
                 level = k,
                 before,

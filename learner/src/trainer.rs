@@ -765,11 +765,11 @@ impl Learner {
         Ok(())
     }
 
-    /// Offline data filtering before adapting level `k`: keeps the transitions whose action lies
-    /// inside the indifference spaces of `Q_1..Q_{k−1}`, estimated against
-    /// `filter_particles` uniformly sampled actions (the transition's own action is a candidate
-    /// too, so `max` is over both).
-    pub fn filter_offline(
+    /// The data filter before adapting level `k` (offline, and online by default): keeps the
+    /// transitions whose action lies inside the indifference spaces of `Q_1..Q_{k−1}`,
+    /// estimated against `filter_particles` uniformly sampled actions (the transition's own
+    /// action is a candidate too, so `max` is over both).
+    pub fn filter_to_constraints(
         &self,
         buffer: &ReplayBuffer,
         k: usize,
@@ -814,7 +814,7 @@ impl Learner {
 pub(crate) mod tests {
     use super::*;
 
-    pub(crate) fn spec(n: usize) -> EnvSpec {
+    fn spec(n: usize) -> EnvSpec {
         EnvSpec {
             name: "toy".into(),
             obs_dim: 2,
@@ -824,7 +824,7 @@ pub(crate) mod tests {
         }
     }
 
-    pub(crate) fn buffer(n_sub: usize, reward: f32) -> ReplayBuffer {
+    fn buffer(n_sub: usize, reward: f32) -> ReplayBuffer {
         let mut rng = Rng::new(3);
         let mut b = ReplayBuffer::new(2, 2, n_sub, 1000).unwrap();
         for _ in 0..300 {
@@ -873,7 +873,7 @@ pub(crate) mod tests {
         assert_ne!(mixed[0], grid[0], "the estimator changed nothing");
     }
 
-    pub(crate) fn small_cfg(n: usize) -> LearnerConfig {
+    fn small_cfg(n: usize) -> LearnerConfig {
         let mut cfg = LearnerConfig {
             hidden: vec![16, 16],
             batch_size: 16,
@@ -1138,7 +1138,7 @@ pub(crate) mod tests {
     #[test]
     fn offline_filtering_keeps_only_indifferent_actions() {
         let (l, buf) = trained_on_right_edge();
-        let kept = l.filter_offline(&buf, 2, &mut Rng::new(1)).unwrap();
+        let kept = l.filter_to_constraints(&buf, 2, &mut Rng::new(1)).unwrap();
         let frac = kept.len() as f64 / buf.len() as f64;
         assert!(
             frac > 0.02 && frac < 0.25,
@@ -1151,7 +1151,7 @@ pub(crate) mod tests {
             assert!(a0 > 0.7, "kept action with a0 = {a0}");
         }
         assert!(matches!(
-            l.filter_offline(&buf, 3, &mut Rng::new(1)),
+            l.filter_to_constraints(&buf, 3, &mut Rng::new(1)),
             Err(LearnerError::NoLevel(3, 2))
         ));
     }

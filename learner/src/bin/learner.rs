@@ -166,8 +166,11 @@ fn main() -> Result<()> {
                         bail!("--level needs --weights with the pre-trained nets");
                     }
                     learner.begin_adaptation(k)?;
-                    let kept =
-                        learner.filter_offline(&buffer, k, &mut Rng::derive(cfg.seed, 99))?;
+                    let kept = learner.filter_to_constraints(
+                        &buffer,
+                        k,
+                        &mut Rng::derive(cfg.seed, 99),
+                    )?;
                     tracing::info!(kept = kept.len(), of = buffer.len(), "offline filtering");
                     kept
                 }
