@@ -227,8 +227,10 @@ impl Default for RunConfigFile {
             subtasks: vec![
                 // The top constraint backs up the hard value with a slack below the learned
                 // net's error at the U's corners; the goals learn at a lower temperature, so
-                // that the entropy of a small allowed set does not outweigh their rewards
-                // (docs/algorithm.md, RESULTS.md "The top priority from every start").
+                // that the entropy of a small allowed set does not outweigh their rewards;
+                // `top_reach`'s slack is half a step's reward, since a whole step admits
+                // standing still (docs/algorithm.md, RESULTS.md "The top priority from every
+                // start").
                 SubtaskConfig {
                     name: "obstacle".into(),
                     epsilon: Some(0.5),
@@ -237,7 +239,7 @@ impl Default for RunConfigFile {
                 },
                 SubtaskConfig {
                     name: "top_reach".into(),
-                    epsilon: Some(3.0),
+                    epsilon: Some(1.5),
                     value_estimator: None,
                     reward_scale: Some(3.0),
                 },
@@ -591,7 +593,7 @@ mod tests {
         let c = RunConfig::default_with(&[]).unwrap();
         assert_eq!(c.spec.subtasks, ["obstacle", "top_reach", "side_reach"]);
         assert_eq!(c.reward_index, [0, 1, 2]);
-        assert_eq!(c.file.learner.eps, [0.5, 3.0]);
+        assert_eq!(c.file.learner.eps, [0.5, 1.5]);
         assert_eq!(c.transport, TransportKind::Shm);
         assert_eq!(c.listen, "127.0.0.1:50051".parse().unwrap());
     }
@@ -651,13 +653,49 @@ mod tests {
         ));
     }
 
+    /// `top_reach`'s slack excludes standing still below its line. With the hard value, a
+    /// state `n` steps below `y = 7` is worth `V(n) = −c(1 − γⁿ)/(1 − γ)`; the best step is worth
+    /// `V(n)` and standing still `−c + γV(n)`, so standing still gives up `c·γⁿ`. Right of the U
+    /// (`x ≥ 7`, where `side_reach` is satisfied and pulls nowhere) the line is straight up, `n =
+    /// ⌈7 − y⌉` steps for `y ∈ [−10, 7)`. A slack of one step (`ε = c`) admits standing still
+    /// there at every height; the default's does not at any.
+    #[test]
+    fn the_default_top_reach_slack_excludes_standing_still_below_the_line() {
+        use psqd_actors::env::point_nav::{BOUND, REACH};
+        let c = RunConfig::default_with(&[]).unwrap();
+        let l = &c.file.learner;
+        let top = c
+            .spec
+            .subtasks
+            .iter()
+            .position(|s| s == "top_reach")
+            .unwrap();
+        let (scale, eps, gamma) = (l.reward_scale_of(top), l.eps[top], l.gamma);
+        let mut y = -BOUND;
+        while y < REACH {
+            let n = (REACH - y).ceil() as i32;
+            let given_up = scale * gamma.powi(n);
+            assert!(
+                given_up > eps,
+                "at y = {y}, {n} steps below the line, standing still gives up {given_up}, within ε = {eps}"
+            );
+            y += 0.25;
+        }
+        // Above the line, a step back under it gives up a whole step, `c`.
+        assert!(
+            scale > eps,
+            "a step back under the line (−{scale}) is within ε = {eps}"
+        );
+    }
+
     /// The default's per-subtask settings reach the learner: the hard value and ε = 0.5 for
-    /// `obstacle`, reward scale 3 (and so ε = 3 in scaled units) for the goals.
+    /// `obstacle`, reward scale 3 for the goals, and ε = 1.5 in scaled units (half a step) for
+    /// `top_reach`.
     #[test]
     fn the_default_subtask_settings_reach_the_learner() {
         let c = RunConfig::default_with(&[]).unwrap();
         let l = &c.file.learner;
-        assert_eq!(l.eps, [0.5, 3.0]);
+        assert_eq!(l.eps, [0.5, 1.5]);
         assert_eq!(l.value_estimator_of(0), ValueEstimator::Max);
         assert_eq!(l.value_estimator_of(1), ValueEstimator::Grid);
         assert_eq!(
@@ -675,7 +713,7 @@ mod tests {
         ])
         .unwrap();
         assert_eq!(c.spec.subtasks, ["obstacle", "top_reach", "side_reach"]);
-        assert_eq!(c.file.learner.eps, [0.25, 3.0]);
+        assert_eq!(c.file.learner.eps, [0.25, 1.5]);
         let estimators: Vec<_> = (0..3)
             .map(|i| c.file.learner.value_estimator_of(i))
             .collect();

@@ -2,19 +2,19 @@
 //! with no overrides, every phase of the default point-nav run, in the suite (the README's test
 //! command and CI run it). The agents must be safe from every fixed start, zero-shot, at level 2
 //! and at level 3. At level 3 at least 9 of the 10 fixed starts must end at the top and in the
-//! top-right corner; at level 2 at least 9 at the top. The level-2 adaptation must have
-//! trained on (almost) none of pre-training's transitions into the obstacle: keeping them was
-//! the cause of the goal misses of earlier code (RESULTS.md, "Adapting on the arbiter's own
-//! data"), and on that code this test fails on it.
+//! top-right corner; at level 2 at least 9 at the top. The level-2 adaptation must have trained
+//! on (almost) none of pre-training's transitions into the obstacle: keeping them was the cause
+//! of the goal misses of earlier code (RESULTS.md, "Adapting on the arbiter's own data"), and
+//! this test fails on that code.
 //!
 //! Why 9 and not 10: a run's result depends on how the actors' transitions interleave in the
-//! replay, which is timing, so no seed pins it. Over ten seeds of the default with 10 fixed
-//! starts each, one level-2 episode of 100 missed: it reached the top and walked back below the
-//! line in the last steps (above `y = 7` `top_reach` pays nothing, so its Boltzmann policy
-//! wanders there, and success is judged at the last state). The level-3 agents of those ten
-//! seeds reached the corner from all 100, but one CI run of this test left the level-3 agent
-//! from (8, −9) at (10, −8.6): `side_reach` is satisfied there, and standing still is on the
-//! edge of `top_reach`'s one-step slack.
+//! replay, which is timing, so no seed pins it, and two kinds of miss remain (RESULTS.md, "The
+//! slack of the goal constraint"). Above `y = 7` `top_reach` pays nothing, so the level-2
+//! Boltzmann policy (temperature 1/3) wanders there, and success is judged at the last state:
+//! re-evaluated from 1,000 random starts, the level-2 agents of five seeds ended just under the
+//! line in 1–6 of 1,010 episodes each. And in some runs the adapted `top_reach` is flat at the
+//! right edge of the box, so the agents from (8, −9) stay near (10, −8.5), at level 2 and at
+//! level 3: one run in the five of the last sweep, and one CI run of this test.
 
 use crate::harness::*;
 use psqd_actors::env::point_nav::PointNav;
@@ -103,7 +103,8 @@ fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corne
         "the level-3 agent ends in the top-right corner from {corner}/10 starts: {level3:?}"
     );
     eprintln!(
-        "default run: {:.0} s, top from {top}/10 and corner from {corner}/10 fixed starts",
+        "default run: {:.0} s; level 2: top from {top}/10 fixed starts; level 3: top from \
+         {top3}/10, corner from {corner}/10",
         s["wall_seconds"].as_f64().unwrap()
     );
     // The adapted levels learn from what their own arbiters can do: pre-training's explorers
