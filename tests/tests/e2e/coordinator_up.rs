@@ -453,7 +453,7 @@ fn print_config_resolves_flags_and_overrides_without_starting_anything() {
     );
     assert_eq!(
         subtasks[1]["epsilon"].as_float(),
-        Some(3.0),
+        Some(1.5),
         "the default's"
     );
     assert_eq!(subtasks[1]["value_estimator"].as_str(), Some("expected"));
