@@ -184,34 +184,41 @@ fn dense_kernel<const N: usize>(
         }
         return;
     }
-    const R: usize = 2;
-    let full = m - m % R;
-    let mut r = 0;
-    while r < full {
-        let mut acc = [*bias; R];
-        for i in 0..k {
-            let wi: &[f32; N] = w[i * N..(i + 1) * N].try_into().expect("row of w");
-            for (rr, acc_r) in acc.iter_mut().enumerate() {
-                let x = a[(r + rr) * k + i];
-                for o in 0..N {
-                    acc_r[o] = x.mul_add(wi[o], acc_r[o]);
-                }
-            }
+    // Two rows of accumulators per block (measured fastest here). The loops walk slices and
+    // fixed-size rows, so no index arithmetic is left in them: with overflow checks on (the
+    // test profile) checked products of indices had made this kernel twice as slow.
+    let w_rows: &[[f32; N]] = w[..k * N].as_chunks::<N>().0;
+    if k == 0 {
+        for out in c[..m * N].as_chunks_mut::<N>().0 {
+            *out = *bias;
         }
-        for (rr, acc_r) in acc.iter().enumerate() {
-            c[(r + rr) * N..(r + rr + 1) * N].copy_from_slice(acc_r);
-        }
-        r += R;
+        return;
     }
-    for r in full..m {
-        let mut acc = *bias;
-        for i in 0..k {
-            let x = a[r * k + i];
+    let full = m - m % 2;
+    let pairs = a[..full * k].chunks_exact(2 * k);
+    for (rows, out) in pairs.zip(c[..full * N].as_chunks_mut::<N>().0.chunks_exact_mut(2)) {
+        let (a0, a1) = rows.split_at(k);
+        let mut acc0 = *bias;
+        let mut acc1 = *bias;
+        for ((wi, &x0), &x1) in w_rows.iter().zip(a0).zip(a1) {
             for o in 0..N {
-                acc[o] = x.mul_add(w[i * N + o], acc[o]);
+                acc0[o] = x0.mul_add(wi[o], acc0[o]);
+            }
+            for o in 0..N {
+                acc1[o] = x1.mul_add(wi[o], acc1[o]);
             }
         }
-        c[r * N..(r + 1) * N].copy_from_slice(&acc);
+        out[0] = acc0;
+        out[1] = acc1;
+    }
+    if full < m {
+        let mut acc = *bias;
+        for (wi, &x) in w_rows.iter().zip(&a[full * k..m * k]) {
+            for o in 0..N {
+                acc[o] = x.mul_add(wi[o], acc[o]);
+            }
+        }
+        c[full * N..m * N].copy_from_slice(&acc);
     }
 }
 
@@ -244,6 +251,16 @@ mod tests {
         check::<16>(&mut rng);
         check::<32>(&mut rng);
         check::<64>(&mut rng);
+    }
+
+    #[test]
+    fn an_empty_inner_dimension_gives_the_bias() {
+        let bias = [1.0f32, -2.0, 3.0, 0.5, 0.0, 7.0, -1.0, 2.0];
+        for m in [0usize, 1, 2, 5] {
+            let mut c = vec![f32::NAN; m * 8];
+            dense_kernel::<8>(m, 0, &[], &[], &bias, &mut c);
+            assert!(c.chunks_exact(8).all(|row| row == bias), "m {m}");
+        }
     }
 
     #[test]
