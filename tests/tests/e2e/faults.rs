@@ -123,19 +123,24 @@ fn killed_coordinator_resumes_and_its_shared_memory_is_removed_by_the_next_start
         checkpoint_of(&killed, "periodic").is_some()
     });
     c.wait_for(|l| l.contains("env"), Duration::from_secs(30));
+    // A node of this test process in the run's domain keeps it alive to the starts of the
+    // coordinators this suite runs side by side, so what the kill leaves stays until the test
+    // lets go. The files the run's own processes made are listed before the node joins.
+    let files_of_the_run = shm_files_of(&id);
+    let held = psqd_transport::shm::RunDomain::hold(&id).expect("a node in the run's domain");
     signal(c.child.id(), libc::SIGKILL);
     let (ok, _) = c.finish(Duration::from_secs(10));
     assert!(!ok);
-    // Its shared memory cannot clean itself. Looked at at once: once its children are dead
-    // too, any coordinator that starts (this suite runs others side by side) may remove it.
-    assert!(
-        !shm_files_of(&id).is_empty(),
-        "a SIGKILLed run leaves files"
-    );
     // Its children follow it (parent-death signal).
     wait_until("the children to die", Duration::from_secs(10), || {
         processes_of(&id).is_empty()
     });
+    // Its shared memory cannot clean itself.
+    assert!(
+        files_of_the_run.iter().any(|f| f.exists()),
+        "a SIGKILLed run leaves files (of {files_of_the_run:?})"
+    );
+    drop(held);
     let (latest, state) = latest_verified(&killed);
     assert_eq!(state.phase, "pretrain");
 
