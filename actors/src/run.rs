@@ -60,6 +60,8 @@ struct SubtaskView {
 struct BudgetsView {
     #[serde(default)]
     warmup_episodes: u64,
+    #[serde(default)]
+    exploring_starts: f64,
 }
 
 #[derive(Debug, Deserialize)]
@@ -177,6 +179,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         reward_index,
         recipe,
         warmup_episodes: view.budgets.warmup_episodes,
+        exploring_starts: view.budgets.exploring_starts,
         rng: Rng::derive(reg.seed, u64::from(actor_id)),
         seed: reg.seed,
         batch: Vec::with_capacity(reg.batch_size.max(1) as usize),
@@ -330,6 +333,8 @@ struct ActorLoop<'a> {
     reward_index: Vec<usize>,
     recipe: PolicyRecipe,
     warmup_episodes: u64,
+    /// The fraction of episodes that start uniformly over the free state space.
+    exploring_starts: f64,
     rng: Rng,
     seed: u64,
     batch: Vec<Transition>,
@@ -404,10 +409,15 @@ impl ActorLoop<'_> {
                 )
             };
             if !episode_started {
-                obs.copy_from_slice(
-                    self.env
-                        .reset(self.seed ^ (u64::from(self.actor_id) << 40) ^ episode),
-                );
+                let seed = self.seed ^ (u64::from(self.actor_id) << 40) ^ episode;
+                let start = if self.exploring_starts > 0.0
+                    && self.rng.uniform_f64() < self.exploring_starts
+                {
+                    self.env.reset_uniform(seed)
+                } else {
+                    self.env.reset(seed)
+                };
+                obs.copy_from_slice(start);
                 returns.iter_mut().for_each(|r| *r = 0.0);
                 episode_started = true;
             }

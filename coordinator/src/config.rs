@@ -55,6 +55,10 @@ pub struct SubtaskConfig {
 pub struct BudgetConfig {
     /// Episodes of uniform random actions each actor plays at the start of pre-training.
     pub warmup_episodes: u64,
+    /// The fraction of training episodes (pre-training and online adaptation) that start from a
+    /// state drawn uniformly over the whole free state space instead of the task's start
+    /// distribution (exploring starts); evaluation always uses the task's starts.
+    pub exploring_starts: f64,
     /// Environment steps of pre-training, all actors together.
     pub pretrain_env_steps: u64,
     /// Environment steps of online adaptation per priority level.
@@ -69,6 +73,7 @@ impl Default for BudgetConfig {
     fn default() -> Self {
         Self {
             warmup_episodes: 10,
+            exploring_starts: 0.5,
             pretrain_env_steps: 30_000,
             adapt_env_steps: 15_000,
             adapt_offline: false,
@@ -439,6 +444,12 @@ impl RunConfig {
             ));
         }
         let b = &file.budgets;
+        if !(0.0..=1.0).contains(&b.exploring_starts) {
+            return Err(invalid(
+                "budgets.exploring_starts",
+                format!("{} is not in [0, 1]", b.exploring_starts),
+            ));
+        }
         if b.pretrain_env_steps == 0 {
             return Err(invalid("budgets.pretrain_env_steps", "must be > 0"));
         }
@@ -794,8 +805,16 @@ mod tests {
     /// Every bad config names the offending key.
     #[test]
     fn errors_name_the_key() {
-        let cases: [(&str, &str); 12] = [
+        let cases: [(&str, &str); 14] = [
             ("actorz = 3", "actorz"),
+            (
+                "[budgets]\nexploring_starts = 1.5",
+                "budgets.exploring_starts",
+            ),
+            (
+                "[budgets]\nexploring_starts = nan",
+                "budgets.exploring_starts",
+            ),
             ("[limits]\nmax_abs_reward = 0.0", "limits.max_abs_reward"),
             ("[limits]\nmax_abs_action = nan", "limits.max_abs_action"),
             ("[budgets]\npretrain_steps = 5", "pretrain_steps"),

@@ -56,6 +56,10 @@ pub trait Env: Send {
     /// Starts an episode from the environment's start distribution; same seed → same episode.
     fn reset(&mut self, seed: u64) -> &[f32];
 
+    /// Starts an episode from a state drawn uniformly over the whole state space outside the
+    /// obstacle or zone (training's exploring starts); same seed → same state.
+    fn reset_uniform(&mut self, seed: u64) -> &[f32];
+
     /// Starts an episode from a given state (point position or joint angles).
     fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError>;
 

@@ -354,6 +354,16 @@ impl Env for PlanarArm {
         }
     }
 
+    fn reset_uniform(&mut self, seed: u64) -> &[f32] {
+        let mut rng = Rng::new(seed);
+        loop {
+            let q = JOINT_RANGES.map(|[lo, hi]| rng.uniform_range(lo, hi));
+            if !pose_overlaps_zone(&q) {
+                return self.start(&q);
+            }
+        }
+    }
+
     fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError> {
         check_start(start, 3)?;
         let q = [start[0], start[1], start[2]];
@@ -601,6 +611,33 @@ mod tests {
                 "{tip:?} vs {fk:?}"
             );
             assert_eq!(angles(&env.obs), q);
+        }
+    }
+
+    #[test]
+    fn uniform_starts_span_every_joint_range_clear_of_the_zone() {
+        let mut env = PlanarArm::new();
+        let mut lowest = [f32::INFINITY; 3];
+        let mut highest = [f32::NEG_INFINITY; 3];
+        for seed in 0..5_000 {
+            let q = angles(env.reset_uniform(seed));
+            assert!(!pose_overlaps_zone(&q), "{q:?} overlaps the zone");
+            assert_eq!(angles(env.reset_uniform(seed)), q, "seed {seed} repeats");
+            for i in 0..3 {
+                let [lo, hi] = JOINT_RANGES[i];
+                assert!((lo..=hi).contains(&q[i]), "joint {i}: {}", q[i]);
+                lowest[i] = lowest[i].min(q[i]);
+                highest[i] = highest[i].max(q[i]);
+            }
+        }
+        // 5,000 uniform draws come within 1% of the range of both ends of every joint.
+        for i in 0..3 {
+            let [lo, hi] = JOINT_RANGES[i];
+            let margin = 0.01 * (hi - lo);
+            assert!(
+                lowest[i] < lo + margin && highest[i] > hi - margin,
+                "joint {i}"
+            );
         }
     }
 

@@ -178,6 +178,17 @@ impl Env for PointNav {
         }
     }
 
+    fn reset_uniform(&mut self, seed: u64) -> &[f32] {
+        let mut rng = Rng::new(seed);
+        loop {
+            let x = rng.uniform_range(-BOUND, BOUND);
+            let y = rng.uniform_range(-BOUND, BOUND);
+            if !self.obstacle.contains(x, y) {
+                return self.start(x, y);
+            }
+        }
+    }
+
     fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError> {
         check_start(start, 2)?;
         let (x, y) = (start[0], start[1]);
@@ -406,6 +417,54 @@ mod tests {
         for s in FIXED_STARTS {
             assert_eq!(env.reset_to(&s).unwrap(), &s, "fixed start {s:?} is valid");
         }
+    }
+
+    /// Exploring starts cover the whole free box evenly, the edges and the inside of the U
+    /// included, which the task's `N(0, 3²)` starts almost never reach.
+    #[test]
+    fn uniform_starts_cover_the_free_box_evenly_and_repeat_by_seed() {
+        let mut env = PointNav::new();
+        let n = 20_000;
+        let (mut right_edge, mut bottom_right, mut inside_u) = (0, 0, 0);
+        for seed in 0..n {
+            let s = env.reset_uniform(seed).to_vec();
+            assert!(s.iter().all(|v| v.abs() <= BOUND), "{s:?} outside the box");
+            assert!(
+                !env.obstacle().contains(s[0], s[1]),
+                "{s:?} inside the obstacle"
+            );
+            assert_eq!(env.reset_uniform(seed), &s[..], "seed {seed} repeats");
+            right_edge += usize::from(s[0] > 9.0);
+            bottom_right += usize::from(s[0] > 8.0 && s[1] < -8.0);
+            inside_u += usize::from(s[0].abs() < 3.0 && (-5.0..3.0).contains(&s[1]));
+        }
+        // The free area is 400 − 36 = 364: a strip of width 1 along an edge holds 20/364 of it,
+        // the 2 × 2 corner 4/364, the inside of the U (6 × 8) 48/364.
+        let expect = |area: f64| area / 364.0 * n as f64;
+        for (got, area, what) in [
+            (right_edge, 20.0, "the right edge"),
+            (bottom_right, 4.0, "the bottom-right corner"),
+            (inside_u, 48.0, "the inside of the U"),
+        ] {
+            let want = expect(area);
+            assert!(
+                (got as f64 - want).abs() < 4.0 * want.sqrt(),
+                "{what}: {got} starts of {n}, expected about {want:.0}"
+            );
+        }
+        // The task's own starts reach the bottom-right corner about once in 2,000 resets
+        // (P(N(0, 9) > 8)² ≈ 0.0038² plus the clipped mass): exploring starts are what put
+        // states there into the replay.
+        let task_corner = (0..n)
+            .filter(|&seed| {
+                let s = env.reset(seed);
+                s[0] > 8.0 && s[1] < -8.0
+            })
+            .count();
+        assert!(
+            task_corner * 20 < bottom_right,
+            "{task_corner} vs {bottom_right}"
+        );
     }
 
     #[test]

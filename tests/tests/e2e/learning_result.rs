@@ -1,20 +1,21 @@
 //! The learning result with the embedded default config, as a user runs it: `coordinator up`
 //! with no overrides, every phase of the default point-nav run, in the suite (the README's test
 //! command and CI run it). The agents must be safe from every fixed start, zero-shot, at level 2
-//! and at level 3. At level 3 at least 9 of the 10 fixed starts must end at the top and in the
-//! top-right corner; at level 2 at least 9 at the top. The level-2 adaptation must have trained
-//! on (almost) none of pre-training's transitions into the obstacle: keeping them was the cause
-//! of the goal misses of earlier code (RESULTS.md, "Adapting on the arbiter's own data"), and
-//! this test fails on that code.
+//! and at level 3; at levels 2 and 3 every fixed start must end at the top (`y ≥ 7`), and at
+//! level 3 at least 9 of 10 in the top-right corner. Two checks of what the adaptation learned
+//! from fail on earlier code:
+//! - level 2 must have adapted on (almost) none of pre-training's transitions into the
+//!   obstacle: keeping them caused goal misses (RESULTS.md, "Adapting on the arbiter's own
+//!   data");
+//! - pre-training's replay must cover the box's left, right and bottom edges, which the task's
+//!   `N(0, 3²)` starts leave thin: where it was thin, agents from `(8, −9)` stayed against the
+//!   right edge (RESULTS.md, "Exploring starts"). Runs without exploring starts held 2,317–3,600
+//!   transitions of 30,000 there (25 runs), runs with them 4,327–5,347 (5 runs).
 //!
-//! Why 9 and not 10: a run's result depends on how the actors' transitions interleave in the
-//! replay, which is timing, so no seed pins it, and two kinds of miss remain (RESULTS.md, "The
-//! slack of the goal constraint"). Above `y = 7` `top_reach` pays nothing, so the level-2
-//! Boltzmann policy (temperature 1/3) wanders there, and success is judged at the last state:
-//! re-evaluated from 1,000 random starts, the level-2 agents of five seeds ended just under the
-//! line in 1–6 of 1,010 episodes each. And in some runs the adapted `top_reach` is flat at the
-//! right edge of the box, so the agents from (8, −9) stay near (10, −8.5), at level 2 and at
-//! level 3: one run in the five of the last sweep, and one CI run of this test.
+//! Why 9 of 10 for the corner: a run's result depends on how the actors' transitions interleave
+//! in the replay, which is timing, so no seed pins it, and success is judged at the last state.
+//! Re-evaluated from 1,000 random starts, the level-3 agents of five seeds ended a step left of
+//! `x = 7`, or just under the line after reaching it, in 0–5 of 1,010 episodes.
 
 use crate::harness::*;
 use psqd_actors::env::point_nav::PointNav;
@@ -22,19 +23,38 @@ use psqd_learner::replay::{Batch, ReplayBuffer};
 use std::path::Path;
 use std::time::Duration;
 
-/// Transitions in the replay of `dir`'s `tag` checkpoint that enter the obstacle from outside
-/// it (`obstacle`, the default's first subtask, is terminal exactly there).
-fn entering_transitions(dir: &Path, tag: &str) -> usize {
+/// Every transition in the replay of `dir`'s `tag` checkpoint, with its observation width and
+/// number of subtasks.
+fn replay_of(dir: &Path, tag: &str) -> (Batch, usize, usize) {
     let ck = checkpoint_of(dir, tag).unwrap_or_else(|| panic!("no {tag} checkpoint in {dir:?}"));
     let replay = ReplayBuffer::load(&ck.join("replay.bin")).expect("the checkpoint's replay");
     let mut b = Batch::default();
     replay.gather(&(0..replay.len()).collect::<Vec<_>>(), &mut b);
     let (obs_dim, _, n) = replay.dims();
+    (b, obs_dim, n)
+}
+
+/// Transitions in the replay of `dir`'s `tag` checkpoint that enter the obstacle from outside
+/// it (`obstacle`, the default's first subtask, is terminal exactly there).
+fn entering_transitions(dir: &Path, tag: &str) -> usize {
+    let (b, obs_dim, n) = replay_of(dir, tag);
     let env = PointNav::new();
     (0..b.size)
         .filter(|&i| {
             let s = &b.obs[i * obs_dim..];
             b.terminals[i * n] == 1.0 && !env.obstacle().contains(s[0], s[1])
+        })
+        .count()
+}
+
+/// Transitions in the replay of `dir`'s `tag` checkpoint from states along the box's left,
+/// right and bottom edges (`|x| > 9` or `y < −9`).
+fn edge_transitions(dir: &Path, tag: &str) -> usize {
+    let (b, obs_dim, _) = replay_of(dir, tag);
+    (0..b.size)
+        .filter(|&i| {
+            let s = &b.obs[i * obs_dim..];
+            s[0].abs() > 9.0 || s[1] < -9.0
         })
         .count()
 }
@@ -86,12 +106,12 @@ fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corne
     assert_eq!(viol(&level2), 0);
     let top = level2.iter().filter(|f| end(f).1 >= 7.0).count();
     assert!(
-        top >= 9,
+        top == 10,
         "the level-2 agent ends at the top from {top}/10 starts: {level2:?}"
     );
     let top3 = level3.iter().filter(|f| end(f).1 >= 7.0).count();
     assert!(
-        top3 >= 9,
+        top3 == 10,
         "the level-3 agent ends at the top from {top3}/10 starts: {level3:?}"
     );
     let corner = level3
@@ -121,6 +141,12 @@ fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corne
     assert!(
         adapting * 20 <= pretrained,
         "level 2 adapted on {adapting} transitions into the obstacle, of pre-training's {pretrained}"
+    );
+    let edges = edge_transitions(&dir, "pretrain");
+    assert!(
+        edges >= 3_800,
+        "pre-training's replay holds {edges} transitions at the box's edges (|x| > 9 or y < −9): \
+         too few for the values there"
     );
     assert_clean(&seen);
 }
