@@ -285,7 +285,7 @@ fn killed_actor_is_restarted_and_the_run_completes() {
     let mut c = Coordinator::up(
         &dir,
         &["--actors", "2"],
-        &tiny(&["budgets.pretrain_env_steps=6000"]),
+        &fault(&["budgets.pretrain_env_steps=6000"]),
     );
     let line = c.wait_for(
         |l| l.contains("started") && l.contains("actor 1"),
@@ -312,7 +312,7 @@ fn killed_learner_resumes_from_its_checkpoint_and_the_run_completes() {
     let mut c = Coordinator::up(
         &dir,
         &["--actors", "2"],
-        &tiny(&["budgets.pretrain_env_steps=8000"]),
+        &fault(&["budgets.pretrain_env_steps=8000"]),
     );
     let line = c.wait_for(
         |l| l.contains("started") && l.contains("role=learner"),
@@ -386,7 +386,7 @@ fn sigint_checkpoints_and_exits_zero_and_resume_completes_the_run() {
     let mut c = Coordinator::up(
         &dir,
         &["--actors", "2"],
-        &tiny(&["budgets.pretrain_env_steps=8000"]),
+        &fault(&["budgets.pretrain_env_steps=20000"]),
     );
     let seen = prove_scans_see(&dir);
     c.wait_for(
@@ -495,7 +495,7 @@ fn print_config_resolves_flags_and_overrides_without_starting_anything() {
 #[test]
 fn two_runs_side_by_side_are_each_found_by_their_run_directory() {
     let tmp = TempDir::new("side-by-side");
-    let sets = tiny(&[]);
+    let sets = fault(&[]);
     let dirs = [tmp.0.join("a"), tmp.0.join("b")];
     let mut runs: Vec<Coordinator> = dirs
         .iter()
