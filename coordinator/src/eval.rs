@@ -10,7 +10,7 @@
 
 use crate::config::RunConfig;
 use anyhow::{Context, Result, bail};
-use psqd_actors::env::{Env, make_env, point_nav};
+use psqd_actors::env::{Env, make_env, planar_arm, point_nav};
 use psqd_core::acting::{PolicyRecipe, ProposalKind, episode_rng};
 use psqd_core::policy::ArbiterPolicy;
 use psqd_core::weights::WeightsSnapshot;
@@ -183,12 +183,10 @@ impl EvalOptions {
 pub fn fixed_starts(env: &str) -> Vec<Vec<f32>> {
     match env {
         "point-nav" => point_nav::FIXED_STARTS.iter().map(|s| s.to_vec()).collect(),
-        // The documented start pose, and two nearby ones.
-        _ => vec![
-            vec![0.0, 0.0, 0.0],
-            vec![0.3, -0.3, 0.2],
-            vec![-0.3, 0.3, -0.2],
-        ],
+        _ => planar_arm::FIXED_STARTS
+            .iter()
+            .map(|s| s.to_vec())
+            .collect(),
     }
 }
 

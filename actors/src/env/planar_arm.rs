@@ -13,8 +13,9 @@
 //!   [`PHYSICS_DT`] = 0.025 s (0.1 s in all).
 //! - Forbidden zone [`ZONE`]: the square `x, y ∈ [1.2, 1.6]`, across the straight arm's sweep
 //!   from the start pose to the target, at a radius (≥ 1.69) that a folded arm never reaches.
-//! - Start pose: all joints at 0 (the arm stretched along +x) plus `N(0, 0.05²)` per joint from
-//!   the seed; at rest.
+//! - Start pose: every joint uniform over its range, redrawn until no link overlaps the zone
+//!   (so about half of the starts have the zone between them and the target); at rest.
+//!   Evaluation adds the ten documented poses of [`FIXED_STARTS`].
 //! - Target: the end effector of the pose [`TARGET_POSE`] = (π/2, 0.3, 0.3), i.e. about
 //!   (−0.575, 2.259), reached within [`REACH_TOLERANCE`] = 0.15.
 //!
@@ -63,8 +64,23 @@ pub const REACH_TOLERANCE: f32 = 0.15;
 pub const SUBSTEPS: usize = 4;
 /// Length of one physics sub-step in seconds.
 pub const PHYSICS_DT: f32 = 0.025;
-/// Standard deviation of the start pose noise per joint.
-pub const START_STD: f32 = 0.05;
+/// The ten fixed evaluation start poses (joint angles), spread over the workspace: the end
+/// effector starts in every quadrant around the base. From the first six and the ninth, the
+/// straight joint-space motion to [`TARGET_POSE`] sweeps a link through the zone (the shoulder
+/// turns from below or beside the zone up to π/2, past it); from the seventh, eighth and tenth,
+/// which start on the zone's far side or folded, it does not. Tested below.
+pub const FIXED_STARTS: [[f32; 3]; 10] = [
+    [0.0, 0.0, 0.0],   // stretched along +x, under the zone
+    [-0.8, 0.0, 0.0],  // stretched down and to the right
+    [-1.57, 0.5, 0.5], // pointing down, curling right
+    [0.4, -0.9, -0.6], // reaching right, bent down
+    [0.2, 0.7, -1.2],  // reaching right, zig-zag
+    [-0.4, 1.2, 1.0],  // folded up, tip just right of the base
+    [2.6, 0.4, 0.3],   // stretched to the left, past the target
+    [3.0, -0.6, -0.6], // pointing left, bent up towards the target
+    [-2.4, -0.8, 0.6], // down and to the left: the shoulder's straight path turns through 0
+    [1.3, 1.6, 1.2],   // folded over the base, under the target
+];
 /// Servo gains (acceleration-based motor), over-damped so that the inertial coupling between
 /// the links does not make the arm overshoot: a pose settles in about 0.9 s (9 env steps).
 const SERVO_STIFFNESS: f32 = 900.0;
@@ -342,16 +358,9 @@ impl Env for PlanarArm {
         &self.spec
     }
 
+    /// The task's starts are the uniform ones: the arm has no preferred pose.
     fn reset(&mut self, seed: u64) -> &[f32] {
-        let mut rng = Rng::new(seed);
-        loop {
-            let q = [0, 1, 2].map(|i| {
-                (START_STD * rng.normal_f32()).clamp(JOINT_RANGES[i][0], JOINT_RANGES[i][1])
-            });
-            if !pose_overlaps_zone(&q) {
-                return self.start(&q);
-            }
-        }
+        self.reset_uniform(seed)
     }
 
     fn reset_uniform(&mut self, seed: u64) -> &[f32] {
@@ -546,14 +555,7 @@ mod tests {
     #[test]
     fn straight_joint_space_path_crosses_the_zone_and_the_detour_does_not() {
         // Geometry: dense interpolation of each segment, links checked against the zone.
-        let crosses = |path: &[[f32; 3]]| {
-            path.windows(2).any(|w| {
-                (0..=200).any(|k| {
-                    let t = k as f32 / 200.0;
-                    pose_overlaps_zone(&[0, 1, 2].map(|i| w[0][i] + t * (w[1][i] - w[0][i])))
-                })
-            })
-        };
+        let crosses = |path: &[[f32; 3]]| path.windows(2).any(|w| path_crosses_zone(&w[0], &w[1]));
         let start = [0.0, 0.0, 0.0];
         assert!(
             crosses(&[start, TARGET_POSE]),
@@ -576,6 +578,45 @@ mod tests {
             reached && steps <= HORIZON,
             "the detour reaches the target within the horizon ({steps} steps)"
         );
+    }
+
+    /// Whether some pose on the straight joint-space line from `a` to `b` overlaps the zone.
+    fn path_crosses_zone(a: &[f32; 3], b: &[f32; 3]) -> bool {
+        (0..=400).any(|k| {
+            let t = k as f32 / 400.0;
+            pose_overlaps_zone(&[0, 1, 2].map(|i| a[i] + t * (b[i] - a[i])))
+        })
+    }
+
+    #[test]
+    fn fixed_starts_are_valid_spread_and_mostly_have_the_zone_on_the_way() {
+        let mut env = PlanarArm::new();
+        let mut quadrants = [false; 4];
+        let mut crossing = Vec::new();
+        for (i, q) in FIXED_STARTS.iter().enumerate() {
+            env.reset_to(q)
+                .unwrap_or_else(|e| panic!("fixed start {i} {q:?}: {e}"));
+            let [x, y] = end_effector(q);
+            quadrants[usize::from(x < 0.0) + 2 * usize::from(y < 0.0)] = true;
+            if path_crosses_zone(q, &TARGET_POSE) {
+                crossing.push(i);
+            }
+        }
+        assert_eq!(quadrants, [true; 4], "the tips start around the whole base");
+        assert_eq!(
+            crossing,
+            [0, 1, 2, 3, 4, 5, 8],
+            "the starts whose straight path to the target sweeps the zone"
+        );
+    }
+
+    #[test]
+    fn task_starts_are_the_uniform_starts() {
+        let mut env = PlanarArm::new();
+        for seed in [0, 1, 17, 12_345] {
+            let task = env.reset(seed).to_vec();
+            assert_eq!(task, env.reset_uniform(seed).to_vec());
+        }
     }
 
     #[test]
