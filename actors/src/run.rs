@@ -62,6 +62,8 @@ struct BudgetsView {
     warmup_episodes: u64,
     #[serde(default)]
     exploring_starts: f64,
+    #[serde(default)]
+    train_episode_steps: u32,
 }
 
 #[derive(Debug, Deserialize)]
@@ -180,6 +182,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         recipe,
         warmup_episodes: view.budgets.warmup_episodes,
         exploring_starts: view.budgets.exploring_starts,
+        train_episode_steps: view.budgets.train_episode_steps,
         rng: Rng::derive(reg.seed, u64::from(actor_id)),
         seed: reg.seed,
         batch: Vec::with_capacity(reg.batch_size.max(1) as usize),
@@ -335,6 +338,9 @@ struct ActorLoop<'a> {
     warmup_episodes: u64,
     /// The fraction of episodes that start uniformly over the free state space.
     exploring_starts: f64,
+    /// Training episodes end (truncated, not terminal) after this many steps; 0: at the
+    /// environment's horizon.
+    train_episode_steps: u32,
     rng: Rng,
     seed: u64,
     batch: Vec<Transition>,
@@ -442,7 +448,10 @@ impl ActorLoop<'_> {
                 terminals[i] = step.terminals[e];
                 returns[i] += f64::from(step.rewards[e]);
             }
-            let truncated = step.truncated;
+            // A training episode cut short is truncated like one at the horizon: the learner
+            // bootstraps through its last transition, and the next episode starts afresh.
+            let truncated = step.truncated
+                || self.train_episode_steps > 0 && step_index + 1 >= self.train_episode_steps;
             let t = Transition::new(
                 self.dims,
                 TransitionParts {

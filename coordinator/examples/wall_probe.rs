@@ -30,8 +30,10 @@ fn faces(d: f32) -> Vec<(&'static str, [f32; 2])> {
         out.push(("left leg inner", [-3.0 + d, -4.9 + 7.8 * f]));
         out.push(("right leg inner", [3.0 - d, -4.9 + 7.8 * f]));
         out.push(("left leg outer", [-5.0 - d, -4.9 + 7.8 * f]));
+        out.push(("right leg outer", [5.0 + d, -4.9 + 7.8 * f]));
         out.push(("above bar", [-4.9 + 9.8 * f, 5.0 + d]));
-        out.push(("leg bottoms", [-4.9 + 1.8 * f, -5.0 - d]));
+        out.push(("left leg bottom", [-4.9 + 1.8 * f, -5.0 - d]));
+        out.push(("right leg bottom", [3.1 + 1.8 * f, -5.0 - d]));
     }
     out
 }

@@ -59,6 +59,10 @@ pub struct BudgetConfig {
     /// state drawn uniformly over the whole free state space instead of the task's start
     /// distribution (exploring starts); evaluation always uses the task's starts.
     pub exploring_starts: f64,
+    /// Training episodes end (truncated, not terminal) after this many steps, so that more of
+    /// them start, from the task's or the exploring starts; 0: at the environment's horizon.
+    /// Evaluation always runs to the horizon.
+    pub train_episode_steps: u32,
     /// Environment steps of pre-training, all actors together.
     pub pretrain_env_steps: u64,
     /// Environment steps of online adaptation per priority level.
@@ -72,8 +76,9 @@ pub struct BudgetConfig {
 impl Default for BudgetConfig {
     fn default() -> Self {
         Self {
-            warmup_episodes: 10,
+            warmup_episodes: 40,
             exploring_starts: 0.5,
+            train_episode_steps: 0,
             pretrain_env_steps: 30_000,
             adapt_env_steps: 15_000,
             adapt_offline: false,

@@ -546,3 +546,46 @@ fn two_runs_side_by_side_are_each_found_by_their_run_directory() {
         "{err}"
     );
 }
+
+/// `budgets.train_episode_steps` cuts every training episode at that many steps: with one
+/// actor the replay holds its transitions in order, and an episode is a chain of rows in which
+/// each row's next state is the following row's state.
+#[test]
+fn training_episodes_end_after_train_episode_steps() {
+    use psqd_learner::replay::{Batch, ReplayBuffer};
+    let tmp = TempDir::new("episode-steps");
+    let dir = tmp.0.join("run");
+    let c = Coordinator::up(
+        &dir,
+        &["--actors", "1"],
+        &fault(&["budgets.train_episode_steps=10"]),
+    );
+    let (ok, log) = c.finish(Duration::from_secs(240));
+    assert!(ok, "{}", log.join("\n"));
+    let ck = checkpoint_of(&dir, "pretrain").expect("a pre-training checkpoint");
+    let replay = ReplayBuffer::load(&ck.join("replay.bin")).expect("the checkpoint's replay");
+    let mut b = Batch::default();
+    replay.gather(&(0..replay.len()).collect::<Vec<_>>(), &mut b);
+    let (obs_dim, _, _) = replay.dims();
+    let row = |i: usize| &b.obs[i * obs_dim..(i + 1) * obs_dim];
+    let next = |i: usize| &b.next_obs[i * obs_dim..(i + 1) * obs_dim];
+    let mut chains = vec![1usize];
+    for i in 1..b.size {
+        if next(i - 1) == row(i) {
+            *chains.last_mut().expect("one chain at least") += 1;
+        } else {
+            chains.push(1);
+        }
+    }
+    let longest = chains.iter().copied().max().expect("one chain at least");
+    assert!(
+        longest <= 10,
+        "an episode of {longest} steps in a run cut at 10"
+    );
+    assert!(
+        chains.len() * 10 >= b.size,
+        "{} episodes in {} transitions",
+        chains.len(),
+        b.size
+    );
+}

@@ -9,7 +9,9 @@
 //!
 //! Both estimators train `obstacle` alone, in process, on the same uniform-random point-nav data
 //! (off-policy SQL), and the indifference spaces are then read at states 0.01–0.3 from the
-//! bar's underside and the legs' inner faces.
+//! bar's underside, the legs' inner faces and the legs' bottom faces (those last are where nets
+//! pre-trained on too little uniform-random data let agents enter; RESULTS.md, "The legs'
+//! bottom faces").
 //!
 //! The check under `"max"` also fails when the jittered grid leaves the action box: with plain
 //! jitter, 1 of the 540 indifference spaces admitted `(0.125, −1.23)` at `(2.95, −3.625)`, 0.05
@@ -58,7 +60,7 @@ fn uniform_data(seed: u64) -> ReplayBuffer {
     buf
 }
 
-/// States a distance `d` under the bar and inside each leg.
+/// States a distance `d` under the bar, inside each leg, and under each leg's bottom face.
 fn wall_states() -> Vec<[f32; 2]> {
     let mut out = Vec::new();
     for d in [0.01f32, 0.05, 0.1, 0.2, 0.3] {
@@ -67,6 +69,11 @@ fn wall_states() -> Vec<[f32; 2]> {
             let y = -4.5 + 7.0 * i as f32 / 8.0;
             out.push([-3.0 + d, y]);
             out.push([3.0 - d, y]);
+        }
+        for i in 0..=4 {
+            let x = 3.1 + 1.8 * i as f32 / 4.0;
+            out.push([-x, -5.0 - d]);
+            out.push([x, -5.0 - d]);
         }
     }
     out
