@@ -26,17 +26,19 @@ fn checkpoint_state(dir: &Path, phase: &str) -> serde_json::Value {
     serde_json::from_slice(&bytes).expect("state.json is json")
 }
 
-/// The learner's cumulative count of transitions taken in, logged as it entered `phase`.
-fn taken_on_entering(learner_log: &str, phase: &str) -> u64 {
+/// The learner's cumulative count of transitions taken in, logged as it entered `phase`; `None`
+/// if it never saw `phase`.
+fn taken_on_entering(learner_log: &str, phase: &str) -> Option<u64> {
     let tag = format!("phase=\"{phase}\"");
     let line = learner_log
         .lines()
-        .find(|l| l.contains("learner entered phase") && l.contains(&tag))
-        .unwrap_or_else(|| panic!("the learner never entered {phase}:\n{learner_log}"));
-    line.split_whitespace()
+        .find(|l| l.contains("learner entered phase") && l.contains(&tag))?;
+    let taken = line
+        .split_whitespace()
         .find_map(|w| w.strip_prefix("transitions="))
         .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no transitions=N in {line:?}"))
+        .unwrap_or_else(|| panic!("no transitions=N in {line:?}"));
+    Some(taken)
 }
 
 fn pacing_holds(transport: &str) {
@@ -96,21 +98,29 @@ fn pacing_holds(transport: &str) {
     }
 
     // The evaluations took in nothing: what the learner had taken when it entered each phase
-    // is what the training phases before it took.
+    // is what the training phases before it took. An evaluation between two training phases
+    // can be over before the learner looks at the phase again (a dozen tiny episodes on a fast
+    // machine); the entry into the training phase after it, which must be seen, then shows
+    // that nothing came in during it.
     let learner_log =
         std::fs::read_to_string(dir.join("logs").join("learner.log")).expect("the learner's log");
-    for (phase, expected) in [
-        ("zero_shot_eval", after_training[0]),
-        ("adapt[2]", after_training[0]),
-        ("eval[2]", after_training[1]),
-        ("adapt[3]", after_training[1]),
-        ("final_eval", after_training[2]),
+    for (phase, expected, must_be_seen) in [
+        ("zero_shot_eval", after_training[0], false),
+        ("adapt[2]", after_training[0], true),
+        ("eval[2]", after_training[1], false),
+        ("adapt[3]", after_training[1], true),
+        ("final_eval", after_training[2], true),
     ] {
-        assert_eq!(
-            taken_on_entering(&learner_log, phase),
-            expected,
-            "transitions taken in by the time the learner entered {phase}"
-        );
+        match taken_on_entering(&learner_log, phase) {
+            Some(taken) => assert_eq!(
+                taken, expected,
+                "transitions taken in by the time the learner entered {phase}"
+            ),
+            None => assert!(
+                !must_be_seen,
+                "the learner never entered {phase}:\n{learner_log}"
+            ),
+        }
     }
 
     assert!(
