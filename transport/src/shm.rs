@@ -1237,6 +1237,9 @@ pub fn remove_run_domain(run_id: &str) -> Result<(), TransportError> {
     })
 }
 
+/// How long [`RunDomain::release`] keeps looking at a domain that is not yet clean.
+pub const RELEASE_PATIENCE: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// A node a coordinator holds in its run's domain for as long as the run lasts: it marks the
 /// run as alive to every other psqd process ([`remove_dead_runs`] leaves a domain with a live
 /// node alone), and iceoryx2 sees it dead as soon as the coordinator dies, however it dies.
@@ -1270,10 +1273,20 @@ impl RunDomain {
     }
 
     /// Lets go of the domain and removes what is left of it (call it once every process of
-    /// the run has exited).
+    /// the run has exited). Another psqd process on the host may be cleaning the same dead
+    /// nodes at that moment (`remove_dead_runs` at its start), and a node it is half-way
+    /// through removing reads as in use; so a domain that is not yet clean is looked at again
+    /// for up to [`RELEASE_PATIENCE`] before this gives up and says why.
     pub fn release(mut self) -> Result<(), TransportError> {
         drop(self.node.take());
-        remove_run_domain(&self.run_id)
+        let deadline = std::time::Instant::now() + RELEASE_PATIENCE;
+        loop {
+            match remove_run_domain(&self.run_id) {
+                Ok(()) => return Ok(()),
+                Err(e) if std::time::Instant::now() >= deadline => return Err(e),
+                Err(_) => std::thread::sleep(std::time::Duration::from_millis(25)),
+            }
+        }
     }
 }
 

@@ -1096,6 +1096,27 @@ fn shm_runs_do_not_cross_talk() {
     assert_no_leftovers(&b);
 }
 
+/// A coordinator's release of its run's domain outlasts a node that is still on its way out
+/// (another process of the run exiting, or another psqd process cleaning the same dead nodes):
+/// it looks again until the domain is clean, and then nothing of the run is left.
+#[test]
+fn shm_release_waits_for_a_node_on_its_way_out() {
+    use psqd_transport::shm::{RELEASE_PATIENCE, RunDomain};
+    let cfg = run_config(TransportKind::Shm, "release");
+    let coordinator = RunDomain::hold(&cfg.run_id).unwrap();
+    let leaving = RunDomain::hold(&cfg.run_id).unwrap();
+    let linger = RELEASE_PATIENCE / 8;
+    let other = std::thread::spawn(move || {
+        std::thread::sleep(linger);
+        drop(leaving);
+    });
+    coordinator
+        .release()
+        .expect("the domain is clean once the other node has gone");
+    other.join().unwrap();
+    assert_no_leftovers(&cfg);
+}
+
 mod grpc_raw {
     use super::*;
     use psqd_proto::v1;
