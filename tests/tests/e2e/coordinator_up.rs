@@ -552,7 +552,6 @@ fn two_runs_side_by_side_are_each_found_by_their_run_directory() {
 /// each row's next state is the following row's state.
 #[test]
 fn training_episodes_end_after_train_episode_steps() {
-    use psqd_learner::replay::{Batch, ReplayBuffer};
     let tmp = TempDir::new("episode-steps");
     let dir = tmp.0.join("run");
     let c = Coordinator::up(
@@ -562,11 +561,7 @@ fn training_episodes_end_after_train_episode_steps() {
     );
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
-    let ck = checkpoint_of(&dir, "pretrain").expect("a pre-training checkpoint");
-    let replay = ReplayBuffer::load(&ck.join("replay.bin")).expect("the checkpoint's replay");
-    let mut b = Batch::default();
-    replay.gather(&(0..replay.len()).collect::<Vec<_>>(), &mut b);
-    let (obs_dim, _, _) = replay.dims();
+    let (b, obs_dim, _) = replay_of(&dir, "pretrain");
     let row = |i: usize| &b.obs[i * obs_dim..(i + 1) * obs_dim];
     let next = |i: usize| &b.next_obs[i * obs_dim..(i + 1) * obs_dim];
     let mut chains = vec![1usize];

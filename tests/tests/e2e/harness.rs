@@ -2,6 +2,7 @@
 //! address, signals, and checks that nothing is left behind — checks that first prove, on the
 //! live run, that they look where its files and processes are ([`prove_scans_see`]).
 
+use psqd_learner::replay::{Batch, ReplayBuffer};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -356,6 +357,17 @@ pub fn checkpoints(run_dir: &Path) -> PathBuf {
 /// The newest checkpoint written for `tag` (a phase's end, `periodic`, `interrupted`).
 pub fn checkpoint_of(run_dir: &Path, tag: &str) -> Option<PathBuf> {
     psqd_learner::checkpoint::find(&checkpoints(run_dir), tag).expect("checkpoints readable")
+}
+
+/// Every transition in the replay of `dir`'s `tag` checkpoint, with its observation width and
+/// number of subtasks.
+pub fn replay_of(dir: &Path, tag: &str) -> (Batch, usize, usize) {
+    let ck = checkpoint_of(dir, tag).unwrap_or_else(|| panic!("no {tag} checkpoint in {dir:?}"));
+    let replay = ReplayBuffer::load(&ck.join("replay.bin")).expect("the checkpoint's replay");
+    let mut b = Batch::default();
+    replay.gather(&(0..replay.len()).collect::<Vec<_>>(), &mut b);
+    let (obs_dim, _, n) = replay.dims();
+    (b, obs_dim, n)
 }
 
 /// `coordinator status --json` of the run at `addr`.

@@ -19,20 +19,8 @@
 
 use crate::harness::*;
 use psqd_actors::env::point_nav::PointNav;
-use psqd_learner::replay::{Batch, ReplayBuffer};
 use std::path::Path;
 use std::time::Duration;
-
-/// Every transition in the replay of `dir`'s `tag` checkpoint, with its observation width and
-/// number of subtasks.
-fn replay_of(dir: &Path, tag: &str) -> (Batch, usize, usize) {
-    let ck = checkpoint_of(dir, tag).unwrap_or_else(|| panic!("no {tag} checkpoint in {dir:?}"));
-    let replay = ReplayBuffer::load(&ck.join("replay.bin")).expect("the checkpoint's replay");
-    let mut b = Batch::default();
-    replay.gather(&(0..replay.len()).collect::<Vec<_>>(), &mut b);
-    let (obs_dim, _, n) = replay.dims();
-    (b, obs_dim, n)
-}
 
 /// Transitions in the replay of `dir`'s `tag` checkpoint that enter the obstacle from outside
 /// it (`obstacle`, the default's first subtask, is terminal exactly there).
