@@ -581,6 +581,24 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// The arm's records store each start as the pose's observation at rest; they replay too.
+    #[test]
+    fn arm_records_replay_from_their_stored_starts() {
+        let cfg = RunConfig::from_toml(
+            "env = \"planar-arm\"\n[[subtasks]]\nname = \"avoid\"\nepsilon = 1.0\n[[subtasks]]\nname = \"reach\"\n\
+             [learner]\nhidden = [16]\n[learner.sampler]\nkind = \"asvgd\"\nhidden = [16]\n\
+             value_particles = 4\n[eval]\nrandom_starts = 2\n",
+            &[],
+        )
+        .unwrap();
+        let ev = evaluate(&cfg, &untrained(&cfg), 2, "final_eval").unwrap();
+        assert_eq!(ev.episodes.len(), 12);
+        for r in &ev.episodes {
+            assert_eq!(r.start.len(), 6);
+            assert_eq!(replay_record(&cfg, r).unwrap(), *r);
+        }
+    }
+
     #[test]
     fn same_options_replay_the_same_episodes_and_another_seed_other_starts() {
         let cfg = RunConfig::default_with(&[]).unwrap();

@@ -373,13 +373,24 @@ impl Env for PlanarArm {
         }
     }
 
+    /// `start` is the three joint angles, or the six values of a pose's observation at rest
+    /// (the angles, then three zero velocities), as evaluation records store their starts.
     fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError> {
-        check_start(start, 3)?;
-        let q = [start[0], start[1], start[2]];
         let invalid = |reason: String| EnvError::InvalidStart {
             start: start.to_vec(),
             reason,
         };
+        if start.len() == 6 {
+            check_start(start, 6)?;
+            if start[3..].iter().any(|&v| v != 0.0) {
+                return Err(invalid(
+                    "an episode starts at rest: the joint velocities must be 0".to_owned(),
+                ));
+            }
+        } else {
+            check_start(start, 3)?;
+        }
+        let q = [start[0], start[1], start[2]];
         for (i, (v, [lo, hi])) in q.iter().zip(JOINT_RANGES).enumerate() {
             if !(lo..=hi).contains(v) {
                 return Err(invalid(format!(
@@ -653,6 +664,26 @@ mod tests {
             );
             assert_eq!(angles(&env.obs), q);
         }
+    }
+
+    #[test]
+    fn a_start_may_be_the_observation_of_a_pose_at_rest() {
+        let mut env = PlanarArm::new();
+        let q = [0.3f32, -0.4, 1.0];
+        let obs = env.reset_to(&q).unwrap().to_vec();
+        assert_eq!(obs[3..], [0.0; 3]);
+        assert_eq!(env.reset_to(&obs).unwrap(), &obs[..]);
+        let mut moving = obs.clone();
+        moving[4] = 0.5;
+        let err = env.reset_to(&moving).unwrap_err().to_string();
+        assert!(err.contains("at rest"), "{err}");
+        assert!(matches!(
+            env.reset_to(&obs[..5]),
+            Err(EnvError::StartLength {
+                expected: 3,
+                got: 5
+            })
+        ));
     }
 
     #[test]
