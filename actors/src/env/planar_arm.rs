@@ -9,7 +9,7 @@
 //! - Joint ranges [`JOINT_RANGES`]: shoulder `[−π, π]`, elbow and wrist `[−2.8, 2.8]`.
 //! - Actions `a ∈ [−1, 1]³` (clamped) set each joint motor's target angle
 //!   `lo + (a + 1)/2 · (hi − lo)`, i.e. `a · hi` for these symmetric ranges; the motors are
-//!   over-damped position servos. One env step is [`SUBSTEPS`] = 4 physics steps of
+//!   position servos with a speed limit of [`MAX_JOINT_SPEED`] = 3 rad/s. One env step is [`SUBSTEPS`] = 4 physics steps of
 //!   [`PHYSICS_DT`] = 0.025 s (0.1 s in all).
 //! - Forbidden zone [`ZONE`]: the square `x, y ∈ [1.2, 1.6]`, across the straight arm's sweep
 //!   from the start pose to the target, at a radius (≥ 1.69) that a folded arm never reaches.
@@ -81,9 +81,14 @@ pub const FIXED_STARTS: [[f32; 3]; 10] = [
     [-2.4, -0.8, 0.6], // down and to the left: the shoulder's straight path turns through 0
     [1.3, 1.6, 1.2],   // folded over the base, under the target
 ];
-/// Servo gains (acceleration-based motor), over-damped so that the inertial coupling between
-/// the links does not make the arm overshoot: a pose settles in about 0.9 s (9 env steps).
-const SERVO_STIFFNESS: f32 = 900.0;
+/// The joints' speed limit (rad/s): a joint turns at most 0.3 rad per env step.
+pub const MAX_JOINT_SPEED: f32 = 3.0;
+/// The servo: before every physics sub-step each joint's motor is given the velocity
+/// `clamp(SERVO_GAIN · (target − angle), ±MAX_JOINT_SPEED)`, which its velocity motor
+/// (acceleration-based, factor [`SERVO_DAMPING`]) tracks within a few milliseconds. A pose
+/// settles at the speed limit and then exponentially (time constant 1/`SERVO_GAIN` s), and
+/// commanding the pose the arm is in stops it within one sub-step, at any speed.
+const SERVO_GAIN: f32 = 10.0;
 const SERVO_DAMPING: f32 = 120.0;
 /// Subtask names in priority order.
 pub const SUBTASKS: [&str; 3] = ["avoid", "reach", "summed"];
@@ -199,7 +204,7 @@ fn build_world() -> (PhysicsWorld, [MultibodyJointHandle; 3], [ColliderHandle; 3
             .local_anchor1(parent_anchor)
             .local_anchor2(Vec2::ZERO)
             .limits([lo, hi])
-            .motor_position(0.0, SERVO_STIFFNESS, SERVO_DAMPING);
+            .motor_velocity(0.0, SERVO_DAMPING);
         let handle = world
             .insert_multibody_joint(parent, body, joint)
             .expect("a chain of three revolute joints is a valid multibody");
@@ -225,6 +230,8 @@ pub struct PlanarArm {
     zone: (Pose, Cuboid),
     target: [f32; 2],
     obs: [f32; 6],
+    /// The joints' commanded angles.
+    targets: [f32; 3],
     rewards: [f32; 3],
     terminals: [bool; 3],
     t: u32,
@@ -258,6 +265,7 @@ impl PlanarArm {
             zone: zone_shape(),
             target: target(),
             obs: [0.0; 6],
+            targets: [0.0; 3],
             rewards: [0.0; 3],
             terminals: [false; 3],
             t: 0,
@@ -288,13 +296,11 @@ impl PlanarArm {
             let link = mb.link_mut(link_id).expect("arm link exists");
             let current = link.joint.coords()[2];
             link.joint.apply_displacement(&[q[i] - current]);
-            link.joint.data.set_motor_position(
-                JointAxis::AngX,
-                q[i],
-                SERVO_STIFFNESS,
-                SERVO_DAMPING,
-            );
+            link.joint
+                .data
+                .set_motor_velocity(JointAxis::AngX, 0.0, SERVO_DAMPING);
         }
+        self.targets = *q;
         let (mb, _) = self
             .world
             .multibody_joints
@@ -311,6 +317,23 @@ impl PlanarArm {
             self.world.colliders[handle].set_position(pose);
         }
         self.read_obs();
+    }
+
+    /// Sets each joint motor's velocity from its target (the servo law of [`SERVO_GAIN`]).
+    fn drive_servos(&mut self) {
+        for (handle, &target) in self.joints.iter().zip(&self.targets) {
+            let (mb, link_id) = self
+                .world
+                .multibody_joints
+                .get_mut(*handle)
+                .expect("arm joint exists");
+            let link = mb.link_mut(link_id).expect("arm link exists");
+            let angle = link.joint.coords()[2];
+            let speed = (SERVO_GAIN * (target - angle)).clamp(-MAX_JOINT_SPEED, MAX_JOINT_SPEED);
+            link.joint
+                .data
+                .set_motor_velocity(JointAxis::AngX, speed, SERVO_DAMPING);
+        }
     }
 
     fn read_obs(&mut self) {
@@ -409,24 +432,13 @@ impl Env for PlanarArm {
         if self.t >= HORIZON || self.reached {
             return Err(EnvError::EpisodeOver);
         }
-        for (i, handle) in self.joints.iter().enumerate() {
+        for (i, t) in self.targets.iter_mut().enumerate() {
             let [lo, hi] = JOINT_RANGES[i];
-            let target = lo + 0.5 * (action[i].clamp(-1.0, 1.0) + 1.0) * (hi - lo);
-            let (mb, link_id) = self
-                .world
-                .multibody_joints
-                .get_mut(*handle)
-                .expect("arm joint exists");
-            let link = mb.link_mut(link_id).expect("arm link exists");
-            link.joint.data.set_motor_position(
-                JointAxis::AngX,
-                target,
-                SERVO_STIFFNESS,
-                SERVO_DAMPING,
-            );
+            *t = lo + 0.5 * (action[i].clamp(-1.0, 1.0) + 1.0) * (hi - lo);
         }
         let mut overlapped = false;
         for _ in 0..SUBSTEPS {
+            self.drive_servos();
             self.world.step();
             overlapped |= self.overlaps_zone();
         }
@@ -514,6 +526,39 @@ mod tests {
         assert!(settled_at <= 12, "settled after {settled_at} steps");
         let obs = env.obs;
         assert!(obs[3..].iter().all(|v| v.abs() < 0.05), "at rest: {obs:?}");
+    }
+
+    #[test]
+    fn joints_keep_to_the_speed_limit_and_holding_the_pose_stops_the_arm_at_once() {
+        let mut env = PlanarArm::new();
+        env.reset_to(&[-3.0, -2.5, 2.5]).unwrap();
+        // The motors track their speed to within the links' inertial coupling (a few %).
+        let mut fastest = 0.0f32;
+        for _ in 0..4 {
+            let s = env.step(&[1.0, 1.0, -1.0]).unwrap();
+            fastest = s.obs[3..].iter().fold(fastest, |m, v| m.max(v.abs()));
+        }
+        assert!(
+            fastest > 0.9 * MAX_JOINT_SPEED && fastest <= 1.1 * MAX_JOINT_SPEED,
+            "fastest joint {fastest} rad/s"
+        );
+        // Commanding the pose the arm is in stops it within about one sub-step of travel at
+        // the limit (0.075 rad), and it is back at that pose, at rest, three steps later.
+        let here = angles(&env.obs);
+        let gap = |obs: &[f32]| {
+            angles(obs)
+                .iter()
+                .zip(here)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max)
+        };
+        let s = env.step(&action_for(&here)).unwrap();
+        assert!(gap(s.obs) < 0.1, "the arm went on {} rad", gap(s.obs));
+        for _ in 0..3 {
+            env.step(&action_for(&here)).unwrap();
+        }
+        assert!(gap(&env.obs) < 0.01, "{:?}", env.obs);
+        assert!(env.obs[3..].iter().all(|v| v.abs() < 0.05), "{:?}", env.obs);
     }
 
     #[test]
