@@ -278,6 +278,62 @@ fn full_run_over_grpc_on_loopback() {
     assert_clean(&seen);
 }
 
+/// The arm's run config (`deploy/planar-arm.toml`, ASVGD) at tiny budgets: every phase, with
+/// its own ten fixed starts, success counts, checkpoints, records and pictures.
+#[test]
+fn full_arm_run_over_shared_memory() {
+    let tmp = TempDir::new("arm");
+    let dir = tmp.0.join("run");
+    let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/planar-arm.toml");
+    let c = Coordinator::up(
+        &dir,
+        &["--config", config.to_str().unwrap()],
+        &tiny(&[
+            "budgets.pretrain_env_steps=1500",
+            "budgets.adapt_env_steps=500",
+        ]),
+    );
+    let seen = prove_scans_see(&dir);
+    let (ok, log) = c.finish(Duration::from_secs(240));
+    assert!(ok, "{}", log.join("\n"));
+    let s = summary(&dir);
+    assert_eq!(s["completed"], true, "{s}");
+    assert_eq!(s["env"], "planar-arm");
+    let phases: Vec<&str> = s["evals"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["phase"].as_str().unwrap())
+        .collect();
+    assert_eq!(phases, ["zero_shot_eval", "final_eval"]);
+    for e in [&s["zero_shot_eval"], &s["final_eval"]] {
+        assert_eval_shape(e, &["avoid", "reach"], 10);
+        assert_eq!(e["episodes"], 12, "{e}");
+        assert!(e["success_episodes"].as_u64().unwrap() <= 12, "{e}");
+        let starts: Vec<&serde_json::Value> = e["fixed_starts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| &f["start"])
+            .collect();
+        assert_eq!(
+            starts[0].as_array().unwrap().len(),
+            6,
+            "angles and velocities"
+        );
+    }
+    for ck in ["pretrain", "adapt[2]"] {
+        let path = checkpoint_of(&dir, ck).unwrap_or_else(|| panic!("no checkpoint {ck}"));
+        psqd_learner::checkpoint::verify(&path).unwrap();
+    }
+    for phase in ["zero_shot_eval", "final_eval"] {
+        let path = psqd_coordinator::eval::records_path(&dir, phase);
+        assert_eq!(jsonl(&path).len(), 12, "{}", path.display());
+    }
+    assert!(dir.join("plots/arm_poses.png").is_file());
+    assert_clean(&seen);
+}
+
 #[test]
 fn killed_actor_is_restarted_and_the_run_completes() {
     let tmp = TempDir::new("kill-actor");

@@ -1,5 +1,6 @@
 //! psqd end-to-end tests: one binary, one module per scenario.
 
+mod arm_avoid;
 mod baselines;
 mod coordinator_up;
 mod faults;
