@@ -39,7 +39,7 @@ use rapier2d::parry::query::details::intersection_test_cuboid_cuboid;
 use rapier2d::parry::shape::Cuboid;
 use rapier2d::prelude::{
     ColliderBuilder, ColliderHandle, InteractionGroups, JointAxis, MultibodyJointHandle,
-    PhysicsWorld, RevoluteJointBuilder, RigidBodyBuilder,
+    MultibodyLink, PhysicsWorld, RevoluteJointBuilder, RigidBodyBuilder,
 };
 #[cfg(test)]
 use std::f32::consts::FRAC_PI_4;
@@ -221,6 +221,15 @@ fn build_world() -> (PhysicsWorld, [MultibodyJointHandle; 3], [ColliderHandle; 3
     )
 }
 
+/// The multibody link that joint `handle` moves.
+fn joint_link(world: &mut PhysicsWorld, handle: MultibodyJointHandle) -> &mut MultibodyLink {
+    let (mb, link_id) = world
+        .multibody_joints
+        .get_mut(handle)
+        .expect("arm joint exists");
+    mb.link_mut(link_id).expect("arm link exists")
+}
+
 /// The planar-arm environment: a rapier2d multibody with servo motors.
 pub struct PlanarArm {
     spec: EnvSpec,
@@ -287,13 +296,8 @@ impl PlanarArm {
     /// Places the arm at rest at joint angles `q`, motors holding that pose.
     fn set_pose(&mut self, q: &[f32; 3]) {
         let handle0 = self.joints[0];
-        for (i, handle) in self.joints.iter().enumerate() {
-            let (mb, link_id) = self
-                .world
-                .multibody_joints
-                .get_mut(*handle)
-                .expect("arm joint exists");
-            let link = mb.link_mut(link_id).expect("arm link exists");
+        for (i, &handle) in self.joints.iter().enumerate() {
+            let link = joint_link(&mut self.world, handle);
             let current = link.joint.coords()[2];
             link.joint.apply_displacement(&[q[i] - current]);
             link.joint
@@ -321,13 +325,8 @@ impl PlanarArm {
 
     /// Sets each joint motor's velocity from its target (the servo law of [`SERVO_GAIN`]).
     fn drive_servos(&mut self) {
-        for (handle, &target) in self.joints.iter().zip(&self.targets) {
-            let (mb, link_id) = self
-                .world
-                .multibody_joints
-                .get_mut(*handle)
-                .expect("arm joint exists");
-            let link = mb.link_mut(link_id).expect("arm link exists");
+        for (&handle, &target) in self.joints.iter().zip(&self.targets) {
+            let link = joint_link(&mut self.world, handle);
             let angle = link.joint.coords()[2];
             let speed = (SERVO_GAIN * (target - angle)).clamp(-MAX_JOINT_SPEED, MAX_JOINT_SPEED);
             link.joint
