@@ -42,13 +42,7 @@ fn baselines_train_and_meet_psqds_episodes() {
     let s = summary(&summed);
     assert_eq!(s["completed"], true, "{s}");
     assert_eq!(s["subtasks"], serde_json::json!(["summed"]));
-    let phases: Vec<&str> = s["evals"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["phase"].as_str().unwrap())
-        .collect();
-    assert_eq!(phases, ["zero_shot_eval"]);
+    assert_eq!(eval_phases(&s), ["zero_shot_eval"]);
     assert_eq!(
         s["final_eval"], s["zero_shot_eval"],
         "a run of one subtask's last evaluation is its zero-shot one"

@@ -16,13 +16,7 @@ fn assert_complete_run(dir: &std::path::Path) {
     assert!(s["wall_seconds"].as_f64().unwrap() > 0.0);
     assert_eval_shape(&s["zero_shot_eval"], &SUBTASKS, 10);
     assert_eval_shape(&s["final_eval"], &SUBTASKS, 10);
-    let phases: Vec<&str> = s["evals"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["phase"].as_str().unwrap())
-        .collect();
-    assert_eq!(phases, ["zero_shot_eval", "eval[2]", "final_eval"]);
+    assert_eq!(eval_phases(&s), ["zero_shot_eval", "eval[2]", "final_eval"]);
     for ck in ["pretrain", "adapt[2]", "adapt[3]"] {
         let path = checkpoint_of(dir, ck).unwrap_or_else(|| panic!("no checkpoint {ck}"));
         psqd_learner::checkpoint::verify(&path).unwrap();
@@ -299,13 +293,7 @@ fn full_arm_run_over_shared_memory() {
     let s = summary(&dir);
     assert_eq!(s["completed"], true, "{s}");
     assert_eq!(s["env"], "planar-arm");
-    let phases: Vec<&str> = s["evals"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["phase"].as_str().unwrap())
-        .collect();
-    assert_eq!(phases, ["zero_shot_eval", "final_eval"]);
+    assert_eq!(eval_phases(&s), ["zero_shot_eval", "final_eval"]);
     for e in [&s["zero_shot_eval"], &s["final_eval"]] {
         assert_eval_shape(e, &["avoid", "reach"], 10);
         assert_eq!(e["episodes"], 12, "{e}");

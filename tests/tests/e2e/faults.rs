@@ -15,13 +15,7 @@ const RUN: Duration = Duration::from_secs(300);
 fn assert_completed(dir: &Path) {
     let s = summary(dir);
     assert_eq!(s["completed"], true, "{s}");
-    let phases: Vec<&str> = s["evals"]
-        .as_array()
-        .expect("evals")
-        .iter()
-        .map(|e| e["phase"].as_str().expect("phase"))
-        .collect();
-    assert_eq!(phases, ["zero_shot_eval", "eval[2]", "final_eval"]);
+    assert_eq!(eval_phases(&s), ["zero_shot_eval", "eval[2]", "final_eval"]);
     for tag in ["pretrain", "adapt[2]", "adapt[3]"] {
         let ck = checkpoint_of(dir, tag).unwrap_or_else(|| panic!("no {tag} checkpoint"));
         checkpoint::verify(&ck).unwrap();

@@ -448,6 +448,16 @@ pub fn summary(run_dir: &Path) -> serde_json::Value {
         .expect("summary json")
 }
 
+/// The phases of a summary's evaluations, in order.
+pub fn eval_phases(summary: &serde_json::Value) -> Vec<&str> {
+    summary["evals"]
+        .as_array()
+        .expect("evals")
+        .iter()
+        .map(|e| e["phase"].as_str().expect("phase"))
+        .collect()
+}
+
 /// Checks the shape of an evaluation in `summary.json` (`zero_shot_eval`, `final_eval`, `evals[]`).
 pub fn assert_eval_shape(e: &serde_json::Value, subtasks: &[&str], fixed: usize) {
     for k in ["episodes", "violation_episodes", "violation_steps"] {
