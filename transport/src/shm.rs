@@ -1212,14 +1212,42 @@ fn clean_domain(config: &Config, run_id: &str) -> Result<bool, TransportError> {
     }
     // No node of the domain exists, so no process uses the counter; one that starts later
     // creates it anew (node ids carry the pid and the time, so a fresh count is harmless).
-    for file in node_counter_files(config, run_id) {
+    for file in node_counter_files(config, run_id)
+        .into_iter()
+        .chain(orphan_node_files(config, run_id))
+    {
         match std::fs::remove_file(&file) {
             Ok(()) => {}
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => return Err(TransportError::shm("remove node counter", e)),
+            Err(e) => return Err(TransportError::shm("remove node files", e)),
+        }
+        if let Some(dir) = file
+            .parent()
+            .filter(|d| d.starts_with(config.global.node_dir().to_string()))
+        {
+            // A node's own directory goes once it is empty; a non-empty one is left.
+            let _ = std::fs::remove_dir(dir);
         }
     }
     Ok(true)
+}
+
+/// Files of the run's nodes that iceoryx2 no longer lists: a node's directory under the node
+/// directory (`<node dir>/<node id>/psqd_<run>_node.details`) whose monitor is gone, as when a
+/// process is killed between writing its details and its monitor, or while its dead node was
+/// being cleaned. `Node::list` finds nodes by their monitors, so nothing else removes these.
+fn orphan_node_files(config: &Config, run_id: &str) -> Vec<std::path::PathBuf> {
+    let prefix = run_prefix(run_id);
+    let Ok(rd) = std::fs::read_dir(config.global.node_dir().to_string()) else {
+        return Vec::new();
+    };
+    rd.flatten()
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+        .filter_map(|e| std::fs::read_dir(e.path()).ok())
+        .flat_map(|files| files.flatten())
+        .filter(|f| f.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|f| f.path())
+        .collect()
 }
 
 /// Removes the last files a run leaves in shared memory (the resources of its dead nodes and

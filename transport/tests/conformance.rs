@@ -1117,6 +1117,30 @@ fn shm_release_waits_for_a_node_on_its_way_out() {
     assert_no_leftovers(&cfg);
 }
 
+/// A node directory whose monitor is gone (a process killed between writing its details and
+/// its monitor, or while its dead node was being cleaned) is not in iceoryx2's node list, which
+/// finds nodes by their monitors; releasing the run's domain removes it too. A run whose actor
+/// was killed left one such `node.details`.
+#[test]
+fn shm_release_removes_a_node_directory_without_a_monitor() {
+    use psqd_transport::shm::{RunDomain, run_prefix};
+    let cfg = run_config(TransportKind::Shm, "orphan");
+    let node_dir = std::path::PathBuf::from(
+        iceoryx2::config::Config::default()
+            .global
+            .node_dir()
+            .to_string(),
+    );
+    let orphan = node_dir.join(format!("9{}", std::process::id()));
+    std::fs::create_dir_all(&orphan).unwrap();
+    let details = orphan.join(format!("{}node.details", run_prefix(&cfg.run_id)));
+    std::fs::write(&details, b"left by a killed process").unwrap();
+    RunDomain::hold(&cfg.run_id).unwrap().release().unwrap();
+    assert!(!details.exists(), "{} is left", details.display());
+    assert!(!orphan.exists(), "{} is left", orphan.display());
+    assert_no_leftovers(&cfg);
+}
+
 mod grpc_raw {
     use super::*;
     use psqd_proto::v1;
