@@ -61,16 +61,12 @@ fn main() -> Result<()> {
         bail!("usage: arm_probe RUN_DIR PHASE CHECKPOINT [DRAWS] [BACK] [BRAKE]");
     }
     let run = std::path::PathBuf::from(&args[1]);
-    let draws: usize = match args.get(4) {
-        Some(s) => s.parse().with_context(|| format!("DRAWS {s:?}"))?,
-        None => 4,
-    };
-    // How many steps before the first violation to look, and how many braking steps to try.
+    // Draws per state, steps before the first violation to look at, braking steps to try.
     let arg = |i: usize, default: usize| -> Result<usize> {
         args.get(i)
             .map_or(Ok(default), |s| s.parse().with_context(|| format!("{s:?}")))
     };
-    let (back, brake) = (arg(5, 1)?, arg(6, 0)?);
+    let (draws, back, brake) = (arg(4, 4)?, arg(5, 1)?, arg(6, 0)?);
     let text = std::fs::read_to_string(run.join("config.toml"))
         .with_context(|| format!("{} is not a run directory", run.display()))?;
     let cfg = RunConfig::from_toml(&text, &[])?;

@@ -1212,24 +1212,26 @@ fn clean_domain(config: &Config, run_id: &str) -> Result<bool, TransportError> {
     }
     // No node of the domain exists, so no process uses the counter; one that starts later
     // creates it anew (node ids carry the pid and the time, so a fresh count is harmless).
-    for file in node_counter_files(config, run_id)
-        .into_iter()
-        .chain(orphan_node_files(config, run_id))
-    {
-        match std::fs::remove_file(&file) {
-            Ok(()) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => return Err(TransportError::shm("remove node files", e)),
-        }
-        if let Some(dir) = file
-            .parent()
-            .filter(|d| d.starts_with(config.global.node_dir().to_string()))
-        {
-            // A node's own directory goes once it is empty; a non-empty one is left.
+    for file in node_counter_files(config, run_id) {
+        remove_if_present(&file, "remove node counter")?;
+    }
+    for file in orphan_node_files(config, run_id) {
+        remove_if_present(&file, "remove orphaned node file")?;
+        if let Some(dir) = file.parent() {
+            // The node's own directory goes once it is empty; a non-empty one is left.
             let _ = std::fs::remove_dir(dir);
         }
     }
     Ok(true)
+}
+
+/// Removes `file`; one that is already gone is fine.
+fn remove_if_present(file: &std::path::Path, what: &'static str) -> Result<(), TransportError> {
+    match std::fs::remove_file(file) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(TransportError::shm(what, e)),
+    }
 }
 
 /// Files of the run's nodes that iceoryx2 no longer lists: a node's directory under the node
