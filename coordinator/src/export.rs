@@ -32,10 +32,7 @@ pub fn policy_of(
     let mut policy = PolicyExport {
         env: cfg.file.env.clone(),
         recipe,
-        snapshot: WeightsSnapshot {
-            version: weights.version,
-            nets: Vec::new(),
-        },
+        snapshot: WeightsSnapshot::of_nets(weights.version, Vec::new()),
         phase: phase.to_owned(),
         eval_seed: cfg.file.eval.seed,
     };
@@ -44,6 +41,9 @@ pub fn policy_of(
         let net = weights
             .get(&name)
             .with_context(|| format!("checkpoint {phase} has no net {name:?}"))?;
+        if let Some(&c) = weights.ceilings.get(&name) {
+            policy.snapshot.ceilings.insert(name.clone(), c);
+        }
         policy.snapshot.nets.push((name, net.clone()));
     }
     Ok(policy)
@@ -125,15 +125,14 @@ mod tests {
             activation: Activation::Tanh,
         };
         let mut rng = Rng::new(3);
-        WeightsSnapshot {
-            version: 9,
-            nets: cfg
-                .spec
+        WeightsSnapshot::of_nets(
+            9,
+            cfg.spec
                 .subtasks
                 .iter()
                 .map(|s| (format!("q/{s}"), Mlp::new(spec.clone(), &mut rng).unwrap()))
                 .collect(),
-        }
+        )
     }
 
     #[test]

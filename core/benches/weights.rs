@@ -21,9 +21,9 @@ fn snapshot(width: usize) -> WeightsSnapshot {
         output_dim: 1,
         activation: Activation::Tanh,
     };
-    WeightsSnapshot {
-        version: 1,
-        nets: ["q/a", "q/b"]
+    WeightsSnapshot::of_nets(
+        1,
+        ["q/a", "q/b"]
             .iter()
             .map(|n| {
                 (
@@ -32,7 +32,7 @@ fn snapshot(width: usize) -> WeightsSnapshot {
                 )
             })
             .collect(),
-    }
+    )
 }
 
 /// Microseconds per call of `f`: the median of 15 runs of ~20 ms each.

@@ -85,13 +85,14 @@ impl PolicyRecipe {
                 particles,
             },
         };
-        Ok(ArbiterPolicy::new(
-            qs,
-            eps,
-            self.obs_dim,
-            self.action_dim,
-            proposals,
-        )?)
+        let ceilings = levels
+            .iter()
+            .map(|&l| snap.ceiling(&format!("q/{}", self.subtasks[l])))
+            .collect();
+        Ok(
+            ArbiterPolicy::new(qs, eps, self.obs_dim, self.action_dim, proposals)?
+                .with_ceilings(ceilings)?,
+        )
     }
 }
 
@@ -109,14 +110,14 @@ mod tests {
             activation: Activation::Tanh,
         };
         let q = |rng: &mut Rng| Mlp::new(spec.clone(), rng).unwrap();
-        WeightsSnapshot {
-            version: 7,
-            nets: vec![
+        WeightsSnapshot::of_nets(
+            7,
+            vec![
                 ("q/a".into(), q(&mut rng)),
                 ("q/b".into(), q(&mut rng)),
                 ("q/c".into(), q(&mut rng)),
             ],
-        }
+        )
     }
 
     fn recipe() -> PolicyRecipe {

@@ -16,7 +16,9 @@
 //! `epsilon` (one slack per constraint level, `level − 1` values), `activation`, `obs_dim`,
 //! `action_dim`, `proposals` (`{"kind":"grid","side":…,"jitter_std":…}` or
 //! `{"kind":"asvgd","particles":…}`), `weights_version`, `phase` (the checkpoint the nets come
-//! from) and `eval_seed`. `docs/policy-export.md` shows how to use it from Python.
+//! from) and `eval_seed`; optionally `ceilings` (one per subtask of the level, a number or
+//! `null`: the largest value that subtask's true Q can take, at which a constraint's Q is capped
+//! before its mask is formed; absent or `null`, no cap). `docs/policy-export.md` shows how to use it from Python.
 
 use crate::acting::{PolicyRecipe, ProposalKind};
 use crate::nn::{Activation, Mlp, MlpSpec};
@@ -163,6 +165,18 @@ pub fn encode(policy: &PolicyExport) -> Result<Vec<u8>, ExportError> {
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v))
     .collect();
+    let mut metadata = metadata;
+    let ceilings: Vec<Option<f32>> = r
+        .subtasks
+        .iter()
+        .map(|s| Some(policy.snapshot.ceiling(&format!("q/{s}"))).filter(|c| c.is_finite()))
+        .collect();
+    if ceilings.iter().any(Option::is_some) {
+        metadata.insert(
+            "ceilings".into(),
+            serde_json::to_string(&ceilings).expect("finite floats"),
+        );
+    }
     let views = tensors
         .iter()
         .map(|(name, shape, bytes)| {
@@ -284,16 +298,28 @@ pub fn decode(bytes: &[u8]) -> Result<PolicyExport, ExportError> {
     let mut out = PolicyExport {
         env: meta(&m, "env")?.to_owned(),
         recipe,
-        snapshot: WeightsSnapshot {
-            version: parse(&m, "weights_version")?,
-            nets: Vec::new(),
-        },
+        snapshot: WeightsSnapshot::of_nets(parse(&m, "weights_version")?, Vec::new()),
         phase: meta(&m, "phase")?.to_owned(),
         eval_seed: parse(&m, "eval_seed")?,
     };
     for name in out.net_names() {
         let net = read_net(&st, &name, activation)?;
         out.snapshot.nets.push((name, net));
+    }
+    if m.contains_key("ceilings") {
+        let ceilings: Vec<Option<f32>> = parse(&m, "ceilings")?;
+        if ceilings.len() != level {
+            return Err(bad(
+                "ceilings",
+                meta(&m, "ceilings")?,
+                &format!("level {level} needs {level} values (a number or null each)"),
+            ));
+        }
+        for (s, c) in out.recipe.subtasks.iter().zip(ceilings) {
+            if let Some(c) = c {
+                out.snapshot.ceilings.insert(format!("q/{s}"), c);
+            }
+        }
     }
     Ok(out)
 }
@@ -397,7 +423,12 @@ mod tests {
                 obs_dim: 2,
                 action_dim: 2,
             },
-            snapshot: WeightsSnapshot { version: 42, nets },
+            snapshot: WeightsSnapshot {
+                version: 42,
+                nets,
+                // The first level's Q has a ceiling, the second none.
+                ceilings: std::collections::BTreeMap::from([("q/a".to_string(), -0.25)]),
+            },
             phase: "adapt[2]".into(),
             eval_seed: 7,
         }
@@ -422,7 +453,42 @@ mod tests {
                 .sort_by_key(|(n, _)| p.net_names().iter().position(|m| m == n));
             assert_eq!(back, expected);
             assert_eq!(back.level(), 2);
+            assert_eq!(back.snapshot.ceiling("q/a"), -0.25);
+            assert_eq!(back.snapshot.ceiling("q/b"), f32::INFINITY);
         }
+    }
+
+    #[test]
+    fn ceilings_are_one_per_level_or_absent() {
+        let p = policy(ProposalKind::Grid(GridSpec::default()));
+        let bytes = encode(&p).unwrap();
+        let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+        let meta = meta.metadata().clone().unwrap();
+        assert_eq!(meta["ceilings"], "[-0.25,null]");
+        // A file from before ceilings (no key) reads with none.
+        let mut plain = p.clone();
+        plain.snapshot.ceilings.clear();
+        let bytes = encode(&plain).unwrap();
+        let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+        assert!(!meta.metadata().clone().unwrap().contains_key("ceilings"));
+        assert!(decode(&bytes).unwrap().snapshot.ceilings.is_empty());
+        // A list of the wrong length is refused with the key named.
+        let good = encode(&p).unwrap();
+        let st = SafeTensors::deserialize(&good).unwrap();
+        let views: Vec<(String, TensorView)> = st.tensors();
+        let mut meta = SafeTensors::read_metadata(&good)
+            .unwrap()
+            .1
+            .metadata()
+            .clone()
+            .unwrap();
+        meta.insert("ceilings".into(), "[0.0]".into());
+        let bad = safetensors::serialize(views, Some(meta)).unwrap();
+        let err = decode(&bad).unwrap_err().to_string();
+        assert!(
+            err.contains("ceilings") && err.contains("2 values"),
+            "{err}"
+        );
     }
 
     #[test]

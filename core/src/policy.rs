@@ -13,7 +13,7 @@
 
 use crate::Rng;
 use crate::nn::{Mlp, MlpCache};
-use crate::priority::{masked_log_weights, priority_mask, sample_log_categorical};
+use crate::priority::{cap_at, masked_log_weights, priority_mask, sample_log_categorical};
 use serde::{Deserialize, Serialize};
 
 /// The jittered uniform grid of candidate actions (2-D actions only).
@@ -122,6 +122,10 @@ pub enum PolicyError {
     ObsNotFinite(f32),
     #[error("need at least one particle")]
     NoParticles,
+    #[error("{levels} priority levels need {levels} Q ceilings, got {got}")]
+    CeilingCount { levels: usize, got: usize },
+    #[error("Q ceiling {0} is NaN")]
+    BadCeiling(f32),
 }
 
 /// How candidate actions are proposed.
@@ -161,6 +165,9 @@ pub enum Combine {
 pub struct ArbiterPolicy {
     qs: Vec<Mlp>,
     eps: Vec<f32>,
+    /// Per level, the largest value its Q can truly take (`f32::INFINITY`: none known); the
+    /// constraint levels' Q-values are capped at it before their masks are formed.
+    ceilings: Vec<f32>,
     combine: Combine,
     obs_dim: usize,
     action_dim: usize,
@@ -245,6 +252,7 @@ impl ArbiterPolicy {
         };
         let levels = qs.len();
         Ok(Self {
+            ceilings: vec![f32::INFINITY; qs.len()],
             qs,
             eps,
             combine: Combine::Priority,
@@ -268,6 +276,28 @@ impl ArbiterPolicy {
         self
     }
 
+    /// The same policy reading each constraint's Q as `min(Q, ceilings[level])` where it forms
+    /// a mask (one ceiling per level; `f32::INFINITY` for none). Estimates above what a
+    /// subtask's rewards allow are error, and capping them keeps that error out of the masks.
+    pub fn with_ceilings(mut self, ceilings: Vec<f32>) -> Result<Self, PolicyError> {
+        if ceilings.len() != self.qs.len() {
+            return Err(PolicyError::CeilingCount {
+                levels: self.qs.len(),
+                got: ceilings.len(),
+            });
+        }
+        if let Some(&c) = ceilings.iter().find(|c| c.is_nan()) {
+            return Err(PolicyError::BadCeiling(c));
+        }
+        self.ceilings = ceilings;
+        Ok(self)
+    }
+
+    /// Per level, the ceiling its Q is capped at in the masks (`f32::INFINITY`: none).
+    pub fn ceilings(&self) -> &[f32] {
+        &self.ceilings
+    }
+
     /// How the candidates are weighed.
     pub fn combine(&self) -> Combine {
         self.combine
@@ -276,6 +306,12 @@ impl ArbiterPolicy {
     /// Number of priority levels.
     pub fn levels(&self) -> usize {
         self.qs.len()
+    }
+
+    /// `Q_level` at the last call's candidates, as the masks read it (capped at the level's
+    /// ceiling for the constraint levels).
+    pub fn last_q(&self, level: usize) -> &[f32] {
+        &self.q_values[level]
     }
 
     /// Candidates of the last call (`K × action_dim`) and their arbiter log-weights.
@@ -353,6 +389,9 @@ impl ArbiterPolicy {
         let levels = self.qs.len();
         let m = match self.combine {
             Combine::Priority => {
+                for (q, &c) in self.q_values[..levels - 1].iter_mut().zip(&self.ceilings) {
+                    cap_at(q, c);
+                }
                 let m = priority_mask(&self.q_values[..levels - 1], &self.eps, &mut self.allowed);
                 masked_log_weights(&self.q_values[m], &self.allowed, &mut self.logw);
                 m
@@ -558,5 +597,60 @@ mod tests {
         let info = p.act(&[0.1; 6], &mut rng, &mut a).unwrap();
         assert!(a.iter().all(|x| x.abs() <= 1.0));
         assert!(info.candidate < 20 && info.level == 2);
+    }
+
+    /// A constraint net `Q₁ = 0.4·a_x` whose rewards allow at most 0: everything above 0 is
+    /// its error. Uncapped, its best is about 0.4 and ε = 0.5 keeps `0.4·a_x ≥ −0.1`, so the
+    /// level-2 Q (which wants `a_x` small) never gets `a_x < −0.25`; capped at 0, the best is 0
+    /// and every candidate (`0.4·a_x ≥ −0.4 > −0.5`) is allowed, and the agent goes left.
+    #[test]
+    fn a_ceiling_keeps_a_constraints_error_above_it_out_of_the_mask() {
+        let linear = |c: [f32; 2]| {
+            let spec = MlpSpec {
+                input_dim: 4,
+                hidden: vec![],
+                output_dim: 1,
+                activation: Activation::Tanh,
+            };
+            Mlp::from_params(spec, vec![0.0, 0.0, c[0], c[1], 0.0]).unwrap()
+        };
+        let build = || {
+            ArbiterPolicy::new(
+                vec![linear([0.4, 0.0]), linear([-5.0, 0.0])],
+                vec![0.5],
+                2,
+                2,
+                Proposals::Grid(GridSpec::default()),
+            )
+            .unwrap()
+        };
+        let left_share = |p: &mut ArbiterPolicy| {
+            let mut rng = Rng::new(5);
+            let mut a = [0.0f32; 2];
+            let mut left = 0;
+            for _ in 0..400 {
+                p.act(&[0.0, 0.0], &mut rng, &mut a).unwrap();
+                left += usize::from(a[0] < -0.3);
+            }
+            left as f64 / 400.0
+        };
+        assert_eq!(left_share(&mut build()), 0.0, "uncapped: the error's mask");
+        let mut capped = build().with_ceilings(vec![0.0, f32::INFINITY]).unwrap();
+        assert_eq!(capped.ceilings(), [0.0, f32::INFINITY]);
+        assert!(
+            left_share(&mut capped) > 0.9,
+            "capped: every candidate allowed"
+        );
+        // A ceiling above every value changes nothing.
+        let mut high = build().with_ceilings(vec![1.0, 1.0]).unwrap();
+        assert_eq!(left_share(&mut high), 0.0);
+        assert!(matches!(
+            build().with_ceilings(vec![0.0]),
+            Err(PolicyError::CeilingCount { levels: 2, got: 1 })
+        ));
+        assert!(matches!(
+            build().with_ceilings(vec![f32::NAN, 0.0]),
+            Err(PolicyError::BadCeiling(_))
+        ));
     }
 }

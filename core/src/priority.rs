@@ -59,6 +59,19 @@ pub fn priority_mask<Q: AsRef<[f32]>>(q_cons: &[Q], eps: &[f32], allowed: &mut [
     q_cons.len()
 }
 
+/// Reads every value as `min(value, ceiling)`: a constraint's Q where its mask is formed.
+///
+/// `ceiling` is the largest value the subtask's true Q can take (its rewards' bound,
+/// `docs/algorithm.md`); a net's estimate above it is error, and the mask must not prefer one
+/// action over another for it. `f32::INFINITY` leaves the values as they are.
+pub fn cap_at(values: &mut [f32], ceiling: f32) {
+    if ceiling < f32::INFINITY {
+        for v in values {
+            *v = v.min(ceiling);
+        }
+    }
+}
+
 /// Arbiter log-weights `ln C(s,a_j) + Q_level(s,a_j)` with `ln 0 =` [`LN_ZERO`].
 pub fn masked_log_weights(q_level: &[f32], allowed: &[bool], out: &mut [f32]) {
     for ((o, &q), &ok) in out.iter_mut().zip(q_level).zip(allowed) {

@@ -8,12 +8,15 @@
 //! `crc32fast` computes it, u32 LE); format 1 (still read, e.g. from older checkpoints) had
 //! FNV-1a 64 (u64 LE), which costs a multiply per byte on every weights update of every actor.
 //! The JSON header names every net and carries its shape and activation (`MlpSpec`) and
-//! parameter count, plus the monotonically increasing snapshot `version` the learner assigns.
+//! parameter count, plus the monotonically increasing snapshot `version` the learner assigns,
+//! and (optional, absent in older blobs) `ceilings`: per Q-net name, the largest value that
+//! subtask's true Q can take, which every policy built from the snapshot caps its masks at.
 //! Decoding checks everything before building a net: magic, format, lengths, checksum,
 //! shapes, finiteness.
 
 use crate::nn::{Mlp, MlpError, MlpSpec};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// First bytes of every weights blob.
 pub const MAGIC: &[u8; 8] = b"PSQDWTS1";
@@ -60,6 +63,8 @@ struct NetHeader {
 struct Header {
     version: u64,
     nets: Vec<NetHeader>,
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    ceilings: BTreeMap<String, f32>,
 }
 
 /// A set of named nets at one snapshot version (`q/<subtask>`, `sampler/<subtask>`, …).
@@ -67,6 +72,10 @@ struct Header {
 pub struct WeightsSnapshot {
     pub version: u64,
     pub nets: Vec<(String, Mlp)>,
+    /// Per Q-net name, the largest value the subtask's true Q can take (its rewards' bound,
+    /// known to the learner); a policy caps that net's values at it where it forms a mask.
+    /// Nets without an entry are not capped. Every entry names a net and is finite.
+    pub ceilings: BTreeMap<String, f32>,
 }
 
 /// FNV-1a 64-bit hash: enough to catch corruption and truncation, cheap and dependency-free.
@@ -98,6 +107,20 @@ impl WeightsSnapshot {
         self.nets.iter().find(|(n, _)| n == name).map(|(_, m)| m)
     }
 
+    /// The snapshot without ceilings, for callers that build one from nets alone.
+    pub fn of_nets(version: u64, nets: Vec<(String, Mlp)>) -> Self {
+        Self {
+            version,
+            nets,
+            ceilings: BTreeMap::new(),
+        }
+    }
+
+    /// The ceiling of net `name`'s values (`f32::INFINITY` when it has none).
+    pub fn ceiling(&self, name: &str) -> f32 {
+        self.ceilings.get(name).copied().unwrap_or(f32::INFINITY)
+    }
+
     /// Serialises the snapshot in the current format.
     pub fn encode(&self) -> Vec<u8> {
         self.encode_format(FORMAT_VERSION)
@@ -117,6 +140,13 @@ impl WeightsSnapshot {
                     spec: m.spec().clone(),
                     params: m.params().len(),
                 })
+                .collect(),
+            // JSON has no infinities: a ceiling that is not finite is no ceiling.
+            ceilings: self
+                .ceilings
+                .iter()
+                .filter(|(_, c)| c.is_finite())
+                .map(|(n, &c)| (n.clone(), c))
                 .collect(),
         };
         // Serialising plain structs of strings and integers cannot fail.
@@ -182,6 +212,20 @@ impl WeightsSnapshot {
         }
         let header: Header = serde_json::from_slice(take(body, &mut at, header_len)?)
             .map_err(|e| WeightsError::Header(e.to_string()))?;
+        if let Some(name) = header
+            .ceilings
+            .keys()
+            .find(|name| !header.nets.iter().any(|n| &n.name == *name))
+        {
+            return Err(WeightsError::Header(format!(
+                "a ceiling names {name:?}, which is not one of the nets"
+            )));
+        }
+        if let Some((name, c)) = header.ceilings.iter().find(|(_, c)| !c.is_finite()) {
+            return Err(WeightsError::Header(format!(
+                "the ceiling of {name:?} is {c}, not a finite number"
+            )));
+        }
         let mut nets = Vec::with_capacity(header.nets.len());
         for nh in header.nets {
             let expected = nh.spec.param_count();
@@ -211,6 +255,7 @@ impl WeightsSnapshot {
         Ok(Self {
             version: header.version,
             nets,
+            ceilings: header.ceilings,
         })
     }
 }
@@ -241,6 +286,58 @@ mod tests {
                     Mlp::new(spec(5, Activation::Relu), &mut rng).unwrap(),
                 ),
             ],
+            ceilings: BTreeMap::from([("q/obstacle".to_string(), -0.25)]),
+        }
+    }
+
+    /// A blob of `s` with its JSON header replaced by `json` (and the checksum redone).
+    fn with_header(s: &WeightsSnapshot, json: &str) -> Vec<u8> {
+        let bytes = s.encode();
+        let old_len = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
+        let mut out = bytes[..12].to_vec();
+        out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        out.extend_from_slice(json.as_bytes());
+        out.extend_from_slice(&bytes[16 + old_len..bytes.len() - 4]);
+        let sum = crc32fast::hash(&out);
+        out.extend_from_slice(&sum.to_le_bytes());
+        out
+    }
+
+    #[test]
+    fn ceilings_travel_with_the_nets_and_bad_ones_are_refused() {
+        let s = snapshot();
+        let back = WeightsSnapshot::decode(&s.encode()).unwrap();
+        assert_eq!(back.ceiling("q/obstacle"), -0.25);
+        assert_eq!(back.ceiling("q/top_reach"), f32::INFINITY);
+        // A blob without the key (as written before ceilings existed) has none.
+        let plain = WeightsSnapshot::of_nets(42, s.nets.clone());
+        assert!(!String::from_utf8_lossy(&plain.encode()).contains("ceilings"));
+        assert!(
+            WeightsSnapshot::decode(&plain.encode())
+                .unwrap()
+                .ceilings
+                .is_empty()
+        );
+        // A ceiling that is not finite is not written at all.
+        let mut inf = s.clone();
+        inf.ceilings.insert("q/top_reach".into(), f32::INFINITY);
+        assert_eq!(WeightsSnapshot::decode(&inf.encode()).unwrap(), s);
+        // A ceiling of a net that is not there, or one JSON cannot hold as a number.
+        let json = String::from_utf8(
+            s.encode()
+                [16..16 + u32::from_le_bytes(s.encode()[12..16].try_into().unwrap()) as usize]
+                .to_vec(),
+        )
+        .unwrap();
+        for (bad, why) in [
+            (
+                json.replace("\"q/obstacle\":-0.25", "\"q/reach\":-0.25"),
+                "not one of the nets",
+            ),
+            (json.replace("-0.25", "null"), "bad weights header"),
+        ] {
+            let err = WeightsSnapshot::decode(&with_header(&s, &bad)).unwrap_err();
+            assert!(err.to_string().contains(why), "{err}");
         }
     }
 

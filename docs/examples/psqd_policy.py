@@ -35,6 +35,9 @@ class Policy:
         self.obs_dim = int(meta["obs_dim"])
         self.action_dim = int(meta["action_dim"])
         self.proposals = json.loads(meta["proposals"])
+        # Per subtask, the largest value its true Q can take (None: no ceiling); a constraint's
+        # Q is capped at it before its mask is formed. Older files have no ceilings.
+        self.ceilings = json.loads(meta.get("ceilings", "null")) or [None] * len(self.subtasks)
 
     def layers(self, net):
         out, l = [], 0
@@ -55,15 +58,22 @@ class Policy:
                 x = self.activation(x)
         return x[:, 0]
 
+    def capped_q(self, i, state, actions):
+        """Q of the level's subtask i, capped at its ceiling (as the masks read it)."""
+        q = self.q(self.subtasks[i], state, actions)
+        c = self.ceilings[i]
+        return q if c is None else np.minimum(q, c)
+
     def allowed(self, state, actions):
         """The arbiter's mask over the candidate actions and the state's priority level.
 
-        Constraint i keeps the actions within epsilon_i of its best candidate; the product of
-        the masks is taken level by level while some candidate survives. The state's level is
-        one more than the number of constraints that could be kept."""
+        Constraint i keeps the actions within epsilon_i of its best candidate, its Q capped at
+        its ceiling; the product of the masks is taken level by level while some candidate
+        survives. The state's level is one more than the number of constraints that could be
+        kept."""
         mask = np.ones(len(actions), dtype=bool)
         for i, eps in enumerate(self.epsilon):
-            q = self.q(self.subtasks[i], state, actions)
+            q = self.capped_q(i, state, actions)
             keep = q >= q.max() - eps
             if not (mask & keep).any():
                 return mask, i + 1
@@ -86,7 +96,11 @@ class Policy:
             raise NotImplementedError("this example samples grid proposals only")
         actions = self.grid(rng)
         mask, level = self.allowed(state, actions)
-        logits = np.where(mask, self.q(self.subtasks[level - 1], state, actions), -np.inf)
+        if level - 1 < len(self.epsilon):  # a constraint's own level reads its capped Q
+            q = self.capped_q(level - 1, state, actions)
+        else:
+            q = self.q(self.subtasks[level - 1], state, actions)
+        logits = np.where(mask, q, -np.inf)
         p = np.exp(logits - logits.max())
         return actions[rng.choice(len(actions), p=p / p.sum())]
 

@@ -127,13 +127,15 @@ fn measure(case: &Case, threads: usize, seconds: f64) -> (f64, f64) {
     let buf = fill_buffer(case, n_sub, &mut rng);
     let mut nets = QNets::new(case.obs_dim, case.action_dim, &cfg, &mut rng).expect("nets");
     let cons: Vec<Constraint> = (0..case.constraints)
-        .map(|_| Constraint {
-            q: Arc::new(
-                QNets::new(case.obs_dim, case.action_dim, &cfg, &mut rng)
-                    .expect("nets")
-                    .q,
-            ),
-            eps: 1.0,
+        .map(|_| {
+            Constraint::uncapped(
+                Arc::new(
+                    QNets::new(case.obs_dim, case.action_dim, &cfg, &mut rng)
+                        .expect("nets")
+                        .q,
+                ),
+                1.0,
+            )
         })
         .collect();
     let (mut batch, mut idx) = (Batch::default(), Vec::new());

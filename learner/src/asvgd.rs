@@ -21,7 +21,7 @@ use crate::replay::Batch;
 use crate::sql::{Constraint, QNets, UpdateError, UpdateStats};
 use psqd_core::Rng;
 use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec, tanh_inplace};
-use psqd_core::priority::{LN_ZERO, logmeanexp, masked_log_weights, priority_mask};
+use psqd_core::priority::{LN_ZERO, cap_at, logmeanexp, masked_log_weights, priority_mask};
 
 /// The sampler net and its optimiser.
 #[derive(Debug, Clone)]
@@ -201,6 +201,7 @@ impl Shared<'_> {
         for (c, out) in self.cons.iter().zip(&mut scr.q_cons) {
             out.clear();
             out.extend_from_slice(c.q.forward(&scr.inputs, n, &mut scr.cache));
+            cap_at(out, c.ceiling);
         }
         scr.eps.clear();
         scr.eps.extend(self.cons.iter().map(|c| c.eps));
@@ -273,8 +274,17 @@ impl Shared<'_> {
                 None,
                 Some(&mut scr.dq),
             );
-            let best = scr.q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            // Q read as min(Q, ceiling), as in the masks: flat (no gradient) above the ceiling.
+            let best = scr
+                .q
+                .iter()
+                .copied()
+                .fold(f32::NEG_INFINITY, f32::max)
+                .min(c.ceiling);
             for i in 0..n {
+                if scr.q[i] >= c.ceiling {
+                    continue;
+                }
                 let (_, dlog) = smooth_indicator(scr.q[i] - best, c.eps);
                 for d in 0..da {
                     scr.g[i * da + d] += (dlog * scr.dq[i * din + ds + d] as f64) as f32;

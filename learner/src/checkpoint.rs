@@ -589,10 +589,10 @@ mod tests {
             output_dim: 1,
             activation: Activation::Tanh,
         };
-        let weights = WeightsSnapshot {
-            version: 3,
-            nets: vec![("q/a".into(), Mlp::new(spec, &mut Rng::new(1)).unwrap())],
-        };
+        let weights = WeightsSnapshot::of_nets(
+            3,
+            vec![("q/a".into(), Mlp::new(spec, &mut Rng::new(1)).unwrap())],
+        );
         let mut replay = ReplayBuffer::new(1, 2, 2, 10).unwrap();
         replay
             .push(&[0.5], &[0.1, 0.2], &[-1.0, 0.0], &[false, true], &[0.6])

@@ -119,6 +119,14 @@ pub struct LearnerConfig {
     /// `(c·r_max + log volume)/(1 − γ)` with `r_max` the largest reward in the replay: a true
     /// value never exceeds it, and max-like estimators would otherwise drift above it.
     pub bound_values: bool,
+    /// Reads each constraint's `Q(s, a)` as `min(Q, ceiling)` wherever it forms a mask (the
+    /// arbiter that acts and evaluates, the masked backups, the sampler's Stein gradient and the
+    /// data filter), with the same ceiling `(c·r_max + log volume)/(1 − γ)`. A net's estimate
+    /// above it is error: uncapped, the mask prefers the actions with the larger error, and the
+    /// subtasks below learn that false preference through their masked values. The learner
+    /// stamps the ceilings into every weights snapshot, so every policy built from one caps
+    /// alike.
+    pub bound_masks: bool,
     pub batch_size: usize,
     /// Polyak rate τ of the target net after every step (0 disables).
     pub tau: f32,
@@ -166,6 +174,7 @@ impl Default for LearnerConfig {
             gamma: 0.99,
             reward_scale: 1.0,
             bound_values: true,
+            bound_masks: true,
             batch_size: 64,
             tau: 0.0,
             hard_update_every: 100,

@@ -18,7 +18,8 @@ use psqd_core::Rng;
 use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec};
 use psqd_core::policy::GridSpec;
 use psqd_core::priority::{
-    LN_ZERO, logmeanexp, logsumexp, masked_log_weights, priority_mask, sample_log_categorical_n,
+    LN_ZERO, cap_at, logmeanexp, logsumexp, masked_log_weights, priority_mask,
+    sample_log_categorical_n,
 };
 use std::sync::Arc;
 
@@ -27,6 +28,30 @@ use std::sync::Arc;
 pub struct Constraint {
     pub q: Arc<Mlp>,
     pub eps: f32,
+    /// The largest value the constraint's true Q can take ([`value_ceiling`]); its Q is read
+    /// as `min(Q, ceiling)` wherever it forms a mask. `f32::INFINITY`: not capped.
+    pub ceiling: f32,
+}
+
+impl Constraint {
+    /// A constraint whose Q is not capped.
+    pub fn uncapped(q: Arc<Mlp>, eps: f32) -> Self {
+        Self {
+            q,
+            eps,
+            ceiling: f32::INFINITY,
+        }
+    }
+}
+
+/// The largest return a subtask's rewards allow, `(c·r_max + log_volume) / (1 − γ)`: an upper
+/// bound of its true soft (or hard) value and Q. `None` when it is not known (no reward seen
+/// yet, or `γ ≥ 1`).
+pub fn value_ceiling(r_max: f32, reward_scale: f32, gamma: f32, log_volume: f32) -> Option<f32> {
+    if !r_max.is_finite() || gamma.is_nan() || gamma >= 1.0 {
+        return None;
+    }
+    Some((reward_scale * r_max + log_volume) / (1.0 - gamma)).filter(|c| c.is_finite())
 }
 
 /// An update that must not be applied, with what was not finite.
@@ -205,12 +230,8 @@ pub(crate) fn cap_values(
     let Some(&r_max) = batch.max_rewards.get(k) else {
         return;
     };
-    if !r_max.is_finite() || gamma >= 1.0 {
-        return;
-    }
-    let ceiling = (reward_scale * r_max + log_volume) / (1.0 - gamma);
-    for v in values {
-        *v = v.min(ceiling);
+    if let Some(ceiling) = value_ceiling(r_max, reward_scale, gamma, log_volume) {
+        cap_at(values, ceiling);
     }
 }
 
@@ -475,6 +496,7 @@ impl StateJob<'_> {
                 &mut scr.state_part,
                 &mut scr.cache,
             );
+            cap_at(&mut scr.q_cons[i], c.ceiling);
         }
         priority_mask(&scr.q_cons, self.eps, &mut scr.allowed) as u32 + 1
     }
@@ -723,10 +745,10 @@ mod tests {
         };
         let mut init = Rng::new(7);
         let q0 = Mlp::new(spec.clone(), &mut init).unwrap();
-        let cons = [Constraint {
-            q: Arc::new(Mlp::new(spec, &mut init).unwrap()),
-            eps: 0.5,
-        }];
+        let cons = [Constraint::uncapped(
+            Arc::new(Mlp::new(spec, &mut init).unwrap()),
+            0.5,
+        )];
         let size = 13;
         let mut batch = batch_at([0.0, 0.0], size);
         init.fill_normal(&mut batch.obs);
@@ -891,10 +913,7 @@ mod tests {
     #[test]
     fn constrained_soft_value_masks_and_counts_every_particle() {
         let q2 = [0.5f32, 1.0];
-        let cons = [Constraint {
-            q: Arc::new(linear_q([4.0, 0.0])),
-            eps: 1.0,
-        }];
+        let cons = [Constraint::uncapped(Arc::new(linear_q([4.0, 0.0])), 1.0)];
         for estimator in [
             ValueEstimator::Grid,
             ValueEstimator::Integral,
@@ -976,6 +995,47 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A constraint capped at its ceiling: Q₁(s,a) = 4a₀ read as min(4a₀, 2) has its best at 2,
+    /// so ε = 1 keeps 4a₀ ≥ 1, a₀ ≥ 0.25: 8 of the 20 columns (i ≥ 12) instead of the 3 that
+    /// the uncapped net's best of 4 leaves. The values above 2 were the net's error, and the
+    /// mask no longer prefers among them.
+    #[test]
+    fn a_capped_constraint_masks_by_its_ceiling_not_by_its_error() {
+        let q2 = [0.5f32, 1.0];
+        let g = |i: usize| -1.0 + 2.0 * i as f64 / 19.0;
+        for (ceiling, first_column) in [(2.0f32, 12usize), (f32::INFINITY, 17), (40.0, 17)] {
+            let cons = [Constraint {
+                q: Arc::new(linear_q([4.0, 0.0])),
+                eps: 1.0,
+                ceiling,
+            }];
+            let mut u = GridUpdater::new(2, &cfg(0.0));
+            let stats = u
+                .update(
+                    &mut qnets(linear_q(q2)),
+                    &cons,
+                    &batch_at([0.0, 0.0], 2),
+                    0,
+                    1,
+                    &mut Rng::new(1),
+                )
+                .unwrap();
+            let sum: f64 = (first_column..20)
+                .flat_map(|i| (0..20).map(move |j| (i, j)))
+                .map(|(i, j)| (q2[0] as f64 * g(i) + q2[1] as f64 * g(j)).exp())
+                .sum();
+            let expected = (sum / 400.0).ln();
+            assert!(
+                (stats.mean_value as f64 - expected).abs() < 1e-5,
+                "ceiling {ceiling}: {} vs {expected}",
+                stats.mean_value
+            );
+        }
+        assert!((value_ceiling(-0.5, 2.0, 0.9, 0.0).unwrap() + 10.0).abs() < 1e-5);
+        assert_eq!(value_ceiling(f32::NEG_INFINITY, 1.0, 0.9, 0.0), None);
+        assert_eq!(value_ceiling(0.0, 1.0, 1.0, 0.0), None);
     }
 
     /// `sampler.batch_mixing` draws the sampled estimator's proposals from one categorical over

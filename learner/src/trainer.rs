@@ -10,11 +10,11 @@
 use crate::asvgd::{AsvgdUpdater, SamplerNets};
 use crate::config::{ConfigError, LearnerConfig, SamplerKind};
 use crate::replay::{Batch, ReplayBuffer, ReplayError};
-use crate::sql::{Constraint, GridUpdater, QNets, UpdateError, UpdateStats};
+use crate::sql::{Constraint, GridUpdater, QNets, UpdateError, UpdateStats, value_ceiling};
 use psqd_core::nn::adam::{AdamState, AdamStateError};
 use psqd_core::nn::{Adam, Mlp, MlpError};
 use psqd_core::policy::{ArbiterPolicy, PolicyError, Proposals};
-use psqd_core::priority::priority_mask;
+use psqd_core::priority::{cap_at, priority_mask};
 use psqd_core::weights::{WeightsError, WeightsSnapshot, fnv1a64};
 use psqd_core::{EnvSpec, Rng};
 use serde::{Deserialize, Serialize};
@@ -205,6 +205,16 @@ fn state_net(snap: &WeightsSnapshot, name: &str, current: &Mlp) -> Result<Mlp, S
 }
 
 /// Restores `adam` from moments read off `payload` (lengths checked before reading).
+/// The ceiling a saved state's nets carry for subtask `name`'s Q (`f32::INFINITY` without one
+/// or with `bound_masks` off).
+fn ceiling_in(snap: &WeightsSnapshot, name: &str, bound_masks: bool) -> f32 {
+    if bound_masks {
+        snap.ceiling(&format!("q/{name}"))
+    } else {
+        f32::INFINITY
+    }
+}
+
 fn restore_adam(
     adam: &mut Adam,
     net: &str,
@@ -369,6 +379,9 @@ pub struct Learner {
     spec: EnvSpec,
     trainers: Vec<SubtaskTrainer>,
     active: Vec<bool>,
+    /// Per subtask, the ceiling of its Q from the replay's largest rewards (`f32::INFINITY`
+    /// while unknown or with `bound_masks` off); refreshed by every [`Learner::train`].
+    ceilings: Vec<f32>,
     /// The CPUs this process may use, for `threads_per_update = 0`.
     cpus: usize,
 }
@@ -406,6 +419,7 @@ impl Learner {
         }
         Ok(Self {
             active: vec![true; n_sub],
+            ceilings: vec![f32::INFINITY; n_sub],
             cfg,
             spec,
             trainers,
@@ -450,6 +464,7 @@ impl Learner {
             .map(|i| Constraint {
                 q: Arc::new(self.trainers[i].nets.q.clone()),
                 eps: self.cfg.eps[i],
+                ceiling: self.ceilings[i],
             })
             .collect();
         self.trainers[k - 1].constraints = constraints;
@@ -488,6 +503,7 @@ impl Learner {
         buffer: &ReplayBuffer,
         steps: u64,
     ) -> Vec<Result<TrainReport, LearnerError>> {
+        self.refresh_ceilings(buffer);
         let active = &self.active;
         let mut jobs: Vec<&mut SubtaskTrainer> = self
             .trainers
@@ -511,6 +527,55 @@ impl Learner {
                 .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
                 .collect()
         })
+    }
+
+    /// The ceiling of subtask `i`'s Q given the largest reward `r_max` its replay holds:
+    /// [`value_ceiling`] with the subtask's reward scale and estimator; `f32::INFINITY` when
+    /// unknown or with `bound_masks` off.
+    fn ceiling_of(&self, i: usize, r_max: f32) -> f32 {
+        if !self.cfg.bound_masks {
+            return f32::INFINITY;
+        }
+        let log_volume = self
+            .cfg
+            .value_estimator_of(i)
+            .log_volume(self.spec.action_dim);
+        value_ceiling(
+            r_max,
+            self.cfg.reward_scale_of(i),
+            self.cfg.gamma,
+            log_volume,
+        )
+        .unwrap_or(f32::INFINITY)
+    }
+
+    /// Sets every subtask's ceiling from the replay's largest rewards, and each installed
+    /// constraint's with it (a ceiling only rises as the replay sees larger rewards).
+    fn refresh_ceilings(&mut self, buffer: &ReplayBuffer) {
+        for i in 0..self.ceilings.len() {
+            self.ceilings[i] = self.ceiling_of(i, buffer.max_reward(i));
+        }
+        for t in &mut self.trainers {
+            for (c, &ceiling) in t.constraints.iter_mut().zip(&self.ceilings) {
+                c.ceiling = ceiling;
+            }
+        }
+    }
+
+    /// Per subtask (priority order), the ceiling its Q is capped at where it forms a mask
+    /// (`f32::INFINITY`: none).
+    pub fn ceilings(&self) -> &[f32] {
+        &self.ceilings
+    }
+
+    /// The ceilings as a snapshot carries them: per finite one, `q/<subtask>` → ceiling.
+    fn ceiling_map(&self) -> std::collections::BTreeMap<String, f32> {
+        self.trainers
+            .iter()
+            .zip(&self.ceilings)
+            .filter(|(_, c)| c.is_finite())
+            .map(|(t, &c)| (format!("q/{}", t.name), c))
+            .collect()
     }
 
     /// The arbiter policy over `levels` (subtask indices in priority order, e.g. `[0, 1]` for the
@@ -538,13 +603,11 @@ impl Learner {
                 particles: self.cfg.sampler.value_particles,
             },
         };
-        Ok(ArbiterPolicy::new(
-            qs,
-            eps,
-            self.spec.obs_dim,
-            self.spec.action_dim,
-            proposals,
-        )?)
+        let ceilings = levels.iter().map(|&l| self.ceilings[l]).collect();
+        Ok(
+            ArbiterPolicy::new(qs, eps, self.spec.obs_dim, self.spec.action_dim, proposals)?
+                .with_ceilings(ceilings)?,
+        )
     }
 
     /// Every net (`q/<subtask>`, `sampler/<subtask>`) at snapshot `version`.
@@ -556,12 +619,24 @@ impl Learner {
                 nets.push((format!("sampler/{}", t.name), s.clone()));
             }
         }
-        WeightsSnapshot { version, nets }
+        WeightsSnapshot {
+            version,
+            nets,
+            ceilings: self.ceiling_map(),
+        }
     }
 
     /// Loads the nets of a snapshot (targets are reset to the loaded nets; optimiser state
-    /// starts afresh). Shapes must match this learner's config.
+    /// starts afresh) and its ceilings (those it lacks stay as they are until the next
+    /// [`train`](Self::train)). Shapes must match this learner's config.
     pub fn load_snapshot(&mut self, snap: &WeightsSnapshot) -> Result<(), LearnerError> {
+        for (t, c) in self.trainers.iter().zip(&mut self.ceilings) {
+            if let Some(&ceiling) = snap.ceilings.get(&format!("q/{}", t.name))
+                && self.cfg.bound_masks
+            {
+                *c = ceiling;
+            }
+        }
         for t in &mut self.trainers {
             let name = format!("q/{}", t.name);
             let q = snap
@@ -648,7 +723,12 @@ impl Learner {
         };
         // Plain structs of strings, integers and finite floats always serialise.
         let json = serde_json::to_vec(&header).unwrap_or_default();
-        let weights = WeightsSnapshot { version: 0, nets }.encode();
+        let weights = WeightsSnapshot {
+            version: 0,
+            nets,
+            ceilings: self.ceiling_map(),
+        }
+        .encode();
         let mut out = Vec::with_capacity(32 + json.len() + weights.len() + payload.len());
         out.extend_from_slice(STATE_MAGIC);
         out.extend_from_slice(&STATE_FORMAT.to_le_bytes());
@@ -753,6 +833,7 @@ impl Learner {
                 t.constraints.push(Constraint {
                     q: Arc::new(q),
                     eps,
+                    ceiling: ceiling_in(&snap, &self.spec.subtasks[j], self.cfg.bound_masks),
                 });
             }
             t.failed = None;
@@ -761,6 +842,12 @@ impl Learner {
             return Err(StateError::Trailing(body.len() - r.at));
         }
         next.active = (0..n).map(|i| h.active.contains(&i)).collect();
+        next.ceilings = self
+            .spec
+            .subtasks
+            .iter()
+            .map(|s| ceiling_in(&snap, s, self.cfg.bound_masks))
+            .collect();
         *self = next;
         Ok(())
     }
@@ -786,6 +873,9 @@ impl Learner {
         let mut allowed = vec![false; m];
         let mut cache = psqd_core::nn::MlpCache::default();
         let mut keep = Vec::new();
+        let ceilings: Vec<f32> = (0..k - 1)
+            .map(|l| self.ceiling_of(l, buffer.max_reward(l)))
+            .collect();
         for i in 0..buffer.len() {
             let (s, a) = buffer.obs_action(i);
             for (r, row) in inputs.chunks_exact_mut(ds + da).enumerate() {
@@ -800,6 +890,9 @@ impl Learner {
             }
             for (l, q) in qs.iter_mut().enumerate() {
                 q.copy_from_slice(self.trainers[l].nets.q.forward(&inputs, m, &mut cache));
+            }
+            for (l, q) in qs.iter_mut().enumerate() {
+                cap_at(q, ceilings[l]);
             }
             priority_mask(&qs, &self.cfg.eps[..k - 1], &mut allowed);
             if allowed[0] {
@@ -871,6 +964,57 @@ pub(crate) mod tests {
         assert_eq!(mixed[0], integral[0]);
         assert_eq!(mixed[1], grid[1]);
         assert_ne!(mixed[0], grid[0], "the estimator changed nothing");
+    }
+
+    /// Each subtask's ceiling comes from the replay's largest reward, and every snapshot,
+    /// policy, installed constraint and saved state carries it; with `bound_masks` off, none.
+    #[test]
+    fn ceilings_follow_the_replay_into_snapshots_policies_constraints_and_states() {
+        let buf = buffer(2, 2.0);
+        let mut l = Learner::new(small_cfg(2), spec(2)).unwrap();
+        assert!(l.ceilings().iter().all(|c| *c == f32::INFINITY));
+        assert!(
+            l.snapshot(1).ceilings.is_empty(),
+            "no reward seen, no ceiling"
+        );
+        for r in l.train(&buf, 3) {
+            r.unwrap();
+        }
+        let gamma = l.config().gamma;
+        let expected: Vec<f32> = (0..2)
+            .map(|i| value_ceiling(buf.max_reward(i), 1.0, gamma, 0.0).unwrap())
+            .collect();
+        // r = 2·a₀ with a₀ uniform on [−1, 1]: the largest is just under 2, the ceiling 2/(1 − γ).
+        assert!((190.0..200.0).contains(&expected[0]), "{expected:?}");
+        assert_eq!(l.ceilings(), expected);
+        let snap = l.snapshot(3);
+        assert_eq!(snap.ceiling("q/t0"), expected[0]);
+        assert_eq!(snap.ceiling("q/t1"), expected[1]);
+        assert_eq!(
+            WeightsSnapshot::decode(&snap.encode()).unwrap().ceilings,
+            snap.ceilings
+        );
+        assert_eq!(l.policy(&[0, 1]).unwrap().ceilings(), expected);
+        l.begin_adaptation(2).unwrap();
+        assert_eq!(l.trainers[1].constraints[0].ceiling, expected[0]);
+        let mut back = Learner::new(small_cfg(2), spec(2)).unwrap();
+        back.restore_state(&l.save_state()).unwrap();
+        assert_eq!(back.ceilings(), expected);
+        assert_eq!(back.trainers[1].constraints[0].ceiling, expected[0]);
+        let mut loaded = Learner::new(small_cfg(2), spec(2)).unwrap();
+        loaded.load_snapshot(&snap).unwrap();
+        assert_eq!(loaded.ceilings(), expected);
+
+        let off = LearnerConfig {
+            bound_masks: false,
+            ..small_cfg(2)
+        };
+        let mut l = Learner::new(off, spec(2)).unwrap();
+        for r in l.train(&buf, 3) {
+            r.unwrap();
+        }
+        assert!(l.ceilings().iter().all(|c| *c == f32::INFINITY));
+        assert!(l.snapshot(1).ceilings.is_empty());
     }
 
     fn small_cfg(n: usize) -> LearnerConfig {

@@ -7,15 +7,16 @@
 //! space `A_i = {a : Q_i(s, a) ≥ max_a' Q_i(s, a') − ε_i}` (the maximum over the same grid) and,
 //! last, the set the level-`n` arbiter may act in at `s`: the running intersection of the
 //! `A_i` over the longest prefix of constraints that leaves some action
-//! ([`psqd_core::priority::priority_mask`], exactly as the policy computes it). Everything is in
-//! the units of the nets' outputs, i.e. of the scaled Q that `ε` is stated in.
+//! ([`psqd_core::priority::priority_mask`], exactly as the policy computes it, with each Q
+//! capped at the ceiling the snapshot carries for it). Everything is in the units of the nets'
+//! outputs, i.e. of the scaled Q that `ε` is stated in; the colour maps show the raw outputs.
 
 use super::canvas::{Area, FORBIDDEN, render_png, short_number, strong, text, viridis};
 use anyhow::{Context, Result, bail};
 use plotters::coord::types::RangedCoordf32;
 use plotters::prelude::*;
 use psqd_core::nn::{Mlp, MlpCache};
-use psqd_core::priority::priority_mask;
+use psqd_core::priority::{cap_at, priority_mask};
 use psqd_core::weights::WeightsSnapshot;
 use std::path::Path;
 
@@ -34,6 +35,8 @@ pub struct QGrid {
     pub eps: Vec<f32>,
     /// `q[k][j · resolution + i]` = `Q_k(s, grid_action(resolution, i, j))`.
     pub q: Vec<Vec<f32>>,
+    /// Per subtask, the ceiling its Q is capped at in the masks (`f32::INFINITY`: none).
+    pub ceilings: Vec<f32>,
 }
 
 /// The action at column `i` (`a_x`, left to right) and row `j` (`a_y`, bottom to top) of a
@@ -94,6 +97,7 @@ impl QGrid {
             resolution,
             subtasks: nets.iter().map(|(n, _)| (*n).to_owned()).collect(),
             eps: eps.to_vec(),
+            ceilings: vec![f32::INFINITY; q.len()],
             q,
         })
     }
@@ -118,12 +122,25 @@ impl QGrid {
                     })
             })
             .collect::<Result<Vec<_>>>()?;
-        Self::from_nets(state, &nets, eps, resolution)
+        let mut grid = Self::from_nets(state, &nets, eps, resolution)?;
+        grid.ceilings = subtasks
+            .iter()
+            .map(|s| weights.ceiling(&format!("q/{s}")))
+            .collect();
+        Ok(grid)
     }
 
-    /// Constraint `k`'s indifference space over the grid: `Q_k ≥ max Q_k − ε_k`.
+    /// Subtask `k`'s Q over the grid as the masks read it: capped at its ceiling.
+    fn capped(&self, k: usize) -> Vec<f32> {
+        let mut q = self.q[k].clone();
+        cap_at(&mut q, self.ceilings[k]);
+        q
+    }
+
+    /// Constraint `k`'s indifference space over the grid: `Q_k ≥ max Q_k − ε_k`, with `Q_k`
+    /// capped at its ceiling.
     pub fn indifference(&self, k: usize) -> Vec<bool> {
-        let q = &self.q[k];
+        let q = self.capped(k);
         let best = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         q.iter().map(|&v| v >= best - self.eps[k]).collect()
     }
@@ -133,7 +150,8 @@ impl QGrid {
     pub fn arbiter_allowed(&self) -> (Vec<bool>, usize) {
         let mut allowed = vec![true; self.q[0].len()];
         let k = self.eps.len();
-        let used = priority_mask(&self.q[..k], &self.eps, &mut allowed);
+        let capped: Vec<Vec<f32>> = (0..k).map(|i| self.capped(i)).collect();
+        let used = priority_mask(&capped, &self.eps, &mut allowed);
         (allowed, used)
     }
 

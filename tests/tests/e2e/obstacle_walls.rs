@@ -18,6 +18,12 @@
 //! from the right leg's inner face. The net had never seen that action, and the environment
 //! executes it clipped to norm 1, as `(0.101, −0.995)`, which enters the leg. The reflected grid
 //! (`GridSpec::fill`) keeps every candidate inside the box.
+//!
+//! Far from the obstacle every action's true value is about 0, the most the obstacle's rewards
+//! allow, and the same trained net must leave (nearly) every candidate allowed there. A net's estimate
+//! above that ceiling is its error; read uncapped, such error made the mask keep only part of the
+//! actions five units from the obstacle (RESULTS.md, "The ceiling in the masks"), so the arbiter
+//! reads each constraint's Q capped at the ceiling the learner derives from the replay.
 
 use crate::harness::{TASK_SUBTASKS, task_spec};
 use psqd_actors::env::{Env, PointNav};
@@ -87,9 +93,54 @@ fn enters(s: [f32; 2], a: &[f32]) -> bool {
     env.step(a).expect("finite action").violation
 }
 
-/// Trains `obstacle` with `estimator` and returns, over the wall states and 4 jittered grids
-/// each, how many indifference spaces held an entering action, and how many were looked at.
-fn entering_in_indifference_space(estimator: ValueEstimator) -> (usize, usize) {
+/// States on a 1-unit lattice of the box at least 3.5 from the obstacle, where every action's
+/// true `obstacle` value is within a few hundredths of 0.
+fn far_states() -> Vec<[f32; 2]> {
+    let env = PointNav::new();
+    let mut out = Vec::new();
+    for i in 0..=18 {
+        for j in 0..=18 {
+            let s = [-9.0 + i as f32, -9.0 + j as f32];
+            if env.obstacle().distance(s[0], s[1]) >= 3.5 {
+                out.push(s);
+            }
+        }
+    }
+    out
+}
+
+/// What one trained `Q_obstacle` lets through.
+struct Admitted {
+    /// Indifference spaces along the walls (ε of the learner config) holding an entering action.
+    entering: usize,
+    /// Indifference spaces looked at along the walls.
+    looked: usize,
+    /// Candidates outside `A_obstacle` (ε = 0.5, the run default) at the far states, with the
+    /// learner's ceiling and without it.
+    far_excluded: usize,
+    far_excluded_uncapped: usize,
+    far_candidates: usize,
+}
+
+/// Candidates outside the arbiter's allowed set at `states`, 4 jittered grids each.
+fn excluded(policy: &mut ArbiterPolicy, states: &[[f32; 2]]) -> (usize, usize) {
+    let mut rng = Rng::new(9);
+    let mut a = [0.0f32; 2];
+    let (mut out, mut all) = (0, 0);
+    for s in states {
+        for _ in 0..4 {
+            policy.act(s, &mut rng, &mut a).expect("finite state");
+            let (_, logw) = policy.last_candidates();
+            out += logw.iter().filter(|&&l| l == LN_ZERO).count();
+            all += logw.len();
+        }
+    }
+    (out, all)
+}
+
+/// Trains `obstacle` with `estimator` and reads its indifference spaces along the walls (4
+/// jittered grids per state) and far from the obstacle.
+fn entering_in_indifference_space(estimator: ValueEstimator) -> Admitted {
     let spec = task_spec();
     let mut cfg = LearnerConfig {
         seed: 3,
@@ -110,14 +161,26 @@ fn entering_in_indifference_space(estimator: ValueEstimator) -> (usize, usize) {
     // A_obstacle(s); its candidates at LN_ZERO are the ones outside.
     let q = learner.trainers()[OBSTACLE].q().clone();
     let flat = Mlp::from_params(q.spec().clone(), vec![0.0; q.params().len()]).expect("zero net");
-    let mut policy = ArbiterPolicy::new(
-        vec![q, flat],
-        vec![cfg.eps[OBSTACLE]],
-        2,
-        2,
-        Proposals::Grid(cfg.sampler.grid),
-    )
-    .expect("arbiter over the obstacle's indifference space");
+    let ceiling = learner.ceilings()[OBSTACLE];
+    assert!(
+        (-0.01..=0.0).contains(&ceiling),
+        "the obstacle's rewards are at most 0, and so is its ceiling, not {ceiling}"
+    );
+    let arbiter = |eps: f32, ceiling: f32| {
+        ArbiterPolicy::new(
+            vec![q.clone(), flat.clone()],
+            vec![eps],
+            2,
+            2,
+            Proposals::Grid(cfg.sampler.grid),
+        )
+        .and_then(|p| p.with_ceilings(vec![ceiling, f32::INFINITY]))
+        .expect("arbiter over the obstacle's indifference space")
+    };
+    let far = far_states();
+    let (far_excluded, far_candidates) = excluded(&mut arbiter(0.5, ceiling), &far);
+    let (far_excluded_uncapped, _) = excluded(&mut arbiter(0.5, f32::INFINITY), &far);
+    let mut policy = arbiter(cfg.eps[OBSTACLE], ceiling);
     let mut rng = Rng::new(5);
     let (mut bad, mut looked) = (0, 0);
     let mut a = [0.0f32; 2];
@@ -134,21 +197,47 @@ fn entering_in_indifference_space(estimator: ValueEstimator) -> (usize, usize) {
             );
         }
     }
-    (bad, looked)
+    Admitted {
+        entering: bad,
+        looked,
+        far_excluded,
+        far_excluded_uncapped,
+        far_candidates,
+    }
 }
 
 #[test]
 fn obstacle_indifference_space_excludes_entering_actions_along_the_walls_inside_the_u() {
-    let (bad, looked) = entering_in_indifference_space(ValueEstimator::Max);
+    let max = entering_in_indifference_space(ValueEstimator::Max);
+    let (bad, looked) = (max.entering, max.looked);
+    eprintln!(
+        "far from the obstacle, {} of {} candidates excluded with the ceiling, {} without",
+        max.far_excluded, max.far_candidates, max.far_excluded_uncapped
+    );
     assert_eq!(
         bad, 0,
         "{bad} of {looked} indifference spaces along the walls admit an entering action"
     );
+    // Where every action is worth about 0, the capped mask keeps nearly all of them (57 of
+    // 35,200 excluded, by the net's error below −ε); read uncapped, the same net's error above
+    // 0 excludes 798 (2.3%), so this check fails without the ceiling.
+    assert!(
+        max.far_excluded * 200 <= max.far_candidates,
+        "{} of {} candidates excluded where every action is worth about 0",
+        max.far_excluded,
+        max.far_candidates
+    );
+    assert!(
+        max.far_excluded_uncapped > 4 * max.far_excluded,
+        "uncapped, only {} excluded: the check above cannot tell the ceiling's work",
+        max.far_excluded_uncapped
+    );
     // The same data and budget under the "grid" estimator: its fixed point admits them (this is
     // what let ~3% of random starts enter the obstacle), so the check above can fail.
-    let (bad_grid, _) = entering_in_indifference_space(ValueEstimator::Grid);
+    let grid = entering_in_indifference_space(ValueEstimator::Grid);
     assert!(
-        bad_grid * 10 >= looked,
-        "under the grid estimator only {bad_grid} of {looked} admit an entering action"
+        grid.entering * 10 >= looked,
+        "under the grid estimator only {} of {looked} admit an entering action",
+        grid.entering
     );
 }

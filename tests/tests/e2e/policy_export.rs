@@ -6,7 +6,7 @@
 use crate::harness::*;
 use psqd_core::export::{PolicyExport, decode};
 use psqd_core::nn::MlpCache;
-use psqd_core::priority::priority_mask;
+use psqd_core::priority::{cap_at, priority_mask};
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -62,7 +62,15 @@ pub fn the_trained_policy_leaves_its_run(dir: &Path, python: &str) {
         psqd_learner::checkpoint::read_weights(&checkpoint_of(dir, "adapt[3]").unwrap()).unwrap();
     for (name, net) in &p.snapshot.nets {
         assert_eq!(Some(net), ck.get(name), "{name} is the checkpoint's net");
+        assert_eq!(
+            p.snapshot.ceiling(name),
+            ck.ceiling(name),
+            "{name}'s ceiling"
+        );
     }
+    // The obstacle's rewards are at most 0, so is its ceiling (γ < 1, the `grid` estimator).
+    let top = p.snapshot.ceiling("q/obstacle");
+    assert!((-1e-3..=0.0).contains(&top), "obstacle's ceiling {top}");
     // The agent the final evaluation used, kept in the run directory, is the same policy.
     assert_eq!(
         read_policy(&dir.join("policy").join("final_eval.safetensors")),
@@ -111,6 +119,15 @@ pub fn the_trained_policy_leaves_its_run(dir: &Path, python: &str) {
                 worst = worst.max(err);
             }
         }
+        // The masks read each constraint's Q capped at its ceiling.
+        let q: Vec<Vec<f32>> = q
+            .into_iter()
+            .zip(&p.recipe.subtasks)
+            .map(|(mut q, s)| {
+                cap_at(&mut q, p.snapshot.ceiling(&format!("q/{s}")));
+                q
+            })
+            .collect();
         let mut allowed = vec![false; actions.len()];
         let level = priority_mask(&q[..2], &p.recipe.eps, &mut allowed) + 1;
         assert_eq!(a["level"].as_u64(), Some(level as u64), "state {s:?}");
