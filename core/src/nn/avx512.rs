@@ -111,3 +111,169 @@ fn tanh16(x: __m512) -> __m512 {
     q = _mm512_fmadd_ps(x2, q, _mm512_set1_ps(B0));
     _mm512_div_ps(p, q)
 }
+
+/// A block of `R` rows by `16·L` columns of `c = start + A·W`, with `A` read through strides:
+/// `a(r, i) = a[r·ars + i·acs]`, `w` rows `ldw` apart, `c` rows `ldc` apart, `start` the
+/// bias row (or zeros). All pointers already point at the block's first row and column.
+///
+/// # Safety
+/// The CPU supports AVX-512F and every offset the strides reach for `r < R`, `i < k` and the
+/// `16·L` columns lies inside the caller's buffers.
+#[inline]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)] // a GEMM block: three operands with their strides
+unsafe fn block<const L: usize, const R: usize>(
+    k: usize,
+    a: *const f32,
+    (ars, acs): (usize, usize),
+    w: *const f32,
+    ldw: usize,
+    start: Option<*const f32>,
+    c: *mut f32,
+    ldc: usize,
+) {
+    // SAFETY (every pointer below): the caller guarantees the offsets.
+    let mut init = [_mm512_setzero_ps(); L];
+    if let Some(s) = start {
+        for (j, v) in init.iter_mut().enumerate() {
+            *v = unsafe { _mm512_loadu_ps(s.add(16 * j)) };
+        }
+    }
+    let mut acc = [init; R];
+    for i in 0..k {
+        let mut wi = [_mm512_setzero_ps(); L];
+        for (j, v) in wi.iter_mut().enumerate() {
+            *v = unsafe { _mm512_loadu_ps(w.add(i * ldw + 16 * j)) };
+        }
+        for (rr, acc_r) in acc.iter_mut().enumerate() {
+            let x = _mm512_set1_ps(unsafe { *a.add(rr * ars + i * acs) });
+            for j in 0..L {
+                acc_r[j] = _mm512_fmadd_ps(x, wi[j], acc_r[j]);
+            }
+        }
+    }
+    for (rr, acc_r) in acc.iter().enumerate() {
+        for (j, v) in acc_r.iter().enumerate() {
+            unsafe { _mm512_storeu_ps(c.add(rr * ldc + 16 * j), *v) };
+        }
+    }
+}
+
+/// `c (m×n) = start + A·w` for a width `n` that is a multiple of 16, `A` (`m×k`) read through
+/// the strides `(ars, acs)`, `w` row-major `k×n`, `start` the bias (`n` values) or zeros.
+/// Column panels of 64 (6 rows × 4 registers of accumulators, 24 of the 32), then of 16.
+///
+/// The wide layers of the arm's nets (256) went to matrixmultiply's sgemm, whose kernels stop
+/// at AVX2 and which packs both operands on every call; here `w` is read in place, a panel of
+/// it (64 columns) is reused by every row block, and `A`'s values are broadcast from where they
+/// lie, so the same kernel serves `A·W` (`ars = k`, `acs = 1`) and `Aᵀ·B` (`ars = 1`,
+/// `acs = m`).
+///
+/// # Safety
+/// The CPU supports AVX-512F; `n.is_multiple_of(16)`; `A` holds every `a[r·ars + i·acs]` for `r < m`,
+/// `i < k`; `w.len() ≥ k·n`; `start`, if given, has `n` values; `c.len() ≥ m·n`.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)] // the shape, three operands and A's strides
+pub(super) unsafe fn gemm_wide(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    strides: (usize, usize),
+    w: &[f32],
+    start: Option<&[f32]>,
+    c: &mut [f32],
+) {
+    debug_assert!(n.is_multiple_of(16) && w.len() >= k * n && c.len() >= m * n);
+    let (ap, wp, cp) = (a.as_ptr(), w.as_ptr(), c.as_mut_ptr());
+    let sp = start.map(<[f32]>::as_ptr);
+    let (ars, _) = strides;
+    let mut j = 0;
+    // SAFETY (every call): offsets stay inside the buffers as the contract above states.
+    while j < n {
+        let wide = n - j >= 64;
+        let (wj, sj) = (unsafe { wp.add(j) }, sp.map(|s| unsafe { s.add(j) }));
+        let mut r = 0;
+        while r < m {
+            let (ar, cr) = unsafe { (ap.add(r * ars), cp.add(r * n + j)) };
+            let left = m - r;
+            unsafe {
+                match (wide, left) {
+                    (true, 6..) => block::<4, 6>(k, ar, strides, wj, n, sj, cr, n),
+                    (true, _) => block::<4, 1>(k, ar, strides, wj, n, sj, cr, n),
+                    (false, 8..) => block::<1, 8>(k, ar, strides, wj, n, sj, cr, n),
+                    (false, _) => block::<1, 1>(k, ar, strides, wj, n, sj, cr, n),
+                }
+            }
+            r += match (wide, left) {
+                (true, 6..) => 6,
+                (false, 8..) => 8,
+                _ => 1,
+            };
+        }
+        j += if wide { 64 } else { 16 };
+    }
+}
+
+/// `P × Q` dot products of length `k` (a multiple of 16): rows `a[p·k..]` against rows
+/// `b[q·k..]`, into `c[p·ldc + q]`.
+///
+/// # Safety
+/// The CPU supports AVX-512F and the `P` rows of `a`, the `Q` rows of `b` and the outputs lie
+/// inside the caller's buffers.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn dots<const P: usize, const Q: usize>(
+    k: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    // SAFETY (every access): the caller guarantees the rows.
+    let mut acc = [[_mm512_setzero_ps(); Q]; P];
+    let mut o = 0;
+    while o < k {
+        let mut bv = [_mm512_setzero_ps(); Q];
+        for (q, v) in bv.iter_mut().enumerate() {
+            *v = unsafe { _mm512_loadu_ps(b.add(q * k + o)) };
+        }
+        for (p, acc_p) in acc.iter_mut().enumerate() {
+            let av = unsafe { _mm512_loadu_ps(a.add(p * k + o)) };
+            for q in 0..Q {
+                acc_p[q] = _mm512_fmadd_ps(av, bv[q], acc_p[q]);
+            }
+        }
+        o += 16;
+    }
+    for (p, acc_p) in acc.iter().enumerate() {
+        for (q, v) in acc_p.iter().enumerate() {
+            unsafe { *c.add(p * ldc + q) = _mm512_reduce_add_ps(*v) };
+        }
+    }
+}
+
+/// `c (m×n) = a (m×k) · bᵀ` with `b` stored `n×k` and `k` a multiple of 16: dot products of
+/// rows, 4 rows of `a` against 4 rows of `b` at a time (16 accumulators of 16 lanes, each
+/// summed across its lanes at the end), one by one at the edges.
+///
+/// # Safety
+/// The CPU supports AVX-512F; `k.is_multiple_of(16)`; `a.len() ≥ m·k`, `b.len() ≥ n·k`, `c.len() ≥ m·n`.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    debug_assert!(k.is_multiple_of(16) && a.len() >= m * k && b.len() >= n * k && c.len() >= m * n);
+    let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    let (m4, n4) = (m - m % 4, n - n % 4);
+    // SAFETY (every call): the blocks' rows and outputs are below m, n as the contract states.
+    for r in (0..m4).step_by(4) {
+        for i in (0..n4).step_by(4) {
+            unsafe { dots::<4, 4>(k, ap.add(r * k), bp.add(i * k), cp.add(r * n + i), n) };
+        }
+    }
+    for r in 0..m {
+        let cols = if r < m4 { n4..n } else { 0..n };
+        for i in cols {
+            unsafe { dots::<1, 1>(k, ap.add(r * k), bp.add(i * k), cp.add(r * n + i), n) };
+        }
+    }
+}

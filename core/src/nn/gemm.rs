@@ -1,5 +1,24 @@
 //! Safe wrappers over `matrixmultiply::sgemm` for the three products an MLP needs, all on
-//! row-major buffers: `C = A·B`, `C = Aᵀ·B` and `C = A·Bᵀ`.
+//! row-major buffers: `C = A·B`, `C = Aᵀ·B` and `C = A·Bᵀ`. On CPUs with AVX-512 the wide
+//! layers (at least [`WIDE`] outputs, or inputs for `A·Bᵀ`, a multiple of 16) go to the kernels
+//! of `avx512.rs` instead: matrixmultiply's kernels stop at AVX2.
+
+/// The width from which a layer counts as wide for the AVX-512 kernels (the arm's nets are 256
+/// wide; the point-nav nets, 32, keep their measured paths).
+pub const WIDE: usize = 128;
+
+/// Whether the AVX-512 kernels may run here (checked once per process by the standard library).
+#[inline]
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
 
 /// `c (m×n) = a (m×k) · b (k×n) + beta·c`.
 pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
@@ -34,6 +53,12 @@ pub fn gemm_tn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         a.len() >= k * m && b.len() >= k * n && c.len() >= m * n,
         "gemm_tn: buffer too short"
     );
+    #[cfg(target_arch = "x86_64")]
+    if beta == 0.0 && n >= WIDE && n.is_multiple_of(16) && avx512() {
+        // SAFETY: AVX-512F is there; element (i, r) of aᵀ is a[i + r·m], inside `a` as asserted.
+        unsafe { super::avx512::gemm_wide(m, k, n, a, (1, m), b, None, c) };
+        return;
+    }
     // SAFETY: as above; element (i, r) of aᵀ is a[r·m + i].
     unsafe {
         matrixmultiply::sgemm(
@@ -61,6 +86,12 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         a.len() >= m * k && b.len() >= n * k && c.len() >= m * n,
         "gemm_nt: buffer too short"
     );
+    #[cfg(target_arch = "x86_64")]
+    if beta == 0.0 && k >= WIDE && k.is_multiple_of(16) && avx512() {
+        // SAFETY: AVX-512F is there and the lengths are asserted above.
+        unsafe { super::avx512::gemm_nt(m, k, n, a, b, c) };
+        return;
+    }
     // SAFETY: as above; element (o, i) of bᵀ is b[i·k + o].
     unsafe {
         matrixmultiply::sgemm(
@@ -99,6 +130,11 @@ pub fn dense(m: usize, k: usize, n: usize, a: &[f32], w: &[f32], bias: &[f32], c
         16 => dense_dispatch::<16>(m, k, a, w, bias, c),
         32 => dense_dispatch::<32>(m, k, a, w, bias, c),
         64 => dense_dispatch::<64>(m, k, a, w, bias, c),
+        #[cfg(target_arch = "x86_64")]
+        _ if n >= WIDE && n.is_multiple_of(16) && avx512() => {
+            // SAFETY: AVX-512F is there and the lengths are asserted above.
+            unsafe { super::avx512::gemm_wide(m, k, n, a, (k, 1), w, Some(bias), c) };
+        }
         _ => {
             for row in c[..m * n].chunks_exact_mut(n) {
                 row.copy_from_slice(&bias[..n]);
@@ -260,6 +296,73 @@ mod tests {
             let mut c = vec![f32::NAN; m * 8];
             dense_kernel::<8>(m, 0, &[], &[], &bias, &mut c);
             assert!(c.chunks_exact(8).all(|row| row == bias), "m {m}");
+        }
+    }
+
+    /// `C = A·B`, `Aᵀ·B` and `A·Bᵀ` against f64 sums, at the arm's widths and at shapes whose
+    /// rows and columns leave remainders in every block (whichever kernels the CPU selects).
+    #[test]
+    fn wide_products_match_f64_sums_with_every_remainder() {
+        let mut rng = crate::Rng::new(8);
+        let close = |got: f32, want: f64| (got as f64 - want).abs() < 1e-4 * (1.0 + want.abs());
+        for (m, k, n) in [
+            (100usize, 256usize, 256usize),
+            (9, 100, 256),
+            (7, 256, 9),
+            (13, 144, 208),
+            (1, 128, 128),
+        ] {
+            let mut a = vec![0.0; m * k];
+            let mut b = vec![0.0; k * n];
+            rng.fill_normal(&mut a);
+            rng.fill_normal(&mut b);
+            let mut bias = vec![0.0; n];
+            rng.fill_normal(&mut bias);
+            let mut c = vec![f32::NAN; m * n];
+            dense(m, k, n, &a, &b, &bias, &mut c);
+            for r in 0..m {
+                for o in 0..n {
+                    let want = bias[o] as f64
+                        + (0..k)
+                            .map(|i| a[r * k + i] as f64 * b[i * n + o] as f64)
+                            .sum::<f64>();
+                    assert!(close(c[r * n + o], want), "dense {m}×{k}×{n} at ({r}, {o})");
+                }
+            }
+            // Aᵀ·B with A stored k×m: the same A read as its transpose.
+            let mut at = vec![0.0; k * m];
+            for r in 0..m {
+                for i in 0..k {
+                    at[i * m + r] = a[r * k + i];
+                }
+            }
+            let mut c = vec![f32::NAN; m * n];
+            gemm_tn(m, k, n, &at, &b, 0.0, &mut c);
+            for r in 0..m {
+                for o in 0..n {
+                    let want = (0..k)
+                        .map(|i| a[r * k + i] as f64 * b[i * n + o] as f64)
+                        .sum::<f64>();
+                    assert!(close(c[r * n + o], want), "tn {m}×{k}×{n} at ({r}, {o})");
+                }
+            }
+            // A·Bᵀ with B stored n×k.
+            let mut bt = vec![0.0; n * k];
+            for i in 0..k {
+                for o in 0..n {
+                    bt[o * k + i] = b[i * n + o];
+                }
+            }
+            let mut c = vec![f32::NAN; m * n];
+            gemm_nt(m, k, n, &a, &bt, 0.0, &mut c);
+            for r in 0..m {
+                for o in 0..n {
+                    let want = (0..k)
+                        .map(|i| a[r * k + i] as f64 * b[i * n + o] as f64)
+                        .sum::<f64>();
+                    assert!(close(c[r * n + o], want), "nt {m}×{k}×{n} at ({r}, {o})");
+                }
+            }
         }
     }
 
