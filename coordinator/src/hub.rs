@@ -222,7 +222,7 @@ impl Hub {
         if run_id != self.run_id {
             return Err(HubError::UnknownRun(run_id.to_owned()));
         }
-        if token != self.token {
+        if !psqd_core::secret::ct_eq(token.as_bytes(), self.token.as_bytes()) {
             return Err(HubError::BadToken);
         }
         Ok(())

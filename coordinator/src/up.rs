@@ -85,17 +85,42 @@ fn unix_secs() -> u64 {
         .map_or(0, |d| d.as_secs())
 }
 
-fn random_token() -> String {
-    let mut bytes = [0u8; 16];
-    let ok = std::fs::File::open("/dev/urandom")
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut bytes));
-    if ok.is_err() {
-        let mut x = unix_secs() ^ u64::from(std::process::id()) << 32;
-        for b in &mut bytes {
-            *b = psqd_core::rng::splitmix64(&mut x) as u8;
+/// The run's token: on a resume, the one in `RUN_DIR/token` (so actors that joined by hand with
+/// it can join again), which must be readable by its owner only; otherwise, or when a resumed
+/// run has none, a fresh one from the OS's secure random source. Reads and checks only; the
+/// caller writes the file.
+fn run_token(run_dir: &Path, resuming: bool) -> Result<String> {
+    use std::os::unix::fs::PermissionsExt;
+    let path = run_dir.join("token");
+    if resuming {
+        match std::fs::metadata(&path) {
+            Ok(meta) => {
+                let mode = meta.permissions().mode() & 0o777;
+                if mode & 0o077 != 0 {
+                    bail!(
+                        "{} is readable or writable by others (mode {mode:o}); the token must \
+                         be the owner's alone: `chmod 600` it, or remove it to give the run a \
+                         new token",
+                        path.display()
+                    );
+                }
+                let text = std::fs::read_to_string(&path)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                let token = text.trim();
+                if !psqd_core::secret::is_token(token) {
+                    bail!(
+                        "{} does not hold a token (hex digits); remove it to give the run a \
+                         new one",
+                        path.display()
+                    );
+                }
+                return Ok(token.to_owned());
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
         }
     }
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    psqd_core::secret::random_token().context("drawing the run's token")
 }
 
 /// SIGINT/SIGTERM received so far: the first makes the phase loop checkpoint and stop; the
@@ -478,6 +503,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         },
     };
     // 5. Clean up after crashes, then write the run's files.
+    let token = run_token(&run_dir, plan.resumed.is_some())?;
     let mut owned = owned;
     record_holder(&mut owned.lock)?;
     clean_up_after_crashes(&run_dir, &survey)?;
@@ -491,7 +517,6 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     std::fs::create_dir_all(&ck_root).with_context(|| format!("creating {}", ck_root.display()))?;
     durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())
         .context("writing config.toml")?;
-    let token = random_token();
     // For actors joining by hand from other hosts; readable by the run's owner only.
     durable::write_atomic_with_mode(&run_dir.join("token"), token.as_bytes(), 0o600)
         .context("writing the run's token file")?;
@@ -928,6 +953,46 @@ mod tests {
         );
         drop(held);
         lock_run_dir(&dir).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A fresh run draws a new token; a resume keeps the one its directory holds, if that file
+    /// is the owner's alone and holds a token, and refuses otherwise without changing it.
+    #[test]
+    fn a_resumed_run_keeps_its_token_only_from_a_private_file() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("psqd-token-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let fresh = run_token(&dir, false).unwrap();
+        assert!(psqd_core::secret::is_token(&fresh) && fresh.len() == 64);
+        assert_eq!(
+            run_token(&dir, true).unwrap().len(),
+            64,
+            "no file yet: a new one"
+        );
+        let path = dir.join("token");
+        durable::write_atomic_with_mode(&path, fresh.as_bytes(), 0o600).unwrap();
+        assert_eq!(run_token(&dir, true).unwrap(), fresh);
+        assert_ne!(
+            run_token(&dir, false).unwrap(),
+            fresh,
+            "a fresh run never reuses it"
+        );
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644)).unwrap();
+        let err = run_token(&dir, true).unwrap_err().to_string();
+        assert!(
+            err.contains("mode 644") && err.contains("chmod 600"),
+            "{err}"
+        );
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            fresh,
+            "left as it was"
+        );
+        durable::write_atomic_with_mode(&path, b"not a token\n", 0o600).unwrap();
+        let err = run_token(&dir, true).unwrap_err().to_string();
+        assert!(err.contains("does not hold a token"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

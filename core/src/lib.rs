@@ -8,6 +8,7 @@ pub mod nn;
 pub mod policy;
 pub mod priority;
 pub mod rng;
+pub mod secret;
 pub mod spec;
 pub mod weights;
 pub mod wire;

@@ -103,7 +103,9 @@ fn check_token(expected: &Option<String>, metadata: &MetadataMap) -> Result<(), 
         return Ok(());
     };
     match metadata.get(TOKEN_METADATA).map(|v| v.to_str()) {
-        Some(Ok(found)) if found == expected => Ok(()),
+        Some(Ok(found)) if psqd_core::secret::ct_eq(found.as_bytes(), expected.as_bytes()) => {
+            Ok(())
+        }
         _ => Err(TransportError::Unauthenticated),
     }
 }

@@ -1,0 +1,66 @@
+//! Run secrets: tokens drawn from the operating system's secure random source (no fallback),
+//! and comparisons whose time does not depend on where two secrets differ.
+
+/// Why no token could be drawn.
+#[derive(Debug, thiserror::Error)]
+#[error("the operating system's secure random source failed: {0}")]
+pub struct RandomError(String);
+
+/// Bytes of randomness in a token (64 hex digits).
+pub const TOKEN_BYTES: usize = 32;
+
+/// A fresh token: [`TOKEN_BYTES`] bytes from the OS's secure random source as lowercase hex.
+/// There is no fallback: a token that could be guessed is worse than no run.
+pub fn random_token() -> Result<String, RandomError> {
+    let mut bytes = [0u8; TOKEN_BYTES];
+    getrandom::fill(&mut bytes).map_err(|e| RandomError(e.to_string()))?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Whether `a` and `b` are equal, in a time that depends on their lengths only (every byte is
+/// compared, and the result is read once at the end).
+pub fn ct_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let diff = a.iter().zip(b).fold(0u8, |d, (x, y)| d | (x ^ y));
+    std::hint::black_box(diff) == 0
+}
+
+/// Whether `s` reads as a token: at least 32 hex digits (runs before [`TOKEN_BYTES`] was 32
+/// wrote 32), nothing else.
+pub fn is_token(s: &str) -> bool {
+    s.len() >= 32 && s.bytes().all(|b| b.is_ascii_hexdigit())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tokens_are_64_hex_digits_and_never_repeat() {
+        let a = random_token().unwrap();
+        let b = random_token().unwrap();
+        assert_eq!(a.len(), 2 * TOKEN_BYTES);
+        assert!(is_token(&a) && is_token(&b));
+        assert_ne!(a, b);
+    }
+
+    #[test]
+    fn equality_is_exact_and_length_aware() {
+        assert!(ct_eq(b"abc", b"abc"));
+        assert!(ct_eq(b"", b""));
+        assert!(!ct_eq(b"abc", b"abd"));
+        assert!(!ct_eq(b"abc", b"xbc"));
+        assert!(!ct_eq(b"abc", b"abcd"));
+        assert!(!ct_eq(b"abc", b""));
+    }
+
+    #[test]
+    fn only_long_hex_strings_are_tokens() {
+        assert!(is_token(&"a1".repeat(16)));
+        assert!(!is_token(&"a1".repeat(15)), "31 digits: too short");
+        assert!(!is_token(&format!("{}g", "a".repeat(40))));
+        assert!(!is_token(&format!("{} ", "a".repeat(40))));
+    }
+}
