@@ -137,12 +137,26 @@ pub struct PhaseProgress {
 #[derive(Debug)]
 pub struct Hub {
     pub run_id: String,
+    /// The actors' token (`RUN_DIR/token`): registers actors and sends their heartbeats, and
+    /// the learner's data service takes transitions with it. Nothing else.
     pub token: String,
+    /// The learner's and the operator's token (`RUN_DIR/control.token`): everything, including
+    /// the learner's registration and heartbeats and `StopRun`. Equal to `token` unless set.
+    pub control_token: String,
     pub config: RunConfig,
     pub config_toml: String,
     pub run_dir: PathBuf,
     pub started: Instant,
     pub state: Mutex<HubState>,
+}
+
+/// Who may make a call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    /// An actor's call: registering, heartbeats.
+    Actor,
+    /// A call of the learner or the operator (what it does, for the refusal).
+    Control(&'static str),
 }
 
 /// Why a join or heartbeat was refused.
@@ -152,6 +166,8 @@ pub enum HubError {
     UnknownRun(String),
     #[error("wrong token")]
     BadToken,
+    #[error("the actors' token may not {0}; that takes the run's control token")]
+    Forbidden(&'static str),
     #[error("unknown actor id {0} (register first)")]
     UnknownActor(u32),
     #[error("actor id {id} is out of range (the run has {max} actor slots)")]
@@ -188,6 +204,7 @@ impl Hub {
         let config_toml = config.to_toml();
         Self {
             run_id,
+            control_token: token.clone(),
             token,
             config,
             config_toml,
@@ -217,15 +234,27 @@ impl Hub {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Checks run id and token of a join or heartbeat.
-    pub fn authorize(&self, run_id: &str, token: &str) -> Result<(), HubError> {
+    /// The same hub with its own control token (the learner's and the operator's).
+    pub fn with_control_token(mut self, control_token: String) -> Self {
+        self.control_token = control_token;
+        self
+    }
+
+    /// Checks run id and token of a call that needs `access`: the control token may make every
+    /// call, the actors' token only [`Access::Actor`] ones (else [`HubError::Forbidden`]), any
+    /// other token none ([`HubError::BadToken`]). Both comparisons run in constant time.
+    pub fn authorize(&self, run_id: &str, token: &str, access: Access) -> Result<(), HubError> {
         if run_id != self.run_id {
             return Err(HubError::UnknownRun(run_id.to_owned()));
         }
-        if !psqd_core::secret::ct_eq(token.as_bytes(), self.token.as_bytes()) {
-            return Err(HubError::BadToken);
+        let control = psqd_core::secret::ct_eq(token.as_bytes(), self.control_token.as_bytes());
+        let actor = psqd_core::secret::ct_eq(token.as_bytes(), self.token.as_bytes());
+        match access {
+            _ if control => Ok(()),
+            Access::Actor if actor => Ok(()),
+            Access::Control(what) if actor => Err(HubError::Forbidden(what)),
+            _ => Err(HubError::BadToken),
         }
-        Ok(())
     }
 
     /// What an actor should do now.
@@ -631,11 +660,26 @@ mod tests {
     fn joins_are_checked() {
         let h = hub();
         assert_eq!(
-            h.authorize("r2", "tok"),
+            h.authorize("r2", "tok", Access::Actor),
             Err(HubError::UnknownRun("r2".into()))
         );
-        assert_eq!(h.authorize("r1", "nope"), Err(HubError::BadToken));
-        assert!(h.authorize("r1", "tok").is_ok());
+        assert_eq!(
+            h.authorize("r1", "nope", Access::Actor),
+            Err(HubError::BadToken)
+        );
+        assert!(h.authorize("r1", "tok", Access::Actor).is_ok());
+        // Without a control token of its own, the run's token is also the control token.
+        assert!(h.authorize("r1", "tok", Access::Control("stop")).is_ok());
+        let h = hub().with_control_token("ctl".into());
+        assert_eq!(
+            h.authorize("r1", "tok", Access::Control("stop the run")),
+            Err(HubError::Forbidden("stop the run"))
+        );
+        assert!(
+            h.authorize("r1", "ctl", Access::Control("stop the run"))
+                .is_ok()
+        );
+        assert!(h.authorize("r1", "ctl", Access::Actor).is_ok());
         assert_eq!(
             h.register_actor(Some(99), 1, String::new()),
             Err(HubError::ActorIdRange {

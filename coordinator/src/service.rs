@@ -2,7 +2,7 @@
 //! control plane through which actors and the learner join and heartbeat. Handlers only read
 //! and update the [`Hub`]; the phase loop does the rest.
 
-use crate::hub::{Hub, HubError};
+use crate::hub::{Access, Hub, HubError};
 use psqd_core::WireDims;
 use psqd_core::wire::PACKED_LAYOUT_VERSION;
 use psqd_proto::v1 as pb;
@@ -17,6 +17,7 @@ use tonic::{Request, Response, Status};
 fn to_status(e: HubError) -> Status {
     match e {
         HubError::BadToken => Status::unauthenticated(e.to_string()),
+        HubError::Forbidden(_) => Status::permission_denied(e.to_string()),
         HubError::UnknownRun(_)
         | HubError::UnknownActor(_)
         | HubError::ActorIdRange { .. }
@@ -113,7 +114,9 @@ impl Coordinator for CoordinatorService {
         request: Request<pb::RegisterActorRequest>,
     ) -> Result<Response<pb::RegisterActorResponse>, Status> {
         let r = request.into_inner();
-        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        self.hub
+            .authorize(&r.run_id, &r.token, Access::Actor)
+            .map_err(to_status)?;
         let wanted = self.transport();
         if !r.transports.is_empty() && !r.transports.contains(&(wanted as i32)) {
             return Err(Status::failed_precondition(format!(
@@ -162,7 +165,9 @@ impl Coordinator for CoordinatorService {
         request: Request<pb::RegisterLearnerRequest>,
     ) -> Result<Response<pb::RegisterLearnerResponse>, Status> {
         let r = request.into_inner();
-        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        self.hub
+            .authorize(&r.run_id, &r.token, Access::Control("register a learner"))
+            .map_err(to_status)?;
         let mut s = self.hub.lock();
         // A restarted learner: its predecessor's report no longer describes the run.
         self.hub.learner_registered(&mut s, r.pid, &r.listen_addr);
@@ -196,7 +201,9 @@ impl Coordinator for CoordinatorService {
         request: Request<pb::ActorReport>,
     ) -> Result<Response<pb::ActorControl>, Status> {
         let r = request.into_inner();
-        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        self.hub
+            .authorize(&r.run_id, &r.token, Access::Actor)
+            .map_err(to_status)?;
         Ok(Response::new(
             self.hub.actor_heartbeat(&r).map_err(to_status)?,
         ))
@@ -207,7 +214,13 @@ impl Coordinator for CoordinatorService {
         request: Request<pb::LearnerReport>,
     ) -> Result<Response<pb::LearnerControl>, Status> {
         let r = request.into_inner();
-        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        self.hub
+            .authorize(
+                &r.run_id,
+                &r.token,
+                Access::Control("send the learner's heartbeat"),
+            )
+            .map_err(to_status)?;
         Ok(Response::new(self.hub.learner_heartbeat(r)))
     }
 
@@ -216,7 +229,9 @@ impl Coordinator for CoordinatorService {
         request: Request<pb::StopRunRequest>,
     ) -> Result<Response<pb::StopRunResponse>, Status> {
         let r = request.into_inner();
-        self.hub.authorize(&r.run_id, &r.token).map_err(to_status)?;
+        self.hub
+            .authorize(&r.run_id, &r.token, Access::Control("stop the run"))
+            .map_err(to_status)?;
         self.hub.lock().stop_requested = true;
         Ok(Response::new(pb::StopRunResponse {}))
     }
@@ -340,5 +355,78 @@ mod tests {
         };
         let e = svc.actor_heartbeat(Request::new(hb)).await.unwrap_err();
         assert_eq!(e.code(), tonic::Code::InvalidArgument, "unknown actor");
+    }
+
+    /// The actors' token registers actors and nothing else: the learner's calls and StopRun
+    /// refuse it with PERMISSION_DENIED and change nothing; the control token makes every call.
+    #[tokio::test]
+    async fn the_actors_token_cannot_speak_for_the_learner_or_stop_the_run() {
+        let cfg = RunConfig::default_with(&["transport=\"shm\"".into()]).unwrap();
+        let hub = Arc::new(
+            Hub::new(
+                "r1".into(),
+                "tok".into(),
+                cfg,
+                "/tmp/x".into(),
+                RunState::start(),
+            )
+            .with_control_token("ctl".into()),
+        );
+        let svc = CoordinatorService::new(hub.clone());
+        let learner = |token: &str| pb::RegisterLearnerRequest {
+            run_id: "r1".into(),
+            token: token.into(),
+            pid: 42,
+            ..Default::default()
+        };
+        let beat = |token: &str| pb::LearnerReport {
+            run_id: "r1".into(),
+            token: token.into(),
+            ..Default::default()
+        };
+        let stop = |token: &str| pb::StopRunRequest {
+            run_id: "r1".into(),
+            token: token.into(),
+        };
+        for (token, code) in [
+            ("tok", tonic::Code::PermissionDenied),
+            ("bad", tonic::Code::Unauthenticated),
+        ] {
+            let e = svc
+                .register_learner(Request::new(learner(token)))
+                .await
+                .unwrap_err();
+            assert_eq!(e.code(), code, "register_learner with {token:?}");
+            let e = svc
+                .learner_heartbeat(Request::new(beat(token)))
+                .await
+                .unwrap_err();
+            assert_eq!(e.code(), code, "learner_heartbeat with {token:?}");
+            let e = svc.stop_run(Request::new(stop(token))).await.unwrap_err();
+            assert_eq!(e.code(), code, "stop_run with {token:?}");
+        }
+        {
+            let s = hub.lock();
+            assert!(s.learner.is_none(), "no learner was registered");
+            assert!(!s.stop_requested, "the run was not stopped");
+        }
+        let actor = pb::RegisterActorRequest {
+            run_id: "r1".into(),
+            token: "tok".into(),
+            ..Default::default()
+        };
+        assert_eq!(
+            svc.register_actor(Request::new(actor))
+                .await
+                .unwrap()
+                .into_inner()
+                .actor_id,
+            0
+        );
+        svc.register_learner(Request::new(learner("ctl")))
+            .await
+            .unwrap();
+        svc.stop_run(Request::new(stop("ctl"))).await.unwrap();
+        assert!(hub.lock().stop_requested);
     }
 }

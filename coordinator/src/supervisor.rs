@@ -56,7 +56,10 @@ pub struct SpawnSpec {
     pub bin_dir: PathBuf,
     pub coordinator: String,
     pub run_id: String,
+    /// The actors' token: what actors present, and what the learner's data service accepts.
     pub token: String,
+    /// The learner's own token (the run's control token).
+    pub control_token: String,
     pub run_dir: PathBuf,
     pub max_restarts: u32,
     pub backoff: Duration,
@@ -125,8 +128,18 @@ impl Supervisor {
             .arg(&s.coordinator)
             .arg("--run-id")
             .arg(&s.run_id);
-        // The token travels in the environment, not on the command line other users can read.
-        cmd.env("PSQD_TOKEN", &s.token);
+        // Tokens travel in the environment, not on the command line other users can read. The
+        // learner speaks to the coordinator with the control token and takes the actors'
+        // transitions with theirs; actors only ever hold theirs.
+        match role {
+            Role::Learner => {
+                cmd.env("PSQD_TOKEN", &s.control_token);
+                cmd.env("PSQD_ACTOR_TOKEN", &s.token);
+            }
+            Role::Actor(_) => {
+                cmd.env("PSQD_TOKEN", &s.token);
+            }
+        }
         let log = s.run_dir.join("logs").join(match role {
             Role::Learner => "learner.log".to_owned(),
             Role::Actor(id) => format!("actor-{id}.log"),
@@ -378,6 +391,7 @@ mod tests {
             coordinator: "127.0.0.1:1".into(),
             run_id: "r-test".into(),
             token: "t".into(),
+            control_token: "c".into(),
             run_dir: bins.join("run"),
             max_restarts: 2,
             backoff: Duration::from_millis(1),

@@ -85,6 +85,9 @@ fn unix_secs() -> u64 {
         .map_or(0, |d| d.as_secs())
 }
 
+/// The file of the run's control token (the learner's and the operator's).
+pub const CONTROL_TOKEN_FILE: &str = "control.token";
+
 /// The run's token: on a resume, the one in `RUN_DIR/token` (so actors that joined by hand with
 /// it can join again), which must be readable by its owner only; otherwise, or when a resumed
 /// run has none, a fresh one from the OS's secure random source. Reads and checks only; the
@@ -374,6 +377,7 @@ fn clean_up_after_crashes(run_dir: &Path, survey: &Survey) -> Result<()> {
         "run_state.json",
         "config.toml",
         "token",
+        CONTROL_TOKEN_FILE,
         "summary.json",
         "report.md",
     ];
@@ -504,6 +508,8 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     };
     // 5. Clean up after crashes, then write the run's files.
     let token = run_token(&run_dir, plan.resumed.is_some())?;
+    let control_token =
+        psqd_core::secret::random_token().context("drawing the run's control token")?;
     let mut owned = owned;
     record_holder(&mut owned.lock)?;
     clean_up_after_crashes(&run_dir, &survey)?;
@@ -520,6 +526,13 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     // For actors joining by hand from other hosts; readable by the run's owner only.
     durable::write_atomic_with_mode(&run_dir.join("token"), token.as_bytes(), 0o600)
         .context("writing the run's token file")?;
+    // For the operator (`StopRun`) and the learner; new each session, the owner's alone.
+    durable::write_atomic_with_mode(
+        &run_dir.join(CONTROL_TOKEN_FILE),
+        control_token.as_bytes(),
+        0o600,
+    )
+    .context("writing the run's control token file")?;
     let run_id = start.run_id.clone();
     // Where this run answers, for `coordinator status --run-dir` (its port may be any free one).
     crate::status::write_endpoint(&run_dir, &run_id, addr, metrics_addr)
@@ -539,6 +552,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         run_dir: &run_dir,
         run_id: &run_id,
         token,
+        control_token,
         start,
         rt: &rt,
         listener,
@@ -562,6 +576,7 @@ struct Session<'a> {
     run_dir: &'a Path,
     run_id: &'a str,
     token: String,
+    control_token: String,
     start: Start,
     rt: &'a tokio::runtime::Runtime,
     listener: tokio::net::TcpListener,
@@ -578,6 +593,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
         run_dir,
         run_id,
         token,
+        control_token,
         start,
         rt,
         listener,
@@ -593,13 +609,16 @@ fn run(ses: Session<'_>) -> Result<bool> {
     let mut evals = start.evals;
     let wall_before = start.wall_before;
     let mut phase_checkpoint = start.at.phase_checkpoint.clone();
-    let hub = Arc::new(Hub::new(
-        run_id.to_owned(),
-        token,
-        cfg.clone(),
-        run_dir.to_owned(),
-        start_state,
-    ));
+    let hub = Arc::new(
+        Hub::new(
+            run_id.to_owned(),
+            token,
+            cfg.clone(),
+            run_dir.to_owned(),
+            start_state,
+        )
+        .with_control_token(control_token),
+    );
     {
         let mut s = hub.lock();
         s.resume_checkpoint = start.at.resume_checkpoint.clone();
@@ -652,6 +671,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
         coordinator: addr.to_string(),
         run_id: run_id.to_owned(),
         token: hub.token.clone(),
+        control_token: hub.control_token.clone(),
         run_dir: run_dir.to_owned(),
         max_restarts: supervision.max_restarts,
         backoff: Duration::from_millis(supervision.backoff_ms),

@@ -35,7 +35,11 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 pub struct LearnerArgs {
     pub coordinator: String,
     pub run_id: Option<String>,
+    /// The learner's token for the coordinator.
     pub token: String,
+    /// The token the gRPC data service takes transitions and weights subscriptions with (the
+    /// actors'); empty: `token`.
+    pub actor_token: String,
     /// Where checkpoints are written (the run directory's `checkpoints/` when spawned by `up`).
     pub checkpoint_dir: PathBuf,
     /// Where the gRPC data service listens (transport = grpc).
@@ -178,7 +182,12 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             (None, None) => "127.0.0.1:0".parse().expect("literal address"),
         };
         tcfg.grpc.listen = listen;
-        tcfg.grpc.token = (!args.token.is_empty()).then(|| args.token.clone());
+        let data_token = if args.actor_token.is_empty() {
+            &args.token
+        } else {
+            &args.actor_token
+        };
+        tcfg.grpc.token = (!data_token.is_empty()).then(|| data_token.clone());
     }
     let ports = psqd_transport::open_learner(&tcfg).context("opening the transport")?;
     // Register again with the real address of the data service (the call is idempotent).

@@ -29,9 +29,17 @@ enum Cmd {
         /// The run to join (default: the coordinator's current run).
         #[arg(long)]
         run_id: Option<String>,
-        /// The run's shared token.
+        /// The learner's token for the coordinator (the run's control token).
         #[arg(long, env = "PSQD_TOKEN", default_value = "", hide_env_values = true)]
         token: String,
+        /// The token the gRPC data service takes transitions with (the actors'; default: --token).
+        #[arg(
+            long,
+            env = "PSQD_ACTOR_TOKEN",
+            default_value = "",
+            hide_env_values = true
+        )]
+        actor_token: String,
         /// Where checkpoints are written.
         #[arg(long, default_value = "psqd-checkpoints")]
         checkpoint_dir: PathBuf,
@@ -99,6 +107,7 @@ fn main() -> Result<()> {
             coordinator,
             run_id,
             token,
+            actor_token,
             checkpoint_dir,
             listen,
             coordinator_timeout_s,
@@ -107,6 +116,7 @@ fn main() -> Result<()> {
                 coordinator,
                 run_id,
                 token,
+                actor_token,
                 checkpoint_dir,
                 listen,
                 coordinator_timeout: std::time::Duration::from_secs(coordinator_timeout_s),

@@ -362,7 +362,7 @@ fn stopped_actor_is_killed_and_restarted() {
 #[test]
 fn a_second_up_on_a_live_run_directory_is_refused_and_changes_nothing() {
     let (_tmp, dir, c, seen) = live_run("two-ups", &[], &["budgets.pretrain_env_steps=4000"]);
-    let files = ["config.toml", "token", "lock"];
+    let files = ["config.toml", "token", "control.token", "lock"];
     let before: Vec<Vec<u8>> = files
         .iter()
         .map(|f| std::fs::read(dir.join(f)).unwrap())
