@@ -29,11 +29,27 @@ fn to_status(e: HubError) -> Status {
 #[derive(Debug, Clone)]
 pub struct CoordinatorService {
     hub: Arc<Hub>,
+    /// One permit per open `WatchStatus` stream, of `max_watchers`.
+    watchers: Arc<tokio::sync::Semaphore>,
+    max_watchers: usize,
 }
+
+/// `WatchStatus` streams the coordinator serves at once; one more is refused with
+/// `RESOURCE_EXHAUSTED` until one ends.
+pub const MAX_WATCHERS: usize = 32;
 
 impl CoordinatorService {
     pub fn new(hub: Arc<Hub>) -> Self {
-        Self { hub }
+        Self::with_watchers(hub, MAX_WATCHERS)
+    }
+
+    /// A service that serves at most `watchers` `WatchStatus` streams at once.
+    pub fn with_watchers(hub: Arc<Hub>, watchers: usize) -> Self {
+        Self {
+            hub,
+            watchers: Arc::new(tokio::sync::Semaphore::new(watchers)),
+            max_watchers: watchers,
+        }
     }
 
     fn env_spec(&self) -> pb::EnvSpec {
@@ -86,9 +102,20 @@ impl Coordinator for CoordinatorService {
             0 => 1000,
             ms => ms.clamp(50, 60_000),
         };
+        let permit = Arc::clone(&self.watchers)
+            .try_acquire_owned()
+            .map_err(|_| {
+                Status::resource_exhausted(format!(
+                    "this coordinator already serves {} status streams; retry later or poll \
+                 GetStatus",
+                    self.max_watchers
+                ))
+            })?;
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let hub = self.hub.clone();
         tokio::spawn(async move {
+            // Held for as long as the stream is served.
+            let _permit = permit;
             let mut last_phase = None;
             let mut tick = tokio::time::interval(Duration::from_millis(u64::from(ms)));
             loop {
@@ -428,5 +455,30 @@ mod tests {
             .unwrap();
         svc.stop_run(Request::new(stop("ctl"))).await.unwrap();
         assert!(hub.lock().stop_requested);
+    }
+
+    /// A coordinator serves a bounded number of status streams: one more is refused with
+    /// RESOURCE_EXHAUSTED, and a stream's slot comes back once its client goes away.
+    #[tokio::test]
+    async fn status_streams_are_limited_and_their_slots_come_back() {
+        let (_, hub) = service();
+        let svc = CoordinatorService::with_watchers(hub, 2);
+        let watch = || Request::new(pb::WatchStatusRequest { interval_ms: 50 });
+        let first = svc.watch_status(watch()).await.unwrap();
+        let _second = svc.watch_status(watch()).await.unwrap();
+        let e = svc.watch_status(watch()).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("2 status streams"), "{}", e.message());
+        drop(first);
+        // The dropped stream's task sees its client gone at its next tick (50 ms) and ends.
+        let mut again = None;
+        for _ in 0..100 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            if let Ok(s) = svc.watch_status(watch()).await {
+                again = Some(s);
+                break;
+            }
+        }
+        assert!(again.is_some(), "the dropped stream's slot never came back");
     }
 }

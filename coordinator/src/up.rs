@@ -639,8 +639,9 @@ fn run(ses: Session<'_>) -> Result<bool> {
     let server = {
         let svc = CoordinatorService::new(hub.clone());
         rt.spawn(async move {
-            let router =
-                tonic::transport::Server::builder().add_service(CoordinatorServer::new(svc));
+            // Requests to the coordinator are small: 1 MiB is far above any of them.
+            let router = psqd_transport::serve::limited_server()
+                .add_service(CoordinatorServer::new(svc).max_decoding_message_size(1 << 20));
             let (router, _health) = psqd_transport::add_health_and_reflection(
                 router,
                 &[psqd_proto::COORDINATOR_SERVICE],

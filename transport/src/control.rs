@@ -3,7 +3,7 @@
 
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use std::time::{Duration, Instant};
-use tonic::transport::Channel;
+use tonic::transport::{Channel, Endpoint};
 
 /// `HOST:PORT` as an `http://` URL; full URLs pass through.
 pub fn endpoint(addr: &str) -> String {
@@ -19,11 +19,16 @@ pub async fn connect_coordinator(
     addr: &str,
     timeout: Duration,
 ) -> Result<CoordinatorClient<Channel>, tonic::transport::Error> {
-    let url = endpoint(addr);
+    let endpoint = Endpoint::from_shared(endpoint(addr))?
+        .connect_timeout(Duration::from_secs(2))
+        // A vanished coordinator fails the calls within the keepalive timeout.
+        .http2_keep_alive_interval(crate::serve::KEEPALIVE_INTERVAL)
+        .keep_alive_timeout(crate::serve::KEEPALIVE_TIMEOUT)
+        .keep_alive_while_idle(true);
     let start = Instant::now();
     loop {
-        match CoordinatorClient::connect(url.clone()).await {
-            Ok(c) => return Ok(c),
+        match endpoint.connect().await {
+            Ok(channel) => return Ok(CoordinatorClient::new(channel)),
             Err(e) if start.elapsed() > timeout => return Err(e),
             Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
         }

@@ -29,7 +29,7 @@ use tokio::runtime::Runtime;
 use tokio::sync::{Notify, Semaphore, mpsc, oneshot, watch};
 use tokio_stream::{Stream, StreamExt};
 use tonic::metadata::MetadataMap;
-use tonic::transport::{Channel, Endpoint, Server};
+use tonic::transport::{Channel, Endpoint};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::error::decode_status_to_invalid;
@@ -496,7 +496,7 @@ pub fn open_learner(
         let addr = incoming
             .local_addr()
             .map_err(|e| TransportError::grpc("learner address", e))?;
-        let router = Server::builder()
+        let router = crate::serve::limited_server()
             .initial_stream_window_size(window)
             .initial_connection_window_size(window.saturating_mul(4))
             .add_service(server);
@@ -658,6 +658,11 @@ async fn connect(cfg: &TransportConfig) -> Result<LearnerClient<Channel>, Transp
         })?
         .tcp_nodelay(true)
         .connect_timeout(Duration::from_secs(2))
+        // A link cut mid-stream fails the stream within the keepalive timeout instead of
+        // leaving a send waiting forever.
+        .http2_keep_alive_interval(crate::serve::KEEPALIVE_INTERVAL)
+        .keep_alive_timeout(crate::serve::KEEPALIVE_TIMEOUT)
+        .keep_alive_while_idle(true)
         .initial_stream_window_size(cfg.grpc.window_bytes)
         .initial_connection_window_size(cfg.grpc.window_bytes.saturating_mul(4));
     let started = Instant::now();

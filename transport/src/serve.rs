@@ -2,11 +2,32 @@
 //! reflection (v1 and v1alpha), so stock clients (grpcurl, grpc_health_probe, Python grpcio)
 //! work against the learner and the coordinator alike.
 
+use std::time::Duration;
+use tonic::transport::Server;
 use tonic::transport::server::Router;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
 use crate::TransportError;
+
+/// Concurrent HTTP/2 streams one connection may hold open on a psqd server.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
+/// How often a server pings an idle connection, and how long it waits for the answer before
+/// it drops the connection: a peer behind a cut link is let go within this, not held forever.
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
+pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// A server builder with the limits every psqd gRPC server runs under: at most
+/// [`MAX_STREAMS_PER_CONNECTION`] streams per connection, HTTP/2 keepalive pings
+/// ([`KEEPALIVE_INTERVAL`], [`KEEPALIVE_TIMEOUT`]) and TCP keepalive, so a stuck or vanished
+/// peer cannot hold a server's resources. Message sizes are set per service.
+pub fn limited_server() -> Server {
+    Server::builder()
+        .max_concurrent_streams(MAX_STREAMS_PER_CONNECTION)
+        .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
+        .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
+        .tcp_keepalive(Some(KEEPALIVE_INTERVAL))
+}
 
 /// Adds health and reflection to `router` and marks the server (`""`) and each of `serving`
 /// (full gRPC names, e.g. [`psqd_proto::LEARNER_SERVICE`]) as `SERVING`. Keep the reporter to
