@@ -206,6 +206,14 @@ pub struct RunConfigFile {
     pub listen: String,
     /// Where the learner's gRPC data service listens (transport = grpc); port 0 = any free one.
     pub learner_listen: String,
+    /// The address actors are told to reach the learner at, `HOST` or `HOST:PORT` (no port: the
+    /// port it bound); empty: the bound address. Needed when `learner_listen` is a wildcard
+    /// (`0.0.0.0`, `[::]`), which reaches nobody.
+    pub learner_advertise: String,
+    /// Lets the coordinator's or the learner's gRPC bind an address beyond loopback without TLS,
+    /// which psqd's gRPC does not have yet: tokens and data would cross the network in clear
+    /// text. Off: such a `listen` or `learner_listen` is refused.
+    pub insecure: bool,
     /// Where the Prometheus text endpoint (`GET /metrics`) listens; port 0 = any free one.
     pub metrics_listen: String,
     /// Subtasks in priority order.
@@ -233,6 +241,8 @@ impl Default for RunConfigFile {
             transport: "shm".into(),
             listen: "127.0.0.1:50051".into(),
             learner_listen: "127.0.0.1:0".into(),
+            learner_advertise: String::new(),
+            insecure: false,
             metrics_listen: "127.0.0.1:0".into(),
             subtasks: vec![
                 // The top constraint backs up the hard value with a slack below the learned
@@ -438,6 +448,37 @@ impl RunConfig {
             .learner_listen
             .parse()
             .map_err(|e| invalid("learner_listen", format!("{:?}: {e}", file.learner_listen)))?;
+        let beyond_loopback = |key: &'static str, addr: SocketAddr| {
+            if addr.ip().is_loopback() || file.insecure {
+                return Ok(());
+            }
+            Err(invalid(
+                key,
+                format!(
+                    "{addr} is not a loopback address, and psqd's gRPC has no TLS yet: the run's \
+                     tokens and data would cross the network in clear text. Bind loopback and \
+                     tunnel the port (SSH, WireGuard), or set insecure = true to accept that"
+                ),
+            ))
+        };
+        beyond_loopback("listen", listen)?;
+        if transport == TransportKind::Grpc {
+            beyond_loopback("learner_listen", learner_listen)?;
+            if learner_listen.ip().is_unspecified() && file.learner_advertise.is_empty() {
+                return Err(invalid(
+                    "learner_listen",
+                    format!(
+                        "{learner_listen} binds every interface but reaches nobody as an \
+                         address: set learner_advertise to the host (or host:port) actors \
+                         reach the learner at"
+                    ),
+                ));
+            }
+        }
+        if !file.learner_advertise.is_empty() {
+            psqd_transport::control::advertised(&file.learner_advertise, 1)
+                .map_err(|e| invalid("learner_advertise", e))?;
+        }
         let metrics_listen: SocketAddr = file
             .metrics_listen
             .parse()
@@ -603,6 +644,44 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<(), ConfigError
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Beyond loopback without TLS needs `insecure = true`; a wildcard learner address needs an
+    /// advertised one.
+    #[test]
+    fn binding_beyond_loopback_needs_insecure_and_a_wildcard_learner_an_advertised_address() {
+        let err = |sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+            RunConfig::default_with(&sets).unwrap_err().to_string()
+        };
+        let e = err(&["listen=\"0.0.0.0:50051\""]);
+        assert!(e.contains("listen") && e.contains("insecure = true"), "{e}");
+        let e = err(&["transport=\"grpc\"", "learner_listen=\"10.1.2.3:0\""]);
+        assert!(e.contains("learner_listen") && e.contains("no TLS"), "{e}");
+        // Over shared memory the learner binds nothing, so its address is not checked.
+        RunConfig::default_with(&["learner_listen=\"10.1.2.3:0\"".into()]).unwrap();
+        let e = err(&[
+            "transport=\"grpc\"",
+            "insecure=true",
+            "learner_listen=\"0.0.0.0:0\"",
+        ]);
+        assert!(e.contains("learner_advertise"), "{e}");
+        let ok: Vec<String> = [
+            "transport=\"grpc\"",
+            "insecure=true",
+            "listen=\"0.0.0.0:50051\"",
+            "learner_listen=\"0.0.0.0:0\"",
+            "learner_advertise=\"learner.internal\"",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        RunConfig::default_with(&ok).unwrap();
+        let e = err(&["learner_advertise=\"fd00::5\""]);
+        assert!(
+            e.contains("learner_advertise") && e.contains("brackets"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn default_is_point_nav_with_three_prioritised_subtasks() {

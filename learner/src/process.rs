@@ -58,6 +58,9 @@ struct ConfigView {
     supervision: SupervisionView,
     #[serde(default)]
     learner_listen: Option<String>,
+    /// Where actors reach the learner (empty or absent: the bound address).
+    #[serde(default)]
+    learner_advertise: Option<String>,
     /// Bounds on the values of accepted transitions (absent: finiteness only).
     #[serde(default)]
     limits: Option<LimitsView>,
@@ -192,13 +195,19 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let ports = psqd_transport::open_learner(&tcfg).context("opening the transport")?;
     // Register again with the real address of the data service (the call is idempotent).
     let reg = if let Some(addr) = ports.grpc_addr {
-        rt.block_on(client.register_learner(RegisterLearnerRequest {
-            run_id: run_id.clone(),
-            token: args.token.clone(),
-            pid: std::process::id(),
-            host: String::new(),
-            listen_addr: addr.to_string(),
-        }))?
+        rt.block_on(
+            client.register_learner(RegisterLearnerRequest {
+                run_id: run_id.clone(),
+                token: args.token.clone(),
+                pid: std::process::id(),
+                host: String::new(),
+                listen_addr: match view.learner_advertise.as_deref() {
+                    Some(a) if !a.is_empty() => psqd_transport::control::advertised(a, addr.port())
+                        .map_err(|e| anyhow::anyhow!("learner_advertise: {e}"))?,
+                    _ => addr.to_string(),
+                },
+            }),
+        )?
         .into_inner()
     } else {
         reg_probe

@@ -260,11 +260,17 @@ fn stock_client_get_status(python: &str, addr: &str) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// Over gRPC, with the learner advertising a host of its own (the port: the one it bound), which
+/// the actors reach it at.
 #[test]
 fn full_run_over_grpc_on_loopback() {
     let tmp = TempDir::new("grpc");
     let dir = tmp.0.join("run");
-    let c = Coordinator::up(&dir, &["--actors", "2", "--transport", "grpc"], &tiny(&[]));
+    let c = Coordinator::up(
+        &dir,
+        &["--actors", "2", "--transport", "grpc"],
+        &tiny(&["learner_advertise=\"127.0.0.1\""]),
+    );
     let seen = prove_scans_see(&dir);
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
