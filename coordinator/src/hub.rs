@@ -33,6 +33,9 @@ pub struct ActorEntry {
     pub recent_returns: Vec<f64>,
     /// The actor last said it waits for the learner to take its batch (backpressure).
     pub waiting_on_learner: bool,
+    /// The process holding the slot is known to be gone (its supervisor saw it die), so a
+    /// successor may take the slot before the heartbeat timeout.
+    pub gone: bool,
 }
 
 /// The learner as the coordinator knows it.
@@ -170,6 +173,11 @@ pub enum HubError {
     Forbidden(&'static str),
     #[error("unknown actor id {0} (register first)")]
     UnknownActor(u32),
+    #[error(
+        "actor id {id} is held by a live actor (pid {pid} on host {host:?}); it is free once that \
+         actor misses its heartbeats for the timeout, or register without an id"
+    )]
+    SlotTaken { id: u32, pid: u32, host: String },
     #[error("actor id {id} is out of range (the run has {max} actor slots)")]
     ActorIdRange { id: u32, max: u32 },
     #[error("{0}")]
@@ -330,8 +338,20 @@ impl Hub {
                 })?,
         };
         let now = Instant::now();
+        let timeout = Duration::from_millis(self.config.file.supervision.heartbeat_timeout_ms);
+        if let Some(a) = s.actors.get(&id) {
+            let same = a.pid == pid && a.host == host;
+            if !same && !a.gone && a.last_seen.elapsed() < timeout {
+                return Err(HubError::SlotTaken {
+                    id,
+                    pid: a.pid,
+                    host: a.host.clone(),
+                });
+            }
+        }
         match s.actors.get_mut(&id) {
             Some(a) => {
+                a.gone = false;
                 a.steps_before_restart += a.env_steps;
                 a.env_steps = 0;
                 a.pid = pid;
@@ -358,11 +378,20 @@ impl Hub {
                         heartbeat_at: None,
                         recent_returns: Vec::new(),
                         waiting_on_learner: false,
+                        gone: false,
                     },
                 );
             }
         }
         Ok(id)
+    }
+
+    /// Marks actor `id`'s process as gone (its supervisor saw it die): a successor may take its
+    /// slot at once.
+    pub fn actor_gone(&self, id: u32) {
+        if let Some(a) = self.lock().actors.get_mut(&id) {
+            a.gone = true;
+        }
     }
 
     /// Records an actor's heartbeat.
@@ -762,6 +791,8 @@ mod tests {
             ..Default::default()
         })
         .unwrap();
+        // The supervisor saw it die; its successor takes the slot.
+        h.actor_gone(id);
         assert_eq!(h.register_actor(Some(id), 2, String::new()).unwrap(), id);
         h.actor_heartbeat(&pb::ActorReport {
             actor_id: id,
@@ -772,5 +803,57 @@ mod tests {
         let st = h.status();
         assert_eq!(st.actors[0].env_steps, 520);
         assert_eq!(st.actors[0].pid, 2);
+    }
+
+    /// A live actor's slot cannot be taken by another process: the same process may register
+    /// again, a successor may once the supervisor saw the holder die or once the holder missed
+    /// its heartbeats for the timeout.
+    #[test]
+    fn a_live_actors_slot_is_not_taken_over() {
+        let cfg = RunConfig::default_with(&[
+            "actor.heartbeat_ms=50".into(),
+            "supervision.heartbeat_timeout_ms=200".into(),
+        ])
+        .unwrap();
+        let h = Hub::new(
+            "r1".into(),
+            "tok".into(),
+            cfg,
+            PathBuf::from("/tmp/x"),
+            RunState::start(),
+        );
+        assert_eq!(h.register_actor(Some(3), 10, "a".into()), Ok(3));
+        assert_eq!(
+            h.register_actor(Some(3), 11, "b".into()),
+            Err(HubError::SlotTaken {
+                id: 3,
+                pid: 10,
+                host: "a".into()
+            })
+        );
+        assert_eq!(h.lock().actors[&3].pid, 10, "the holder keeps its slot");
+        assert_eq!(
+            h.register_actor(Some(3), 10, "a".into()),
+            Ok(3),
+            "a retry of the holder"
+        );
+        assert_eq!(
+            h.register_actor(None, 11, "b".into()),
+            Ok(0),
+            "without an id: a free slot"
+        );
+        h.actor_gone(3);
+        assert_eq!(
+            h.register_actor(Some(3), 12, "a".into()),
+            Ok(3),
+            "the supervisor's successor"
+        );
+        assert!(h.register_actor(Some(3), 13, "c".into()).is_err());
+        std::thread::sleep(Duration::from_millis(250));
+        assert_eq!(
+            h.register_actor(Some(3), 13, "c".into()),
+            Ok(3),
+            "lost after the timeout"
+        );
     }
 }

@@ -18,6 +18,7 @@ fn to_status(e: HubError) -> Status {
     match e {
         HubError::BadToken => Status::unauthenticated(e.to_string()),
         HubError::Forbidden(_) => Status::permission_denied(e.to_string()),
+        HubError::SlotTaken { .. } => Status::already_exists(e.to_string()),
         HubError::UnknownRun(_)
         | HubError::UnknownActor(_)
         | HubError::ActorIdRange { .. }

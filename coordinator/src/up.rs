@@ -730,7 +730,12 @@ fn run(ses: Session<'_>) -> Result<bool> {
         let stopping = hub.lock().stop;
         for e in sup.poll(stopping)? {
             match e {
-                ChildEvent::Died { role, status } => tracing::warn!(%role, status, "child died"),
+                ChildEvent::Died { role, status } => {
+                    if let Role::Actor(id) = role {
+                        hub.actor_gone(id);
+                    }
+                    tracing::warn!(%role, status, "child died");
+                }
                 ChildEvent::Restarted {
                     role: Role::Actor(id),
                     restarts,
