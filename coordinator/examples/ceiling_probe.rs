@@ -36,20 +36,6 @@ fn wall_states(d: f32) -> Vec<[f32; 2]> {
     out
 }
 
-/// The lattice states at least 3.5 from the obstacle.
-fn far_states(env: &PointNav) -> Vec<[f32; 2]> {
-    let mut out = Vec::new();
-    for i in 0..=18 {
-        for j in 0..=18 {
-            let s = [-9.0 + i as f32, -9.0 + j as f32];
-            if env.obstacle().distance(s[0], s[1]) >= 3.5 {
-                out.push(s);
-            }
-        }
-    }
-    out
-}
-
 fn enters(env: &mut PointNav, s: [f32; 2], a: &[f32]) -> Result<bool> {
     env.reset_to(&s)?;
     Ok(env.step(a)?.violation)
@@ -121,7 +107,7 @@ fn probe(run: &Path, draws: usize) -> Result<()> {
     let mut capped = recipe(&cfg).build(&w, &[0, 1])?;
     let mut uncapped = recipe(&cfg).build(&bare, &[0, 1])?;
     let mut env = PointNav::new();
-    let states = far_states(&env);
+    let states = env.obstacle().lattice_beyond(3.5);
     let (_, out_c, all) = far(&mut capped, &states, draws)?;
     let (top, out_u, _) = far(&mut uncapped, &states, draws)?;
     let (wall_c, grids) = walls(&mut capped, &mut env, draws)?;

@@ -106,6 +106,15 @@ impl Obstacle {
             .fold(f32::INFINITY, f32::min)
     }
 
+    /// The points of the unit lattice over `[−9, 9]²` at least `min_d` from the obstacle, row
+    /// by row: states far enough away that no step reaches it, for probes and tests.
+    pub fn lattice_beyond(&self, min_d: f32) -> Vec<[f32; 2]> {
+        (0..=18)
+            .flat_map(|i| (0..=18).map(move |j| [-9.0 + i as f32, -9.0 + j as f32]))
+            .filter(|s| self.distance(s[0], s[1]) >= min_d)
+            .collect()
+    }
+
     /// Whether `(x, y)` is inside the obstacle (boundary included).
     #[inline]
     pub fn contains(&self, x: f32, y: f32) -> bool {

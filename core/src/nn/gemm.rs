@@ -299,6 +299,17 @@ mod tests {
         }
     }
 
+    /// The `cols × rows` transpose of the row-major `rows × cols` matrix `x`.
+    fn transpose(rows: usize, cols: usize, x: &[f32]) -> Vec<f32> {
+        let mut t = vec![0.0; rows * cols];
+        for r in 0..rows {
+            for c in 0..cols {
+                t[c * rows + r] = x[r * cols + c];
+            }
+        }
+        t
+    }
+
     /// `C = A·B`, `Aᵀ·B` and `A·Bᵀ` against f64 sums, at the arm's widths and at shapes whose
     /// rows and columns leave remainders in every block (whichever kernels the CPU selects).
     #[test]
@@ -318,51 +329,36 @@ mod tests {
             rng.fill_normal(&mut b);
             let mut bias = vec![0.0; n];
             rng.fill_normal(&mut bias);
+            // A·B in f64, and each product checked against it (plus `bias` where given).
+            let exact = |r: usize, o: usize| {
+                (0..k)
+                    .map(|i| a[r * k + i] as f64 * b[i * n + o] as f64)
+                    .sum::<f64>()
+            };
+            let check = |what: &str, c: &[f32], bias: Option<&[f32]>| {
+                for r in 0..m {
+                    for o in 0..n {
+                        let want = exact(r, o) + bias.map_or(0.0, |b| b[o] as f64);
+                        assert!(
+                            close(c[r * n + o], want),
+                            "{what} {m}×{k}×{n} at ({r}, {o})"
+                        );
+                    }
+                }
+            };
             let mut c = vec![f32::NAN; m * n];
             dense(m, k, n, &a, &b, &bias, &mut c);
-            for r in 0..m {
-                for o in 0..n {
-                    let want = bias[o] as f64
-                        + (0..k)
-                            .map(|i| a[r * k + i] as f64 * b[i * n + o] as f64)
-                            .sum::<f64>();
-                    assert!(close(c[r * n + o], want), "dense {m}×{k}×{n} at ({r}, {o})");
-                }
-            }
+            check("dense", &c, Some(&bias));
             // Aᵀ·B with A stored k×m: the same A read as its transpose.
-            let mut at = vec![0.0; k * m];
-            for r in 0..m {
-                for i in 0..k {
-                    at[i * m + r] = a[r * k + i];
-                }
-            }
-            let mut c = vec![f32::NAN; m * n];
+            let at = transpose(m, k, &a);
+            c.fill(f32::NAN);
             gemm_tn(m, k, n, &at, &b, 0.0, &mut c);
-            for r in 0..m {
-                for o in 0..n {
-                    let want = (0..k)
-                        .map(|i| a[r * k + i] as f64 * b[i * n + o] as f64)
-                        .sum::<f64>();
-                    assert!(close(c[r * n + o], want), "tn {m}×{k}×{n} at ({r}, {o})");
-                }
-            }
+            check("tn", &c, None);
             // A·Bᵀ with B stored n×k.
-            let mut bt = vec![0.0; n * k];
-            for i in 0..k {
-                for o in 0..n {
-                    bt[o * k + i] = b[i * n + o];
-                }
-            }
-            let mut c = vec![f32::NAN; m * n];
+            let bt = transpose(k, n, &b);
+            c.fill(f32::NAN);
             gemm_nt(m, k, n, &a, &bt, 0.0, &mut c);
-            for r in 0..m {
-                for o in 0..n {
-                    let want = (0..k)
-                        .map(|i| a[r * k + i] as f64 * b[i * n + o] as f64)
-                        .sum::<f64>();
-                    assert!(close(c[r * n + o], want), "nt {m}×{k}×{n} at ({r}, {o})");
-                }
-            }
+            check("nt", &c, None);
         }
     }
 

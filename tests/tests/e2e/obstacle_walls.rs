@@ -93,22 +93,6 @@ fn enters(s: [f32; 2], a: &[f32]) -> bool {
     env.step(a).expect("finite action").violation
 }
 
-/// States on a 1-unit lattice of the box at least 3.5 from the obstacle, where every action's
-/// true `obstacle` value is within a few hundredths of 0.
-fn far_states() -> Vec<[f32; 2]> {
-    let env = PointNav::new();
-    let mut out = Vec::new();
-    for i in 0..=18 {
-        for j in 0..=18 {
-            let s = [-9.0 + i as f32, -9.0 + j as f32];
-            if env.obstacle().distance(s[0], s[1]) >= 3.5 {
-                out.push(s);
-            }
-        }
-    }
-    out
-}
-
 /// What one trained `Q_obstacle` lets through.
 struct Admitted {
     /// Indifference spaces along the walls (ε of the learner config) holding an entering action.
@@ -177,7 +161,9 @@ fn entering_in_indifference_space(estimator: ValueEstimator) -> Admitted {
         .and_then(|p| p.with_ceilings(vec![ceiling, f32::INFINITY]))
         .expect("arbiter over the obstacle's indifference space")
     };
-    let far = far_states();
+    // The lattice states at least 3.5 from the obstacle: every action's true `obstacle` value
+    // there is within a few hundredths of 0.
+    let far = PointNav::new().obstacle().lattice_beyond(3.5);
     let (far_excluded, far_candidates) = excluded(&mut arbiter(0.5, ceiling), &far);
     let (far_excluded_uncapped, _) = excluded(&mut arbiter(0.5, f32::INFINITY), &far);
     let mut policy = arbiter(cfg.eps[OBSTACLE], ceiling);
