@@ -98,10 +98,10 @@ fn pacing_holds(transport: &str) {
     }
 
     // The evaluations took in nothing: what the learner had taken when it entered each phase
-    // is what the training phases before it took. An evaluation between two training phases
-    // can be over before the learner looks at the phase again (a dozen tiny episodes on a fast
-    // machine); the entry into the training phase after it, which must be seen, then shows
-    // that nothing came in during it.
+    // is what the training phases before it took. An evaluation can be over before the learner
+    // looks at the phase again (a dozen tiny episodes on a fast machine); the entry into the
+    // phase after it then shows that nothing came in during it: the next training phase, which
+    // must be seen, or `done` after the final evaluation (one of the two must be seen).
     let learner_log =
         std::fs::read_to_string(dir.join("logs").join("learner.log")).expect("the learner's log");
     for (phase, expected, must_be_seen) in [
@@ -109,7 +109,8 @@ fn pacing_holds(transport: &str) {
         ("adapt[2]", after_training[0], true),
         ("eval[2]", after_training[1], false),
         ("adapt[3]", after_training[1], true),
-        ("final_eval", after_training[2], true),
+        ("final_eval", after_training[2], false),
+        ("done", after_training[2], false),
     ] {
         match taken_on_entering(&learner_log, phase) {
             Some(taken) => assert_eq!(
@@ -122,6 +123,12 @@ fn pacing_holds(transport: &str) {
             ),
         }
     }
+    assert!(
+        ["final_eval", "done"]
+            .iter()
+            .any(|p| taken_on_entering(&learner_log, p).is_some()),
+        "the learner entered neither final_eval nor done:\n{learner_log}"
+    );
 
     assert!(
         !log.iter().any(|l| l.contains("actor restarted")),
