@@ -205,16 +205,6 @@ fn state_net(snap: &WeightsSnapshot, name: &str, current: &Mlp) -> Result<Mlp, S
 }
 
 /// Restores `adam` from moments read off `payload` (lengths checked before reading).
-/// The ceiling a saved state's nets carry for subtask `name`'s Q (`f32::INFINITY` without one
-/// or with `bound_masks` off).
-fn ceiling_in(snap: &WeightsSnapshot, name: &str, bound_masks: bool) -> f32 {
-    if bound_masks {
-        snap.ceiling(&format!("q/{name}"))
-    } else {
-        f32::INFINITY
-    }
-}
-
 fn restore_adam(
     adam: &mut Adam,
     net: &str,
@@ -549,6 +539,15 @@ impl Learner {
         .unwrap_or(f32::INFINITY)
     }
 
+    /// The ceiling `snap` carries for subtask `i`'s Q, if it has one and `bound_masks` is on.
+    fn saved_ceiling(&self, snap: &WeightsSnapshot, i: usize) -> Option<f32> {
+        let name = format!("q/{}", self.spec.subtasks[i]);
+        snap.ceilings
+            .get(&name)
+            .copied()
+            .filter(|_| self.cfg.bound_masks)
+    }
+
     /// Sets every subtask's ceiling from the replay's largest rewards, and each installed
     /// constraint's with it (a ceiling only rises as the replay sees larger rewards).
     fn refresh_ceilings(&mut self, buffer: &ReplayBuffer) {
@@ -630,11 +629,9 @@ impl Learner {
     /// starts afresh) and its ceilings (those it lacks stay as they are until the next
     /// [`train`](Self::train)). Shapes must match this learner's config.
     pub fn load_snapshot(&mut self, snap: &WeightsSnapshot) -> Result<(), LearnerError> {
-        for (t, c) in self.trainers.iter().zip(&mut self.ceilings) {
-            if let Some(&ceiling) = snap.ceilings.get(&format!("q/{}", t.name))
-                && self.cfg.bound_masks
-            {
-                *c = ceiling;
+        for i in 0..self.ceilings.len() {
+            if let Some(ceiling) = self.saved_ceiling(snap, i) {
+                self.ceilings[i] = ceiling;
             }
         }
         for t in &mut self.trainers {
@@ -801,6 +798,9 @@ impl Learner {
         let snap = WeightsSnapshot::decode(r.take(weights_len)?)?;
 
         let mut next = self.clone();
+        next.ceilings = (0..self.trainers.len())
+            .map(|i| self.saved_ceiling(&snap, i).unwrap_or(f32::INFINITY))
+            .collect();
         let q_spec = self.trainers[0].nets.q.clone();
         for (t, th) in next.trainers.iter_mut().zip(&h.trainers) {
             let name = t.name.clone();
@@ -833,7 +833,7 @@ impl Learner {
                 t.constraints.push(Constraint {
                     q: Arc::new(q),
                     eps,
-                    ceiling: ceiling_in(&snap, &self.spec.subtasks[j], self.cfg.bound_masks),
+                    ceiling: next.ceilings[j],
                 });
             }
             t.failed = None;
@@ -842,12 +842,6 @@ impl Learner {
             return Err(StateError::Trailing(body.len() - r.at));
         }
         next.active = (0..n).map(|i| h.active.contains(&i)).collect();
-        next.ceilings = self
-            .spec
-            .subtasks
-            .iter()
-            .map(|s| ceiling_in(&snap, s, self.cfg.bound_masks))
-            .collect();
         *self = next;
         Ok(())
     }
