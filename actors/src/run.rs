@@ -19,25 +19,40 @@ use psqd_core::wire::TransitionParts;
 use psqd_core::{EnvSpec, Rng, Transition, WireDims};
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use psqd_proto::v1::{self as pb, ActorControl, ActorReport, RegisterActorRequest};
-use psqd_transport::control::{endpoint, join_run};
+use psqd_transport::control::join_run;
 use psqd_transport::{TransitionSink, TransportConfig, TransportKind, WeightsSubscriber};
 use serde::Deserialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// How to reach the run.
-#[derive(Debug, Clone)]
+/// How to reach the run. Its `Debug` leaves the token out.
+#[derive(Clone)]
 pub struct ActorArgs {
     /// The coordinator's address, `HOST:PORT` or a URL.
     pub coordinator: String,
     /// The run to join; asked from the coordinator when absent.
     pub run_id: Option<String>,
     pub token: String,
+    /// The run's CA, when its servers serve TLS.
+    pub ca: Option<std::path::PathBuf>,
     /// Rejoin under this id (a restarted actor).
     pub actor_id: Option<u32>,
     /// Give up when the coordinator has not answered for this long.
     pub coordinator_timeout: Duration,
+}
+
+impl std::fmt::Debug for ActorArgs {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ActorArgs")
+            .field("coordinator", &self.coordinator)
+            .field("run_id", &self.run_id)
+            .field("token", &"<redacted>")
+            .field("ca", &self.ca)
+            .field("actor_id", &self.actor_id)
+            .field("coordinator_timeout", &self.coordinator_timeout)
+            .finish()
+    }
 }
 
 /// The part of the run's resolved config an actor needs (the coordinator validated the rest).
@@ -90,18 +105,43 @@ struct Shared {
     episodes: AtomicU64,
     weights_version: AtomicU64,
     stop: AtomicBool,
+    /// The acting loop ended cleanly: everything sent was taken in (the last report says so).
+    finished: AtomicBool,
     /// Sum and count of finished episodes' returns per subtask since the last report.
     returns: Mutex<(Vec<f64>, u64)>,
     control: Mutex<ActorControl>,
 }
 
+/// Set by SIGTERM: stop as if the coordinator had said so (flush, close, report).
+static TERMINATED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_sigterm(_: libc::c_int) {
+    if TERMINATED.swap(true, Ordering::SeqCst) {
+        // A second SIGTERM: exit at once.
+        // SAFETY: _exit is async-signal-safe.
+        unsafe { libc::_exit(143) };
+    }
+}
+
+/// SIGTERM (a process supervisor or a cluster stopping the actor) ends the acting loop
+/// cleanly: what was collected is delivered before the actor exits.
+fn stop_on_sigterm() {
+    // SAFETY: installs a handler that only stores to an atomic (or calls _exit).
+    unsafe {
+        libc::signal(libc::SIGTERM, on_sigterm as *const () as libc::sighandler_t);
+    }
+}
+
 /// Runs the actor until the coordinator says stop (exit 0) or an error ends it.
 pub fn run_actor(args: ActorArgs) -> Result<()> {
+    stop_on_sigterm();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
+    let tls = psqd_transport::tls::ClientTls::read_opt(args.ca.as_deref())?;
     let (mut client, run_id) = rt.block_on(join_run(
         &args.coordinator,
+        tls.as_ref(),
         args.run_id.as_deref(),
         args.coordinator_timeout,
     ))?;
@@ -117,9 +157,19 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         ],
     };
     let reg = rt
-        .block_on(register(&mut client, request, args.coordinator_timeout))
+        .block_on(register(
+            &mut client,
+            request.clone(),
+            args.coordinator_timeout,
+        ))
         .context("the coordinator refused to register this actor")?;
     let actor_id = reg.actor_id;
+    // A coordinator that restarted (and resumed the run) knows this actor no longer: the
+    // heartbeat registers again with this request, under the same id.
+    let rejoin = RegisterActorRequest {
+        actor_id: Some(actor_id),
+        ..request.clone()
+    };
     let view: ConfigView =
         toml::from_str(&reg.config_toml).context("the run's config is not readable")?;
     let mut env = make_env(&view.env)?;
@@ -140,8 +190,11 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     };
     let mut tcfg = TransportConfig::new(&run_id, &run_spec, kind)?;
     if kind == TransportKind::Grpc {
-        tcfg.grpc.learner_addr = endpoint(&reg.learner_addr);
+        tcfg.grpc.learner_addr = reg.learner_addr.clone();
+        tcfg.grpc.client_tls = tls.clone();
         tcfg.grpc.token = (!args.token.is_empty()).then(|| args.token.clone());
+        // A learner lost (restarted, a link down) is waited for as long as the coordinator is.
+        tcfg.grpc.reconnect_timeout = args.coordinator_timeout;
     }
     let ports = psqd_transport::open_actor(&tcfg, actor_id).context("opening the transport")?;
     tracing::info!(actor_id, run_id, transport = %kind, env = view.env, "actor joined the run");
@@ -157,7 +210,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
             .name("heartbeat".into())
             .spawn(move || {
                 heartbeat_loop(
-                    rt, client, &run_id, &token, actor_id, &shared, period, timeout,
+                    rt, client, &run_id, &token, actor_id, &rejoin, &shared, period, timeout,
                 )
             })?
     };
@@ -189,6 +242,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         batch_size: reg.batch_size.max(1) as usize,
     };
     let result = actor.run(ports.sink, ports.weights, &shared);
+    shared.finished.store(result.is_ok(), Ordering::SeqCst);
     shared.stop.store(true, Ordering::SeqCst);
     let _ = heartbeat.join();
     result
@@ -257,6 +311,39 @@ fn run_spec(env: &EnvSpec, view: &ConfigView) -> Result<EnvSpec> {
     })
 }
 
+/// This actor's report as of now; `recent_returns` drains the returns since the last one.
+fn report(run_id: &str, token: &str, actor_id: u32, shared: &Shared) -> ActorReport {
+    let recent_returns = {
+        let mut r = shared.returns.lock().expect("returns lock");
+        let (sums, count) = &mut *r;
+        let out = if *count > 0 {
+            sums.iter().map(|s| s / *count as f64).collect()
+        } else {
+            Vec::new()
+        };
+        sums.iter_mut().for_each(|s| *s = 0.0);
+        *count = 0;
+        out
+    };
+    ActorReport {
+        run_id: run_id.to_owned(),
+        token: token.to_owned(),
+        actor_id,
+        progress: shared.progress.load(Ordering::Relaxed),
+        waiting_on_learner: shared.waiting_on_learner.load(Ordering::Relaxed),
+        env_steps: shared.env_steps.load(Ordering::Relaxed),
+        episodes: shared.episodes.load(Ordering::Relaxed),
+        weights_version: shared.weights_version.load(Ordering::Relaxed),
+        recent_returns,
+        finished: false,
+    }
+}
+
+/// Reports to the coordinator every `period` and keeps the control it answers. While the
+/// coordinator does not answer (a restart, a link down) it keeps trying, backing off to 2 s,
+/// and the actor acts on with the last control; after `timeout` without an answer it stops the
+/// actor. A coordinator that no longer knows this actor (it restarted) is joined again under the
+/// same id. The last report, once the acting loop has finished, says so.
 #[allow(clippy::too_many_arguments)]
 fn heartbeat_loop(
     rt: tokio::runtime::Runtime,
@@ -264,60 +351,78 @@ fn heartbeat_loop(
     run_id: &str,
     token: &str,
     actor_id: u32,
+    rejoin: &RegisterActorRequest,
     shared: &Shared,
     period: Duration,
     timeout: Duration,
 ) {
+    let call_timeout = period.max(Duration::from_secs(1));
     let mut last_ok = Instant::now();
+    let mut pause = period;
+    let mut lost = false;
     while !shared.stop.load(Ordering::SeqCst) {
-        let recent_returns = {
-            let mut r = shared.returns.lock().expect("returns lock");
-            let (sums, count) = &mut *r;
-            let out = if *count > 0 {
-                sums.iter().map(|s| s / *count as f64).collect()
-            } else {
-                Vec::new()
-            };
-            sums.iter_mut().for_each(|s| *s = 0.0);
-            *count = 0;
-            out
-        };
-        let report = ActorReport {
-            run_id: run_id.to_owned(),
-            token: token.to_owned(),
-            actor_id,
-            progress: shared.progress.load(Ordering::Relaxed),
-            waiting_on_learner: shared.waiting_on_learner.load(Ordering::Relaxed),
-            env_steps: shared.env_steps.load(Ordering::Relaxed),
-            episodes: shared.episodes.load(Ordering::Relaxed),
-            weights_version: shared.weights_version.load(Ordering::Relaxed),
-            recent_returns,
-        };
-        match rt.block_on(async {
-            tokio::time::timeout(
-                period.max(Duration::from_secs(1)),
-                client.actor_heartbeat(report),
-            )
-            .await
-        }) {
+        let report = report(run_id, token, actor_id, shared);
+        let answer = rt.block_on(async {
+            tokio::time::timeout(call_timeout, client.actor_heartbeat(report)).await
+        });
+        match answer {
             Ok(Ok(reply)) => {
+                if lost {
+                    tracing::info!(actor_id, "the coordinator answers again");
+                    lost = false;
+                }
                 last_ok = Instant::now();
+                pause = period;
                 *shared.control.lock().expect("control lock") = reply.into_inner();
             }
+            Ok(Err(status)) if status.code() == tonic::Code::InvalidArgument => {
+                // Unknown to the coordinator: join again under this id, or stop.
+                match rt.block_on(async {
+                    tokio::time::timeout(call_timeout, client.register_actor(rejoin.clone())).await
+                }) {
+                    Ok(Ok(reg)) if reg.get_ref().actor_id == actor_id => {
+                        tracing::info!(actor_id, "joined the run again");
+                        last_ok = Instant::now();
+                    }
+                    other => {
+                        let why = match other {
+                            Ok(Err(s)) => s.to_string(),
+                            _ => status.to_string(),
+                        };
+                        tracing::error!(actor_id, %why, "the coordinator rejected this actor; stopping");
+                        shared.control.lock().expect("control lock").stop = true;
+                    }
+                }
+            }
             Ok(Err(status))
-                if status.code() == tonic::Code::InvalidArgument
-                    || status.code() == tonic::Code::Unauthenticated =>
+                if matches!(
+                    status.code(),
+                    tonic::Code::Unauthenticated | tonic::Code::PermissionDenied
+                ) =>
             {
                 tracing::error!(actor_id, %status, "the coordinator rejected this actor; stopping");
                 shared.control.lock().expect("control lock").stop = true;
             }
-            _ => {}
+            _ => {
+                if !lost {
+                    tracing::warn!(actor_id, "no answer from the coordinator; retrying");
+                    lost = true;
+                }
+                pause = (pause * 2).min(Duration::from_secs(2)).max(period);
+            }
         }
         if last_ok.elapsed() > timeout {
             tracing::error!(actor_id, "no coordinator for {timeout:?}; stopping");
             shared.control.lock().expect("control lock").stop = true;
         }
-        std::thread::sleep(period);
+        std::thread::sleep(pause);
+    }
+    if shared.finished.load(Ordering::SeqCst) {
+        let mut last = report(run_id, token, actor_id, shared);
+        last.finished = true;
+        let _ = rt.block_on(async {
+            tokio::time::timeout(call_timeout, client.actor_heartbeat(last)).await
+        });
     }
 }
 
@@ -370,7 +475,7 @@ impl ActorLoop<'_> {
         loop {
             shared.progress.fetch_add(1, Ordering::Relaxed);
             let control = *shared.control.lock().expect("control lock");
-            if control.stop {
+            if control.stop || TERMINATED.load(Ordering::Relaxed) {
                 break;
             }
             if let Some(s) = weights.try_latest()? {
@@ -493,6 +598,8 @@ impl ActorLoop<'_> {
             batches = stats.batches,
             transitions = stats.transitions,
             undelivered = stats.undelivered,
+            reconnects = stats.reconnects,
+            resent_batches = stats.resent_batches,
             "actor stopped"
         );
         Ok(())

@@ -49,6 +49,28 @@ pub struct SubtaskConfig {
     pub reward_scale: Option<f32>,
 }
 
+/// TLS of the run's gRPC servers (PEM files). All three or none: with them the coordinator
+/// and the learner serve TLS only (loopback too), and every client of the run verifies them
+/// against `ca`. Relative paths are from the directory `coordinator up` starts in.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TlsConfig {
+    /// The servers' certificate chain; it must name every host clients dial (and loopback, for
+    /// the children and probes on the coordinator's host): `coordinator certs` makes one.
+    pub cert: String,
+    /// The certificate's private key.
+    pub key: String,
+    /// The CA clients verify the servers with.
+    pub ca: String,
+}
+
+impl TlsConfig {
+    /// Whether the run serves TLS.
+    pub fn enabled(&self) -> bool {
+        !self.cert.is_empty()
+    }
+}
+
 /// When each training phase ends.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -210,10 +232,16 @@ pub struct RunConfigFile {
     /// port it bound); empty: the bound address. Needed when `learner_listen` is a wildcard
     /// (`0.0.0.0`, `[::]`), which reaches nobody.
     pub learner_advertise: String,
-    /// Lets the coordinator's or the learner's gRPC bind an address beyond loopback without TLS,
-    /// which psqd's gRPC does not have yet: tokens and data would cross the network in clear
-    /// text. Off: such a `listen` or `learner_listen` is refused.
+    /// Lets the coordinator's or the learner's gRPC bind an address beyond loopback without TLS
+    /// (`[tls]`): tokens and data would cross the network in clear text. Off: such a `listen` or
+    /// `learner_listen` is refused unless the run has TLS.
     pub insecure: bool,
+    /// TLS of the coordinator's and the learner's gRPC servers.
+    pub tls: TlsConfig,
+    /// A file holding the actors' token (hex digits, as `coordinator token` writes), e.g. a
+    /// mounted secret, so actors elsewhere can be given it before the run starts; empty: the
+    /// run draws one (and keeps it across resumes). Either way it is in `RUN_DIR/token`.
+    pub actor_token_file: String,
     /// Where the Prometheus text endpoint (`GET /metrics`) listens; port 0 = any free one.
     pub metrics_listen: String,
     /// Subtasks in priority order.
@@ -243,6 +271,8 @@ impl Default for RunConfigFile {
             learner_listen: "127.0.0.1:0".into(),
             learner_advertise: String::new(),
             insecure: false,
+            tls: TlsConfig::default(),
+            actor_token_file: String::new(),
             metrics_listen: "127.0.0.1:0".into(),
             subtasks: vec![
                 // The top constraint backs up the hard value with a slack below the learned
@@ -448,16 +478,29 @@ impl RunConfig {
             .learner_listen
             .parse()
             .map_err(|e| invalid("learner_listen", format!("{:?}: {e}", file.learner_listen)))?;
+        let tls = &file.tls;
+        let tls_set = [&tls.cert, &tls.key, &tls.ca]
+            .iter()
+            .filter(|p| !p.is_empty())
+            .count();
+        if tls_set != 0 && tls_set != 3 {
+            return Err(invalid(
+                "tls",
+                "set all of tls.cert, tls.key and tls.ca (PEM files; `coordinator certs` makes \
+                 them), or none",
+            ));
+        }
         let beyond_loopback = |key: &'static str, addr: SocketAddr| {
-            if addr.ip().is_loopback() || file.insecure {
+            if addr.ip().is_loopback() || file.insecure || tls.enabled() {
                 return Ok(());
             }
             Err(invalid(
                 key,
                 format!(
-                    "{addr} is not a loopback address, and psqd's gRPC has no TLS yet: the run's \
-                     tokens and data would cross the network in clear text. Bind loopback and \
-                     tunnel the port (SSH, WireGuard), or set insecure = true to accept that"
+                    "{addr} is not a loopback address, and the run has no TLS: its tokens and \
+                     data would cross the network in clear text. Set [tls] cert, key and ca \
+                     (`coordinator certs` makes them), or bind loopback and tunnel the port, or \
+                     set insecure = true to accept clear text"
                 ),
             ))
         };
@@ -483,10 +526,17 @@ impl RunConfig {
             .metrics_listen
             .parse()
             .map_err(|e| invalid("metrics_listen", format!("{:?}: {e}", file.metrics_listen)))?;
-        if !(1..=16).contains(&file.actors) {
+        if file.actors > 16 {
             return Err(invalid(
                 "actors",
-                format!("{} is not in 1..=16", file.actors),
+                format!("{} is not in 0..=16", file.actors),
+            ));
+        }
+        if file.actors == 0 && transport != TransportKind::Grpc {
+            return Err(invalid(
+                "actors",
+                "0 (only actors joining from other hosts) needs transport = \"grpc\": over shm \
+                 actors run on the learner's host",
             ));
         }
         let b = &file.budgets;
@@ -681,6 +731,48 @@ mod tests {
             e.contains("learner_advertise") && e.contains("brackets"),
             "{e}"
         );
+    }
+
+    /// TLS is all three files or none; with it, addresses beyond loopback need no `insecure`.
+    #[test]
+    fn tls_takes_all_three_files_and_lets_servers_bind_beyond_loopback() {
+        let sets = |s: &[&str]| s.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let tls = [
+            "tls.cert=\"c.pem\"",
+            "tls.key=\"k.pem\"",
+            "tls.ca=\"ca.pem\"",
+        ];
+        for missing in 0..3 {
+            let mut partial: Vec<&str> = tls.to_vec();
+            partial.remove(missing);
+            let e = RunConfig::default_with(&sets(&partial))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("tls") && e.contains("or none"), "{e}");
+        }
+        let mut beyond = sets(&tls);
+        beyond.extend(sets(&[
+            "transport=\"grpc\"",
+            "listen=\"10.1.2.3:50051\"",
+            "learner_listen=\"10.1.2.3:50052\"",
+        ]));
+        let c = RunConfig::default_with(&beyond).unwrap();
+        assert!(c.file.tls.enabled() && !c.file.insecure);
+    }
+
+    /// No local actors is a run for actors on other hosts: over gRPC only.
+    #[test]
+    fn no_local_actors_needs_grpc() {
+        let e = RunConfig::default_with(&["actors=0".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("actors") && e.contains("grpc"), "{e}");
+        let c = RunConfig::default_with(&["actors=0".into(), "transport=\"grpc\"".into()]).unwrap();
+        assert_eq!(c.file.actors, 0);
+        let e = RunConfig::default_with(&["actors=17".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("0..=16"), "{e}");
     }
 
     #[test]

@@ -394,6 +394,16 @@ impl Hub {
         }
     }
 
+    /// Whether any actor (spawned or joined from another host) is still live: not gone, not
+    /// finished, heard from within the heartbeat timeout.
+    pub fn actors_live(&self) -> bool {
+        let timeout = Duration::from_millis(self.config.file.supervision.heartbeat_timeout_ms);
+        self.lock()
+            .actors
+            .values()
+            .any(|a| !a.gone && a.last_seen.elapsed() < timeout)
+    }
+
     /// Records an actor's heartbeat.
     pub fn actor_heartbeat(&self, r: &pb::ActorReport) -> Result<pb::ActorControl, HubError> {
         let mut s = self.lock();
@@ -407,6 +417,10 @@ impl Hub {
         a.last_seen = Instant::now();
         a.heartbeat_at = Some(a.last_seen);
         a.waiting_on_learner = r.waiting_on_learner;
+        if r.finished {
+            // It has stopped, and the learner has all it sent: its slot is free.
+            a.gone = true;
+        }
         if !r.recent_returns.is_empty() {
             a.recent_returns.clone_from(&r.recent_returns);
         }

@@ -5,6 +5,7 @@ use crate::report::status_json;
 use anyhow::{Context, Result};
 use psqd_proto::v1 as pb;
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
+use psqd_transport::tls::ClientTls;
 use std::fmt::Write as _;
 use std::time::Duration;
 
@@ -18,21 +19,26 @@ pub fn write_endpoint(
     run_id: &str,
     addr: std::net::SocketAddr,
     metrics: std::net::SocketAddr,
+    tls: Option<&ClientTls>,
 ) -> std::io::Result<()> {
-    let doc = serde_json::json!({
+    let mut doc = serde_json::json!({
         "run_id": run_id,
         "pid": std::process::id(),
         "status_api": addr.to_string(),
         "metrics": format!("http://{metrics}/metrics"),
     });
+    if let Some(tls) = tls {
+        doc["tls_ca"] = tls.path().display().to_string().into();
+    }
     psqd_core::durable::write_atomic(
         &run_dir.join(ENDPOINT_FILE),
         format!("{doc:#}\n").as_bytes(),
     )
 }
 
-/// The status API address recorded in `RUN_DIR/endpoint.json`.
-pub fn endpoint_of(run_dir: &std::path::Path) -> Result<String> {
+/// The status API address recorded in `RUN_DIR/endpoint.json`, and the CA to verify it with
+/// when the run serves TLS.
+pub fn endpoint_of(run_dir: &std::path::Path) -> Result<(String, Option<std::path::PathBuf>)> {
     let path = run_dir.join(ENDPOINT_FILE);
     let text = std::fs::read_to_string(&path).with_context(|| {
         format!(
@@ -43,39 +49,46 @@ pub fn endpoint_of(run_dir: &std::path::Path) -> Result<String> {
     })?;
     let doc: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("{} is corrupt", path.display()))?;
-    doc["status_api"]
+    let addr = doc["status_api"]
         .as_str()
         .map(str::to_owned)
-        .with_context(|| format!("{} names no status_api", path.display()))
+        .with_context(|| format!("{} names no status_api", path.display()))?;
+    Ok((addr, doc["tls_ca"].as_str().map(std::path::PathBuf::from)))
 }
 
-/// `http://HOST:PORT` for a bare `HOST:PORT`; a URL as it is.
-fn url_of(addr: &str) -> String {
-    if addr.contains("://") {
-        addr.to_owned()
-    } else {
-        format!("http://{addr}")
+/// A channel to the coordinator at `addr` (`HOST:PORT` or a URL), over TLS with `tls`; each
+/// call on it times out after `call_timeout` (none for streams).
+async fn connect(
+    addr: &str,
+    tls: Option<&ClientTls>,
+    timeout: Duration,
+    call_timeout: Option<Duration>,
+) -> Result<tonic::transport::Channel> {
+    let mut endpoint = psqd_transport::tls::endpoint(addr, tls)
+        .with_context(|| format!("bad address {addr:?}"))?
+        .connect_timeout(timeout);
+    if let Some(t) = call_timeout {
+        endpoint = endpoint.timeout(t);
     }
+    endpoint
+        .connect()
+        .await
+        .with_context(|| format!("no coordinator answers at {addr}"))
 }
 
 /// Streams `WatchStatus` from `addr`, calling `each` with every status (one per `interval`),
 /// until the run ends its stream or `each` returns an error.
 pub fn watch(
     addr: &str,
+    tls: Option<&ClientTls>,
     interval: Duration,
     mut each: impl FnMut(&pb::RunStatus) -> Result<()>,
 ) -> Result<()> {
-    let url = url_of(addr);
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(url)
-            .with_context(|| format!("bad address {addr:?}"))?
-            .connect_timeout(Duration::from_secs(5))
-            .connect()
-            .await
-            .with_context(|| format!("no coordinator answers at {addr}"))?;
+        let channel = connect(addr, tls, Duration::from_secs(5), None).await?;
         let mut stream = CoordinatorClient::new(channel)
             .watch_status(pb::WatchStatusRequest {
                 interval_ms: interval.as_millis().clamp(1, u128::from(u32::MAX)) as u32,
@@ -95,19 +108,12 @@ pub fn watch(
 }
 
 /// Fetches the status from `addr` (`HOST:PORT` or a URL).
-pub fn fetch(addr: &str, timeout: Duration) -> Result<pb::RunStatus> {
-    let url = url_of(addr);
+pub fn fetch(addr: &str, tls: Option<&ClientTls>, timeout: Duration) -> Result<pb::RunStatus> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(url.clone())
-            .with_context(|| format!("bad address {addr:?}"))?
-            .connect_timeout(timeout)
-            .timeout(timeout)
-            .connect()
-            .await
-            .with_context(|| format!("no coordinator answers at {addr}"))?;
+        let channel = connect(addr, tls, timeout, Some(timeout)).await?;
         let status = CoordinatorClient::new(channel)
             .get_status(pb::GetStatusRequest {})
             .await

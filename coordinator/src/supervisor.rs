@@ -50,8 +50,8 @@ pub enum ChildEvent {
     Restarted { role: Role, restarts: u32, pid: u32 },
 }
 
-/// How to start children.
-#[derive(Debug, Clone)]
+/// How to start children. Its `Debug` leaves the tokens out.
+#[derive(Clone)]
 pub struct SpawnSpec {
     pub bin_dir: PathBuf,
     pub coordinator: String,
@@ -61,10 +61,27 @@ pub struct SpawnSpec {
     /// The learner's own token (the run's control token).
     pub control_token: String,
     pub run_dir: PathBuf,
+    /// The run's CA, when its servers serve TLS: children verify the coordinator (and actors
+    /// the learner) with it.
+    pub tls_ca: Option<PathBuf>,
     pub max_restarts: u32,
     pub backoff: Duration,
     /// A child that ran this long before dying had recovered: its restart budget starts over.
     pub stable_after: Duration,
+}
+
+impl std::fmt::Debug for SpawnSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SpawnSpec")
+            .field("bin_dir", &self.bin_dir)
+            .field("coordinator", &self.coordinator)
+            .field("run_id", &self.run_id)
+            .field("token", &"<redacted>")
+            .field("control_token", &"<redacted>")
+            .field("run_dir", &self.run_dir)
+            .field("tls_ca", &self.tls_ca)
+            .finish_non_exhaustive()
+    }
 }
 
 /// The set of children of one run.
@@ -128,6 +145,9 @@ impl Supervisor {
             .arg(&s.coordinator)
             .arg("--run-id")
             .arg(&s.run_id);
+        if let Some(ca) = &s.tls_ca {
+            cmd.arg("--ca").arg(ca);
+        }
         // Tokens travel in the environment, not on the command line other users can read. The
         // learner speaks to the coordinator with the control token and takes the actors'
         // transitions with theirs; actors only ever hold theirs.
@@ -387,6 +407,7 @@ mod tests {
 
     fn supervisor(bins: &Path, stable_after: Duration) -> Supervisor {
         Supervisor::new(SpawnSpec {
+            tls_ca: None,
             bin_dir: bins.to_owned(),
             coordinator: "127.0.0.1:1".into(),
             run_id: "r-test".into(),

@@ -126,6 +126,92 @@ fn run_token(run_dir: &Path, resuming: bool) -> Result<String> {
     psqd_core::secret::random_token().context("drawing the run's token")
 }
 
+/// The actors' token from the file `actor_token_file` names (e.g. a mounted secret): it must
+/// hold a token and not be readable by everyone (group-readable is allowed, as a cluster's
+/// mounted secrets can be).
+fn token_from_file(path: &Path) -> Result<String> {
+    use std::os::unix::fs::PermissionsExt;
+    let meta =
+        std::fs::metadata(path).with_context(|| format!("actor_token_file {}", path.display()))?;
+    let mode = meta.permissions().mode() & 0o777;
+    if mode & 0o007 != 0 {
+        bail!(
+            "actor_token_file {} is readable or writable by every user (mode {mode:o}): \
+             `chmod 600` it",
+            path.display()
+        );
+    }
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading actor_token_file {}", path.display()))?;
+    let token = text.trim();
+    if !psqd_core::secret::is_token(token) {
+        bail!(
+            "actor_token_file {} does not hold a token (at least 32 hex digits; `coordinator \
+             token --out FILE` writes one)",
+            path.display()
+        );
+    }
+    Ok(token.to_owned())
+}
+
+/// The run's TLS, read and checked before anything starts: the servers' identity and the CA
+/// the run's own clients (children, probes) verify them with.
+#[derive(Debug, Clone, Default)]
+pub struct RunTls {
+    pub server: Option<psqd_transport::tls::ServerTls>,
+    pub client: Option<psqd_transport::tls::ClientTls>,
+}
+
+impl RunTls {
+    pub fn read(cfg: &crate::config::TlsConfig) -> Result<Self> {
+        if !cfg.enabled() {
+            return Ok(Self::default());
+        }
+        Ok(Self {
+            server: Some(psqd_transport::tls::ServerTls::read(
+                Path::new(&cfg.cert),
+                Path::new(&cfg.key),
+            )?),
+            client: Some(psqd_transport::tls::ClientTls::read(Path::new(&cfg.ca))?),
+        })
+    }
+}
+
+/// The address this host's clients (children, `status --run-dir`, probes) dial for a server
+/// bound to `addr`: loopback for a wildcard, which reaches nobody by name (and the run's
+/// certificate covers loopback).
+fn dial_addr(addr: SocketAddr) -> SocketAddr {
+    match addr.ip() {
+        std::net::IpAddr::V4(ip) if ip.is_unspecified() => {
+            SocketAddr::from(([127, 0, 0, 1], addr.port()))
+        }
+        std::net::IpAddr::V6(ip) if ip.is_unspecified() => {
+            SocketAddr::from((std::net::Ipv6Addr::LOCALHOST, addr.port()))
+        }
+        _ => addr,
+    }
+}
+
+/// Paths in the config made absolute (from the working directory), so the run's children and a
+/// later resume read the same files.
+fn absolute_paths(cfg: &mut RunConfig) -> Result<()> {
+    let f = &mut cfg.file;
+    for p in [
+        &mut f.tls.cert,
+        &mut f.tls.key,
+        &mut f.tls.ca,
+        &mut f.actor_token_file,
+    ] {
+        if !p.is_empty() {
+            *p = std::path::absolute(&*p)
+                .with_context(|| format!("the path {p:?}"))?
+                .display()
+                .to_string();
+        }
+    }
+    Ok(())
+}
+
 /// SIGINT/SIGTERM received so far: the first makes the phase loop checkpoint and stop; the
 /// second exits at once.
 static SIGNALS: AtomicUsize = AtomicUsize::new(0);
@@ -202,7 +288,8 @@ fn plan(args: &UpArgs) -> Result<Plan> {
         let text = std::fs::read_to_string(dir.join("config.toml")).with_context(|| {
             format!("{} is not a run directory (no config.toml)", dir.display())
         })?;
-        let cfg = RunConfig::from_toml(&text, &overrides)?;
+        let mut cfg = RunConfig::from_toml(&text, &overrides)?;
+        absolute_paths(&mut cfg)?;
         let state = read_state(dir)?;
         if state.phase == Phase::Done.name() {
             bail!("{}: {}", dir.display(), resume::ResumeError::Complete);
@@ -213,7 +300,7 @@ fn plan(args: &UpArgs) -> Result<Plan> {
             resumed: Some(state),
         });
     }
-    let cfg = match &args.config {
+    let mut cfg = match &args.config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("reading {}", path.display()))?;
@@ -222,6 +309,7 @@ fn plan(args: &UpArgs) -> Result<Plan> {
         }
         None => RunConfig::default_with(&overrides)?,
     };
+    absolute_paths(&mut cfg)?;
     if let Some(dir) = &args.run_dir {
         refuse_if_it_holds_a_run(dir)?;
     }
@@ -447,6 +535,12 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     // 1. Everything that can be decided without writing.
     let plan = plan(&args)?;
     let cfg = plan.cfg.clone();
+    let tls =
+        RunTls::read(&cfg.file.tls).context("the run's [tls]; nothing was started or written")?;
+    let given_token = match cfg.file.actor_token_file.as_str() {
+        "" => None,
+        path => Some(token_from_file(Path::new(path))?),
+    };
     // 2. The ports: one in use stops the start here, before anything is written.
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -507,7 +601,10 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         },
     };
     // 5. Clean up after crashes, then write the run's files.
-    let token = run_token(&run_dir, plan.resumed.is_some())?;
+    let token = match given_token {
+        Some(t) => t,
+        None => run_token(&run_dir, plan.resumed.is_some())?,
+    };
     let control_token =
         psqd_core::secret::random_token().context("drawing the run's control token")?;
     let mut owned = owned;
@@ -535,8 +632,14 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     .context("writing the run's control token file")?;
     let run_id = start.run_id.clone();
     // Where this run answers, for `coordinator status --run-dir` (its port may be any free one).
-    crate::status::write_endpoint(&run_dir, &run_id, addr, metrics_addr)
-        .context("writing endpoint.json")?;
+    crate::status::write_endpoint(
+        &run_dir,
+        &run_id,
+        dial_addr(addr),
+        metrics_addr,
+        tls.client.as_ref(),
+    )
+    .context("writing endpoint.json")?;
     // Marks the run alive to other coordinators' clean-up for as long as this process lives.
     let domain = match psqd_transport::shm::RunDomain::hold(&run_id) {
         Ok(d) => Some(d),
@@ -553,6 +656,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         run_id: &run_id,
         token,
         control_token,
+        tls,
         start,
         rt: &rt,
         listener,
@@ -577,6 +681,7 @@ struct Session<'a> {
     run_id: &'a str,
     token: String,
     control_token: String,
+    tls: RunTls,
     start: Start,
     rt: &'a tokio::runtime::Runtime,
     listener: tokio::net::TcpListener,
@@ -594,6 +699,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
         run_id,
         token,
         control_token,
+        tls,
         start,
         rt,
         listener,
@@ -638,10 +744,11 @@ fn run(ses: Session<'_>) -> Result<bool> {
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
     let server = {
         let svc = CoordinatorService::new(hub.clone());
+        let mut builder = psqd_transport::serve::limited_server(tls.server.as_ref())?;
         rt.spawn(async move {
             // Requests to the coordinator are small: 1 MiB is far above any of them.
-            let router = psqd_transport::serve::limited_server()
-                .add_service(CoordinatorServer::new(svc).max_decoding_message_size(1 << 20));
+            let router =
+                builder.add_service(CoordinatorServer::new(svc).max_decoding_message_size(1 << 20));
             let (router, _health) = psqd_transport::add_health_and_reflection(
                 router,
                 &[psqd_proto::COORDINATOR_SERVICE],
@@ -649,7 +756,10 @@ fn run(ses: Session<'_>) -> Result<bool> {
             .await?;
             router
                 .serve_with_incoming_shutdown(
-                    tokio_stream::wrappers::TcpListenerStream::new(listener),
+                    psqd_transport::serve::limit_connections(
+                        tokio_stream::wrappers::TcpListenerStream::new(listener),
+                        psqd_transport::serve::MAX_CONNECTIONS,
+                    ),
                     async {
                         let _ = shutdown_rx.await;
                     },
@@ -669,11 +779,12 @@ fn run(ses: Session<'_>) -> Result<bool> {
     let supervision = &cfg.file.supervision;
     let mut sup = Supervisor::new(SpawnSpec {
         bin_dir: default_bin_dir()?,
-        coordinator: addr.to_string(),
+        coordinator: dial_addr(addr).to_string(),
         run_id: run_id.to_owned(),
         token: hub.token.clone(),
         control_token: hub.control_token.clone(),
         run_dir: run_dir.to_owned(),
+        tls_ca: tls.client.as_ref().map(|c| c.path().to_owned()),
         max_restarts: supervision.max_restarts,
         backoff: Duration::from_millis(supervision.backoff_ms),
         stable_after: Duration::from_secs(supervision.stable_after_s),
@@ -761,8 +872,10 @@ fn run(ses: Session<'_>) -> Result<bool> {
         }
         if stopping {
             // Actors first: they flush and close; then the learner, which has received it all.
-            if !sup.actors_running()
-                || stop_since.get_or_insert_with(Instant::now).elapsed() > Duration::from_secs(5)
+            let grace =
+                Duration::from_millis(supervision.heartbeat_timeout_ms).max(Duration::from_secs(5));
+            if !sup.actors_running() && !hub.actors_live()
+                || stop_since.get_or_insert_with(Instant::now).elapsed() > grace
             {
                 hub.lock().stop_learner = true;
                 return Ok(!interrupted);

@@ -45,6 +45,8 @@ pub struct LearnerArgs {
     /// Where the gRPC data service listens (transport = grpc).
     pub listen: Option<std::net::SocketAddr>,
     pub coordinator_timeout: Duration,
+    /// The run's CA, when its servers serve TLS.
+    pub ca: Option<PathBuf>,
 }
 
 /// The parts of the run config the learner reads (the coordinator validated all of it).
@@ -64,6 +66,17 @@ struct ConfigView {
     /// Bounds on the values of accepted transitions (absent: finiteness only).
     #[serde(default)]
     limits: Option<LimitsView>,
+    /// The run's TLS: the data service serves it with the run's certificate.
+    #[serde(default)]
+    tls: Option<TlsView>,
+}
+
+#[derive(Debug, Deserialize)]
+struct TlsView {
+    #[serde(default)]
+    cert: String,
+    #[serde(default)]
+    key: String,
 }
 
 #[derive(Debug, Deserialize)]
@@ -138,8 +151,10 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
+    let tls = psqd_transport::tls::ClientTls::read_opt(args.ca.as_deref())?;
     let (mut client, run_id) = rt.block_on(join_run(
         &args.coordinator,
+        tls.as_ref(),
         args.run_id.as_deref(),
         args.coordinator_timeout,
     ))?;
@@ -191,6 +206,12 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             &args.actor_token
         };
         tcfg.grpc.token = (!data_token.is_empty()).then(|| data_token.clone());
+        if let Some(t) = view.tls.as_ref().filter(|t| !t.cert.is_empty()) {
+            tcfg.grpc.server_tls = Some(psqd_transport::tls::ServerTls::read(
+                std::path::Path::new(&t.cert),
+                std::path::Path::new(&t.key),
+            )?);
+        }
     }
     let ports = psqd_transport::open_learner(&tcfg).context("opening the transport")?;
     // Register again with the real address of the data service (the call is idempotent).

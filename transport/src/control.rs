@@ -1,25 +1,19 @@
 //! Joining a run's control plane: actors and the learner reach the coordinator the same way,
 //! retrying while it starts up.
 
+use crate::tls::ClientTls;
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use std::time::{Duration, Instant};
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 
-/// `HOST:PORT` as an `http://` URL; full URLs pass through.
-pub fn endpoint(addr: &str) -> String {
-    if addr.contains("://") {
-        addr.to_owned()
-    } else {
-        format!("http://{addr}")
-    }
-}
-
-/// Connects to the coordinator at `addr`, retrying every 100 ms for up to `timeout`.
+/// Connects to the coordinator at `addr` (over TLS with `tls`), retrying every 100 ms for up to
+/// `timeout`.
 pub async fn connect_coordinator(
     addr: &str,
+    tls: Option<&ClientTls>,
     timeout: Duration,
 ) -> Result<CoordinatorClient<Channel>, tonic::transport::Error> {
-    let endpoint = Endpoint::from_shared(endpoint(addr))?
+    let endpoint = crate::tls::endpoint(addr, tls)?
         .connect_timeout(Duration::from_secs(2))
         // A vanished coordinator fails the calls within the keepalive timeout.
         .http2_keep_alive_interval(crate::serve::KEEPALIVE_INTERVAL)
@@ -51,16 +45,16 @@ pub enum JoinError {
 /// coordinator's current run (a process started by hand on another host).
 pub async fn join_run(
     addr: &str,
+    tls: Option<&ClientTls>,
     run_id: Option<&str>,
     timeout: Duration,
 ) -> Result<(CoordinatorClient<Channel>, String), JoinError> {
-    let mut client =
-        connect_coordinator(addr, timeout)
-            .await
-            .map_err(|source| JoinError::Connect {
-                addr: addr.to_owned(),
-                source,
-            })?;
+    let mut client = connect_coordinator(addr, tls, timeout)
+        .await
+        .map_err(|source| JoinError::Connect {
+            addr: addr.to_owned(),
+            source,
+        })?;
     let run_id = match run_id {
         Some(id) => id.to_owned(),
         None => {
@@ -142,8 +136,15 @@ mod tests {
 
     #[test]
     fn endpoints_get_a_scheme_once() {
-        assert_eq!(endpoint("127.0.0.1:50051"), "http://127.0.0.1:50051");
-        assert_eq!(endpoint("https://h:1"), "https://h:1");
+        assert_eq!(
+            crate::tls::url("127.0.0.1:50051", false),
+            "http://127.0.0.1:50051"
+        );
+        assert_eq!(
+            crate::tls::url("127.0.0.1:50051", true),
+            "https://127.0.0.1:50051"
+        );
+        assert_eq!(crate::tls::url("https://h:1", false), "https://h:1");
     }
 
     #[test]
@@ -156,6 +157,7 @@ mod tests {
         assert!(
             rt.block_on(connect_coordinator(
                 "127.0.0.1:1",
+                None,
                 Duration::from_millis(300)
             ))
             .is_err()

@@ -71,6 +71,20 @@ impl TransportError {
         matches!(self.code(), tonic::Code::InvalidArgument)
     }
 
+    /// True for errors that mean the connection was lost (the peer restarted, a link went
+    /// down, the call broke in transit) rather than a refusal: trying again on a new connection
+    /// may succeed.
+    pub fn is_connection_loss(&self) -> bool {
+        match self {
+            Self::Disconnected(_) | Self::NotReady { .. } => true,
+            Self::Rejected { code, .. } => matches!(
+                code,
+                tonic::Code::Unknown | tonic::Code::Unavailable | tonic::Code::Cancelled
+            ),
+            _ => false,
+        }
+    }
+
     /// The gRPC code for this error: bad input is `INVALID_ARGUMENT`.
     pub fn code(&self) -> tonic::Code {
         use TransportError::*;

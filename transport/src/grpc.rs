@@ -29,7 +29,7 @@ use tokio::runtime::Runtime;
 use tokio::sync::{Notify, Semaphore, mpsc, oneshot, watch};
 use tokio_stream::{Stream, StreamExt};
 use tonic::metadata::MetadataMap;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::error::decode_status_to_invalid;
@@ -50,11 +50,18 @@ pub struct GrpcOptions {
     pub learner_addr: String,
     /// Shared secret of the run; `None` accepts any caller (loopback only).
     pub token: Option<String>,
+    /// The learner's server serves TLS with this identity.
+    pub server_tls: Option<crate::tls::ServerTls>,
+    /// Actors reach the learner over TLS, trusting this CA.
+    pub client_tls: Option<crate::tls::ClientTls>,
     /// Batches of each actor in flight: sent and not yet wholly taken by the learner's `recv`
     /// (the stream's credit window, granted by the learner).
     pub queue_batches: usize,
     /// How long an actor keeps retrying to reach the learner.
     pub connect_timeout: Duration,
+    /// How long an actor that lost the learner (a restart, a link down) keeps reconnecting
+    /// before its send fails.
+    pub reconnect_timeout: Duration,
     /// HTTP/2 stream and connection window (bytes in flight per stream / connection); sizes
     /// the network's buffers only, pacing is the credit window above.
     pub window_bytes: u32,
@@ -66,8 +73,11 @@ impl Default for GrpcOptions {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             learner_addr: String::new(),
             token: None,
+            server_tls: None,
+            client_tls: None,
             queue_batches: 16,
             connect_timeout: Duration::from_secs(30),
+            reconnect_timeout: Duration::from_secs(60),
             window_bytes: 4 << 20,
         }
     }
@@ -489,6 +499,7 @@ pub fn open_learner(
     let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
     let window = cfg.grpc.window_bytes;
     let listen = cfg.grpc.listen;
+    let builder = crate::serve::limited_server(cfg.grpc.server_tls.as_ref())?;
     let addr = runtime.block_on(async move {
         let incoming = tonic::transport::server::TcpIncoming::bind(listen)
             .map_err(|e| TransportError::grpc("bind learner address", e))?
@@ -496,7 +507,7 @@ pub fn open_learner(
         let addr = incoming
             .local_addr()
             .map_err(|e| TransportError::grpc("learner address", e))?;
-        let router = crate::serve::limited_server()
+        let router = builder
             .initial_stream_window_size(window)
             .initial_connection_window_size(window.saturating_mul(4))
             .add_service(server);
@@ -506,6 +517,7 @@ pub fn open_learner(
             let shutdown = async {
                 let _ = shutdown_rx.await;
             };
+            let incoming = crate::serve::limit_connections(incoming, crate::serve::MAX_CONNECTIONS);
             if let Err(err) = router
                 .serve_with_incoming_shutdown(incoming, shutdown)
                 .await
@@ -651,7 +663,7 @@ impl WeightsPublisher for GrpcWeightsPublisher {
 
 /// Connects to the learner, retrying until `connect_timeout` (the learner may start later).
 async fn connect(cfg: &TransportConfig) -> Result<LearnerClient<Channel>, TransportError> {
-    let endpoint = Endpoint::from_shared(cfg.grpc.learner_addr.clone())
+    let endpoint = crate::tls::endpoint(&cfg.grpc.learner_addr, cfg.grpc.client_tls.as_ref())
         .map_err(|e| TransportError::Config {
             key: "grpc.learner_addr",
             detail: format!("{:?}: {e}", cfg.grpc.learner_addr),
@@ -730,13 +742,33 @@ async fn follow_credit(mut stream: Streaming<v1::TransitionCredit>, credit: Shar
     }
 }
 
-/// Actor side: one credit-paced stream of packed batches for the sink's lifetime.
+/// One stream to the learner: its queue, its credit, and what was sent on it.
+#[derive(Debug)]
+struct SinkStream {
+    queue: mpsc::Sender<v1::TransitionBatch>,
+    credit: SharedCredit,
+    /// Batches and transitions sent on this stream (its `batch_seq` counts from 0).
+    batches: u64,
+    transitions: u64,
+}
+
+/// Actor side: a credit-paced stream of packed batches to the learner. When the connection is
+/// lost (the learner restarted, a link went down), it connects again with backoff for up to
+/// `reconnect_timeout` and sends again what the lost stream had not confirmed, oldest first,
+/// before anything new: nothing is lost across a reconnect, and what was unconfirmed may
+/// arrive twice.
 #[derive(Debug)]
 pub struct GrpcSink {
     /// Drives the stream and the credit task; dropped (and they with it) with the sink.
-    _runtime: Runtime,
-    queue: Option<mpsc::Sender<v1::TransitionBatch>>,
-    credit: SharedCredit,
+    runtime: Runtime,
+    cfg: TransportConfig,
+    stream: Option<SinkStream>,
+    /// Batches sent on the current stream that the learner has not yet confirmed taking,
+    /// oldest first, with their transition counts.
+    unconfirmed: std::collections::VecDeque<(v1::TransitionBatch, u64)>,
+    /// Of the current stream's batches, how many were confirmed (dropped from `unconfirmed`).
+    confirmed: u64,
+    closed: bool,
     run_id: String,
     dims: WireDims,
     actor_id: u32,
@@ -744,100 +776,202 @@ pub struct GrpcSink {
     stats: SinkStats,
 }
 
+/// Connects and opens one stream; returns once the learner has granted its first credit (the
+/// ready-handshake), within `connect_timeout`.
+fn open_stream(runtime: &Runtime, cfg: &TransportConfig) -> Result<SinkStream, TransportError> {
+    let started = Instant::now();
+    let mut client = runtime.block_on(connect(cfg))?;
+    // The window the learner grants may be larger than ours: then `send` waits here too.
+    let (queue, rx) = mpsc::channel(cfg.grpc.queue_batches.max(1));
+    let request = with_token(
+        tokio_stream::wrappers::ReceiverStream::new(rx),
+        &cfg.grpc.token,
+    )?;
+    let left = cfg.grpc.connect_timeout.saturating_sub(started.elapsed());
+    let stream = runtime.block_on(async {
+        match tokio::time::timeout(left, client.stream_transitions(request)).await {
+            Ok(Ok(response)) => Ok(response.into_inner()),
+            Ok(Err(status)) => Err(TransportError::from_status(&status)),
+            Err(_) => Err(TransportError::NotReady {
+                what: "learner transition stream",
+                waited_ms: started.elapsed().as_millis(),
+            }),
+        }
+    })?;
+    let credit: SharedCredit = Arc::default();
+    runtime.spawn(follow_credit(stream, Arc::clone(&credit)));
+    let left = cfg.grpc.connect_timeout.saturating_sub(started.elapsed());
+    drop(wait_credit(&credit, Some(left), |s| s.available > 0)?);
+    Ok(SinkStream {
+        queue,
+        credit,
+        batches: 0,
+        transitions: 0,
+    })
+}
+
+/// Waits until `ready` holds for the credit state (or the stream failed, or `timeout` passed);
+/// returns the state locked.
+fn wait_credit(
+    credit: &SharedCredit,
+    timeout: Option<Duration>,
+    ready: impl Fn(&CreditState) -> bool,
+) -> Result<std::sync::MutexGuard<'_, CreditState>, TransportError> {
+    let (lock, changed) = &**credit;
+    let deadline = timeout.map(|t| Instant::now() + t);
+    let mut state = lock.lock().unwrap_or_else(|p| p.into_inner());
+    loop {
+        if let Some(status) = &state.error {
+            return Err(TransportError::from_status(status));
+        }
+        if ready(&state) {
+            return Ok(state);
+        }
+        if state.ended {
+            return Err(TransportError::Disconnected(
+                "the learner ended the stream".into(),
+            ));
+        }
+        state = match deadline {
+            None => changed.wait(state).unwrap_or_else(|p| p.into_inner()),
+            Some(deadline) => {
+                let now = Instant::now();
+                if now >= deadline {
+                    return Err(TransportError::NotReady {
+                        what: "learner credit",
+                        waited_ms: timeout.unwrap_or_default().as_millis(),
+                    });
+                }
+                changed
+                    .wait_timeout(state, deadline - now)
+                    .unwrap_or_else(|p| p.into_inner())
+                    .0
+            }
+        };
+    }
+}
+
+impl SinkStream {
+    /// Waits for a credit, then queues `message` as this stream's next batch.
+    fn send(&mut self, mut message: v1::TransitionBatch) -> Result<(), TransportError> {
+        message.batch_seq = self.batches;
+        let count = u64::from(message.count);
+        wait_credit(&self.credit, None, |s| s.available > 0)?.available -= 1;
+        if self.queue.blocking_send(message).is_err() {
+            // The stream ended early: report why (e.g. the learner rejected a batch).
+            return Err(
+                wait_credit(&self.credit, Some(Duration::from_secs(1)), |s| s.ended)
+                    .err()
+                    .unwrap_or_else(|| {
+                        TransportError::Disconnected("the learner ended the stream".into())
+                    }),
+            );
+        }
+        self.batches += 1;
+        self.transitions += count;
+        Ok(())
+    }
+
+    /// Batches the learner has confirmed taking.
+    fn taken(&self) -> u64 {
+        let (lock, _) = &*self.credit;
+        lock.lock().unwrap_or_else(|p| p.into_inner()).taken_batches
+    }
+}
+
 impl GrpcSink {
     /// Connects and opens the stream; returns once the learner has granted its first credit
     /// (the ready-handshake), within `connect_timeout`.
     pub fn open(cfg: &TransportConfig, actor_id: u32) -> Result<Self, TransportError> {
         let runtime = runtime(1, "psqd-actor-grpc")?;
-        let started = Instant::now();
-        let mut client = runtime.block_on(connect(cfg))?;
-        // The window the learner grants may be larger than ours: then `send` waits here too.
-        let (queue, rx) = mpsc::channel(cfg.grpc.queue_batches.max(1));
-        let request = with_token(
-            tokio_stream::wrappers::ReceiverStream::new(rx),
-            &cfg.grpc.token,
-        )?;
-        let left = cfg.grpc.connect_timeout.saturating_sub(started.elapsed());
-        let stream = runtime.block_on(async {
-            match tokio::time::timeout(left, client.stream_transitions(request)).await {
-                Ok(Ok(response)) => Ok(response.into_inner()),
-                Ok(Err(status)) => Err(TransportError::from_status(&status)),
-                Err(_) => Err(TransportError::NotReady {
-                    what: "learner transition stream",
-                    waited_ms: started.elapsed().as_millis(),
-                }),
-            }
-        })?;
-        let credit: SharedCredit = Arc::default();
-        runtime.spawn(follow_credit(stream, Arc::clone(&credit)));
-        let sink = Self {
-            _runtime: runtime,
-            queue: Some(queue),
-            credit,
+        let stream = open_stream(&runtime, cfg)?;
+        Ok(Self {
+            runtime,
+            cfg: cfg.clone(),
+            stream: Some(stream),
+            unconfirmed: std::collections::VecDeque::new(),
+            confirmed: 0,
+            closed: false,
             run_id: cfg.run_id.clone(),
             dims: cfg.dims,
             actor_id,
             max_batch: cfg.limits.max_batch,
             stats: SinkStats::default(),
-        };
-        let left = cfg.grpc.connect_timeout.saturating_sub(started.elapsed());
-        drop(sink.wait_credit(Some(left), |s| s.available > 0)?);
-        Ok(sink)
+        })
     }
 
-    /// Waits until `ready` holds for the credit state (or the stream failed, or `timeout`
-    /// passed); returns the state locked.
-    fn wait_credit(
-        &self,
-        timeout: Option<Duration>,
-        ready: impl Fn(&CreditState) -> bool,
-    ) -> Result<std::sync::MutexGuard<'_, CreditState>, TransportError> {
-        let (lock, changed) = &*self.credit;
-        let deadline = timeout.map(|t| Instant::now() + t);
-        let mut state = lock.lock().unwrap_or_else(|p| p.into_inner());
+    /// Forgets the batches the learner has confirmed since the last look.
+    fn trim_confirmed(&mut self) {
+        if let Some(stream) = &self.stream {
+            let taken = stream.taken();
+            while self.confirmed < taken && self.unconfirmed.pop_front().is_some() {
+                self.confirmed += 1;
+            }
+        }
+    }
+
+    /// After `lost` broke the stream: connects again (with backoff, for up to
+    /// `reconnect_timeout`) and sends the unconfirmed batches again on the new stream.
+    fn reconnect(&mut self, lost: TransportError) -> Result<(), TransportError> {
+        self.trim_confirmed();
+        self.stream = None;
+        let started = Instant::now();
+        let mut backoff = Duration::from_millis(50);
+        let mut last = lost;
+        tracing::warn!(actor_id = self.actor_id, error = %last, unconfirmed = self.unconfirmed.len(),
+            "lost the learner; reconnecting");
         loop {
-            if let Some(status) = &state.error {
-                return Err(TransportError::from_status(status));
+            if started.elapsed() >= self.cfg.grpc.reconnect_timeout {
+                return Err(TransportError::Disconnected(format!(
+                    "no learner for {:?} after losing it; last error: {last}",
+                    started.elapsed()
+                )));
             }
-            if ready(&state) {
-                return Ok(state);
-            }
-            if state.ended {
-                return Err(TransportError::Disconnected(
-                    "the learner ended the stream".into(),
-                ));
-            }
-            state = match deadline {
-                None => changed.wait(state).unwrap_or_else(|p| p.into_inner()),
-                Some(deadline) => {
-                    let now = Instant::now();
-                    if now >= deadline {
-                        return Err(TransportError::NotReady {
-                            what: "learner credit",
-                            waited_ms: timeout.unwrap_or_default().as_millis(),
-                        });
-                    }
-                    changed
-                        .wait_timeout(state, deadline - now)
-                        .unwrap_or_else(|p| p.into_inner())
-                        .0
+            let attempt = open_stream(&self.runtime, &self.cfg).and_then(|mut stream| {
+                for (message, _) in &self.unconfirmed {
+                    stream.send(message.clone())?;
                 }
-            };
+                Ok(stream)
+            });
+            match attempt {
+                Ok(stream) => {
+                    self.stats.reconnects += 1;
+                    self.stats.resent_batches += self.unconfirmed.len() as u64;
+                    tracing::info!(
+                        actor_id = self.actor_id,
+                        resent = self.unconfirmed.len(),
+                        after_ms = started.elapsed().as_millis() as u64,
+                        "reconnected to the learner"
+                    );
+                    self.stream = Some(stream);
+                    self.confirmed = 0;
+                    return Ok(());
+                }
+                Err(e) if e.is_connection_loss() => {
+                    last = e;
+                    std::thread::sleep(backoff);
+                    backoff = (backoff * 2).min(Duration::from_secs(2));
+                }
+                Err(e) => return Err(e),
+            }
         }
     }
 }
 
 impl TransitionSink for GrpcSink {
     /// Waits for a credit (the learner has taken enough of what this actor sent), then queues
-    /// the batch for the stream.
+    /// the batch for the stream; reconnects first if the learner was lost.
     fn send(&mut self, batch: &[Transition]) -> Result<(), TransportError> {
         validate_batch(self.dims, self.actor_id, self.max_batch, batch)?;
+        if self.closed {
+            return Err(TransportError::Disconnected("stream already closed".into()));
+        }
         let mut records = Vec::with_capacity(batch.len() * self.dims.packed_record_bytes());
         wire::encode_packed(self.dims, batch, &mut records);
         let message = v1::TransitionBatch {
             run_id: self.run_id.clone(),
             actor_id: self.actor_id,
-            batch_seq: self.stats.batches,
+            batch_seq: 0,
             layout: Some(v1::TransitionLayout {
                 layout_version: wire::PACKED_LAYOUT_VERSION,
                 obs_dim: self.dims.obs_dim() as u32,
@@ -848,43 +982,66 @@ impl TransitionSink for GrpcSink {
             count: batch.len() as u32,
             records: records.into(),
         };
-        if self.queue.is_none() {
-            return Err(TransportError::Disconnected("stream already closed".into()));
+        loop {
+            self.trim_confirmed();
+            let sent = match self.stream.as_mut() {
+                Some(stream) => stream.send(message.clone()),
+                None => Err(TransportError::Disconnected("no stream".into())),
+            };
+            match sent {
+                Ok(()) => break,
+                Err(e) if e.is_connection_loss() => self.reconnect(e)?,
+                Err(e) => return Err(e),
+            }
         }
-        self.wait_credit(None, |s| s.available > 0)?.available -= 1;
-        let queue = self
-            .queue
-            .as_ref()
-            .ok_or_else(|| TransportError::Disconnected("stream already closed".into()))?;
-        if queue.blocking_send(message).is_err() {
-            // The stream ended early: report why (e.g. the learner rejected a batch).
-            return Err(self
-                .wait_credit(Some(Duration::from_secs(1)), |s| s.ended)
-                .err()
-                .unwrap_or_else(|| {
-                    TransportError::Disconnected("the learner ended the stream".into())
-                }));
-        }
+        self.unconfirmed.push_back((message, batch.len() as u64));
         self.stats.batches += 1;
         self.stats.transitions += batch.len() as u64;
         Ok(())
     }
 
     /// Closes its side of the stream and waits until the learner has taken everything sent
-    /// (the learner then ends the stream).
+    /// (the learner then ends the stream); a stream lost meanwhile is reconnected and what it
+    /// had not confirmed is sent again first.
     fn close(mut self: Box<Self>) -> Result<SinkStats, TransportError> {
-        self.queue = None;
-        let state = self.wait_credit(None, |s| s.ended)?;
-        if state.taken_transitions != self.stats.transitions
-            || state.taken_batches != self.stats.batches
-        {
-            return Err(TransportError::Disconnected(format!(
-                "the learner took in {} of {} transitions",
-                state.taken_transitions, self.stats.transitions
-            )));
+        self.closed = true;
+        loop {
+            let Some(stream) = self.stream.take() else {
+                return Err(TransportError::Disconnected("no stream".into()));
+            };
+            let SinkStream {
+                queue,
+                credit,
+                batches,
+                transitions,
+            } = stream;
+            drop(queue);
+            let outcome = wait_credit(&credit, None, |s| s.ended)
+                .map(|state| (state.taken_batches, state.taken_transitions));
+            match outcome {
+                Ok((taken_batches, taken_transitions)) => {
+                    if taken_transitions != transitions || taken_batches != batches {
+                        return Err(TransportError::Disconnected(format!(
+                            "the learner took in {taken_transitions} of {transitions} \
+                             transitions sent on its stream"
+                        )));
+                    }
+                    return Ok(self.stats);
+                }
+                Err(e) if e.is_connection_loss() => {
+                    // Put the stream back for the count of what it confirmed, then reconnect.
+                    let (queue, _) = mpsc::channel(1);
+                    self.stream = Some(SinkStream {
+                        queue,
+                        credit,
+                        batches,
+                        transitions,
+                    });
+                    self.reconnect(e)?;
+                }
+                Err(e) => return Err(e),
+            }
         }
-        drop(state);
-        Ok(self.stats)
     }
 }
 
@@ -1002,17 +1159,29 @@ async fn follow(
                 ready.notify_all();
             }
             Ok(None) | Err(_) => {
-                // The learner went away (restart, shutdown): try again until it is back.
+                // The learner went away (restart, shutdown, a link down): try again, with
+                // backoff, until it is back or `reconnect_timeout` has passed.
                 let min_version = last.map_or(0, |v| v + 1);
-                match watch(&cfg, actor_id, min_version).await {
-                    Ok(next) => stream = next,
-                    Err(err) => {
-                        let mut guard = lock.lock().unwrap_or_else(|p| p.into_inner());
-                        guard.error = Some(err.to_string());
-                        ready.notify_all();
-                        return;
+                let lost = Instant::now();
+                let mut backoff = Duration::from_millis(50);
+                stream = loop {
+                    match watch(&cfg, actor_id, min_version).await {
+                        Ok(next) => break next,
+                        Err(err)
+                            if err.is_connection_loss()
+                                && lost.elapsed() < cfg.grpc.reconnect_timeout =>
+                        {
+                            tokio::time::sleep(backoff).await;
+                            backoff = (backoff * 2).min(Duration::from_secs(2));
+                        }
+                        Err(err) => {
+                            let mut guard = lock.lock().unwrap_or_else(|p| p.into_inner());
+                            guard.error = Some(err.to_string());
+                            ready.notify_all();
+                            return;
+                        }
                     }
-                }
+                };
             }
         }
     }

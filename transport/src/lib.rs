@@ -37,11 +37,13 @@
 //! # Ok(()) }
 //! ```
 
+pub mod certs;
 pub mod control;
 pub mod error;
 pub mod grpc;
 pub mod serve;
 pub mod shm;
+pub mod tls;
 
 use std::net::SocketAddr;
 use std::str::FromStr;
@@ -119,6 +121,11 @@ pub struct SinkStats {
     /// learner restarts): lost, and counted and logged here rather than silently. gRPC fails
     /// the send instead, so it is 0 there.
     pub undelivered: u64,
+    /// New connections after the learner was lost (gRPC: it restarted, or a link went down).
+    pub reconnects: u64,
+    /// Batches sent again on a new connection because the lost one had not confirmed them
+    /// (delivery is at least once across a reconnect; these may have reached the learner twice).
+    pub resent_batches: u64,
 }
 
 /// What a source accepted and rejected.

@@ -9,6 +9,7 @@ use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
 use crate::TransportError;
+use crate::tls::ServerTls;
 
 /// Concurrent HTTP/2 streams one connection may hold open on a psqd server.
 pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
@@ -16,17 +17,27 @@ pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
 /// it drops the connection: a peer behind a cut link is let go within this, not held forever.
 pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
 pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
+/// How long a new connection may take to finish its TLS handshake.
+pub const TLS_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// A server builder with the limits every psqd gRPC server runs under: at most
 /// [`MAX_STREAMS_PER_CONNECTION`] streams per connection, HTTP/2 keepalive pings
 /// ([`KEEPALIVE_INTERVAL`], [`KEEPALIVE_TIMEOUT`]) and TCP keepalive, so a stuck or vanished
-/// peer cannot hold a server's resources. Message sizes are set per service.
-pub fn limited_server() -> Server {
-    Server::builder()
+/// peer cannot hold a server's resources, serving TLS with `tls`. Message sizes are set per
+/// service.
+pub fn limited_server(tls: Option<&ServerTls>) -> Result<Server, TransportError> {
+    let server = Server::builder()
         .max_concurrent_streams(MAX_STREAMS_PER_CONNECTION)
         .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
-        .tcp_keepalive(Some(KEEPALIVE_INTERVAL))
+        .tcp_keepalive(Some(KEEPALIVE_INTERVAL));
+    match tls {
+        // A connection that opens and never finishes its handshake is dropped.
+        Some(tls) => server
+            .tls_config(tls.config().timeout(TLS_HANDSHAKE_TIMEOUT))
+            .map_err(|e| TransportError::grpc("server TLS", e)),
+        None => Ok(server),
+    }
 }
 
 /// Adds health and reflection to `router` and marks the server (`""`) and each of `serving`
@@ -61,4 +72,190 @@ pub async fn add_health_and_reflection(
         .add_service(v1)
         .add_service(v1alpha);
     Ok((router, reporter))
+}
+
+/// Asks the `grpc.health.v1` service at `addr` (over TLS with `tls`) about `service` (`""`: the
+/// server as a whole) and returns the answer's name, e.g. `SERVING` or `NOT_SERVING`.
+pub fn check_health(
+    addr: &str,
+    tls: Option<&crate::tls::ClientTls>,
+    service: &str,
+    timeout: Duration,
+) -> Result<String, TransportError> {
+    use tonic_health::pb::HealthCheckRequest;
+    use tonic_health::pb::health_check_response::ServingStatus as Answer;
+    use tonic_health::pb::health_client::HealthClient;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| TransportError::grpc("start runtime", e))?;
+    rt.block_on(async {
+        let channel = crate::tls::endpoint(addr, tls)
+            .map_err(|e| TransportError::Config {
+                key: "addr",
+                detail: format!("{addr:?}: {e}"),
+            })?
+            .connect_timeout(timeout)
+            .timeout(timeout)
+            .connect()
+            .await
+            .map_err(|e| TransportError::grpc("connect", crate::tls::chain(&e)))?;
+        let reply = HealthClient::new(channel)
+            .check(HealthCheckRequest {
+                service: service.to_owned(),
+            })
+            .await
+            .map_err(|s| match s.code() {
+                tonic::Code::NotFound => TransportError::grpc(
+                    "health check",
+                    format!("the server does not know the service {service:?}"),
+                ),
+                _ => TransportError::grpc("health check", s.message()),
+            })?
+            .into_inner();
+        Ok(Answer::try_from(reply.status).map_or_else(
+            |_| format!("UNKNOWN({})", reply.status),
+            |a| a.as_str_name().to_owned(),
+        ))
+    })
+}
+
+/// Connections a psqd gRPC server holds at once; one more is closed as soon as it is accepted
+/// (a run has at most a few dozen peers: actors, the learner, operators, probes).
+pub const MAX_CONNECTIONS: usize = 256;
+
+/// A connection that holds one of its server's connection slots until it closes.
+#[derive(Debug)]
+pub struct Limited<IO> {
+    io: IO,
+    _slot: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl<IO: tonic::transport::server::Connected> tonic::transport::server::Connected for Limited<IO> {
+    type ConnectInfo = IO::ConnectInfo;
+    fn connect_info(&self) -> Self::ConnectInfo {
+        self.io.connect_info()
+    }
+}
+
+impl<IO: tokio::io::AsyncRead + Unpin> tokio::io::AsyncRead for Limited<IO> {
+    fn poll_read(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.io).poll_read(cx, buf)
+    }
+}
+
+impl<IO: tokio::io::AsyncWrite + Unpin> tokio::io::AsyncWrite for Limited<IO> {
+    fn poll_write(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &[u8],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        std::pin::Pin::new(&mut self.io).poll_write(cx, buf)
+    }
+    fn poll_flush(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.io).poll_flush(cx)
+    }
+    fn poll_shutdown(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.io).poll_shutdown(cx)
+    }
+    fn poll_write_vectored(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        std::pin::Pin::new(&mut self.io).poll_write_vectored(cx, bufs)
+    }
+    fn is_write_vectored(&self) -> bool {
+        self.io.is_write_vectored()
+    }
+}
+
+/// `incoming` with at most `max` connections open at once: a connection beyond them is closed
+/// at once (and logged), so a peer that opens connections without end cannot exhaust the
+/// server's descriptors or memory.
+pub fn limit_connections<IO, E>(
+    incoming: impl tokio_stream::Stream<Item = Result<IO, E>> + Send + 'static,
+    max: usize,
+) -> impl tokio_stream::Stream<Item = Result<Limited<IO>, E>> + Send + 'static
+where
+    IO: Send + 'static,
+    E: Send + 'static,
+{
+    use tokio_stream::StreamExt;
+    let slots = std::sync::Arc::new(tokio::sync::Semaphore::new(max));
+    incoming.filter_map(move |conn| match conn {
+        Err(e) => Some(Err(e)),
+        Ok(io) => match std::sync::Arc::clone(&slots).try_acquire_owned() {
+            Ok(slot) => Some(Ok(Limited { io, _slot: slot })),
+            Err(_) => {
+                tracing::warn!(max, "a connection beyond the limit was closed");
+                None
+            }
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::AsyncReadExt;
+
+    /// Beyond the limit a connection is closed at once; one closing frees its slot.
+    #[test]
+    fn connections_beyond_the_limit_are_closed_and_a_closed_one_frees_its_slot() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+            let addr = listener.local_addr().unwrap();
+            let mut incoming = Box::pin(limit_connections(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                2,
+            ));
+            let (tx, mut held) = tokio::sync::mpsc::unbounded_channel();
+            tokio::spawn(async move {
+                use tokio_stream::StreamExt;
+                while let Some(Ok(conn)) = incoming.next().await {
+                    let _ = tx.send(conn);
+                }
+            });
+            let connect = || tokio::net::TcpStream::connect(addr);
+            let (a, b) = (connect().await.unwrap(), connect().await.unwrap());
+            let first = held.recv().await.unwrap();
+            let _second = held.recv().await.unwrap();
+            let closed = |mut c: tokio::net::TcpStream| async move {
+                let mut buf = [0u8; 1];
+                matches!(
+                    tokio::time::timeout(Duration::from_secs(2), c.read(&mut buf)).await,
+                    Ok(Ok(0)) | Ok(Err(_))
+                )
+            };
+            assert!(closed(connect().await.unwrap()).await, "a third was served");
+            drop(first);
+            drop(a);
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            let d = connect().await.unwrap();
+            let _fourth = tokio::time::timeout(Duration::from_secs(2), held.recv())
+                .await
+                .expect("a freed slot takes a new connection")
+                .unwrap();
+            assert!(
+                !closed(d).await,
+                "the connection in the freed slot was closed"
+            );
+            drop(b);
+        });
+    }
 }

@@ -1380,3 +1380,129 @@ mod grpc_raw {
         }
     }
 }
+
+/// A port free right now on loopback (for a learner that must come back on the same address).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A learner that goes away (its server and every connection dropped, as a killed process's
+/// are) and comes back on the same address: the gRPC sink reconnects, sends again what the lost
+/// stream had not confirmed, and goes on. Between them the two learners received every
+/// transition the actor sent, in order; only what was unconfirmed may have reached both.
+#[test]
+fn grpc_sink_reconnects_to_a_restarted_learner_and_loses_nothing() {
+    let mut cfg = run_config(TransportKind::Grpc, "reconnect");
+    cfg.grpc.listen = std::net::SocketAddr::from(([127, 0, 0, 1], free_port()));
+    cfg.grpc.reconnect_timeout = Duration::from_secs(30);
+    let mut first = learner(&mut cfg);
+    let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
+    let size = 8usize;
+    let sender = {
+        let cfg = cfg.clone();
+        std::thread::spawn(
+            move || -> Result<(u64, psqd_transport::SinkStats), TransportError> {
+                let mut sink = open_sink(&cfg, 0)?;
+                let (mut batch, mut index) = (Vec::new(), 0u64);
+                while stop_rx.try_recv().is_err() {
+                    testing::fill_batch(dims(), 0, 0, index, size, &mut batch);
+                    sink.send(&batch)?;
+                    index += size as u64;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Ok((index, sink.close()?))
+            },
+        )
+    };
+    let mut before = Vec::new();
+    let started = Instant::now();
+    while before.len() < 40 * size && started.elapsed() < DEADLINE {
+        first.source.recv(&mut before, ALL, RECV_TIMEOUT).unwrap();
+    }
+    assert!(
+        before.len() >= 40 * size,
+        "the first learner got too little"
+    );
+    drop(first);
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(
+        !sender.is_finished(),
+        "the actor gave up when the learner went away: {:?}",
+        sender.join()
+    );
+    let mut second = learner(&mut cfg);
+    let mut after = Vec::new();
+    let resumed = Instant::now();
+    while after.len() < 30 * size && resumed.elapsed() < DEADLINE {
+        second.source.recv(&mut after, ALL, RECV_TIMEOUT).unwrap();
+    }
+    assert!(after.len() >= 30 * size, "the actor did not come back");
+    stop_tx.send(()).unwrap();
+    let rest = collect(second.source.as_mut(), 0, None, || sender.is_finished());
+    after.extend(rest);
+    let (sent, stats) = sender.join().unwrap().unwrap();
+    assert_eq!(stats.reconnects, 1, "{stats:?}");
+    // The first learner's records: exactly 0.. in order.
+    let seen = before.len() as u64;
+    assert_records_of_actor_0(&before, 0..seen);
+    // The second's: exactly from where it picked up to the last sent, in order, starting at or
+    // before the first record the first learner never got (so nothing was lost between).
+    let picked_up = testing::index_of(&after[0]);
+    assert!(
+        picked_up <= seen,
+        "records {seen}..{picked_up} reached neither learner ({stats:?})"
+    );
+    assert_records_of_actor_0(&after, picked_up..sent);
+    assert!(
+        stats.resent_batches >= (seen - picked_up) / size as u64,
+        "{stats:?}"
+    );
+}
+
+/// Over TLS: a learner with the run's certificate takes transitions from a sink that trusts the
+/// run's CA; a sink without TLS, or trusting another CA, is not served.
+#[test]
+fn grpc_over_tls_serves_only_clients_that_trust_the_runs_ca() {
+    use psqd_transport::tls::{ClientTls, ServerTls};
+    let dir = std::env::temp_dir().join(format!("psqd-tls-conformance-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let make = |sub: &str| {
+        let certs = psqd_transport::certs::make(&[]).unwrap();
+        psqd_transport::certs::write(&dir.join(sub), &certs).unwrap();
+        dir.join(sub)
+    };
+    let (run, other) = (make("run"), make("other"));
+    let mut cfg = run_config(TransportKind::Grpc, "tls");
+    cfg.grpc.connect_timeout = Duration::from_secs(2);
+    cfg.grpc.server_tls =
+        Some(ServerTls::read(&run.join("server.pem"), &run.join("server.key")).unwrap());
+    let mut ports = open_learner(&cfg).unwrap();
+    let addr = ports.grpc_addr.unwrap();
+    cfg.grpc.learner_addr = addr.to_string();
+    cfg.grpc.client_tls = Some(ClientTls::read(&run.join("ca.pem")).unwrap());
+    let actor = spawn_actor(&cfg, 0, 5, 4);
+    let received = collect(ports.source.as_mut(), 20, None, all_finished(&[]));
+    let stats = actor.join().unwrap().unwrap();
+    assert_eq!((stats.transitions, received.len()), (20, 20));
+    assert_records_of_actor_0(&received, 0..20);
+
+    let mut plain = cfg.clone();
+    plain.grpc.client_tls = None;
+    let mut strange = cfg.clone();
+    strange.grpc.client_tls = Some(ClientTls::read(&other.join("ca.pem")).unwrap());
+    for (what, c) in [("without TLS", plain), ("trusting another CA", strange)] {
+        assert!(open_sink(&c, 1).is_err(), "a sink {what} was served");
+    }
+    // Nothing of theirs arrived.
+    let mut none = Vec::new();
+    ports
+        .source
+        .recv(&mut none, ALL, Duration::from_millis(100))
+        .unwrap();
+    assert!(none.is_empty());
+    let _ = std::fs::remove_dir_all(&dir);
+}

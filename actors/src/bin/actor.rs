@@ -65,13 +65,21 @@ enum Command {
         /// The run to join (default: the coordinator's current run).
         #[arg(long)]
         run_id: Option<String>,
-        /// The run's shared token.
+        /// The run's actor token (`RUN_DIR/token`).
         #[arg(long, env = "PSQD_TOKEN", default_value = "", hide_env_values = true)]
         token: String,
+        /// Read the actor token from this file instead (e.g. a mounted secret).
+        #[arg(long, value_name = "FILE", conflicts_with = "token")]
+        token_file: Option<std::path::PathBuf>,
+        /// The run's CA (PEM), when its servers serve TLS: the coordinator and the learner are
+        /// verified with it.
+        #[arg(long, env = "PSQD_TLS_CA", value_name = "FILE")]
+        ca: Option<std::path::PathBuf>,
         /// Rejoin under this actor id.
         #[arg(long)]
         actor_id: Option<u32>,
-        /// Seconds without an answer from the coordinator before giving up.
+        /// Seconds without an answer from the coordinator before giving up (meanwhile the
+        /// actor keeps retrying; so does its stream to the learner).
         #[arg(long, default_value_t = 15)]
         coordinator_timeout_s: u64,
     },
@@ -163,9 +171,23 @@ fn run(cli: Cli) -> Result<()> {
             coordinator,
             run_id,
             token,
+            token_file,
+            ca,
             actor_id,
             coordinator_timeout_s,
         } => {
+            let token = match token_file {
+                Some(path) => {
+                    let text = std::fs::read_to_string(&path)
+                        .with_context(|| format!("reading the token file {}", path.display()))?;
+                    let token = text.trim().to_owned();
+                    if !psqd_core::secret::is_token(&token) {
+                        bail!("{} does not hold a token (hex digits)", path.display());
+                    }
+                    token
+                }
+                None => token,
+            };
             tracing_subscriber::fmt()
                 .with_env_filter(
                     tracing_subscriber::EnvFilter::try_from_default_env()
@@ -178,6 +200,7 @@ fn run(cli: Cli) -> Result<()> {
                 coordinator,
                 run_id,
                 token,
+                ca,
                 actor_id,
                 coordinator_timeout: std::time::Duration::from_secs(coordinator_timeout_s),
             })?;

@@ -118,6 +118,43 @@ enum Command {
         /// JSON instead of a table.
         #[arg(long)]
         json: bool,
+        /// The run's CA (PEM), when its servers serve TLS (with --run-dir: taken from the run).
+        #[arg(long, value_name = "FILE")]
+        ca: Option<PathBuf>,
+    },
+    /// Make a private CA and a server certificate for a run's TLS ([tls] cert, key, ca):
+    /// OUT/ca.pem, OUT/server.pem and OUT/server.key (0600). The certificate covers every
+    /// --host plus localhost, 127.0.0.1 and ::1; existing files are never replaced.
+    Certs {
+        /// Where to write the three files (created if missing).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// A DNS name or IP address clients dial the coordinator or the learner at (repeatable).
+        #[arg(long = "host", value_name = "NAME")]
+        hosts: Vec<String>,
+    },
+    /// Write a fresh actors' token (from the OS's secure random source) to FILE, mode 0600, for
+    /// actor_token_file and the actors' --token-file; an existing file is never replaced.
+    Token {
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+    },
+    /// Ask a psqd gRPC server's grpc.health.v1 service; exit 0 only when it is SERVING (a probe
+    /// for process supervisors and clusters).
+    Health {
+        /// The server, HOST:PORT.
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        addr: String,
+        /// The run's CA (PEM), when the server serves TLS.
+        #[arg(long, value_name = "FILE")]
+        ca: Option<PathBuf>,
+        /// The service to ask about, e.g. psqd.v1.Coordinator or psqd.v1.Learner (default: the
+        /// server as a whole).
+        #[arg(long, default_value = "")]
+        service: String,
+        /// Seconds to wait for the answer.
+        #[arg(long, default_value_t = 3)]
+        timeout_s: u64,
     },
     /// Run N seeds one after another, optionally for each value of one config key, and
     /// aggregate them: mean ± std of the returns and the violation episodes per value,
@@ -305,29 +342,90 @@ fn run(cli: Cli) -> Result<()> {
             watch,
             interval_ms,
             json,
+            ca,
         } => {
-            let addr = match run_dir {
+            let (addr, run_ca) = match run_dir {
                 Some(dir) => status::endpoint_of(&dir)?,
-                None => addr,
+                None => (addr, None),
             };
+            let tls = psqd_transport::tls::ClientTls::read_opt(ca.or(run_ca).as_deref())?;
             if watch {
                 use std::io::Write as _;
                 let mut out = std::io::stdout().lock();
-                return status::watch(&addr, Duration::from_millis(interval_ms), |s| {
-                    if json {
-                        writeln!(out, "{}", status::to_json_line(s))?;
-                    } else {
-                        writeln!(out, "{}", status::to_table(s))?;
-                    }
-                    out.flush()?;
-                    Ok(())
-                });
+                return status::watch(
+                    &addr,
+                    tls.as_ref(),
+                    Duration::from_millis(interval_ms),
+                    |s| {
+                        if json {
+                            writeln!(out, "{}", status::to_json_line(s))?;
+                        } else {
+                            writeln!(out, "{}", status::to_table(s))?;
+                        }
+                        out.flush()?;
+                        Ok(())
+                    },
+                );
             }
-            let s = status::fetch(&addr, Duration::from_secs(5))?;
+            let s = status::fetch(&addr, tls.as_ref(), Duration::from_secs(5))?;
             if json {
                 println!("{}", status::to_json(&s));
             } else {
                 print!("{}", status::to_table(&s));
+            }
+        }
+        Command::Certs { out, hosts } => {
+            let certs = psqd_transport::certs::make(&hosts).context("making the certificates")?;
+            psqd_transport::certs::write(&out, &certs)
+                .with_context(|| format!("writing the certificates to {}", out.display()))?;
+            eprintln!(
+                "psqd: wrote {0}/ca.pem, {0}/server.pem and {0}/server.key for {1}; give actors \
+                 ca.pem, keep server.key private",
+                out.display(),
+                hosts
+                    .iter()
+                    .map(String::as_str)
+                    .chain(psqd_transport::certs::LOOPBACK_NAMES)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        Command::Token { out } => {
+            use std::io::Write as _;
+            use std::os::unix::fs::OpenOptionsExt as _;
+            let token = psqd_core::secret::random_token().context("drawing a token")?;
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .mode(0o600)
+                .open(&out)
+                .with_context(|| format!("creating {} (it must not exist)", out.display()))?;
+            f.write_all(format!("{token}\n").as_bytes())?;
+            f.sync_all()?;
+        }
+        Command::Health {
+            addr,
+            ca,
+            service,
+            timeout_s,
+        } => {
+            let tls = psqd_transport::tls::ClientTls::read_opt(ca.as_deref())?;
+            let status = psqd_transport::serve::check_health(
+                &addr,
+                tls.as_ref(),
+                &service,
+                Duration::from_secs(timeout_s),
+            )?;
+            println!("{status}");
+            if status != "SERVING" {
+                bail!(
+                    "{addr}: {} is {status}",
+                    if service.is_empty() {
+                        "the server"
+                    } else {
+                        &service
+                    }
+                );
             }
         }
         Command::Baselines { run_dir, progress } => run_baselines(&run_dir, progress)?,

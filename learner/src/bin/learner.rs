@@ -49,6 +49,9 @@ enum Cmd {
         /// Seconds without an answer from the coordinator before giving up.
         #[arg(long, default_value_t = 15)]
         coordinator_timeout_s: u64,
+        /// The run's CA (PEM) when its servers serve TLS: the coordinator is verified with it.
+        #[arg(long, env = "PSQD_TLS_CA", value_name = "FILE")]
+        ca: Option<PathBuf>,
     },
     /// Print the default learner config as TOML (`--preset planar-arm` for the arm).
     DefaultConfig {
@@ -111,6 +114,7 @@ fn main() -> Result<()> {
             checkpoint_dir,
             listen,
             coordinator_timeout_s,
+            ca,
         } => {
             psqd_learner::process::run_learner(psqd_learner::process::LearnerArgs {
                 coordinator,
@@ -120,6 +124,7 @@ fn main() -> Result<()> {
                 checkpoint_dir,
                 listen,
                 coordinator_timeout: std::time::Duration::from_secs(coordinator_timeout_s),
+                ca,
             })?;
         }
         Cmd::DefaultConfig { preset } => {

@@ -486,6 +486,7 @@ fn forged_grpc_sink(
     let (mut client, _) = rt
         .block_on(psqd_transport::control::join_run(
             addr,
+            None,
             Some(run_id),
             Duration::from_secs(10),
         ))
@@ -517,7 +518,7 @@ fn forged_grpc_sink(
     let mut cfg =
         psqd_transport::TransportConfig::new(run_id, &spec, psqd_transport::TransportKind::Grpc)
             .unwrap();
-    cfg.grpc.learner_addr = psqd_transport::control::endpoint(&reg.learner_addr);
+    cfg.grpc.learner_addr = reg.learner_addr.clone();
     cfg.grpc.token = Some(token);
     psqd_transport::open_sink(&cfg, id).unwrap()
 }

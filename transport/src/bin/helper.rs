@@ -8,6 +8,9 @@
 //! `psqd-transport-helper learner --kind shm --run R`: receives until killed, printing
 //! `{"received":N}` (transitions so far) after every batch that arrives.
 //!
+//! gRPC over TLS: the learner takes `--listen ADDR --tls-cert PEM --tls-key PEM`, actors and
+//! subscribers `--ca PEM` (with `--addr HOST:PORT`).
+//!
 //! `--arrivals fixed` (default) sleeps `--pause-us` after each send; `poisson` sends on an
 //! open-loop schedule with exponential gaps of mean `--pause-us` (benchmarks: independent
 //! senders, so the actors' batches collide only as often as chance has them).
@@ -90,6 +93,21 @@ impl Args {
         cfg.shm.buffer_batches = self.get("buffer-batches", Some(cfg.shm.buffer_batches))?;
         cfg.grpc.queue_batches = self.get("queue-batches", Some(cfg.grpc.queue_batches))?;
         cfg.grpc.learner_addr = self.get("addr", Some(String::new()))?;
+        if let Some(listen) = self.flags.get("listen") {
+            cfg.grpc.listen = listen
+                .parse()
+                .map_err(|e| format!("--listen {listen:?}: {e}"))?;
+        }
+        if let (Some(cert), Some(key)) = (self.flags.get("tls-cert"), self.flags.get("tls-key")) {
+            cfg.grpc.server_tls = Some(
+                psqd_transport::tls::ServerTls::read(cert.as_ref(), key.as_ref())
+                    .map_err(|e| e.to_string())?,
+            );
+        }
+        if let Some(ca) = self.flags.get("ca") {
+            cfg.grpc.client_tls =
+                Some(psqd_transport::tls::ClientTls::read(ca.as_ref()).map_err(|e| e.to_string())?);
+        }
         Ok(cfg)
     }
 }
