@@ -10,4 +10,5 @@ mod obstacle_pretrain;
 mod obstacle_walls;
 mod pacing;
 mod policy_export;
+mod remote_hosts;
 mod self_contained;
