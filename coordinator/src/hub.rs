@@ -331,7 +331,9 @@ impl Hub {
                 });
             }
             Some(id) => id,
-            None => (0..MAX_ACTORS)
+            // Ids below `actors` belong to the processes this coordinator spawns: an actor from
+            // another host that comes first must not take one.
+            None => (self.config.file.actors as u32..MAX_ACTORS)
                 .find(|i| !s.actors.contains_key(i))
                 .ok_or_else(|| {
                     HubError::Invalid(format!("the run already has {MAX_ACTORS} actors"))
@@ -638,8 +640,8 @@ mod tests {
     #[test]
     fn actors_explore_with_their_own_subtask_in_pretraining_then_the_level_arbiter() {
         let h = hub();
-        let a0 = h.register_actor(None, 1, "h".into()).unwrap();
-        let a1 = h.register_actor(None, 2, "h".into()).unwrap();
+        let a0 = h.register_actor(Some(0), 1, "h".into()).unwrap();
+        let a1 = h.register_actor(Some(1), 2, "h".into()).unwrap();
         let a3 = h.register_actor(Some(3), 3, "h".into()).unwrap();
         assert_eq!((a0, a1, a3), (0, 1, 3));
         let s = h.lock();
@@ -738,6 +740,30 @@ mod tests {
             h.actor_heartbeat(&r).unwrap_err(),
             HubError::UnknownActor(5)
         );
+    }
+
+    /// An actor joining without an id gets none of the ids the coordinator's own actors use;
+    /// an actor that reported finishing is no longer live, and its slot is free at once.
+    #[test]
+    fn joiners_get_ids_past_the_spawned_actors_and_finished_ones_free_their_slots() {
+        let h = hub();
+        assert_eq!(h.config.file.actors, 2);
+        assert_eq!(h.register_actor(None, 100, "far".into()), Ok(2));
+        assert_eq!(h.register_actor(Some(0), 200, "here".into()), Ok(0));
+        assert_eq!(h.register_actor(None, 101, "far".into()), Ok(3));
+        assert!(h.actors_live());
+        for id in [0, 2, 3] {
+            h.actor_heartbeat(&pb::ActorReport {
+                run_id: "r1".into(),
+                actor_id: id,
+                finished: true,
+                ..Default::default()
+            })
+            .unwrap();
+        }
+        assert!(!h.actors_live());
+        assert_eq!(h.register_actor(Some(2), 300, "other".into()), Ok(2));
+        assert!(h.actors_live());
     }
 
     /// A heartbeat thread that still runs proves nothing: only the loop's counter moving does.
@@ -853,8 +879,8 @@ mod tests {
         );
         assert_eq!(
             h.register_actor(None, 11, "b".into()),
-            Ok(0),
-            "without an id: a free slot"
+            Ok(2),
+            "without an id: a free slot past the spawned actors' ids"
         );
         h.actor_gone(3);
         assert_eq!(

@@ -343,7 +343,8 @@ mod tests {
             .await
             .unwrap()
             .into_inner();
-        assert_eq!((ok.actor_id, ok.learner_addr.as_str()), (0, "127.0.0.1:5"));
+        // The first id past the two the coordinator's own actors use.
+        assert_eq!((ok.actor_id, ok.learner_addr.as_str()), (2, "127.0.0.1:5"));
         assert_eq!(hub.lock().actors.len(), 1);
     }
 
@@ -370,7 +371,7 @@ mod tests {
             .await
             .unwrap()
             .into_inner();
-        assert_eq!(ok.actor_id, 0);
+        assert_eq!(ok.actor_id, 2);
         assert_eq!(
             ok.env.unwrap().subtasks,
             ["obstacle", "top_reach", "side_reach"]
@@ -449,7 +450,7 @@ mod tests {
                 .unwrap()
                 .into_inner()
                 .actor_id,
-            0
+            2
         );
         svc.register_learner(Request::new(learner("ctl")))
             .await
