@@ -38,6 +38,8 @@ pub struct ActorArgs {
     pub ca: Option<std::path::PathBuf>,
     /// Rejoin under this id (a restarted actor).
     pub actor_id: Option<u32>,
+    /// The learner's address, instead of the one the coordinator names.
+    pub learner: Option<String>,
     /// Give up when the coordinator has not answered for this long.
     pub coordinator_timeout: Duration,
 }
@@ -50,6 +52,7 @@ impl std::fmt::Debug for ActorArgs {
             .field("token", &"<redacted>")
             .field("ca", &self.ca)
             .field("actor_id", &self.actor_id)
+            .field("learner", &self.learner)
             .field("coordinator_timeout", &self.coordinator_timeout)
             .finish()
     }
@@ -190,7 +193,10 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     };
     let mut tcfg = TransportConfig::new(&run_id, &run_spec, kind)?;
     if kind == TransportKind::Grpc {
-        tcfg.grpc.learner_addr = reg.learner_addr.clone();
+        tcfg.grpc.learner_addr = args
+            .learner
+            .clone()
+            .unwrap_or_else(|| reg.learner_addr.clone());
         tcfg.grpc.client_tls = tls.clone();
         tcfg.grpc.token = (!args.token.is_empty()).then(|| args.token.clone());
         // A learner lost (restarted, a link down) is waited for as long as the coordinator is.

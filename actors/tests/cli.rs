@@ -171,3 +171,41 @@ fn invalid_input_is_a_clear_error() {
         assert!(stderr.contains(message), "{args:?}: {stderr}");
     }
 }
+
+/// A token file everyone can read, one without a token, and a CA file that is not one are
+/// refused before the actor dials anything (the coordinator address is unreachable on purpose).
+#[test]
+fn bad_credentials_files_are_refused_before_joining() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = std::env::temp_dir().join(format!("psqd-actor-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let token = dir.join("token");
+    std::fs::write(&token, "0123456789abcdef0123456789abcdef\n").unwrap();
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "run",
+            "--coordinator",
+            "127.0.0.1:1",
+            "--coordinator-timeout-s",
+            "1",
+        ];
+        args.extend_from_slice(extra);
+        let out = actor(&args, "");
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let t = token.to_str().unwrap();
+    std::fs::set_permissions(&token, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let e = run(&["--token-file", t]);
+    assert!(e.contains("readable or writable by every user"), "{e}");
+    std::fs::set_permissions(&token, std::fs::Permissions::from_mode(0o600)).unwrap();
+    std::fs::write(&token, "not a token\n").unwrap();
+    let e = run(&["--token-file", t]);
+    assert!(e.contains("does not hold a token"), "{e}");
+    std::fs::write(&token, "0123456789abcdef0123456789abcdef\n").unwrap();
+    let ca = dir.join("ca.pem");
+    std::fs::write(&ca, "no certificate here\n").unwrap();
+    let e = run(&["--token-file", t, "--ca", ca.to_str().unwrap()]);
+    assert!(e.contains("holds no PEM certificate"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

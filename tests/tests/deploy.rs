@@ -1593,19 +1593,15 @@ fn the_readme_names_only_files_that_exist() {
 // ---------------------------------------------------------------------------------------------
 // The Containerfile
 
-/// Its instructions, continuation lines joined: (stage index, INSTRUCTION, arguments).
-fn containerfile() -> Vec<(usize, String, String)> {
-    let text = read(CONTAINERFILE);
+/// The logical lines of a file whose lines continue with a trailing `\`: blank lines and
+/// comments (lines starting with one of `comments`, also inside a continued line) left out.
+fn logical_lines(text: &str, comments: &[char]) -> Vec<String> {
     let mut out = Vec::new();
-    let mut stage = 0usize;
     let mut pending = String::new();
     for line in text.lines() {
         let t = line.trim();
-        if pending.is_empty() && (t.is_empty() || t.starts_with('#')) {
+        if t.starts_with(comments) || pending.is_empty() && t.is_empty() {
             continue;
-        }
-        if t.starts_with('#') {
-            continue; // a comment inside a continued instruction
         }
         if let Some(head) = t.strip_suffix('\\') {
             pending.push_str(head);
@@ -1613,7 +1609,16 @@ fn containerfile() -> Vec<(usize, String, String)> {
             continue;
         }
         pending.push_str(t);
-        let full = std::mem::take(&mut pending);
+        out.push(std::mem::take(&mut pending));
+    }
+    out
+}
+
+/// Its instructions, continuation lines joined: (stage index, INSTRUCTION, arguments).
+fn containerfile() -> Vec<(usize, String, String)> {
+    let mut out = Vec::new();
+    let mut stage = 0usize;
+    for full in logical_lines(&read(CONTAINERFILE), &['#']) {
         let (ins, args) = full.split_once(char::is_whitespace).unwrap_or((&full, ""));
         let ins = ins.to_ascii_uppercase();
         if ins == "FROM" {
@@ -1741,19 +1746,7 @@ fn the_containerfile_builds_the_three_binaries_into_an_unprivileged_image() {
 fn unit() -> BTreeMap<String, BTreeMap<String, Vec<String>>> {
     let mut out: BTreeMap<String, BTreeMap<String, Vec<String>>> = BTreeMap::new();
     let mut section = String::new();
-    let mut pending = String::new();
-    for line in read(UNIT).lines() {
-        let t = line.trim();
-        if pending.is_empty() && (t.is_empty() || t.starts_with('#') || t.starts_with(';')) {
-            continue;
-        }
-        if let Some(head) = t.strip_suffix('\\') {
-            pending.push_str(head);
-            pending.push(' ');
-            continue;
-        }
-        pending.push_str(t);
-        let full = std::mem::take(&mut pending);
+    for full in logical_lines(&read(UNIT), &['#', ';']) {
         if let Some(s) = full.strip_prefix('[').and_then(|s| s.strip_suffix(']')) {
             section = s.to_owned();
             continue;

@@ -984,6 +984,38 @@ fn shm_sink_rejoins_a_restarted_learner_and_counts_what_found_none() {
     assert_no_leftovers(&cfg);
 }
 
+type EndlessSender =
+    std::thread::JoinHandle<Result<(u64, psqd_transport::SinkStats), TransportError>>;
+
+/// Actor 0 sending numbered batches of `size` every millisecond until told to stop, then
+/// closing: the stop channel, the running count of what it sent, and its thread (which returns
+/// the count and the sink's stats).
+fn endless_sender(
+    cfg: &TransportConfig,
+    size: usize,
+) -> (
+    std::sync::mpsc::Sender<()>,
+    std::sync::mpsc::Receiver<u64>,
+    EndlessSender,
+) {
+    let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
+    let (sent_tx, sent_rx) = std::sync::mpsc::channel::<u64>();
+    let cfg = cfg.clone();
+    let sender = std::thread::spawn(move || {
+        let mut sink = open_sink(&cfg, 0)?;
+        let (mut batch, mut index) = (Vec::new(), 0u64);
+        while stop_rx.try_recv().is_err() {
+            testing::fill_batch(dims(), 0, 0, index, size, &mut batch);
+            sink.send(&batch)?;
+            index += size as u64;
+            let _ = sent_tx.send(index);
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Ok((index, sink.close()?))
+    });
+    (stop_tx, sent_rx, sender)
+}
+
 /// A learner *process* killed with SIGKILL (no chance to detach) and a new one started: the
 /// actor neither fails nor stays stuck on the dead learner's full queue, and from the new
 /// learner's first record on everything arrives exactly, in order, up to the actor's last.
@@ -1001,26 +1033,8 @@ fn shm_actor_survives_a_sigkilled_learner_and_feeds_its_successor() {
         .spawn()
         .unwrap();
     let mut lines = std::io::BufReader::new(dead.stdout.take().unwrap()).lines();
-    let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
-    let (sent_tx, sent_rx) = std::sync::mpsc::channel::<u64>();
     let size = 16usize;
-    let sender = {
-        let cfg = cfg.clone();
-        std::thread::spawn(
-            move || -> Result<(u64, psqd_transport::SinkStats), TransportError> {
-                let mut sink = open_sink(&cfg, 0)?;
-                let (mut batch, mut index) = (Vec::new(), 0u64);
-                while stop_rx.try_recv().is_err() {
-                    testing::fill_batch(dims(), 0, 0, index, size, &mut batch);
-                    sink.send(&batch)?;
-                    index += size as u64;
-                    let _ = sent_tx.send(index);
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                Ok((index, sink.close()?))
-            },
-        )
-    };
+    let (stop_tx, sent_rx, sender) = endless_sender(&cfg, size);
     // The first learner receives for a while, then dies without detaching.
     let started = Instant::now();
     for line in lines.by_ref() {
@@ -1400,24 +1414,8 @@ fn grpc_sink_reconnects_to_a_restarted_learner_and_loses_nothing() {
     cfg.grpc.listen = std::net::SocketAddr::from(([127, 0, 0, 1], free_port()));
     cfg.grpc.reconnect_timeout = Duration::from_secs(30);
     let mut first = learner(&mut cfg);
-    let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
     let size = 8usize;
-    let sender = {
-        let cfg = cfg.clone();
-        std::thread::spawn(
-            move || -> Result<(u64, psqd_transport::SinkStats), TransportError> {
-                let mut sink = open_sink(&cfg, 0)?;
-                let (mut batch, mut index) = (Vec::new(), 0u64);
-                while stop_rx.try_recv().is_err() {
-                    testing::fill_batch(dims(), 0, 0, index, size, &mut batch);
-                    sink.send(&batch)?;
-                    index += size as u64;
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                Ok((index, sink.close()?))
-            },
-        )
-    };
+    let (stop_tx, _sent, sender) = endless_sender(&cfg, size);
     let mut before = Vec::new();
     let started = Instant::now();
     while before.len() < 40 * size && started.elapsed() < DEADLINE {

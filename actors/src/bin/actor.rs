@@ -78,6 +78,11 @@ enum Command {
         /// Rejoin under this actor id.
         #[arg(long)]
         actor_id: Option<u32>,
+        /// Reach the learner here instead of at the address the coordinator names (e.g. an
+        /// actor outside the cluster, through a name or port of its own); the server's
+        /// certificate must name this host.
+        #[arg(long, value_name = "HOST:PORT")]
+        learner: Option<String>,
         /// Seconds without an answer from the coordinator before giving up (meanwhile the
         /// actor keeps retrying; so does its stream to the learner).
         #[arg(long, default_value_t = 15)]
@@ -174,10 +179,24 @@ fn run(cli: Cli) -> Result<()> {
             token_file,
             ca,
             actor_id,
+            learner,
             coordinator_timeout_s,
         } => {
             let token = match token_file {
                 Some(path) => {
+                    use std::os::unix::fs::PermissionsExt as _;
+                    let mode = std::fs::metadata(&path)
+                        .with_context(|| format!("the token file {}", path.display()))?
+                        .permissions()
+                        .mode();
+                    if mode & 0o007 != 0 {
+                        bail!(
+                            "the token file {} is readable or writable by every user (mode \
+                             {:o}): `chmod 600` it",
+                            path.display(),
+                            mode & 0o777
+                        );
+                    }
                     let text = std::fs::read_to_string(&path)
                         .with_context(|| format!("reading the token file {}", path.display()))?;
                     let token = text.trim().to_owned();
@@ -202,6 +221,7 @@ fn run(cli: Cli) -> Result<()> {
                 token,
                 ca,
                 actor_id,
+                learner,
                 coordinator_timeout: std::time::Duration::from_secs(coordinator_timeout_s),
             })?;
         }
