@@ -420,6 +420,7 @@ fn remote_actor_hosts_over_tls_survive_a_cut_link_and_a_killed_learner() {
         },
     );
 
+    let status_text = status_in(&hosts.c, &run_dir).to_string();
     let (ok, log) = coordinator.finish(Duration::from_secs(240));
     assert!(ok, "the run failed:\n{}", log.join("\n"));
     assert!(
@@ -453,6 +454,34 @@ fn remote_actor_hosts_over_tls_survive_a_cut_link_and_a_killed_learner() {
             stopped.contains("undelivered=0") && !stopped.contains("reconnects=0"),
             "remote actor {i}: {stopped}"
         );
+    }
+    // No token in any log, in the status, or in the config the run wrote.
+    let control = std::fs::read_to_string(run_dir.join("control.token")).unwrap();
+    let mut texts = vec![
+        ("the coordinator's log".to_owned(), log.join("\n")),
+        ("the status".to_owned(), status_text),
+        (
+            "config.toml".to_owned(),
+            std::fs::read_to_string(run_dir.join("config.toml")).unwrap(),
+        ),
+    ];
+    for entry in std::fs::read_dir(run_dir.join("logs")).unwrap() {
+        let path = entry.unwrap().path();
+        texts.push((
+            path.display().to_string(),
+            std::fs::read_to_string(&path).unwrap(),
+        ));
+    }
+    for name in ["actor-a1.log", "actor-a2.log"] {
+        texts.push((
+            name.into(),
+            std::fs::read_to_string(dir.join(name)).unwrap(),
+        ));
+    }
+    for (what, text) in &texts {
+        for secret in [token.as_str(), control.trim()] {
+            assert!(!text.contains(secret), "a token in {what}");
+        }
     }
     eprintln!("link cut for {cut_for:?}; learner {learner} killed and replaced");
 }
