@@ -126,34 +126,6 @@ fn run_token(run_dir: &Path, resuming: bool) -> Result<String> {
     psqd_core::secret::random_token().context("drawing the run's token")
 }
 
-/// The actors' token from the file `actor_token_file` names (e.g. a mounted secret): it must
-/// hold a token and not be readable by everyone (group-readable is allowed, as a cluster's
-/// mounted secrets can be).
-fn token_from_file(path: &Path) -> Result<String> {
-    use std::os::unix::fs::PermissionsExt;
-    let meta =
-        std::fs::metadata(path).with_context(|| format!("actor_token_file {}", path.display()))?;
-    let mode = meta.permissions().mode() & 0o777;
-    if mode & 0o007 != 0 {
-        bail!(
-            "actor_token_file {} is readable or writable by every user (mode {mode:o}): \
-             `chmod 600` it",
-            path.display()
-        );
-    }
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading actor_token_file {}", path.display()))?;
-    let token = text.trim();
-    if !psqd_core::secret::is_token(token) {
-        bail!(
-            "actor_token_file {} does not hold a token (at least 32 hex digits; `coordinator \
-             token --out FILE` writes one)",
-            path.display()
-        );
-    }
-    Ok(token.to_owned())
-}
-
 /// The run's TLS, read and checked before anything starts: the servers' identity and the CA
 /// the run's own clients (children, probes) verify them with.
 #[derive(Debug, Clone, Default)]
@@ -539,7 +511,9 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         RunTls::read(&cfg.file.tls).context("the run's [tls]; nothing was started or written")?;
     let given_token = match cfg.file.actor_token_file.as_str() {
         "" => None,
-        path => Some(token_from_file(Path::new(path))?),
+        path => {
+            Some(psqd_core::secret::read_token_file(Path::new(path)).context("actor_token_file")?)
+        }
     };
     // 2. The ports: one in use stops the start here, before anything is written.
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -53,9 +53,17 @@ pub fn write_atomic_with_mode(path: &Path, bytes: &[u8], mode: u32) -> std::io::
 /// Writes a new file (its name must not exist yet) and `fsync`s it; the caller syncs the
 /// directory once it has written all of a set.
 pub fn write_new_synced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    write_new_synced_with_mode(path, bytes, 0o666)
+}
+
+/// [`write_new_synced`] creating the file with permission bits `mode` (before the umask), e.g.
+/// `0o600` for a key or a token.
+pub fn write_new_synced_with_mode(path: &Path, bytes: &[u8], mode: u32) -> std::io::Result<()> {
+    use std::os::unix::fs::OpenOptionsExt;
     let mut f = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
+        .mode(mode)
         .open(path)?;
     f.write_all(bytes)?;
     f.sync_all()

@@ -33,6 +33,50 @@ pub fn is_token(s: &str) -> bool {
     s.len() >= 32 && s.bytes().all(|b| b.is_ascii_hexdigit())
 }
 
+/// Why a token file cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum TokenFileError {
+    #[error("cannot read the token file {path}: {source}")]
+    Read {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error(
+        "the token file {path} is readable or writable by every user (mode {mode:o}): `chmod 600` it"
+    )]
+    Shared { path: std::path::PathBuf, mode: u32 },
+    #[error(
+        "{path} does not hold a token (at least 32 hex digits; `coordinator token --out FILE` writes one)"
+    )]
+    NotAToken { path: std::path::PathBuf },
+}
+
+/// The token in a file someone else made (a mounted secret, `coordinator token`): the file must
+/// not be readable by every user (group-readable is allowed, as a cluster's mounted secrets
+/// can be) and must hold a token, surrounding whitespace aside.
+pub fn read_token_file(path: &std::path::Path) -> Result<String, TokenFileError> {
+    use std::os::unix::fs::PermissionsExt;
+    let read = |source| TokenFileError::Read {
+        path: path.to_owned(),
+        source,
+    };
+    let mode = std::fs::metadata(path).map_err(read)?.permissions().mode() & 0o777;
+    if mode & 0o007 != 0 {
+        return Err(TokenFileError::Shared {
+            path: path.to_owned(),
+            mode,
+        });
+    }
+    let text = std::fs::read_to_string(path).map_err(read)?;
+    let token = text.trim();
+    if !is_token(token) {
+        return Err(TokenFileError::NotAToken {
+            path: path.to_owned(),
+        });
+    }
+    Ok(token.to_owned())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -77,8 +77,6 @@ pub const KEY_FILE: &str = "server.key";
 /// before writing anything, when any of the three exists: certificates a run trusts are never
 /// replaced by accident.
 pub fn write(dir: &Path, certs: &Certs) -> std::io::Result<()> {
-    use std::io::Write;
-    use std::os::unix::fs::OpenOptionsExt;
     std::fs::create_dir_all(dir)?;
     for name in [CA_FILE, CERT_FILE, KEY_FILE] {
         let path = dir.join(name);
@@ -97,13 +95,7 @@ pub fn write(dir: &Path, certs: &Certs) -> std::io::Result<()> {
         (CERT_FILE, &certs.server_pem, 0o644),
         (KEY_FILE, &certs.server_key_pem, 0o600),
     ] {
-        let mut f = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .mode(mode)
-            .open(dir.join(name))?;
-        f.write_all(text.as_bytes())?;
-        f.sync_all()?;
+        psqd_core::durable::write_new_synced_with_mode(&dir.join(name), text.as_bytes(), mode)?;
     }
-    Ok(())
+    psqd_core::durable::sync_dir(dir)
 }

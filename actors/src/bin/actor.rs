@@ -183,28 +183,7 @@ fn run(cli: Cli) -> Result<()> {
             coordinator_timeout_s,
         } => {
             let token = match token_file {
-                Some(path) => {
-                    use std::os::unix::fs::PermissionsExt as _;
-                    let mode = std::fs::metadata(&path)
-                        .with_context(|| format!("the token file {}", path.display()))?
-                        .permissions()
-                        .mode();
-                    if mode & 0o007 != 0 {
-                        bail!(
-                            "the token file {} is readable or writable by every user (mode \
-                             {:o}): `chmod 600` it",
-                            path.display(),
-                            mode & 0o777
-                        );
-                    }
-                    let text = std::fs::read_to_string(&path)
-                        .with_context(|| format!("reading the token file {}", path.display()))?;
-                    let token = text.trim().to_owned();
-                    if !psqd_core::secret::is_token(&token) {
-                        bail!("{} does not hold a token (hex digits)", path.display());
-                    }
-                    token
-                }
+                Some(path) => psqd_core::secret::read_token_file(&path)?,
                 None => token,
             };
             tracing_subscriber::fmt()

@@ -391,17 +391,13 @@ fn run(cli: Cli) -> Result<()> {
             );
         }
         Command::Token { out } => {
-            use std::io::Write as _;
-            use std::os::unix::fs::OpenOptionsExt as _;
             let token = psqd_core::secret::random_token().context("drawing a token")?;
-            let mut f = std::fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .mode(0o600)
-                .open(&out)
-                .with_context(|| format!("creating {} (it must not exist)", out.display()))?;
-            f.write_all(format!("{token}\n").as_bytes())?;
-            f.sync_all()?;
+            psqd_core::durable::write_new_synced_with_mode(
+                &out,
+                format!("{token}\n").as_bytes(),
+                0o600,
+            )
+            .with_context(|| format!("creating {} (it must not exist)", out.display()))?;
         }
         Command::Health {
             addr,
