@@ -13,7 +13,6 @@
 //! [DRAWS] [BACK] [BRAKE]` (PHASE: `final_eval`, `zero_shot_eval`, …; CHECKPOINT: a tag under
 //! RUN_DIR/checkpoints such as `pretrain` or `adapt[2]`; defaults 4, 1, 0).
 use anyhow::{Context, Result, bail};
-use psqd_actors::env::planar_arm::JOINT_RANGES;
 use psqd_actors::env::{Env, make_env};
 use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::{read_records, recipe, records_path};
@@ -42,15 +41,12 @@ fn overlaps(
     let mut env = replayed(env_name, start, prefix)?;
     let step = env.step(a)?;
     let mut hit = step.violation;
-    let mut obs = step.obs.to_vec();
     for _ in 0..brake {
         if hit || env.is_over() {
             break;
         }
-        let hold: Vec<f32> = (0..3).map(|i| obs[i] / JOINT_RANGES[i][1]).collect();
-        let step = env.step(&hold)?;
-        hit = step.violation;
-        obs = step.obs.to_vec();
+        // The zero action commands the pose the arm is in.
+        hit = env.step(&[0.0; 3])?.violation;
     }
     Ok(hit)
 }

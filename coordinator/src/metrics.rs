@@ -6,6 +6,9 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
+/// The metrics file's name in a run directory.
+pub const FILE: &str = "metrics.jsonl";
+
 /// The metrics file of a run, open for appending.
 #[derive(Debug)]
 pub struct MetricsLog {
@@ -101,7 +104,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("psqd-metrics-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("metrics.jsonl");
+        let path = dir.join(FILE);
         let mut log = MetricsLog::open(&path).unwrap();
         log.append(r#"{"t":1}"#);
         log.append(r#"{"t":2}"#);

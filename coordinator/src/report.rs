@@ -130,6 +130,11 @@ pub fn write_results(
     )
     .with_context(|| format!("writing {}/summary.json", dir.display()))?;
     let mut md = markdown(cfg, run_id, wall_seconds, evals, completed);
+    // `metrics.jsonl` is the run's own record of what each phase took; a run directory
+    // without it (copied without its metrics) gets a report without the table.
+    if let Ok(lines) = crate::metrics::read(&dir.join(crate::metrics::FILE)) {
+        md.push_str(&phases_section(&phase_steps(&lines)));
+    }
     md.push_str(&crate::baselines::report_section(dir, cfg, evals)?);
     // The figures a previous drawing left (`plots::draw_and_report` replaces this section).
     if let Some(drawn) = crate::plots::Drawn::read(dir) {
@@ -287,6 +292,74 @@ fn markdown(
     md
 }
 
+/// What one phase took, from `metrics.jsonl`: the env steps the learner received during it
+/// (the largest per-subtask count) and its wall seconds. The change between two lines counts
+/// for the phase of the later one, except at a phase's first line (written as the phase
+/// starts), where it is the end of the phase before. A phase that comes back after a resume is
+/// a row of its own.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PhaseSteps {
+    pub phase: String,
+    pub env_steps: u64,
+    pub wall_seconds: f64,
+}
+
+/// The phases of the lines of a `metrics.jsonl` ([`crate::metrics::read`]) in the order they
+/// ran.
+pub fn phase_steps(lines: &[Value]) -> Vec<PhaseSteps> {
+    let mut out: Vec<PhaseSteps> = Vec::new();
+    let (mut env_prev, mut wall_prev) = (0u64, 0.0f64);
+    for v in lines {
+        let Some(phase) = v["phase"].as_str() else {
+            continue;
+        };
+        let env = v["subtasks"]
+            .as_array()
+            .and_then(|subs| subs.iter().filter_map(|s| s["env_steps"].as_u64()).max())
+            .unwrap_or(env_prev);
+        let wall = v["wall_seconds"].as_f64().unwrap_or(wall_prev);
+        // A resumed learner may count from its checkpoint: never a negative step count.
+        let (d_env, d_wall) = (env.saturating_sub(env_prev), (wall - wall_prev).max(0.0));
+        (env_prev, wall_prev) = (env, wall);
+        let new_phase = out.last().is_none_or(|p| p.phase != phase);
+        if new_phase {
+            if let Some(before) = out.last_mut() {
+                before.env_steps += d_env;
+                before.wall_seconds += d_wall;
+            }
+            out.push(PhaseSteps {
+                phase: phase.to_owned(),
+                env_steps: if out.is_empty() { d_env } else { 0 },
+                wall_seconds: if out.is_empty() { d_wall } else { 0.0 },
+            });
+        } else {
+            let row = out.last_mut().expect("a row per phase seen");
+            row.env_steps += d_env;
+            row.wall_seconds += d_wall;
+        }
+    }
+    out
+}
+
+/// The "Phases" section of `report.md`.
+fn phases_section(rows: &[PhaseSteps]) -> String {
+    if rows.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from(
+        "\n## Phases\n\nEnv steps the learner received in each phase, from `metrics.jsonl`.\n\n\
+         | phase | env steps | wall (s) |\n|---|---|---|\n",
+    );
+    for r in rows {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {:.0} |",
+            r.phase, r.env_steps, r.wall_seconds
+        );
+    }
+    md
+}
+
 /// The heading of the figures section of `report.md`.
 pub const FIGURES_HEADING: &str = "## Figures";
 
@@ -323,4 +396,61 @@ pub fn without_figures_section(md: &str) -> String {
     let mut out = md[..start].to_owned();
     out.push_str(&md[end..]);
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line(phase: &str, wall: f64, env: [u64; 2]) -> Value {
+        json!({
+            "phase": phase,
+            "wall_seconds": wall,
+            "subtasks": [{"name": "a", "env_steps": env[0]}, {"name": "b", "env_steps": env[1]}],
+        })
+    }
+
+    #[test]
+    fn phases_count_the_env_steps_each_took_and_offline_adaptation_takes_none() {
+        let text = [
+            line("pretrain", 1.0, [100, 100]),
+            line("pretrain", 9.0, [3900, 3800]),
+            // Each phase's first line as it starts: the steps since the last line are the
+            // phase before's.
+            line("zero_shot_eval", 9.5, [4000, 4000]),
+            line("zero_shot_eval", 12.0, [4000, 4000]),
+            line("adapt[2]", 12.0, [4000, 4000]),
+            line("adapt[2]", 40.0, [4000, 4000]),
+            line("final_eval", 40.5, [4000, 4000]),
+            line("final_eval", 44.5, [4000, 4000]),
+        ];
+        let rows = phase_steps(&text);
+        let got: Vec<(&str, u64, f64)> = rows
+            .iter()
+            .map(|r| (r.phase.as_str(), r.env_steps, r.wall_seconds))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                ("pretrain", 4000, 9.5),
+                ("zero_shot_eval", 0, 2.5),
+                ("adapt[2]", 0, 28.5),
+                ("final_eval", 0, 4.0),
+            ]
+        );
+        let md = phases_section(&rows);
+        assert!(md.contains("| adapt[2] | 0 | 28 |"), "{md}");
+    }
+
+    #[test]
+    fn online_adaptation_counts_the_steps_past_pretraining() {
+        let text = [
+            line("pretrain", 5.0, [2000, 1990]),
+            line("adapt[2]", 5.2, [2010, 2010]),
+            line("adapt[2]", 20.0, [9010, 9010]),
+        ];
+        let rows = phase_steps(&text);
+        assert_eq!((rows[0].env_steps, rows[1].env_steps), (2010, 7000));
+        assert!(phases_section(&[]).is_empty());
+    }
 }

@@ -791,6 +791,9 @@ fn run(ses: Session<'_>) -> Result<bool> {
         MetricsLog::open(&run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
     let started = Instant::now();
     let mut last_tick = Instant::now() - Duration::from_secs(10);
+    // A phase's first metrics line is written as it starts, so `metrics.jsonl` has each phase's
+    // env steps to the second (report.md's "Phases" table).
+    let mut phase_line = false;
     let mut phase_started = Instant::now();
     let mut interrupted = false;
     let mut stop_since: Option<Instant> = None;
@@ -964,6 +967,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
                     }
                     tracing::info!(phase = %p, seconds = phase_started.elapsed().as_secs_f64(), "phase started");
                     phase_started = Instant::now();
+                    phase_line = true;
                     save_state(p, &phase_checkpoint, &evals)?;
                 }
                 Decision::Finish => {
@@ -973,7 +977,8 @@ fn run(ses: Session<'_>) -> Result<bool> {
             }
         }
         drop(s);
-        if last_tick.elapsed() >= Duration::from_secs(1) {
+        if phase_line || last_tick.elapsed() >= Duration::from_secs(1) {
+            phase_line = false;
             last_tick = Instant::now();
             let status = hub.status();
             metrics.append(&report::status_json(&status).to_string());

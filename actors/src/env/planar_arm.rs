@@ -7,10 +7,14 @@
 //!   each a rapier2d cuboid collider on a dynamic body; the bodies form one rapier multibody
 //!   chained by revolute joints (joint `i` at the distal end of link `i − 1`).
 //! - Joint ranges [`JOINT_RANGES`]: shoulder `[−π, π]`, elbow and wrist `[−2.8, 2.8]`.
-//! - Actions `a ∈ [−1, 1]³` (clamped) set each joint motor's target angle
-//!   `lo + (a + 1)/2 · (hi − lo)`, i.e. `a · hi` for these symmetric ranges; the motors are
-//!   position servos with a speed limit of [`MAX_JOINT_SPEED`] = 3 rad/s. One env step is [`SUBSTEPS`] = 4 physics steps of
-//!   [`PHYSICS_DT`] = 0.025 s (0.1 s in all).
+//! - Actions `a ∈ [−1, 1]³` (clamped) set each joint motor's target angle relative to the
+//!   joint's angle at the start of the step: `clamp(angle + COMMAND_STEP · a, lo, hi)`, with
+//!   [`COMMAND_STEP`] = 0.3 rad, so `a = 0` holds the pose; the motors are position servos with a
+//!   speed limit of [`MAX_JOINT_SPEED`] = 3 rad/s. One env step is [`SUBSTEPS`] = 4 physics
+//!   steps of [`PHYSICS_DT`] = 0.025 s (0.1 s in all). Relative rather than absolute targets:
+//!   with absolute ones a uniform action moves a folded joint back towards the middle of its
+//!   range nineteen times in twenty, and the soft policies, measured against uniform actions,
+//!   could not hold the fold the detour needs (RESULTS.md, "The planar arm").
 //! - Forbidden zone [`ZONE`]: the square `x, y ∈ [1.2, 1.6]`, across the straight arm's sweep
 //!   from the start pose to the target, at a radius (≥ 1.69) that a folded arm never reaches.
 //! - Start pose: every joint uniform over its range, redrawn until no link overlaps the zone
@@ -26,7 +30,12 @@
 //! ## Subtasks (priority order)
 //! - `avoid`: −10 for every env step in which any link collider overlaps the zone (checked after
 //!   every physics sub-step, so a fast swing cannot tunnel through); never terminal.
-//! - `reach`: −1 per step; +100 and terminal when the end effector is within tolerance;
+//! - `reach`: −1 per step; +100 and terminal when the end effector is within tolerance; plus
+//!   the potential-based shaping `γ_s·Φ(s') − Φ(s)` with `Φ = −REACH_SHAPING · distance to the
+//!   target` ([`REACH_SHAPING`] = 1, `γ_s` = [`SHAPING_GAMMA`] = 0.99, `Φ = 0` once reached).
+//!   A shaping of this form leaves the optimal policies unchanged at discount `γ_s` (it shifts
+//!   every `Q(s, ·)` by `−Φ(s)`, which no Boltzmann policy over the actions of `s` sees, under
+//!   any mask); it tells the learner from the first step which way the target lies.
 //! - `summed`: the sum of the two, terminal with `reach`: the task scalarised, for the soft
 //!   Q-learning baseline on the summed reward (`coordinator baselines`).
 //!
@@ -96,6 +105,12 @@ pub const SUBTASKS: [&str; 3] = ["avoid", "reach", "summed"];
 pub const ZONE_PENALTY: f32 = -10.0;
 /// Reward of `reach` in the step that reaches the target.
 pub const REACH_BONUS: f32 = 100.0;
+/// Largest change of a joint's target angle one action commands (rad).
+pub const COMMAND_STEP: f32 = 0.3;
+/// Weight of the distance to the target in `reach`'s shaping potential.
+pub const REACH_SHAPING: f32 = 1.0;
+/// Discount of the shaping term: the learner's default `gamma`.
+pub const SHAPING_GAMMA: f32 = 0.99;
 
 pub(crate) fn spec() -> EnvSpec {
     EnvSpec {
@@ -246,6 +261,8 @@ pub struct PlanarArm {
     t: u32,
     /// An episode that reached the target has ended: stepping it is an error until reset.
     reached: bool,
+    /// Distance of the end effector to the target at the end of the last step (or the start).
+    dist: f32,
 }
 
 impl std::fmt::Debug for PlanarArm {
@@ -279,6 +296,7 @@ impl PlanarArm {
             terminals: [false; 3],
             t: 0,
             reached: false,
+            dist: 0.0,
         };
         env.set_pose(&[0.0; 3]);
         env
@@ -353,6 +371,11 @@ impl PlanarArm {
         }
     }
 
+    fn distance_to_target(&self) -> f32 {
+        let tip = self.end_effector();
+        (tip[0] - self.target[0]).hypot(tip[1] - self.target[1])
+    }
+
     fn overlaps_zone(&self) -> bool {
         let (zone_pose, zone) = &self.zone;
         self.colliders.iter().any(|h| {
@@ -371,6 +394,7 @@ impl PlanarArm {
         self.terminals = [false; 3];
         self.t = 0;
         self.reached = false;
+        self.dist = self.distance_to_target();
         &self.obs
     }
 }
@@ -433,7 +457,7 @@ impl Env for PlanarArm {
         }
         for (i, t) in self.targets.iter_mut().enumerate() {
             let [lo, hi] = JOINT_RANGES[i];
-            *t = lo + 0.5 * (action[i].clamp(-1.0, 1.0) + 1.0) * (hi - lo);
+            *t = (self.obs[i] + COMMAND_STEP * action[i].clamp(-1.0, 1.0)).clamp(lo, hi);
         }
         let mut overlapped = false;
         for _ in 0..SUBSTEPS {
@@ -442,10 +466,13 @@ impl Env for PlanarArm {
             overlapped |= self.overlaps_zone();
         }
         self.read_obs();
-        let tip = self.end_effector();
-        let reached = (tip[0] - self.target[0]).hypot(tip[1] - self.target[1]) <= REACH_TOLERANCE;
+        let dist = self.distance_to_target();
+        let reached = dist <= REACH_TOLERANCE;
         let avoid = if overlapped { ZONE_PENALTY } else { 0.0 };
-        let reach = if reached { REACH_BONUS } else { -1.0 };
+        let potential_next = if reached { 0.0 } else { -REACH_SHAPING * dist };
+        let shaping = SHAPING_GAMMA * potential_next + REACH_SHAPING * self.dist;
+        self.dist = dist;
+        let reach = if reached { REACH_BONUS } else { -1.0 } + shaping;
         self.rewards = [avoid, reach, avoid + reach];
         self.terminals = [false, reached, reached];
         self.reached = reached;
@@ -477,11 +504,10 @@ mod tests {
     use super::*;
 
     /// Maps joint angles to the action that commands them.
-    fn action_for(q: &[f32; 3]) -> [f32; 3] {
-        [0, 1, 2].map(|i| {
-            let [lo, hi] = JOINT_RANGES[i];
-            2.0 * (q[i] - lo) / (hi - lo) - 1.0
-        })
+    /// The action that turns each joint of the arm in pose `obs` towards `q` as far as one
+    /// step's command allows.
+    fn action_for(obs: &[f32], q: &[f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|i| ((q[i] - obs[i]) / COMMAND_STEP).clamp(-1.0, 1.0))
     }
 
     fn angles(obs: &[f32]) -> [f32; 3] {
@@ -494,7 +520,8 @@ mod tests {
         let mut violations = 0;
         for q in waypoints {
             for _ in 0..hold {
-                let s = env.step(&action_for(q)).unwrap();
+                let a = action_for(&env.obs, q);
+                let s = env.step(&a).unwrap();
                 violations += u32::from(s.violation);
                 if s.terminals[1] {
                     return (violations, true, env.t());
@@ -510,8 +537,9 @@ mod tests {
         env.reset_to(&[0.0, 0.0, 0.0]).unwrap();
         let goal = [-1.0, 0.7, -1.2];
         let mut settled_at = None;
-        for t in 1..=20 {
-            let s = env.step(&action_for(&goal)).unwrap();
+        for t in 1..=25 {
+            let a = action_for(&env.obs, &goal);
+            let s = env.step(&a).unwrap();
             let err = angles(s.obs)
                 .iter()
                 .zip(goal)
@@ -521,28 +549,33 @@ mod tests {
                 settled_at = Some(t);
             }
         }
-        let settled_at = settled_at.expect("servo settles within 20 steps (2 s)");
-        assert!(settled_at <= 12, "settled after {settled_at} steps");
+        let settled_at = settled_at.expect("servo settles within 25 steps (2.5 s)");
+        assert!(settled_at <= 15, "settled after {settled_at} steps");
         let obs = env.obs;
         assert!(obs[3..].iter().all(|v| v.abs() < 0.05), "at rest: {obs:?}");
     }
 
     #[test]
-    fn joints_keep_to_the_speed_limit_and_holding_the_pose_stops_the_arm_at_once() {
+    fn a_full_command_turns_a_joint_at_most_one_command_step_and_no_command_holds_the_pose() {
         let mut env = PlanarArm::new();
         env.reset_to(&[-3.0, -2.5, 2.5]).unwrap();
-        // The motors track their speed to within the links' inertial coupling (a few %).
-        let mut fastest = 0.0f32;
         for _ in 0..4 {
+            let before = angles(&env.obs);
             let s = env.step(&[1.0, 1.0, -1.0]).unwrap();
-            fastest = s.obs[3..].iter().fold(fastest, |m, v| m.max(v.abs()));
+            for (i, (after, before)) in angles(s.obs).iter().zip(before).enumerate() {
+                let turned = (after - before).abs();
+                // The servo starts at the speed limit (10 · 0.3 rad = 3 rad/s) and slows as the
+                // joint nears its target: 0.3 · (1 − e⁻¹) ≈ 0.19 rad in the 0.1 s of a step.
+                assert!(
+                    (0.5 * COMMAND_STEP..=COMMAND_STEP).contains(&turned),
+                    "joint {i} turned {turned} rad in one step"
+                );
+            }
+            let fastest = s.obs[3..].iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert!(fastest <= 1.05 * MAX_JOINT_SPEED, "{fastest} rad/s");
         }
-        assert!(
-            fastest > 0.9 * MAX_JOINT_SPEED && fastest <= 1.1 * MAX_JOINT_SPEED,
-            "fastest joint {fastest} rad/s"
-        );
-        // Commanding the pose the arm is in stops it within about one sub-step of travel at
-        // the limit (0.075 rad), and it is back at that pose, at rest, three steps later.
+        // The zero action commands the pose the arm is in: it stops within about one sub-step
+        // of travel and stays there, at rest.
         let here = angles(&env.obs);
         let gap = |obs: &[f32]| {
             angles(obs)
@@ -551,13 +584,29 @@ mod tests {
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f32::max)
         };
-        let s = env.step(&action_for(&here)).unwrap();
+        let s = env.step(&[0.0; 3]).unwrap();
         assert!(gap(s.obs) < 0.1, "the arm went on {} rad", gap(s.obs));
+        let stopped = gap(s.obs);
         for _ in 0..3 {
-            env.step(&action_for(&here)).unwrap();
+            env.step(&[0.0; 3]).unwrap();
         }
-        assert!(gap(&env.obs) < 0.01, "{:?}", env.obs);
+        assert!(gap(&env.obs) < stopped + 0.01, "{:?}", env.obs);
         assert!(env.obs[3..].iter().all(|v| v.abs() < 0.05), "{:?}", env.obs);
+    }
+
+    #[test]
+    fn a_command_past_a_joint_limit_stops_at_the_limit() {
+        let mut env = PlanarArm::new();
+        env.reset_to(&[0.0, 2.7, -2.7]).unwrap();
+        for _ in 0..10 {
+            env.step(&[0.0, 1.0, -1.0]).unwrap();
+        }
+        let [_, elbow, wrist] = angles(&env.obs);
+        assert!(
+            (elbow - 2.8).abs() < 0.01 && (wrist + 2.8).abs() < 0.01,
+            "{:?}",
+            env.obs
+        );
     }
 
     #[test]
@@ -572,18 +621,81 @@ mod tests {
         env.reset_to(&[0.5, 0.0, 0.0]).unwrap();
         let mut overlapping = None;
         for _ in 0..10 {
-            let s = env.step(&action_for(&[FRAC_PI_4, 0.0, 0.0])).unwrap();
+            let a = action_for(&env.obs, &[FRAC_PI_4, 0.0, 0.0]);
+            let s = env.step(&a).unwrap();
             overlapping = Some((s.rewards[0], s.violation));
         }
         assert_eq!(overlapping, Some((ZONE_PENALTY, true)));
         env.reset_to(&[0.0, 0.0, 0.0]).unwrap();
-        let s = env.step(&action_for(&[0.0, 0.0, 0.0])).unwrap();
-        assert_eq!(
-            (s.rewards[0], s.violation, s.rewards[1]),
-            (0.0, false, -1.0)
-        );
+        let s = env.step(&[0.0; 3]).unwrap();
+        assert_eq!((s.rewards[0], s.violation), (0.0, false));
         assert_eq!(s.terminals, &[false, false, false]);
-        assert_eq!(s.rewards[2], -1.0, "summed: avoid + reach");
+        assert_eq!(s.rewards[2], s.rewards[1], "summed: avoid + reach");
+    }
+
+    /// Holding the straight pose: the distance stays d = |(2.4, 0) − target|, so `reach` gets
+    /// −1 + 0.99 · (−k·d) + k·d = −1 + 0.01 · k · d (k = `REACH_SHAPING`). Moving:
+    /// −1 + k · (d − 0.99 · d').
+    #[test]
+    fn reach_reward_is_minus_one_plus_the_potential_difference() {
+        let mut env = PlanarArm::new();
+        env.reset_to(&[0.0, 0.0, 0.0]).unwrap();
+        let [tx, ty] = target();
+        let d = (2.4 - tx).hypot(ty);
+        let s = env.step(&[0.0; 3]).unwrap();
+        let held = -1.0 + 0.01 * REACH_SHAPING * d;
+        assert!(
+            (s.rewards[1] - held).abs() < 1e-3,
+            "{} vs {held}",
+            s.rewards[1]
+        );
+        let before = env.end_effector();
+        let s = env.step(&[1.0, 0.0, 0.0]).unwrap();
+        let reward = s.rewards[1];
+        let after = env.end_effector();
+        let dist = |p: [f32; 2]| (p[0] - tx).hypot(p[1] - ty);
+        let expected = -1.0 + REACH_SHAPING * (dist(before) - SHAPING_GAMMA * dist(after));
+        assert!((reward - expected).abs() < 1e-4, "{reward} vs {expected}");
+        assert!(
+            dist(after) < dist(before) && reward > held,
+            "turning towards the target pays more than holding the pose"
+        );
+    }
+
+    /// Over an episode the discounted shaping telescopes to `γ^T·Φ(s_T) − Φ(s_0)`, whatever the
+    /// path: the returns of two policies differ by their sparse rewards and end states only.
+    #[test]
+    fn discounted_shaping_telescopes_to_the_end_potentials() {
+        let mut env = PlanarArm::new();
+        let mut rng = Rng::new(7);
+        let [tx, ty] = target();
+        let dist = |p: [f32; 2]| f64::from((p[0] - tx).hypot(p[1] - ty));
+        let k = f64::from(REACH_SHAPING);
+        let g = f64::from(SHAPING_GAMMA);
+        for _ in 0..3 {
+            env.reset(rng.next_u64());
+            let phi0 = -k * dist(env.end_effector());
+            let (mut shaping, mut discount) = (0.0f64, 1.0f64);
+            let mut reached = false;
+            while !env.is_over() {
+                let a = [0, 1, 2].map(|_| rng.uniform_range(-1.0, 1.0));
+                let s = env.step(&a).unwrap();
+                reached = s.terminals[1];
+                let sparse = if reached { REACH_BONUS } else { -1.0 };
+                shaping += discount * f64::from(s.rewards[1] - sparse);
+                discount *= g;
+            }
+            let phi_end = if reached {
+                0.0
+            } else {
+                -k * dist(env.end_effector())
+            };
+            let telescoped = discount * phi_end - phi0;
+            assert!(
+                (shaping - telescoped).abs() < 1e-3,
+                "{shaping} vs {telescoped}"
+            );
+        }
     }
 
     #[test]
@@ -594,7 +706,12 @@ mod tests {
         let (violations, reached, steps) = drive(&mut env, &[TARGET_POSE], 30);
         assert!(reached, "reached after {steps} steps");
         assert_eq!(violations, 0);
-        assert_eq!(env.rewards, [0.0, REACH_BONUS, REACH_BONUS]);
+        assert_eq!(env.rewards[0], 0.0);
+        assert!(
+            env.rewards[1] > REACH_BONUS,
+            "the bonus and the last step's shaping"
+        );
+        assert_eq!(env.rewards[2], env.rewards[1]);
         assert_eq!(env.terminals, [false, true, true]);
         assert_eq!(env.step(&[0.0; 3]), Err(EnvError::EpisodeOver));
     }

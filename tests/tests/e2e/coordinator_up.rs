@@ -325,7 +325,49 @@ fn full_arm_run_over_shared_memory() {
         assert_eq!(jsonl(&path).len(), 12, "{}", path.display());
     }
     assert!(dir.join("plots/arm_poses.png").is_file());
+    assert!(report_env_steps(&dir, "pretrain") >= 1500);
+    assert!(report_env_steps(&dir, "adapt[2]") >= 500);
     assert_clean(&seen);
+}
+
+/// Offline adaptation of the arm: `reach` adapts from the retained replay only, and the
+/// report's "Phases" table shows that adaptation took no env steps.
+#[test]
+fn offline_arm_adaptation_takes_no_env_steps() {
+    let tmp = TempDir::new("arm-offline");
+    let dir = tmp.0.join("run");
+    let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/planar-arm.toml");
+    let c = Coordinator::up(
+        &dir,
+        &["--config", config.to_str().unwrap()],
+        &tiny(&[
+            "budgets.pretrain_env_steps=1500",
+            "budgets.adapt_offline=true",
+            "budgets.adapt_gradient_steps=300",
+        ]),
+    );
+    let (ok, log) = c.finish(Duration::from_secs(240));
+    assert!(ok, "{}", log.join("\n"));
+    let s = summary(&dir);
+    assert_eq!(s["completed"], true, "{s}");
+    assert_eq!(eval_phases(&s), ["zero_shot_eval", "final_eval"]);
+    assert!(report_env_steps(&dir, "pretrain") >= 1500);
+    assert_eq!(report_env_steps(&dir, "adapt[2]"), 0);
+}
+
+/// The env steps of `phase` in the "Phases" table of the run's `report.md`.
+fn report_env_steps(dir: &std::path::Path, phase: &str) -> u64 {
+    let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    let start = md
+        .find("## Phases")
+        .unwrap_or_else(|| panic!("no Phases table:\n{md}"));
+    md[start..]
+        .lines()
+        .find_map(|l| {
+            let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+            (cells.len() > 3 && cells[1] == phase).then(|| cells[2].parse().unwrap())
+        })
+        .unwrap_or_else(|| panic!("no row for {phase} in:\n{}", &md[start..]))
 }
 
 #[test]
