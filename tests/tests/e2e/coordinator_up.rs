@@ -284,15 +284,7 @@ fn full_run_over_grpc_on_loopback() {
 fn full_arm_run_over_shared_memory() {
     let tmp = TempDir::new("arm");
     let dir = tmp.0.join("run");
-    let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/planar-arm.toml");
-    let c = Coordinator::up(
-        &dir,
-        &["--config", config.to_str().unwrap()],
-        &tiny(&[
-            "budgets.pretrain_env_steps=1500",
-            "budgets.adapt_env_steps=500",
-        ]),
-    );
+    let c = arm_up(&dir, &["budgets.adapt_env_steps=500"]);
     let seen = prove_scans_see(&dir);
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
@@ -336,15 +328,12 @@ fn full_arm_run_over_shared_memory() {
 fn offline_arm_adaptation_takes_no_env_steps() {
     let tmp = TempDir::new("arm-offline");
     let dir = tmp.0.join("run");
-    let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/planar-arm.toml");
-    let c = Coordinator::up(
+    let c = arm_up(
         &dir,
-        &["--config", config.to_str().unwrap()],
-        &tiny(&[
-            "budgets.pretrain_env_steps=1500",
+        &[
             "budgets.adapt_offline=true",
             "budgets.adapt_gradient_steps=300",
-        ]),
+        ],
     );
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
@@ -353,6 +342,14 @@ fn offline_arm_adaptation_takes_no_env_steps() {
     assert_eq!(eval_phases(&s), ["zero_shot_eval", "final_eval"]);
     assert!(report_env_steps(&dir, "pretrain") >= 1500);
     assert_eq!(report_env_steps(&dir, "adapt[2]"), 0);
+}
+
+/// `coordinator up` of the arm's run config at tiny budgets (1,500 pre-training steps) and `sets`.
+fn arm_up(dir: &std::path::Path, sets: &[&str]) -> Coordinator {
+    let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/planar-arm.toml");
+    let mut all = vec!["budgets.pretrain_env_steps=1500"];
+    all.extend_from_slice(sets);
+    Coordinator::up(dir, &["--config", config.to_str().unwrap()], &tiny(&all))
 }
 
 /// The env steps of `phase` in the "Phases" table of the run's `report.md`.
