@@ -304,6 +304,16 @@ pub struct PhaseSteps {
     pub wall_seconds: f64,
 }
 
+impl PhaseSteps {
+    fn starting(phase: &str) -> Self {
+        Self {
+            phase: phase.to_owned(),
+            env_steps: 0,
+            wall_seconds: 0.0,
+        }
+    }
+}
+
 /// The phases of the lines of a `metrics.jsonl` ([`crate::metrics::read`]) in the order they
 /// ran.
 pub fn phase_steps(lines: &[Value]) -> Vec<PhaseSteps> {
@@ -321,21 +331,15 @@ pub fn phase_steps(lines: &[Value]) -> Vec<PhaseSteps> {
         // A resumed learner may count from its checkpoint: never a negative step count.
         let (d_env, d_wall) = (env.saturating_sub(env_prev), (wall - wall_prev).max(0.0));
         (env_prev, wall_prev) = (env, wall);
-        let new_phase = out.last().is_none_or(|p| p.phase != phase);
-        if new_phase {
-            if let Some(before) = out.last_mut() {
-                before.env_steps += d_env;
-                before.wall_seconds += d_wall;
-            }
-            out.push(PhaseSteps {
-                phase: phase.to_owned(),
-                env_steps: if out.is_empty() { d_env } else { 0 },
-                wall_seconds: if out.is_empty() { d_wall } else { 0.0 },
-            });
-        } else {
-            let row = out.last_mut().expect("a row per phase seen");
-            row.env_steps += d_env;
-            row.wall_seconds += d_wall;
+        // The change up to a phase's first line is the end of the phase before.
+        if out.is_empty() {
+            out.push(PhaseSteps::starting(phase));
+        }
+        let last = out.last_mut().expect("a row once a line is read");
+        last.env_steps += d_env;
+        last.wall_seconds += d_wall;
+        if last.phase != phase {
+            out.push(PhaseSteps::starting(phase));
         }
     }
     out

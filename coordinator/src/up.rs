@@ -788,7 +788,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
     };
     let mut display = crate::progress::Display::new(progress);
     let mut metrics =
-        MetricsLog::open(&run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
+        MetricsLog::open(&run_dir.join(crate::metrics::FILE)).context("opening metrics.jsonl")?;
     let started = Instant::now();
     let mut last_tick = Instant::now() - Duration::from_secs(10);
     // A phase's first metrics line is written as it starts, so `metrics.jsonl` has each phase's

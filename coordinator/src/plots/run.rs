@@ -193,7 +193,7 @@ fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
         "learning_curves.png",
         "Training-episode returns and TD losses per subtask against environment steps; grey lines: phase starts".into(),
         |path| {
-            let metrics = run_dir.join("metrics.jsonl");
+            let metrics = run_dir.join(crate::metrics::FILE);
             let lines = crate::metrics::read(&metrics)
                 .with_context(|| format!("reading {}", metrics.display()))?;
             let title = format!("run {run_id}: learning curves");
