@@ -283,17 +283,24 @@ impl Hub {
         }
     }
 
+    /// Whether adaptation trains the constraint levels on (`learner.refine_constraints`, online
+    /// adaptation only).
+    fn refines_constraints(&self) -> bool {
+        self.config.file.learner.refine_constraints && !self.config.file.budgets.adapt_offline
+    }
+
     /// What the learner should do now.
     pub fn learner_control(&self, s: &HubState) -> pb::LearnerControl {
         let n = self.config.n();
         let (phase, _) = phase_to_pb(s.run.phase);
+        let budgets = &self.config.file.budgets;
+        let offline = budgets.adapt_offline && matches!(s.run.phase, Phase::Adapt(_));
         let active = match s.run.phase {
             Phase::Pretrain => (0..n as u32).collect(),
+            Phase::Adapt(k) if self.refines_constraints() => (0..k as u32).collect(),
             Phase::Adapt(k) => vec![k as u32 - 1],
             _ => Vec::new(),
         };
-        let budgets = &self.config.file.budgets;
-        let offline = budgets.adapt_offline && matches!(s.run.phase, Phase::Adapt(_));
         pb::LearnerControl {
             phase: phase as i32,
             level: s.run.phase.level(n) as u32,
@@ -515,6 +522,7 @@ impl Hub {
         let latest = report.map_or(0, |r| r.weights_version);
         let heartbeat_timeout =
             Duration::from_millis(self.config.file.supervision.heartbeat_timeout_ms);
+        let refining = self.refines_constraints();
         let subtasks = (0..n)
             .map(|i| {
                 let from_learner = report.and_then(|r| r.subtasks.get(i));
@@ -527,7 +535,9 @@ impl Hub {
                     loss: from_learner.and_then(|p| p.loss),
                     last_eval_return: s.eval_returns[i],
                     frozen: match s.run.phase {
-                        Phase::Adapt(k) | Phase::Eval(k) => i + 1 < k,
+                        // Online adaptation with `refine_constraints` trains the levels above.
+                        Phase::Adapt(k) => i + 1 < k && !refining,
+                        Phase::Eval(k) => i + 1 < k,
                         Phase::FinalEval | Phase::Done => true,
                         _ => false,
                     },
@@ -663,6 +673,40 @@ mod tests {
         let l = h.learner_control(&s);
         assert_eq!(l.active_subtasks, [2]);
         assert_eq!(l.checkpoint, None);
+    }
+
+    #[test]
+    fn refined_constraints_train_in_online_adaptation_and_are_not_shown_frozen() {
+        let in_adapt = |sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|s| (*s).to_owned()).collect();
+            let h = Hub::new(
+                "r1".into(),
+                "tok".into(),
+                RunConfig::default_with(&sets).unwrap(),
+                PathBuf::from("/tmp/x"),
+                RunState {
+                    phase: Phase::Adapt(3),
+                    awaiting_checkpoint: false,
+                },
+            );
+            let active = h.learner_control(&h.lock()).active_subtasks;
+            let frozen: Vec<bool> = h.status().subtasks.iter().map(|t| t.frozen).collect();
+            (active, frozen)
+        };
+        let frozen_above = (vec![2], vec![true, true, false]);
+        assert_eq!(in_adapt(&[]), frozen_above);
+        assert_eq!(
+            in_adapt(&["learner.refine_constraints=true"]),
+            (vec![0, 1, 2], vec![false, false, false])
+        );
+        assert_eq!(
+            in_adapt(&[
+                "learner.refine_constraints=true",
+                "budgets.adapt_offline=true"
+            ]),
+            frozen_above,
+            "offline adaptation keeps the constraints frozen"
+        );
     }
 
     #[test]

@@ -101,6 +101,10 @@ impl Default for SamplerConfig {
     }
 }
 
+/// With `refine_constraints`, the updates of the adapted level between two copies of the
+/// refined constraint nets into its masks.
+pub const REFINE_SYNC_UPDATES: u64 = 1_000;
+
 /// Learner hyper-parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -158,6 +162,13 @@ pub struct LearnerConfig {
     /// through the obstacle), and those transitions would keep teaching the adapted `Q_k` the
     /// way its own arbiter can never take.
     pub filter_online: bool,
+    /// Online adaptation of level `k` keeps training the nets of levels `1..k−1` on the
+    /// growing replay, each with its own backup as in pre-training, and the adapted level's
+    /// masks follow them (a fresh copy every [`REFINE_SYNC_UPDATES`] updates). Their fixed
+    /// points are unchanged; their estimates improve where the arbiter now goes, states that
+    /// pre-training's explorers seldom visited. Offline adaptation keeps them frozen (no new
+    /// data to refine them on).
+    pub refine_constraints: bool,
     /// Threads inside one update (the subtasks already run on a thread each); 0: the CPUs this
     /// process may use, shared among the subtasks that train (see [`LearnerConfig::update_threads`]).
     pub threads_per_update: usize,
@@ -187,6 +198,7 @@ impl Default for LearnerConfig {
             eps: vec![1.0, 1.0],
             filter_particles: 32,
             filter_online: true,
+            refine_constraints: false,
             threads_per_update: 0,
             seed: 0,
         }

@@ -276,8 +276,10 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             entered: !ck.state.phase_complete,
         };
         if phase.entered {
-            // The checkpoint's replay was filtered when the phase was entered.
-            enter_phase(&mut learner, &mut replay, &phase.name, &cfg, false)?;
+            // The checkpoint's replay was filtered when the phase was entered; a learner that
+            // was refining its constraints (its active set says so) goes on refining.
+            let refine = learner.active().len() > 1;
+            enter_phase(&mut learner, &mut replay, &phase.name, &cfg, false, refine)?;
         }
         tracing::info!(
             checkpoint = dir,
@@ -365,14 +367,15 @@ fn phase_name(control: &LearnerControl) -> String {
 }
 
 /// Sets the learner up for a training phase: all subtasks in pre-training; in `adapt[k]`, the
-/// higher levels frozen as constraints and, with `filter`, the retained data filtered to their
-/// indifference spaces.
+/// higher levels installed as constraints (frozen, or with `refine` trained on and followed),
+/// and, with `filter`, the retained data filtered to their indifference spaces.
 fn enter_phase(
     learner: &mut Learner,
     replay: &mut ReplayBuffer,
     name: &str,
     cfg: &LearnerConfig,
     filter: bool,
+    refine: bool,
 ) -> Result<()> {
     if name == "pretrain" {
         let all: Vec<usize> = (0..learner.spec().n_subtasks()).collect();
@@ -383,6 +386,9 @@ fn enter_phase(
         .and_then(|s| s.parse::<usize>().ok())
     {
         learner.begin_adaptation(k)?;
+        if refine {
+            learner.refine_constraints(k)?;
+        }
         if filter {
             let before = replay.len();
             *replay = learner.filter_to_constraints(
@@ -518,7 +524,8 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         }
         if training && !s.phase.entered {
             let filter = control.offline || s.cfg.filter_online;
-            enter_phase(s.learner, s.replay, &name, s.cfg, filter)?;
+            let refine = !control.offline && s.cfg.refine_constraints;
+            enter_phase(s.learner, s.replay, &name, s.cfg, filter, refine)?;
             s.phase.entered = true;
         }
         // A checkpoint the coordinator asked for (the phase's budget is spent, or the run
@@ -819,7 +826,7 @@ mod tests {
         let enter = |name: &str, filter: bool| {
             let mut l = trained.clone();
             let mut replay = full.clone();
-            enter_phase(&mut l, &mut replay, name, &cfg, filter).unwrap();
+            enter_phase(&mut l, &mut replay, name, &cfg, filter, false).unwrap();
             replay
         };
         let filtered = enter("adapt[2]", cfg.filter_online);

@@ -8,7 +8,7 @@
 //! and leaves its nets at the last finite parameters, so no bad checkpoint can be written.
 
 use crate::asvgd::{AsvgdUpdater, SamplerNets};
-use crate::config::{ConfigError, LearnerConfig, SamplerKind};
+use crate::config::{ConfigError, LearnerConfig, REFINE_SYNC_UPDATES, SamplerKind};
 use crate::replay::{Batch, ReplayBuffer, ReplayError};
 use crate::sql::{Constraint, GridUpdater, QNets, UpdateError, UpdateStats, value_ceiling};
 use psqd_core::nn::adam::{AdamState, AdamStateError};
@@ -233,6 +233,25 @@ pub struct TrainReport {
     pub last: UpdateStats,
     /// Mean Q loss over the round.
     pub mean_q_loss: f32,
+}
+
+/// Two consecutive rounds of one subtask as one (the first error stands).
+fn merge_reports(
+    (a, b): (
+        Result<TrainReport, LearnerError>,
+        Result<TrainReport, LearnerError>,
+    ),
+) -> Result<TrainReport, LearnerError> {
+    let (a, b) = (a?, b?);
+    let steps = a.steps + b.steps;
+    let loss = (f64::from(a.mean_q_loss) * a.steps as f64
+        + f64::from(b.mean_q_loss) * b.steps as f64)
+        / steps.max(1) as f64;
+    Ok(TrainReport {
+        steps,
+        mean_q_loss: loss as f32,
+        ..b
+    })
 }
 
 #[derive(Debug, Clone)]
@@ -462,6 +481,33 @@ impl Learner {
         Ok(())
     }
 
+    /// During the adaptation of level `k` (after [`Learner::begin_adaptation`]), trains the
+    /// constraint levels `1..k−1` too, each with its own backup as in pre-training; every
+    /// [`REFINE_SYNC_UPDATES`] updates [`Learner::train`] copies their nets into level `k`'s
+    /// masks. The active set records it, so a learner restored from a checkpoint goes on
+    /// refining.
+    pub fn refine_constraints(&mut self, k: usize) -> Result<(), LearnerError> {
+        let n = self.trainers.len();
+        if !(2..=n).contains(&k) || self.trainers[k - 1].constraints.len() != k - 1 {
+            return Err(LearnerError::NoLevel(k, n));
+        }
+        self.active = (0..n).map(|i| i < k).collect();
+        Ok(())
+    }
+
+    /// Copies the current net of every constraint level that trains into the masks of the
+    /// levels it constrains.
+    fn sync_refined_constraints(&mut self) {
+        for t in 0..self.trainers.len() {
+            for j in 0..self.trainers[t].constraints.len() {
+                if self.active[j] {
+                    let q = Arc::new(self.trainers[j].nets.q.clone());
+                    self.trainers[t].constraints[j].q = q;
+                }
+            }
+        }
+    }
+
     /// Why the learner's state must not be saved, if it must not: a subtask stopped by a
     /// non-finite update, or a non-finite parameter in any net. `None` when every part is sound.
     pub fn unsound(&self) -> Option<String> {
@@ -489,6 +535,49 @@ impl Learner {
     /// `steps` gradient steps for every active subtask, in parallel (one thread each), all
     /// reading `buffer`. Returns one result per active subtask; a failed subtask stays failed.
     pub fn train(
+        &mut self,
+        buffer: &ReplayBuffer,
+        steps: u64,
+    ) -> Vec<Result<TrainReport, LearnerError>> {
+        let Some(k) = self.refined_level() else {
+            return self.train_active(buffer, steps);
+        };
+        // Refining: in rounds that end where the adapted level's update count reaches a
+        // multiple of REFINE_SYNC_UPDATES, so the copies fall on the same updates however the
+        // steps are split into calls (and after a restore).
+        let mut reports: Vec<Result<TrainReport, LearnerError>> = Vec::new();
+        let mut left = steps;
+        while left > 0 {
+            let done = self.trainers[k].nets.steps;
+            let round = left.min(REFINE_SYNC_UPDATES - done % REFINE_SYNC_UPDATES);
+            let now = self.train_active(buffer, round);
+            left -= round;
+            let failed = now.iter().any(Result::is_err);
+            reports = if reports.is_empty() {
+                now
+            } else {
+                reports.into_iter().zip(now).map(merge_reports).collect()
+            };
+            if failed {
+                break;
+            }
+            if self.trainers[k].nets.steps.is_multiple_of(REFINE_SYNC_UPDATES) {
+                self.sync_refined_constraints();
+            }
+        }
+        reports
+    }
+
+    /// The adapted level (its index) while its constraints are refined: a training subtask with
+    /// constraints, one of which trains too.
+    fn refined_level(&self) -> Option<usize> {
+        self.trainers
+            .iter()
+            .position(|t| self.active[t.index] && (0..t.constraints.len()).any(|j| self.active[j]))
+    }
+
+    /// `steps` gradient steps for every active subtask, in parallel; see [`Learner::train`].
+    fn train_active(
         &mut self,
         buffer: &ReplayBuffer,
         steps: u64,
@@ -1065,6 +1154,50 @@ pub(crate) mod tests {
             a.begin_adaptation(1),
             Err(LearnerError::NoLevel(1, 3))
         ));
+    }
+
+    #[test]
+    fn refined_constraints_train_on_and_the_masks_follow_them_at_each_sync() {
+        let buf = buffer(2, 1.0);
+        let mut l = Learner::new(resumable_cfg(2), spec(2)).unwrap();
+        assert!(matches!(
+            l.refine_constraints(2),
+            Err(LearnerError::NoLevel(2, 2))
+        ));
+        l.train(&buf, 10)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        l.begin_adaptation(2).unwrap();
+        let installed = l.trainers[1].constraints[0].q.clone();
+        assert_eq!(*installed, l.trainers[0].nets.q);
+        l.refine_constraints(2).unwrap();
+        assert_eq!(l.active(), vec![0, 1]);
+        // Short of a multiple of REFINE_SYNC_UPDATES: Q_1 trains, the mask keeps its copy.
+        let to_sync = REFINE_SYNC_UPDATES - l.trainers[1].nets.steps % REFINE_SYNC_UPDATES;
+        let r = l.train(&buf, to_sync - 1);
+        assert_eq!(r.len(), 2);
+        assert!(r.iter().all(|r| r.as_ref().unwrap().steps == to_sync - 1));
+        assert_ne!(l.trainers[0].nets.q, *installed);
+        assert_eq!(*l.trainers[1].constraints[0].q, *installed);
+        // The update that reaches it copies Q_1's net into the mask.
+        l.train(&buf, 1)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        assert_eq!(*l.trainers[1].constraints[0].q, l.trainers[0].nets.q);
+        // However the steps are split into calls, the copies fall on the same updates.
+        let (mut one, mut split) = (l.clone(), l.clone());
+        let r = one.train(&buf, 1500);
+        assert!(r.iter().all(|r| r.as_ref().unwrap().steps == 1500));
+        for _ in 0..3 {
+            split
+                .train(&buf, 500)
+                .into_iter()
+                .for_each(|r| assert!(r.is_ok()));
+        }
+        assert_eq!(one.save_state(), split.save_state());
+        assert_ne!(*one.trainers[1].constraints[0].q, *installed);
+        // A restored learner goes on refining, bit for bit.
+        assert_resume_is_exact(&mut l, &buf, 1200);
     }
 
     /// Saves `l` mid-training, restores into a fresh learner built from the same config (no
