@@ -163,7 +163,7 @@ pub struct LearnerConfig {
     /// way its own arbiter can never take.
     pub filter_online: bool,
     /// Online adaptation of level `k` keeps training the nets of levels `1..k−1` on the
-    /// growing replay, each with its own backup as in pre-training, and the adapted level's
+    /// growing replay, each with the backup it was trained with, and the adapted level's
     /// masks follow them (a fresh copy every [`REFINE_SYNC_UPDATES`] updates). Their fixed
     /// points are unchanged; their estimates improve where the arbiter now goes, states that
     /// pre-training's explorers seldom visited. Offline adaptation keeps them frozen (no new

@@ -482,7 +482,8 @@ impl Learner {
     }
 
     /// During the adaptation of level `k` (after [`Learner::begin_adaptation`]), trains the
-    /// constraint levels `1..k−1` too, each with its own backup as in pre-training; every
+    /// constraint levels `1..k−1` too, each with the backup it was trained with (level 1
+    /// unconstrained, an adapted level under its own constraints, whose copies follow too); every
     /// [`REFINE_SYNC_UPDATES`] updates [`Learner::train`] copies their nets into level `k`'s
     /// masks. The active set records it, so a learner restored from a checkpoint goes on
     /// refining.
@@ -561,19 +562,24 @@ impl Learner {
             if failed {
                 break;
             }
-            if self.trainers[k].nets.steps.is_multiple_of(REFINE_SYNC_UPDATES) {
+            if self.trainers[k]
+                .nets
+                .steps
+                .is_multiple_of(REFINE_SYNC_UPDATES)
+            {
                 self.sync_refined_constraints();
             }
         }
         reports
     }
 
-    /// The adapted level (its index) while its constraints are refined: a training subtask with
-    /// constraints, one of which trains too.
+    /// The adapted level (its index) while its constraints are refined: the lowest-priority
+    /// training subtask with constraints, one of which trains too (at level 3 a refined level 2
+    /// has its own constraint, so the first such subtask would be the wrong one).
     fn refined_level(&self) -> Option<usize> {
         self.trainers
             .iter()
-            .position(|t| self.active[t.index] && (0..t.constraints.len()).any(|j| self.active[j]))
+            .rposition(|t| self.active[t.index] && (0..t.constraints.len()).any(|j| self.active[j]))
     }
 
     /// `steps` gradient steps for every active subtask, in parallel; see [`Learner::train`].
@@ -1198,6 +1204,30 @@ pub(crate) mod tests {
         assert_ne!(*one.trainers[1].constraints[0].q, *installed);
         // A restored learner goes on refining, bit for bit.
         assert_resume_is_exact(&mut l, &buf, 1200);
+    }
+
+    #[test]
+    fn at_level_three_every_refined_mask_follows_its_net() {
+        let buf = buffer(3, 1.0);
+        let mut l = Learner::new(resumable_cfg(3), spec(3)).unwrap();
+        l.begin_adaptation(2).unwrap();
+        l.refine_constraints(2).unwrap();
+        l.train(&buf, 30)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        l.begin_adaptation(3).unwrap();
+        l.refine_constraints(3).unwrap();
+        assert_eq!(l.active(), vec![0, 1, 2]);
+        assert_eq!(l.refined_level(), Some(2));
+        // The rounds end on Q_3's count, which lags Q_2's by adaptation 2's steps.
+        let to_sync = REFINE_SYNC_UPDATES - l.trainers[2].nets.steps % REFINE_SYNC_UPDATES;
+        l.train(&buf, to_sync)
+            .into_iter()
+            .for_each(|r| assert!(r.is_ok()));
+        let q = |i: usize| l.trainers[i].nets.q.clone();
+        assert_eq!(*l.trainers[2].constraints[0].q, q(0));
+        assert_eq!(*l.trainers[2].constraints[1].q, q(1));
+        assert_eq!(*l.trainers[1].constraints[0].q, q(0));
     }
 
     /// Saves `l` mid-training, restores into a fresh learner built from the same config (no
