@@ -93,6 +93,7 @@ data:
     value_estimator = "grid"
     filter_particles = 32
     filter_online = true
+    refine_constraints = false
     threads_per_update = 0     # 0: the CPUs the container may use (its CPU limit), split among the subtasks
     seed = 0
 

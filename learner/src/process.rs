@@ -277,7 +277,8 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         };
         if phase.entered {
             // The checkpoint's replay was filtered when the phase was entered; a learner that
-            // was refining its constraints (its active set says so) goes on refining.
+            // was refining its constraints (its active set says so) goes on refining, its masks
+            // taking a fresh copy of the constraint nets here, before the next scheduled one.
             let refine = learner.active().len() > 1;
             enter_phase(&mut learner, &mut replay, &phase.name, &cfg, false, refine)?;
         }
