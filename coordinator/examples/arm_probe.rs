@@ -63,9 +63,7 @@ fn main() -> Result<()> {
             .map_or(Ok(default), |s| s.parse().with_context(|| format!("{s:?}")))
     };
     let (draws, back, brake) = (arg(4, 4)?, arg(5, 1)?, arg(6, 0)?);
-    let text = std::fs::read_to_string(run.join("config.toml"))
-        .with_context(|| format!("{} is not a run directory", run.display()))?;
-    let cfg = RunConfig::from_toml(&text, &[])?;
+    let cfg = RunConfig::load(&run)?;
     if cfg.file.env != "planar-arm" || cfg.n() < 2 {
         bail!("arm_probe reads planar-arm runs with at least two subtasks");
     }

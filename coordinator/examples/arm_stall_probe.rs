@@ -45,9 +45,7 @@ fn main() -> Result<()> {
         Some(s) => s.parse().with_context(|| format!("{s:?}"))?,
         None => 6,
     };
-    let text = std::fs::read_to_string(run.join("config.toml"))
-        .with_context(|| format!("{} is not a run directory", run.display()))?;
-    let cfg = RunConfig::from_toml(&text, &[])?;
+    let cfg = RunConfig::load(&run)?;
     if cfg.file.env != "planar-arm" || cfg.n() != 2 {
         bail!("arm_stall_probe reads planar-arm runs with two subtasks");
     }
