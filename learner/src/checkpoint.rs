@@ -1,5 +1,7 @@
 //! Learner checkpoints on disk: one directory per checkpoint with the nets (`weights.psqw`, the
-//! checksummed weights format), the replay buffer (`replay.bin`), where the run was
+//! checksummed weights format), the replay buffer (`replay.bin`; while an adaptation refines
+//! its constraints on the data before the filter, that one too, `replay_unfiltered.bin`), where
+//! the run was
 //! (`state.json`), the complete training state (`learner_state.bin`, see
 //! [`Learner::save_state`](crate::trainer::Learner::save_state): targets, optimisers, counters,
 //! RNG streams, constraints) so a killed learner resumes exactly where it was, and a manifest
@@ -38,6 +40,7 @@ pub const LEARNER_STATE_FILE: &str = "learner_state.bin";
 pub const MANIFEST_FILE: &str = "MANIFEST.json";
 const WEIGHTS_FILE: &str = "weights.psqw";
 const REPLAY_FILE: &str = "replay.bin";
+const UNFILTERED_REPLAY_FILE: &str = "replay_unfiltered.bin";
 const STATE_FILE: &str = "state.json";
 /// Suffix given to a checkpoint directory that failed verification.
 pub const CORRUPT_SUFFIX: &str = ".corrupt";
@@ -83,6 +86,9 @@ pub struct Checkpoint {
     pub state: CheckpointState,
     pub weights: WeightsSnapshot,
     pub replay: ReplayBuffer,
+    /// `replay_unfiltered.bin`: the replay the refined constraints train on, when the phase
+    /// keeps one (`None` otherwise, and in checkpoints written before the file existed).
+    pub unfiltered_replay: Option<ReplayBuffer>,
     /// `learner_state.bin`, for `Learner::restore_state`; `None` in checkpoints written before
     /// the file existed (they resume from the nets alone).
     pub learner_state: Option<Vec<u8>>,
@@ -223,13 +229,26 @@ pub fn write(
     replay: &ReplayBuffer,
     learner_state: &[u8],
 ) -> Result<PathBuf, CheckpointError> {
+    write_with(root, tag, state, weights, replay, None, learner_state)
+}
+
+/// [`write`], with the unfiltered replay of a refining adaptation when there is one.
+pub fn write_with(
+    root: &Path,
+    tag: &str,
+    state: &CheckpointState,
+    weights: &WeightsSnapshot,
+    replay: &ReplayBuffer,
+    unfiltered_replay: Option<&ReplayBuffer>,
+    learner_state: &[u8],
+) -> Result<PathBuf, CheckpointError> {
     check_tag(tag)?;
     std::fs::create_dir_all(root).map_err(io(root))?;
     let seq = next_seq(root)?;
     let name = format!("{seq:06}-{tag}");
     let dir = root.join(&name);
     let tmp = root.join(format!(".{name}.tmp-{}", std::process::id()));
-    let files: [(&str, Vec<u8>); 4] = [
+    let mut files: Vec<(&str, Vec<u8>)> = vec![
         (WEIGHTS_FILE, weights.encode()),
         (LEARNER_STATE_FILE, learner_state.to_vec()),
         (REPLAY_FILE, replay.to_bytes()),
@@ -238,6 +257,9 @@ pub fn write(
             serde_json::to_vec_pretty(state).expect("plain data serialises"),
         ),
     ];
+    if let Some(r) = unfiltered_replay {
+        files.push((UNFILTERED_REPLAY_FILE, r.to_bytes()));
+    }
     let manifest = Manifest {
         files: files
             .iter()
@@ -514,7 +536,12 @@ fn parse_state(dir: &Path, bytes: &[u8]) -> Result<CheckpointState, CheckpointEr
 /// (what a resume decision needs, without decoding the replay).
 pub fn verify(dir: &Path) -> Result<CheckpointState, CheckpointError> {
     let manifest = manifest_of(dir)?;
-    for file in [WEIGHTS_FILE, REPLAY_FILE, LEARNER_STATE_FILE] {
+    for file in [
+        WEIGHTS_FILE,
+        REPLAY_FILE,
+        UNFILTERED_REPLAY_FILE,
+        LEARNER_STATE_FILE,
+    ] {
         read_checked(dir, manifest.as_ref(), file)?;
     }
     let state = read_checked(dir, manifest.as_ref(), STATE_FILE)?;
@@ -542,12 +569,17 @@ pub fn read(dir: &Path) -> Result<Checkpoint, CheckpointError> {
         read_checked(dir, m, REPLAY_FILE)?,
     )?)
     .map_err(|e| corrupt(dir, format!("{REPLAY_FILE}: {e}")))?;
+    let unfiltered_replay = read_checked(dir, m, UNFILTERED_REPLAY_FILE)?
+        .map(|bytes| ReplayBuffer::from_bytes(&bytes))
+        .transpose()
+        .map_err(|e| corrupt(dir, format!("{UNFILTERED_REPLAY_FILE}: {e}")))?;
     let learner_state = read_checked(dir, m, LEARNER_STATE_FILE)?;
     Ok(Checkpoint {
         dir: dir.to_owned(),
         state,
         weights,
         replay,
+        unfiltered_replay,
         learner_state,
     })
 }
@@ -626,6 +658,45 @@ mod tests {
         let mid = bytes.len() / 2;
         bytes[mid] ^= 0xFF;
         std::fs::write(path, bytes).unwrap();
+    }
+
+    #[test]
+    fn the_unfiltered_replay_round_trips_and_is_checked_like_the_rest() {
+        let root = root("unfiltered");
+        let (weights, replay) = fixture();
+        let mut unfiltered = replay.clone();
+        unfiltered
+            .push(&[1.5], &[0.9, -0.9], &[-10.0, 0.0], &[false, false], &[1.6])
+            .unwrap();
+        let dir = write_with(
+            &root,
+            "adapt[2]",
+            &state("adapt[2]"),
+            &weights,
+            &replay,
+            Some(&unfiltered),
+            b"s",
+        )
+        .unwrap();
+        let back = read(&dir).unwrap();
+        assert_eq!(back.replay.len(), 1);
+        let u = back.unfiltered_replay.expect("written");
+        assert_eq!(u.to_bytes(), unfiltered.to_bytes());
+        // Without one, none comes back.
+        assert!(
+            read(&put(&root, "pretrain", "pretrain"))
+                .unwrap()
+                .unfiltered_replay
+                .is_none()
+        );
+        // A flipped byte in it fails verification; a deleted one is missing, not absent.
+        flip_byte(&dir.join(UNFILTERED_REPLAY_FILE));
+        assert!(verify(&dir).is_err());
+        assert!(read(&dir).is_err());
+        std::fs::remove_file(dir.join(UNFILTERED_REPLAY_FILE)).unwrap();
+        let err = read(&dir).unwrap_err().to_string();
+        assert!(err.contains("missing"), "{err}");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]

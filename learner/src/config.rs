@@ -166,8 +166,10 @@ pub struct LearnerConfig {
     /// growing replay, each with the backup it was trained with, and the adapted level's
     /// masks follow them (a fresh copy every [`REFINE_SYNC_UPDATES`] updates). Their fixed
     /// points are unchanged; their estimates improve where the arbiter now goes, states that
-    /// pre-training's explorers seldom visited. Offline adaptation keeps them frozen (no new
-    /// data to refine them on).
+    /// pre-training's explorers seldom visited. They read the replay as it was before
+    /// `filter_online` dropped what lies outside their own indifference spaces, which holds
+    /// nearly every transition into what they guard; level `k` reads the filtered one.
+    /// Offline adaptation keeps them frozen (no new data to refine them on).
     pub refine_constraints: bool,
     /// Threads inside one update (the subtasks already run on a thread each); 0: the CPUs this
     /// process may use, shared among the subtasks that train (see [`LearnerConfig::update_threads`]).

@@ -241,6 +241,9 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         spec.n_subtasks(),
         cfg.replay_capacity,
     )?;
+    // While an adaptation refines its constraints on filtered data: the replay before the
+    // filter, which they train on (`Learner::train_with`).
+    let mut unfiltered: Option<ReplayBuffer> = None;
     let mut version = reg.min_weights_version;
     let mut phase = PhaseState::default();
     // No other learner of this run is alive: what a predecessor left mid-write goes first.
@@ -268,6 +271,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             }
         }
         replay = ck.replay;
+        unfiltered = ck.unfiltered_replay;
         version = version.max(ck.state.weights_version);
         phase = PhaseState {
             name: ck.state.phase.clone(),
@@ -280,7 +284,22 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             // was refining its constraints (its active set says so) goes on refining, its masks
             // taking a fresh copy of the constraint nets here, before the next scheduled one.
             let refine = learner.active().len() > 1;
-            enter_phase(&mut learner, &mut replay, &phase.name, &cfg, false, refine)?;
+            if refine && cfg.filter_online && unfiltered.is_none() && phase.name != "pretrain" {
+                tracing::warn!(
+                    checkpoint = dir,
+                    "the checkpoint has no unfiltered replay (older format): the refined \
+                     constraints go on training on the filtered one"
+                );
+            }
+            enter_phase(
+                &mut learner,
+                &mut replay,
+                &mut unfiltered,
+                &phase.name,
+                &cfg,
+                false,
+                refine,
+            )?;
         }
         tracing::info!(
             checkpoint = dir,
@@ -327,6 +346,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let result = train_loop(TrainLoop {
         learner: &mut learner,
         replay: &mut replay,
+        unfiltered: &mut unfiltered,
         cfg: &cfg,
         ports,
         shared: &shared,
@@ -369,10 +389,13 @@ fn phase_name(control: &LearnerControl) -> String {
 
 /// Sets the learner up for a training phase: all subtasks in pre-training; in `adapt[k]`, the
 /// higher levels installed as constraints (frozen, or with `refine` trained on and followed),
-/// and, with `filter`, the retained data filtered to their indifference spaces.
+/// and, with `filter`, the retained data filtered to their indifference spaces. A filtering
+/// entry also sets `unfiltered`: with `refine`, the replay as it was before the filter (the
+/// refined constraints train on it); without, none.
 fn enter_phase(
     learner: &mut Learner,
     replay: &mut ReplayBuffer,
+    unfiltered: &mut Option<ReplayBuffer>,
     name: &str,
     cfg: &LearnerConfig,
     filter: bool,
@@ -391,6 +414,9 @@ fn enter_phase(
             learner.refine_constraints(k)?;
         }
         if filter {
+            // Filtered by their own masks, the constraints' data would lose almost every
+            // transition into what they guard, and refined on it they would forget its cost.
+            *unfiltered = refine.then(|| replay.clone());
             let before = replay.len();
             *replay = learner.filter_to_constraints(
                 replay,
@@ -401,6 +427,7 @@ fn enter_phase(
                 level = k,
                 before,
                 kept = replay.len(),
+                constraints_read_unfiltered = unfiltered.is_some(),
                 "retained data filtered"
             );
         }
@@ -465,6 +492,7 @@ fn open_resume_checkpoint(
 struct TrainLoop<'a> {
     learner: &'a mut Learner,
     replay: &'a mut ReplayBuffer,
+    unfiltered: &'a mut Option<ReplayBuffer>,
     cfg: &'a LearnerConfig,
     ports: psqd_transport::LearnerPorts,
     shared: &'a Shared,
@@ -526,7 +554,15 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         if training && !s.phase.entered {
             let filter = control.offline || s.cfg.filter_online;
             let refine = !control.offline && s.cfg.refine_constraints;
-            enter_phase(s.learner, s.replay, &name, s.cfg, filter, refine)?;
+            enter_phase(
+                s.learner,
+                s.replay,
+                s.unfiltered,
+                &name,
+                s.cfg,
+                filter,
+                refine,
+            )?;
             s.phase.entered = true;
         }
         // A checkpoint the coordinator asked for (the phase's budget is spent, or the run
@@ -598,13 +634,15 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             next_obs.clear();
             next_obs.extend_from_slice(&t.next_obs[..od]);
             let terminals: [bool; psqd_core::wire::MAX_SUBTASKS] = t.terminals.map(|x| x != 0);
-            s.replay.push(
-                &obs,
-                &t.action[..ad],
-                &t.rewards[..ns],
-                &terminals[..ns],
-                &next_obs,
-            )?;
+            for r in std::iter::once(&mut *s.replay).chain(s.unfiltered.as_mut()) {
+                r.push(
+                    &obs,
+                    &t.action[..ad],
+                    &t.rewards[..ns],
+                    &terminals[..ns],
+                    &next_obs,
+                )?;
+            }
         }
         if matches!(intake, Intake::Train { .. }) {
             s.phase.env_steps += got as u64;
@@ -632,7 +670,8 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         };
         if steps > 0 {
             let t0 = Instant::now();
-            for r in s.learner.train(s.replay, steps) {
+            let refined = s.unfiltered.as_ref().unwrap_or(&*s.replay);
+            for r in s.learner.train_with(s.replay, refined, steps) {
                 let r = r?;
                 losses[r.subtask] = Some(f64::from(r.mean_q_loss));
             }
@@ -719,12 +758,13 @@ fn write_checkpoint(
         unix_ms: unix_ms(),
     };
     let learner_state = s.learner.save_state();
-    let dir = checkpoint::write(
+    let dir = checkpoint::write_with(
         &s.checkpoint_root,
         tag,
         &state,
         &weights,
         s.replay,
+        s.unfiltered.as_ref(),
         &learner_state,
     )?;
     tracing::info!(tag, path = %dir.display(), replay = s.replay.len(), "checkpoint written");
@@ -824,10 +864,28 @@ mod tests {
         let (trained, full) = trained_on_right_edge();
         let cfg = trained.config().clone();
         assert!(cfg.filter_online, "the default filters");
-        let enter = |name: &str, filter: bool| {
+        let enter_refining = |name: &str, filter: bool, refine: bool| {
             let mut l = trained.clone();
             let mut replay = full.clone();
-            enter_phase(&mut l, &mut replay, name, &cfg, filter, false).unwrap();
+            let mut unfiltered = None;
+            enter_phase(
+                &mut l,
+                &mut replay,
+                &mut unfiltered,
+                name,
+                &cfg,
+                filter,
+                refine,
+            )
+            .unwrap();
+            (replay, unfiltered)
+        };
+        let enter = |name: &str, filter: bool| {
+            let (replay, unfiltered) = enter_refining(name, filter, false);
+            assert!(
+                unfiltered.is_none(),
+                "only a refinement keeps the unfiltered replay"
+            );
             replay
         };
         let filtered = enter("adapt[2]", cfg.filter_online);
@@ -842,5 +900,14 @@ mod tests {
         }
         assert_eq!(enter("adapt[2]", false).len(), full.len());
         assert_eq!(enter("pretrain", cfg.filter_online).len(), full.len());
+        // Refining `Q_1`, the learner keeps the replay as it was for it, the collisions of a
+        // safety constraint included; the adapted level gets the filtered one.
+        let (adapted, unfiltered) = enter_refining("adapt[2]", true, true);
+        assert_eq!(adapted.to_bytes(), filtered.to_bytes());
+        assert_eq!(unfiltered.expect("kept").to_bytes(), full.to_bytes());
+        // Unfiltered anyway: nothing to keep twice.
+        let (adapted, unfiltered) = enter_refining("adapt[2]", false, true);
+        assert_eq!(adapted.len(), full.len());
+        assert!(unfiltered.is_none());
     }
 }

@@ -540,8 +540,22 @@ impl Learner {
         buffer: &ReplayBuffer,
         steps: u64,
     ) -> Vec<Result<TrainReport, LearnerError>> {
+        self.train_with(buffer, buffer, steps)
+    }
+
+    /// [`Learner::train`], where the constraint levels refined during an adaptation
+    /// ([`Learner::refine_constraints`]) read `refined` instead: the replay before it was
+    /// filtered to their own indifference spaces. Filtered, it has lost almost every transition
+    /// that entered what they guard, and trained on it they forget what entering costs. The
+    /// adapted level, and every subtask outside a refinement, reads `buffer`.
+    pub fn train_with(
+        &mut self,
+        buffer: &ReplayBuffer,
+        refined: &ReplayBuffer,
+        steps: u64,
+    ) -> Vec<Result<TrainReport, LearnerError>> {
         let Some(k) = self.refined_level() else {
-            return self.train_active(buffer, steps);
+            return self.train_active(buffer, buffer, steps);
         };
         // Refining: in rounds that end where the adapted level's update count reaches a
         // multiple of REFINE_SYNC_UPDATES, so the copies fall on the same updates however the
@@ -551,7 +565,7 @@ impl Learner {
         while left > 0 {
             let done = self.trainers[k].nets.steps;
             let round = left.min(REFINE_SYNC_UPDATES - done % REFINE_SYNC_UPDATES);
-            let now = self.train_active(buffer, round);
+            let now = self.train_active(buffer, refined, round);
             left -= round;
             let failed = now.iter().any(Result::is_err);
             reports = if reports.is_empty() {
@@ -582,30 +596,45 @@ impl Learner {
             .rposition(|t| self.active[t.index] && (0..t.constraints.len()).any(|j| self.active[j]))
     }
 
-    /// `steps` gradient steps for every active subtask, in parallel; see [`Learner::train`].
+    /// `steps` gradient steps for every active subtask, in parallel; see
+    /// [`Learner::train_with`]: the adapted level reads `buffer`, the levels it refines
+    /// `refined` (the same buffer outside a refinement).
     fn train_active(
         &mut self,
         buffer: &ReplayBuffer,
+        refined: &ReplayBuffer,
         steps: u64,
     ) -> Vec<Result<TrainReport, LearnerError>> {
-        self.refresh_ceilings(buffer);
+        // The constraints' ceilings come from the data they train on.
+        self.refresh_ceilings(refined);
+        let adapted = self.refined_level();
         let active = &self.active;
-        let mut jobs: Vec<&mut SubtaskTrainer> = self
+        let mut jobs: Vec<(&mut SubtaskTrainer, &ReplayBuffer)> = self
             .trainers
             .iter_mut()
             .filter(|t| active[t.index])
+            .map(|t| {
+                let data = match adapted {
+                    Some(k) if t.index != k => refined,
+                    _ => buffer,
+                };
+                (t, data)
+            })
             .collect();
         let threads = self.cfg.update_threads(jobs.len(), self.cpus);
-        for t in &mut jobs {
+        for (t, _) in &mut jobs {
             t.set_threads(threads);
         }
-        if jobs.len() == 1 {
-            return vec![jobs[0].train(buffer, steps)];
+        if let [(t, data)] = jobs.as_mut_slice() {
+            return vec![t.train(data, steps)];
         }
         std::thread::scope(|sc| {
             let handles: Vec<_> = jobs
                 .iter_mut()
-                .map(|t| sc.spawn(move || t.train(buffer, steps)))
+                .map(|(t, data)| {
+                    let data: &ReplayBuffer = data;
+                    sc.spawn(move || t.train(data, steps))
+                })
                 .collect();
             handles
                 .into_iter()
@@ -1204,6 +1233,51 @@ pub(crate) mod tests {
         assert_ne!(*one.trainers[1].constraints[0].q, *installed);
         // A restored learner goes on refining, bit for bit.
         assert_resume_is_exact(&mut l, &buf, 1200);
+    }
+
+    /// While refining, the constraint level reads the replay it is given for it and the
+    /// adapted level the filtered one: each trains exactly as it would on its own buffer alone.
+    #[test]
+    fn refined_constraints_read_the_unfiltered_replay_and_the_adapted_level_the_filtered_one() {
+        let filtered = buffer(2, 1.0);
+        // The unfiltered replay: the same transitions and the ones the filter dropped (here
+        // costly for subtask 0, as collisions are for a safety constraint). Its largest rewards
+        // are the filtered one's, so the masks' ceilings agree.
+        let mut full = filtered.clone();
+        let mut rng = Rng::new(4);
+        for _ in 0..200 {
+            let s = [rng.normal_f32(), rng.normal_f32()];
+            let a = [rng.uniform_range(-1.0, 1.0), rng.uniform_range(-1.0, 1.0)];
+            full.push(
+                &s,
+                &a,
+                &[-5.0, -5.0],
+                &[false; 2],
+                &[s[0] + a[0], s[1] + a[1]],
+            )
+            .unwrap();
+        }
+        assert_eq!(full.max_reward(0), filtered.max_reward(0));
+        let mut l = Learner::new(resumable_cfg(2), spec(2)).unwrap();
+        l.begin_adaptation(2).unwrap();
+        l.refine_constraints(2).unwrap();
+        // Short of the first copy into the masks, so the two levels do not meet.
+        let steps = REFINE_SYNC_UPDATES / 2;
+        let (mut split, mut on_full, mut on_filtered) = (l.clone(), l.clone(), l.clone());
+        for r in split.train_with(&filtered, &full, steps) {
+            assert_eq!(r.unwrap().steps, steps);
+        }
+        on_full.train(&full, steps);
+        on_filtered.train(&filtered, steps);
+        assert_eq!(split.trainers[0].nets.q, on_full.trainers[0].nets.q);
+        assert_eq!(split.trainers[1].nets.q, on_filtered.trainers[1].nets.q);
+        assert_ne!(split.trainers[0].nets.q, on_filtered.trainers[0].nets.q);
+        // Outside a refinement only the first buffer is read.
+        let mut pre = Learner::new(resumable_cfg(2), spec(2)).unwrap();
+        let mut alone = pre.clone();
+        pre.train_with(&filtered, &full, 20);
+        alone.train(&filtered, 20);
+        assert_eq!(pre.save_state(), alone.save_state());
     }
 
     #[test]

@@ -312,6 +312,24 @@ fn full_arm_run_over_shared_memory() {
         let path = checkpoint_of(&dir, ck).unwrap_or_else(|| panic!("no checkpoint {ck}"));
         psqd_learner::checkpoint::verify(&path).unwrap();
     }
+    // The config refines `avoid` during adaptation: on the replay before the filter, which
+    // the adaptation checkpoint holds next to the filtered one, both grown by adaptation.
+    let read =
+        |ck: &str| psqd_learner::checkpoint::read(&checkpoint_of(&dir, ck).unwrap()).unwrap();
+    let (pre, adapt) = (read("pretrain"), read("adapt[2]"));
+    let unfiltered = adapt
+        .unfiltered_replay
+        .as_ref()
+        .expect("a refining adaptation keeps the unfiltered replay");
+    assert!(
+        unfiltered.len() >= pre.replay.len() + adapt.state.phase_env_steps as usize,
+        "{} < {} + {}",
+        unfiltered.len(),
+        pre.replay.len(),
+        adapt.state.phase_env_steps
+    );
+    assert!(adapt.replay.len() <= unfiltered.len());
+    assert!(adapt.replay.len() >= adapt.state.phase_env_steps as usize);
     for phase in ["zero_shot_eval", "final_eval"] {
         let path = psqd_coordinator::eval::records_path(&dir, phase);
         assert_eq!(jsonl(&path).len(), 12, "{}", path.display());
@@ -342,6 +360,9 @@ fn offline_arm_adaptation_takes_no_env_steps() {
     assert_eq!(eval_phases(&s), ["zero_shot_eval", "final_eval"]);
     assert!(report_env_steps(&dir, "pretrain") >= 1500);
     assert_eq!(report_env_steps(&dir, "adapt[2]"), 0);
+    // Offline, the constraints stay frozen: no unfiltered replay is kept for them.
+    let adapt = psqd_learner::checkpoint::read(&checkpoint_of(&dir, "adapt[2]").unwrap()).unwrap();
+    assert!(adapt.unfiltered_replay.is_none());
 }
 
 /// `coordinator up` of the arm's run config at tiny budgets (1,500 pre-training steps) and `sets`.
