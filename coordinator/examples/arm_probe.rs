@@ -10,12 +10,13 @@
 //! against the best candidate's; and for the recorded action, `Q_avoid(s, a)` and what it does.
 //!
 //! `cargo run --release -p psqd-coordinator --example arm_probe -- RUN_DIR PHASE CHECKPOINT
-//! [DRAWS] [BACK] [BRAKE]` (PHASE: `final_eval`, `zero_shot_eval`, …; CHECKPOINT: a tag under
+//! [DRAWS] [BACK] [BRAKE]` (PHASE: `final_eval`, `zero_shot_eval`, … or the path of a `.jsonl`
+//! record, such as a re-evaluation's; CHECKPOINT: a tag under
 //! RUN_DIR/checkpoints such as `pretrain` or `adapt[2]`; defaults 4, 1, 0).
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, make_env};
 use psqd_coordinator::config::RunConfig;
-use psqd_coordinator::eval::{read_records, recipe, records_path};
+use psqd_coordinator::eval::{read_records, recipe, records_named};
 use psqd_core::Rng;
 use psqd_core::priority::LN_ZERO;
 
@@ -76,7 +77,7 @@ fn main() -> Result<()> {
         .get(&format!("q/{}", cfg.spec.subtasks[0]))
         .context("the checkpoint has no q net for the top subtask")?
         .clone();
-    let records = read_records(&records_path(&run, &args[2]))?;
+    let records = read_records(&records_named(&run, &args[2]))?;
     let da = cfg.spec.action_dim;
     let mut rng = Rng::new(7);
     let mut a = vec![0.0f32; da];

@@ -9,11 +9,11 @@
 //! more than ε below the best candidate, the mask is what stalls the arm.
 //!
 //! `cargo run --release -p psqd-coordinator --example arm_stall_probe -- RUN_DIR PHASE
-//! CHECKPOINT [EPISODES]` (PHASE: `final_eval`, …; CHECKPOINT: a tag under RUN_DIR/checkpoints
-//! such as `adapt[2]`; default 6 episodes).
+//! CHECKPOINT [EPISODES]` (PHASE: `final_eval`, … or the path of a `.jsonl` record; CHECKPOINT:
+//! a tag under RUN_DIR/checkpoints such as `adapt[2]`; default 6 episodes).
 use anyhow::{Context, Result, bail};
 use psqd_coordinator::config::RunConfig;
-use psqd_coordinator::eval::{read_records, recipe, records_path};
+use psqd_coordinator::eval::{read_records, recipe, records_named};
 use psqd_core::Rng;
 use psqd_core::nn::{Mlp, MlpCache};
 use psqd_core::priority::LN_ZERO;
@@ -60,7 +60,7 @@ fn main() -> Result<()> {
             .cloned()
     };
     let (q_avoid, q_reach) = (net(0)?, net(1)?);
-    let records = read_records(&records_path(&run, &args[2]))?;
+    let records = read_records(&records_named(&run, &args[2]))?;
     let mut rng = Rng::new(7);
     let mut a = vec![0.0f32; cfg.spec.action_dim];
     let (mut input, mut cache) = (Vec::new(), MlpCache::default());

@@ -425,6 +425,16 @@ pub fn records_path(dir: &Path, phase: &str) -> PathBuf {
     dir.join("eval").join(format!("{phase}.jsonl"))
 }
 
+/// The record a tool is pointed at: a phase's own (`final_eval`, …, under `dir`), or any
+/// `.jsonl` record by its path, such as a re-evaluation's (`coordinator eval --out`).
+pub fn records_named(dir: &Path, phase_or_file: &str) -> PathBuf {
+    if phase_or_file.ends_with(".jsonl") {
+        PathBuf::from(phase_or_file)
+    } else {
+        records_path(dir, phase_or_file)
+    }
+}
+
 /// Writes the records of one evaluation, one JSON object per line, to a new file that then
 /// replaces `eval/<phase>.jsonl` (a crash leaves the old file or the new one, never half).
 pub fn write_records(dir: &Path, phase: &str, episodes: &[EpisodeRecord]) -> Result<PathBuf> {
@@ -478,6 +488,17 @@ fn named(cfg: &RunConfig, values: &[f64]) -> Named {
 mod tests {
     use super::*;
     use psqd_learner::Learner;
+
+    #[test]
+    fn a_record_is_named_by_its_phase_or_by_its_path() {
+        let run = Path::new("runs/arm0");
+        assert_eq!(
+            records_named(run, "final_eval"),
+            run.join("eval").join("final_eval.jsonl")
+        );
+        let other = "runs/arm0/reeval/seed99-episodes1000-level2/eval/final_eval.jsonl";
+        assert_eq!(records_named(run, other), PathBuf::from(other));
+    }
 
     fn untrained(cfg: &RunConfig) -> WeightsSnapshot {
         Learner::new(cfg.file.learner.clone(), cfg.spec.clone())
