@@ -72,6 +72,17 @@ struct ConfigView {
 struct SubtaskView {
     name: String,
     epsilon: Option<f32>,
+    /// The slack the actors' arbiter gives this constraint in adaptation (absent: `epsilon`).
+    #[serde(default)]
+    adapt_epsilon: Option<f32>,
+}
+
+impl SubtaskView {
+    /// The slack this subtask's mask has while actors train: actors only act in pre-training,
+    /// where no mask applies, and in adaptation. `None` for the last subtask.
+    fn training_epsilon(&self) -> Option<f32> {
+        self.epsilon.map(|e| self.adapt_epsilon.unwrap_or(e))
+    }
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -222,7 +233,11 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     };
     let recipe = PolicyRecipe {
         subtasks: run_spec.subtasks.clone(),
-        eps: view.subtasks.iter().filter_map(|s| s.epsilon).collect(),
+        eps: view
+            .subtasks
+            .iter()
+            .filter_map(SubtaskView::training_epsilon)
+            .collect(),
         proposals: if view.learner.sampler.kind == "asvgd" {
             ProposalKind::Asvgd {
                 particles: view.learner.sampler.value_particles,
@@ -622,5 +637,40 @@ impl ActorLoop<'_> {
             self.batch.clear();
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Actors act in adaptation under each constraint's `adapt_epsilon` where it has one, under
+    /// its ε where not; the last subtask has no slack.
+    #[test]
+    fn actors_train_under_each_constraints_adaptation_slack() {
+        #[derive(Deserialize)]
+        struct Subtasks {
+            subtasks: Vec<SubtaskView>,
+        }
+        let view: Subtasks = toml::from_str(
+            r#"
+            [[subtasks]]
+            name = "obstacle"
+            epsilon = 0.5
+            adapt_epsilon = 0.75
+            [[subtasks]]
+            name = "top_reach"
+            epsilon = 1.0
+            [[subtasks]]
+            name = "side_reach"
+            "#,
+        )
+        .unwrap();
+        let slacks: Vec<_> = view
+            .subtasks
+            .iter()
+            .map(SubtaskView::training_epsilon)
+            .collect();
+        assert_eq!(slacks, [Some(0.75), Some(1.0), None]);
     }
 }

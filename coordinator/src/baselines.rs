@@ -105,6 +105,7 @@ pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
     file.subtasks = vec![SubtaskConfig {
         name: SUMMED.into(),
         epsilon: None,
+        adapt_epsilon: None,
         value_estimator: None,
         reward_scale: last.reward_scale,
     }];

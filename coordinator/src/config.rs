@@ -39,6 +39,14 @@ pub struct SubtaskConfig {
     /// Slack ε of this subtask as a constraint; required for all but the last subtask.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epsilon: Option<f32>,
+    /// Slack of this constraint while the levels below it adapt, in place of `epsilon` (absent:
+    /// `epsilon`): the learner filters the retained replay and backs the adapted level's value
+    /// up under it, and the actors' arbiter acts under it. The agent is `epsilon`'s: every
+    /// evaluation, the exported policies and the report use it. Wider than `epsilon`, it lets
+    /// the adapted level learn paths along the constraint's edge that the agent then keeps
+    /// further from (`docs/algorithm.md`, "Adapting under a wider slack").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adapt_epsilon: Option<f32>,
     /// The value estimator of this subtask's TD target, replacing `learner.value_estimator`
     /// for it (`docs/algorithm.md`, "The value estimator").
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -284,18 +292,21 @@ impl Default for RunConfigFile {
                 SubtaskConfig {
                     name: "obstacle".into(),
                     epsilon: Some(0.5),
+                    adapt_epsilon: None,
                     value_estimator: Some(ValueEstimator::Max),
                     reward_scale: None,
                 },
                 SubtaskConfig {
                     name: "top_reach".into(),
                     epsilon: Some(1.5),
+                    adapt_epsilon: None,
                     value_estimator: None,
                     reward_scale: Some(3.0),
                 },
                 SubtaskConfig {
                     name: "side_reach".into(),
                     epsilon: None,
+                    adapt_epsilon: None,
                     value_estimator: None,
                     reward_scale: Some(3.0),
                 },
@@ -438,6 +449,18 @@ impl RunConfig {
                 }
                 _ => {}
             }
+            if let Some(e) = s.adapt_epsilon {
+                let key = format!("subtasks[{i}].adapt_epsilon");
+                if s.epsilon.is_none() {
+                    return Err(invalid(
+                        key,
+                        "only a constraint (a subtask with an epsilon) adapts under a slack",
+                    ));
+                }
+                if !(e.is_finite() && e >= 0.0) {
+                    return Err(invalid(key, format!("{e} must be finite and ≥ 0")));
+                }
+            }
             if let Some(c) = s.reward_scale
                 && !(c.is_finite() && c > 0.0)
             {
@@ -452,6 +475,7 @@ impl RunConfig {
             .iter()
             .map(|s| SubtaskSettings {
                 epsilon: s.epsilon,
+                adapt_epsilon: s.adapt_epsilon,
                 value_estimator: s.value_estimator,
                 reward_scale: s.reward_scale,
             })
@@ -599,6 +623,16 @@ impl RunConfig {
     /// Number of subtasks `n`.
     pub fn n(&self) -> usize {
         self.spec.n_subtasks()
+    }
+
+    /// The agent's slack of each constraint, in priority order: their `epsilon`, which every
+    /// evaluation and exported policy uses. The learner's `eps` holds the adaptation slack.
+    pub fn agent_eps(&self) -> Vec<f32> {
+        self.file
+            .subtasks
+            .iter()
+            .filter_map(|s| s.epsilon)
+            .collect()
     }
 }
 
@@ -978,6 +1012,41 @@ mod tests {
         assert!(err.contains("subtasks[].reward_scale"), "{err}");
     }
 
+    /// `adapt_epsilon` is the learner's slack for that constraint; the agent keeps `epsilon`,
+    /// and a bad or misplaced one names its key.
+    #[test]
+    fn adapt_epsilon_is_the_learners_slack_and_epsilon_the_agents() {
+        let c = RunConfig::default_with(&["subtasks.obstacle.adapt_epsilon=0.75".into()]).unwrap();
+        assert_eq!(c.file.learner.eps, [0.75, 1.5]);
+        assert_eq!(c.agent_eps(), [0.5, 1.5]);
+        // It round-trips through the file the processes read.
+        let again = RunConfig::from_toml(&c.to_toml(), &[]).unwrap();
+        assert_eq!(again.file.subtasks[0].adapt_epsilon, Some(0.75));
+        assert_eq!(again.file.learner.eps, [0.75, 1.5]);
+        // Without it the two are the same.
+        let plain = RunConfig::default_with(&[]).unwrap();
+        assert_eq!(plain.agent_eps(), plain.file.learner.eps);
+        for (bad, key) in [
+            (
+                "subtasks.side_reach.adapt_epsilon=1",
+                "subtasks[2].adapt_epsilon",
+            ),
+            (
+                "subtasks.obstacle.adapt_epsilon=-1",
+                "subtasks[0].adapt_epsilon",
+            ),
+            (
+                "subtasks.obstacle.adapt_epsilon=nan",
+                "subtasks[0].adapt_epsilon",
+            ),
+        ] {
+            let err = RunConfig::default_with(&[bad.into()])
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key), "{bad}: {err}");
+        }
+    }
+
     /// Every bad config names the offending key.
     #[test]
     fn errors_name_the_key() {
@@ -1079,6 +1148,7 @@ mod tests {
         let mut full = RunConfigFile::default();
         for s in &mut full.subtasks {
             s.epsilon.get_or_insert(1.0);
+            s.adapt_epsilon = Some(1.0);
             s.value_estimator = Some(ValueEstimator::Grid);
             s.reward_scale = Some(1.0);
         }

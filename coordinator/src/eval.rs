@@ -195,7 +195,7 @@ pub fn recipe(cfg: &RunConfig) -> PolicyRecipe {
     let s = &cfg.file.learner.sampler;
     PolicyRecipe {
         subtasks: cfg.spec.subtasks.clone(),
-        eps: cfg.file.learner.eps.clone(),
+        eps: cfg.agent_eps(),
         proposals: match s.kind {
             SamplerKind::Grid => ProposalKind::Grid(s.grid),
             SamplerKind::Asvgd => ProposalKind::Asvgd {

@@ -141,7 +141,7 @@ mod tests {
         let w = weights(&cfg);
         let p = policy_of(&cfg, &w, 2, "adapt[2]").unwrap();
         assert_eq!(p.recipe.subtasks, ["obstacle", "top_reach"]);
-        assert_eq!(p.recipe.eps, [cfg.file.learner.eps[0]]);
+        assert_eq!(p.recipe.eps, [cfg.agent_eps()[0]]);
         assert_eq!(p.snapshot.nets.len(), 2);
         let back = decode(&encode(&p).unwrap()).unwrap();
         assert_eq!(back, p);

@@ -110,7 +110,8 @@ pub fn write_results(
         "run_id": run_id,
         "env": cfg.file.env,
         "subtasks": cfg.spec.subtasks,
-        "epsilon": cfg.file.learner.eps,
+        "epsilon": cfg.agent_eps(),
+        "adapt_epsilon": cfg.file.learner.eps,
         "completed": completed,
         "wall_seconds": wall_seconds,
         "zero_shot_eval": find("zero_shot_eval"),
@@ -228,9 +229,10 @@ fn markdown(
         .file
         .subtasks
         .iter()
-        .map(|s| match s.epsilon {
-            Some(e) => format!("`{}` (ε = {e})", s.name),
-            None => format!("`{}`", s.name),
+        .map(|s| match (s.epsilon, s.adapt_epsilon) {
+            (Some(e), Some(a)) => format!("`{}` (ε = {e}, adapting under {a})", s.name),
+            (Some(e), None) => format!("`{}` (ε = {e})", s.name),
+            (None, _) => format!("`{}`", s.name),
         })
         .collect();
     let _ = writeln!(

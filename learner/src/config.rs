@@ -213,6 +213,10 @@ pub struct SubtaskSettings {
     /// Its slack ε as a constraint (`None` for the last subtask).
     #[serde(default)]
     pub epsilon: Option<f32>,
+    /// Its slack while the levels below it adapt (`None`: `epsilon`). The learner filters and
+    /// backs up under this one; the run's evaluations and exported policies use `epsilon`.
+    #[serde(default)]
+    pub adapt_epsilon: Option<f32>,
     /// Its own value estimator (`None`: `learner.value_estimator`).
     #[serde(default)]
     pub value_estimator: Option<ValueEstimator>,
@@ -285,12 +289,15 @@ impl LearnerConfig {
     }
 
     /// Takes the per-subtask settings of the run, in priority order: `eps` from the constraints'
-    /// ε, `subtask_value_estimators` when any subtask names its own estimator, and
+    /// adaptation slack (their `adapt_epsilon`, else their ε), `subtask_value_estimators` when any subtask names its own estimator, and
     /// `subtask_reward_scales` when any subtask names its own reward scale. The one place
     /// where the run's subtask list becomes learner settings, for the coordinator's checks and
     /// the learner alike.
     pub fn set_subtasks(&mut self, subtasks: &[SubtaskSettings]) {
-        self.eps = subtasks.iter().filter_map(|s| s.epsilon).collect();
+        self.eps = subtasks
+            .iter()
+            .filter_map(|s| s.epsilon.map(|e| s.adapt_epsilon.unwrap_or(e)))
+            .collect();
         self.subtask_value_estimators = if subtasks.iter().any(|s| s.value_estimator.is_some()) {
             subtasks.iter().map(|s| s.value_estimator).collect()
         } else {

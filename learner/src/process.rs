@@ -102,6 +102,7 @@ fn learner_config(view: &ConfigView) -> Result<LearnerConfig> {
             value_estimator = ?cfg.value_estimator_of(i),
             reward_scale = cfg.reward_scale_of(i),
             epsilon = ?s.epsilon,
+            adapt_epsilon = ?cfg.eps.get(i),
             "subtask set-up"
         );
     }
@@ -810,6 +811,26 @@ impl RateMeter {
 mod tests {
     use super::*;
     use crate::config::ValueEstimator;
+
+    /// A constraint's `adapt_epsilon` is the slack the learner filters and backs up under; the
+    /// others keep their ε.
+    #[test]
+    fn learner_config_trains_under_each_constraints_adaptation_slack() {
+        let text = r#"
+            [[subtasks]]
+            name = "obstacle"
+            epsilon = 0.5
+            adapt_epsilon = 0.75
+            [[subtasks]]
+            name = "top_reach"
+            epsilon = 1.0
+            [[subtasks]]
+            name = "side_reach"
+            [learner]
+        "#;
+        let view: ConfigView = toml::from_str(text).unwrap();
+        assert_eq!(learner_config(&view).unwrap().eps, [0.75, 1.0]);
+    }
 
     /// The learner reads each subtask's ε and value estimator from `[[subtasks]]`, the rest from
     /// `[learner]`, as the coordinator writes them (`RunConfig::to_toml`).

@@ -263,7 +263,7 @@ fn heat_maps(run_dir: &Path, out: &Path, cfg: &RunConfig, drawn: &mut Drawn) {
                 let grid = QGrid::from_snapshot(
                     &weights,
                     &cfg.spec.subtasks,
-                    &cfg.file.learner.eps,
+                    &cfg.agent_eps(),
                     &state,
                     RESOLUTION,
                 )?;

@@ -113,7 +113,7 @@ fn short_asvgd_training_of_avoid_ranks_colliding_actions_below_clear_ones() {
         r.expect("training stays finite");
     }
     let q = learner.trainers()[AVOID].q().clone();
-    let eps = cfg.file.learner.eps[AVOID];
+    let eps = cfg.agent_eps()[AVOID];
     let mut cache = MlpCache::default();
     let mut score = |s: &[f32], a: &[f32; 3]| {
         let x: Vec<f32> = s.iter().chain(a).copied().collect();
