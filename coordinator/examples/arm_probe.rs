@@ -12,9 +12,11 @@
 //! `cargo run --release -p psqd-coordinator --example arm_probe -- RUN_DIR PHASE CHECKPOINT
 //! [DRAWS] [BACK] [BRAKE]` (PHASE: `final_eval`, `zero_shot_eval`, … or the path of a `.jsonl`
 //! record, such as a re-evaluation's; CHECKPOINT: a tag under
-//! RUN_DIR/checkpoints such as `pretrain` or `adapt[2]`; defaults 4, 1, 0).
+//! RUN_DIR/checkpoints such as `pretrain` or `adapt[2]`, or a checkpoint directory's name;
+//! defaults 4, 1, 0).
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, make_env};
+use psqd_coordinator::baselines::phase_weights;
 use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::{read_records, recipe, records_named};
 use psqd_core::Rng;
@@ -68,10 +70,7 @@ fn main() -> Result<()> {
     if cfg.file.env != "planar-arm" || cfg.n() < 2 {
         bail!("arm_probe reads planar-arm runs with at least two subtasks");
     }
-    let root = run.join("checkpoints");
-    let dir =
-        psqd_learner::checkpoint::find(&root, &args[3])?.unwrap_or_else(|| root.join(&args[3]));
-    let w = psqd_learner::checkpoint::read_weights(&dir)?;
+    let (_, w) = phase_weights(&run, &args[3])?;
     let mut level2 = recipe(&cfg).build(&w, &[0, 1])?;
     let q_avoid = w
         .get(&format!("q/{}", cfg.spec.subtasks[0]))

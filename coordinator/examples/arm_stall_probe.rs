@@ -10,8 +10,10 @@
 //!
 //! `cargo run --release -p psqd-coordinator --example arm_stall_probe -- RUN_DIR PHASE
 //! CHECKPOINT [EPISODES]` (PHASE: `final_eval`, … or the path of a `.jsonl` record; CHECKPOINT:
-//! a tag under RUN_DIR/checkpoints such as `adapt[2]`; default 6 episodes).
+//! a tag under RUN_DIR/checkpoints such as `adapt[2]`, or a checkpoint directory's name;
+//! default 6 episodes).
 use anyhow::{Context, Result, bail};
+use psqd_coordinator::baselines::phase_weights;
 use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::{read_records, recipe, records_named};
 use psqd_core::Rng;
@@ -49,10 +51,7 @@ fn main() -> Result<()> {
     if cfg.file.env != "planar-arm" || cfg.n() != 2 {
         bail!("arm_stall_probe reads planar-arm runs with two subtasks");
     }
-    let root = run.join("checkpoints");
-    let dir =
-        psqd_learner::checkpoint::find(&root, &args[3])?.unwrap_or_else(|| root.join(&args[3]));
-    let w = psqd_learner::checkpoint::read_weights(&dir)?;
+    let (_, w) = phase_weights(&run, &args[3])?;
     let mut level2 = recipe(&cfg).build(&w, &[0, 1])?;
     let net = |i: usize| {
         w.get(&format!("q/{}", cfg.spec.subtasks[i]))

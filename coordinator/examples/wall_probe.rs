@@ -6,9 +6,10 @@
 //! candidate, and the share of draws in which the level-2 and level-3 arbiters chose one.
 //!
 //! `cargo run --release -p psqd-coordinator --example wall_probe -- RUN_DIR CHECKPOINT [DRAWS]`
-//! (CHECKPOINT: a directory under RUN_DIR/checkpoints, e.g. `pretrain` or `adapt[3]`).
+//! (CHECKPOINT: a phase's tag, e.g. `pretrain` or `adapt[3]`, or a directory under RUN_DIR/checkpoints).
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, PointNav};
+use psqd_coordinator::baselines::phase_weights;
 use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::recipe;
 use psqd_core::Rng;
@@ -54,11 +55,7 @@ fn main() -> Result<()> {
     if cfg.file.env != "point-nav" || cfg.n() < 3 {
         bail!("wall_probe reads point-nav runs with three subtasks");
     }
-    let root = run.join("checkpoints");
-    // A phase's tag (`pretrain`, `adapt[3]`: its newest checkpoint) or a directory's own name.
-    let dir =
-        psqd_learner::checkpoint::find(&root, &args[2])?.unwrap_or_else(|| root.join(&args[2]));
-    let w = psqd_learner::checkpoint::read_weights(&dir)?;
+    let (_, w) = phase_weights(&run, &args[2])?;
     let mut level2 = recipe(&cfg).build(&w, &[0, 1])?;
     let mut level3 = recipe(&cfg).build(&w, &[0, 1, 2])?;
     let mut env = PointNav::new();

@@ -116,14 +116,18 @@ pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
     Ok(file)
 }
 
-/// The nets that ended phase `tag` of the run in `run_dir`.
+/// The nets of checkpoint `tag` of the run in `run_dir`: the newest checkpoint that phase `tag`
+/// wrote (`pretrain`, `adapt[2]`), or else the checkpoint directory of that name
+/// (`000012-periodic`).
 pub fn phase_weights(run_dir: &Path, tag: &str) -> Result<(PathBuf, WeightsSnapshot)> {
     let root = run_dir.join("checkpoints");
-    let Some(ck) = psqd_learner::checkpoint::find(&root, tag)? else {
-        bail!(
+    let ck = match psqd_learner::checkpoint::find(&root, tag)? {
+        Some(ck) => ck,
+        None if !tag.is_empty() && root.join(tag).join("MANIFEST.json").is_file() => root.join(tag),
+        None => bail!(
             "{} has no checkpoint of phase {tag}: has that run finished it?",
             root.display()
-        );
+        ),
     };
     let w = psqd_learner::checkpoint::read_weights(&ck)
         .with_context(|| format!("reading {}", ck.display()))?;
@@ -355,6 +359,56 @@ fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Re
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A phase's tag finds its newest checkpoint, a directory's own name that checkpoint, and
+    /// anything else is an error that names the phase.
+    #[test]
+    fn phase_weights_takes_a_phase_tag_or_a_checkpoint_directory() {
+        use psqd_core::Rng;
+        use psqd_core::nn::{Activation, Mlp, MlpSpec};
+        use psqd_learner::checkpoint::{CHECKPOINT_FORMAT, CheckpointState, write};
+        use psqd_learner::replay::ReplayBuffer;
+        let run = std::env::temp_dir().join(format!("psqd-phase-weights-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&run);
+        let root = run.join("checkpoints");
+        let spec = MlpSpec {
+            input_dim: 3,
+            hidden: vec![4],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
+        let mut replay = ReplayBuffer::new(1, 2, 1, 4).unwrap();
+        replay
+            .push(&[0.5], &[0.1, 0.2], &[-1.0], &[false], &[0.6])
+            .unwrap();
+        let put = |tag: &str, version: u64| {
+            let net = Mlp::new(spec.clone(), &mut Rng::new(version)).unwrap();
+            let weights = WeightsSnapshot::of_nets(version, vec![("q/a".into(), net)]);
+            let state = CheckpointState {
+                format: CHECKPOINT_FORMAT,
+                phase: "pretrain".into(),
+                phase_complete: tag == "pretrain",
+                phase_env_steps: 1,
+                phase_updates: 1,
+                updates: vec![1],
+                weights_version: version,
+                unix_ms: 1,
+            };
+            write(&root, tag, &state, &weights, &replay, b"s").unwrap()
+        };
+        let periodic = put("periodic", 1);
+        let pretrain = put("pretrain", 2);
+        let (ck, w) = phase_weights(&run, "pretrain").unwrap();
+        assert_eq!((ck, w.version), (pretrain, 2));
+        let name = periodic.file_name().unwrap().to_str().unwrap();
+        let (ck, w) = phase_weights(&run, name).unwrap();
+        assert_eq!((ck, w.version), (periodic, 1));
+        for missing in ["adapt[2]", "", "000099-periodic"] {
+            let err = phase_weights(&run, missing).unwrap_err().to_string();
+            assert!(err.contains("no checkpoint of phase"), "{missing:?}: {err}");
+        }
+        std::fs::remove_dir_all(&run).unwrap();
+    }
 
     #[test]
     fn the_summed_run_trains_one_subtask_for_the_whole_psqd_budget() {
