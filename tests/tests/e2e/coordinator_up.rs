@@ -312,6 +312,20 @@ fn full_arm_run_over_shared_memory() {
         let path = checkpoint_of(&dir, ck).unwrap_or_else(|| panic!("no checkpoint {ck}"));
         psqd_learner::checkpoint::verify(&path).unwrap();
     }
+    // `avoid` adapts under a wider slack than the agent's: the learner trained under it, and
+    // the evaluated and exported agent keeps `epsilon`.
+    assert_eq!(s["epsilon"], serde_json::json!([1.0]), "{s}");
+    assert_eq!(s["adapt_epsilon"], serde_json::json!([1.5]), "{s}");
+    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(
+        learner_log.contains("adapt_epsilon=Some(1.5)"),
+        "{learner_log}"
+    );
+    for phase in ["zero_shot_eval", "final_eval"] {
+        let file = dir.join(format!("policy/{phase}.safetensors"));
+        let policy = psqd_core::export::decode(&std::fs::read(&file).unwrap()).unwrap();
+        assert_eq!(policy.recipe.eps, [1.0], "{}", file.display());
+    }
     // The config refines `avoid` during adaptation: on the replay before the filter, which
     // the adaptation checkpoint holds next to the filtered one, both grown by adaptation.
     let read =
