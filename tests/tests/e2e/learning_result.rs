@@ -9,8 +9,11 @@
 //!   data");
 //! - pre-training's replay must cover the box's left, right and bottom edges, which the task's
 //!   `N(0, 3²)` starts leave thin: where it was thin, agents from `(8, −9)` stayed against the
-//!   right edge (RESULTS.md, "Exploring starts"). Runs without exploring starts held 2,317–3,600
-//!   transitions of 30,000 there (25 runs), runs with them 4,327–5,347 (5 runs).
+//!   right edge (RESULTS.md, "Exploring starts"). With the default's 40 warm-up episodes per
+//!   actor, runs without exploring starts held 2,450–3,086 transitions of 30,000 there (4 runs),
+//!   runs with them 4,064–4,493 (6 runs, one at a time) and 3,664 in one run of the suite, beside
+//!   the other tests: the interleaving, and so the replay, changes with the load. The bound sits
+//!   between the two.
 //!
 //! Why 9 of 10 for the corner: a run's result depends on how the actors' transitions interleave
 //! in the replay, which is timing, so no seed pins it, and success is judged at the last state.
@@ -132,7 +135,7 @@ fn default_run_is_safe_from_every_fixed_start_and_reaches_the_top_then_the_corne
     );
     let edges = edge_transitions(&dir, "pretrain");
     assert!(
-        edges >= 3_800,
+        edges >= 3_350,
         "pre-training's replay holds {edges} transitions at the box's edges (|x| > 9 or y < −9): \
          too few for the values there"
     );
