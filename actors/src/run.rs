@@ -14,6 +14,7 @@ use crate::env::{Env, make_env};
 use anyhow::{Context, Result, bail};
 use psqd_core::acting::{PolicyRecipe, ProposalKind};
 use psqd_core::policy::{ArbiterPolicy, GridSpec};
+use psqd_core::priority::adaptation_slack;
 use psqd_core::weights::WeightsSnapshot;
 use psqd_core::wire::TransitionParts;
 use psqd_core::{EnvSpec, Rng, Transition, WireDims};
@@ -81,7 +82,7 @@ impl SubtaskView {
     /// The slack this subtask's mask has while actors train: actors only act in pre-training,
     /// where no mask applies, and in adaptation. `None` for the last subtask.
     fn training_epsilon(&self) -> Option<f32> {
-        self.epsilon.map(|e| self.adapt_epsilon.unwrap_or(e))
+        adaptation_slack(self.epsilon, self.adapt_epsilon)
     }
 }
 

@@ -28,6 +28,14 @@ pub fn logmeanexp(xs: &[f32]) -> f32 {
     ((logsumexp(xs) as f64 - (xs.len() as f64).ln()).max(LN_ZERO as f64)) as f32
 }
 
+/// A subtask's slack while the levels below it adapt: its `adapt_epsilon` where it names one,
+/// else its ε; `None` for a subtask with no ε (the last, which is no constraint). The learner's
+/// filter and constrained backup and the actors' adapting arbiter both take it from here; the
+/// evaluated and exported agent keeps ε.
+pub fn adaptation_slack(epsilon: Option<f32>, adapt_epsilon: Option<f32>) -> Option<f32> {
+    epsilon.map(|e| adapt_epsilon.unwrap_or(e))
+}
+
 /// Indifference-space mask of one state over K candidates.
 ///
 /// `q_cons[i]` holds `Q_i(s, a_j)` for the constraint (higher-priority) subtask `i` over the K
@@ -146,6 +154,13 @@ fn weight(l: f32, max: f64) -> f64 {
 mod tests {
     use super::*;
     use proptest::prelude::{Just, any, prop_assert, prop_oneof, proptest};
+
+    #[test]
+    fn adaptation_slack_is_adapt_epsilon_else_epsilon_and_none_without_epsilon() {
+        assert_eq!(adaptation_slack(Some(1.0), Some(1.5)), Some(1.5));
+        assert_eq!(adaptation_slack(Some(1.0), None), Some(1.0));
+        assert_eq!(adaptation_slack(None, None), None);
+    }
 
     #[test]
     fn logsumexp_is_stable_at_extremes() {

@@ -4,6 +4,7 @@
 
 use psqd_core::nn::Activation;
 use psqd_core::policy::GridSpec;
+use psqd_core::priority::adaptation_slack;
 use serde::{Deserialize, Serialize};
 
 /// How the soft value `V(s')` of the TD target is estimated.
@@ -296,7 +297,7 @@ impl LearnerConfig {
     pub fn set_subtasks(&mut self, subtasks: &[SubtaskSettings]) {
         self.eps = subtasks
             .iter()
-            .filter_map(|s| s.epsilon.map(|e| s.adapt_epsilon.unwrap_or(e)))
+            .filter_map(|s| adaptation_slack(s.epsilon, s.adapt_epsilon))
             .collect();
         self.subtask_value_estimators = if subtasks.iter().any(|s| s.value_estimator.is_some()) {
             subtasks.iter().map(|s| s.value_estimator).collect()

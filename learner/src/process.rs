@@ -812,28 +812,9 @@ mod tests {
     use super::*;
     use crate::config::ValueEstimator;
 
-    /// A constraint's `adapt_epsilon` is the slack the learner filters and backs up under; the
-    /// others keep their ε.
-    #[test]
-    fn learner_config_trains_under_each_constraints_adaptation_slack() {
-        let text = r#"
-            [[subtasks]]
-            name = "obstacle"
-            epsilon = 0.5
-            adapt_epsilon = 0.75
-            [[subtasks]]
-            name = "top_reach"
-            epsilon = 1.0
-            [[subtasks]]
-            name = "side_reach"
-            [learner]
-        "#;
-        let view: ConfigView = toml::from_str(text).unwrap();
-        assert_eq!(learner_config(&view).unwrap().eps, [0.75, 1.0]);
-    }
-
     /// The learner reads each subtask's ε and value estimator from `[[subtasks]]`, the rest from
-    /// `[learner]`, as the coordinator writes them (`RunConfig::to_toml`).
+    /// `[learner]`, as the coordinator writes them (`RunConfig::to_toml`); a constraint's
+    /// `adapt_epsilon` is the slack it filters and backs up under.
     #[test]
     fn learner_config_takes_each_subtasks_estimator_and_epsilon() {
         let text = r#"
@@ -845,6 +826,7 @@ mod tests {
             [[subtasks]]
             name = "top_reach"
             epsilon = 1.0
+            adapt_epsilon = 1.25
             [[subtasks]]
             name = "side_reach"
             [learner]
@@ -853,7 +835,7 @@ mod tests {
         "#;
         let view: ConfigView = toml::from_str(text).unwrap();
         let cfg = learner_config(&view).unwrap();
-        assert_eq!(cfg.eps, [0.5, 1.0]);
+        assert_eq!(cfg.eps, [0.5, 1.25]);
         assert_eq!(cfg.q_lr, 0.002);
         assert_eq!(
             (0..3)
