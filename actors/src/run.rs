@@ -93,6 +93,8 @@ struct BudgetsView {
     #[serde(default)]
     exploring_starts: f64,
     #[serde(default)]
+    pretrain_arbiter_share: f64,
+    #[serde(default)]
     train_episode_steps: u32,
 }
 
@@ -257,6 +259,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         recipe,
         warmup_episodes: view.budgets.warmup_episodes,
         exploring_starts: view.budgets.exploring_starts,
+        pretrain_arbiter_share: view.budgets.pretrain_arbiter_share,
         train_episode_steps: view.budgets.train_episode_steps,
         rng: Rng::derive(reg.seed, u64::from(actor_id)),
         seed: reg.seed,
@@ -456,6 +459,33 @@ enum Acting {
     Levels(Vec<usize>),
 }
 
+/// Which policy acts this step, and which subtask's terminal ends the episode
+/// (`docs/algorithm.md`, "Phases"), for a run of `n` subtasks: uniform in the warm-up (or when
+/// told); in pre-training the arbiter over all `n` in an arbiter episode, else the subtask the
+/// coordinator assigned; in adaptation the arbiter of the current level.
+fn choose_acting(
+    control: &ActorControl,
+    n: usize,
+    warmup: bool,
+    arbiter_episode: bool,
+) -> (Acting, usize) {
+    let pretrain = control.phase == pb::Phase::Pretrain as i32;
+    if control.uniform_random || warmup {
+        let j = control.acting_subtask.map_or(0, |j| j as usize).min(n - 1);
+        (Acting::Uniform, j)
+    } else if arbiter_episode && pretrain {
+        (Acting::Levels((0..n).collect()), 0)
+    } else if let Some(j) = control.acting_subtask {
+        let j = (j as usize).min(n - 1);
+        (Acting::Levels(vec![j]), j)
+    } else {
+        (
+            Acting::Levels((0..(control.level as usize).clamp(1, n)).collect()),
+            0,
+        )
+    }
+}
+
 struct ActorLoop<'a> {
     actor_id: u32,
     env: &'a mut dyn Env,
@@ -465,6 +495,9 @@ struct ActorLoop<'a> {
     warmup_episodes: u64,
     /// The fraction of episodes that start uniformly over the free state space.
     exploring_starts: f64,
+    /// The fraction of pre-training episodes after the warm-up played with the level-`n`
+    /// arbiter (the zero-shot agent) rather than this actor's subtask.
+    pretrain_arbiter_share: f64,
     /// Training episodes end (truncated, not terminal) after this many steps; 0: at the
     /// environment's horizon.
     train_episode_steps: u32,
@@ -493,6 +526,9 @@ impl ActorLoop<'_> {
         let mut returns = vec![0.0f64; n];
         let mut episode: u64 = 0;
         let mut episode_started = false;
+        // This episode acts with the level-`n` arbiter although the phase is pre-training.
+        let mut arbiter_episode = false;
+        let mut arbiter_episodes = 0u64;
         let mut env_steps = 0u64;
         loop {
             shared.progress.fetch_add(1, Ordering::Relaxed);
@@ -524,23 +560,17 @@ impl ActorLoop<'_> {
                 std::thread::sleep(Duration::from_millis(10));
                 continue;
             }
-            // Which policy, and which terminal ends an episode (`docs/algorithm.md`, "Phases").
-            let (acting, end_on) = if control.uniform_random
-                || episode < self.warmup_episodes && control.phase == pb::Phase::Pretrain as i32
-            {
-                (
-                    Acting::Uniform,
-                    control.acting_subtask.map_or(0, |j| j as usize).min(n - 1),
-                )
-            } else if let Some(j) = control.acting_subtask {
-                let j = (j as usize).min(n - 1);
-                (Acting::Levels(vec![j]), j)
-            } else {
-                (
-                    Acting::Levels((0..(control.level as usize).clamp(1, n)).collect()),
-                    0,
-                )
-            };
+            let pretrain = control.phase == pb::Phase::Pretrain as i32;
+            if !episode_started {
+                // Drawn only when asked for, so that runs without it keep their random stream.
+                arbiter_episode = pretrain
+                    && episode >= self.warmup_episodes
+                    && self.pretrain_arbiter_share > 0.0
+                    && self.rng.uniform_f64() < self.pretrain_arbiter_share;
+                arbiter_episodes += u64::from(arbiter_episode);
+            }
+            let warmup = pretrain && episode < self.warmup_episodes;
+            let (acting, end_on) = choose_acting(&control, n, warmup, arbiter_episode);
             if !episode_started {
                 let seed = self.seed ^ (u64::from(self.actor_id) << 40) ^ episode;
                 let start = if self.exploring_starts > 0.0
@@ -622,6 +652,7 @@ impl ActorLoop<'_> {
             undelivered = stats.undelivered,
             reconnects = stats.reconnects,
             resent_batches = stats.resent_batches,
+            pretrain_arbiter_episodes = arbiter_episodes,
             "actor stopped"
         );
         Ok(())
@@ -673,5 +704,34 @@ mod tests {
             .map(SubtaskView::training_epsilon)
             .collect();
         assert_eq!(slacks, [Some(0.75), Some(1.0), None]);
+    }
+
+    /// Pre-training acts with the assigned subtask, or with the arbiter over every subtask in
+    /// an arbiter episode; the warm-up stays uniform, and adaptation acts with its level's
+    /// arbiter whatever the episode began as.
+    #[test]
+    fn pretraining_acts_with_the_arbiter_only_in_arbiter_episodes() {
+        let pretrain = ActorControl {
+            phase: pb::Phase::Pretrain as i32,
+            acting_subtask: Some(1),
+            ..Default::default()
+        };
+        let levels = |v: &[usize]| Acting::Levels(v.to_vec());
+        assert_eq!(choose_acting(&pretrain, 3, false, false), (levels(&[1]), 1));
+        assert_eq!(
+            choose_acting(&pretrain, 3, false, true),
+            (levels(&[0, 1, 2]), 0)
+        );
+        assert_eq!(
+            choose_acting(&pretrain, 3, true, true),
+            (Acting::Uniform, 1)
+        );
+        let adapt = ActorControl {
+            phase: pb::Phase::Adapt as i32,
+            level: 2,
+            ..Default::default()
+        };
+        assert_eq!(choose_acting(&adapt, 3, false, true), (levels(&[0, 1]), 0));
+        assert_eq!(choose_acting(&adapt, 3, false, false), (levels(&[0, 1]), 0));
     }
 }

@@ -89,6 +89,11 @@ pub struct BudgetConfig {
     /// state drawn uniformly over the whole free state space instead of the task's start
     /// distribution (exploring starts); evaluation always uses the task's starts.
     pub exploring_starts: f64,
+    /// The fraction of pre-training episodes after the warm-up that actors play with the
+    /// level-`n` arbiter over the nets being pre-trained (the zero-shot agent) instead of one
+    /// subtask's Boltzmann policy. The replay then holds the constrained agent's own ways along
+    /// the constraints, which offline adaptation has no other source for; 0: none.
+    pub pretrain_arbiter_share: f64,
     /// Training episodes end (truncated, not terminal) after this many steps, so that more of
     /// them start, from the task's or the exploring starts; 0: at the environment's horizon.
     /// Evaluation always runs to the horizon.
@@ -108,6 +113,7 @@ impl Default for BudgetConfig {
         Self {
             warmup_episodes: 40,
             exploring_starts: 0.5,
+            pretrain_arbiter_share: 0.0,
             train_episode_steps: 0,
             pretrain_env_steps: 30_000,
             adapt_env_steps: 15_000,
@@ -568,6 +574,12 @@ impl RunConfig {
             return Err(invalid(
                 "budgets.exploring_starts",
                 format!("{} is not in [0, 1]", b.exploring_starts),
+            ));
+        }
+        if !(0.0..=1.0).contains(&b.pretrain_arbiter_share) {
+            return Err(invalid(
+                "budgets.pretrain_arbiter_share",
+                format!("{} is not in [0, 1]", b.pretrain_arbiter_share),
             ));
         }
         if b.pretrain_env_steps == 0 {
@@ -1050,7 +1062,7 @@ mod tests {
     /// Every bad config names the offending key.
     #[test]
     fn errors_name_the_key() {
-        let cases: [(&str, &str); 14] = [
+        let cases: [(&str, &str); 16] = [
             ("actorz = 3", "actorz"),
             (
                 "[budgets]\nexploring_starts = 1.5",
@@ -1059,6 +1071,14 @@ mod tests {
             (
                 "[budgets]\nexploring_starts = nan",
                 "budgets.exploring_starts",
+            ),
+            (
+                "[budgets]\npretrain_arbiter_share = 1.01",
+                "budgets.pretrain_arbiter_share",
+            ),
+            (
+                "[budgets]\npretrain_arbiter_share = -0.1",
+                "budgets.pretrain_arbiter_share",
             ),
             ("[limits]\nmax_abs_reward = 0.0", "limits.max_abs_reward"),
             ("[limits]\nmax_abs_action = nan", "limits.max_abs_action"),

@@ -355,7 +355,9 @@ fn full_arm_run_over_shared_memory() {
 }
 
 /// Offline adaptation of the arm: `reach` adapts from the retained replay only, and the
-/// report's "Phases" table shows that adaptation took no env steps.
+/// report's "Phases" table shows that adaptation took no env steps. Pre-training's episodes
+/// after the warm-up are the zero-shot agent's (`budgets.pretrain_arbiter_share = 1`), and the
+/// actors count them.
 #[test]
 fn offline_arm_adaptation_takes_no_env_steps() {
     let tmp = TempDir::new("arm-offline");
@@ -365,6 +367,7 @@ fn offline_arm_adaptation_takes_no_env_steps() {
         &[
             "budgets.adapt_offline=true",
             "budgets.adapt_gradient_steps=300",
+            "budgets.pretrain_arbiter_share=1.0",
         ],
     );
     let (ok, log) = c.finish(Duration::from_secs(240));
@@ -377,6 +380,30 @@ fn offline_arm_adaptation_takes_no_env_steps() {
     // Offline, the constraints stay frozen: no unfiltered replay is kept for them.
     let adapt = psqd_learner::checkpoint::read(&checkpoint_of(&dir, "adapt[2]").unwrap()).unwrap();
     assert!(adapt.unfiltered_replay.is_none());
+    let arbiter_episodes: u64 = (0..2)
+        .map(|i| {
+            let path = dir.join(format!("logs/actor-{i}.log"));
+            let log = std::fs::read_to_string(&path).unwrap();
+            let line = log
+                .lines()
+                .find(|l| l.contains("actor stopped"))
+                .unwrap_or_else(|| panic!("{} never says it stopped:\n{log}", path.display()));
+            let count = line
+                .split_once("pretrain_arbiter_episodes=")
+                .unwrap_or_else(|| panic!("no arbiter episodes in: {line}"))
+                .1;
+            count
+                .split_whitespace()
+                .next()
+                .unwrap()
+                .parse::<u64>()
+                .unwrap()
+        })
+        .sum();
+    assert!(
+        arbiter_episodes > 0,
+        "no pre-training episode was the arbiter's"
+    );
 }
 
 /// `coordinator up` of the arm's run config at tiny budgets (1,500 pre-training steps) and `sets`.
