@@ -51,6 +51,7 @@ data:
     [budgets]
     warmup_episodes = 40
     exploring_starts = 0.5
+    pretrain_arbiter_share = 0.0
     train_episode_steps = 0
     pretrain_env_steps = 30000
     adapt_env_steps = 15000
