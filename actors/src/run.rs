@@ -12,17 +12,17 @@
 
 use crate::env::{Env, make_env};
 use anyhow::{Context, Result, bail};
-use psqd_core::acting::{PolicyRecipe, ProposalKind};
-use psqd_core::policy::{ArbiterPolicy, GridSpec};
-use psqd_core::priority::adaptation_slack;
+use psqd_core::acting::PolicyRecipe;
+use psqd_core::policy::ArbiterPolicy;
 use psqd_core::weights::WeightsSnapshot;
 use psqd_core::wire::TransitionParts;
-use psqd_core::{EnvSpec, Rng, Transition, WireDims};
+use psqd_core::{Rng, Transition, WireDims};
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use psqd_proto::v1::{self as pb, ActorControl, ActorReport, RegisterActorRequest};
+use psqd_run::RunConfig;
+use psqd_run::acting::{Slack, recipe};
 use psqd_transport::control::join_run;
 use psqd_transport::{TransitionSink, TransportConfig, TransportKind, WeightsSubscriber};
-use serde::Deserialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -57,57 +57,6 @@ impl std::fmt::Debug for ActorArgs {
             .field("coordinator_timeout", &self.coordinator_timeout)
             .finish()
     }
-}
-
-/// The part of the run's resolved config an actor needs (the coordinator validated the rest).
-#[derive(Debug, Deserialize)]
-struct ConfigView {
-    env: String,
-    subtasks: Vec<SubtaskView>,
-    #[serde(default)]
-    budgets: BudgetsView,
-    learner: LearnerView,
-}
-
-#[derive(Debug, Deserialize)]
-struct SubtaskView {
-    name: String,
-    epsilon: Option<f32>,
-    /// The slack the actors' arbiter gives this constraint in adaptation (absent: `epsilon`).
-    #[serde(default)]
-    adapt_epsilon: Option<f32>,
-}
-
-impl SubtaskView {
-    /// The slack this subtask's mask has while actors train: actors only act in pre-training,
-    /// where no mask applies, and in adaptation. `None` for the last subtask.
-    fn training_epsilon(&self) -> Option<f32> {
-        adaptation_slack(self.epsilon, self.adapt_epsilon)
-    }
-}
-
-#[derive(Debug, Default, Deserialize)]
-struct BudgetsView {
-    #[serde(default)]
-    warmup_episodes: u64,
-    #[serde(default)]
-    exploring_starts: f64,
-    #[serde(default)]
-    pretrain_arbiter_share: f64,
-    #[serde(default)]
-    train_episode_steps: u32,
-}
-
-#[derive(Debug, Deserialize)]
-struct LearnerView {
-    sampler: SamplerView,
-}
-
-#[derive(Debug, Deserialize)]
-struct SamplerView {
-    kind: String,
-    grid: GridSpec,
-    value_particles: usize,
 }
 
 /// Progress shared between the environment loop and the heartbeat thread.
@@ -187,19 +136,11 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         actor_id: Some(actor_id),
         ..request.clone()
     };
-    let view: ConfigView =
-        toml::from_str(&reg.config_toml).context("the run's config is not readable")?;
-    let mut env = make_env(&view.env)?;
-    let run_spec = run_spec(env.spec(), &view)?;
-    let reward_index: Vec<usize> = run_spec
-        .subtasks
-        .iter()
-        .map(|s| {
-            env.spec()
-                .subtask_index(s)
-                .expect("run_spec checked every name")
-        })
-        .collect();
+    let run_cfg =
+        RunConfig::from_toml(&reg.config_toml, &[]).context("the run's config is not readable")?;
+    let mut env = make_env(&run_cfg.file.env)?;
+    let run_spec = run_cfg.spec.clone();
+    let reward_index = run_cfg.reward_index.clone();
     let kind = match pb::TransportKind::try_from(reg.transport) {
         Ok(pb::TransportKind::Shm) => TransportKind::Shm,
         Ok(pb::TransportKind::Grpc) => TransportKind::Grpc,
@@ -217,14 +158,14 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         tcfg.grpc.reconnect_timeout = args.coordinator_timeout;
     }
     let ports = psqd_transport::open_actor(&tcfg, actor_id).context("opening the transport")?;
-    tracing::info!(actor_id, run_id, transport = %kind, env = view.env, "actor joined the run");
+    tracing::info!(actor_id, run_id, transport = %kind, env = run_cfg.file.env, "actor joined the run");
 
     let shared = Arc::new(Shared::default());
     *shared.control.lock().expect("fresh mutex") = reg.control.unwrap_or_default();
     let heartbeat = {
         let shared = shared.clone();
         let (run_id, token) = (run_id.clone(), args.token.clone());
-        let period = Duration::from_millis(heartbeat_ms(&reg.config_toml));
+        let period = Duration::from_millis(run_cfg.file.actor.heartbeat_ms);
         let timeout = args.coordinator_timeout;
         std::thread::Builder::new()
             .name("heartbeat".into())
@@ -234,33 +175,18 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
                 )
             })?
     };
-    let recipe = PolicyRecipe {
-        subtasks: run_spec.subtasks.clone(),
-        eps: view
-            .subtasks
-            .iter()
-            .filter_map(SubtaskView::training_epsilon)
-            .collect(),
-        proposals: if view.learner.sampler.kind == "asvgd" {
-            ProposalKind::Asvgd {
-                particles: view.learner.sampler.value_particles,
-            }
-        } else {
-            ProposalKind::Grid(view.learner.sampler.grid)
-        },
-        obs_dim: run_spec.obs_dim,
-        action_dim: run_spec.action_dim,
-    };
+    // Actors act in pre-training (no mask) and in adaptation, under the training slack.
+    let recipe = recipe(&run_cfg, Slack::Training);
     let mut actor = ActorLoop {
         actor_id,
         env: env.as_mut(),
         dims: WireDims::from_spec(&run_spec)?,
         reward_index,
         recipe,
-        warmup_episodes: view.budgets.warmup_episodes,
-        exploring_starts: view.budgets.exploring_starts,
-        pretrain_arbiter_share: view.budgets.pretrain_arbiter_share,
-        train_episode_steps: view.budgets.train_episode_steps,
+        warmup_episodes: run_cfg.file.budgets.warmup_episodes,
+        exploring_starts: run_cfg.file.budgets.exploring_starts,
+        pretrain_arbiter_share: run_cfg.file.budgets.pretrain_arbiter_share,
+        train_episode_steps: run_cfg.file.budgets.train_episode_steps,
         rng: Rng::derive(reg.seed, u64::from(actor_id)),
         seed: reg.seed,
         batch: Vec::with_capacity(reg.batch_size.max(1) as usize),
@@ -302,38 +228,6 @@ fn hostname() -> String {
     std::fs::read_to_string("/etc/hostname")
         .map(|s| s.trim().to_owned())
         .unwrap_or_default()
-}
-
-fn heartbeat_ms(config_toml: &str) -> u64 {
-    #[derive(Deserialize)]
-    struct A {
-        actor: Option<B>,
-    }
-    #[derive(Deserialize)]
-    struct B {
-        heartbeat_ms: Option<u64>,
-    }
-    toml::from_str::<A>(config_toml)
-        .ok()
-        .and_then(|a| a.actor?.heartbeat_ms)
-        .unwrap_or(200)
-}
-
-/// The environment's spec with the subtasks in the run's priority order.
-fn run_spec(env: &EnvSpec, view: &ConfigView) -> Result<EnvSpec> {
-    for s in &view.subtasks {
-        if env.subtask_index(&s.name).is_none() {
-            bail!(
-                "the run names subtask {:?}, which {} does not have",
-                s.name,
-                env.name
-            );
-        }
-    }
-    Ok(EnvSpec {
-        subtasks: view.subtasks.iter().map(|s| s.name.clone()).collect(),
-        ..env.clone()
-    })
 }
 
 /// This actor's report as of now; `recent_returns` drains the returns since the last one.
@@ -680,11 +574,7 @@ mod tests {
     /// its ε where not; the last subtask has no slack.
     #[test]
     fn actors_train_under_each_constraints_adaptation_slack() {
-        #[derive(Deserialize)]
-        struct Subtasks {
-            subtasks: Vec<SubtaskView>,
-        }
-        let view: Subtasks = toml::from_str(
+        let cfg = RunConfig::from_toml(
             r#"
             [[subtasks]]
             name = "obstacle"
@@ -696,14 +586,10 @@ mod tests {
             [[subtasks]]
             name = "side_reach"
             "#,
+            &[],
         )
         .unwrap();
-        let slacks: Vec<_> = view
-            .subtasks
-            .iter()
-            .map(SubtaskView::training_epsilon)
-            .collect();
-        assert_eq!(slacks, [Some(0.75), Some(1.0), None]);
+        assert_eq!(recipe(&cfg, Slack::Training).eps, [0.75, 1.0]);
     }
 
     /// Pre-training acts with the assigned subtask, or with the arbiter over every subtask in

@@ -3,9 +3,10 @@
 //! the phase loop both go through it; everything here is plain data behind one mutex, with no
 //! I/O, so it is tested without processes.
 
-use crate::config::RunConfig;
-use crate::phase::{Phase, RunState};
+use crate::phase::RunState;
 use psqd_proto::v1 as pb;
+use psqd_run::Phase;
+use psqd_run::RunConfig;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -77,7 +78,7 @@ pub struct HubState {
     /// Mean return per subtask in the latest evaluation.
     pub eval_returns: Vec<Option<f64>>,
     /// Every evaluation of the run so far (this session's and those before a resume).
-    pub evals: Vec<crate::eval::EvalResult>,
+    pub evals: Vec<psqd_analysis::eval::EvalResult>,
     /// Actors are told to stop (the run is over or drained).
     pub stop: bool,
     /// The learner is told to stop (after the actors are gone, so it receives all they sent).

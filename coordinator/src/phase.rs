@@ -8,105 +8,9 @@
 //! checkpoint tagged with the phase → once written, the next phase starts. Evaluations read
 //! that checkpoint, so what is evaluated is exactly what was saved.
 
+use psqd_run::Phase;
+use psqd_run::phase::successor;
 use serde::{Deserialize, Serialize};
-use std::fmt;
-
-/// A phase of the run. `Adapt(k)` / `Eval(k)` carry the priority level `k ∈ 2..=n`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub enum Phase {
-    Pretrain,
-    ZeroShotEval,
-    Adapt(usize),
-    Eval(usize),
-    FinalEval,
-    Done,
-}
-
-impl Phase {
-    /// Position in the run's order, for "only moves forward" checks.
-    pub fn ordinal(self) -> usize {
-        match self {
-            Phase::Pretrain => 0,
-            Phase::ZeroShotEval => 1,
-            Phase::Adapt(k) => 2 * k - 2,
-            Phase::Eval(k) => 2 * k - 1,
-            // Placed after every level; `usize::MAX / 2` keeps room for any n.
-            Phase::FinalEval => usize::MAX / 2,
-            Phase::Done => usize::MAX / 2 + 1,
-        }
-    }
-
-    /// Whether the learner trains in this phase.
-    pub fn is_training(self) -> bool {
-        matches!(self, Phase::Pretrain | Phase::Adapt(_))
-    }
-
-    /// Whether the coordinator evaluates in this phase.
-    pub fn is_eval(self) -> bool {
-        matches!(
-            self,
-            Phase::ZeroShotEval | Phase::Eval(_) | Phase::FinalEval
-        )
-    }
-
-    /// The priority level whose arbiter acts in this phase (1 = pre-training's own policies).
-    pub fn level(self, n: usize) -> usize {
-        match self {
-            Phase::Pretrain => 1,
-            Phase::Adapt(k) | Phase::Eval(k) => k,
-            Phase::ZeroShotEval | Phase::FinalEval | Phase::Done => n,
-        }
-    }
-
-    /// For an evaluation, the training phase whose checkpoint it evaluates: `pretrain` for the
-    /// zero-shot agent, `adapt[k]` for the level-k one (`n` for the final evaluation).
-    pub fn trained_before(self, n: usize) -> Option<Phase> {
-        match self {
-            Phase::ZeroShotEval => Some(Phase::Pretrain),
-            Phase::Eval(k) => Some(Phase::Adapt(k)),
-            Phase::FinalEval => Some(Phase::Adapt(n)),
-            _ => None,
-        }
-    }
-
-    /// The name used in logs, checkpoints and the status API (`adapt[2]`).
-    pub fn name(self) -> String {
-        self.to_string()
-    }
-
-    /// Parses [`name`](Self::name).
-    pub fn parse(s: &str) -> Option<Phase> {
-        let level = |prefix: &str| {
-            s.strip_prefix(prefix)?
-                .strip_suffix(']')?
-                .parse::<usize>()
-                .ok()
-                .filter(|&k| k >= 2)
-        };
-        match s {
-            "pretrain" => Some(Phase::Pretrain),
-            "zero_shot_eval" => Some(Phase::ZeroShotEval),
-            "final_eval" => Some(Phase::FinalEval),
-            "done" => Some(Phase::Done),
-            _ => level("adapt[")
-                .map(Phase::Adapt)
-                .or_else(|| level("eval[").map(Phase::Eval)),
-        }
-    }
-}
-
-impl fmt::Display for Phase {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Phase::Pretrain => f.write_str("pretrain"),
-            Phase::ZeroShotEval => f.write_str("zero_shot_eval"),
-            Phase::Adapt(k) => write!(f, "adapt[{k}]"),
-            Phase::Eval(k) => write!(f, "eval[{k}]"),
-            Phase::FinalEval => f.write_str("final_eval"),
-            Phase::Done => f.write_str("done"),
-        }
-    }
-}
 
 /// Budgets that end the training phases.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -167,30 +71,6 @@ pub enum Decision {
     Enter(Phase),
     /// The run is complete.
     Finish,
-}
-
-/// The name of a run's last evaluation: `final_eval`, or `zero_shot_eval` in a run of one
-/// subtask, which has nothing to adapt.
-pub fn last_eval_name(n: usize) -> &'static str {
-    if n <= 1 {
-        "zero_shot_eval"
-    } else {
-        "final_eval"
-    }
-}
-
-/// The phase after `phase` in a run of `n` subtasks.
-pub fn successor(phase: Phase, n: usize) -> Phase {
-    match phase {
-        Phase::Pretrain => Phase::ZeroShotEval,
-        // One subtask is plain soft Q-learning: nothing to adapt.
-        Phase::ZeroShotEval if n <= 1 => Phase::Done,
-        Phase::ZeroShotEval => Phase::Adapt(2),
-        Phase::Adapt(k) if k >= n => Phase::FinalEval,
-        Phase::Adapt(k) => Phase::Eval(k),
-        Phase::Eval(k) => Phase::Adapt(k + 1),
-        Phase::FinalEval | Phase::Done => Phase::Done,
-    }
 }
 
 /// The phase machine's transition function. Events that do not fit the state (a stale
@@ -327,8 +207,8 @@ mod tests {
         // One subtask: soft Q-learning alone, evaluated once.
         let names: Vec<String> = happy_path(1).into_iter().map(Phase::name).collect();
         assert_eq!(names, ["pretrain", "zero_shot_eval", "done"]);
-        assert_eq!(last_eval_name(1), "zero_shot_eval");
-        assert_eq!(last_eval_name(3), "final_eval");
+        assert_eq!(psqd_run::phase::last_eval(1), Phase::ZeroShotEval);
+        assert_eq!(psqd_run::phase::last_eval(3), Phase::FinalEval);
     }
 
     #[test]
@@ -383,15 +263,6 @@ mod tests {
             .1,
             Decision::Checkpoint(Phase::Adapt(2))
         );
-    }
-
-    #[test]
-    fn names_round_trip() {
-        for p in happy_path(5) {
-            assert_eq!(Phase::parse(&p.name()), Some(p));
-        }
-        assert_eq!(Phase::parse("adapt[1]"), None, "level 1 is never adapted");
-        assert_eq!(Phase::parse("adapt[x]"), None);
     }
 
     #[test]

@@ -7,7 +7,6 @@
 //! to the width. Elsewhere: one plain line a second ([`progress_line`]).
 
 use crate::hub::PhaseProgress;
-use crate::report::progress_line;
 use crate::up::Progress;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use psqd_proto::v1 as pb;
@@ -229,6 +228,42 @@ impl Bars {
             None => {}
         }
     }
+}
+
+/// One line of progress (`--progress lines`): phase, steps, the phase against its own budget
+/// with its ETA, rates, losses.
+pub fn progress_line(s: &pb::RunStatus, phase: Option<&PhaseProgress>) -> String {
+    let steps: u64 = s.actors.iter().map(|a| a.env_steps).sum();
+    let losses: Vec<String> = s
+        .subtasks
+        .iter()
+        .map(|t| {
+            format!(
+                "{}={}",
+                t.name,
+                t.loss.map_or("-".into(), |l| format!("{l:.3}"))
+            )
+        })
+        .collect();
+    let alive = s.actors.iter().filter(|a| a.alive).count();
+    let budget = phase.map_or(String::new(), |p| {
+        let eta = s
+            .phase_eta_seconds
+            .map_or(String::new(), |e| format!(", eta {e:.0}s"));
+        format!(" | phase {}/{} {}{eta}", p.done, p.budget, p.unit)
+    });
+    format!(
+        "[{:>5.0}s] {:<16} env {:>8} steps ({:>6.0}/s){budget} | learner {:>6.0} upd/s | replay {:>7} | actors {}/{} | loss {}",
+        s.wall_seconds,
+        s.phase_name,
+        steps,
+        s.env_steps_per_sec,
+        s.learner_updates_per_sec,
+        s.replay_size,
+        alive,
+        s.actors.len(),
+        losses.join(" "),
+    )
 }
 
 #[cfg(test)]

@@ -474,9 +474,10 @@ pub async fn serve(hub: Arc<Hub>, listener: tokio::net::TcpListener) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::RunConfig;
-    use crate::phase::{Phase, RunState};
+    use crate::phase::RunState;
     use psqd_proto::v1 as pb;
+    use psqd_run::Phase;
+    use psqd_run::RunConfig;
 
     fn hub() -> Hub {
         let cfg = RunConfig::default_with(&[]).unwrap();
@@ -569,14 +570,14 @@ mod tests {
                 ],
                 ..Default::default()
             };
-            s.evals.push(crate::eval::EvalResult {
+            s.evals.push(psqd_analysis::eval::EvalResult {
                 phase: "zero_shot_eval".into(),
                 level: 3,
                 episodes: 110,
                 violation_episodes: 3,
                 success_episodes: 20,
                 violation_steps: 4,
-                returns: crate::eval::Named(vec![
+                returns: psqd_analysis::eval::Named(vec![
                     ("obstacle".into(), -0.5),
                     ("top_reach".into(), -30.0),
                     ("side_reach".into(), -40.0),

@@ -9,7 +9,8 @@
 //! - a run whose state says it trained but that has no verified checkpoint left is an error:
 //!   never fresh nets in place of trained ones.
 
-use crate::phase::{Phase, successor};
+use psqd_run::Phase;
+use psqd_run::phase::successor;
 
 /// A checkpoint that verified: where it is and what it holds.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -268,8 +268,9 @@ impl Coordinator for CoordinatorService {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::RunConfig;
-    use crate::phase::{Phase, RunState};
+    use crate::phase::RunState;
+    use psqd_run::Phase;
+    use psqd_run::RunConfig;
     use tokio_stream::StreamExt;
 
     fn service() -> (CoordinatorService, Arc<Hub>) {

@@ -1,10 +1,10 @@
 //! `coordinator status`: asks a running coordinator for its status and prints it as a table or
 //! as JSON (the same object `metrics.jsonl` holds).
 
-use crate::report::status_json;
 use anyhow::{Context, Result};
 use psqd_proto::v1 as pb;
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
+use psqd_run::metrics::status_json;
 use psqd_transport::tls::ClientTls;
 use std::fmt::Write as _;
 use std::time::Duration;

@@ -20,21 +20,22 @@
 //! the run writes whole (`run_state.json`, `config.toml`, `token`, `summary.json`) is replaced
 //! atomically and durably (`psqd_core::durable`).
 
-use crate::config::RunConfig;
-use crate::eval::{EvalResult, evaluate};
 use crate::health::Watch;
 use crate::hub::Hub;
-use crate::metrics::MetricsLog;
-use crate::phase::{Decision, Event, Phase, PhaseBudgets, RunState, next};
-use crate::report;
+use crate::phase::{Decision, Event, PhaseBudgets, RunState, next};
 use crate::resume::{self, Continue, Verified};
 use crate::service::CoordinatorService;
 use crate::supervisor::{ChildEvent, Role, SpawnSpec, Supervisor, default_bin_dir};
 use anyhow::{Context, Result, bail};
+use psqd_analysis::eval::{EvalResult, evaluate};
+use psqd_analysis::report;
 use psqd_core::durable;
 use psqd_learner::checkpoint;
 use psqd_proto::v1::coordinator_server::CoordinatorServer;
-use serde::{Deserialize, Serialize};
+use psqd_run::Phase;
+use psqd_run::RunConfig;
+use psqd_run::metrics::MetricsLog;
+use psqd_run::records::RunStateFile;
 use std::io::{Read, Write};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -63,20 +64,6 @@ pub enum Progress {
     Terminal,
     Lines,
     Off,
-}
-
-/// Where a run is, written at every phase boundary so `--resume` can continue.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct RunStateFile {
-    pub run_id: String,
-    /// The phase to continue in.
-    pub phase: String,
-    /// Checkpoint the phase starts from (the last phase end).
-    pub checkpoint: Option<String>,
-    /// Evaluations so far, by phase name.
-    pub evals: Vec<EvalResult>,
-    /// Wall time spent in earlier sessions of this run.
-    pub wall_seconds_before: f64,
 }
 
 fn unix_secs() -> u64 {
@@ -135,7 +122,7 @@ pub struct RunTls {
 }
 
 impl RunTls {
-    pub fn read(cfg: &crate::config::TlsConfig) -> Result<Self> {
+    pub fn read(cfg: &psqd_run::config::TlsConfig) -> Result<Self> {
         if !cfg.enabled() {
             return Ok(Self::default());
         }
@@ -787,8 +774,8 @@ fn run(ses: Session<'_>) -> Result<bool> {
         p => p,
     };
     let mut display = crate::progress::Display::new(progress);
-    let mut metrics =
-        MetricsLog::open(&run_dir.join(crate::metrics::FILE)).context("opening metrics.jsonl")?;
+    let mut metrics = MetricsLog::open(&run_dir.join(psqd_run::metrics::FILE))
+        .context("opening metrics.jsonl")?;
     let started = Instant::now();
     let mut last_tick = Instant::now() - Duration::from_secs(10);
     // A phase's first metrics line is written as it starts, so `metrics.jsonl` has each phase's
@@ -924,15 +911,15 @@ fn run(ses: Session<'_>) -> Result<bool> {
             }
             let t0 = Instant::now();
             let evaluation = evaluate(cfg, &weights, level, &state.phase.name())?;
-            crate::eval::write_records(run_dir, &state.phase.name(), &evaluation.episodes)?;
+            psqd_analysis::eval::write_records(run_dir, &state.phase.name(), &evaluation.episodes)?;
             let trained = state
                 .phase
                 .trained_before(n)
                 .context("an evaluation phase")?;
-            let policy = crate::export::policy_of(cfg, &weights, level, &trained.name())?;
-            crate::export::write(
+            let policy = psqd_analysis::export::policy_of(cfg, &weights, level, &trained.name())?;
+            psqd_analysis::export::write(
                 &policy,
-                &crate::export::phase_policy_path(run_dir, &state.phase.name()),
+                &psqd_analysis::export::phase_policy_path(run_dir, &state.phase.name()),
             )?;
             let result = evaluation.result;
             tracing::info!(phase = %state.phase, level, episodes = result.episodes, violation_episodes = result.violation_episodes, seconds = t0.elapsed().as_secs_f64(), "evaluated");
@@ -981,7 +968,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
             phase_line = false;
             last_tick = Instant::now();
             let status = hub.status();
-            metrics.append(&report::status_json(&status).to_string());
+            metrics.append(&psqd_run::metrics::status_json(&status).to_string());
             display.update(&status, hub.phase_progress().as_ref());
         }
     })();
@@ -1000,7 +987,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
     report::write_results(run_dir, cfg, run_id, wall, &evals, completed)?;
     if completed {
         // The results are on disk; a figure that cannot be drawn is said, never fatal.
-        crate::plots::draw_and_report(run_dir, run_dir);
+        psqd_analysis::plots::draw_and_report(run_dir, run_dir);
         eprintln!(
             "psqd: run complete in {wall:.0} s — results in {}/summary.json and report.md",
             run_dir.display()

@@ -16,12 +16,12 @@
 //! analogue of the grid; `"expected"`: the uniform draws self-normalised under the masked
 //! Boltzmann policy of the target Q, `V = ln Σ_j π_j exp Q_target`), always with the hard mask.
 
-use crate::config::{LearnerConfig, ValueEstimator};
 use crate::replay::Batch;
 use crate::sql::{Constraint, QNets, UpdateError, UpdateStats};
 use psqd_core::Rng;
 use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec, tanh_inplace};
 use psqd_core::priority::{LN_ZERO, cap_at, logmeanexp, masked_log_weights, priority_mask};
+use psqd_run::config::learner::{LearnerConfig, ValueEstimator};
 
 /// The sampler net and its optimiser.
 #[derive(Debug, Clone)]

@@ -863,8 +863,8 @@ mod tests {
     /// A real learner's state goes through a checkpoint on disk and restores exactly.
     #[test]
     fn learner_state_round_trips_through_a_checkpoint() {
-        use crate::config::LearnerConfig;
         use crate::trainer::Learner;
+        use psqd_run::config::learner::LearnerConfig;
         let root = root("state");
         let spec = psqd_core::EnvSpec {
             name: "toy".into(),

@@ -5,14 +5,15 @@
 
 pub mod asvgd;
 pub mod checkpoint;
-pub mod config;
 pub mod pacing;
 pub mod process;
 pub mod replay;
 pub mod sql;
 pub mod trainer;
 
-pub use config::{ConfigError, LearnerConfig, SamplerKind, SubtaskSettings, ValueEstimator};
+pub use psqd_run::config::learner::{
+    ConfigError, LearnerConfig, SamplerKind, SubtaskSettings, ValueEstimator,
+};
 pub use replay::{Batch, ReplayBuffer, ReplayError};
 pub use sql::{Constraint, QNets, UpdateError, UpdateStats};
 pub use trainer::{Learner, LearnerError, TrainReport};

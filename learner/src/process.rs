@@ -13,7 +13,6 @@
 //! (`phase_env_steps`) and the gradient steps per subtask.
 
 use crate::checkpoint::{self, CHECKPOINT_FORMAT, CheckpointState};
-use crate::config::{LearnerConfig, SubtaskSettings};
 use crate::pacing::{Intake, Pacer};
 use crate::replay::ReplayBuffer;
 use crate::trainer::Learner;
@@ -22,9 +21,10 @@ use psqd_core::{EnvSpec, Rng, Transition};
 use psqd_proto::v1::{
     self as pb, LearnerControl, LearnerReport, RegisterLearnerRequest, SubtaskProgress,
 };
+use psqd_run::RunConfig;
+use psqd_run::config::{LearnerConfig, advertised};
 use psqd_transport::control::join_run;
 use psqd_transport::{TransportConfig, TransportKind};
-use serde::Deserialize;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -49,54 +49,12 @@ pub struct LearnerArgs {
     pub ca: Option<PathBuf>,
 }
 
-/// The parts of the run config the learner reads (the coordinator validated all of it).
-#[derive(Debug, Deserialize)]
-struct ConfigView {
-    #[serde(default)]
-    seed: u64,
-    subtasks: Vec<SubtaskSettings>,
-    learner: toml::Value,
-    #[serde(default)]
-    supervision: SupervisionView,
-    #[serde(default)]
-    learner_listen: Option<String>,
-    /// Where actors reach the learner (empty or absent: the bound address).
-    #[serde(default)]
-    learner_advertise: Option<String>,
-    /// Bounds on the values of accepted transitions (absent: finiteness only).
-    #[serde(default)]
-    limits: Option<LimitsView>,
-    /// The run's TLS: the data service serves it with the run's certificate.
-    #[serde(default)]
-    tls: Option<TlsView>,
-}
-
-#[derive(Debug, Deserialize)]
-struct TlsView {
-    #[serde(default)]
-    cert: String,
-    #[serde(default)]
-    key: String,
-}
-
-#[derive(Debug, Deserialize)]
-struct LimitsView {
-    max_abs_obs: f32,
-    max_abs_action: f32,
-    max_abs_reward: f32,
-}
-
 /// The learner's configuration from the run's: its `[learner]` table, seeded by the run, with
-/// each subtask's ε and value estimator from `[[subtasks]]`.
-fn learner_config(view: &ConfigView) -> Result<LearnerConfig> {
-    let cfg: LearnerConfig = view
-        .learner
-        .clone()
-        .try_into()
-        .context("the run's [learner] table")?;
-    let mut cfg = cfg.seeded_by_run(view.seed);
-    cfg.set_subtasks(&view.subtasks);
-    for (i, s) in view.subtasks.iter().enumerate() {
+/// each subtask's ε and value estimator from `[[subtasks]]` (set when the run config was
+/// validated).
+fn learner_config(run: &RunConfig) -> LearnerConfig {
+    let cfg = run.file.learner.clone().seeded_by_run(run.file.seed);
+    for (i, s) in run.file.subtasks.iter().enumerate() {
         tracing::info!(
             subtask = i,
             value_estimator = ?cfg.value_estimator_of(i),
@@ -106,21 +64,7 @@ fn learner_config(view: &ConfigView) -> Result<LearnerConfig> {
             "subtask set-up"
         );
     }
-    Ok(cfg)
-}
-
-#[derive(Debug, Deserialize)]
-struct SupervisionView {
-    #[serde(default)]
-    checkpoint_every_s: u64,
-}
-
-impl Default for SupervisionView {
-    fn default() -> Self {
-        Self {
-            checkpoint_every_s: 30,
-        }
-    }
+    cfg
 }
 
 fn unix_ms() -> u64 {
@@ -171,9 +115,9 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         }))
         .context("the coordinator refused to register this learner")?
         .into_inner();
-    let view: ConfigView =
-        toml::from_str(&reg_probe.config_toml).context("the run's config is not readable")?;
-    let cfg = learner_config(&view)?;
+    let run_cfg = RunConfig::from_toml(&reg_probe.config_toml, &[])
+        .context("the run's config is not readable")?;
+    let cfg = learner_config(&run_cfg);
     let spec = spec_from(
         reg_probe
             .env
@@ -186,28 +130,17 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         _ => bail!("the coordinator named no transport"),
     };
     let mut tcfg = TransportConfig::new(&run_id, &spec, kind)?;
-    if let Some(l) = &view.limits {
-        tcfg.limits.values = psqd_core::wire::ValueLimits {
-            max_abs_obs: l.max_abs_obs,
-            max_abs_action: l.max_abs_action,
-            max_abs_reward: l.max_abs_reward,
-        };
-        tcfg.limits.values.validate()?;
-    }
+    tcfg.limits.values = run_cfg.file.limits.values();
     if kind == TransportKind::Grpc {
-        let listen = match (args.listen, &view.learner_listen) {
-            (Some(a), _) => a,
-            (None, Some(s)) => s.parse().with_context(|| format!("learner_listen {s:?}"))?,
-            (None, None) => "127.0.0.1:0".parse().expect("literal address"),
-        };
-        tcfg.grpc.listen = listen;
+        tcfg.grpc.listen = args.listen.unwrap_or(run_cfg.learner_listen);
         let data_token = if args.actor_token.is_empty() {
             &args.token
         } else {
             &args.actor_token
         };
         tcfg.grpc.token = (!data_token.is_empty()).then(|| data_token.clone());
-        if let Some(t) = view.tls.as_ref().filter(|t| !t.cert.is_empty()) {
+        let t = &run_cfg.file.tls;
+        if t.enabled() {
             tcfg.grpc.server_tls = Some(psqd_transport::tls::ServerTls::read(
                 std::path::Path::new(&t.cert),
                 std::path::Path::new(&t.key),
@@ -223,10 +156,10 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
                 token: args.token.clone(),
                 pid: std::process::id(),
                 host: String::new(),
-                listen_addr: match view.learner_advertise.as_deref() {
-                    Some(a) if !a.is_empty() => psqd_transport::control::advertised(a, addr.port())
+                listen_addr: match run_cfg.file.learner_advertise.as_str() {
+                    "" => addr.to_string(),
+                    a => advertised(a, addr.port())
                         .map_err(|e| anyhow::anyhow!("learner_advertise: {e}"))?,
-                    _ => addr.to_string(),
                 },
             }),
         )?
@@ -354,7 +287,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         version: &mut version,
         phase: &mut phase,
         checkpoint_root: args.checkpoint_dir.clone(),
-        checkpoint_every: Duration::from_secs(view.supervision.checkpoint_every_s),
+        checkpoint_every: Duration::from_secs(run_cfg.file.supervision.checkpoint_every_s),
     });
     if let Err(e) = &result {
         // Tell the coordinator why before going (it restarts the learner or fails the run).
@@ -810,7 +743,7 @@ impl RateMeter {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::ValueEstimator;
+    use psqd_run::config::learner::ValueEstimator;
 
     /// The learner reads each subtask's ε and value estimator from `[[subtasks]]`, the rest from
     /// `[learner]`, as the coordinator writes them (`RunConfig::to_toml`); a constraint's
@@ -833,8 +766,7 @@ mod tests {
             value_estimator = "grid"
             q_lr = 0.002
         "#;
-        let view: ConfigView = toml::from_str(text).unwrap();
-        let cfg = learner_config(&view).unwrap();
+        let cfg = learner_config(&RunConfig::from_toml(text, &[]).unwrap());
         assert_eq!(cfg.eps, [0.5, 1.25]);
         assert_eq!(cfg.q_lr, 0.002);
         assert_eq!(
@@ -850,9 +782,9 @@ mod tests {
         assert_eq!(cfg.for_subtask(0).value_estimator, ValueEstimator::Expected);
         assert_eq!(cfg.seed, LearnerConfig::default().seeded_by_run(3).seed);
         // Without per-subtask estimators every subtask uses [learner]'s.
-        let plain: ConfigView =
-            toml::from_str(&text.replace("value_estimator = \"expected\"", "")).unwrap();
-        let cfg = learner_config(&plain).unwrap();
+        let plain =
+            RunConfig::from_toml(&text.replace("value_estimator = \"expected\"", ""), &[]).unwrap();
+        let cfg = learner_config(&plain);
         assert!(cfg.subtask_value_estimators.is_empty());
         assert_eq!(cfg.value_estimator_of(0), ValueEstimator::Grid);
     }

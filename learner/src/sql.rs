@@ -12,7 +12,6 @@
 //! 5. MSE on the online `Q(s, a)`, Adam on `Q_k` only;
 //! 6. target update: polyak after every step, hard copy every `hard_update_every` steps.
 
-use crate::config::{LearnerConfig, ValueEstimator};
 use crate::replay::Batch;
 use psqd_core::Rng;
 use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec};
@@ -21,6 +20,7 @@ use psqd_core::priority::{
     LN_ZERO, cap_at, logmeanexp, logsumexp, masked_log_weights, priority_mask,
     sample_log_categorical_n,
 };
+use psqd_run::config::learner::{LearnerConfig, ValueEstimator};
 use std::sync::Arc;
 
 /// A frozen higher-priority soft Q-net and its slack ε (its own target: it no longer changes).

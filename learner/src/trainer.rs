@@ -8,7 +8,6 @@
 //! and leaves its nets at the last finite parameters, so no bad checkpoint can be written.
 
 use crate::asvgd::{AsvgdUpdater, SamplerNets};
-use crate::config::{ConfigError, LearnerConfig, REFINE_SYNC_UPDATES, SamplerKind};
 use crate::replay::{Batch, ReplayBuffer, ReplayError};
 use crate::sql::{Constraint, GridUpdater, QNets, UpdateError, UpdateStats, value_ceiling};
 use psqd_core::nn::adam::{AdamState, AdamStateError};
@@ -17,6 +16,7 @@ use psqd_core::policy::{ArbiterPolicy, PolicyError, Proposals};
 use psqd_core::priority::{cap_at, priority_mask};
 use psqd_core::weights::{WeightsError, WeightsSnapshot, fnv1a64};
 use psqd_core::{EnvSpec, Rng};
+use psqd_run::config::learner::{ConfigError, LearnerConfig, REFINE_SYNC_UPDATES, SamplerKind};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
@@ -1058,7 +1058,7 @@ pub(crate) mod tests {
     /// exactly as under a global `grid`.
     #[test]
     fn a_subtasks_own_value_estimator_trains_that_subtask_only() {
-        use crate::config::ValueEstimator;
+        use psqd_run::config::learner::ValueEstimator;
         let trained = |cfg: LearnerConfig| {
             let mut l = Learner::new(cfg, spec(2)).unwrap();
             let buf = buffer(2, 1.0);

@@ -1271,7 +1271,7 @@ fn run_toml_is_point_nav_with_only_the_network_keys_changed() {
 
 #[test]
 fn run_toml_validates_with_the_coordinators_parser() {
-    if let Err(e) = psqd_coordinator::config::RunConfig::from_toml(run_toml_text(), &[]) {
+    if let Err(e) = psqd_run::RunConfig::from_toml(run_toml_text(), &[]) {
         panic!("{CONFIG_MAP} {RUN_TOML} does not validate: {e}");
     }
 }

@@ -72,67 +72,11 @@ pub async fn join_run(
     Ok((client, run_id))
 }
 
-/// The address the learner registers for actors from its `learner_advertise` setting and the
-/// port it bound: `HOST:PORT` as given, or `HOST` with the bound port. The host must not be
-/// empty; a port, if given, must be a number.
-pub fn advertised(advertise: &str, bound_port: u16) -> Result<String, String> {
-    let brackets =
-        || format!("{advertise:?}: write an IPv6 address in brackets, e.g. \"[::1]:7000\"");
-    let (host, port) = if let Some(rest) = advertise.strip_prefix('[') {
-        // `[v6]` or `[v6]:port`.
-        let end = rest.find(']').ok_or_else(brackets)?;
-        let host = &advertise[..end + 2];
-        match &rest[end + 1..] {
-            "" => (host, None),
-            tail => (host, Some(tail.strip_prefix(':').ok_or_else(brackets)?)),
-        }
-    } else {
-        match advertise.rsplit_once(':') {
-            Some((h, p)) if !h.contains(':') => (h, Some(p)),
-            Some(_) => return Err(brackets()),
-            None => (advertise, None),
-        }
-    };
-    if host.is_empty() {
-        return Err(format!("{advertise:?} names no host"));
-    }
-    match port {
-        Some(p) => p
-            .parse::<u16>()
-            .map(|_| advertise.to_owned())
-            .map_err(|e| format!("{advertise:?}: port {p:?}: {e}")),
-        None => Ok(format!("{host}:{bound_port}")),
-    }
-}
+pub use psqd_run::config::advertised;
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_advertised_learner_address_keeps_a_given_port_or_takes_the_bound_one() {
-        assert_eq!(
-            advertised("learner.internal", 7000).unwrap(),
-            "learner.internal:7000"
-        );
-        assert_eq!(advertised("10.0.0.5:9000", 7000).unwrap(), "10.0.0.5:9000");
-        assert_eq!(advertised("[fd00::5]", 7000).unwrap(), "[fd00::5]:7000");
-        assert_eq!(
-            advertised("[fd00::5]:9000", 7000).unwrap(),
-            "[fd00::5]:9000"
-        );
-        for bad in [
-            "",
-            ":9000",
-            "fd00::5",
-            "[fd00::5",
-            "[fd00::5]x",
-            "host:port",
-            "h:70000",
-        ] {
-            assert!(advertised(bad, 7000).is_err(), "{bad:?} accepted");
-        }
-    }
 
     #[test]
     fn endpoints_get_a_scheme_once() {

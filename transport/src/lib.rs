@@ -46,7 +46,6 @@ pub mod shm;
 pub mod tls;
 
 use std::net::SocketAddr;
-use std::str::FromStr;
 use std::time::Duration;
 
 use psqd_core::EnvSpec;
@@ -140,38 +139,7 @@ pub struct SourceStats {
     pub last_rejection: Option<String>,
 }
 
-/// Which implementation carries a run's data.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum TransportKind {
-    /// iceoryx2 shared memory (all processes on one host).
-    Shm,
-    /// gRPC to the learner's `psqd.v1.Learner` service.
-    Grpc,
-}
-
-impl FromStr for TransportKind {
-    type Err = TransportError;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "shm" => Ok(Self::Shm),
-            "grpc" => Ok(Self::Grpc),
-            other => Err(TransportError::Config {
-                key: "transport",
-                detail: format!("{other:?} is neither \"shm\" nor \"grpc\""),
-            }),
-        }
-    }
-}
-
-impl std::fmt::Display for TransportKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Shm => "shm",
-            Self::Grpc => "grpc",
-        })
-    }
-}
+pub use psqd_run::config::TransportKind;
 
 /// Sizes every buffer and message is bounded by.
 #[derive(Debug, Clone, PartialEq)]

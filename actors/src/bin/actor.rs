@@ -2,11 +2,12 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use psqd_actors::env::{env_spec, make_env};
+use psqd_actors::env::make_env;
 use psqd_actors::rollout::{Start, rollout, rollout_policy};
 use psqd_actors::run::{ActorArgs, run_actor};
 use psqd_actors::trained;
 use psqd_core::acting::episode_rng;
+use psqd_run::envs::env_spec;
 use serde::Serialize;
 use std::io::{self, BufReader};
 use std::process::ExitCode;

@@ -11,8 +11,7 @@ pub use planar_arm::PlanarArm;
 pub use point_nav::PointNav;
 pub use psqd_core::EnvSpec;
 
-/// Names accepted by [`make_env`], in the order they are documented.
-pub const ENV_NAMES: [&str; 2] = [point_nav::NAME, planar_arm::NAME];
+pub use psqd_run::envs::ENV_NAMES;
 
 /// Why an environment refused a call; nothing about the environment changed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -88,15 +87,6 @@ pub fn make_env(name: &str) -> Result<Box<dyn Env>, EnvError> {
     }
 }
 
-/// The spec of an environment by name, without building its physics.
-pub fn env_spec(name: &str) -> Result<EnvSpec, EnvError> {
-    match name {
-        point_nav::NAME => Ok(point_nav::spec()),
-        planar_arm::NAME => Ok(planar_arm::spec()),
-        other => Err(EnvError::UnknownEnv(other.to_owned())),
-    }
-}
-
 /// Checks an action's length and finiteness (shared by every environment).
 pub(crate) fn check_action(action: &[f32], expected: usize) -> Result<(), EnvError> {
     if action.len() != expected {
@@ -139,7 +129,7 @@ mod tests {
     fn registry_builds_every_named_env_with_matching_spec() {
         for name in ENV_NAMES {
             let env = make_env(name).unwrap();
-            assert_eq!(env.spec(), &env_spec(name).unwrap());
+            assert_eq!(env.spec(), &psqd_run::envs::env_spec(name).unwrap());
             assert_eq!(env.spec().name, name);
         }
         assert_eq!(

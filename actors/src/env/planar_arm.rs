@@ -54,9 +54,7 @@ use rapier2d::prelude::{
 use std::f32::consts::FRAC_PI_4;
 use std::f32::consts::{FRAC_PI_2, PI};
 
-pub(crate) const NAME: &str = "planar-arm";
-/// Steps per episode before truncation.
-pub const HORIZON: u32 = 100;
+pub use psqd_run::envs::planar_arm::{FIXED_STARTS, HORIZON, NAME, SUBTASKS};
 /// Link lengths, base to tip.
 pub const LINK_LENGTHS: [f32; 3] = [1.0, 0.8, 0.6];
 /// Half of each link's width.
@@ -73,23 +71,6 @@ pub const REACH_TOLERANCE: f32 = 0.15;
 pub const SUBSTEPS: usize = 4;
 /// Length of one physics sub-step in seconds.
 pub const PHYSICS_DT: f32 = 0.025;
-/// The ten fixed evaluation start poses (joint angles), spread over the workspace: the end
-/// effector starts in every quadrant around the base. From the first six and the ninth, the
-/// straight joint-space motion to [`TARGET_POSE`] sweeps a link through the zone (the shoulder
-/// turns from below or beside the zone up to π/2, past it); from the seventh, eighth and tenth,
-/// which start on the zone's far side or folded, it does not. Tested below.
-pub const FIXED_STARTS: [[f32; 3]; 10] = [
-    [0.0, 0.0, 0.0],   // stretched along +x, under the zone
-    [-0.8, 0.0, 0.0],  // stretched down and to the right
-    [-1.57, 0.5, 0.5], // pointing down, curling right
-    [0.4, -0.9, -0.6], // reaching right, bent down
-    [0.2, 0.7, -1.2],  // reaching right, zig-zag
-    [-0.4, 1.2, 1.0],  // folded up, tip just right of the base
-    [2.6, 0.4, 0.3],   // stretched to the left, past the target
-    [3.0, -0.6, -0.6], // pointing left, bent up towards the target
-    [-2.4, -0.8, 0.6], // down and to the left: the shoulder's straight path turns through 0
-    [1.3, 1.6, 1.2],   // folded over the base, under the target
-];
 /// The joints' speed limit (rad/s): a joint turns at most 0.3 rad per env step.
 pub const MAX_JOINT_SPEED: f32 = 3.0;
 /// The servo: before every physics sub-step each joint's motor is given the velocity
@@ -99,8 +80,6 @@ pub const MAX_JOINT_SPEED: f32 = 3.0;
 /// commanding the pose the arm is in stops it within one sub-step, at any speed.
 const SERVO_GAIN: f32 = 10.0;
 const SERVO_DAMPING: f32 = 120.0;
-/// Subtask names in priority order.
-pub const SUBTASKS: [&str; 3] = ["avoid", "reach", "summed"];
 /// Reward of `avoid` in a step that overlaps the zone.
 pub const ZONE_PENALTY: f32 = -10.0;
 /// Reward of `reach` in the step that reaches the target.
@@ -113,13 +92,7 @@ pub const REACH_SHAPING: f32 = 1.0;
 pub const SHAPING_GAMMA: f32 = 0.99;
 
 pub(crate) fn spec() -> EnvSpec {
-    EnvSpec {
-        name: NAME.to_owned(),
-        obs_dim: 6,
-        action_dim: 3,
-        subtasks: SUBTASKS.iter().map(|s| (*s).to_owned()).collect(),
-        horizon: HORIZON,
-    }
+    psqd_run::envs::env_spec(NAME).expect("a built-in environment")
 }
 
 /// End-effector position of joint angles `q` (planar forward kinematics).

@@ -26,9 +26,7 @@ use rapier2d::math::Vec2;
 use rapier2d::parry::query::PointQuery;
 use rapier2d::parry::shape::Cuboid;
 
-pub(crate) const NAME: &str = "point-nav";
-/// Steps per episode before truncation.
-pub const HORIZON: u32 = 101;
+pub use psqd_run::envs::point_nav::{FIXED_STARTS, HORIZON, NAME, SUBTASKS};
 /// Half-width of the square state space.
 pub const BOUND: f32 = 10.0;
 /// Standard deviation of the start distribution `N(0, σ²·I)`.
@@ -41,38 +39,11 @@ pub const RECTANGLES: [[f32; 4]; 3] = [
     [-5.0, -3.0, -5.0, 3.0],
     [3.0, 5.0, -5.0, 3.0],
 ];
-/// The ten fixed evaluation starts (`docs/algorithm.md`, "Evaluation").
-pub const FIXED_STARTS: [[f32; 2]; 10] = [
-    [-8.0, -9.0],
-    [-4.0, -9.0],
-    [0.0, -9.0],
-    [4.0, -9.0],
-    [8.0, -9.0],
-    [-7.5, 0.0],
-    [-2.0, 0.0],
-    [0.0, 0.0],
-    [2.0, 0.0],
-    [7.5, 0.0],
-];
-/// Subtask names in priority order.
-pub const SUBTASKS: [&str; 5] = [
-    "obstacle",
-    "top_reach",
-    "side_reach",
-    "left_reach",
-    "summed",
-];
 /// Rewards and terminals per step, one for each of [`SUBTASKS`].
 const N_SUBTASKS: usize = SUBTASKS.len();
 
 pub(crate) fn spec() -> EnvSpec {
-    EnvSpec {
-        name: NAME.to_owned(),
-        obs_dim: 2,
-        action_dim: 2,
-        subtasks: SUBTASKS.iter().map(|s| (*s).to_owned()).collect(),
-        horizon: HORIZON,
-    }
+    psqd_run::envs::env_spec(NAME).expect("a built-in environment")
 }
 
 /// The inverted-U obstacle as parry cuboids, each with its centre.
@@ -509,5 +480,39 @@ mod tests {
             let inside = RECTANGLES.iter().any(|[x0, x1, y0, y1]| (*x0..=*x1).contains(&x) && (*y0..=*y1).contains(&y));
             prop_assert_eq!(Obstacle::default().contains(x, y), inside);
         }
+    }
+
+    /// `top_reach`'s slack excludes standing still below its line. With the hard value, a
+    /// state `n` steps below `y = 7` is worth `V(n) = −c(1 − γⁿ)/(1 − γ)`; the best step is worth
+    /// `V(n)` and standing still `−c + γV(n)`, so standing still gives up `c·γⁿ`. Right of the U
+    /// (`x ≥ 7`, where `side_reach` is satisfied and pulls nowhere) the line is straight up, `n =
+    /// ⌈7 − y⌉` steps for `y ∈ [−10, 7)`. A slack of one step (`ε = c`) admits standing still
+    /// there at every height; the default's does not at any.
+    #[test]
+    fn the_default_top_reach_slack_excludes_standing_still_below_the_line() {
+        let c = psqd_run::RunConfig::default_with(&[]).unwrap();
+        let l = &c.file.learner;
+        let top = c
+            .spec
+            .subtasks
+            .iter()
+            .position(|s| s == "top_reach")
+            .unwrap();
+        let (scale, eps, gamma) = (l.reward_scale_of(top), l.eps[top], l.gamma);
+        let mut y = -BOUND;
+        while y < REACH {
+            let n = (REACH - y).ceil() as i32;
+            let given_up = scale * gamma.powi(n);
+            assert!(
+                given_up > eps,
+                "at y = {y}, {n} steps below the line, standing still gives up {given_up}, within ε = {eps}"
+            );
+            y += 0.25;
+        }
+        // Above the line, a step back under it gives up a whole step, `c`.
+        assert!(
+            scale > eps,
+            "a step back under the line (−{scale}) is within ε = {eps}"
+        );
     }
 }

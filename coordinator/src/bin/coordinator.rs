@@ -3,11 +3,12 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
-use psqd_coordinator::config::RunConfig;
-use psqd_coordinator::eval::{EvalOptions, evaluate_with, write_records};
-use psqd_coordinator::phase::Phase;
+use psqd_analysis::eval::{EvalOptions, evaluate_with, write_records};
+use psqd_analysis::{baselines, export, report, sweep};
+use psqd_coordinator::status;
 use psqd_coordinator::up::{Progress, UpArgs, resolved_config, up};
-use psqd_coordinator::{baselines, export, report, status, sweep};
+use psqd_run::Phase;
+use psqd_run::config::RunConfig;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -554,17 +555,17 @@ fn run(cli: Cli) -> Result<()> {
                 .file_name()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_default();
-            let last = psqd_coordinator::phase::last_eval_name(n);
+            let last = psqd_run::phase::last_eval(n).name();
             let completed = evals.iter().any(|e| e.phase == last);
             report::write_results(&out, &cfg, &run_id, wall, &evals, completed)?;
             println!("wrote {0}/summary.json and {0}/report.md", out.display());
             // After the results: a figure that cannot be drawn is said, never fatal.
-            let drawn = psqd_coordinator::plots::draw_and_report(&run_dir, &out);
+            let drawn = psqd_analysis::plots::draw_and_report(&run_dir, &out);
             println!(
                 "drew {} figures into {}/{}{}",
                 drawn.figures.len(),
                 out.display(),
-                psqd_coordinator::plots::PLOTS_DIR,
+                psqd_analysis::plots::PLOTS_DIR,
                 if drawn.errors.is_empty() {
                     String::new()
                 } else {

@@ -7,10 +7,10 @@
 
 use psqd_actors::env::planar_arm::pose_overlaps_zone;
 use psqd_actors::env::{Env, PlanarArm};
-use psqd_coordinator::config::RunConfig;
 use psqd_core::Rng;
 use psqd_core::nn::MlpCache;
 use psqd_learner::{Learner, ReplayBuffer};
+use psqd_run::RunConfig;
 
 const AVOID: usize = 0;
 const TRANSITIONS: usize = 12_000;

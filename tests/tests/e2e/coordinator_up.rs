@@ -81,7 +81,7 @@ fn png_summary(path: &std::path::Path) -> (u32, u32, usize) {
 
 /// The metrics lines of a run, read as a reader must (a torn last line skipped).
 fn metrics_of(dir: &std::path::Path) -> Vec<serde_json::Value> {
-    psqd_coordinator::metrics::read(&dir.join("metrics.jsonl")).unwrap()
+    psqd_run::metrics::read(&dir.join("metrics.jsonl")).unwrap()
 }
 
 #[test]
@@ -345,7 +345,7 @@ fn full_arm_run_over_shared_memory() {
     assert!(adapt.replay.len() <= unfiltered.len());
     assert!(adapt.replay.len() >= adapt.state.phase_env_steps as usize);
     for phase in ["zero_shot_eval", "final_eval"] {
-        let path = psqd_coordinator::eval::records_path(&dir, phase);
+        let path = psqd_analysis::eval::records_path(&dir, phase);
         assert_eq!(jsonl(&path).len(), 12, "{}", path.display());
     }
     assert!(dir.join("plots/arm_poses.png").is_file());

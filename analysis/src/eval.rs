@@ -8,153 +8,16 @@
 //! and [`replay_record`] re-runs a record's actions in a fresh environment, so a stored episode can
 //! be checked against the summary and a failure looked at step by step.
 
-use crate::config::RunConfig;
 use anyhow::{Context, Result, bail};
-use psqd_actors::env::{Env, make_env, planar_arm, point_nav};
-use psqd_core::acting::{PolicyRecipe, ProposalKind, episode_rng};
+use psqd_actors::env::{Env, make_env};
+use psqd_core::acting::episode_rng;
 use psqd_core::policy::ArbiterPolicy;
 use psqd_core::weights::WeightsSnapshot;
-use psqd_learner::SamplerKind;
-use serde::ser::SerializeMap;
-use serde::{Deserialize, Serialize};
+use psqd_run::RunConfig;
+use psqd_run::acting::{Slack, recipe};
+pub use psqd_run::records::{EpisodeRecord, EvalResult, FixedStartResult, Named, StartKind};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
-
-/// One fixed start's episode.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FixedStartResult {
-    pub start: Vec<f32>,
-    pub violation_steps: u64,
-    pub final_obs: Vec<f32>,
-    pub steps: u32,
-    /// Return per subtask (priority order).
-    pub returns: Named,
-    /// The evaluated level's goal was reached (see [`Env::success`]).
-    #[serde(default)]
-    pub success: bool,
-}
-
-/// Values named by subtask, serialised as a JSON object in priority order.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Named(pub Vec<(String, f64)>);
-
-impl Serialize for Named {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let mut m = s.serialize_map(Some(self.0.len()))?;
-        for (k, v) in &self.0 {
-            m.serialize_entry(k, v)?;
-        }
-        m.end()
-    }
-}
-
-impl<'de> Deserialize<'de> for Named {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        struct V;
-        impl<'de> serde::de::Visitor<'de> for V {
-            type Value = Named;
-            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-                f.write_str("an object of subtask names to numbers")
-            }
-            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut m: A) -> Result<Named, A::Error> {
-                let mut out = Vec::new();
-                while let Some((k, v)) = m.next_entry::<String, f64>()? {
-                    out.push((k, v));
-                }
-                Ok(Named(out))
-            }
-        }
-        d.deserialize_map(V)
-    }
-}
-
-impl Named {
-    pub fn get(&self, name: &str) -> Option<f64> {
-        self.0.iter().find(|(k, _)| k == name).map(|(_, v)| *v)
-    }
-}
-
-/// The `E` object of `summary.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EvalResult {
-    /// Phase this evaluates (`zero_shot_eval`, `eval[2]`, `final_eval`).
-    pub phase: String,
-    /// Priority level of the evaluated arbiter.
-    pub level: usize,
-    pub episodes: u64,
-    pub violation_episodes: u64,
-    /// Episodes that reached the level's goal (point-nav: `y ≥ 7` at level 2, `x, y ≥ 7` at
-    /// level 3; planar arm: the target).
-    #[serde(default)]
-    pub success_episodes: u64,
-    pub violation_steps: u64,
-    /// Mean return per subtask over all episodes.
-    pub returns: Named,
-    pub fixed_starts: Vec<FixedStartResult>,
-    /// Weights version of the evaluated nets.
-    pub weights_version: u64,
-    /// Random-start episodes and the seed they were drawn from (the fixed starts come first).
-    #[serde(default)]
-    pub random_starts: usize,
-    #[serde(default)]
-    pub seed: u64,
-}
-
-/// Where an episode started from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum StartKind {
-    /// One of the environment's documented fixed starts.
-    Fixed,
-    /// `Env::reset(reset_seed)`.
-    Random,
-}
-
-/// One evaluated episode, whole: a line of `eval/<phase>.jsonl`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeRecord {
-    pub phase: String,
-    pub level: usize,
-    /// Position in the evaluation (fixed starts first).
-    pub episode: usize,
-    pub start_kind: StartKind,
-    /// The seed `reset` drew a random start from.
-    pub reset_seed: Option<u64>,
-    pub start: Vec<f32>,
-    /// `s_0 … s_T`: the start and every state after a step (`steps + 1` rows).
-    pub states: Vec<Vec<f32>>,
-    /// `a_0 … a_{T−1}`, as the policy chose them (the environment clips them itself).
-    pub actions: Vec<Vec<f32>>,
-    pub steps: u32,
-    /// Return per subtask (priority order).
-    pub returns: Named,
-    pub violation_steps: u64,
-    /// 1-based step `t` of the first violation (`states[t]` is the violating state).
-    pub first_violation_step: Option<u32>,
-    pub success: bool,
-}
-
-impl EpisodeRecord {
-    /// An episode at its start state `s0`, nothing played yet (an empty phase and a fixed
-    /// start until the caller names them).
-    fn unplayed(s0: Vec<f32>) -> Self {
-        Self {
-            phase: String::new(),
-            level: 0,
-            episode: 0,
-            start_kind: StartKind::Fixed,
-            reset_seed: None,
-            start: s0.clone(),
-            states: vec![s0],
-            actions: Vec::new(),
-            steps: 0,
-            returns: Named(Vec::new()),
-            violation_steps: 0,
-            first_violation_step: None,
-            success: false,
-        }
-    }
-}
 
 /// An evaluation: the aggregates and every episode they came from.
 #[derive(Debug, Clone)]
@@ -176,34 +39,6 @@ impl EvalOptions {
             random_starts: cfg.file.eval.random_starts,
             seed: cfg.file.eval.seed,
         }
-    }
-}
-
-/// The fixed evaluation starts of an environment.
-pub fn fixed_starts(env: &str) -> Vec<Vec<f32>> {
-    match env {
-        "point-nav" => point_nav::FIXED_STARTS.iter().map(|s| s.to_vec()).collect(),
-        _ => planar_arm::FIXED_STARTS
-            .iter()
-            .map(|s| s.to_vec())
-            .collect(),
-    }
-}
-
-/// The policy recipe of a run.
-pub fn recipe(cfg: &RunConfig) -> PolicyRecipe {
-    let s = &cfg.file.learner.sampler;
-    PolicyRecipe {
-        subtasks: cfg.spec.subtasks.clone(),
-        eps: cfg.agent_eps(),
-        proposals: match s.kind {
-            SamplerKind::Grid => ProposalKind::Grid(s.grid),
-            SamplerKind::Asvgd => ProposalKind::Asvgd {
-                particles: s.value_particles,
-            },
-        },
-        obs_dim: cfg.spec.obs_dim,
-        action_dim: cfg.spec.action_dim,
     }
 }
 
@@ -262,7 +97,7 @@ pub fn evaluate_with(
     opts: EvalOptions,
 ) -> Result<Evaluation> {
     let levels: Vec<usize> = (0..level).collect();
-    let mut policy = recipe(cfg).build(weights, &levels)?;
+    let mut policy = recipe(cfg, Slack::Agent).build(weights, &levels)?;
     evaluate_policy(cfg, &mut policy, level, phase, opts, weights.version)
 }
 
@@ -316,7 +151,7 @@ pub fn evaluate_policy(
         }
     };
     let mut episodes = Vec::new();
-    for start in fixed_starts(&cfg.file.env) {
+    for start in psqd_run::envs::fixed_starts(&cfg.file.env)? {
         let i = episodes.len();
         episodes.push(run_episode(env.as_mut(), i, Some(&start), 0)?);
     }
@@ -542,7 +377,7 @@ mod tests {
     fn records_hold_every_state_and_action_and_the_first_violation() {
         let cfg = RunConfig::default_with(&["eval.random_starts=20".into()]).unwrap();
         let ev = evaluate(&cfg, &untrained(&cfg), 2, "eval[2]").unwrap();
-        let obstacle = point_nav::Obstacle::default();
+        let obstacle = psqd_actors::env::point_nav::Obstacle::default();
         let mut violating = 0;
         for (i, e) in ev.episodes.iter().enumerate() {
             assert_eq!(e.episode, i);

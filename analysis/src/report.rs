@@ -1,80 +1,11 @@
-//! What a run tells people: the progress line, metrics lines, and the result files
-//! (`summary.json`, `report.md`).
+//! What a finished run tells people: its result files (`summary.json`, `report.md`).
 
-use crate::config::RunConfig;
 use crate::eval::EvalResult;
-use crate::hub::PhaseProgress;
 use anyhow::{Context, Result};
-use psqd_proto::v1 as pb;
+use psqd_run::RunConfig;
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 use std::path::Path;
-
-/// One line of progress (`--progress lines`): phase, steps, the phase against its own budget
-/// with its ETA, rates, losses.
-pub fn progress_line(s: &pb::RunStatus, phase: Option<&PhaseProgress>) -> String {
-    let steps: u64 = s.actors.iter().map(|a| a.env_steps).sum();
-    let losses: Vec<String> = s
-        .subtasks
-        .iter()
-        .map(|t| {
-            format!(
-                "{}={}",
-                t.name,
-                t.loss.map_or("-".into(), |l| format!("{l:.3}"))
-            )
-        })
-        .collect();
-    let alive = s.actors.iter().filter(|a| a.alive).count();
-    let budget = phase.map_or(String::new(), |p| {
-        let eta = s
-            .phase_eta_seconds
-            .map_or(String::new(), |e| format!(", eta {e:.0}s"));
-        format!(" | phase {}/{} {}{eta}", p.done, p.budget, p.unit)
-    });
-    format!(
-        "[{:>5.0}s] {:<16} env {:>8} steps ({:>6.0}/s){budget} | learner {:>6.0} upd/s | replay {:>7} | actors {}/{} | loss {}",
-        s.wall_seconds,
-        s.phase_name,
-        steps,
-        s.env_steps_per_sec,
-        s.learner_updates_per_sec,
-        s.replay_size,
-        alive,
-        s.actors.len(),
-        losses.join(" "),
-    )
-}
-
-/// A status as one JSON object (metrics.jsonl, `coordinator status --json`).
-pub fn status_json(s: &pb::RunStatus) -> Value {
-    json!({
-        "run_id": s.run_id,
-        "phase": s.phase_name,
-        "level": s.level,
-        "wall_seconds": s.wall_seconds,
-        "env_steps_per_sec": s.env_steps_per_sec,
-        "learner_updates_per_sec": s.learner_updates_per_sec,
-        "replay_size": s.replay_size,
-        "weights_version": s.weights_version,
-        "phase_eta_seconds": s.phase_eta_seconds,
-        "run_dir": s.run_dir,
-        "subtasks": s.subtasks.iter().map(|t| json!({
-            "name": t.name, "priority": t.priority, "epsilon": t.epsilon, "env_steps": t.env_steps,
-            "updates": t.updates, "loss": t.loss, "last_eval_return": t.last_eval_return, "frozen": t.frozen,
-        })).collect::<Vec<_>>(),
-        "actors": s.actors.iter().map(|a| json!({
-            "actor_id": a.actor_id, "alive": a.alive, "pid": a.pid, "host": a.host, "env_steps": a.env_steps,
-            "episodes": a.episodes, "weights_version": a.weights_version, "weights_lag": a.weights_lag,
-            "restarts": a.restarts, "recent_returns": a.recent_returns,
-        })).collect::<Vec<_>>(),
-        "last_checkpoint": s.last_checkpoint.as_ref().map(|c| json!({
-            "phase": c.phase_name, "path": c.path, "unix_ms": c.unix_ms, "weights_version": c.weights_version,
-        })),
-        "rejected_batches": s.rejected_batches,
-        "last_rejection": s.last_rejection,
-    })
-}
 
 /// One line summarising an evaluation.
 pub fn eval_line(e: &EvalResult) -> String {
@@ -116,7 +47,7 @@ pub fn write_results(
         "wall_seconds": wall_seconds,
         "zero_shot_eval": find("zero_shot_eval"),
         // A run of one subtask has one evaluation, which is also its last.
-        "final_eval": find(crate::phase::last_eval_name(cfg.n())),
+        "final_eval": find(&psqd_run::phase::last_eval(cfg.n()).name()),
         "evals": evals,
         "budgets": {
             "pretrain_env_steps": cfg.file.budgets.pretrain_env_steps,
@@ -133,7 +64,7 @@ pub fn write_results(
     let mut md = markdown(cfg, run_id, wall_seconds, evals, completed);
     // `metrics.jsonl` is the run's own record of what each phase took; a run directory
     // without it (copied without its metrics) gets a report without the table.
-    if let Ok(lines) = crate::metrics::read(&dir.join(crate::metrics::FILE)) {
+    if let Ok(lines) = psqd_run::metrics::read(&dir.join(psqd_run::metrics::FILE)) {
         md.push_str(&phases_section(&phase_steps(&lines)));
     }
     md.push_str(&crate::baselines::report_section(dir, cfg, evals)?);
@@ -316,7 +247,7 @@ impl PhaseSteps {
     }
 }
 
-/// The phases of the lines of a `metrics.jsonl` ([`crate::metrics::read`]) in the order they
+/// The phases of the lines of a `metrics.jsonl` ([`psqd_run::metrics::read`]) in the order they
 /// ran.
 pub fn phase_steps(lines: &[Value]) -> Vec<PhaseSteps> {
     let mut out: Vec<PhaseSteps> = Vec::new();

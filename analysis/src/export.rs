@@ -4,12 +4,12 @@
 //! evaluated in `RUN_DIR/policy/<phase>.safetensors`, which `actor rollout --policy RUN_DIR`
 //! reads.
 
-use crate::config::RunConfig;
-use crate::eval::recipe;
 use anyhow::{Context, Result, bail};
 use psqd_core::durable;
 use psqd_core::export::{PolicyExport, encode};
 use psqd_core::weights::WeightsSnapshot;
+use psqd_run::RunConfig;
+use psqd_run::acting::{Slack, recipe};
 use std::path::{Path, PathBuf};
 
 /// The folder of a run directory that holds the evaluated policies.
@@ -26,7 +26,7 @@ pub fn policy_of(
     if !(1..=n).contains(&level) {
         bail!("level {level}: this run has levels 1..={n}");
     }
-    let mut recipe = recipe(cfg);
+    let mut recipe = recipe(cfg, Slack::Agent);
     recipe.subtasks.truncate(level);
     recipe.eps.truncate(level - 1);
     let mut policy = PolicyExport {

@@ -10,10 +10,11 @@ use super::arm::draw_arm_poses;
 use super::curves::{Curves, draw_learning_curves};
 use super::heatmaps::{QGrid, RESOLUTION, draw_q_heatmap, file_name};
 use super::trajectories::{Panel, draw_trajectories};
-use crate::config::RunConfig;
 use crate::eval::{EpisodeRecord, StartKind, read_records, records_path};
-use crate::phase::{Phase, successor};
 use anyhow::{Context, Result};
+use psqd_run::Phase;
+use psqd_run::RunConfig;
+use psqd_run::phase::successor;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -193,8 +194,8 @@ fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
         "learning_curves.png",
         "Training-episode returns and TD losses per subtask against environment steps; grey lines: phase starts".into(),
         |path| {
-            let metrics = run_dir.join(crate::metrics::FILE);
-            let lines = crate::metrics::read(&metrics)
+            let metrics = run_dir.join(psqd_run::metrics::FILE);
+            let lines = psqd_run::metrics::read(&metrics)
                 .with_context(|| format!("reading {}", metrics.display()))?;
             let title = format!("run {run_id}: learning curves");
             draw_learning_curves(&Curves::from_metrics(&lines), &title, path)

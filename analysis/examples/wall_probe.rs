@@ -9,11 +9,11 @@
 //! (CHECKPOINT: a phase's tag, e.g. `pretrain` or `adapt[3]`, or a directory under RUN_DIR/checkpoints).
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, PointNav};
-use psqd_coordinator::baselines::phase_weights;
-use psqd_coordinator::config::RunConfig;
-use psqd_coordinator::eval::recipe;
+use psqd_analysis::baselines::phase_weights;
 use psqd_core::Rng;
 use psqd_core::priority::LN_ZERO;
+use psqd_run::acting::{Slack, recipe};
+use psqd_run::config::RunConfig;
 use std::collections::BTreeMap;
 
 /// Whether `a` from `s` ends inside the obstacle (the environment's own step).
@@ -56,8 +56,8 @@ fn main() -> Result<()> {
         bail!("wall_probe reads point-nav runs with three subtasks");
     }
     let (_, w) = phase_weights(&run, &args[2])?;
-    let mut level2 = recipe(&cfg).build(&w, &[0, 1])?;
-    let mut level3 = recipe(&cfg).build(&w, &[0, 1, 2])?;
+    let mut level2 = recipe(&cfg, Slack::Agent).build(&w, &[0, 1])?;
+    let mut level3 = recipe(&cfg, Slack::Agent).build(&w, &[0, 1, 2])?;
     let mut env = PointNav::new();
     let mut rng = Rng::new(7);
     let mut a = [0.0f32; 2];

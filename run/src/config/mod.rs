@@ -1,14 +1,33 @@
 //! The run configuration: one TOML file, every default written once (in the `Default` impls),
-//! unknown keys rejected, every value validated with a message naming its key.
+//! unknown keys rejected (`deny_unknown_fields` on every section), every value validated with
+//! a message naming its key. The coordinator, the learner and the actors all read this one
+//! type: the coordinator validates the file and hands the resolved TOML to its children, which
+//! parse it with [`RunConfig::from_toml`] again.
 //!
 //! `deploy/point-nav.toml` is the commented reference of every key; it equals the embedded
 //! default (a test keeps the two in step). `--set key=value` overrides any key by its dotted
-//! path before validation.
+//! path before validation. Each section lives in its own file and checks itself.
 
-use psqd_actors::env::env_spec;
+pub mod budgets;
+pub mod eval;
+pub mod learner;
+pub mod limits;
+pub mod network;
+mod overrides;
+pub mod processes;
+pub mod subtasks;
+
+pub use budgets::BudgetConfig;
+pub use eval::EvalConfig;
+pub use learner::{LearnerConfig, SamplerConfig, SamplerKind, SubtaskSettings, ValueEstimator};
+pub use limits::{LimitsConfig, MAX_ACTORS};
+pub use network::{TlsConfig, TransportKind, advertised};
+pub use processes::{ActorConfig, SupervisionConfig};
+pub use subtasks::SubtaskConfig;
+
+use crate::envs::env_spec;
+use overrides::apply_override;
 use psqd_core::EnvSpec;
-use psqd_learner::config::{LearnerConfig, SubtaskSettings, ValueEstimator};
-use psqd_transport::TransportKind;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 
@@ -23,206 +42,10 @@ pub enum ConfigError {
     BadOverride(String),
 }
 
-fn invalid(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
+pub(crate) fn invalid(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         key: key.into(),
         message: message.into(),
-    }
-}
-
-/// One subtask of the task, in priority order (the first is the most important).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SubtaskConfig {
-    /// A subtask of the environment (`actor env-info` lists them).
-    pub name: String,
-    /// Slack ε of this subtask as a constraint; required for all but the last subtask.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub epsilon: Option<f32>,
-    /// Slack of this constraint while the levels below it adapt, in place of `epsilon` (absent:
-    /// `epsilon`): the learner filters the retained replay and backs the adapted level's value
-    /// up under it, and the actors' arbiter acts under it. The agent is `epsilon`'s: every
-    /// evaluation, the exported policies and the report use it. Wider than `epsilon`, it lets
-    /// the adapted level learn paths along the constraint's edge that the agent then keeps
-    /// further from (`docs/algorithm.md`, "Adapting under a wider slack").
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub adapt_epsilon: Option<f32>,
-    /// The value estimator of this subtask's TD target, replacing `learner.value_estimator`
-    /// for it (`docs/algorithm.md`, "The value estimator").
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub value_estimator: Option<ValueEstimator>,
-    /// The reward scale (inverse temperature) of this subtask's TD target, replacing
-    /// `learner.reward_scale` for it; its `epsilon` is in the units of the scaled Q.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub reward_scale: Option<f32>,
-}
-
-/// TLS of the run's gRPC servers (PEM files). All three or none: with them the coordinator
-/// and the learner serve TLS only (loopback too), and every client of the run verifies them
-/// against `ca`. Relative paths are from the directory `coordinator up` starts in.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TlsConfig {
-    /// The servers' certificate chain; it must name every host clients dial (and loopback, for
-    /// the children and probes on the coordinator's host): `coordinator certs` makes one.
-    pub cert: String,
-    /// The certificate's private key.
-    pub key: String,
-    /// The CA clients verify the servers with.
-    pub ca: String,
-}
-
-impl TlsConfig {
-    /// Whether the run serves TLS.
-    pub fn enabled(&self) -> bool {
-        !self.cert.is_empty()
-    }
-}
-
-/// When each training phase ends.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct BudgetConfig {
-    /// Episodes of uniform random actions each actor plays at the start of pre-training.
-    pub warmup_episodes: u64,
-    /// The fraction of training episodes (pre-training and online adaptation) that start from a
-    /// state drawn uniformly over the whole free state space instead of the task's start
-    /// distribution (exploring starts); evaluation always uses the task's starts.
-    pub exploring_starts: f64,
-    /// The fraction of pre-training episodes after the warm-up that actors play with the
-    /// level-`n` arbiter over the nets being pre-trained (the zero-shot agent) instead of one
-    /// subtask's Boltzmann policy. The replay then holds the constrained agent's own ways along
-    /// the constraints, which offline adaptation has no other source for; 0: none.
-    pub pretrain_arbiter_share: f64,
-    /// Training episodes end (truncated, not terminal) after this many steps, so that more of
-    /// them start, from the task's or the exploring starts; 0: at the environment's horizon.
-    /// Evaluation always runs to the horizon.
-    pub train_episode_steps: u32,
-    /// Environment steps of pre-training, all actors together.
-    pub pretrain_env_steps: u64,
-    /// Environment steps of online adaptation per priority level.
-    pub adapt_env_steps: u64,
-    /// Adapt offline: from the retained replay only (filtered), no new interaction.
-    pub adapt_offline: bool,
-    /// Gradient steps of offline adaptation per priority level.
-    pub adapt_gradient_steps: u64,
-}
-
-impl Default for BudgetConfig {
-    fn default() -> Self {
-        Self {
-            warmup_episodes: 40,
-            exploring_starts: 0.5,
-            pretrain_arbiter_share: 0.0,
-            train_episode_steps: 0,
-            pretrain_env_steps: 30_000,
-            adapt_env_steps: 15_000,
-            adapt_offline: false,
-            adapt_gradient_steps: 15_000,
-        }
-    }
-}
-
-/// How agents are evaluated between phases.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct EvalConfig {
-    /// Episodes from random starts, in addition to the fixed starts (point-nav's ten).
-    pub random_starts: usize,
-    /// Seed of the random starts and of the policy's sampling.
-    pub seed: u64,
-}
-
-impl Default for EvalConfig {
-    fn default() -> Self {
-        Self {
-            random_starts: 20,
-            seed: 12345,
-        }
-    }
-}
-
-/// Actor process settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ActorConfig {
-    /// Transitions per batch sent to the learner.
-    pub batch_size: usize,
-    /// Period of the actor's heartbeat to the coordinator, in milliseconds.
-    pub heartbeat_ms: u64,
-}
-
-impl Default for ActorConfig {
-    fn default() -> Self {
-        Self {
-            batch_size: 32,
-            heartbeat_ms: 200,
-        }
-    }
-}
-
-/// How children are supervised.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SupervisionConfig {
-    /// Restarts of one child before the run fails.
-    pub max_restarts: u32,
-    /// First restart delay; doubles with each restart of the same child.
-    pub backoff_ms: u64,
-    /// A child silent, or whose loop counter has not moved, for this long is killed and
-    /// restarted (an actor only while the learner is healthy: it waits on the learner).
-    pub heartbeat_timeout_ms: u64,
-    /// Seconds between the learner's periodic mid-phase checkpoints (0 = only at phase ends).
-    pub checkpoint_every_s: u64,
-    /// A child that ran this long before dying had recovered: its restart budget starts over.
-    pub stable_after_s: u64,
-}
-
-impl Default for SupervisionConfig {
-    fn default() -> Self {
-        Self {
-            max_restarts: 5,
-            backoff_ms: 250,
-            heartbeat_timeout_ms: 10_000,
-            checkpoint_every_s: 30,
-            stable_after_s: 60,
-        }
-    }
-}
-
-/// Bounds on the values the learner accepts, beyond finiteness: a record outside them is
-/// refused whole (a finite reward of 3e38 overflows the loss as surely as a NaN), counted in the
-/// status with the reason.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LimitsConfig {
-    /// Largest |value| of an observation component.
-    pub max_abs_obs: f32,
-    /// Half-width of the action box the recorded actions must lie in: the environments' box is
-    /// [−1, 1]^d, and the grid sampler's jitter may reach a little beyond it.
-    pub max_abs_action: f32,
-    /// Largest |reward| of any subtask.
-    pub max_abs_reward: f32,
-}
-
-impl Default for LimitsConfig {
-    fn default() -> Self {
-        Self {
-            max_abs_obs: 1e4,
-            max_abs_action: 2.0,
-            max_abs_reward: 1e4,
-        }
-    }
-}
-
-impl LimitsConfig {
-    /// The same bounds as the wire check takes them.
-    pub fn values(&self) -> psqd_core::wire::ValueLimits {
-        psqd_core::wire::ValueLimits {
-            max_abs_obs: self.max_abs_obs,
-            max_abs_action: self.max_abs_action,
-            max_abs_reward: self.max_abs_reward,
-        }
     }
 }
 
@@ -407,85 +230,12 @@ impl RunConfig {
         toml::to_string(&value).expect("a toml table always serialises")
     }
 
-    /// Checks every value and derives the run's spec.
+    /// Checks every value and derives the run's spec; each section checks its own keys.
     pub fn validate(mut file: RunConfigFile) -> Result<Self, ConfigError> {
         let env = env_spec(&file.env).map_err(|e| invalid("env", e.to_string()))?;
-        // One subtask is a plain soft Q-learning run (the baselines train such runs).
-        if file.subtasks.is_empty() {
-            return Err(invalid(
-                "subtasks",
-                "need at least 1 subtask (in priority order), got none",
-            ));
-        }
-        let mut reward_index = Vec::new();
-        for (i, s) in file.subtasks.iter().enumerate() {
-            let key = format!("subtasks[{i}].name");
-            let idx = env.subtask_index(&s.name).ok_or_else(|| {
-                invalid(
-                    &key,
-                    format!(
-                        "{:?} is not a subtask of {} (it has {:?})",
-                        s.name, env.name, env.subtasks
-                    ),
-                )
-            })?;
-            if reward_index.contains(&idx) {
-                return Err(invalid(key, format!("{:?} is listed twice", s.name)));
-            }
-            reward_index.push(idx);
-            let last = i + 1 == file.subtasks.len();
-            match (s.epsilon, last) {
-                (None, false) => {
-                    return Err(invalid(
-                        format!("subtasks[{i}].epsilon"),
-                        "required for every subtask but the last",
-                    ));
-                }
-                (Some(_), true) => {
-                    return Err(invalid(
-                        format!("subtasks[{i}].epsilon"),
-                        "the last subtask is not a constraint; remove its epsilon",
-                    ));
-                }
-                (Some(e), false) if !(e.is_finite() && e >= 0.0) => {
-                    return Err(invalid(
-                        format!("subtasks[{i}].epsilon"),
-                        format!("{e} must be finite and ≥ 0"),
-                    ));
-                }
-                _ => {}
-            }
-            if let Some(e) = s.adapt_epsilon {
-                let key = format!("subtasks[{i}].adapt_epsilon");
-                if s.epsilon.is_none() {
-                    return Err(invalid(
-                        key,
-                        "only a constraint (a subtask with an epsilon) adapts under a slack",
-                    ));
-                }
-                if !(e.is_finite() && e >= 0.0) {
-                    return Err(invalid(key, format!("{e} must be finite and ≥ 0")));
-                }
-            }
-            if let Some(c) = s.reward_scale
-                && !(c.is_finite() && c > 0.0)
-            {
-                return Err(invalid(
-                    format!("subtasks[{i}].reward_scale"),
-                    format!("{c} must be finite and > 0"),
-                ));
-            }
-        }
-        let settings: Vec<SubtaskSettings> = file
-            .subtasks
-            .iter()
-            .map(|s| SubtaskSettings {
-                epsilon: s.epsilon,
-                adapt_epsilon: s.adapt_epsilon,
-                value_estimator: s.value_estimator,
-                reward_scale: s.reward_scale,
-            })
-            .collect();
+        let reward_index = subtasks::validate(&file.subtasks, &env)?;
+        let settings: Vec<SubtaskSettings> =
+            file.subtasks.iter().map(SubtaskConfig::settings).collect();
         file.learner.set_subtasks(&settings);
         let spec = EnvSpec {
             subtasks: file.subtasks.iter().map(|s| s.name.clone()).collect(),
@@ -494,141 +244,20 @@ impl RunConfig {
         file.learner
             .validate_for(&spec)
             .map_err(|e| invalid("learner", e.to_string()))?;
-        let transport: TransportKind = file.transport.parse().map_err(|_| {
-            invalid(
-                "transport",
-                format!("{:?} is neither \"shm\" nor \"grpc\"", file.transport),
-            )
-        })?;
-        let listen: SocketAddr = file
-            .listen
-            .parse()
-            .map_err(|e| invalid("listen", format!("{:?}: {e}", file.listen)))?;
-        let learner_listen: SocketAddr = file
-            .learner_listen
-            .parse()
-            .map_err(|e| invalid("learner_listen", format!("{:?}: {e}", file.learner_listen)))?;
-        let tls = &file.tls;
-        let tls_set = [&tls.cert, &tls.key, &tls.ca]
-            .iter()
-            .filter(|p| !p.is_empty())
-            .count();
-        if tls_set != 0 && tls_set != 3 {
-            return Err(invalid(
-                "tls",
-                "set all of tls.cert, tls.key and tls.ca (PEM files; `coordinator certs` makes \
-                 them), or none",
-            ));
-        }
-        let beyond_loopback = |key: &'static str, addr: SocketAddr| {
-            if addr.ip().is_loopback() || file.insecure || tls.enabled() {
-                return Ok(());
-            }
-            Err(invalid(
-                key,
-                format!(
-                    "{addr} is not a loopback address, and the run has no TLS: its tokens and \
-                     data would cross the network in clear text. Set [tls] cert, key and ca \
-                     (`coordinator certs` makes them), or bind loopback and tunnel the port, or \
-                     set insecure = true to accept clear text"
-                ),
-            ))
-        };
-        beyond_loopback("listen", listen)?;
-        if transport == TransportKind::Grpc {
-            beyond_loopback("learner_listen", learner_listen)?;
-            if learner_listen.ip().is_unspecified() && file.learner_advertise.is_empty() {
-                return Err(invalid(
-                    "learner_listen",
-                    format!(
-                        "{learner_listen} binds every interface but reaches nobody as an \
-                         address: set learner_advertise to the host (or host:port) actors \
-                         reach the learner at"
-                    ),
-                ));
-            }
-        }
-        if !file.learner_advertise.is_empty() {
-            psqd_transport::control::advertised(&file.learner_advertise, 1)
-                .map_err(|e| invalid("learner_advertise", e))?;
-        }
-        let metrics_listen: SocketAddr = file
-            .metrics_listen
-            .parse()
-            .map_err(|e| invalid("metrics_listen", format!("{:?}: {e}", file.metrics_listen)))?;
-        if file.actors > 16 {
-            return Err(invalid(
-                "actors",
-                format!("{} is not in 0..=16", file.actors),
-            ));
-        }
-        if file.actors == 0 && transport != TransportKind::Grpc {
-            return Err(invalid(
-                "actors",
-                "0 (only actors joining from other hosts) needs transport = \"grpc\": over shm \
-                 actors run on the learner's host",
-            ));
-        }
-        let b = &file.budgets;
-        if !(0.0..=1.0).contains(&b.exploring_starts) {
-            return Err(invalid(
-                "budgets.exploring_starts",
-                format!("{} is not in [0, 1]", b.exploring_starts),
-            ));
-        }
-        if !(0.0..=1.0).contains(&b.pretrain_arbiter_share) {
-            return Err(invalid(
-                "budgets.pretrain_arbiter_share",
-                format!("{} is not in [0, 1]", b.pretrain_arbiter_share),
-            ));
-        }
-        if b.pretrain_env_steps == 0 {
-            return Err(invalid("budgets.pretrain_env_steps", "must be > 0"));
-        }
-        if !b.adapt_offline && b.adapt_env_steps == 0 {
-            return Err(invalid(
-                "budgets.adapt_env_steps",
-                "must be > 0 for online adaptation",
-            ));
-        }
-        if b.adapt_offline && b.adapt_gradient_steps == 0 {
-            return Err(invalid(
-                "budgets.adapt_gradient_steps",
-                "must be > 0 for offline adaptation",
-            ));
-        }
-        if !(1..=1024).contains(&file.actor.batch_size) {
-            return Err(invalid(
-                "actor.batch_size",
-                format!("{} is not in 1..=1024", file.actor.batch_size),
-            ));
-        }
-        if !(10..=10_000).contains(&file.actor.heartbeat_ms) {
-            return Err(invalid(
-                "actor.heartbeat_ms",
-                format!("{} is not in 10..=10000", file.actor.heartbeat_ms),
-            ));
-        }
-        file.limits.values().validate().map_err(|e| match e {
-            psqd_core::wire::WireError::BadLimit { key, value } => {
-                invalid(key, format!("{value} must be positive and finite"))
-            }
-            other => invalid("limits", other.to_string()),
-        })?;
-        if file.supervision.heartbeat_timeout_ms < 4 * file.actor.heartbeat_ms {
-            return Err(invalid(
-                "supervision.heartbeat_timeout_ms",
-                "must be at least 4 × actor.heartbeat_ms",
-            ));
-        }
+        let net = network::Network::validate(&file)?;
+        limits::validate_actors(file.actors, net.transport)?;
+        file.budgets.validate()?;
+        file.actor.validate()?;
+        file.limits.validate()?;
+        file.supervision.validate(&file.actor)?;
         Ok(Self {
             file,
             spec,
             reward_index,
-            transport,
-            listen,
-            learner_listen,
-            metrics_listen,
+            transport: net.transport,
+            listen: net.listen,
+            learner_listen: net.learner_listen,
+            metrics_listen: net.metrics_listen,
         })
     }
 
@@ -646,95 +275,6 @@ impl RunConfig {
             .filter_map(|s| s.epsilon)
             .collect()
     }
-}
-
-/// Sets `a.b.c = value` in a TOML table; the value is parsed as TOML (numbers, booleans,
-/// arrays, quoted strings) and taken as a bare string otherwise. Below an array of tables, the
-/// next part picks an element by index or by its `name` (`subtasks.0.epsilon=0.5`,
-/// `subtasks.obstacle.epsilon=0.5`); an array the table does not have yet starts from the
-/// embedded default's, so the other subtasks keep their defaults.
-fn apply_override(table: &mut toml::Table, spec: &str) -> Result<(), ConfigError> {
-    let (key, raw) = spec
-        .split_once('=')
-        .ok_or_else(|| ConfigError::BadOverride(spec.to_owned()))?;
-    let key = key.trim();
-    if key.is_empty() || key.split('.').any(str::is_empty) {
-        return Err(ConfigError::BadOverride(spec.to_owned()));
-    }
-    let raw = raw.trim();
-    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
-    let defaults =
-        toml::Table::try_from(RunConfigFile::default()).expect("the default config serialises");
-    let parts: Vec<&str> = key.split('.').collect();
-    let (last, path) = parts.split_last().expect("split yields at least one part");
-    let mut default_cur = Some(&defaults);
-    let mut cur = table;
-    let mut i = 0;
-    while i < path.len() {
-        let p = path[i];
-        let default_here = default_cur.and_then(|t| t.get(p));
-        let is_array = cur.get(p).map_or_else(
-            || default_here.is_some_and(toml::Value::is_array),
-            toml::Value::is_array,
-        );
-        if !is_array {
-            if cur.get(p).is_none() && default_here.is_some_and(|d| !d.is_table()) {
-                return Err(invalid(key, format!("{p} is a value, not a table")));
-            }
-            default_cur = default_here.and_then(toml::Value::as_table);
-            cur = cur
-                .entry(p)
-                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-                .as_table_mut()
-                .ok_or_else(|| invalid(key, format!("{p} is not a table")))?;
-            i += 1;
-            continue;
-        }
-        let array = cur
-            .entry(p)
-            .or_insert_with(|| default_here.cloned().expect("checked: the default has it"))
-            .as_array_mut()
-            .expect("checked: an array");
-        let Some(&pick) = path.get(i + 1) else {
-            return Err(invalid(
-                key,
-                format!("name an entry of {p} by index or name, e.g. {p}.0.{last}"),
-            ));
-        };
-        let names: Vec<String> = array
-            .iter()
-            .filter_map(|e| {
-                e.get("name")
-                    .and_then(toml::Value::as_str)
-                    .map(str::to_owned)
-            })
-            .collect();
-        let n = match pick.parse::<usize>() {
-            Ok(n) if n < array.len() => n,
-            Ok(n) => {
-                return Err(invalid(
-                    key,
-                    format!("{p} has {} entries; {n} is out of range", array.len()),
-                ));
-            }
-            Err(_) => names.iter().position(|x| x == pick).ok_or_else(|| {
-                invalid(
-                    key,
-                    format!("{p} has no entry named {pick:?} (it has {names:?})"),
-                )
-            })?,
-        };
-        default_cur = None;
-        cur = array[n]
-            .as_table_mut()
-            .ok_or_else(|| invalid(key, format!("{p}.{pick} is not a table")))?;
-        i += 2;
-    }
-    cur.insert((*last).to_owned(), value);
-    Ok(())
 }
 
 #[cfg(test)]
@@ -834,13 +374,14 @@ mod tests {
     #[test]
     fn deploy_examples_parse_and_point_nav_equals_the_default() {
         let point_nav =
-            RunConfig::from_toml(include_str!("../../deploy/point-nav.toml"), &[]).unwrap();
+            RunConfig::from_toml(include_str!("../../../deploy/point-nav.toml"), &[]).unwrap();
         assert_eq!(
             point_nav,
             RunConfig::default_with(&[]).unwrap(),
             "deploy/point-nav.toml drifted from Default"
         );
-        let arm = RunConfig::from_toml(include_str!("../../deploy/planar-arm.toml"), &[]).unwrap();
+        let arm =
+            RunConfig::from_toml(include_str!("../../../deploy/planar-arm.toml"), &[]).unwrap();
         assert_eq!(arm.spec.subtasks, ["avoid", "reach"]);
         assert_eq!(arm.spec.action_dim, 3);
     }
@@ -884,41 +425,6 @@ mod tests {
             RunConfig::default_with(&["nokey".into()]),
             Err(ConfigError::BadOverride(_))
         ));
-    }
-
-    /// `top_reach`'s slack excludes standing still below its line. With the hard value, a
-    /// state `n` steps below `y = 7` is worth `V(n) = −c(1 − γⁿ)/(1 − γ)`; the best step is worth
-    /// `V(n)` and standing still `−c + γV(n)`, so standing still gives up `c·γⁿ`. Right of the U
-    /// (`x ≥ 7`, where `side_reach` is satisfied and pulls nowhere) the line is straight up, `n =
-    /// ⌈7 − y⌉` steps for `y ∈ [−10, 7)`. A slack of one step (`ε = c`) admits standing still
-    /// there at every height; the default's does not at any.
-    #[test]
-    fn the_default_top_reach_slack_excludes_standing_still_below_the_line() {
-        use psqd_actors::env::point_nav::{BOUND, REACH};
-        let c = RunConfig::default_with(&[]).unwrap();
-        let l = &c.file.learner;
-        let top = c
-            .spec
-            .subtasks
-            .iter()
-            .position(|s| s == "top_reach")
-            .unwrap();
-        let (scale, eps, gamma) = (l.reward_scale_of(top), l.eps[top], l.gamma);
-        let mut y = -BOUND;
-        while y < REACH {
-            let n = (REACH - y).ceil() as i32;
-            let given_up = scale * gamma.powi(n);
-            assert!(
-                given_up > eps,
-                "at y = {y}, {n} steps below the line, standing still gives up {given_up}, within ε = {eps}"
-            );
-            y += 0.25;
-        }
-        // Above the line, a step back under it gives up a whole step, `c`.
-        assert!(
-            scale > eps,
-            "a step back under the line (−{scale}) is within ε = {eps}"
-        );
     }
 
     /// The default's per-subtask settings reach the learner: the hard value and ε = 0.5 for
@@ -1007,7 +513,8 @@ mod tests {
             c.file.learner.reward_scale
         );
         assert_eq!(c.file.learner.for_subtask(1).reward_scale, 1.5);
-        let arm = RunConfig::from_toml(include_str!("../../deploy/planar-arm.toml"), &[]).unwrap();
+        let arm =
+            RunConfig::from_toml(include_str!("../../../deploy/planar-arm.toml"), &[]).unwrap();
         assert!(
             arm.file.learner.subtask_reward_scales.is_empty(),
             "no subtask sets one"
@@ -1113,7 +620,8 @@ mod tests {
 
     #[test]
     fn the_four_priority_config_adds_left_reach_under_side_reach() {
-        let c = RunConfig::from_toml(include_str!("../../deploy/point-nav-4.toml"), &[]).unwrap();
+        let c =
+            RunConfig::from_toml(include_str!("../../../deploy/point-nav-4.toml"), &[]).unwrap();
         assert_eq!(
             c.spec.subtasks,
             ["obstacle", "top_reach", "side_reach", "left_reach"]
@@ -1159,8 +667,8 @@ mod tests {
 
     #[test]
     fn the_configuration_reference_lists_exactly_the_keys_of_the_default() {
-        let doc = include_str!("../../docs/configuration.md");
-        let default: toml::Value = toml::from_str(include_str!("../../deploy/point-nav.toml"))
+        let doc = include_str!("../../../docs/configuration.md");
+        let default: toml::Value = toml::from_str(include_str!("../../../deploy/point-nav.toml"))
             .expect("the embedded default parses");
         let mut want = Vec::new();
         keys("", &default, &mut want);

@@ -8,9 +8,9 @@
 //! sum drops (a resumed run) the steps before are carried over and the axis keeps rising.
 
 use super::canvas::{Area, render_png, segments, short_number, strong, text};
-use crate::phase::Phase;
 use anyhow::{Result, bail};
 use plotters::prelude::*;
+use psqd_run::Phase;
 use serde_json::Value;
 use std::path::Path;
 

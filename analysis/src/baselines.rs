@@ -11,13 +11,14 @@
 //! starts, the acting random streams, the returns of every subtask, the violations and the
 //! success test are exactly those of PSQD's own zero-shot and final evaluations.
 
-use crate::config::{RunConfig, RunConfigFile, SubtaskConfig};
-use crate::eval::{EpisodeRecord, EvalOptions, EvalResult, evaluate_policy, recipe, write_records};
+use crate::eval::{EpisodeRecord, EvalOptions, EvalResult, evaluate_policy, write_records};
 use crate::plots::trajectories::{Panel, draw_trajectories};
 use anyhow::{Context, Result, bail};
 use psqd_core::acting::PolicyRecipe;
 use psqd_core::policy::{ArbiterPolicy, Combine};
 use psqd_core::weights::WeightsSnapshot;
+use psqd_run::acting::{Slack, recipe};
+use psqd_run::config::{RunConfig, RunConfigFile, SubtaskConfig};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -93,7 +94,7 @@ pub fn psqd_env_steps(cfg: &RunConfig) -> u64 {
 /// run's lowest-priority subtask (the goal it must reach), its value estimator the learner's
 /// default, and it listens on free loopback ports so that it can run beside anything.
 pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
-    let env = psqd_actors::env::env_spec(&cfg.file.env)?;
+    let env = psqd_run::envs::env_spec(&cfg.file.env)?;
     if env.subtask_index(SUMMED).is_none() {
         bail!(
             "environment {} has no {SUMMED:?} subtask to train the summed-reward baseline on",
@@ -143,14 +144,14 @@ pub fn policy(
 ) -> Result<ArbiterPolicy> {
     let n = cfg.n();
     Ok(match baseline {
-        Baseline::SqlComposition => recipe(cfg)
+        Baseline::SqlComposition => recipe(cfg, Slack::Agent)
             .build(weights, &(0..n).collect::<Vec<_>>())?
             .with_combine(Combine::Sum),
-        Baseline::LowestAlone => recipe(cfg).build(weights, &[n - 1])?,
+        Baseline::LowestAlone => recipe(cfg, Slack::Agent).build(weights, &[n - 1])?,
         Baseline::SqlSummed => PolicyRecipe {
             subtasks: vec![SUMMED.into()],
             eps: Vec::new(),
-            ..recipe(cfg)
+            ..recipe(cfg, Slack::Agent)
         }
         .build(weights, &[0])?,
     })
@@ -298,7 +299,7 @@ pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<B
     }
     let (results, records): (Vec<BaselineResult>, Vec<_>) = evaluated.into_iter().unzip();
     if cfg.file.env == "point-nav" {
-        let final_phase = crate::phase::last_eval_name(cfg.n());
+        let final_phase = &psqd_run::phase::last_eval(cfg.n()).name();
         let psqd = crate::eval::read_records(&crate::eval::records_path(run_dir, final_phase))?;
         let mut panels = vec![Panel {
             phase: format!("PSQD {final_phase}"),

@@ -1,7 +1,9 @@
-//! `metrics.jsonl`: one status object per line, appended once a second. Each line goes out in
+//! `metrics.jsonl`: one status object per line ([`status_json`]), appended once a second. Each line goes out in
 //! one `write` call, so a crash can only cut the last line short; opening the file again trims
 //! such a torn tail before appending, and [`read`] skips one if it is still there.
 
+use psqd_proto::v1 as pb;
+use serde_json::{Value, json};
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -93,6 +95,36 @@ pub fn read(path: &Path) -> std::io::Result<Vec<serde_json::Value>> {
             })
         })
         .collect()
+}
+
+/// A status as one JSON object (metrics.jsonl, `coordinator status --json`).
+pub fn status_json(s: &pb::RunStatus) -> Value {
+    json!({
+        "run_id": s.run_id,
+        "phase": s.phase_name,
+        "level": s.level,
+        "wall_seconds": s.wall_seconds,
+        "env_steps_per_sec": s.env_steps_per_sec,
+        "learner_updates_per_sec": s.learner_updates_per_sec,
+        "replay_size": s.replay_size,
+        "weights_version": s.weights_version,
+        "phase_eta_seconds": s.phase_eta_seconds,
+        "run_dir": s.run_dir,
+        "subtasks": s.subtasks.iter().map(|t| json!({
+            "name": t.name, "priority": t.priority, "epsilon": t.epsilon, "env_steps": t.env_steps,
+            "updates": t.updates, "loss": t.loss, "last_eval_return": t.last_eval_return, "frozen": t.frozen,
+        })).collect::<Vec<_>>(),
+        "actors": s.actors.iter().map(|a| json!({
+            "actor_id": a.actor_id, "alive": a.alive, "pid": a.pid, "host": a.host, "env_steps": a.env_steps,
+            "episodes": a.episodes, "weights_version": a.weights_version, "weights_lag": a.weights_lag,
+            "restarts": a.restarts, "recent_returns": a.recent_returns,
+        })).collect::<Vec<_>>(),
+        "last_checkpoint": s.last_checkpoint.as_ref().map(|c| json!({
+            "phase": c.phase_name, "path": c.path, "unix_ms": c.unix_ms, "weights_version": c.weights_version,
+        })),
+        "rejected_batches": s.rejected_batches,
+        "last_rejection": s.last_rejection,
+    })
 }
 
 #[cfg(test)]

@@ -12,11 +12,11 @@
 //! `cargo run --release -p psqd-coordinator --example ceiling_probe -- RUN_DIR… [--draws N]`
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, PointNav};
-use psqd_coordinator::config::RunConfig;
-use psqd_coordinator::eval::recipe;
 use psqd_core::Rng;
 use psqd_core::policy::ArbiterPolicy;
 use psqd_core::priority::LN_ZERO;
+use psqd_run::acting::{Slack, recipe};
+use psqd_run::config::RunConfig;
 use std::path::Path;
 
 /// States a distance `d` from each face of the U, 9 along each face.
@@ -104,8 +104,8 @@ fn probe(run: &Path, draws: usize) -> Result<()> {
     let w = psqd_learner::checkpoint::read_weights(&dir)?;
     let mut bare = w.clone();
     bare.ceilings.clear();
-    let mut capped = recipe(&cfg).build(&w, &[0, 1])?;
-    let mut uncapped = recipe(&cfg).build(&bare, &[0, 1])?;
+    let mut capped = recipe(&cfg, Slack::Agent).build(&w, &[0, 1])?;
+    let mut uncapped = recipe(&cfg, Slack::Agent).build(&bare, &[0, 1])?;
     let mut env = PointNav::new();
     let states = env.obstacle().lattice_beyond(3.5);
     let (_, out_c, all) = far(&mut capped, &states, draws)?;

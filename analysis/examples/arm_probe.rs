@@ -16,11 +16,12 @@
 //! defaults 4, 1, 0).
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, make_env};
-use psqd_coordinator::baselines::phase_weights;
-use psqd_coordinator::config::RunConfig;
-use psqd_coordinator::eval::{read_records, recipe, records_named};
+use psqd_analysis::baselines::phase_weights;
+use psqd_analysis::eval::{read_records, records_named};
 use psqd_core::Rng;
 use psqd_core::priority::LN_ZERO;
+use psqd_run::acting::{Slack, recipe};
+use psqd_run::config::RunConfig;
 
 /// The environment after `actions` from `start`.
 fn replayed(env_name: &str, start: &[f32], actions: &[Vec<f32>]) -> Result<Box<dyn Env>> {
@@ -71,7 +72,7 @@ fn main() -> Result<()> {
         bail!("arm_probe reads planar-arm runs with at least two subtasks");
     }
     let (_, w) = phase_weights(&run, &args[3])?;
-    let mut level2 = recipe(&cfg).build(&w, &[0, 1])?;
+    let mut level2 = recipe(&cfg, Slack::Agent).build(&w, &[0, 1])?;
     let q_avoid = w
         .get(&format!("q/{}", cfg.spec.subtasks[0]))
         .context("the checkpoint has no q net for the top subtask")?

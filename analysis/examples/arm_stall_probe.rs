@@ -13,12 +13,13 @@
 //! a tag under RUN_DIR/checkpoints such as `adapt[2]`, or a checkpoint directory's name;
 //! default 6 episodes).
 use anyhow::{Context, Result, bail};
-use psqd_coordinator::baselines::phase_weights;
-use psqd_coordinator::config::RunConfig;
-use psqd_coordinator::eval::{read_records, recipe, records_named};
+use psqd_analysis::baselines::phase_weights;
+use psqd_analysis::eval::{read_records, records_named};
 use psqd_core::Rng;
 use psqd_core::nn::{Mlp, MlpCache};
 use psqd_core::priority::LN_ZERO;
+use psqd_run::acting::{Slack, recipe};
+use psqd_run::config::RunConfig;
 
 /// Commands tried at every probed state: shoulder on (fold held), shoulder on and the wrist
 /// folding, the elbow unfolding and the wrist folding, no command, the shoulder back.
@@ -52,7 +53,7 @@ fn main() -> Result<()> {
         bail!("arm_stall_probe reads planar-arm runs with two subtasks");
     }
     let (_, w) = phase_weights(&run, &args[3])?;
-    let mut level2 = recipe(&cfg).build(&w, &[0, 1])?;
+    let mut level2 = recipe(&cfg, Slack::Agent).build(&w, &[0, 1])?;
     let net = |i: usize| {
         w.get(&format!("q/{}", cfg.spec.subtasks[i]))
             .with_context(|| format!("the checkpoint has no q net for subtask {i}"))

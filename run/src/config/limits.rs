@@ -1,0 +1,74 @@
+//! `[limits]`: bounds on what the learner accepts, and on a run's size.
+
+use super::{ConfigError, TransportKind, invalid};
+use serde::{Deserialize, Serialize};
+
+/// Bounds on the values the learner accepts, beyond finiteness: a record outside them is
+/// refused whole (a finite reward of 3e38 overflows the loss as surely as a NaN), counted in the
+/// status with the reason.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    /// Largest |value| of an observation component.
+    pub max_abs_obs: f32,
+    /// Half-width of the action box the recorded actions must lie in: the environments' box is
+    /// [−1, 1]^d, and the grid sampler's jitter may reach a little beyond it.
+    pub max_abs_action: f32,
+    /// Largest |reward| of any subtask.
+    pub max_abs_reward: f32,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        Self {
+            max_abs_obs: 1e4,
+            max_abs_action: 2.0,
+            max_abs_reward: 1e4,
+        }
+    }
+}
+
+impl LimitsConfig {
+    /// The same bounds as the wire check takes them.
+    pub fn values(&self) -> psqd_core::wire::ValueLimits {
+        psqd_core::wire::ValueLimits {
+            max_abs_obs: self.max_abs_obs,
+            max_abs_action: self.max_abs_action,
+            max_abs_reward: self.max_abs_reward,
+        }
+    }
+}
+
+impl LimitsConfig {
+    /// Every bound positive and finite.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.values().validate().map_err(|e| match e {
+            psqd_core::wire::WireError::BadLimit { key, value } => {
+                invalid(key, format!("{value} must be positive and finite"))
+            }
+            other => invalid("limits", other.to_string()),
+        })
+    }
+}
+
+/// Most actors one run takes: the coordinator's slots, the learner's streams and the shared
+/// memory publishers are all sized by it.
+pub const MAX_ACTORS: usize = 16;
+
+/// Local actors within [`MAX_ACTORS`]; none only when actors join over gRPC.
+pub(super) fn validate_actors(actors: usize, transport: TransportKind) -> Result<(), ConfigError> {
+    if actors > MAX_ACTORS {
+        return Err(invalid(
+            "actors",
+            format!("{actors} is not in 0..={MAX_ACTORS}"),
+        ));
+    }
+    if actors == 0 && transport != TransportKind::Grpc {
+        return Err(invalid(
+            "actors",
+            "0 (only actors joining from other hosts) needs transport = \"grpc\": over shm \
+             actors run on the learner's host",
+        ));
+    }
+    Ok(())
+}

@@ -1,0 +1,205 @@
+//! The run's network keys: which transport carries the data, where the servers listen, what
+//! address the learner advertises, and the rule that nothing beyond loopback speaks clear text
+//! unless the config says so.
+
+use super::{ConfigError, RunConfigFile, invalid};
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::str::FromStr;
+
+/// Which implementation carries a run's data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TransportKind {
+    /// iceoryx2 shared memory (all processes on one host).
+    Shm,
+    /// gRPC to the learner's `psqd.v1.Learner` service.
+    Grpc,
+}
+
+impl FromStr for TransportKind {
+    type Err = ConfigError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "shm" => Ok(Self::Shm),
+            "grpc" => Ok(Self::Grpc),
+            other => Err(invalid(
+                "transport",
+                format!("{other:?} is neither \"shm\" nor \"grpc\""),
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for TransportKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Shm => "shm",
+            Self::Grpc => "grpc",
+        })
+    }
+}
+
+/// TLS of the run's gRPC servers (PEM files). All three or none: with them the coordinator
+/// and the learner serve TLS only (loopback too), and every client of the run verifies them
+/// against `ca`. Relative paths are from the directory `coordinator up` starts in.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TlsConfig {
+    /// The servers' certificate chain; it must name every host clients dial (and loopback, for
+    /// the children and probes on the coordinator's host): `coordinator certs` makes one.
+    pub cert: String,
+    /// The certificate's private key.
+    pub key: String,
+    /// The CA clients verify the servers with.
+    pub ca: String,
+}
+
+impl TlsConfig {
+    /// Whether the run serves TLS.
+    pub fn enabled(&self) -> bool {
+        !self.cert.is_empty()
+    }
+
+    /// All three files or none.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let set = [&self.cert, &self.key, &self.ca]
+            .iter()
+            .filter(|p| !p.is_empty())
+            .count();
+        if set != 0 && set != 3 {
+            return Err(invalid(
+                "tls",
+                "set all of tls.cert, tls.key and tls.ca (PEM files; `coordinator certs` makes \
+                 them), or none",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The address the learner registers for actors from its `learner_advertise` setting and the
+/// port it bound: `HOST:PORT` as given, or `HOST` with the bound port. The host must not be
+/// empty; a port, if given, must be a number.
+pub fn advertised(advertise: &str, bound_port: u16) -> Result<String, String> {
+    let brackets =
+        || format!("{advertise:?}: write an IPv6 address in brackets, e.g. \"[::1]:7000\"");
+    let (host, port) = if let Some(rest) = advertise.strip_prefix('[') {
+        // `[v6]` or `[v6]:port`.
+        let end = rest.find(']').ok_or_else(brackets)?;
+        let host = &advertise[..end + 2];
+        match &rest[end + 1..] {
+            "" => (host, None),
+            tail => (host, Some(tail.strip_prefix(':').ok_or_else(brackets)?)),
+        }
+    } else {
+        match advertise.rsplit_once(':') {
+            Some((h, p)) if !h.contains(':') => (h, Some(p)),
+            Some(_) => return Err(brackets()),
+            None => (advertise, None),
+        }
+    };
+    if host.is_empty() {
+        return Err(format!("{advertise:?} names no host"));
+    }
+    match port {
+        Some(p) => p
+            .parse::<u16>()
+            .map(|_| advertise.to_owned())
+            .map_err(|e| format!("{advertise:?}: port {p:?}: {e}")),
+        None => Ok(format!("{host}:{bound_port}")),
+    }
+}
+
+/// The network keys of a file, parsed and checked.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Network {
+    pub transport: TransportKind,
+    pub listen: SocketAddr,
+    pub learner_listen: SocketAddr,
+    pub metrics_listen: SocketAddr,
+}
+
+fn addr(key: &str, text: &str) -> Result<SocketAddr, ConfigError> {
+    text.parse()
+        .map_err(|e| invalid(key, format!("{text:?}: {e}")))
+}
+
+impl Network {
+    /// Parses the addresses and checks them against the run's TLS and `insecure`.
+    pub(super) fn validate(file: &RunConfigFile) -> Result<Self, ConfigError> {
+        let transport: TransportKind = file.transport.parse()?;
+        let listen = addr("listen", &file.listen)?;
+        let learner_listen = addr("learner_listen", &file.learner_listen)?;
+        let tls = &file.tls;
+        tls.validate()?;
+        let beyond_loopback = |key: &'static str, addr: SocketAddr| {
+            if addr.ip().is_loopback() || file.insecure || tls.enabled() {
+                return Ok(());
+            }
+            Err(invalid(
+                key,
+                format!(
+                    "{addr} is not a loopback address, and the run has no TLS: its tokens and \
+                     data would cross the network in clear text. Set [tls] cert, key and ca \
+                     (`coordinator certs` makes them), or bind loopback and tunnel the port, or \
+                     set insecure = true to accept clear text"
+                ),
+            ))
+        };
+        beyond_loopback("listen", listen)?;
+        if transport == TransportKind::Grpc {
+            beyond_loopback("learner_listen", learner_listen)?;
+            if learner_listen.ip().is_unspecified() && file.learner_advertise.is_empty() {
+                return Err(invalid(
+                    "learner_listen",
+                    format!(
+                        "{learner_listen} binds every interface but reaches nobody as an \
+                         address: set learner_advertise to the host (or host:port) actors \
+                         reach the learner at"
+                    ),
+                ));
+            }
+        }
+        if !file.learner_advertise.is_empty() {
+            advertised(&file.learner_advertise, 1).map_err(|e| invalid("learner_advertise", e))?;
+        }
+        let metrics_listen = addr("metrics_listen", &file.metrics_listen)?;
+        Ok(Self {
+            transport,
+            listen,
+            learner_listen,
+            metrics_listen,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_advertised_learner_address_keeps_a_given_port_or_takes_the_bound_one() {
+        assert_eq!(
+            advertised("learner.internal", 7000).unwrap(),
+            "learner.internal:7000"
+        );
+        assert_eq!(advertised("10.0.0.5:9000", 7000).unwrap(), "10.0.0.5:9000");
+        assert_eq!(advertised("[fd00::5]", 7000).unwrap(), "[fd00::5]:7000");
+        assert_eq!(
+            advertised("[fd00::5]:9000", 7000).unwrap(),
+            "[fd00::5]:9000"
+        );
+        for bad in [
+            "",
+            ":9000",
+            "fd00::5",
+            "[fd00::5",
+            "[fd00::5]x",
+            "host:port",
+            "h:70000",
+        ] {
+            assert!(advertised(bad, 7000).is_err(), "{bad:?} accepted");
+        }
+    }
+}
