@@ -1,0 +1,247 @@
+//! Host-wide cleanup of shared memory: the files a run leaves once its processes are gone,
+//! the node a coordinator holds to mark its run alive ([`RunDomain`]), and the removal of runs
+//! whose every process died ([`remove_dead_runs`]).
+
+use iceoryx2::config::Config;
+use iceoryx2::node::{DeadNodeView, Node, NodeBuilder};
+use iceoryx2::prelude::*;
+
+use super::service::{Svc, run_config, run_prefix};
+use crate::{TransportError, validate_run_id};
+
+/// Where POSIX shared memory lives on Linux (iceoryx2's segments are files there).
+const SHM_DIR: &str = "/dev/shm";
+
+/// Nodes of a run's domain: how many are alive (or cannot be judged), and the dead ones.
+fn nodes_of(config: &Config) -> Result<(usize, Vec<DeadNodeView<Svc>>), TransportError> {
+    let mut alive = 0usize;
+    let mut dead = Vec::new();
+    Node::<Svc>::list(config, |state| {
+        match state {
+            NodeState::Dead(view) => dead.push(view),
+            // Inaccessible or half-created: someone may be using it; count it as alive.
+            NodeState::Alive(_) | NodeState::Inaccessible(_) | NodeState::Undefined(_) => {
+                alive += 1
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| TransportError::shm("list nodes", e))?;
+    Ok((alive, dead))
+}
+
+/// iceoryx2's per-domain node counter segment(s) of a run (`/dev/shm/psqd_<run>_…_node…
+/// .global_mgmt`): the one file that outlives every node on purpose.
+fn node_counter_files(config: &Config, run_id: &str) -> Vec<std::path::PathBuf> {
+    let prefix = run_prefix(run_id);
+    let suffix = config.global.node.global_mgmt_suffix.to_string();
+    let Ok(rd) = std::fs::read_dir(SHM_DIR) else {
+        return Vec::new();
+    };
+    rd.flatten()
+        .filter(|e| {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            name.strip_prefix(&prefix).is_some_and(|rest| {
+                // `<hash>_node.<version><suffix>`: the hash has no `_`, so a run whose id
+                // extends this one (`<run>_x`) never matches.
+                rest.split_once("_node.").is_some_and(|(hash, tail)| {
+                    hash.bytes().all(|b| b.is_ascii_hexdigit()) && tail.ends_with(&suffix)
+                })
+            })
+        })
+        .map(|e| e.path())
+        .collect()
+}
+
+/// Cleans the stale resources of a run's dead nodes, then, when no node is left, the node
+/// counter. Returns whether the domain is gone.
+fn clean_domain(config: &Config, run_id: &str) -> Result<bool, TransportError> {
+    let (alive, dead) = nodes_of(config)?;
+    if alive > 0 {
+        return Ok(false);
+    }
+    for view in dead {
+        view.try_remove_stale_resources()
+            .map_err(|e| TransportError::shm("remove stale node", e))?;
+    }
+    // Look again: a process of the run may have started meanwhile.
+    let (alive, dead) = nodes_of(config)?;
+    if alive > 0 || !dead.is_empty() {
+        return Ok(false);
+    }
+    // No node of the domain exists, so no process uses the counter; one that starts later
+    // creates it anew (node ids carry the pid and the time, so a fresh count is harmless).
+    for file in node_counter_files(config, run_id) {
+        remove_if_present(&file, "remove node counter")?;
+    }
+    for file in orphan_node_files(config, run_id) {
+        remove_if_present(&file, "remove orphaned node file")?;
+        if let Some(dir) = file.parent() {
+            // The node's own directory goes once it is empty; a non-empty one is left.
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
+    Ok(true)
+}
+
+/// Removes `file`; one that is already gone is fine.
+fn remove_if_present(file: &std::path::Path, what: &'static str) -> Result<(), TransportError> {
+    match std::fs::remove_file(file) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(TransportError::shm(what, e)),
+    }
+}
+
+/// Files of the run's nodes that iceoryx2 no longer lists: a node's directory under the node
+/// directory (`<node dir>/<node id>/psqd_<run>_node.details`) whose monitor is gone, as when a
+/// process is killed between writing its details and its monitor, or while its dead node was
+/// being cleaned. `Node::list` finds nodes by their monitors, so nothing else removes these.
+fn orphan_node_files(config: &Config, run_id: &str) -> Vec<std::path::PathBuf> {
+    let prefix = run_prefix(run_id);
+    let Ok(rd) = std::fs::read_dir(config.global.node_dir().to_string()) else {
+        return Vec::new();
+    };
+    rd.flatten()
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+        .filter_map(|e| std::fs::read_dir(e.path()).ok())
+        .flat_map(|files| files.flatten())
+        .filter(|f| f.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|f| f.path())
+        .collect()
+}
+
+/// Removes the last files a run leaves in shared memory (the resources of its dead nodes and
+/// iceoryx2's per-domain node counter). Refuses while any process of the run is alive; the
+/// coordinator calls it when the run is over.
+pub fn remove_run_domain(run_id: &str) -> Result<(), TransportError> {
+    let config = run_config(run_id)?;
+    if clean_domain(&config, run_id)? {
+        return Ok(());
+    }
+    let (alive, _) = nodes_of(&config)?;
+    Err(TransportError::Shm {
+        what: "remove run domain",
+        detail: format!("{alive} nodes of run {run_id:?} are still in use"),
+    })
+}
+
+/// How long [`RunDomain::release`] keeps looking at a domain that is not yet clean.
+pub const RELEASE_PATIENCE: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// A node a coordinator holds in its run's domain for as long as the run lasts: it marks the
+/// run as alive to every other psqd process ([`remove_dead_runs`] leaves a domain with a live
+/// node alone), and iceoryx2 sees it dead as soon as the coordinator dies, however it dies.
+pub struct RunDomain {
+    node: Option<Node<Svc>>,
+    run_id: String,
+}
+
+impl std::fmt::Debug for RunDomain {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunDomain")
+            .field("run_id", &self.run_id)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RunDomain {
+    /// Joins (or creates) the run's domain with a node of this process.
+    pub fn hold(run_id: &str) -> Result<Self, TransportError> {
+        validate_run_id(run_id)?;
+        let config = run_config(run_id)?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| TransportError::shm("create node", e))?;
+        Ok(Self {
+            node: Some(node),
+            run_id: run_id.to_owned(),
+        })
+    }
+
+    /// Lets go of the domain and removes what is left of it (call it once every process of
+    /// the run has exited). Another psqd process on the host may be cleaning the same dead
+    /// nodes at that moment (`remove_dead_runs` at its start), and a node it is half-way
+    /// through removing reads as in use; so a domain that is not yet clean is looked at again
+    /// for up to [`RELEASE_PATIENCE`] before this gives up and says why.
+    pub fn release(mut self) -> Result<(), TransportError> {
+        drop(self.node.take());
+        let deadline = std::time::Instant::now() + RELEASE_PATIENCE;
+        loop {
+            match remove_run_domain(&self.run_id) {
+                Ok(()) => return Ok(()),
+                Err(e) if std::time::Instant::now() >= deadline => return Err(e),
+                Err(_) => std::thread::sleep(std::time::Duration::from_millis(25)),
+            }
+        }
+    }
+}
+
+/// What [`remove_dead_runs`] found and did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DeadRunCleanup {
+    /// Runs whose every process was dead, now removed.
+    pub removed: Vec<String>,
+    /// Runs with a live process, left alone.
+    pub alive: Vec<String>,
+    /// Runs that could not be cleaned, with why.
+    pub failed: Vec<(String, String)>,
+}
+
+/// The ids of psqd runs with iceoryx2 files on this host: from the node monitor files
+/// (`psqd_<run>_<node id>.node_monitor…`) and the node counters
+/// (`psqd_<run>_<hash>_node.….global_mgmt`).
+fn runs_on_host() -> Vec<String> {
+    let config = Config::default();
+    let mut ids = std::collections::BTreeSet::new();
+    let monitor = config.global.node.monitor_suffix.to_string();
+    let node_dir = config.global.node_dir().to_string();
+    for (dir, counter) in [(node_dir.as_str(), false), (SHM_DIR, true)] {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let name = e.file_name();
+            let Some(rest) = name.to_str().and_then(|n| n.strip_prefix("psqd_")) else {
+                continue;
+            };
+            let id = if counter {
+                rest.split_once("_node.")
+                    .and_then(|(head, _)| head.rsplit_once('_'))
+                    .filter(|(_, hash)| hash.bytes().all(|b| b.is_ascii_hexdigit()))
+                    .map(|(id, _)| id)
+            } else {
+                rest.split_once(monitor.as_str())
+                    .and_then(|(head, _)| head.rsplit_once('_'))
+                    .filter(|(_, node)| {
+                        !node.is_empty() && node.bytes().all(|b| b.is_ascii_digit())
+                    })
+                    .map(|(id, _)| id)
+            };
+            if let Some(id) = id.filter(|id| validate_run_id(id).is_ok()) {
+                ids.insert(id.to_owned());
+            }
+        }
+    }
+    ids.into_iter().collect()
+}
+
+/// Removes the iceoryx2 resources of every psqd run on this host whose processes are all dead
+/// (a coordinator killed with SIGKILL takes its children along but cannot clean up), using
+/// iceoryx2's own dead-node cleanup and then its node counter. A run with any live process —
+/// a running coordinator holds a node in its domain — is not touched.
+pub fn remove_dead_runs() -> DeadRunCleanup {
+    let mut out = DeadRunCleanup::default();
+    for id in runs_on_host() {
+        let cleaned = run_config(&id).and_then(|config| clean_domain(&config, &id));
+        match cleaned {
+            Ok(true) => out.removed.push(id),
+            Ok(false) => out.alive.push(id),
+            Err(e) => out.failed.push((id, e.to_string())),
+        }
+    }
+    out
+}
