@@ -1,0 +1,460 @@
+//! The learner's end of the gRPC transport: the `psqd.v1.Learner` server ([`open_learner`]),
+//! which checks and decodes every actor's batches into the learner's queue, the
+//! [`GrpcSource`] that takes them from it, and the [`GrpcWeightsPublisher`] whose latest
+//! snapshot every watching actor is streamed.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use prost::bytes::Bytes;
+use psqd_core::wire::{self, Transition, WireDims};
+use psqd_proto::v1;
+use psqd_proto::v1::learner_server::{Learner, LearnerServer};
+use tokio::runtime::Runtime;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+use super::credit::{StreamCredit, grant_credit};
+use super::options::{max_batch_message, max_weights_message};
+use super::runtime;
+use super::token::check_token;
+use crate::error::decode_status_to_invalid;
+use crate::{
+    SourceStats, TransitionSource, TransportConfig, TransportError, WeightsPublisher, check_weights,
+};
+
+/// The learner's latest weights, as the server streams them.
+type Latest = Option<Arc<v1::WeightsSnapshot>>;
+
+/// A decoded batch on its way to the learner, with the credit it returns once taken.
+#[derive(Debug)]
+struct Queued {
+    records: Vec<Transition>,
+    credit: Arc<StreamCredit>,
+}
+
+/// What the server's stream handlers share: the run's checks and the learner's queue.
+struct Ingest {
+    run_id: String,
+    dims: WireDims,
+    values: wire::ValueLimits,
+    max_batch: usize,
+    /// Credit window of every stream, in batches.
+    window: usize,
+    batches: mpsc::Sender<Queued>,
+    rejected: Arc<Mutex<SourceStats>>,
+}
+
+impl Ingest {
+    /// Checks one batch completely and decodes it; nothing of a bad batch is kept.
+    fn decode(
+        &self,
+        batch: &v1::TransitionBatch,
+        next_seq: &mut HashMap<u32, u64>,
+    ) -> Result<Vec<Transition>, TransportError> {
+        if batch.run_id != self.run_id {
+            return Err(TransportError::UnknownRun {
+                expected: self.run_id.clone(),
+                found: batch.run_id.clone(),
+            });
+        }
+        let layout = batch
+            .layout
+            .as_ref()
+            .ok_or(TransportError::MissingField("layout"))?;
+        if layout.layout_version != wire::PACKED_LAYOUT_VERSION {
+            return Err(wire::WireError::UnknownLayout(layout.layout_version).into());
+        }
+        let claimed = WireDims::new(
+            layout.obs_dim as usize,
+            layout.action_dim as usize,
+            layout.n_subtasks as usize,
+        )?;
+        self.dims.expect_equal(&claimed)?;
+        let count = batch.count as usize;
+        if count == 0 {
+            return Err(TransportError::EmptyBatch);
+        }
+        if count > self.max_batch {
+            return Err(TransportError::BatchTooLarge {
+                max: self.max_batch,
+                found: count,
+            });
+        }
+        let expected_seq = next_seq.get(&batch.actor_id).copied().unwrap_or(0);
+        if batch.batch_seq != expected_seq {
+            return Err(TransportError::OutOfOrder {
+                actor: batch.actor_id,
+                expected: expected_seq,
+                found: batch.batch_seq,
+            });
+        }
+        let mut records = Vec::with_capacity(count);
+        wire::decode_packed(
+            self.dims,
+            layout.record_bytes as usize,
+            count,
+            &batch.records,
+            &mut records,
+        )?;
+        // `decode_packed` checked every record against the run; what is left is the sender,
+        // and the run's bounds on values (checked on the decoded, private records).
+        if let Some(t) = records.iter().find(|t| t.actor_id != batch.actor_id) {
+            return Err(TransportError::ActorMismatch {
+                batch: batch.actor_id,
+                record: t.actor_id,
+            });
+        }
+        wire::validate_all(self.dims, self.values, &records)?;
+        next_seq.insert(batch.actor_id, expected_seq + 1);
+        Ok(records)
+    }
+
+    fn reject(&self, err: TransportError) -> Status {
+        tracing::warn!(%err, "rejected a transition batch");
+        let mut stats = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+        stats.rejected_batches += 1;
+        stats.last_rejection = Some(err.to_string());
+        err.into()
+    }
+
+    /// Reads one actor's stream into the learner's queue, never more than the stream's credit
+    /// window ahead of the learner; returns what it read once the actor closed its side.
+    async fn read(
+        &self,
+        mut stream: Streaming<v1::TransitionBatch>,
+        credit: Arc<StreamCredit>,
+    ) -> Result<v1::PushTransitionsResponse, Status> {
+        let mut next_seq = HashMap::new();
+        let mut summary = v1::PushTransitionsResponse::default();
+        loop {
+            credit.spend().await?;
+            let batch = match stream.message().await {
+                Ok(Some(batch)) => batch,
+                Ok(None) => break,
+                // A message over the size limit or not decodable: bad input, say so. (A
+                // killed actor's stream ends with another code: no rejection, just gone.)
+                Err(status) if crate::error::is_decode_failure(&status) => {
+                    let status = decode_status_to_invalid(status);
+                    let mut stats = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+                    stats.rejected_batches += 1;
+                    stats.last_rejection = Some(status.message().to_string());
+                    return Err(status);
+                }
+                Err(status) => return Err(status),
+            };
+            let records = self
+                .decode(&batch, &mut next_seq)
+                .map_err(|e| self.reject(e))?;
+            summary.batches += 1;
+            summary.transitions += records.len() as u64;
+            let queued = Queued {
+                records,
+                credit: Arc::clone(&credit),
+            };
+            self.batches
+                .send(queued)
+                .await
+                .map_err(|_| Status::unavailable("the learner stopped receiving"))?;
+        }
+        Ok(summary)
+    }
+}
+
+/// The learner's `Learner` service: validates, then queues for the learner thread.
+struct LearnerService {
+    ingest: Arc<Ingest>,
+    token: Option<String>,
+    weights: watch::Receiver<Latest>,
+}
+
+impl LearnerService {
+    fn reject(&self, err: TransportError) -> Status {
+        self.ingest.reject(err)
+    }
+}
+
+type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::WeightsSnapshot, Status>> + Send>>;
+type CreditStream = tokio_stream::wrappers::ReceiverStream<Result<v1::TransitionCredit, Status>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn push_transitions(
+        &self,
+        request: Request<Streaming<v1::TransitionBatch>>,
+    ) -> Result<Response<v1::PushTransitionsResponse>, Status> {
+        check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
+        let credit = Arc::new(StreamCredit::new(self.ingest.window));
+        let summary = self.ingest.read(request.into_inner(), credit).await?;
+        Ok(Response::new(summary))
+    }
+
+    type StreamTransitionsStream = CreditStream;
+
+    async fn stream_transitions(
+        &self,
+        request: Request<Streaming<v1::TransitionBatch>>,
+    ) -> Result<Response<Self::StreamTransitionsStream>, Status> {
+        check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
+        let window = self.ingest.window;
+        let credit = Arc::new(StreamCredit::new(window));
+        let reader = {
+            let ingest = Arc::clone(&self.ingest);
+            let credit = Arc::clone(&credit);
+            let stream = request.into_inner();
+            tokio::spawn(async move { ingest.read(stream, credit).await })
+        };
+        let (tx, rx) = mpsc::channel(4);
+        tokio::spawn(grant_credit(reader, credit, window, tx));
+        Ok(Response::new(tokio_stream::wrappers::ReceiverStream::new(
+            rx,
+        )))
+    }
+
+    type WatchWeightsStream = WeightsStream;
+
+    async fn watch_weights(
+        &self,
+        request: Request<v1::WatchWeightsRequest>,
+    ) -> Result<Response<Self::WatchWeightsStream>, Status> {
+        check_token(&self.token, request.metadata())?;
+        let request = request.into_inner();
+        if request.run_id != self.ingest.run_id {
+            return Err(TransportError::UnknownRun {
+                expected: self.ingest.run_id.clone(),
+                found: request.run_id,
+            }
+            .into());
+        }
+        let min_version = request.min_version;
+        // The current value first, then every change (intermediate ones may be skipped).
+        let stream = tokio_stream::wrappers::WatchStream::new(self.weights.clone()).filter_map(
+            move |latest: Latest| {
+                latest
+                    .filter(|s| s.version >= min_version)
+                    .map(|s| Ok((*s).clone()))
+            },
+        );
+        Ok(Response::new(Box::pin(stream)))
+    }
+}
+
+/// Keeps the learner's server (and its runtime) alive while either of its ports lives.
+struct ServerGuard {
+    runtime: Runtime,
+    shutdown: Mutex<Option<oneshot::Sender<()>>>,
+}
+
+impl Drop for ServerGuard {
+    fn drop(&mut self) {
+        if let Some(tx) = self
+            .shutdown
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
+        {
+            let _ = tx.send(());
+        }
+    }
+}
+
+impl std::fmt::Debug for ServerGuard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ServerGuard").finish_non_exhaustive()
+    }
+}
+
+/// Starts the `Learner` server (with health and reflection) and returns its two ports.
+pub fn open_learner(
+    cfg: &TransportConfig,
+) -> Result<(GrpcSource, GrpcWeightsPublisher, SocketAddr), TransportError> {
+    let runtime = runtime(2, "psqd-learner-grpc")?;
+    let window = cfg.grpc.queue_batches.max(1);
+    // Every stream's window fits: within the credit, the server never waits on this queue.
+    let (batches_tx, batches_rx) = mpsc::channel(window * cfg.limits.max_actors.max(1));
+    let (weights_tx, weights_rx) = watch::channel(None);
+    let rejected = Arc::new(Mutex::new(SourceStats::default()));
+    let service = LearnerService {
+        ingest: Arc::new(Ingest {
+            run_id: cfg.run_id.clone(),
+            dims: cfg.dims,
+            values: cfg.limits.values,
+            max_batch: cfg.limits.max_batch,
+            window,
+            batches: batches_tx,
+            rejected: Arc::clone(&rejected),
+        }),
+        token: cfg.grpc.token.clone(),
+        weights: weights_rx,
+    };
+    let server = LearnerServer::new(service)
+        .max_decoding_message_size(max_batch_message(cfg))
+        .max_encoding_message_size(max_weights_message(cfg));
+    let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
+    let window = cfg.grpc.window_bytes;
+    let listen = cfg.grpc.listen;
+    let builder = crate::serve::limited_server(cfg.grpc.server_tls.as_ref())?;
+    let addr = runtime.block_on(async move {
+        let incoming = tonic::transport::server::TcpIncoming::bind(listen)
+            .map_err(|e| TransportError::grpc("bind learner address", e))?
+            .with_nodelay(Some(true));
+        let addr = incoming
+            .local_addr()
+            .map_err(|e| TransportError::grpc("learner address", e))?;
+        let router = builder
+            .initial_stream_window_size(window)
+            .initial_connection_window_size(window.saturating_mul(4))
+            .add_service(server);
+        let (router, _health) =
+            crate::serve::add_health_and_reflection(router, &[psqd_proto::LEARNER_SERVICE]).await?;
+        tokio::spawn(async move {
+            let shutdown = async {
+                let _ = shutdown_rx.await;
+            };
+            let incoming = crate::serve::limit_connections(incoming, crate::serve::MAX_CONNECTIONS);
+            if let Err(err) = router
+                .serve_with_incoming_shutdown(incoming, shutdown)
+                .await
+            {
+                tracing::error!(%err, "learner gRPC server failed");
+            }
+        });
+        Ok::<_, TransportError>(addr)
+    })?;
+    let guard = Arc::new(ServerGuard {
+        runtime,
+        shutdown: Mutex::new(Some(shutdown_tx)),
+    });
+    let source = GrpcSource {
+        guard: Arc::clone(&guard),
+        batches: batches_rx,
+        partial: None,
+        stats: SourceStats::default(),
+        rejected,
+    };
+    let publisher = GrpcWeightsPublisher {
+        _guard: guard,
+        latest: weights_tx,
+        last_version: None,
+        max_bytes: cfg.limits.max_weights_bytes,
+        run_id: cfg.run_id.clone(),
+    };
+    Ok((source, publisher, addr))
+}
+
+/// Learner side: batches the server accepted, in arrival order.
+#[derive(Debug)]
+pub struct GrpcSource {
+    guard: Arc<ServerGuard>,
+    batches: mpsc::Receiver<Queued>,
+    /// A batch a `recv` took only part of, and how much: its credit returns once it is all taken.
+    partial: Option<(Queued, usize)>,
+    stats: SourceStats,
+    rejected: Arc<Mutex<SourceStats>>,
+}
+
+impl GrpcSource {
+    /// Moves up to `max` queued transitions into `out` without waiting; returns how many.
+    fn take_queued(&mut self, out: &mut Vec<Transition>, max: usize) -> usize {
+        let mut taken = 0;
+        while taken < max {
+            let (queued, offset) = match self.partial.take() {
+                Some(partial) => partial,
+                None => match self.batches.try_recv() {
+                    Ok(queued) => (queued, 0),
+                    Err(_) => break,
+                },
+            };
+            taken += self.take_from(queued, offset, out, max - taken);
+        }
+        taken
+    }
+
+    /// Takes up to `room` transitions of `queued` from `offset` on; keeps the rest for the next
+    /// `recv`, or returns the batch's credit once it is all taken.
+    fn take_from(
+        &mut self,
+        queued: Queued,
+        offset: usize,
+        out: &mut Vec<Transition>,
+        room: usize,
+    ) -> usize {
+        let len = queued.records.len();
+        let end = len.min(offset.saturating_add(room));
+        out.extend_from_slice(&queued.records[offset..end]);
+        self.stats.transitions += (end - offset) as u64;
+        if end == len {
+            self.stats.batches += 1;
+            queued.credit.taken(len);
+        } else {
+            self.partial = Some((queued, end));
+        }
+        end - offset
+    }
+}
+
+impl TransitionSource for GrpcSource {
+    fn recv(
+        &mut self,
+        out: &mut Vec<Transition>,
+        max: usize,
+        timeout: Duration,
+    ) -> Result<usize, TransportError> {
+        if max == 0 {
+            return Ok(0);
+        }
+        let taken = self.take_queued(out, max);
+        if taken > 0 {
+            return Ok(taken);
+        }
+        let waited = self
+            .guard
+            .runtime
+            .block_on(async { tokio::time::timeout(timeout, self.batches.recv()).await });
+        match waited {
+            Ok(Some(queued)) => {
+                let taken = self.take_from(queued, 0, out, max);
+                Ok(taken + self.take_queued(out, max - taken))
+            }
+            Ok(None) => Err(TransportError::Disconnected("learner server".into())),
+            Err(_elapsed) => Ok(0),
+        }
+    }
+
+    fn stats(&self) -> SourceStats {
+        let rejected = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+        SourceStats {
+            rejected_batches: rejected.rejected_batches,
+            last_rejection: rejected.last_rejection.clone(),
+            ..self.stats.clone()
+        }
+    }
+}
+
+/// Learner side: the latest snapshot, streamed to every watching actor.
+#[derive(Debug)]
+pub struct GrpcWeightsPublisher {
+    _guard: Arc<ServerGuard>,
+    latest: watch::Sender<Latest>,
+    last_version: Option<u64>,
+    max_bytes: usize,
+    run_id: String,
+}
+
+impl WeightsPublisher for GrpcWeightsPublisher {
+    fn publish(&mut self, version: u64, level: u32, payload: &[u8]) -> Result<(), TransportError> {
+        check_weights(self.last_version, self.max_bytes, version, payload.len())?;
+        self.latest.send_replace(Some(Arc::new(v1::WeightsSnapshot {
+            run_id: self.run_id.clone(),
+            version,
+            level,
+            payload: Bytes::copy_from_slice(payload),
+        })));
+        self.last_version = Some(version);
+        Ok(())
+    }
+}
