@@ -4,7 +4,7 @@
 //! accumulators in AVX2's 16 registers. Here a block of `R` rows keeps `R × L` 16-lane
 //! accumulators in AVX-512's 32 registers: each row of `w` is loaded once per block and each
 //! `a[r][i]` broadcast once, so the loop issues more multiply-adds per load. `tanh` is the
-//! rational approximation of `tanh.rs` on 16 lanes (LLVM keeps the portable loop at 8 lanes
+//! rational approximation of `rational.rs` on 16 lanes (LLVM keeps the portable loop at 8 lanes
 //! even where AVX-512 is enabled). Each computes every output by the same operations in the
 //! same order as the portable code, so the two agree to the bit. Callers check `avx512f` at
 //! run time.
@@ -86,15 +86,15 @@ pub(super) unsafe fn tanh_inplace(xs: &mut [f32]) {
         }
     }
     for x in chunks.into_remainder() {
-        *x = super::tanh::tanh_f32(*x);
+        *x = super::rational::tanh_f32(*x);
     }
 }
 
-/// `tanh_f32` of `tanh.rs` on 16 lanes, operation for operation.
+/// `tanh_f32` of `rational.rs` on 16 lanes, operation for operation.
 #[inline]
 #[target_feature(enable = "avx512f")]
 fn tanh16(x: __m512) -> __m512 {
-    use super::tanh::coef::*;
+    use super::rational::coef::*;
     // `clamp`: NaN stays NaN (`max`/`min` return their second operand when either is NaN).
     let x = _mm512_min_ps(
         _mm512_set1_ps(CLAMP),

@@ -5,6 +5,7 @@ pub mod adam;
 mod avx512;
 mod gemm;
 pub mod mlp;
+mod rational;
 pub mod tanh;
 
 pub use adam::{Adam, AdamConfig};
