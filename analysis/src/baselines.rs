@@ -19,6 +19,7 @@ use psqd_core::policy::{ArbiterPolicy, Combine};
 use psqd_core::weights::WeightsSnapshot;
 use psqd_run::acting::{Slack, recipe};
 use psqd_run::config::{RunConfig, RunConfigFile, SubtaskConfig};
+use psqd_run::{Phase, RunDir};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -121,7 +122,7 @@ pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
 /// wrote (`pretrain`, `adapt[2]`), or else the checkpoint directory of that name
 /// (`000012-periodic`).
 pub fn phase_weights(run_dir: &Path, tag: &str) -> Result<(PathBuf, WeightsSnapshot)> {
-    let root = run_dir.join("checkpoints");
+    let root = RunDir::new(run_dir).checkpoints();
     let ck = match psqd_learner::checkpoint::find(&root, tag)? {
         Some(ck) => ck,
         None if !tag.is_empty() && root.join(tag).join("MANIFEST.json").is_file() => root.join(tag),
@@ -218,15 +219,15 @@ pub fn comparison_table(
     psqd: &[EvalResult],
     baselines: &[BaselineResult],
 ) -> String {
-    let mut agents = vec![("zero_shot_eval", "PSQD zero-shot")];
+    let mut agents = vec![(Phase::ZeroShotEval, "PSQD zero-shot")];
     if cfg.n() > 1 {
-        agents.push(("final_eval", "PSQD adapted"));
+        agents.push((Phase::FinalEval, "PSQD adapted"));
     }
     let mut rows: Vec<(Vec<String>, &EvalResult)> = agents
         .into_iter()
         .filter_map(|(phase, agent)| {
             psqd.iter()
-                .find(|e| e.phase == phase)
+                .find(|e| e.phase == phase.name())
                 .map(|e| (vec![agent.to_owned()], e))
         })
         .collect();
@@ -272,11 +273,12 @@ pub fn report_section(run_dir: &Path, cfg: &RunConfig, psqd: &[EvalResult]) -> R
 pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<BaselineResult>> {
     let cfg = RunConfig::load(run_dir)?;
     let opts = EvalOptions::from_config(&cfg);
-    let (pre_ck, pre) = phase_weights(run_dir, "pretrain")?;
+    let pretrain = Phase::Pretrain.name();
+    let (pre_ck, pre) = phase_weights(run_dir, &pretrain)?;
     let pre_steps = cfg.file.budgets.pretrain_env_steps;
     let summed_dir = dir(run_dir).join(Baseline::SqlSummed.name());
     train_summed(exe, &cfg, &summed_dir, extra_up_args)?;
-    let (ck, w) = phase_weights(&summed_dir, "pretrain")?;
+    let (ck, w) = phase_weights(&summed_dir, &pretrain)?;
     let mut evaluated = vec![evaluate(
         run_dir,
         &cfg,

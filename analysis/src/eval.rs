@@ -14,6 +14,7 @@ use psqd_core::acting::episode_rng;
 use psqd_core::policy::ArbiterPolicy;
 use psqd_core::weights::WeightsSnapshot;
 use psqd_run::RunConfig;
+use psqd_run::RunDir;
 use psqd_run::acting::{Slack, recipe};
 pub use psqd_run::records::{EpisodeRecord, EvalResult, FixedStartResult, Named, StartKind};
 use std::io::Write as _;
@@ -257,7 +258,7 @@ pub fn replay_record(cfg: &RunConfig, rec: &EpisodeRecord) -> Result<EpisodeReco
 
 /// `DIR/eval/<phase>.jsonl`.
 pub fn records_path(dir: &Path, phase: &str) -> PathBuf {
-    dir.join("eval").join(format!("{phase}.jsonl"))
+    RunDir::new(dir).eval_records_named(phase)
 }
 
 /// The record a tool is pointed at: a phase's own (`final_eval`, …, under `dir`), or any

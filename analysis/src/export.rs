@@ -8,8 +8,8 @@ use anyhow::{Context, Result, bail};
 use psqd_core::durable;
 use psqd_core::export::{PolicyExport, encode};
 use psqd_core::weights::WeightsSnapshot;
-use psqd_run::RunConfig;
 use psqd_run::acting::{Slack, recipe};
+use psqd_run::{Phase, RunConfig, RunDir};
 use std::path::{Path, PathBuf};
 
 /// The folder of a run directory that holds the evaluated policies.
@@ -84,28 +84,28 @@ pub fn export_run(run_dir: &Path, level: Option<usize>) -> Result<Exported> {
     if !(1..=n).contains(&level) {
         bail!("--level {level}: this run has levels 1..={n}");
     }
-    let root = run_dir.join("checkpoints");
-    let adapted = format!("adapt[{level}]");
+    let root = RunDir::new(run_dir).checkpoints();
+    // The level's adapted nets, else (level 1, or a run stopped before adapting) pre-training's.
     let mut chosen = None;
-    for tag in [adapted.as_str(), "pretrain"] {
-        if level < 2 && tag != "pretrain" {
-            continue;
-        }
-        if let Some(dir) = psqd_learner::checkpoint::find(&root, tag)? {
-            chosen = Some((tag, dir));
+    let candidates = (level >= 2).then_some(Phase::Adapt(level)).into_iter();
+    for phase in candidates.chain([Phase::Pretrain]) {
+        if let Some(dir) = psqd_learner::checkpoint::find(&root, &phase.name())? {
+            chosen = Some((phase, dir));
             break;
         }
     }
     let Some((tag, dir)) = chosen else {
         bail!(
-            "{} holds no phase-end checkpoint yet (neither {adapted} nor pretrain)",
-            root.display()
+            "{} holds no phase-end checkpoint yet (neither {} nor {})",
+            root.display(),
+            Phase::Adapt(level.max(2)),
+            Phase::Pretrain
         );
     };
     let weights = psqd_learner::checkpoint::read_weights(&dir)?;
     Ok(Exported {
         level,
-        policy: policy_of(&cfg, &weights, level, tag)?,
+        policy: policy_of(&cfg, &weights, level, &tag.name())?,
         checkpoint: dir,
     })
 }

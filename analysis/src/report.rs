@@ -2,7 +2,7 @@
 
 use crate::eval::EvalResult;
 use anyhow::{Context, Result};
-use psqd_run::RunConfig;
+use psqd_run::{Phase, RunConfig, RunDir};
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -57,22 +57,25 @@ pub fn write_results(
         },
     });
     psqd_core::durable::write_atomic(
-        &dir.join("summary.json"),
+        &RunDir::new(dir).summary(),
         &serde_json::to_vec_pretty(&summary)?,
     )
     .with_context(|| format!("writing {}/summary.json", dir.display()))?;
     let mut md = markdown(cfg, run_id, wall_seconds, evals, completed);
-    // `metrics.jsonl` is the run's own record of what each phase took; a run directory
-    // without it (copied without its metrics) gets a report without the table.
-    if let Ok(lines) = psqd_run::metrics::read(&dir.join(psqd_run::metrics::FILE)) {
-        md.push_str(&phases_section(&phase_steps(&lines)));
+    // `metrics.jsonl` is the run's own record of when each phase ran; a run directory
+    // without it (copied without its metrics) gets a report without the table. What each
+    // training phase took in is the learner's own count, from the checkpoint that ended it.
+    if let Ok(lines) = psqd_run::metrics::read(&RunDir::new(dir).metrics()) {
+        let mut rows = phase_steps(&lines);
+        learner_counts(&RunDir::new(dir).checkpoints(), &mut rows);
+        md.push_str(&phases_section(&rows));
     }
     md.push_str(&crate::baselines::report_section(dir, cfg, evals)?);
     // The figures a previous drawing left (`plots::draw_and_report` replaces this section).
     if let Some(drawn) = crate::plots::Drawn::read(dir) {
         md.push_str(&figures_section(&drawn));
     }
-    psqd_core::durable::write_atomic(&dir.join("report.md"), md.as_bytes())
+    psqd_core::durable::write_atomic(&RunDir::new(dir).report(), md.as_bytes())
         .with_context(|| format!("writing {}/report.md", dir.display()))?;
     Ok(())
 }
@@ -120,7 +123,7 @@ pub fn eval_table(
 
 /// Whether the run in `dir` completed (its `summary.json` says so).
 pub fn is_complete(dir: &Path) -> bool {
-    std::fs::read(dir.join("summary.json"))
+    std::fs::read(RunDir::new(dir).summary())
         .ok()
         .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
         .is_some_and(|v| v["completed"] == true)
@@ -130,7 +133,7 @@ pub fn is_complete(dir: &Path) -> bool {
 /// its baselines or figures were added).
 pub fn rewrite(dir: &Path) -> Result<()> {
     let cfg = RunConfig::load(dir)?;
-    let path = dir.join("summary.json");
+    let path = RunDir::new(dir).summary();
     let summary: Value = serde_json::from_slice(
         &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
     )
@@ -226,7 +229,8 @@ fn markdown(
 }
 
 /// What one phase took, from `metrics.jsonl`: the env steps the learner received during it
-/// (the largest per-subtask count) and its wall seconds. The change between two lines counts
+/// (the largest per-subtask count, until [`learner_counts`] replaces it with the learner's
+/// own) and its wall seconds. The change between two lines counts
 /// for the phase of the later one, except at a phase's first line (written as the phase
 /// starts), where it is the end of the phase before. A phase that comes back after a resume is
 /// a row of its own.
@@ -278,13 +282,50 @@ pub fn phase_steps(lines: &[Value]) -> Vec<PhaseSteps> {
     out
 }
 
+/// Replaces the env steps of each training phase with what the learner took in during it: the
+/// `phase_env_steps` of the checkpoint that ended the phase. The metrics' per-subtask counts
+/// only move for the subtasks a phase trains, and the largest of them stands still while a
+/// lower level catches up (`adapt[3]` of a three-subtask run). A phase split over several rows
+/// by a resume keeps its earlier rows' counts and its last row takes the rest; a phase with no
+/// readable end checkpoint keeps the metrics' count.
+pub fn learner_counts(checkpoints: &Path, rows: &mut [PhaseSteps]) {
+    let Ok(entries) = psqd_learner::checkpoint::list(checkpoints) else {
+        return;
+    };
+    for i in 0..rows.len() {
+        let Some(phase) = Phase::parse(&rows[i].phase).filter(|p| p.is_training()) else {
+            continue;
+        };
+        let name = phase.name();
+        if rows[i + 1..].iter().any(|r| r.phase == name) {
+            continue; // not this phase's last row
+        }
+        let Some(state) = entries
+            .iter()
+            .rev()
+            .filter(|e| e.tag == name)
+            .find_map(|e| psqd_learner::checkpoint::read_state(&e.dir).ok())
+            .filter(|s| s.phase_complete)
+        else {
+            continue;
+        };
+        let earlier: u64 = rows[..i]
+            .iter()
+            .filter(|r| r.phase == name)
+            .map(|r| r.env_steps)
+            .sum();
+        rows[i].env_steps = state.phase_env_steps.saturating_sub(earlier);
+    }
+}
+
 /// The "Phases" section of `report.md`.
 fn phases_section(rows: &[PhaseSteps]) -> String {
     if rows.is_empty() {
         return String::new();
     }
     let mut md = String::from(
-        "\n## Phases\n\nEnv steps the learner received in each phase, from `metrics.jsonl`.\n\n\
+        "\n## Phases\n\nEnv steps the learner took in during each phase (its own count, from the checkpoint \
+         that ended the phase) and the phase's wall time (from `metrics.jsonl`).\n\n\
          | phase | env steps | wall (s) |\n|---|---|---|\n",
     );
     for r in rows {

@@ -7,6 +7,8 @@
 use crate::eval::EvalResult;
 use crate::report::is_complete;
 use anyhow::{Context, Result, bail};
+use psqd_run::Phase;
+use psqd_run::RunDir;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -210,7 +212,7 @@ pub fn table(key: Option<&str>, rows: &[ValueRow]) -> String {
 
 /// Reads a finished run's outcome.
 pub fn read_outcome(value: Option<String>, seed: u64, dir: &Path) -> Result<RunOutcome> {
-    let path = dir.join("summary.json");
+    let path = RunDir::new(dir).summary();
     let v: serde_json::Value = serde_json::from_slice(
         &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
     )
@@ -235,7 +237,7 @@ pub fn run(exe: &Path, spec: &SweepSpec, extra: &[String]) -> Result<Vec<RunOutc
         if !is_complete(dir) {
             let mut cmd = std::process::Command::new(exe);
             cmd.arg("up");
-            if dir.join("run_state.json").exists() {
+            if RunDir::new(dir).state().exists() {
                 cmd.arg("--resume").arg(dir);
             } else {
                 if let Some(parent) = dir.parent() {
@@ -335,7 +337,7 @@ pub fn write_results(spec: &SweepSpec, outcomes: &[RunOutcome]) -> Result<Vec<Pa
     let mut written = vec![md_path, json_path];
     let numeric: Option<Vec<f64>> = spec.values.iter().map(|v| v.parse().ok()).collect();
     if let (Some(key), Some(xs)) = (&spec.key, numeric) {
-        let rows = aggregate(outcomes, "final_eval");
+        let rows = aggregate(outcomes, &Phase::FinalEval.name());
         let png = spec.out.join("sweep.png");
         crate::plots::sweep::draw(&png, key, &xs, &rows)?;
         written.push(png);

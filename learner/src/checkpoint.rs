@@ -548,6 +548,14 @@ pub fn verify(dir: &Path) -> Result<CheckpointState, CheckpointError> {
     parse_state(dir, &required(dir, STATE_FILE, state)?)
 }
 
+/// The state of the checkpoint in `dir` alone (what it took in, its updates), checked against
+/// its manifest; the nets and the replay are neither read nor checked.
+pub fn read_state(dir: &Path) -> Result<CheckpointState, CheckpointError> {
+    let manifest = manifest_of(dir)?;
+    let state = read_checked(dir, manifest.as_ref(), STATE_FILE)?;
+    parse_state(dir, &required(dir, STATE_FILE, state)?)
+}
+
 /// Reads the checkpoint in `dir`, checking every part (`learner_state.bin` is also checked when
 /// it is restored, against the learner it goes into).
 pub fn read(dir: &Path) -> Result<Checkpoint, CheckpointError> {

@@ -159,7 +159,7 @@ impl Default for Limits {
         Self {
             max_batch: 1024,
             max_weights_bytes: 8 << 20,
-            max_actors: 16,
+            max_actors: psqd_run::config::MAX_ACTORS,
             values: ValueLimits::FINITE,
         }
     }

@@ -14,6 +14,7 @@ use crate::eval::{EpisodeRecord, StartKind, read_records, records_path};
 use anyhow::{Context, Result};
 use psqd_run::Phase;
 use psqd_run::RunConfig;
+use psqd_run::RunDir;
 use psqd_run::phase::successor;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -153,7 +154,7 @@ fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
                         })
                         .collect();
                     if panels.is_empty() {
-                        anyhow::bail!("no evaluation records in {}", out.join("eval").display());
+                        anyhow::bail!("no evaluation records in {}", RunDir::new(&out).evals().display());
                     }
                     draw_trajectories(&panels, path)
                 },
@@ -167,7 +168,7 @@ fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
                 |path| {
                     let evals = evals.as_ref().map_err(|e| anyhow::anyhow!("{e:#}"))?;
                     let Some((phase, episodes)) = evals.last() else {
-                        anyhow::bail!("no evaluation records in {}", out.join("eval").display());
+                        anyhow::bail!("no evaluation records in {}", RunDir::new(&out).evals().display());
                     };
                     let fixed: Vec<EpisodeRecord> = episodes
                         .iter()
@@ -194,7 +195,7 @@ fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
         "learning_curves.png",
         "Training-episode returns and TD losses per subtask against environment steps; grey lines: phase starts".into(),
         |path| {
-            let metrics = run_dir.join(psqd_run::metrics::FILE);
+            let metrics = RunDir::new(run_dir).metrics();
             let lines = psqd_run::metrics::read(&metrics)
                 .with_context(|| format!("reading {}", metrics.display()))?;
             let title = format!("run {run_id}: learning curves");
@@ -209,7 +210,7 @@ fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
 
 /// The phase-end checkpoints of a run, oldest first: `pretrain`, `adapt[2]`, …, `adapt[n]`.
 fn phase_checkpoints(run_dir: &Path, n: usize) -> Result<Vec<(Phase, PathBuf)>> {
-    let root = run_dir.join("checkpoints");
+    let root = RunDir::new(run_dir).checkpoints();
     let mut out = Vec::new();
     for phase in std::iter::once(Phase::Pretrain).chain((2..=n).map(Phase::Adapt)) {
         if let Some(dir) = psqd_learner::checkpoint::find(&root, &phase.name())? {
@@ -227,7 +228,7 @@ fn heat_maps(run_dir: &Path, out: &Path, cfg: &RunConfig, drawn: &mut Drawn) {
         Ok(c) if c.is_empty() => {
             drawn.errors.push(format!(
                 "heat maps: no phase-end checkpoint in {}",
-                run_dir.join("checkpoints").display()
+                RunDir::new(run_dir).checkpoints().display()
             ));
             return;
         }
@@ -298,7 +299,7 @@ pub fn draw_and_report(run_dir: &Path, results_dir: &Path) -> Drawn {
 
 /// Replaces the "Figures" section of `dir/report.md` (or appends one) with `drawn`'s.
 fn put_into_report(dir: &Path, drawn: &Drawn) -> Result<()> {
-    let path = dir.join("report.md");
+    let path = RunDir::new(dir).report();
     let md =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let mut md = crate::report::without_figures_section(&md);

@@ -8,6 +8,7 @@ use psqd_analysis::{baselines, export, report, sweep};
 use psqd_coordinator::status;
 use psqd_coordinator::up::{Progress, UpArgs, resolved_config, up};
 use psqd_run::Phase;
+use psqd_run::RunDir;
 use psqd_run::config::RunConfig;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -524,7 +525,7 @@ fn run(cli: Cli) -> Result<()> {
                 if level.is_some_and(|k| k != lvl) {
                     continue;
                 }
-                let root = run_dir.join("checkpoints");
+                let root = RunDir::new(&run_dir).checkpoints();
                 let Some(dir) = psqd_learner::checkpoint::find(&root, &trained.name())? else {
                     continue;
                 };
@@ -546,7 +547,7 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
             let wall = serde_json::from_slice::<serde_json::Value>(
-                &std::fs::read(run_dir.join("summary.json")).unwrap_or_default(),
+                &std::fs::read(RunDir::new(&run_dir).summary()).unwrap_or_default(),
             )
             .ok()
             .and_then(|v| v["wall_seconds"].as_f64())

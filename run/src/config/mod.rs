@@ -202,7 +202,7 @@ impl RunConfig {
     /// The resolved configuration of the run in `run_dir` (its `config.toml`).
     pub fn load(run_dir: &std::path::Path) -> anyhow::Result<Self> {
         use anyhow::Context as _;
-        let path = run_dir.join("config.toml");
+        let path = crate::RunDir::new(run_dir).config();
         let text = std::fs::read_to_string(&path).with_context(|| {
             format!(
                 "{} is not a run directory (reading {})",

@@ -19,7 +19,13 @@ fn assert_complete_run(dir: &std::path::Path) {
     assert_eq!(eval_phases(&s), ["zero_shot_eval", "eval[2]", "final_eval"]);
     for ck in ["pretrain", "adapt[2]", "adapt[3]"] {
         let path = checkpoint_of(dir, ck).unwrap_or_else(|| panic!("no checkpoint {ck}"));
-        psqd_learner::checkpoint::verify(&path).unwrap();
+        let state = psqd_learner::checkpoint::verify(&path).unwrap();
+        // The report's "Phases" table shows what the learner took in: its checkpoint's count
+        // and its own "phase finished" line, also in `adapt[3]`, where only the lowest level
+        // trains and the largest per-subtask count stands still.
+        let taken = learner_phase_transitions(dir, ck);
+        assert_eq!(report_env_steps(dir, ck), taken, "{ck}");
+        assert_eq!(state.phase_env_steps, taken, "{ck}");
     }
     assert!(dir.join("report.md").is_file() && dir.join("config.toml").is_file());
     let metrics = metrics_of(dir);
@@ -412,6 +418,22 @@ fn arm_up(dir: &std::path::Path, sets: &[&str]) -> Coordinator {
     let mut all = vec!["budgets.pretrain_env_steps=1500"];
     all.extend_from_slice(sets);
     Coordinator::up(dir, &["--config", config.to_str().unwrap()], &tiny(&all))
+}
+
+/// The transitions the learner says it took in during `phase` (its "phase finished" line).
+fn learner_phase_transitions(dir: &std::path::Path, phase: &str) -> u64 {
+    let log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    let field = |line: &str, key: &str| -> Option<String> {
+        let rest = line.split_once(&format!(" {key}="))?.1;
+        let value = rest.split_whitespace().next()?;
+        Some(value.trim_matches('"').to_owned())
+    };
+    log.lines()
+        .filter(|l| l.contains("phase finished"))
+        .filter(|l| field(l, "phase").as_deref() == Some(phase))
+        .filter_map(|l| field(l, "transitions")?.parse().ok())
+        .next_back()
+        .unwrap_or_else(|| panic!("the learner never finished {phase}:\n{log}"))
 }
 
 /// The env steps of `phase` in the "Phases" table of the run's `report.md`.
