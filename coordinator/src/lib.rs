@@ -17,6 +17,7 @@ pub mod report;
 pub mod resume;
 pub mod service;
 pub mod status;
+pub mod stop;
 pub mod supervisor;
 pub mod sweep;
 pub mod up;
