@@ -1,7 +1,9 @@
 //! The coordinator's shared view of the run: what the phase machine decided, what actors and
 //! the learner last reported, and the controls each of them gets back. The gRPC handlers and
-//! the phase loop both go through it; everything here is plain data behind one mutex, with no
-//! I/O, so it is tested without processes.
+//! the live loop both go through its methods, which say what happens (`record_eval`,
+//! `request_stop`, `set_phase`, …); the state itself is private, plain data behind one mutex,
+//! with no I/O, so it is tested without processes. What the live loop must act on (a learner
+//! report, a stop request) is also passed to the listener set with [`Hub::listen`].
 
 use crate::config::RunConfig;
 use crate::phase::{Phase, RunState};
@@ -65,34 +67,64 @@ impl LearnerEntry {
     }
 }
 
-/// Everything that changes during a run.
+/// Everything that changes during a run; only the hub's methods touch it.
 #[derive(Debug)]
-pub struct HubState {
-    pub run: RunState,
-    pub actors: BTreeMap<u32, ActorEntry>,
-    pub learner: Option<LearnerEntry>,
+struct HubState {
+    run: RunState,
+    actors: BTreeMap<u32, ActorEntry>,
+    learner: Option<LearnerEntry>,
     /// Checkpoint a (re)started learner resumes from.
-    pub resume_checkpoint: Option<String>,
-    pub last_checkpoint: Option<pb::CheckpointInfo>,
+    resume_checkpoint: Option<String>,
+    last_checkpoint: Option<pb::CheckpointInfo>,
     /// Mean return per subtask in the latest evaluation.
-    pub eval_returns: Vec<Option<f64>>,
+    eval_returns: Vec<Option<f64>>,
     /// Every evaluation of the run so far (this session's and those before a resume).
-    pub evals: Vec<crate::eval::EvalResult>,
+    evals: Vec<crate::eval::EvalResult>,
     /// Actors are told to stop (the run is over or drained).
-    pub stop: bool,
+    stop: bool,
     /// The learner is told to stop (after the actors are gone, so it receives all they sent).
-    pub stop_learner: bool,
-    /// A user asked to stop (StopRun, Ctrl-C): checkpoint, then stop.
-    pub stop_requested: bool,
+    stop_learner: bool,
+    /// A user asked to stop (StopRun): checkpoint, then stop.
+    stop_requested: bool,
     /// Checkpoint to write now under this tag, outside the phase machine (an interrupted run).
-    pub checkpoint_tag: Option<String>,
+    checkpoint_tag: Option<String>,
     /// Highest weights version seen, so a restarted learner continues above it.
-    pub max_weights_version: u64,
+    max_weights_version: u64,
     /// Batches refused by earlier learner processes of this run (each counts from 0), and the
     /// reason of the latest refusal.
-    pub rejected_before: u64,
-    pub last_rejection: Option<String>,
+    rejected_before: u64,
+    last_rejection: Option<String>,
     env_rate: Rate,
+}
+
+/// What the hub tells its listener (the live loop) as it happens.
+#[derive(Debug, Clone, PartialEq)]
+pub enum HubNote {
+    /// The learner sent this heartbeat report.
+    LearnerReport(Box<pb::LearnerReport>),
+    /// An operator asked the run to stop (`StopRun`).
+    StopRequested,
+}
+
+/// Who hears the hub's notes.
+type Listener = Box<dyn Fn(HubNote) + Send + Sync>;
+
+/// What a registering learner is told besides its control.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnerJoin {
+    pub control: pb::LearnerControl,
+    /// The checkpoint it resumes from.
+    pub resume_checkpoint: Option<String>,
+    /// The lowest weights version it may publish (above anything its predecessor published).
+    pub min_weights_version: u64,
+}
+
+/// A copy of what the metrics endpoint shows beyond the status.
+#[derive(Debug, Clone, Default)]
+pub struct HubView {
+    pub learner_report: Option<pb::LearnerReport>,
+    pub actors: BTreeMap<u32, ActorEntry>,
+    pub evals: Vec<crate::eval::EvalResult>,
 }
 
 /// Env steps per second from cumulative counts.
@@ -137,7 +169,6 @@ pub struct PhaseProgress {
 }
 
 /// The run's shared state and its fixed facts.
-#[derive(Debug)]
 pub struct Hub {
     pub run_id: String,
     /// The actors' token (`RUN_DIR/token`): registers actors and sends their heartbeats, and
@@ -150,7 +181,19 @@ pub struct Hub {
     pub config_toml: String,
     pub run_dir: PathBuf,
     pub started: Instant,
-    pub state: Mutex<HubState>,
+    state: Mutex<HubState>,
+    listener: Mutex<Option<Listener>>,
+}
+
+impl std::fmt::Debug for Hub {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Tokens stay out of logs.
+        f.debug_struct("Hub")
+            .field("run_id", &self.run_id)
+            .field("run_dir", &self.run_dir)
+            .field("state", &self.state)
+            .finish_non_exhaustive()
+    }
 }
 
 /// Who may make a call.
@@ -235,11 +278,193 @@ impl Hub {
                 last_rejection: None,
                 env_rate: Rate::default(),
             }),
+            listener: Mutex::new(None),
         }
     }
 
-    pub fn lock(&self) -> std::sync::MutexGuard<'_, HubState> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HubState> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Sets who hears the hub's notes (the live loop); replaces any earlier listener.
+    pub fn listen(&self, f: impl Fn(HubNote) + Send + Sync + 'static) {
+        *self.listener.lock().unwrap_or_else(|p| p.into_inner()) = Some(Box::new(f));
+    }
+
+    /// Tells the listener, outside the state's lock.
+    fn note(&self, note: HubNote) {
+        if let Some(f) = &*self.listener.lock().unwrap_or_else(|p| p.into_inner()) {
+            f(note);
+        }
+    }
+
+    /// What a session starts from: the checkpoint a learner resumes from, and the evaluations
+    /// of the run before it (shown in the status, the metrics and the summary).
+    pub fn start_session(
+        &self,
+        resume_checkpoint: Option<String>,
+        evals: &[crate::eval::EvalResult],
+    ) {
+        let mut s = self.lock();
+        s.resume_checkpoint = resume_checkpoint;
+        for e in evals {
+            for (i, name) in self.config.spec.subtasks.iter().enumerate() {
+                if let Some(v) = e.returns.get(name) {
+                    s.eval_returns[i] = Some(v);
+                }
+            }
+        }
+        s.evals = evals.to_vec();
+    }
+
+    /// Where the run is.
+    pub fn run_state(&self) -> RunState {
+        self.lock().run
+    }
+
+    /// Moves the run to `state` (what the phase machine decided); children learn of it with
+    /// their next heartbeat.
+    pub fn set_phase(&self, state: RunState) {
+        self.lock().run = state;
+    }
+
+    /// The learner's latest report, if one came.
+    pub fn learner_report(&self) -> Option<pb::LearnerReport> {
+        self.lock().learner.as_ref().map(|l| l.report.clone())
+    }
+
+    /// The tag of the checkpoint the current learner process last reported writing.
+    pub fn checkpoint_reported(&self) -> Option<String> {
+        let s = self.lock();
+        let l = s.learner.as_ref()?;
+        l.report
+            .checkpoint_written
+            .as_ref()
+            .map(|c| c.phase_name.clone())
+    }
+
+    /// The phase-end checkpoint just written becomes the one the next phase starts from and a
+    /// restarted learner resumes from; returns its path.
+    pub fn adopt_phase_checkpoint(&self) -> Option<String> {
+        let mut s = self.lock();
+        let path = s.last_checkpoint.as_ref().map(|c| c.path.clone());
+        s.resume_checkpoint.clone_from(&path);
+        path
+    }
+
+    /// Records an evaluation: its mean returns into the status, the evaluation into the run's
+    /// list (replacing an earlier one of the same phase).
+    pub fn record_eval(&self, result: crate::eval::EvalResult) {
+        let mut s = self.lock();
+        for (i, name) in self.config.spec.subtasks.iter().enumerate() {
+            s.eval_returns[i] = result.returns.get(name);
+        }
+        s.evals.retain(|e| e.phase != result.phase);
+        s.evals.push(result);
+    }
+
+    /// An operator's stop (`StopRun`): the run checkpoints, then stops.
+    pub fn request_stop(&self) {
+        self.lock().stop_requested = true;
+        self.note(HubNote::StopRequested);
+    }
+
+    /// Whether an operator asked the run to stop.
+    pub fn stop_requested(&self) -> bool {
+        self.lock().stop_requested
+    }
+
+    /// Asks the learner for a checkpoint tagged `tag` now, outside the phase machine (actors
+    /// pause meanwhile).
+    pub fn request_checkpoint(&self, tag: &str) {
+        self.lock().checkpoint_tag = Some(tag.to_owned());
+    }
+
+    /// Tells the actors to stop and the learner to drain what they still send.
+    pub fn stop_actors(&self) {
+        self.lock().stop = true;
+    }
+
+    /// Whether the actors were told to stop.
+    pub fn stopping(&self) -> bool {
+        self.lock().stop
+    }
+
+    /// Tells the learner to stop (once the actors are gone, so it has all they sent).
+    pub fn stop_learner(&self) {
+        let mut s = self.lock();
+        s.stop = true;
+        s.stop_learner = true;
+    }
+
+    /// What an actor should do now.
+    pub fn control_for_actor(&self, actor_id: u32) -> pb::ActorControl {
+        self.actor_control(&self.lock(), actor_id)
+    }
+
+    /// Actor `id` was restarted by the supervisor, `restarts` times in all.
+    pub fn actor_restarted(&self, id: u32, restarts: u32) {
+        if let Some(a) = self.lock().actors.get_mut(&id) {
+            a.restarts = restarts;
+        }
+    }
+
+    /// The learner's data address (empty until it registered one).
+    pub fn learner_addr(&self) -> String {
+        self.lock()
+            .learner
+            .as_ref()
+            .map(|l| l.listen_addr.clone())
+            .unwrap_or_default()
+    }
+
+    /// A learner process registers: it is told its control, the checkpoint to resume from
+    /// (`on_disk`, the newest on disk, else the session's), and the weights version to
+    /// publish above.
+    pub fn register_learner(
+        &self,
+        pid: u32,
+        listen_addr: &str,
+        on_disk: Option<String>,
+    ) -> LearnerJoin {
+        let mut s = self.lock();
+        // A restarted learner: its predecessor's report no longer describes the run.
+        self.learner_registered(&mut s, pid, listen_addr);
+        LearnerJoin {
+            control: self.learner_control(&s),
+            resume_checkpoint: on_disk.or_else(|| s.resume_checkpoint.clone()),
+            // Room above anything the previous learner may have published after its last report.
+            min_weights_version: if s.max_weights_version > 0 {
+                s.max_weights_version + 1000
+            } else {
+                0
+            },
+        }
+    }
+
+    /// What the coordinator has seen of the learner process `pid`.
+    pub fn seen_learner(&self, pid: u32) -> Seen {
+        self.learner_seen(&self.lock(), pid)
+    }
+
+    /// What the coordinator has seen of actor `id`'s process `pid`.
+    pub fn seen_actor(&self, id: u32, pid: u32) -> Seen {
+        self.actor_seen(&self.lock(), id, pid)
+    }
+
+    /// A copy of the learner's report, the actors and the evaluations, for the metrics.
+    pub fn view(&self) -> HubView {
+        let s = self.lock();
+        HubView {
+            learner_report: s.learner.as_ref().map(|l| l.report.clone()),
+            actors: s.actors.clone(),
+            evals: s.evals.clone(),
+        }
+    }
+
+    /// Actors known to the run (spawned or joined), live or not.
+    pub fn actor_count(&self) -> usize {
+        self.lock().actors.len()
     }
 
     /// The same hub with its own control token (the learner's and the operator's).
@@ -266,7 +491,7 @@ impl Hub {
     }
 
     /// What an actor should do now.
-    pub fn actor_control(&self, s: &HubState, actor_id: u32) -> pb::ActorControl {
+    fn actor_control(&self, s: &HubState, actor_id: u32) -> pb::ActorControl {
         let n = self.config.n();
         let (phase, _) = phase_to_pb(s.run.phase);
         let training = s.run.phase.is_training();
@@ -290,7 +515,7 @@ impl Hub {
     }
 
     /// What the learner should do now.
-    pub fn learner_control(&self, s: &HubState) -> pb::LearnerControl {
+    fn learner_control(&self, s: &HubState) -> pb::LearnerControl {
         let n = self.config.n();
         let (phase, _) = phase_to_pb(s.run.phase);
         let budgets = &self.config.file.budgets;
@@ -448,8 +673,14 @@ impl Hub {
         Ok(self.actor_control(&s, r.actor_id))
     }
 
-    /// Records the learner's heartbeat.
+    /// Records the learner's heartbeat, and passes its report on to the listener.
     pub fn learner_heartbeat(&self, r: pb::LearnerReport) -> pb::LearnerControl {
+        let control = self.record_learner_report(r.clone());
+        self.note(HubNote::LearnerReport(Box::new(r)));
+        control
+    }
+
+    fn record_learner_report(&self, r: pb::LearnerReport) -> pb::LearnerControl {
         let mut s = self.lock();
         s.max_weights_version = s.max_weights_version.max(r.weights_version);
         if let Some(ck) = &r.checkpoint_written {
@@ -470,7 +701,7 @@ impl Hub {
 
     /// A learner process registered: a new process (another pid) starts its counters over,
     /// so what the previous one reported is set aside.
-    pub fn learner_registered(&self, s: &mut HubState, pid: u32, listen_addr: &str) {
+    fn learner_registered(&self, s: &mut HubState, pid: u32, listen_addr: &str) {
         let now = Instant::now();
         match &mut s.learner {
             Some(entry) if entry.pid == pid => entry.last_seen = now,
@@ -492,7 +723,7 @@ impl Hub {
 
     /// What the coordinator has seen of the learner process `pid` (nothing yet, unless it is
     /// the registered one).
-    pub fn learner_seen(&self, s: &HubState, pid: u32) -> Seen {
+    fn learner_seen(&self, s: &HubState, pid: u32) -> Seen {
         s.learner
             .as_ref()
             .filter(|l| l.pid == pid)
@@ -503,7 +734,7 @@ impl Hub {
     }
 
     /// What the coordinator has seen of actor `id`'s process `pid`.
-    pub fn actor_seen(&self, s: &HubState, id: u32, pid: u32) -> Seen {
+    fn actor_seen(&self, s: &HubState, id: u32, pid: u32) -> Seen {
         s.actors
             .get(&id)
             .filter(|a| a.pid == pid)

@@ -8,6 +8,7 @@ pub mod eval;
 pub mod export;
 pub mod health;
 pub mod hub;
+pub mod live;
 pub mod metrics;
 pub mod phase;
 pub mod plots;

@@ -8,10 +8,32 @@
 
 use crate::hub::PhaseProgress;
 use crate::report::progress_line;
-use crate::up::Progress;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use psqd_proto::v1 as pb;
 use std::time::{Duration, Instant};
+
+/// What `up --progress` asked for: a live display, plain lines, or nothing.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Progress {
+    #[default]
+    Auto,
+    Terminal,
+    Lines,
+    Off,
+}
+
+impl Progress {
+    /// `Auto` made concrete: `Terminal` when stderr is a terminal, else `Lines`.
+    pub fn resolve(self) -> Self {
+        match self {
+            Progress::Auto if std::io::IsTerminal::is_terminal(&std::io::stderr()) => {
+                Progress::Terminal
+            }
+            Progress::Auto => Progress::Lines,
+            p => p,
+        }
+    }
+}
 
 /// The progress display of one session.
 #[derive(Debug)]

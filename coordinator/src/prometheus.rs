@@ -69,7 +69,7 @@ impl Text {
 /// The exposition text of the run as the hub sees it now.
 pub fn render(hub: &Hub) -> String {
     let status = hub.status();
-    let s = hub.lock();
+    let s = hub.view();
     let cfg = &hub.config;
     let mut t = Text(String::with_capacity(8192));
     let transport = cfg.transport.to_string();
@@ -192,7 +192,7 @@ pub fn render(hub: &Hub) -> String {
         [()],
         |t, ()| t.sample("weights_version", &[], status.weights_version as f64),
     );
-    let report = s.learner.as_ref().map(|l| &l.report);
+    let report = s.learner_report.as_ref();
     t.each(
         "transport_phase_transitions_total",
         "counter",
@@ -541,13 +541,8 @@ mod tests {
     fn reports_of_the_learner_actors_and_evaluations_show_up_as_their_series() {
         let h = hub();
         {
-            let mut s = h.lock();
-            s.learner = Some(crate::hub::LearnerEntry::registered(
-                7,
-                std::time::Instant::now(),
-            ));
-            let l = s.learner.as_mut().unwrap();
-            l.report = pb::LearnerReport {
+            h.register_learner(7, "", None);
+            h.learner_heartbeat(pb::LearnerReport {
                 weights_version: 31,
                 phase_name: "adapt[2]".into(),
                 phase_env_steps: 1234,
@@ -568,8 +563,8 @@ mod tests {
                     pb::SubtaskProgress::default(),
                 ],
                 ..Default::default()
-            };
-            s.evals.push(crate::eval::EvalResult {
+            });
+            h.record_eval(crate::eval::EvalResult {
                 phase: "zero_shot_eval".into(),
                 level: 3,
                 episodes: 110,

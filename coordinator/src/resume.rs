@@ -9,7 +9,23 @@
 //! - a run whose state says it trained but that has no verified checkpoint left is an error:
 //!   never fresh nets in place of trained ones.
 
+use crate::eval::EvalResult;
 use crate::phase::{Phase, successor};
+use serde::{Deserialize, Serialize};
+
+/// Where a run is, written at every phase boundary so `--resume` can continue.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunStateFile {
+    pub run_id: String,
+    /// The phase to continue in.
+    pub phase: String,
+    /// Checkpoint the phase starts from (the last phase end).
+    pub checkpoint: Option<String>,
+    /// Evaluations so far, by phase name.
+    pub evals: Vec<EvalResult>,
+    /// Wall time spent in earlier sessions of this run.
+    pub wall_seconds_before: f64,
+}
 
 /// A checkpoint that verified: where it is and what it holds.
 #[derive(Debug, Clone, PartialEq, Eq)]

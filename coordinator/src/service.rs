@@ -152,13 +152,7 @@ impl Coordinator for CoordinatorService {
                 self.hub.config.transport
             )));
         }
-        let learner_addr = {
-            let s = self.hub.lock();
-            s.learner
-                .as_ref()
-                .map(|l| l.listen_addr.clone())
-                .unwrap_or_default()
-        };
+        let learner_addr = self.hub.learner_addr();
         // Refused before anything is recorded, so the actor's retry registers it once.
         if wanted == pb::TransportKind::Grpc && learner_addr.is_empty() {
             return Err(Status::unavailable(
@@ -169,10 +163,7 @@ impl Coordinator for CoordinatorService {
             .hub
             .register_actor(r.actor_id, r.pid, r.host)
             .map_err(to_status)?;
-        let control = {
-            let s = self.hub.lock();
-            self.hub.actor_control(&s, actor_id)
-        };
+        let control = self.hub.control_for_actor(actor_id);
         tracing::info!(actor_id, pid = r.pid, "actor registered");
         Ok(Response::new(pb::RegisterActorResponse {
             actor_id,
@@ -196,31 +187,21 @@ impl Coordinator for CoordinatorService {
         self.hub
             .authorize(&r.run_id, &r.token, Access::Control("register a learner"))
             .map_err(to_status)?;
-        let mut s = self.hub.lock();
-        // A restarted learner: its predecessor's report no longer describes the run.
-        self.hub.learner_registered(&mut s, r.pid, &r.listen_addr);
+        // The newest checkpoint on disk (a phase end, or a periodic one mid-phase) once the run
+        // has one; the learner verifies it and falls back past a corrupt one.
+        let on_disk = psqd_learner::checkpoint::latest(&self.hub.run_dir.join("checkpoints"))
+            .map(|p| p.display().to_string());
+        let join = self.hub.register_learner(r.pid, &r.listen_addr, on_disk);
         tracing::info!(pid = r.pid, listen = r.listen_addr, "learner registered");
-        let control = self.hub.learner_control(&s);
         Ok(Response::new(pb::RegisterLearnerResponse {
             env: Some(self.env_spec()),
             layout: Some(self.layout()?),
             transport: self.transport() as i32,
             shm_prefix: psqd_transport::shm::run_prefix(&self.hub.run_id),
             config_toml: self.hub.config_toml.clone(),
-            // The newest checkpoint on disk (a phase end, or a periodic one mid-phase) once the
-            // run has one; the learner verifies it and falls back past a corrupt one.
-            resume_checkpoint: psqd_learner::checkpoint::latest(
-                &self.hub.run_dir.join("checkpoints"),
-            )
-            .map(|p| p.display().to_string())
-            .or_else(|| s.resume_checkpoint.clone()),
-            control: Some(control),
-            // Room above anything the previous learner may have published after its last report.
-            min_weights_version: if s.max_weights_version > 0 {
-                s.max_weights_version + 1000
-            } else {
-                0
-            },
+            resume_checkpoint: join.resume_checkpoint,
+            control: Some(join.control),
+            min_weights_version: join.min_weights_version,
         }))
     }
 
@@ -260,7 +241,7 @@ impl Coordinator for CoordinatorService {
         self.hub
             .authorize(&r.run_id, &r.token, Access::Control("stop the run"))
             .map_err(to_status)?;
-        self.hub.lock().stop_requested = true;
+        self.hub.request_stop();
         Ok(Response::new(pb::StopRunResponse {}))
     }
 }
@@ -300,10 +281,10 @@ mod tests {
         let first = stream.next().await.unwrap().unwrap();
         assert_eq!(first.phase_name, "pretrain");
         assert_eq!(first.subtasks.len(), 3);
-        hub.lock().run = RunState {
+        hub.set_phase(RunState {
             phase: Phase::Done,
             awaiting_checkpoint: false,
-        };
+        });
         let mut last = first;
         while let Some(s) = stream.next().await {
             last = s.unwrap();
@@ -325,10 +306,7 @@ mod tests {
         };
         let e = svc.register_actor(Request::new(actor())).await.unwrap_err();
         assert_eq!(e.code(), tonic::Code::Unavailable, "{e:?}");
-        assert!(
-            hub.lock().actors.is_empty(),
-            "a refused actor is not recorded"
-        );
+        assert!(hub.actor_count() == 0, "a refused actor is not recorded");
         svc.register_learner(Request::new(pb::RegisterLearnerRequest {
             run_id: "r1".into(),
             token: "tok".into(),
@@ -345,7 +323,7 @@ mod tests {
             .into_inner();
         // The first id past the two the coordinator's own actors use.
         assert_eq!((ok.actor_id, ok.learner_addr.as_str()), (2, "127.0.0.1:5"));
-        assert_eq!(hub.lock().actors.len(), 1);
+        assert_eq!(hub.actor_count(), 1);
     }
 
     #[tokio::test]
@@ -434,11 +412,8 @@ mod tests {
             let e = svc.stop_run(Request::new(stop(token))).await.unwrap_err();
             assert_eq!(e.code(), code, "stop_run with {token:?}");
         }
-        {
-            let s = hub.lock();
-            assert!(s.learner.is_none(), "no learner was registered");
-            assert!(!s.stop_requested, "the run was not stopped");
-        }
+        assert!(hub.learner_report().is_none(), "no learner was registered");
+        assert!(!hub.stop_requested(), "the run was not stopped");
         let actor = pb::RegisterActorRequest {
             run_id: "r1".into(),
             token: "tok".into(),
@@ -456,7 +431,7 @@ mod tests {
             .await
             .unwrap();
         svc.stop_run(Request::new(stop("ctl"))).await.unwrap();
-        assert!(hub.lock().stop_requested);
+        assert!(hub.stop_requested());
     }
 
     /// A coordinator serves a bounded number of status streams: one more is refused with

@@ -15,31 +15,28 @@
 //!
 //! In order: decide everything that can be decided without writing (config, run directory,
 //! where a resumed run continues); bind the status port; claim and lock the run directory;
-//! clean up after crashed runs; write the run's files; start the children; run the phase loop;
-//! finish. A start refused at any step before the writes leaves the disk as it was. Every file
-//! the run writes whole (`run_state.json`, `config.toml`, `token`, `summary.json`) is replaced
+//! clean up after crashed runs; write the run's files; serve the status API; hand over to the
+//! live loop ([`crate::live`]: children, phases, evaluations, stopping); write the results. A
+//! start refused at any step before the writes leaves the disk as it was. Every file the run
+//! writes whole (`run_state.json`, `config.toml`, `token`, `summary.json`) is replaced
 //! atomically and durably (`psqd_core::durable`).
 
 use crate::config::RunConfig;
-use crate::eval::{EvalResult, evaluate};
-use crate::health::Watch;
+use crate::eval::EvalResult;
 use crate::hub::Hub;
-use crate::metrics::MetricsLog;
-use crate::phase::{Decision, Event, Phase, PhaseBudgets, RunState, next};
+use crate::phase::{Phase, RunState};
 use crate::report;
 use crate::resume::{self, Continue, Verified};
 use crate::service::CoordinatorService;
-use crate::supervisor::{ChildEvent, Role, SpawnSpec, Supervisor, default_bin_dir};
+use crate::supervisor::{SpawnSpec, Supervisor, default_bin_dir};
 use anyhow::{Context, Result, bail};
 use psqd_core::durable;
 use psqd_learner::checkpoint;
 use psqd_proto::v1::coordinator_server::CoordinatorServer;
-use serde::{Deserialize, Serialize};
 use std::io::{Read, Write};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// What `up` was asked to do.
@@ -56,28 +53,9 @@ pub struct UpArgs {
     pub progress: Progress,
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub enum Progress {
-    #[default]
-    Auto,
-    Terminal,
-    Lines,
-    Off,
-}
+pub use crate::progress::Progress;
 
-/// Where a run is, written at every phase boundary so `--resume` can continue.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct RunStateFile {
-    pub run_id: String,
-    /// The phase to continue in.
-    pub phase: String,
-    /// Checkpoint the phase starts from (the last phase end).
-    pub checkpoint: Option<String>,
-    /// Evaluations so far, by phase name.
-    pub evals: Vec<EvalResult>,
-    /// Wall time spent in earlier sessions of this run.
-    pub wall_seconds_before: f64,
-}
+pub use crate::resume::RunStateFile;
 
 fn unix_secs() -> u64 {
     SystemTime::now()
@@ -182,35 +160,6 @@ fn absolute_paths(cfg: &mut RunConfig) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// SIGINT/SIGTERM received so far: the first makes the phase loop checkpoint and stop; the
-/// second exits at once.
-static SIGNALS: AtomicUsize = AtomicUsize::new(0);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    if SIGNALS.fetch_add(1, Ordering::SeqCst) == 0 {
-        return;
-    }
-    // The user wants out now, whatever the coordinator is waiting for. The children die with
-    // it (PR_SET_PDEATHSIG); every checkpoint on disk is complete or not there at all
-    // (`checkpoint::write`), so the last good one stays, and the next start removes the
-    // shared memory left behind.
-    const MSG: &[u8] = b"\npsqd: second signal: exiting now; the last complete checkpoint stays \
-(continue with `coordinator up --resume RUN_DIR`)\n";
-    // SAFETY: write(2) and _exit(2) are async-signal-safe; MSG is a static buffer.
-    unsafe {
-        libc::write(2, MSG.as_ptr().cast(), MSG.len());
-        libc::_exit(130);
-    }
-}
-
-fn install_signal_handlers() {
-    // SAFETY: the handler only touches an atomic and calls async-signal-safe functions.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
 }
 
 /// The outcome of `up`.
@@ -681,14 +630,11 @@ fn run(ses: Session<'_>) -> Result<bool> {
         metrics_listener,
         metrics_addr,
     } = ses;
-    let n = cfg.n();
     let start_state = RunState {
         phase: start.at.phase,
         awaiting_checkpoint: false,
     };
-    let mut evals = start.evals;
     let wall_before = start.wall_before;
-    let mut phase_checkpoint = start.at.phase_checkpoint.clone();
     let hub = Arc::new(
         Hub::new(
             run_id.to_owned(),
@@ -699,18 +645,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
         )
         .with_control_token(control_token),
     );
-    {
-        let mut s = hub.lock();
-        s.resume_checkpoint = start.at.resume_checkpoint.clone();
-        for e in &evals {
-            for (i, name) in cfg.spec.subtasks.iter().enumerate() {
-                if let Some(v) = e.returns.get(name) {
-                    s.eval_returns[i] = Some(v);
-                }
-            }
-        }
-        s.evals.clone_from(&evals);
-    }
+    hub.start_session(start.at.resume_checkpoint.clone(), &start.evals);
     // The Prometheus endpoint; it ends with the runtime.
     rt.spawn(crate::prometheus::serve(hub.clone(), metrics_listener));
 
@@ -742,7 +677,6 @@ fn run(ses: Session<'_>) -> Result<bool> {
                 .context("the coordinator's gRPC server failed")
         })
     };
-    install_signal_handlers();
     tracing::info!(run_id, run_dir = %run_dir.display(), %addr, "coordinator up");
     eprintln!(
         "psqd: run {run_id} in {}; status API on {addr}",
@@ -751,7 +685,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
     eprintln!("psqd: metrics on http://{metrics_addr}/metrics");
 
     let supervision = &cfg.file.supervision;
-    let mut sup = Supervisor::new(SpawnSpec {
+    let sup = Supervisor::new(SpawnSpec {
         bin_dir: default_bin_dir()?,
         coordinator: dial_addr(addr).to_string(),
         run_id: run_id.to_owned(),
@@ -763,239 +697,23 @@ fn run(ses: Session<'_>) -> Result<bool> {
         backoff: Duration::from_millis(supervision.backoff_ms),
         stable_after: Duration::from_secs(supervision.stable_after_s),
     })?;
-    sup.start(Role::Learner)?;
-    for id in 0..cfg.file.actors as u32 {
-        sup.start(Role::Actor(id))?;
-    }
-    let mut watch = Watch::new(Duration::from_millis(supervision.heartbeat_timeout_ms));
-
-    let budgets = PhaseBudgets {
-        subtasks: n,
-        pretrain_env_steps: cfg.file.budgets.pretrain_env_steps,
-        adapt_steps: if cfg.file.budgets.adapt_offline {
-            cfg.file.budgets.adapt_gradient_steps
-        } else {
-            cfg.file.budgets.adapt_env_steps
-        },
-        adapt_offline: cfg.file.budgets.adapt_offline,
-    };
-    let progress = match args.progress {
-        Progress::Auto if std::io::IsTerminal::is_terminal(&std::io::stderr()) => {
-            Progress::Terminal
-        }
-        Progress::Auto => Progress::Lines,
-        p => p,
-    };
-    let mut display = crate::progress::Display::new(progress);
-    let mut metrics =
-        MetricsLog::open(&run_dir.join(crate::metrics::FILE)).context("opening metrics.jsonl")?;
     let started = Instant::now();
-    let mut last_tick = Instant::now() - Duration::from_secs(10);
-    // A phase's first metrics line is written as it starts, so `metrics.jsonl` has each phase's
-    // env steps to the second (report.md's "Phases" table).
-    let mut phase_line = false;
-    let mut phase_started = Instant::now();
-    let mut interrupted = false;
-    let mut stop_since: Option<Instant> = None;
-    let save_state = |phase: Phase, checkpoint: &Option<String>, evals: &[EvalResult]| {
-        let st = RunStateFile {
-            run_id: run_id.to_owned(),
-            phase: phase.name(),
-            checkpoint: checkpoint.clone(),
-            evals: evals.to_vec(),
-            wall_seconds_before: wall_before + started.elapsed().as_secs_f64(),
-        };
-        durable::write_atomic(
-            &run_dir.join("run_state.json"),
-            &serde_json::to_vec_pretty(&st).expect("plain data"),
-        )
-        .context("writing run_state.json")
-    };
-    save_state(start_state.phase, &phase_checkpoint, &evals)?;
-
-    let result: Result<bool> = (|| loop {
-        std::thread::sleep(Duration::from_millis(50));
-        let stopping = hub.lock().stop;
-        for e in sup.poll(stopping)? {
-            match e {
-                ChildEvent::Died { role, status } => {
-                    if let Role::Actor(id) = role {
-                        hub.actor_gone(id);
-                    }
-                    tracing::warn!(%role, status, "child died");
-                }
-                ChildEvent::Restarted {
-                    role: Role::Actor(id),
-                    restarts,
-                    pid,
-                } => {
-                    if let Some(a) = hub.lock().actors.get_mut(&id) {
-                        a.restarts = restarts;
-                    }
-                    tracing::info!(actor_id = id, restarts, pid, "actor restarted");
-                }
-                ChildEvent::Restarted {
-                    role: Role::Learner,
-                    restarts,
-                    pid,
-                } => {
-                    tracing::info!(
-                        restarts,
-                        pid,
-                        "learner restarted from the latest checkpoint"
-                    );
-                }
-            }
-        }
-        if stopping {
-            // Actors first: they flush and close; then the learner, which has received it all.
-            let grace =
-                Duration::from_millis(supervision.heartbeat_timeout_ms).max(Duration::from_secs(5));
-            if !sup.actors_running() && !hub.actors_live()
-                || stop_since.get_or_insert_with(Instant::now).elapsed() > grace
-            {
-                hub.lock().stop_learner = true;
-                return Ok(!interrupted);
-            }
-            continue;
-        }
-        // Children that are alive but make no progress (stopped, hung) are killed; the
-        // supervisor restarts them like any that died.
-        for (role, why) in stalled_children(&hub, &sup, &mut watch) {
-            sup.kill(role, why);
-        }
-        // A user's stop: checkpoint where we are, then stop (resume continues here).
-        if SIGNALS.load(Ordering::SeqCst) > 0 || hub.lock().stop_requested {
-            if !interrupted {
-                interrupted = true;
-                display.message(
-                    "psqd: stopping — writing a checkpoint first (a second Ctrl-C exits at \
-                     once, keeping the last complete checkpoint)",
-                );
-            }
-            let s = hub.lock();
-            let phase = s.run.phase;
-            let written = s
-                .learner
-                .as_ref()
-                .and_then(|l| l.report.checkpoint_written.as_ref())
-                .map(|c| c.phase_name.clone());
-            drop(s);
-            if !phase.is_training() || written.as_deref() == Some("interrupted") {
-                save_state(phase, &phase_checkpoint, &evals)?;
-                hub.lock().stop = true;
-            } else {
-                hub.lock().checkpoint_tag = Some("interrupted".into());
-            }
-            continue;
-        }
-        // Feed the phase machine.
-        let (state, report) = {
-            let s = hub.lock();
-            (s.run, s.learner.as_ref().map(|l| l.report.clone()))
-        };
-        if let Some(err) = report.as_ref().and_then(|r| r.error.clone()) {
-            tracing::error!(error = err, "the learner reported a failure");
-        }
-        let mut events = Vec::new();
-        if let Some(r) = &report {
-            if r.phase_name == state.phase.name() {
-                events.push(Event::Progress {
-                    env_steps: r.phase_env_steps,
-                    updates: r.phase_updates,
-                });
-            }
-            if let Some(p) = r
-                .checkpoint_written
-                .as_ref()
-                .and_then(|ck| Phase::parse(&ck.phase_name))
-            {
-                events.push(Event::CheckpointWritten { phase: p });
-            }
-        }
-        if state.phase.is_eval() {
-            let level = state.phase.level(n);
-            let ck = phase_checkpoint
-                .clone()
-                .context("an evaluation needs the checkpoint of the phase before it")?;
-            let weights = checkpoint::read_weights(Path::new(&ck))?;
-            if progress == Progress::Terminal {
-                display.update(&hub.status(), None);
-            }
-            let t0 = Instant::now();
-            let evaluation = evaluate(cfg, &weights, level, &state.phase.name())?;
-            crate::eval::write_records(run_dir, &state.phase.name(), &evaluation.episodes)?;
-            let trained = state
-                .phase
-                .trained_before(n)
-                .context("an evaluation phase")?;
-            let policy = crate::export::policy_of(cfg, &weights, level, &trained.name())?;
-            crate::export::write(
-                &policy,
-                &crate::export::phase_policy_path(run_dir, &state.phase.name()),
-            )?;
-            let result = evaluation.result;
-            tracing::info!(phase = %state.phase, level, episodes = result.episodes, violation_episodes = result.violation_episodes, seconds = t0.elapsed().as_secs_f64(), "evaluated");
-            // Into the status first, then said: whoever acts on the line (a person, a test)
-            // finds the result in the status API and the metrics.
-            {
-                let mut s = hub.lock();
-                for (i, name) in cfg.spec.subtasks.iter().enumerate() {
-                    s.eval_returns[i] = result.returns.get(name);
-                }
-                s.evals.retain(|e| e.phase != result.phase);
-                s.evals.push(result.clone());
-            }
-            display.message(&report::eval_line(&result));
-            evals.retain(|e| e.phase != result.phase);
-            evals.push(result);
-            events.push(Event::EvalFinished { phase: state.phase });
-        }
-        let mut s = hub.lock();
-        for e in events {
-            let (ns, decision) = next(s.run, &e, &budgets);
-            s.run = ns;
-            match decision {
-                Decision::Continue => {}
-                Decision::Checkpoint(p) => {
-                    tracing::info!(phase = %p, "phase budget spent; checkpointing")
-                }
-                Decision::Enter(p) => {
-                    if let Event::CheckpointWritten { .. } = e {
-                        phase_checkpoint = s.last_checkpoint.as_ref().map(|c| c.path.clone());
-                        s.resume_checkpoint = phase_checkpoint.clone();
-                    }
-                    tracing::info!(phase = %p, seconds = phase_started.elapsed().as_secs_f64(), "phase started");
-                    phase_started = Instant::now();
-                    phase_line = true;
-                    save_state(p, &phase_checkpoint, &evals)?;
-                }
-                Decision::Finish => {
-                    save_state(Phase::Done, &phase_checkpoint, &evals)?;
-                    s.stop = true;
-                }
-            }
-        }
-        drop(s);
-        if phase_line || last_tick.elapsed() >= Duration::from_secs(1) {
-            phase_line = false;
-            last_tick = Instant::now();
-            let status = hub.status();
-            metrics.append(&report::status_json(&status).to_string());
-            display.update(&status, hub.phase_progress().as_ref());
-        }
-    })();
-    display.finish();
-    // Drain: children were told to stop (or the run failed); give them a moment, then make sure.
-    {
-        let mut s = hub.lock();
-        s.stop = true;
-        s.stop_learner = true;
-    }
-    sup.shutdown(Duration::from_secs(5));
+    let live = crate::live::run(crate::live::LiveSession {
+        cfg,
+        run_dir,
+        run_id,
+        hub: hub.clone(),
+        sup,
+        progress: args.progress.resolve(),
+        evals: start.evals,
+        phase_checkpoint: start.at.phase_checkpoint.clone(),
+        wall_before,
+        started,
+    });
     let _ = shutdown_tx.send(());
     let _ = rt.block_on(server);
-    let completed = result?;
+    let evals = live.evals;
+    let completed = live.result?;
     let wall = wall_before + started.elapsed().as_secs_f64();
     report::write_results(run_dir, cfg, run_id, wall, &evals, completed)?;
     if completed {
@@ -1012,31 +730,6 @@ fn run(ses: Session<'_>) -> Result<bool> {
         );
     }
     Ok(completed)
-}
-
-/// The running children that have made no progress for too long, with why.
-fn stalled_children(hub: &Hub, sup: &Supervisor, watch: &mut Watch) -> Vec<(Role, String)> {
-    let now = Instant::now();
-    let running = sup.running();
-    let s = hub.lock();
-    let mut out = Vec::new();
-    // The learner first: the actors are judged by how it is doing.
-    match running.iter().find(|(role, ..)| *role == Role::Learner) {
-        Some(&(role, pid, spawned)) => {
-            if let Some(why) = watch.judge_learner(now, spawned, hub.learner_seen(&s, pid)) {
-                out.push((role, why));
-            }
-        }
-        None => watch.learner_gone(),
-    }
-    for &(role, pid, spawned) in &running {
-        if let Role::Actor(id) = role
-            && let Some(why) = watch.judge_actor(now, spawned, hub.actor_seen(&s, id, pid))
-        {
-            out.push((role, why));
-        }
-    }
-    out
 }
 
 #[cfg(test)]
