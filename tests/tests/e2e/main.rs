@@ -3,6 +3,7 @@
 mod arm_avoid;
 mod baselines;
 mod coordinator_up;
+mod during_eval;
 mod faults;
 mod harness;
 mod learning_result;
