@@ -5,11 +5,13 @@
 
 pub mod health;
 pub mod hub;
+pub mod live;
 pub mod phase;
 pub mod progress;
 pub mod prometheus;
 pub mod resume;
 pub mod service;
 pub mod status;
+pub mod stop;
 pub mod supervisor;
 pub mod up;
