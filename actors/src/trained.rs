@@ -5,6 +5,7 @@
 use anyhow::{Context, Result, bail};
 use psqd_core::export::{PolicyExport, decode};
 use psqd_core::policy::ArbiterPolicy;
+use psqd_run::{Phase, RunDir};
 use std::path::{Path, PathBuf};
 
 /// Reads the level-`level` policy at `path`: a `.safetensors` policy file, or a run directory.
@@ -41,14 +42,14 @@ fn read(file: &Path) -> Result<PolicyExport> {
 
 /// The run directory's policy file for `level` and its policy, each file read once.
 fn in_run_dir(dir: &Path, level: Option<usize>) -> Result<(PathBuf, PolicyExport)> {
-    let policies = dir.join("policy");
-    let at = |phase: &str| policies.join(format!("{phase}.safetensors"));
+    let run = RunDir::new(dir);
+    let policies = run.policies();
     let mut candidates = Vec::new();
-    if let Some(k) = level {
-        candidates.push(at(&format!("eval[{k}]")));
+    if let Some(k) = level.filter(|&k| k >= 2) {
+        candidates.push(run.policy(&Phase::Eval(k).name()));
     }
-    candidates.push(at("final_eval"));
-    candidates.push(at("zero_shot_eval"));
+    candidates.push(run.policy(&Phase::FinalEval.name()));
+    candidates.push(run.policy(&Phase::ZeroShotEval.name()));
     for file in candidates {
         if !file.is_file() {
             continue;

@@ -12,9 +12,6 @@ use psqd_run::acting::{Slack, recipe};
 use psqd_run::{Phase, RunConfig, RunDir};
 use std::path::{Path, PathBuf};
 
-/// The folder of a run directory that holds the evaluated policies.
-pub const POLICY_DIR: &str = "policy";
-
 /// The level-`level` policy of a run with the nets of `weights`, taken from checkpoint `phase`.
 pub fn policy_of(
     cfg: &RunConfig,
@@ -60,9 +57,7 @@ pub fn write(policy: &PolicyExport, out: &Path) -> Result<()> {
 
 /// Where `coordinator up` leaves the agent an evaluation evaluated.
 pub fn phase_policy_path(run_dir: &Path, eval_phase: &str) -> PathBuf {
-    run_dir
-        .join(POLICY_DIR)
-        .join(format!("{eval_phase}.safetensors"))
+    RunDir::new(run_dir).policy(eval_phase)
 }
 
 /// What `coordinator export` wrote.

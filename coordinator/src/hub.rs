@@ -228,21 +228,10 @@ pub enum HubError {
     Invalid(String),
 }
 
-pub fn phase_to_pb(p: Phase) -> (pb::Phase, u32) {
-    match p {
-        Phase::Pretrain => (pb::Phase::Pretrain, 0),
-        Phase::ZeroShotEval => (pb::Phase::ZeroShotEval, 0),
-        Phase::Adapt(k) => (pb::Phase::Adapt, k as u32),
-        Phase::Eval(k) => (pb::Phase::Eval, k as u32),
-        Phase::FinalEval => (pb::Phase::FinalEval, 0),
-        Phase::Done => (pb::Phase::Done, 0),
-    }
-}
-
 pub use crate::health::Seen;
 
-/// Most actors one run takes (matches the transport's publisher limit).
-pub const MAX_ACTORS: u32 = 16;
+/// Most actors one run takes (the run contract's limit, which sizes the transport too).
+pub const MAX_ACTORS: u32 = psqd_run::config::MAX_ACTORS as u32;
 
 impl Hub {
     pub fn new(
@@ -494,7 +483,7 @@ impl Hub {
     /// What an actor should do now.
     fn actor_control(&self, s: &HubState, actor_id: u32) -> pb::ActorControl {
         let n = self.config.n();
-        let (phase, _) = phase_to_pb(s.run.phase);
+        let (phase, _) = s.run.phase.to_pb();
         let training = s.run.phase.is_training();
         let offline =
             self.config.file.budgets.adapt_offline && matches!(s.run.phase, Phase::Adapt(_));
@@ -518,7 +507,7 @@ impl Hub {
     /// What the learner should do now.
     fn learner_control(&self, s: &HubState) -> pb::LearnerControl {
         let n = self.config.n();
-        let (phase, _) = phase_to_pb(s.run.phase);
+        let (phase, _) = s.run.phase.to_pb();
         let budgets = &self.config.file.budgets;
         let offline = budgets.adapt_offline && matches!(s.run.phase, Phase::Adapt(_));
         let active = match s.run.phase {
@@ -749,7 +738,7 @@ impl Hub {
     pub fn status(&self) -> pb::RunStatus {
         let s = self.lock();
         let n = self.config.n();
-        let (phase, level) = phase_to_pb(s.run.phase);
+        let (phase, level) = s.run.phase.to_pb();
         let report = s.learner.as_ref().map(|l| &l.report);
         let latest = report.map_or(0, |r| r.weights_version);
         let heartbeat_timeout =

@@ -21,8 +21,8 @@ use psqd_core::{EnvSpec, Rng, Transition};
 use psqd_proto::v1::{
     self as pb, LearnerControl, LearnerReport, RegisterLearnerRequest, SubtaskProgress,
 };
-use psqd_run::RunConfig;
 use psqd_run::config::{LearnerConfig, advertised};
+use psqd_run::{Phase, RunConfig};
 use psqd_transport::control::join_run;
 use psqd_transport::{TransportConfig, TransportKind};
 use std::path::PathBuf;
@@ -310,15 +310,7 @@ struct PhaseState {
 }
 
 fn phase_name(control: &LearnerControl) -> String {
-    match pb::Phase::try_from(control.phase).unwrap_or(pb::Phase::Unspecified) {
-        pb::Phase::Pretrain => "pretrain".into(),
-        pb::Phase::Adapt => format!("adapt[{}]", control.level),
-        pb::Phase::ZeroShotEval => "zero_shot_eval".into(),
-        pb::Phase::Eval => format!("eval[{}]", control.level),
-        pb::Phase::FinalEval => "final_eval".into(),
-        pb::Phase::Done => "done".into(),
-        _ => String::new(),
-    }
+    Phase::from_pb(control.phase, control.level).map_or_else(String::new, Phase::name)
 }
 
 /// Sets the learner up for a training phase: all subtasks in pre-training; in `adapt[k]`, the

@@ -13,6 +13,7 @@
 //! RUN_DIR/metrics.jsonl    one status line per second
 //! RUN_DIR/summary.json     the results (wall_seconds, zero_shot_eval, final_eval, …)
 //! RUN_DIR/report.md        the same for people, with RUN_DIR/plots/*.png
+//! RUN_DIR/policy/<phase>.safetensors  the agent each evaluation evaluated
 //! RUN_DIR/logs/            the children's logs
 //! ```
 
@@ -92,6 +93,17 @@ impl RunDir {
 
     pub fn plots(&self) -> PathBuf {
         self.0.join("plots")
+    }
+
+    /// The agent an evaluation evaluated, as `coordinator up` leaves it for `actor rollout
+    /// --policy` and other readers (`policy/<phase>.safetensors`).
+    pub fn policy(&self, eval_phase: &str) -> PathBuf {
+        self.policies().join(format!("{eval_phase}.safetensors"))
+    }
+
+    /// The folder of the evaluated agents.
+    pub fn policies(&self) -> PathBuf {
+        self.0.join("policy")
     }
 
     pub fn logs(&self) -> PathBuf {
