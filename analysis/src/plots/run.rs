@@ -154,7 +154,7 @@ fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
                         })
                         .collect();
                     if panels.is_empty() {
-                        anyhow::bail!("no evaluation records in {}", RunDir::new(&out).evals().display());
+                        anyhow::bail!("no evaluation records in {}", RunDir::new(out).evals().display());
                     }
                     draw_trajectories(&panels, path)
                 },
@@ -168,7 +168,7 @@ fn draw_all(run_dir: &Path, out: &Path, drawn: &mut Drawn) -> Result<()> {
                 |path| {
                     let evals = evals.as_ref().map_err(|e| anyhow::anyhow!("{e:#}"))?;
                     let Some((phase, episodes)) = evals.last() else {
-                        anyhow::bail!("no evaluation records in {}", RunDir::new(&out).evals().display());
+                        anyhow::bail!("no evaluation records in {}", RunDir::new(out).evals().display());
                     };
                     let fixed: Vec<EpisodeRecord> = episodes
                         .iter()
