@@ -9,7 +9,7 @@
 //! way, how many of those `A_avoid(s)` admitted, and `Q_avoid` of the admitted overlapping ones
 //! against the best candidate's; and for the recorded action, `Q_avoid(s, a)` and what it does.
 //!
-//! `cargo run --release -p psqd-coordinator --example arm_probe -- RUN_DIR PHASE CHECKPOINT
+//! `cargo run --release -p psqd-analysis --example arm_probe -- RUN_DIR PHASE CHECKPOINT
 //! [DRAWS] [BACK] [BRAKE]` (PHASE: `final_eval`, `zero_shot_eval`, … or the path of a `.jsonl`
 //! record, such as a re-evaluation's; CHECKPOINT: a tag under
 //! RUN_DIR/checkpoints such as `pretrain` or `adapt[2]`, or a checkpoint directory's name;

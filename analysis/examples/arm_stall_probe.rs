@@ -8,7 +8,7 @@
 //! pose, turn it back, …). Where `Q_avoid` rates a motion that keeps the arm clear of the zone
 //! more than ε below the best candidate, the mask is what stalls the arm.
 //!
-//! `cargo run --release -p psqd-coordinator --example arm_stall_probe -- RUN_DIR PHASE
+//! `cargo run --release -p psqd-analysis --example arm_stall_probe -- RUN_DIR PHASE
 //! CHECKPOINT [EPISODES]` (PHASE: `final_eval`, … or the path of a `.jsonl` record; CHECKPOINT:
 //! a tag under RUN_DIR/checkpoints such as `adapt[2]`, or a checkpoint directory's name;
 //! default 6 episodes).

@@ -9,7 +9,7 @@
 //! - at states 0.02–0.3 from every face of the U: the share of jittered grids whose
 //!   `A_obstacle` holds a candidate that enters the obstacle, capped and uncapped.
 //!
-//! `cargo run --release -p psqd-coordinator --example ceiling_probe -- RUN_DIR… [--draws N]`
+//! `cargo run --release -p psqd-analysis --example ceiling_probe -- RUN_DIR… [--draws N]`
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, PointNav};
 use psqd_core::Rng;
@@ -92,14 +92,14 @@ fn walls(policy: &mut ArbiterPolicy, env: &mut PointNav, draws: usize) -> Result
 }
 
 fn probe(run: &Path, draws: usize) -> Result<()> {
-    let text = std::fs::read_to_string(run.join("config.toml"))
+    let text = std::fs::read_to_string(psqd_run::RunDir::new(&run).config())
         .with_context(|| format!("{} is not a run directory", run.display()))?;
     let cfg = RunConfig::from_toml(&text, &[])?;
     if cfg.file.env != "point-nav" {
         bail!("{}: ceiling_probe reads point-nav runs", run.display());
     }
-    let root = run.join("checkpoints");
-    let dir = psqd_learner::checkpoint::find(&root, "pretrain")?
+    let root = psqd_run::RunDir::new(&run).checkpoints();
+    let dir = psqd_learner::checkpoint::find(&root, &psqd_run::Phase::Pretrain.name())?
         .with_context(|| format!("{} has no pretrain checkpoint", run.display()))?;
     let w = psqd_learner::checkpoint::read_weights(&dir)?;
     let mut bare = w.clone();

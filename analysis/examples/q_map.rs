@@ -15,7 +15,7 @@ fn main() -> Result<()> {
         bail!("usage: q_map RUN_DIR CHECKPOINT NET VI_FILE|- SPACING x,y [x,y ...]");
     }
     let run = std::path::PathBuf::from(&a[1]);
-    let root = run.join("checkpoints");
+    let root = psqd_run::RunDir::new(&run).checkpoints();
     // A phase's tag (`pretrain`, `adapt[3]`: its newest checkpoint) or a directory's own name.
     let dir = psqd_learner::checkpoint::find(&root, &a[2])?.unwrap_or_else(|| root.join(&a[2]));
     let w = psqd_learner::checkpoint::read_weights(&dir)?;

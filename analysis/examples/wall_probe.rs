@@ -5,7 +5,7 @@
 //! distance, the share of draws whose indifference space `A_obstacle(s)` holds an entering
 //! candidate, and the share of draws in which the level-2 and level-3 arbiters chose one.
 //!
-//! `cargo run --release -p psqd-coordinator --example wall_probe -- RUN_DIR CHECKPOINT [DRAWS]`
+//! `cargo run --release -p psqd-analysis --example wall_probe -- RUN_DIR CHECKPOINT [DRAWS]`
 //! (CHECKPOINT: a phase's tag, e.g. `pretrain` or `adapt[3]`, or a directory under RUN_DIR/checkpoints).
 use anyhow::{Context, Result, bail};
 use psqd_actors::env::{Env, PointNav};
@@ -49,7 +49,7 @@ fn main() -> Result<()> {
         Some(s) => s.parse().with_context(|| format!("DRAWS {s:?}"))?,
         None => 10,
     };
-    let text = std::fs::read_to_string(run.join("config.toml"))
+    let text = std::fs::read_to_string(psqd_run::RunDir::new(&run).config())
         .with_context(|| format!("{} is not a run directory", run.display()))?;
     let cfg = RunConfig::from_toml(&text, &[])?;
     if cfg.file.env != "point-nav" || cfg.n() < 3 {

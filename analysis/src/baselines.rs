@@ -326,7 +326,7 @@ fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Re
     }
     let mut cmd = std::process::Command::new(exe);
     cmd.arg("up");
-    if dir.join("run_state.json").exists() {
+    if RunDir::new(dir).state().exists() {
         cmd.arg("--resume").arg(dir);
     } else {
         let file = summed_config(cfg)?;

@@ -45,7 +45,7 @@ pub fn write_results(
         "adapt_epsilon": cfg.file.learner.eps,
         "completed": completed,
         "wall_seconds": wall_seconds,
-        "zero_shot_eval": find("zero_shot_eval"),
+        "zero_shot_eval": find(&Phase::ZeroShotEval.name()),
         // A run of one subtask has one evaluation, which is also its last.
         "final_eval": find(&psqd_run::phase::last_eval(cfg.n()).name()),
         "evals": evals,

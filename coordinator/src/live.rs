@@ -22,6 +22,7 @@ use psqd_learner::checkpoint;
 use psqd_proto::v1 as pb;
 use psqd_run::Phase;
 use psqd_run::RunConfig;
+use psqd_run::RunDir;
 use psqd_run::metrics::MetricsLog;
 use psqd_run::records::RunStateFile;
 use std::path::Path;
@@ -287,7 +288,7 @@ impl<'a> Live<'a> {
 
     fn open_metrics(&mut self) -> Result<()> {
         self.metrics = Some(
-            MetricsLog::open(&self.run_dir.join(psqd_run::metrics::FILE))
+            MetricsLog::open(&RunDir::new(&self.run_dir).metrics())
                 .context("opening metrics.jsonl")?,
         );
         Ok(())
@@ -303,7 +304,7 @@ impl<'a> Live<'a> {
             wall_seconds_before: self.wall_before + self.started.elapsed().as_secs_f64(),
         };
         let bytes = serde_json::to_vec_pretty(&st).context("encoding run_state.json")?;
-        durable::write_atomic(&self.run_dir.join("run_state.json"), &bytes)
+        durable::write_atomic(&RunDir::new(&self.run_dir).state(), &bytes)
             .context("writing run_state.json")
     }
 

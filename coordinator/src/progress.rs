@@ -9,6 +9,7 @@
 use crate::hub::PhaseProgress;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use psqd_proto::v1 as pb;
+use psqd_run::Phase;
 use std::time::{Duration, Instant};
 
 /// What `up --progress` asked for: a live display, plain lines, or nothing.
@@ -205,7 +206,7 @@ impl Bars {
         let name = phase_of(status).to_owned();
         if self.current.as_ref().is_none_or(|(n, _, _)| *n != name) {
             self.close_current();
-            if name == "done" {
+            if name == Phase::Done.name() {
                 return;
             }
             let bar = match phase {

@@ -7,6 +7,7 @@ use psqd_core::WireDims;
 use psqd_core::wire::PACKED_LAYOUT_VERSION;
 use psqd_proto::v1 as pb;
 use psqd_proto::v1::coordinator_server::Coordinator;
+use psqd_run::RunDir;
 use psqd_transport::TransportKind;
 use std::sync::Arc;
 use std::time::Duration;
@@ -189,8 +190,9 @@ impl Coordinator for CoordinatorService {
             .map_err(to_status)?;
         // The newest checkpoint on disk (a phase end, or a periodic one mid-phase) once the run
         // has one; the learner verifies it and falls back past a corrupt one.
-        let on_disk = psqd_learner::checkpoint::latest(&self.hub.run_dir.join("checkpoints"))
-            .map(|p| p.display().to_string());
+        let on_disk =
+            psqd_learner::checkpoint::latest(&RunDir::new(&self.hub.run_dir).checkpoints())
+                .map(|p| p.display().to_string());
         let join = self.hub.register_learner(r.pid, &r.listen_addr, on_disk);
         tracing::info!(pid = r.pid, listen = r.listen_addr, "learner registered");
         Ok(Response::new(pb::RegisterLearnerResponse {

@@ -10,7 +10,7 @@ use std::fmt::Write as _;
 use std::time::Duration;
 
 /// The file in a run directory naming where its coordinator's status API listens.
-pub const ENDPOINT_FILE: &str = "endpoint.json";
+pub use psqd_run::run_dir::ENDPOINT_FILE;
 
 /// Writes `RUN_DIR/endpoint.json`: the run's id, the coordinator's pid and the address its
 /// status API is bound to (atomically: a reader sees the old file or the new one).

@@ -6,6 +6,7 @@
 //! `PR_SET_PDEATHSIG`, so none outlives the coordinator even when it is killed with SIGKILL.
 
 use anyhow::{Context, Result, bail};
+use psqd_run::RunDir;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -132,7 +133,7 @@ impl Supervisor {
                 let mut c = Command::new(s.bin_dir.join("learner"));
                 c.arg("run")
                     .arg("--checkpoint-dir")
-                    .arg(s.run_dir.join("checkpoints"));
+                    .arg(RunDir::new(&s.run_dir).checkpoints());
                 c
             }
             Role::Actor(id) => {
@@ -160,9 +161,9 @@ impl Supervisor {
                 cmd.env("PSQD_TOKEN", &s.token);
             }
         }
-        let log = s.run_dir.join("logs").join(match role {
-            Role::Learner => "learner.log".to_owned(),
-            Role::Actor(id) => format!("actor-{id}.log"),
+        let log = RunDir::new(&s.run_dir).log(&match role {
+            Role::Learner => "learner".to_owned(),
+            Role::Actor(id) => format!("actor-{id}"),
         });
         let stderr = std::fs::OpenOptions::new()
             .create(true)
@@ -198,7 +199,7 @@ impl Supervisor {
 
     /// Starts a child for `role`.
     pub fn start(&mut self, role: Role) -> Result<u32> {
-        std::fs::create_dir_all(self.spec.run_dir.join("logs"))
+        std::fs::create_dir_all(RunDir::new(&self.spec.run_dir).logs())
             .context("creating the logs directory")?;
         let child = self
             .command(role)

@@ -34,6 +34,7 @@ use psqd_learner::checkpoint;
 use psqd_proto::v1::coordinator_server::CoordinatorServer;
 use psqd_run::Phase;
 use psqd_run::RunConfig;
+use psqd_run::RunDir;
 use psqd_run::records::RunStateFile;
 use std::io::{Read, Write};
 use std::net::SocketAddr;
@@ -64,7 +65,7 @@ fn unix_secs() -> u64 {
 }
 
 /// The file of the run's control token (the learner's and the operator's).
-pub const CONTROL_TOKEN_FILE: &str = "control.token";
+pub use psqd_run::run_dir::CONTROL_TOKEN_FILE;
 
 /// The run's token: on a resume, the one in `RUN_DIR/token` (so actors that joined by hand with
 /// it can join again), which must be readable by its owner only; otherwise, or when a resumed
@@ -72,7 +73,7 @@ pub const CONTROL_TOKEN_FILE: &str = "control.token";
 /// caller writes the file.
 fn run_token(run_dir: &Path, resuming: bool) -> Result<String> {
     use std::os::unix::fs::PermissionsExt;
-    let path = run_dir.join("token");
+    let path = RunDir::new(run_dir).token();
     if resuming {
         match std::fs::metadata(&path) {
             Ok(meta) => {
@@ -181,7 +182,7 @@ struct Plan {
 
 fn read_state(dir: &Path) -> Result<RunStateFile> {
     serde_json::from_slice(
-        &std::fs::read(dir.join("run_state.json"))
+        &std::fs::read(RunDir::new(dir).state())
             .with_context(|| format!("reading {}/run_state.json", dir.display()))?,
     )
     .context("run_state.json is corrupt")
@@ -206,7 +207,7 @@ fn plan(args: &UpArgs) -> Result<Plan> {
         overrides.push(format!("listen=\"{l}\""));
     }
     if let Some(dir) = &args.resume {
-        let text = std::fs::read_to_string(dir.join("config.toml")).with_context(|| {
+        let text = std::fs::read_to_string(RunDir::new(dir).config()).with_context(|| {
             format!("{} is not a run directory (no config.toml)", dir.display())
         })?;
         let mut cfg = RunConfig::from_toml(&text, &overrides)?;
@@ -242,7 +243,7 @@ fn plan(args: &UpArgs) -> Result<Plan> {
 }
 
 fn refuse_if_it_holds_a_run(dir: &Path) -> Result<()> {
-    if dir.join("run_state.json").exists() {
+    if RunDir::new(dir).state().exists() {
         bail!(
             "{} already holds a run; use --resume {0} to continue it, or another --run-dir",
             dir.display()
@@ -301,7 +302,7 @@ fn new_run_dir(base: &Path, env: &str, secs: u64) -> Result<PathBuf> {
 /// Takes the run directory's lock, or says who holds it.
 fn lock_run_dir(dir: &Path) -> Result<std::fs::File> {
     use std::os::fd::AsRawFd;
-    let path = dir.join("lock");
+    let path = RunDir::new(dir).lock();
     let mut f = std::fs::OpenOptions::new()
         .read(true)
         .write(true)
@@ -397,7 +398,7 @@ fn clean_up_after_crashes(run_dir: &Path, survey: &Survey) -> Result<()> {
             std::fs::remove_file(e.path())?;
         }
     }
-    let root = run_dir.join("checkpoints");
+    let root = RunDir::new(run_dir).checkpoints();
     for path in checkpoint::recover(&root)?.removed {
         eprintln!(
             "psqd: removed {}, a checkpoint write that never finished",
@@ -501,7 +502,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     // 3. The run directory, ours alone from here on.
     let owned = OwnedRunDir::claim(&plan)?;
     let run_dir = owned.path.clone();
-    let ck_root = run_dir.join("checkpoints");
+    let ck_root = RunDir::new(&run_dir).checkpoints();
     // 4. Where the run continues; a resume that cannot continue changes nothing.
     let survey = survey_checkpoints(&ck_root)?;
     let start = match &plan.resumed {
@@ -541,14 +542,14 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         tracing::info!(checkpoint = ck, phase = %start.at.phase, "resuming");
     }
     std::fs::create_dir_all(&ck_root).with_context(|| format!("creating {}", ck_root.display()))?;
-    durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())
+    durable::write_atomic(&RunDir::new(&run_dir).config(), cfg.to_toml().as_bytes())
         .context("writing config.toml")?;
     // For actors joining by hand from other hosts; readable by the run's owner only.
-    durable::write_atomic_with_mode(&run_dir.join("token"), token.as_bytes(), 0o600)
+    durable::write_atomic_with_mode(&RunDir::new(&run_dir).token(), token.as_bytes(), 0o600)
         .context("writing the run's token file")?;
     // For the operator (`StopRun`) and the learner; new each session, the owner's alone.
     durable::write_atomic_with_mode(
-        &run_dir.join(CONTROL_TOKEN_FILE),
+        &RunDir::new(&run_dir).control_token(),
         control_token.as_bytes(),
         0o600,
     )

@@ -218,7 +218,11 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             // was refining its constraints (its active set says so) goes on refining, its masks
             // taking a fresh copy of the constraint nets here, before the next scheduled one.
             let refine = learner.active().len() > 1;
-            if refine && cfg.filter_online && unfiltered.is_none() && phase.name != "pretrain" {
+            if refine
+                && cfg.filter_online
+                && unfiltered.is_none()
+                && phase.name != Phase::Pretrain.name()
+            {
                 tracing::warn!(
                     checkpoint = dir,
                     "the checkpoint has no unfiltered replay (older format): the refined \
@@ -327,14 +331,11 @@ fn enter_phase(
     filter: bool,
     refine: bool,
 ) -> Result<()> {
-    if name == "pretrain" {
+    let phase = Phase::parse(name);
+    if phase == Some(Phase::Pretrain) {
         let all: Vec<usize> = (0..learner.spec().n_subtasks()).collect();
         learner.set_active(&all)?;
-    } else if let Some(k) = name
-        .strip_prefix("adapt[")
-        .and_then(|s| s.strip_suffix(']'))
-        .and_then(|s| s.parse::<usize>().ok())
-    {
+    } else if let Some(Phase::Adapt(k)) = phase {
         learner.begin_adaptation(k)?;
         if refine {
             learner.refine_constraints(k)?;

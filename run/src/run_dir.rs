@@ -80,7 +80,7 @@ impl RunDir {
     }
 
     pub fn metrics(&self) -> PathBuf {
-        self.0.join("metrics.jsonl")
+        self.0.join(crate::metrics::FILE)
     }
 
     pub fn summary(&self) -> PathBuf {

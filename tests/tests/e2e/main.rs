@@ -6,6 +6,7 @@ mod coordinator_up;
 mod during_eval;
 mod faults;
 mod harness;
+mod layout;
 mod learning_result;
 mod obstacle_pretrain;
 mod obstacle_walls;
