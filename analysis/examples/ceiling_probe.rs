@@ -92,13 +92,13 @@ fn walls(policy: &mut ArbiterPolicy, env: &mut PointNav, draws: usize) -> Result
 }
 
 fn probe(run: &Path, draws: usize) -> Result<()> {
-    let text = std::fs::read_to_string(psqd_run::RunDir::new(&run).config())
+    let text = std::fs::read_to_string(psqd_run::RunDir::new(run).config())
         .with_context(|| format!("{} is not a run directory", run.display()))?;
     let cfg = RunConfig::from_toml(&text, &[])?;
     if cfg.file.env != "point-nav" {
         bail!("{}: ceiling_probe reads point-nav runs", run.display());
     }
-    let root = psqd_run::RunDir::new(&run).checkpoints();
+    let root = psqd_run::RunDir::new(run).checkpoints();
     let dir = psqd_learner::checkpoint::find(&root, &psqd_run::Phase::Pretrain.name())?
         .with_context(|| format!("{} has no pretrain checkpoint", run.display()))?;
     let w = psqd_learner::checkpoint::read_weights(&dir)?;

@@ -288,7 +288,7 @@ impl<'a> Live<'a> {
 
     fn open_metrics(&mut self) -> Result<()> {
         self.metrics = Some(
-            MetricsLog::open(&RunDir::new(&self.run_dir).metrics())
+            MetricsLog::open(&RunDir::new(self.run_dir).metrics())
                 .context("opening metrics.jsonl")?,
         );
         Ok(())
@@ -304,7 +304,7 @@ impl<'a> Live<'a> {
             wall_seconds_before: self.wall_before + self.started.elapsed().as_secs_f64(),
         };
         let bytes = serde_json::to_vec_pretty(&st).context("encoding run_state.json")?;
-        durable::write_atomic(&RunDir::new(&self.run_dir).state(), &bytes)
+        durable::write_atomic(&RunDir::new(self.run_dir).state(), &bytes)
             .context("writing run_state.json")
     }
 
