@@ -21,6 +21,7 @@ use psqd_run::acting::{Slack, recipe};
 use psqd_run::config::{RunConfig, RunConfigFile, SubtaskConfig};
 use psqd_run::{Phase, RunDir};
 use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 /// The environment subtask whose reward is the task's rewards summed.
@@ -112,9 +113,9 @@ pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
         reward_scale: last.reward_scale,
     }];
     file.budgets.pretrain_env_steps = psqd_env_steps(cfg);
-    file.listen = "127.0.0.1:0".into();
-    file.learner_listen = "127.0.0.1:0".into();
-    file.metrics_listen = "127.0.0.1:0".into();
+    file.listen = SocketAddr::from(([127, 0, 0, 1], 0));
+    file.learner_listen = SocketAddr::from(([127, 0, 0, 1], 0));
+    file.metrics_listen = SocketAddr::from(([127, 0, 0, 1], 0));
     Ok(file)
 }
 
@@ -423,7 +424,7 @@ mod tests {
         assert_eq!(summed.spec.subtasks, [SUMMED]);
         assert_eq!(summed.file.budgets.pretrain_env_steps, 60_000);
         assert_eq!(summed.file.subtasks[0].reward_scale, Some(3.0));
-        assert_eq!(summed.listen.port(), 0);
+        assert_eq!(summed.file.listen.port(), 0);
         let offline = RunConfig::default_with(&["budgets.adapt_offline=true".into()]).unwrap();
         assert_eq!(
             psqd_env_steps(&offline),

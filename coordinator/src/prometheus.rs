@@ -72,7 +72,7 @@ pub fn render(hub: &Hub) -> String {
     let s = hub.view();
     let cfg = &hub.config;
     let mut t = Text(String::with_capacity(8192));
-    let transport = cfg.transport.to_string();
+    let transport = cfg.file.transport.to_string();
     t.each(
         "run_info",
         "gauge",

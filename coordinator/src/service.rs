@@ -78,7 +78,7 @@ impl CoordinatorService {
     }
 
     fn transport(&self) -> pb::TransportKind {
-        match self.hub.config.transport {
+        match self.hub.config.file.transport {
             TransportKind::Shm => pb::TransportKind::Shm,
             TransportKind::Grpc => pb::TransportKind::Grpc,
         }
@@ -150,7 +150,7 @@ impl Coordinator for CoordinatorService {
         if !r.transports.is_empty() && !r.transports.contains(&(wanted as i32)) {
             return Err(Status::failed_precondition(format!(
                 "the run uses transport {}, which this actor does not offer",
-                self.hub.config.transport
+                self.hub.config.file.transport
             )));
         }
         let learner_addr = self.hub.learner_addr();

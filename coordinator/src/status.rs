@@ -10,7 +10,6 @@ use std::fmt::Write as _;
 use std::time::Duration;
 
 /// The file in a run directory naming where its coordinator's status API listens.
-pub use psqd_run::run_dir::ENDPOINT_FILE;
 
 /// Writes `RUN_DIR/endpoint.json`: the run's id, the coordinator's pid and the address its
 /// status API is bound to (atomically: a reader sees the old file or the new one).
@@ -31,7 +30,7 @@ pub fn write_endpoint(
         doc["tls_ca"] = tls.path().display().to_string().into();
     }
     psqd_core::durable::write_atomic(
-        &run_dir.join(ENDPOINT_FILE),
+        &psqd_run::RunDir::new(run_dir).endpoint(),
         format!("{doc:#}\n").as_bytes(),
     )
 }
@@ -39,7 +38,7 @@ pub fn write_endpoint(
 /// The status API address recorded in `RUN_DIR/endpoint.json`, and the CA to verify it with
 /// when the run serves TLS.
 pub fn endpoint_of(run_dir: &std::path::Path) -> Result<(String, Option<std::path::PathBuf>)> {
-    let path = run_dir.join(ENDPOINT_FILE);
+    let path = psqd_run::RunDir::new(run_dir).endpoint();
     let text = std::fs::read_to_string(&path).with_context(|| {
         format!(
             "{} not found: {} is not a run directory, or its run never got as far as listening",

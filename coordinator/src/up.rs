@@ -64,9 +64,6 @@ fn unix_secs() -> u64 {
         .map_or(0, |d| d.as_secs())
 }
 
-/// The file of the run's control token (the learner's and the operator's).
-pub use psqd_run::run_dir::CONTROL_TOKEN_FILE;
-
 /// The run's token: on a resume, the one in `RUN_DIR/token` (so actors that joined by hand with
 /// it can join again), which must be readable by its owner only; otherwise, or when a resumed
 /// run has none, a fresh one from the OS's secure random source. Reads and checks only; the
@@ -383,14 +380,12 @@ fn clean_up_after_crashes(run_dir: &Path, survey: &Survey) -> Result<()> {
     for (run, why) in &dead.failed {
         tracing::warn!(run, why, "could not remove a dead run's shared memory");
     }
-    let targets = [
-        "run_state.json",
-        "config.toml",
-        "token",
-        CONTROL_TOKEN_FILE,
-        "summary.json",
-        "report.md",
-    ];
+    let targets = RunDir::new(run_dir).replaced_whole();
+    let targets: Vec<String> = targets
+        .iter()
+        .filter_map(|p| p.file_name())
+        .map(|n| n.to_string_lossy().into_owned())
+        .collect();
     for e in std::fs::read_dir(run_dir)?.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
         if targets.iter().any(|t| durable::is_tmp_of(&name, t)) {
@@ -471,29 +466,31 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
         .enable_all()
         .build()?;
     let listener = rt
-        .block_on(tokio::net::TcpListener::bind(cfg.listen))
+        .block_on(tokio::net::TcpListener::bind(cfg.file.listen))
         .with_context(|| {
             format!(
                 "cannot listen on {} (set --listen or listen = …); nothing was started or written",
-                cfg.listen
+                cfg.file.listen
             )
         })?;
     let metrics_listener = rt
-        .block_on(tokio::net::TcpListener::bind(cfg.metrics_listen))
+        .block_on(tokio::net::TcpListener::bind(cfg.file.metrics_listen))
         .with_context(|| {
             format!(
                 "cannot serve metrics on {} (set --metrics-listen or metrics_listen = …); nothing \
                  was started or written",
-                cfg.metrics_listen
+                cfg.file.metrics_listen
             )
         })?;
-    if cfg.transport == psqd_transport::TransportKind::Grpc && cfg.learner_listen.port() != 0 {
+    if cfg.file.transport == psqd_transport::TransportKind::Grpc
+        && cfg.file.learner_listen.port() != 0
+    {
         // The learner binds it later; a taken port would only show as a learner that keeps
         // failing. (Released at once; a fixed port is the user's to keep free.)
-        std::net::TcpListener::bind(cfg.learner_listen).with_context(|| {
+        std::net::TcpListener::bind(cfg.file.learner_listen).with_context(|| {
             format!(
                 "learner_listen {} is not free; nothing was started or written",
-                cfg.learner_listen
+                cfg.file.learner_listen
             )
         })?;
     }
@@ -567,7 +564,7 @@ pub fn up(args: UpArgs) -> Result<UpOutcome> {
     // Marks the run alive to other coordinators' clean-up for as long as this process lives.
     let domain = match psqd_transport::shm::RunDomain::hold(&run_id) {
         Ok(d) => Some(d),
-        Err(e) if cfg.transport == psqd_transport::TransportKind::Grpc => {
+        Err(e) if cfg.file.transport == psqd_transport::TransportKind::Grpc => {
             tracing::warn!(error = %e, "no shared-memory domain for this run");
             None
         }

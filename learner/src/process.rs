@@ -132,7 +132,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let mut tcfg = TransportConfig::new(&run_id, &spec, kind)?;
     tcfg.limits.values = run_cfg.file.limits.values();
     if kind == TransportKind::Grpc {
-        tcfg.grpc.listen = args.listen.unwrap_or(run_cfg.learner_listen);
+        tcfg.grpc.listen = args.listen.unwrap_or(run_cfg.file.learner_listen);
         let data_token = if args.actor_token.is_empty() {
             &args.token
         } else {

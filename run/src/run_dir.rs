@@ -92,7 +92,20 @@ impl RunDir {
     }
 
     pub fn plots(&self) -> PathBuf {
-        self.0.join("plots")
+        self.0.join(PLOTS_DIR)
+    }
+
+    /// The files a run replaces whole, by an atomic rename (a crash may leave their temporary
+    /// siblings, which the next coordinator removes).
+    pub fn replaced_whole(&self) -> [PathBuf; 6] {
+        [
+            self.state(),
+            self.config(),
+            self.token(),
+            self.control_token(),
+            self.summary(),
+            self.report(),
+        ]
     }
 
     /// The agent an evaluation evaluated, as `coordinator up` leaves it for `actor rollout
@@ -118,6 +131,8 @@ impl RunDir {
 
 /// The file of the learner's and the operator's token.
 pub const CONTROL_TOKEN_FILE: &str = "control.token";
+/// The folder of a run's figures, also as `report.md` links them.
+pub const PLOTS_DIR: &str = "plots";
 /// The file where a live run says where it answers.
 pub const ENDPOINT_FILE: &str = "endpoint.json";
 

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// The folder of a results directory that holds the figures.
-pub const PLOTS_DIR: &str = "plots";
+pub use psqd_run::run_dir::PLOTS_DIR;
 /// What was drawn, in [`PLOTS_DIR`].
 pub const INDEX: &str = "index.json";
 

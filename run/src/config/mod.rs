@@ -60,11 +60,11 @@ pub struct RunConfigFile {
     /// Actor processes on this host.
     pub actors: usize,
     /// `shm` (iceoryx2, one host) or `grpc`.
-    pub transport: String,
+    pub transport: TransportKind,
     /// Where the coordinator's gRPC API listens.
-    pub listen: String,
+    pub listen: SocketAddr,
     /// Where the learner's gRPC data service listens (transport = grpc); port 0 = any free one.
-    pub learner_listen: String,
+    pub learner_listen: SocketAddr,
     /// The address actors are told to reach the learner at, `HOST` or `HOST:PORT` (no port: the
     /// port it bound); empty: the bound address. Needed when `learner_listen` is a wildcard
     /// (`0.0.0.0`, `[::]`), which reaches nobody.
@@ -80,7 +80,7 @@ pub struct RunConfigFile {
     /// run draws one (and keeps it across resumes). Either way it is in `RUN_DIR/token`.
     pub actor_token_file: String,
     /// Where the Prometheus text endpoint (`GET /metrics`) listens; port 0 = any free one.
-    pub metrics_listen: String,
+    pub metrics_listen: SocketAddr,
     /// Subtasks in priority order.
     pub subtasks: Vec<SubtaskConfig>,
     pub budgets: BudgetConfig,
@@ -103,14 +103,14 @@ impl Default for RunConfigFile {
             env: "point-nav".into(),
             seed: 0,
             actors: 2,
-            transport: "shm".into(),
-            listen: "127.0.0.1:50051".into(),
-            learner_listen: "127.0.0.1:0".into(),
+            transport: TransportKind::Shm,
+            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            learner_listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             learner_advertise: String::new(),
             insecure: false,
             tls: TlsConfig::default(),
             actor_token_file: String::new(),
-            metrics_listen: "127.0.0.1:0".into(),
+            metrics_listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             subtasks: vec![
                 // The top constraint backs up the hard value with a slack below the learned
                 // net's error at the U's corners; the goals learn at a lower temperature, so
@@ -158,10 +158,6 @@ pub struct RunConfig {
     pub spec: EnvSpec,
     /// For each run subtask, its index in the environment's reward vector.
     pub reward_index: Vec<usize>,
-    pub transport: TransportKind,
-    pub listen: SocketAddr,
-    pub learner_listen: SocketAddr,
-    pub metrics_listen: SocketAddr,
 }
 
 impl RunConfig {
@@ -244,8 +240,8 @@ impl RunConfig {
         file.learner
             .validate_for(&spec)
             .map_err(|e| invalid("learner", e.to_string()))?;
-        let net = network::Network::validate(&file)?;
-        limits::validate_actors(file.actors, net.transport)?;
+        network::validate(&file)?;
+        limits::validate_actors(file.actors, file.transport)?;
         file.budgets.validate()?;
         file.actor.validate()?;
         file.limits.validate()?;
@@ -254,10 +250,6 @@ impl RunConfig {
             file,
             spec,
             reward_index,
-            transport: net.transport,
-            listen: net.listen,
-            learner_listen: net.learner_listen,
-            metrics_listen: net.metrics_listen,
         })
     }
 
@@ -367,8 +359,8 @@ mod tests {
         assert_eq!(c.spec.subtasks, ["obstacle", "top_reach", "side_reach"]);
         assert_eq!(c.reward_index, [0, 1, 2]);
         assert_eq!(c.file.learner.eps, [0.5, 1.5]);
-        assert_eq!(c.transport, TransportKind::Shm);
-        assert_eq!(c.listen, "127.0.0.1:50051".parse().unwrap());
+        assert_eq!(c.file.transport, TransportKind::Shm);
+        assert_eq!(c.file.listen, "127.0.0.1:50051".parse().unwrap());
     }
 
     #[test]
@@ -419,7 +411,7 @@ mod tests {
         ])
         .unwrap();
         assert_eq!(c.file.budgets.pretrain_env_steps, 777);
-        assert_eq!(c.transport, TransportKind::Grpc);
+        assert_eq!(c.file.transport, TransportKind::Grpc);
         assert_eq!(c.file.learner.sampler.grid.side, 12);
         assert!(matches!(
             RunConfig::default_with(&["nokey".into()]),
@@ -608,6 +600,17 @@ mod tests {
         for (text, key) in cases {
             let err = RunConfig::from_toml(text, &[]).unwrap_err().to_string();
             assert!(err.contains(key), "{text:?} → {err}");
+        }
+        // The same through `--set`, where no file text shows the key.
+        for (set, key) in [
+            ("transport=udp", "transport"),
+            ("listen=localhost", "listen"),
+            ("metrics_listen=\"127.0.0.1\"", "metrics_listen"),
+        ] {
+            let err = RunConfig::default_with(&[set.into()])
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key), "{set} → {err}");
         }
         let err = RunConfig::from_toml("[learner]\neps = [1.0]", &[])
             .unwrap_err()

@@ -8,7 +8,8 @@ use std::net::SocketAddr;
 use std::str::FromStr;
 
 /// Which implementation carries a run's data.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum TransportKind {
     /// iceoryx2 shared memory (all processes on one host).
     Shm,
@@ -111,67 +112,44 @@ pub fn advertised(advertise: &str, bound_port: u16) -> Result<String, String> {
     }
 }
 
-/// The network keys of a file, parsed and checked.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(super) struct Network {
-    pub transport: TransportKind,
-    pub listen: SocketAddr,
-    pub learner_listen: SocketAddr,
-    pub metrics_listen: SocketAddr,
-}
-
-fn addr(key: &str, text: &str) -> Result<SocketAddr, ConfigError> {
-    text.parse()
-        .map_err(|e| invalid(key, format!("{text:?}: {e}")))
-}
-
-impl Network {
-    /// Parses the addresses and checks them against the run's TLS and `insecure`.
-    pub(super) fn validate(file: &RunConfigFile) -> Result<Self, ConfigError> {
-        let transport: TransportKind = file.transport.parse()?;
-        let listen = addr("listen", &file.listen)?;
-        let learner_listen = addr("learner_listen", &file.learner_listen)?;
-        let tls = &file.tls;
-        tls.validate()?;
-        let beyond_loopback = |key: &'static str, addr: SocketAddr| {
-            if addr.ip().is_loopback() || file.insecure || tls.enabled() {
-                return Ok(());
-            }
-            Err(invalid(
-                key,
+/// Checks the addresses against the run's TLS and `insecure`: nothing beyond loopback speaks
+/// clear text unless the config says so, and a wildcard learner address needs an advertised one.
+pub(super) fn validate(file: &RunConfigFile) -> Result<(), ConfigError> {
+    let tls = &file.tls;
+    tls.validate()?;
+    let beyond_loopback = |key: &'static str, addr: SocketAddr| {
+        if addr.ip().is_loopback() || file.insecure || tls.enabled() {
+            return Ok(());
+        }
+        Err(invalid(
+            key,
+            format!(
+                "{addr} is not a loopback address, and the run has no TLS: its tokens and \
+                 data would cross the network in clear text. Set [tls] cert, key and ca \
+                 (`coordinator certs` makes them), or bind loopback and tunnel the port, or \
+                 set insecure = true to accept clear text"
+            ),
+        ))
+    };
+    beyond_loopback("listen", file.listen)?;
+    if file.transport == TransportKind::Grpc {
+        let learner_listen = file.learner_listen;
+        beyond_loopback("learner_listen", learner_listen)?;
+        if learner_listen.ip().is_unspecified() && file.learner_advertise.is_empty() {
+            return Err(invalid(
+                "learner_listen",
                 format!(
-                    "{addr} is not a loopback address, and the run has no TLS: its tokens and \
-                     data would cross the network in clear text. Set [tls] cert, key and ca \
-                     (`coordinator certs` makes them), or bind loopback and tunnel the port, or \
-                     set insecure = true to accept clear text"
+                    "{learner_listen} binds every interface but reaches nobody as an \
+                     address: set learner_advertise to the host (or host:port) actors \
+                     reach the learner at"
                 ),
-            ))
-        };
-        beyond_loopback("listen", listen)?;
-        if transport == TransportKind::Grpc {
-            beyond_loopback("learner_listen", learner_listen)?;
-            if learner_listen.ip().is_unspecified() && file.learner_advertise.is_empty() {
-                return Err(invalid(
-                    "learner_listen",
-                    format!(
-                        "{learner_listen} binds every interface but reaches nobody as an \
-                         address: set learner_advertise to the host (or host:port) actors \
-                         reach the learner at"
-                    ),
-                ));
-            }
+            ));
         }
-        if !file.learner_advertise.is_empty() {
-            advertised(&file.learner_advertise, 1).map_err(|e| invalid("learner_advertise", e))?;
-        }
-        let metrics_listen = addr("metrics_listen", &file.metrics_listen)?;
-        Ok(Self {
-            transport,
-            listen,
-            learner_listen,
-            metrics_listen,
-        })
     }
+    if !file.learner_advertise.is_empty() {
+        advertised(&file.learner_advertise, 1).map_err(|e| invalid("learner_advertise", e))?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

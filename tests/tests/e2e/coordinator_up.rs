@@ -10,9 +10,51 @@ use std::time::Duration;
 
 const SUBTASKS: [&str; 3] = ["obstacle", "top_reach", "side_reach"];
 
+/// The key paths of a JSON value: `a.b` for a nested key, `a[]` for an array's elements.
+fn key_paths(v: &serde_json::Value, prefix: &str, out: &mut std::collections::BTreeSet<String>) {
+    match v {
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                let path = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                out.insert(path.clone());
+                key_paths(x, &path, out);
+            }
+        }
+        serde_json::Value::Array(a) => {
+            for x in a {
+                key_paths(x, &format!("{prefix}[]"), out);
+            }
+        }
+        _ => {}
+    }
+}
+
+/// `summary.json` has exactly the keys the code before the run-contract crate wrote
+/// (`tests/fixtures/summary_keys.txt`): outside readers rely on them.
+fn assert_summary_keys(s: &serde_json::Value) {
+    let want: std::collections::BTreeSet<String> = include_str!("../../fixtures/summary_keys.txt")
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+        .map(str::to_owned)
+        .collect();
+    let mut got = std::collections::BTreeSet::new();
+    key_paths(s, "", &mut got);
+    let missing: Vec<_> = want.difference(&got).collect();
+    let extra: Vec<_> = got.difference(&want).collect();
+    assert!(
+        missing.is_empty() && extra.is_empty(),
+        "summary.json keys changed: missing {missing:?}, new {extra:?}"
+    );
+}
+
 fn assert_complete_run(dir: &std::path::Path) {
     let s = summary(dir);
     assert_eq!(s["completed"], true, "{s}");
+    assert_summary_keys(&s);
     assert!(s["wall_seconds"].as_f64().unwrap() > 0.0);
     assert_eval_shape(&s["zero_shot_eval"], &SUBTASKS, 10);
     assert_eval_shape(&s["final_eval"], &SUBTASKS, 10);
