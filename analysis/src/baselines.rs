@@ -237,7 +237,7 @@ pub fn comparison_table(
             .iter()
             .map(|b| (vec![format!("{} ({})", b.name, b.description)], &b.eval)),
     );
-    crate::report::eval_table(&cfg.spec.subtasks, &["agent"], &rows)
+    crate::summary::eval_table(&cfg.spec.subtasks, &["agent"], &rows)
 }
 
 /// The `## Baselines` section of `report.md` when the run has baseline results, else empty.
@@ -321,7 +321,7 @@ pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<B
 /// Trains the summed-reward run in `dir` unless it is already complete: a fresh `up`, or
 /// `up --resume` of one that stopped.
 fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Result<()> {
-    if crate::report::is_complete(dir) {
+    if crate::summary::is_complete(dir) {
         eprintln!("psqd: {} is complete; reusing its nets", dir.display());
         return Ok(());
     }

@@ -8,4 +8,5 @@ pub mod eval;
 pub mod export;
 pub mod plots;
 pub mod report;
+pub mod summary;
 pub mod sweep;

@@ -4,7 +4,7 @@
 //! with the values themselves, so that 0, 0.1 and 10 are all readable on one axis.
 
 use super::canvas::{FONT, VIOLATION, drawing, render_png, strong, text};
-use crate::sweep::ValueRow;
+use crate::sweep::rows::ValueRow;
 use anyhow::{Result, bail};
 use plotters::prelude::*;
 use std::path::Path;
@@ -194,7 +194,7 @@ fn error_bar<'b>(
 mod tests {
     use super::*;
     use crate::plots::canvas::testing::{assert_picture, temp_dir};
-    use crate::sweep::MeanStd;
+    use crate::sweep::rows::MeanStd;
 
     #[test]
     fn draws_violations_and_returns_against_the_values() {
