@@ -46,10 +46,10 @@ fn in_run_dir(dir: &Path, level: Option<usize>) -> Result<(PathBuf, PolicyExport
     let policies = run.policies();
     let mut candidates = Vec::new();
     if let Some(k) = level.filter(|&k| k >= 2) {
-        candidates.push(run.policy(&Phase::Eval(k).name()));
+        candidates.push(run.policy(Phase::Eval(k)));
     }
-    candidates.push(run.policy(&Phase::FinalEval.name()));
-    candidates.push(run.policy(&Phase::ZeroShotEval.name()));
+    candidates.push(run.policy(Phase::FinalEval));
+    candidates.push(run.policy(Phase::ZeroShotEval));
     for file in candidates {
         if !file.is_file() {
             continue;

@@ -76,7 +76,7 @@ pub struct BaselineResult {
 
 /// `RUN_DIR/baselines`.
 pub fn dir(run_dir: &Path) -> PathBuf {
-    run_dir.join("baselines")
+    RunDir::new(run_dir).baselines()
 }
 
 /// Environment steps the PSQD run trained on in all: pre-training and, when online, every
@@ -189,7 +189,7 @@ pub const TRAJECTORIES: &str = "trajectories.png";
 
 /// `RUN_DIR/baselines/summary.json`: every baseline's result.
 pub fn summary_path(run_dir: &Path) -> PathBuf {
-    dir(run_dir).join("summary.json")
+    RunDir::new(dir(run_dir)).summary()
 }
 
 /// Writes the baselines' results (atomically).

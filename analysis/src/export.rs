@@ -55,11 +55,6 @@ pub fn write(policy: &PolicyExport, out: &Path) -> Result<()> {
     durable::write_atomic(out, &bytes).with_context(|| format!("cannot write {}", out.display()))
 }
 
-/// Where `coordinator up` leaves the agent an evaluation evaluated.
-pub fn phase_policy_path(run_dir: &Path, eval_phase: &str) -> PathBuf {
-    RunDir::new(run_dir).policy(eval_phase)
-}
-
 /// What `coordinator export` wrote.
 #[derive(Debug)]
 pub struct Exported {

@@ -139,6 +139,11 @@ pub fn run(ses: LiveSession<'_>) -> LiveOutcome {
                 HubNote::StopRequested => RunEvent::Signal(StopCause::Operator),
             });
         });
+        // A `StopRun` that came before the listener (the API serves from before the children
+        // start) is not lost.
+        if ses.hub.stop_requested() {
+            let _ = tx.send(RunEvent::Signal(StopCause::Operator));
+        }
         spawn_ticker(tx.clone())?;
         spawn_watcher(
             sup.clone(),
@@ -473,10 +478,7 @@ impl<'a> Live<'a> {
         let phase = done.phase;
         let name = phase.name();
         psqd_analysis::eval::write_records(self.run_dir, &name, &evaluation.episodes)?;
-        psqd_analysis::export::write(
-            &policy,
-            &psqd_analysis::export::phase_policy_path(self.run_dir, &name),
-        )?;
+        psqd_analysis::export::write(&policy, &RunDir::new(self.run_dir).policy(phase))?;
         let result = evaluation.result;
         tracing::info!(phase = %phase, level = result.level, episodes = result.episodes, violation_episodes = result.violation_episodes, seconds = done.seconds, "evaluated");
         // Into the status first, then said: whoever acts on the line (a person, a test) finds

@@ -9,8 +9,6 @@ use psqd_transport::tls::ClientTls;
 use std::fmt::Write as _;
 use std::time::Duration;
 
-/// The file in a run directory naming where its coordinator's status API listens.
-
 /// Writes `RUN_DIR/endpoint.json`: the run's id, the coordinator's pid and the address its
 /// status API is bound to (atomically: a reader sees the old file or the new one).
 pub fn write_endpoint(

@@ -110,8 +110,13 @@ impl RunDir {
 
     /// The agent an evaluation evaluated, as `coordinator up` leaves it for `actor rollout
     /// --policy` and other readers (`policy/<phase>.safetensors`).
-    pub fn policy(&self, eval_phase: &str) -> PathBuf {
+    pub fn policy(&self, eval_phase: Phase) -> PathBuf {
         self.policies().join(format!("{eval_phase}.safetensors"))
+    }
+
+    /// The baselines beside PSQD (`coordinator baselines`): their runs and `summary.json`.
+    pub fn baselines(&self) -> PathBuf {
+        self.0.join("baselines")
     }
 
     /// The folder of the evaluated agents.

@@ -410,17 +410,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn transport_kind_parses_its_two_names_only() {
-        assert_eq!("shm".parse::<TransportKind>().unwrap(), TransportKind::Shm);
-        assert_eq!(
-            "grpc".parse::<TransportKind>().unwrap(),
-            TransportKind::Grpc
-        );
-        let err = "tcp".parse::<TransportKind>().unwrap_err();
-        assert!(err.to_string().contains("\"tcp\""), "{err}");
-    }
-
-    #[test]
     fn run_ids_that_cannot_name_files_are_rejected() {
         for bad in ["", "a/b", "with space", &"x".repeat(MAX_RUN_ID_LEN + 1)] {
             assert!(validate_run_id(bad).is_err(), "{bad:?}");

@@ -1,7 +1,7 @@
 //! What every figure shares: the embedded font, an in-memory RGB canvas that becomes a PNG file,
 //! and the colours.
 //!
-//! Text is drawn with DejaVu Sans compiled into the binary (`coordinator/assets/`, its licence
+//! Text is drawn with DejaVu Sans compiled into the binary (`analysis/assets/`, its licence
 //! beside it) and registered with plotters' `ab_glyph` renderer, so drawing needs no installed
 //! font, no fontconfig and no system library. Pixels go into a buffer that the `png` crate
 //! encodes; the file is written atomically, so a reader never sees half a picture.

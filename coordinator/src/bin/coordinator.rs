@@ -10,6 +10,7 @@ use psqd_coordinator::up::{Progress, UpArgs, resolved_config, up};
 use psqd_run::Phase;
 use psqd_run::RunDir;
 use psqd_run::config::RunConfig;
+use psqd_run::config::TransportKind;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -105,7 +106,7 @@ enum Command {
     /// Print the status of a running coordinator.
     Status {
         /// The coordinator's status API.
-        #[arg(long, default_value = "127.0.0.1:50051", conflicts_with = "run_dir")]
+        #[arg(long, default_value = psqd_run::config::DEFAULT_LISTEN, conflicts_with = "run_dir")]
         addr: String,
         /// Ask the run in this directory, wherever it listens (its endpoint.json).
         #[arg(long)]
@@ -145,7 +146,7 @@ enum Command {
     /// for process supervisors and clusters).
     Health {
         /// The server, HOST:PORT.
-        #[arg(long, default_value = "127.0.0.1:50051")]
+        #[arg(long, default_value = psqd_run::config::DEFAULT_LISTEN)]
         addr: String,
         /// The run's CA (PEM), when the server serves TLS.
         #[arg(long, value_name = "FILE")]
@@ -314,8 +315,8 @@ fn run(cli: Cli) -> Result<()> {
                 set.push(format!("metrics_listen=\"{addr}\""));
             }
             let transport = transport.map(|t| match t {
-                TransportArg::Shm => "shm".to_owned(),
-                TransportArg::Grpc => "grpc".to_owned(),
+                TransportArg::Shm => TransportKind::Shm.to_string(),
+                TransportArg::Grpc => TransportKind::Grpc.to_string(),
             });
             let args = UpArgs {
                 config,
@@ -533,10 +534,7 @@ fn run(cli: Cli) -> Result<()> {
                 let ev = evaluate_with(&cfg, &weights, lvl, &eval_phase.name(), opts)?;
                 let path = write_records(&out, &eval_phase.name(), &ev.episodes)?;
                 let policy = export::policy_of(&cfg, &weights, lvl, &trained.name())?;
-                export::write(
-                    &policy,
-                    &export::phase_policy_path(&out, &eval_phase.name()),
-                )?;
+                export::write(&policy, &psqd_run::RunDir::new(&out).policy(eval_phase))?;
                 println!("{} → {}", report::eval_line(&ev.result), path.display());
                 evals.push(ev.result);
             }

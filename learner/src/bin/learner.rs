@@ -24,7 +24,7 @@ enum Cmd {
     /// checkpoint when asked, until told to stop.
     Run {
         /// The coordinator's gRPC address.
-        #[arg(long, default_value = "127.0.0.1:50051")]
+        #[arg(long, default_value = psqd_run::config::DEFAULT_LISTEN)]
         coordinator: String,
         /// The run to join (default: the coordinator's current run).
         #[arg(long)]

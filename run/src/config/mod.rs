@@ -21,7 +21,7 @@ pub use budgets::BudgetConfig;
 pub use eval::EvalConfig;
 pub use learner::{LearnerConfig, SamplerConfig, SamplerKind, SubtaskSettings, ValueEstimator};
 pub use limits::{LimitsConfig, MAX_ACTORS};
-pub use network::{TlsConfig, TransportKind, advertised};
+pub use network::{DEFAULT_LISTEN, TlsConfig, TransportKind, advertised};
 pub use processes::{ActorConfig, SupervisionConfig};
 pub use subtasks::SubtaskConfig;
 
@@ -104,7 +104,7 @@ impl Default for RunConfigFile {
             seed: 0,
             actors: 2,
             transport: TransportKind::Shm,
-            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            listen: DEFAULT_LISTEN.parse().expect("a literal address"),
             learner_listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             learner_advertise: String::new(),
             insecure: false,

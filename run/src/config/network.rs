@@ -7,6 +7,10 @@ use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::str::FromStr;
 
+/// Where the coordinator's status API listens unless `listen` says otherwise, and where the
+/// CLIs (`coordinator status`, `actor run`, `learner run`) look for it by default.
+pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
+
 /// Which implementation carries a run's data.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -179,5 +183,16 @@ mod tests {
         ] {
             assert!(advertised(bad, 7000).is_err(), "{bad:?} accepted");
         }
+    }
+
+    #[test]
+    fn transport_kind_parses_its_two_names_only() {
+        assert_eq!("shm".parse::<TransportKind>().unwrap(), TransportKind::Shm);
+        assert_eq!(
+            "grpc".parse::<TransportKind>().unwrap(),
+            TransportKind::Grpc
+        );
+        let err = "tcp".parse::<TransportKind>().unwrap_err();
+        assert!(err.to_string().contains("\"tcp\""), "{err}");
     }
 }
