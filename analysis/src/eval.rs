@@ -17,7 +17,6 @@ use psqd_run::RunConfig;
 use psqd_run::RunDir;
 use psqd_run::acting::{Slack, recipe};
 pub use psqd_run::records::{EpisodeRecord, EvalResult, FixedStartResult, Named, StartKind};
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 /// An evaluation: the aggregates and every episode they came from.
@@ -282,13 +281,10 @@ pub fn write_records(dir: &Path, phase: &str, episodes: &[EpisodeRecord]) -> Res
         serde_json::to_writer(&mut text, e).expect("plain data serialises");
         text.push(b'\n');
     }
-    let tmp = path.with_extension("jsonl.tmp");
-    let mut f =
-        std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    f.write_all(&text)
-        .and_then(|()| f.sync_all())
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+    // Like every file a run replaces whole: a fresh temporary name, fsynced, renamed, and the
+    // directory fsynced.
+    psqd_core::durable::write_atomic(&path, &text)
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }
 
