@@ -243,11 +243,13 @@ impl Bars {
             None if status.phase_name.contains("checkpointing") => {
                 bar.set_message("writing the phase's checkpoint")
             }
-            None if bar.length().is_none() => bar.set_message(if name.contains("eval") {
-                "evaluating".to_owned()
-            } else {
-                detail(status)
-            }),
+            None if bar.length().is_none() => {
+                bar.set_message(if Phase::parse(&name).is_some_and(Phase::is_eval) {
+                    "evaluating".to_owned()
+                } else {
+                    detail(status)
+                })
+            }
             None => {}
         }
     }
