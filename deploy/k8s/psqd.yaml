@@ -34,6 +34,9 @@ data:
     key = "/etc/psqd/tls/server.key"
     ca = "/etc/psqd/tls/ca.pem"
 
+    # What is learned, as in deploy/point-nav.toml, whose comments say what each key does:
+    # obstacle ≻ top_reach ≻ side_reach, each constraint giving up at most `epsilon` of its
+    # soft Q-value in every state (in units scaled by its `reward_scale`).
     [[subtasks]]
     name = "obstacle"
     epsilon = 0.5
@@ -48,6 +51,7 @@ data:
     name = "side_reach"
     reward_scale = 3.0
 
+    # How long each phase trains, and how its training episodes start.
     [budgets]
     warmup_episodes = 40
     exploring_starts = 0.5
@@ -59,7 +63,7 @@ data:
     adapt_gradient_steps = 15000
 
     [eval]
-    random_starts = 20
+    random_starts = 20         # episodes from random starts per evaluation, besides the ten fixed ones
     seed = 12345
 
     [actor]
