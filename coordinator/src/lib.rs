@@ -6,6 +6,7 @@ pub mod baselines;
 pub mod config;
 pub mod eval;
 pub mod export;
+pub mod headline;
 pub mod health;
 pub mod hub;
 pub mod metrics;

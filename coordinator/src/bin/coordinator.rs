@@ -1,5 +1,6 @@
 //! The `coordinator` binary: `up` runs a whole PSQD run, `status` asks a running one, `eval`
-//! evaluates a run directory's checkpoints again, `export` writes a trained arbiter to a file.
+//! evaluates a run directory's checkpoints again, `export` writes a trained arbiter to a file,
+//! `results-table` prints RESULTS.md's headline table from `results/*.jsonl`.
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -7,7 +8,7 @@ use psqd_coordinator::config::RunConfig;
 use psqd_coordinator::eval::{EvalOptions, evaluate_with, write_records};
 use psqd_coordinator::phase::Phase;
 use psqd_coordinator::up::{Progress, UpArgs, resolved_config, up};
-use psqd_coordinator::{baselines, export, report, status, sweep};
+use psqd_coordinator::{baselines, export, headline, report, status, sweep};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -215,6 +216,14 @@ enum Command {
         /// results are never overwritten by a different evaluation).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Print RESULTS.md's headline table (Markdown) from the raw lines in DIR/*.jsonl: per
+    /// environment, the violation and success rates over every run's evaluation episodes, with
+    /// 95% Wilson score intervals, for PSQD and each baseline (results/README.md has the fields).
+    ResultsTable {
+        /// The directory of the `*.jsonl` files.
+        #[arg(long, default_value = "results")]
+        dir: PathBuf,
     },
 }
 
@@ -425,6 +434,13 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Baselines { run_dir, progress } => run_baselines(&run_dir, progress)?,
+        Command::ResultsTable { dir } => {
+            let lines = headline::read_dir(&dir).map_err(anyhow::Error::msg)?;
+            if lines.is_empty() {
+                bail!("no result lines in {}/*.jsonl", dir.display());
+            }
+            print!("{}", headline::render(&lines));
+        }
         Command::Sweep {
             config,
             seeds,
