@@ -17,7 +17,6 @@
 //! nothing but `serde_json` and `std`, and `coordinator results-table` prints its output.
 
 use serde_json::Value;
-use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -215,15 +214,18 @@ fn distinct(values: impl Iterator<Item = String>) -> String {
     seen.join("; ")
 }
 
-/// The headline table: per environment (in name order), a line naming its seeds, machine and
+/// The headline table: per environment (in the order of its first line), a line naming its seeds, machine and
 /// commit, then a table with one row for PSQD's final agent, one for its zero-shot agent where
 /// the lines have it, and one per baseline (in the order of the first line that names it),
 /// each pooled over every run of the environment. An agent evaluated on fewer seeds than the
 /// environment has names its own.
 pub fn render(lines: &[RunLine]) -> String {
-    let mut by_env: BTreeMap<&str, Vec<&RunLine>> = BTreeMap::new();
+    let mut by_env: Vec<(&str, Vec<&RunLine>)> = Vec::new();
     for l in lines {
-        by_env.entry(l.env.as_str()).or_default().push(l);
+        match by_env.iter_mut().find(|(env, _)| *env == l.env) {
+            Some((_, runs)) => runs.push(l),
+            None => by_env.push((l.env.as_str(), vec![l])),
+        }
     }
     let mut out = String::new();
     for (env, runs) in by_env {
@@ -373,7 +375,7 @@ mod tests {
 
     #[test]
     fn the_table_pools_runs_per_environment() {
-        let lines: Vec<RunLine> = [A, B, C].iter().map(|l| parse_line(l).unwrap()).collect();
+        let lines: Vec<RunLine> = [C, A, B].iter().map(|l| parse_line(l).unwrap()).collect();
         let t = render(&lines);
         let want = format!(
             "**planar-arm**: seeds 10 (1 run), M, commit abc.\n\n\
@@ -398,6 +400,9 @@ mod tests {
             rate_cell(5, 220),
         );
         assert_eq!(t, want);
+        // Environments come in the order of their first line.
+        let lines: Vec<RunLine> = [A, C, B].iter().map(|l| parse_line(l).unwrap()).collect();
+        assert!(render(&lines).starts_with("**point-nav**: seeds 20, 21 (2 runs)"));
         // A baseline on fewer seeds than its environment names its own.
         let short = B.replace(",\"baselines\":[", ",\"other\":[");
         let lines: Vec<RunLine> = [A, &short].iter().map(|l| parse_line(l).unwrap()).collect();
