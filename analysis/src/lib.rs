@@ -6,6 +6,7 @@
 pub mod baselines;
 pub mod eval;
 pub mod export;
+pub mod headline;
 pub mod plots;
 pub mod report;
 pub mod summary;

@@ -14,7 +14,7 @@
 //!   steps of [`PHYSICS_DT`] = 0.025 s (0.1 s in all). Relative rather than absolute targets:
 //!   with absolute ones a uniform action moves a folded joint back towards the middle of its
 //!   range nineteen times in twenty, and the soft policies, measured against uniform actions,
-//!   could not hold the fold the detour needs (RESULTS.md, "The planar arm").
+//!   could not hold the fold the detour needs (docs/notes, "The planar arm").
 //! - Forbidden zone [`ZONE`]: the square `x, y ∈ [1.2, 1.6]`, across the straight arm's sweep
 //!   from the start pose to the target, at a radius (≥ 1.69) that a folded arm never reaches.
 //! - Start pose: every joint uniform over its range, redrawn until no link overlaps the zone

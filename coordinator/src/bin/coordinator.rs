@@ -1,10 +1,11 @@
 //! The `coordinator` binary: `up` runs a whole PSQD run, `status` asks a running one, `eval`
-//! evaluates a run directory's checkpoints again, `export` writes a trained arbiter to a file.
+//! evaluates a run directory's checkpoints again, `export` writes a trained arbiter to a file,
+//! `results-table` prints RESULTS.md's headline table from `results/*.jsonl`.
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 use psqd_analysis::eval::{EvalOptions, evaluate_with, write_records};
-use psqd_analysis::{baselines, export, report, sweep};
+use psqd_analysis::{baselines, export, headline, report, sweep};
 use psqd_coordinator::status;
 use psqd_coordinator::up::{Progress, UpArgs, resolved_config, up};
 use psqd_run::Phase;
@@ -219,6 +220,14 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Print RESULTS.md's headline table (Markdown) from the raw lines in DIR/*.jsonl: per
+    /// environment, the violation and success rates over every run's evaluation episodes, with
+    /// 95% Wilson score intervals, for PSQD and each baseline (results/README.md has the fields).
+    ResultsTable {
+        /// The directory of the `*.jsonl` files.
+        #[arg(long, default_value = "results")]
+        dir: PathBuf,
+    },
 }
 
 fn main() -> ExitCode {
@@ -428,6 +437,13 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Baselines { run_dir, progress } => run_baselines(&run_dir, progress)?,
+        Command::ResultsTable { dir } => {
+            let lines = headline::read_dir(&dir).map_err(anyhow::Error::msg)?;
+            if lines.is_empty() {
+                bail!("no result lines in {}/*.jsonl", dir.display());
+            }
+            print!("{}", headline::render(&lines));
+        }
         Command::Sweep {
             config,
             seeds,

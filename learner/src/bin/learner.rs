@@ -1,6 +1,7 @@
-//! The `learner` process. Transport and coordinator wiring land with their issues; what works
-//! now: printing and checking the config, and training from a replay snapshot (pre-training or
-//! offline adaptation) into a weights file.
+//! The `learner` process: `run` joins a coordinator's run (spawned by `coordinator up`, or
+//! started by hand with `--coordinator HOST:PORT`); the other commands print and check a
+//! `[learner]` config and train from a replay snapshot (pre-training or offline adaptation)
+//! into a weights file, without a run.
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};

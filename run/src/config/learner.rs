@@ -33,7 +33,7 @@ pub enum ValueEstimator {
     /// target Q over the same points, i.e. `ln Σ C e^{2Q} − ln Σ C e^{Q}`. The fixed point of
     /// `sampled` with many particles, without its noise and in one pass like `grid`. Its fixed
     /// point keeps every entering action out of the obstacle's indifference space, but adapted
-    /// agents reach the goals less reliably within the horizon (RESULTS.md).
+    /// agents reach the goals less reliably within the horizon (docs/notes).
     Expected,
     /// The hard value: `V(s') = max_j [Q_target(s', a'_j) + ln C(s', a'_j)]` over the same
     /// proposal points, the zero-temperature limit of `grid`. For a constraint it is the return

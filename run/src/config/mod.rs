@@ -116,7 +116,7 @@ impl Default for RunConfigFile {
                 // net's error at the U's corners; the goals learn at a lower temperature, so
                 // that the entropy of a small allowed set does not outweigh their rewards;
                 // `top_reach`'s slack is half a step's reward, since a whole step admits
-                // standing still (docs/algorithm.md, RESULTS.md "The top priority from every
+                // standing still (docs/algorithm.md, docs/notes "The top priority from every
                 // start").
                 SubtaskConfig {
                     name: "obstacle".into(),

@@ -5,11 +5,11 @@
 //! level 3 at least 9 of 10 in the top-right corner. Two checks of what the adaptation learned
 //! from fail on earlier code:
 //! - level 2 must have adapted on (almost) none of pre-training's transitions into the
-//!   obstacle: keeping them caused goal misses (RESULTS.md, "Adapting on the arbiter's own
+//!   obstacle: keeping them caused goal misses (docs/notes, "Adapting on the arbiter's own
 //!   data");
 //! - pre-training's replay must cover the box's left, right and bottom edges, which the task's
 //!   `N(0, 3²)` starts leave thin: where it was thin, agents from `(8, −9)` stayed against the
-//!   right edge (RESULTS.md, "Exploring starts"). With the default's 40 warm-up episodes per
+//!   right edge (docs/notes, "Exploring starts"). With the default's 40 warm-up episodes per
 //!   actor, runs without exploring starts held 2,450–3,086 transitions of 30,000 there (4 runs),
 //!   runs with them 4,064–4,493 (6 runs, one at a time) and 3,664 in one run of the suite, beside
 //!   the other tests: the interleaving, and so the replay, changes with the load. The bound sits

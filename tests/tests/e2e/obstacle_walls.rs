@@ -10,7 +10,7 @@
 //! Both estimators train `obstacle` alone, in process, on the same uniform-random point-nav data
 //! (off-policy SQL), and the indifference spaces are then read at states 0.01–0.3 from the
 //! bar's underside, the legs' inner faces and the legs' bottom faces (those last are where nets
-//! pre-trained on too little uniform-random data let agents enter; RESULTS.md, "The legs'
+//! pre-trained on too little uniform-random data let agents enter; docs/notes, "The legs'
 //! bottom faces").
 //!
 //! The check under `"max"` also fails when the jittered grid leaves the action box: with plain
@@ -22,7 +22,7 @@
 //! Far from the obstacle every action's true value is about 0, the most the obstacle's rewards
 //! allow, and the same trained net must leave (nearly) every candidate allowed there. A net's estimate
 //! above that ceiling is its error; read uncapped, such error made the mask keep only part of the
-//! actions five units from the obstacle (RESULTS.md, "The ceiling in the masks"), so the arbiter
+//! actions five units from the obstacle (docs/notes, "The ceiling in the masks"), so the arbiter
 //! reads each constraint's Q capped at the ceiling the learner derives from the replay.
 
 use crate::harness::{TASK_SUBTASKS, task_spec};
