@@ -209,7 +209,12 @@ pub fn phase_steps(lines: &[Value]) -> Vec<PhaseSteps> {
     let mut out: Vec<PhaseSteps> = Vec::new();
     let (mut env_prev, mut wall_prev) = (0u64, 0.0f64);
     for v in lines {
-        let Some(phase) = v["phase"].as_str() else {
+        // A status names a phase with a note while it ends (`adapt[3] (checkpointing)`): the
+        // line still belongs to that phase.
+        let Some(phase) = v["phase"]
+            .as_str()
+            .map(|p| p.split(" (").next().unwrap_or(p))
+        else {
             continue;
         };
         let env = v["subtasks"]
@@ -382,5 +387,18 @@ mod tests {
         let rows = phase_steps(&text);
         assert_eq!((rows[0].env_steps, rows[1].env_steps), (2010, 7000));
         assert!(phases_section(&[]).is_empty());
+    }
+
+    /// The status's note on an ending phase does not make a row of its own.
+    #[test]
+    fn a_phase_while_it_checkpoints_is_that_phase() {
+        let text = [
+            line("adapt[3]", 1.0, [100, 100]),
+            line("adapt[3]", 9.0, [100, 100]),
+            line("adapt[3] (checkpointing)", 9.5, [100, 100]),
+            line("final_eval", 10.0, [100, 100]),
+        ];
+        let phases: Vec<String> = phase_steps(&text).into_iter().map(|r| r.phase).collect();
+        assert_eq!(phases, ["adapt[3]", "final_eval"]);
     }
 }
