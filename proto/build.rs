@@ -7,6 +7,7 @@ const PROTOS: &[&str] = &[
     "psqd/v1/transport.proto",
     "psqd/v1/learner.proto",
     "psqd/v1/coordinator.proto",
+    "psqd/v1/env.proto",
 ];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

@@ -18,6 +18,8 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
 pub const LEARNER_SERVICE: &str = "psqd.v1.Learner";
 /// The gRPC name of the coordinator service (`psqd.v1.Coordinator`), for health checks.
 pub const COORDINATOR_SERVICE: &str = "psqd.v1.Coordinator";
+/// The gRPC name of the environment service (`psqd.v1.EnvServer`) that served envs implement.
+pub const ENV_SERVICE: &str = "psqd.v1.EnvServer";
 
 #[cfg(test)]
 mod tests {
