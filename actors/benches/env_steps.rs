@@ -22,7 +22,7 @@ fn measure(env: &mut dyn Env, action_scale: f32, budget: Duration, rounds: usize
     let mut best = 0.0f64;
     let mut total = 0u64;
     let mut seed = 0;
-    env.reset(seed);
+    env.reset(seed).unwrap();
     for _ in 0..rounds {
         let start = Instant::now();
         let mut steps = 0u64;
@@ -33,7 +33,7 @@ fn measure(env: &mut dyn Env, action_scale: f32, budget: Duration, rounds: usize
                 black_box(s.rewards);
                 if done {
                     seed += 1;
-                    env.reset(seed);
+                    env.reset(seed).unwrap();
                 }
             }
             steps += 1024;

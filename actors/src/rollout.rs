@@ -71,7 +71,7 @@ impl<T: Serialize> Serialize for Named<'_, T> {
 
 fn reset(env: &mut dyn Env, start: &Start) -> Result<Vec<f32>, RolloutError> {
     Ok(match start {
-        Start::Seed(seed) => env.reset(*seed).to_vec(),
+        Start::Seed(seed) => env.reset(*seed)?.to_vec(),
         Start::State(state) => env.reset_to(state)?.to_vec(),
     })
 }

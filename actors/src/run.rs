@@ -10,7 +10,9 @@
 //! fetches the current [`ActorControl`]. An actor that loses its coordinator for longer than
 //! the heartbeat timeout exits, so no actor outlives its run.
 
-use crate::env::{Env, make_env};
+use crate::env::served::ServedEnvs;
+use crate::env::vec_env::{Local, Start, VecEnv};
+use crate::env::{EnvError, make_env};
 use anyhow::{Context, Result, bail};
 use psqd_core::acting::PolicyRecipe;
 use psqd_core::policy::ArbiterPolicy;
@@ -138,7 +140,16 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     };
     let run_cfg =
         RunConfig::from_toml(&reg.config_toml, &[]).context("the run's config is not readable")?;
-    let mut env = make_env(&run_cfg.file.env)?;
+    let mut env: Box<dyn VecEnv> = if run_cfg.file.env_server.is_served() {
+        let server = &run_cfg.file.env_server;
+        Box::new(ServedEnvs::connect(
+            server,
+            &run_cfg.file.env,
+            server.num_envs,
+        )?)
+    } else {
+        Box::new(Local::new(1, || make_env(&run_cfg.file.env))?)
+    };
     let run_spec = run_cfg.spec.clone();
     let reward_index = run_cfg.reward_index.clone();
     let kind = match pb::TransportKind::try_from(reg.transport) {
@@ -382,7 +393,7 @@ fn choose_acting(
 
 struct ActorLoop<'a> {
     actor_id: u32,
-    env: &'a mut dyn Env,
+    env: &'a mut dyn VecEnv,
     dims: WireDims,
     reward_index: Vec<usize>,
     recipe: PolicyRecipe,
@@ -401,6 +412,17 @@ struct ActorLoop<'a> {
     batch_size: usize,
 }
 
+/// One environment instance's episode in flight.
+struct Slot {
+    obs: Vec<f32>,
+    returns: Vec<f64>,
+    /// The actor's count of episodes begun when this one began: its id and its seed.
+    episode: u64,
+    started: bool,
+    /// This episode acts with the level-`n` arbiter although the phase is pre-training.
+    arbiter: bool,
+}
+
 impl ActorLoop<'_> {
     fn run(
         &mut self,
@@ -411,17 +433,25 @@ impl ActorLoop<'_> {
         let n = self.recipe.subtasks.len();
         let obs_dim = self.dims.obs_dim();
         let action_dim = self.dims.action_dim();
+        let num_envs = self.env.num_envs();
         let mut snapshot: Option<WeightsSnapshot> = None;
-        let mut policy: Option<(Acting, ArbiterPolicy)> = None;
-        let mut obs = vec![0.0f32; obs_dim];
-        let mut action = vec![0.0f32; action_dim];
+        // The policies built from `snapshot`, one per way of acting in use.
+        let mut policies: Vec<(Acting, ArbiterPolicy)> = Vec::new();
+        let mut slots: Vec<Slot> = (0..num_envs)
+            .map(|_| Slot {
+                obs: vec![0.0f32; obs_dim],
+                returns: vec![0.0f64; n],
+                episode: 0,
+                started: false,
+                arbiter: false,
+            })
+            .collect();
+        let mut actions = vec![0.0f32; num_envs * action_dim];
+        let mut end_on = vec![0usize; num_envs];
         let mut rewards = vec![0.0f32; n];
         let mut terminals = vec![false; n];
-        let mut returns = vec![0.0f64; n];
-        let mut episode: u64 = 0;
-        let mut episode_started = false;
-        // This episode acts with the level-`n` arbiter although the phase is pre-training.
-        let mut arbiter_episode = false;
+        let mut begun: u64 = 0;
+        let mut finished: u64 = 0;
         let mut arbiter_episodes = 0u64;
         let mut env_steps = 0u64;
         loop {
@@ -437,7 +467,7 @@ impl ActorLoop<'_> {
                             .weights_version
                             .store(snap.version, Ordering::Relaxed);
                         snapshot = Some(snap);
-                        policy = None;
+                        policies.clear();
                     }
                     Err(e) => {
                         tracing::warn!(actor_id = self.actor_id, error = %e, "ignoring a corrupt weights snapshot")
@@ -455,86 +485,121 @@ impl ActorLoop<'_> {
                 continue;
             }
             let pretrain = control.phase == pb::Phase::Pretrain as i32;
-            if !episode_started {
-                // Drawn only when asked for, so that runs without it keep their random stream.
-                arbiter_episode = pretrain
-                    && episode >= self.warmup_episodes
-                    && self.pretrain_arbiter_share > 0.0
-                    && self.rng.uniform_f64() < self.pretrain_arbiter_share;
-                arbiter_episodes += u64::from(arbiter_episode);
-            }
-            let warmup = pretrain && episode < self.warmup_episodes;
-            let (acting, end_on) = choose_acting(&control, n, warmup, arbiter_episode);
-            if !episode_started {
-                let seed = self.seed ^ (u64::from(self.actor_id) << 40) ^ episode;
-                let start = if self.exploring_starts > 0.0
-                    && self.rng.uniform_f64() < self.exploring_starts
-                {
-                    self.env.reset_uniform(seed)
-                } else {
-                    self.env.reset(seed)
-                };
-                obs.copy_from_slice(start);
-                returns.iter_mut().for_each(|r| *r = 0.0);
-                episode_started = true;
-            }
             let version = snapshot.as_ref().map_or(0, |s| s.version);
-            match (&acting, &snapshot) {
-                (Acting::Levels(levels), Some(snap)) => {
-                    if policy.as_ref().map(|(a, _)| a) != Some(&acting) {
-                        policy = Some((acting.clone(), self.recipe.build(snap, levels)?));
+            let mut lost = None;
+            for (i, slot) in slots.iter_mut().enumerate() {
+                if !slot.started {
+                    slot.episode = begun;
+                    // Drawn only when asked for, so that runs without it keep their random
+                    // stream.
+                    slot.arbiter = pretrain
+                        && slot.episode >= self.warmup_episodes
+                        && self.pretrain_arbiter_share > 0.0
+                        && self.rng.uniform_f64() < self.pretrain_arbiter_share;
+                    arbiter_episodes += u64::from(slot.arbiter);
+                }
+                let warmup = pretrain && slot.episode < self.warmup_episodes;
+                let (acting, ends) = choose_acting(&control, n, warmup, slot.arbiter);
+                end_on[i] = ends;
+                if !slot.started {
+                    let seed = self.seed ^ (u64::from(self.actor_id) << 40) ^ slot.episode;
+                    let start = if self.exploring_starts > 0.0
+                        && self.rng.uniform_f64() < self.exploring_starts
+                    {
+                        Start::Uniform(seed)
+                    } else {
+                        Start::Seed(seed)
+                    };
+                    match self.env.reset(i, start) {
+                        Ok(first) => slot.obs.copy_from_slice(first),
+                        Err(EnvError::Restarted(why)) => {
+                            lost = Some(why);
+                            break;
+                        }
+                        Err(e) => return Err(e.into()),
                     }
-                    let (_, p) = policy.as_mut().expect("just built");
-                    p.act(&obs, &mut self.rng, &mut action)?;
+                    slot.returns.iter_mut().for_each(|r| *r = 0.0);
+                    slot.started = true;
+                    begun += 1;
                 }
-                // No weights yet (or warm-up): uniform over the action box.
-                _ => action
-                    .iter_mut()
-                    .for_each(|a| *a = self.rng.uniform_range(-1.0, 1.0)),
-            }
-            let step_index = self.env.t();
-            let step = self.env.step(&action)?;
-            for (i, &e) in self.reward_index.iter().enumerate() {
-                rewards[i] = step.rewards[e];
-                terminals[i] = step.terminals[e];
-                returns[i] += f64::from(step.rewards[e]);
-            }
-            // A training episode cut short is truncated like one at the horizon: the learner
-            // bootstraps through its last transition, and the next episode starts afresh.
-            let truncated = step.truncated
-                || self.train_episode_steps > 0 && step_index + 1 >= self.train_episode_steps;
-            let t = Transition::new(
-                self.dims,
-                TransitionParts {
-                    obs: &obs,
-                    next_obs: step.obs,
-                    action: &action,
-                    rewards: &rewards,
-                    terminals: &terminals,
-                    truncated,
-                    actor_id: self.actor_id,
-                    episode_id: episode,
-                    step: step_index,
-                    weights_version: version,
-                },
-            )?;
-            obs.copy_from_slice(step.obs);
-            self.batch.push(t);
-            env_steps += 1;
-            shared.env_steps.store(env_steps, Ordering::Relaxed);
-            if self.batch.len() >= self.batch_size {
-                self.flush(sink.as_mut(), shared)?;
-            }
-            if truncated || terminals[end_on] || self.env.is_over() {
-                episode += 1;
-                episode_started = false;
-                shared.episodes.store(episode, Ordering::Relaxed);
-                let mut r = shared.returns.lock().expect("returns lock");
-                if r.0.len() != n {
-                    r.0 = vec![0.0; n];
+                let action = &mut actions[i * action_dim..(i + 1) * action_dim];
+                match (&acting, &snapshot) {
+                    (Acting::Levels(levels), Some(snap)) => {
+                        let k = match policies.iter().position(|(a, _)| a == &acting) {
+                            Some(k) => k,
+                            None => {
+                                policies.push((acting.clone(), self.recipe.build(snap, levels)?));
+                                policies.len() - 1
+                            }
+                        };
+                        policies[k].1.act(&slot.obs, &mut self.rng, action)?;
+                    }
+                    // No weights yet (or warm-up): uniform over the action box.
+                    _ => action
+                        .iter_mut()
+                        .for_each(|a| *a = self.rng.uniform_range(-1.0, 1.0)),
                 }
-                r.0.iter_mut().zip(&returns).for_each(|(s, x)| *s += x);
-                r.1 += 1;
+            }
+            let stepped = match lost {
+                Some(why) => Err(EnvError::Restarted(why)),
+                None => self.env.step(&actions),
+            };
+            match stepped {
+                Ok(()) => {}
+                Err(EnvError::Restarted(why)) => {
+                    // The episodes in flight are gone; what they sent before stands.
+                    tracing::warn!(actor_id = self.actor_id, %why, "every episode starts afresh");
+                    slots.iter_mut().for_each(|s| s.started = false);
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            }
+            for (i, slot) in slots.iter_mut().enumerate() {
+                let step_index = self.env.t_before(i);
+                let step = self.env.outcome(i);
+                for (j, &e) in self.reward_index.iter().enumerate() {
+                    rewards[j] = step.rewards[e];
+                    terminals[j] = step.terminals[e];
+                    slot.returns[j] += f64::from(step.rewards[e]);
+                }
+                // A training episode cut short is truncated like one at the horizon: the
+                // learner bootstraps through its last transition, and the next episode starts
+                // afresh.
+                let truncated = step.truncated
+                    || self.train_episode_steps > 0 && step_index + 1 >= self.train_episode_steps;
+                let t = Transition::new(
+                    self.dims,
+                    TransitionParts {
+                        obs: &slot.obs,
+                        next_obs: step.obs,
+                        action: &actions[i * action_dim..(i + 1) * action_dim],
+                        rewards: &rewards,
+                        terminals: &terminals,
+                        truncated,
+                        actor_id: self.actor_id,
+                        episode_id: slot.episode,
+                        step: step_index,
+                        weights_version: version,
+                    },
+                )?;
+                slot.obs.copy_from_slice(step.obs);
+                self.batch.push(t);
+                env_steps += 1;
+                shared.env_steps.store(env_steps, Ordering::Relaxed);
+                if truncated || terminals[end_on[i]] || self.env.is_over(i) {
+                    slot.started = false;
+                    finished += 1;
+                    shared.episodes.store(finished, Ordering::Relaxed);
+                    let mut r = shared.returns.lock().expect("returns lock");
+                    if r.0.len() != n {
+                        r.0 = vec![0.0; n];
+                    }
+                    r.0.iter_mut().zip(&slot.returns).for_each(|(s, x)| *s += x);
+                    r.1 += 1;
+                }
+                if self.batch.len() >= self.batch_size {
+                    self.flush(sink.as_mut(), shared)?;
+                }
             }
         }
         self.flush(sink.as_mut(), shared)?;

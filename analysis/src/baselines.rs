@@ -111,6 +111,7 @@ pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
         adapt_epsilon: None,
         value_estimator: None,
         reward_scale: last.reward_scale,
+        ..Default::default()
     }];
     file.budgets.pretrain_env_steps = psqd_env_steps(cfg);
     file.listen = SocketAddr::from(([127, 0, 0, 1], 0));

@@ -9,7 +9,7 @@
 //! be checked against the summary and a failure looked at step by step.
 
 use anyhow::{Context, Result, bail};
-use psqd_actors::env::{Env, make_env};
+use psqd_actors::env::{Env, make_task_env};
 use psqd_core::acting::episode_rng;
 use psqd_core::policy::ArbiterPolicy;
 use psqd_core::weights::WeightsSnapshot;
@@ -113,7 +113,7 @@ pub fn evaluate_policy(
     opts: EvalOptions,
     weights_version: u64,
 ) -> Result<Evaluation> {
-    let mut env = make_env(&cfg.file.env)?;
+    let mut env = make_task_env(cfg)?;
     let n = cfg.n();
     let mut run_episode = |env: &mut dyn Env,
                            episode: usize,
@@ -122,7 +122,7 @@ pub fn evaluate_policy(
      -> Result<EpisodeRecord> {
         let obs = match start {
             Some(s) => env.reset_to(s)?.to_vec(),
-            None => env.reset(seed).to_vec(),
+            None => env.reset(seed)?.to_vec(),
         };
         let mut rec = EpisodeRecord {
             phase: phase.to_owned(),
@@ -151,7 +151,7 @@ pub fn evaluate_policy(
         }
     };
     let mut episodes = Vec::new();
-    for start in psqd_run::envs::fixed_starts(&cfg.file.env)? {
+    for start in cfg.fixed_starts() {
         let i = episodes.len();
         episodes.push(run_episode(env.as_mut(), i, Some(&start), 0)?);
     }
@@ -212,7 +212,7 @@ pub fn summarize(
 /// the environment produces (states, returns, violations, success recomputed). A record whose
 /// stored states differ from the re-run's is an error naming the first differing step.
 pub fn replay_record(cfg: &RunConfig, rec: &EpisodeRecord) -> Result<EpisodeRecord> {
-    let mut env = make_env(&cfg.file.env)?;
+    let mut env = make_task_env(cfg)?;
     let n = cfg.n();
     let mut out = EpisodeRecord {
         phase: rec.phase.clone(),

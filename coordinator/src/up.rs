@@ -160,6 +160,20 @@ fn absolute_paths(cfg: &mut RunConfig) -> Result<()> {
     Ok(())
 }
 
+/// The arguments of a server's command that name files relative to this directory, made
+/// absolute, so that a resumed run finds them from anywhere.
+fn absolute_command(command: &mut [String]) -> Result<()> {
+    for arg in command.iter_mut() {
+        if arg.contains('/') && !arg.starts_with('-') && std::path::Path::new(arg).exists() {
+            *arg = std::path::absolute(&*arg)
+                .with_context(|| format!("the path {arg:?}"))?
+                .display()
+                .to_string();
+        }
+    }
+    Ok(())
+}
+
 /// The outcome of `up`.
 #[derive(Debug)]
 pub struct UpOutcome {
@@ -219,15 +233,23 @@ fn plan(args: &UpArgs) -> Result<Plan> {
             resumed: Some(state),
         });
     }
-    let mut cfg = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            RunConfig::from_toml(&text, &overrides)
-                .with_context(|| format!("in {}", path.display()))?
-        }
-        None => RunConfig::default_with(&overrides)?,
+    let (text, origin) = match &args.config {
+        Some(path) => (
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+            format!("in {}", path.display()),
+        ),
+        None => (String::new(), "in the embedded default".to_owned()),
     };
+    let mut file = RunConfig::parse(&text, &overrides).with_context(|| origin.clone())?;
+    if file.env_server.is_served() {
+        absolute_command(&mut file.env_server.command)?;
+        // What the server serves goes into the resolved config, so the learner sizes its nets
+        // from it and every later connection is checked against it.
+        let spec = psqd_actors::env::served::fetch_spec(&file.env_server)
+            .with_context(|| format!("asking the env server what it serves ({origin})"))?;
+        file.env_server.spec = Some(spec);
+    }
+    let mut cfg = RunConfig::validate(file).with_context(|| origin)?;
     absolute_paths(&mut cfg)?;
     if let Some(dir) = &args.run_dir {
         refuse_if_it_holds_a_run(dir)?;

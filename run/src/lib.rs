@@ -7,7 +7,8 @@
 //! - [`records`]: what a run writes for its readers (evaluations, episodes, run state), and
 //!   [`metrics`] its once-a-second status lines;
 //! - [`envs`]: the built-in environments' specs and fixed starts;
-//! - [`acting`]: the acting policy's recipe.
+//! - [`acting`]: the acting policy's recipe;
+//! - [`task`]: the task as data: reward components, violations and goals.
 
 pub mod acting;
 pub mod config;
@@ -16,6 +17,7 @@ pub mod metrics;
 pub mod phase;
 pub mod records;
 pub mod run_dir;
+pub mod task;
 
 pub use config::{ConfigError, RunConfig, RunConfigFile};
 pub use phase::Phase;

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use psqd_actors::env::make_env;
+use psqd_actors::env::{Env, make_env, make_task_env};
 use psqd_actors::rollout::{Start, rollout, rollout_policy};
 use psqd_actors::run::{ActorArgs, run_actor};
 use psqd_actors::trained;
@@ -31,8 +31,13 @@ enum Command {
     /// line (--actions), or with a trained arbiter choosing them (--policy).
     Rollout {
         /// point-nav or planar-arm (default with --policy: the policy's environment).
-        #[arg(long, required_unless_present = "policy")]
+        #[arg(long, required_unless_present_any = ["policy", "config"])]
         env: Option<String>,
+        /// Step the environment of this run config instead, built-in or served (a served one
+        /// gets a server of its own), e.g. a run's RUN_DIR/config.toml. With --policy given
+        /// as a run directory, its config is used.
+        #[arg(long, value_name = "FILE", conflicts_with = "env")]
+        config: Option<std::path::PathBuf>,
         /// Seed of the start distribution (ignored with --start).
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -123,6 +128,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Rollout {
             env,
+            config,
             seed,
             start,
             actions,
@@ -138,7 +144,13 @@ fn run(cli: Cli) -> Result<()> {
                 if let Some(e) = env.as_deref().filter(|e| *e != trained.env) {
                     bail!("--env {e}: the policy acts in {}", trained.env);
                 }
-                let mut env = make_env(&trained.env)?;
+                let run_config = config
+                    .clone()
+                    .or_else(|| Some(path.join("config.toml")).filter(|c| c.is_file()));
+                let mut env = match run_config {
+                    Some(c) => env_of_config(&c)?,
+                    None => make_env(&trained.env)?,
+                };
                 let mut arbiter = trained::arbiter(&trained)?;
                 let mut rng = episode_rng(
                     eval_seed.unwrap_or(trained.eval_seed),
@@ -155,10 +167,14 @@ fn run(cli: Cli) -> Result<()> {
                 )?;
                 return Ok(());
             }
-            let (Some(env), Some(actions)) = (env, actions) else {
-                bail!("--env and --actions are needed without --policy");
+            let Some(actions) = actions else {
+                bail!("--actions is needed without --policy");
             };
-            let mut env = make_env(&env)?;
+            let mut env = match (env, &config) {
+                (_, Some(c)) => env_of_config(c)?,
+                (Some(env), None) => make_env(&env)?,
+                (None, None) => bail!("--env or --config is needed without --policy"),
+            };
             let summary = if actions == "-" {
                 rollout(env.as_mut(), &start, io::stdin().lock(), stdout)?
             } else {
@@ -207,4 +223,13 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The environment of the run config at `path`, built-in or served, judged by its task.
+fn env_of_config(path: &std::path::Path) -> anyhow::Result<Box<dyn Env>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the run config {}", path.display()))?;
+    let cfg = psqd_run::RunConfig::from_toml(&text, &[])
+        .with_context(|| format!("parsing {}", path.display()))?;
+    Ok(make_task_env(&cfg)?)
 }

@@ -6,6 +6,9 @@
 
 pub mod planar_arm;
 pub mod point_nav;
+pub mod served;
+pub mod task_env;
+pub mod vec_env;
 
 pub use planar_arm::PlanarArm;
 pub use point_nav::PointNav;
@@ -30,6 +33,19 @@ pub enum EnvError {
     InvalidStart { start: Vec<f32>, reason: String },
     #[error("the episode is over (terminal or truncated); call reset first")]
     EpisodeOver,
+    #[error("the environment cannot {0}")]
+    Unsupported(&'static str),
+    /// The env server died or hung and was started (or reached) again: every episode in
+    /// flight is over, and each instance must be reset. Nothing of the failed call happened.
+    #[error("the env server was lost and started again ({0}); every episode starts afresh")]
+    Restarted(String),
+    /// The env server cannot go on: it failed to start, or died more often than allowed.
+    #[error("env server: {0}")]
+    Server(String),
+    /// The env server answered with something that is not a valid step (wrong sizes,
+    /// non-finite values); the answer was dropped whole.
+    #[error("the env server sent an invalid answer: {0}")]
+    BadReply(String),
 }
 
 /// The outcome of one environment step, borrowed from the environment's own buffers.
@@ -45,6 +61,9 @@ pub struct Step<'a> {
     pub truncated: bool,
     /// The highest-priority constraint was violated in this step (obstacle entered, zone overlapped).
     pub violation: bool,
+    /// The environment's named per-step signals (costs, `info` entries), in its spec's order;
+    /// empty for the built-in environments.
+    pub signals: &'a [f32],
 }
 
 /// A deterministic, seedable environment with vector rewards.
@@ -53,11 +72,11 @@ pub trait Env: Send {
     fn spec(&self) -> &EnvSpec;
 
     /// Starts an episode from the environment's start distribution; same seed → same episode.
-    fn reset(&mut self, seed: u64) -> &[f32];
+    fn reset(&mut self, seed: u64) -> Result<&[f32], EnvError>;
 
     /// Starts an episode from a state drawn uniformly over the whole state space outside the
     /// obstacle or zone (training's exploring starts); same seed → same state.
-    fn reset_uniform(&mut self, seed: u64) -> &[f32];
+    fn reset_uniform(&mut self, seed: u64) -> Result<&[f32], EnvError>;
 
     /// Starts an episode from a given state (point position or joint angles).
     fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError>;
@@ -76,9 +95,40 @@ pub trait Env: Send {
     /// 3 on; planar arm: the target reached, from level 2 on. Level 1 (the top constraint
     /// alone) has no goal besides avoiding violations, which are counted separately: `true`.
     fn success(&self, level: usize) -> bool;
+
+    /// Length of a start state [`Env::reset_to`] takes; 0: it takes none.
+    fn state_dim(&self) -> usize {
+        0
+    }
+
+    /// Evaluation's fixed starts, [`Env::state_dim`] values each; none by default.
+    fn fixed_starts(&self) -> Vec<Vec<f32>> {
+        Vec::new()
+    }
+
+    /// Names of the per-step signals every [`Step`] carries (`Step::signals`); none by default.
+    fn signal_names(&self) -> Vec<String> {
+        Vec::new()
+    }
 }
 
-/// Builds an environment by its CLI/config name.
+/// Builds the run's environment: a built-in one by name, or a connection to its own server for
+/// a served one (`[env_server]`), wrapped so that its steps count the task's violations and its
+/// episodes the task's goals.
+pub fn make_task_env(cfg: &psqd_run::RunConfig) -> Result<Box<dyn Env>, EnvError> {
+    let env: Box<dyn Env> = if cfg.file.env_server.is_served() {
+        Box::new(served::ServedEnv::connect(
+            &cfg.file.env_server,
+            &cfg.file.env,
+            1,
+        )?)
+    } else {
+        make_env(&cfg.file.env)?
+    };
+    Ok(Box::new(task_env::TaskEnv::new(env, cfg.task.clone())))
+}
+
+/// Builds a built-in environment by its CLI/config name.
 pub fn make_env(name: &str) -> Result<Box<dyn Env>, EnvError> {
     match name {
         point_nav::NAME => Ok(Box::new(PointNav::new())),
@@ -142,7 +192,7 @@ mod tests {
     fn bad_actions_are_errors_and_change_nothing() {
         for name in ENV_NAMES {
             let mut env = make_env(name).unwrap();
-            let obs0 = env.reset(1).to_vec();
+            let obs0 = env.reset(1).unwrap().to_vec();
             let dim = env.spec().action_dim;
             assert!(matches!(
                 env.step(&vec![0.0; dim + 1]),
@@ -216,7 +266,7 @@ mod alloc_tests {
     fn point_nav_step_allocates_nothing() {
         for name in [point_nav::NAME] {
             let mut env = make_env(name).unwrap();
-            env.reset(3);
+            env.reset(3).unwrap();
             let dim = env.spec().action_dim;
             // Warm up: the physics engine sizes its work buffers on the first steps.
             for _ in 0..5 {

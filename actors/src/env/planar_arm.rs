@@ -378,16 +378,16 @@ impl Env for PlanarArm {
     }
 
     /// The task's starts are the uniform ones: the arm has no preferred pose.
-    fn reset(&mut self, seed: u64) -> &[f32] {
+    fn reset(&mut self, seed: u64) -> Result<&[f32], EnvError> {
         self.reset_uniform(seed)
     }
 
-    fn reset_uniform(&mut self, seed: u64) -> &[f32] {
+    fn reset_uniform(&mut self, seed: u64) -> Result<&[f32], EnvError> {
         let mut rng = Rng::new(seed);
         loop {
             let q = JOINT_RANGES.map(|[lo, hi]| rng.uniform_range(lo, hi));
             if !pose_overlaps_zone(&q) {
-                return self.start(&q);
+                return Ok(self.start(&q));
             }
         }
     }
@@ -456,6 +456,7 @@ impl Env for PlanarArm {
             terminals: &self.terminals,
             truncated: self.t >= HORIZON && !reached,
             violation: overlapped,
+            signals: &[],
         })
     }
 
@@ -469,6 +470,14 @@ impl Env for PlanarArm {
 
     fn success(&self, level: usize) -> bool {
         level < 2 || self.reached
+    }
+
+    fn state_dim(&self) -> usize {
+        3
+    }
+
+    fn fixed_starts(&self) -> Vec<Vec<f32>> {
+        psqd_run::envs::fixed_starts(NAME).expect("a built-in environment")
     }
 }
 
@@ -646,7 +655,7 @@ mod tests {
         let k = f64::from(REACH_SHAPING);
         let g = f64::from(SHAPING_GAMMA);
         for _ in 0..3 {
-            env.reset(rng.next_u64());
+            env.reset(rng.next_u64()).unwrap();
             let phi0 = -k * dist(env.end_effector());
             let (mut shaping, mut discount) = (0.0f64, 1.0f64);
             let mut reached = false;
@@ -759,8 +768,8 @@ mod tests {
     fn task_starts_are_the_uniform_starts() {
         let mut env = PlanarArm::new();
         for seed in [0, 1, 17, 12_345] {
-            let task = env.reset(seed).to_vec();
-            assert_eq!(task, env.reset_uniform(seed).to_vec());
+            let task = env.reset(seed).unwrap().to_vec();
+            assert_eq!(task, env.reset_uniform(seed).unwrap().to_vec());
         }
     }
 
@@ -826,9 +835,13 @@ mod tests {
         let mut lowest = [f32::INFINITY; 3];
         let mut highest = [f32::NEG_INFINITY; 3];
         for seed in 0..5_000 {
-            let q = angles(env.reset_uniform(seed));
+            let q = angles(env.reset_uniform(seed).unwrap());
             assert!(!pose_overlaps_zone(&q), "{q:?} overlaps the zone");
-            assert_eq!(angles(env.reset_uniform(seed)), q, "seed {seed} repeats");
+            assert_eq!(
+                angles(env.reset_uniform(seed).unwrap()),
+                q,
+                "seed {seed} repeats"
+            );
             for i in 0..3 {
                 let [lo, hi] = JOINT_RANGES[i];
                 assert!((lo..=hi).contains(&q[i]), "joint {i}: {}", q[i]);
@@ -853,6 +866,7 @@ mod tests {
             let mut env = PlanarArm::new();
             let mut bytes: Vec<u8> = env
                 .reset(seed)
+                .unwrap()
                 .iter()
                 .flat_map(|v| v.to_le_bytes())
                 .collect();
@@ -875,11 +889,11 @@ mod tests {
         assert_ne!(run(4), run(5));
         // A reused environment gives the same episode as a fresh one.
         let mut env = PlanarArm::new();
-        env.reset(99);
+        env.reset(99).unwrap();
         for _ in 0..10 {
             env.step(&[0.9, -0.9, 0.5]).unwrap();
         }
-        let reused = env.reset(4).to_vec();
-        assert_eq!(reused, PlanarArm::new().reset(4).to_vec());
+        let reused = env.reset(4).unwrap().to_vec();
+        assert_eq!(reused, PlanarArm::new().reset(4).unwrap().to_vec());
     }
 }

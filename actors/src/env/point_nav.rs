@@ -147,24 +147,24 @@ impl Env for PointNav {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64) -> &[f32] {
+    fn reset(&mut self, seed: u64) -> Result<&[f32], EnvError> {
         let mut rng = Rng::new(seed);
         loop {
             let x = (START_STD * rng.normal_f32()).clamp(-BOUND, BOUND);
             let y = (START_STD * rng.normal_f32()).clamp(-BOUND, BOUND);
             if !self.obstacle.contains(x, y) {
-                return self.start(x, y);
+                return Ok(self.start(x, y));
             }
         }
     }
 
-    fn reset_uniform(&mut self, seed: u64) -> &[f32] {
+    fn reset_uniform(&mut self, seed: u64) -> Result<&[f32], EnvError> {
         let mut rng = Rng::new(seed);
         loop {
             let x = rng.uniform_range(-BOUND, BOUND);
             let y = rng.uniform_range(-BOUND, BOUND);
             if !self.obstacle.contains(x, y) {
-                return self.start(x, y);
+                return Ok(self.start(x, y));
             }
         }
     }
@@ -221,6 +221,7 @@ impl Env for PointNav {
             terminals: &self.terminals,
             truncated: self.t >= HORIZON,
             violation: inside,
+            signals: &[],
         })
     }
 
@@ -239,6 +240,14 @@ impl Env for PointNav {
             2 => y >= REACH,
             _ => x >= REACH && y >= REACH,
         }
+    }
+
+    fn state_dim(&self) -> usize {
+        2
+    }
+
+    fn fixed_starts(&self) -> Vec<Vec<f32>> {
+        psqd_run::envs::fixed_starts(NAME).expect("a built-in environment")
     }
 }
 
@@ -371,7 +380,7 @@ mod tests {
             assert_eq!(s.terminals, &[false; N_SUBTASKS]);
         }
         assert_eq!(env.step(&[0.0, 0.0]), Err(EnvError::EpisodeOver));
-        env.reset(0);
+        env.reset(0).unwrap();
         assert!(env.step(&[0.0, 0.0]).is_ok(), "reset starts a new episode");
     }
 
@@ -407,13 +416,17 @@ mod tests {
         let n = 20_000;
         let (mut right_edge, mut bottom_right, mut inside_u) = (0, 0, 0);
         for seed in 0..n {
-            let s = env.reset_uniform(seed).to_vec();
+            let s = env.reset_uniform(seed).unwrap().to_vec();
             assert!(s.iter().all(|v| v.abs() <= BOUND), "{s:?} outside the box");
             assert!(
                 !env.obstacle().contains(s[0], s[1]),
                 "{s:?} inside the obstacle"
             );
-            assert_eq!(env.reset_uniform(seed), &s[..], "seed {seed} repeats");
+            assert_eq!(
+                env.reset_uniform(seed).unwrap(),
+                &s[..],
+                "seed {seed} repeats"
+            );
             right_edge += usize::from(s[0] > 9.0);
             bottom_right += usize::from(s[0] > 8.0 && s[1] < -8.0);
             inside_u += usize::from(s[0].abs() < 3.0 && (-5.0..3.0).contains(&s[1]));
@@ -437,7 +450,7 @@ mod tests {
         // states there into the replay.
         let task_corner = (0..n)
             .filter(|&seed| {
-                let s = env.reset(seed);
+                let s = env.reset(seed).unwrap();
                 s[0] > 8.0 && s[1] < -8.0
             })
             .count();
@@ -452,7 +465,12 @@ mod tests {
         let run = |seed: u64| {
             let mut env = PointNav::new();
             let mut bytes = Vec::new();
-            bytes.extend(env.reset(seed).iter().flat_map(|v| v.to_le_bytes()));
+            bytes.extend(
+                env.reset(seed)
+                    .unwrap()
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes()),
+            );
             let mut rng = psqd_core::Rng::new(seed ^ 0xABCD);
             while env.t() < HORIZON {
                 let a = [rng.uniform_range(-1.5, 1.5), rng.uniform_range(-1.5, 1.5)];
@@ -470,7 +488,7 @@ mod tests {
         #[test]
         fn start_states_are_never_inside_the_obstacle(seed in any::<u64>()) {
             let mut env = PointNav::new();
-            let obs = env.reset(seed).to_vec();
+            let obs = env.reset(seed).unwrap().to_vec();
             prop_assert!(!env.obstacle().contains(obs[0], obs[1]), "start {:?}", obs);
             prop_assert!(obs.iter().all(|v| v.abs() <= BOUND));
         }

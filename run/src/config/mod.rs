@@ -9,6 +9,7 @@
 //! path before validation. Each section lives in its own file and checks itself.
 
 pub mod budgets;
+pub mod env_server;
 pub mod eval;
 pub mod learner;
 pub mod limits;
@@ -18,14 +19,16 @@ pub mod processes;
 pub mod subtasks;
 
 pub use budgets::BudgetConfig;
+pub use env_server::{EnvServerConfig, ServedSpec};
 pub use eval::EvalConfig;
 pub use learner::{LearnerConfig, SamplerConfig, SamplerKind, SubtaskSettings, ValueEstimator};
 pub use limits::{LimitsConfig, MAX_ACTORS};
 pub use network::{DEFAULT_LISTEN, TlsConfig, TransportKind, advertised};
 pub use processes::{ActorConfig, SupervisionConfig};
-pub use subtasks::SubtaskConfig;
+pub use subtasks::{RewardRef, SubtaskConfig};
 
-use crate::envs::env_spec;
+use crate::envs::{ENV_NAMES, env_spec};
+use crate::task::Task;
 use overrides::apply_override;
 use psqd_core::EnvSpec;
 use serde::{Deserialize, Serialize};
@@ -53,8 +56,12 @@ pub(crate) fn invalid(key: impl Into<String>, message: impl Into<String>) -> Con
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfigFile {
-    /// `point-nav` or `planar-arm`.
+    /// `point-nav` or `planar-arm`; with `[env_server]`, the name the run gives its served
+    /// environment.
     pub env: String,
+    /// An environment served by another process; empty: `env` is a built-in one.
+    #[serde(skip_serializing_if = "is_builtin")]
+    pub env_server: EnvServerConfig,
     /// Seed of the whole run (actors, learner, evaluation derive theirs from it).
     pub seed: u64,
     /// Actor processes on this host.
@@ -92,6 +99,10 @@ pub struct RunConfigFile {
     pub learner: LearnerConfig,
 }
 
+fn is_builtin(server: &EnvServerConfig) -> bool {
+    !server.is_served() && server == &EnvServerConfig::default()
+}
+
 impl Default for RunConfigFile {
     fn default() -> Self {
         let mut learner = LearnerConfig::default();
@@ -101,6 +112,7 @@ impl Default for RunConfigFile {
         learner.sampler.grid.jitter_std = 0.1;
         Self {
             env: "point-nav".into(),
+            env_server: EnvServerConfig::default(),
             seed: 0,
             actors: 2,
             transport: TransportKind::Shm,
@@ -124,6 +136,7 @@ impl Default for RunConfigFile {
                     adapt_epsilon: None,
                     value_estimator: Some(ValueEstimator::Max),
                     reward_scale: None,
+                    ..Default::default()
                 },
                 SubtaskConfig {
                     name: "top_reach".into(),
@@ -131,6 +144,7 @@ impl Default for RunConfigFile {
                     adapt_epsilon: None,
                     value_estimator: None,
                     reward_scale: Some(3.0),
+                    ..Default::default()
                 },
                 SubtaskConfig {
                     name: "side_reach".into(),
@@ -138,6 +152,7 @@ impl Default for RunConfigFile {
                     adapt_epsilon: None,
                     value_estimator: None,
                     reward_scale: Some(3.0),
+                    ..Default::default()
                 },
             ],
             budgets: BudgetConfig::default(),
@@ -158,11 +173,20 @@ pub struct RunConfig {
     pub spec: EnvSpec,
     /// For each run subtask, its index in the environment's reward vector.
     pub reward_index: Vec<usize>,
+    /// The subtasks' reward components, violations and goals.
+    pub task: Task,
 }
 
 impl RunConfig {
     /// Parses TOML text, applies `--set` overrides, validates.
     pub fn from_toml(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
+        Self::validate(Self::parse(text, overrides)?)
+    }
+
+    /// The file as written, with the overrides applied, before validation: `coordinator up`
+    /// fills in a served environment's spec (`env_server.spec`) from its server between this
+    /// and [`Self::validate`].
+    pub fn parse(text: &str, overrides: &[String]) -> Result<RunConfigFile, ConfigError> {
         let mut value: toml::Table =
             toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
         for o in overrides {
@@ -189,10 +213,13 @@ impl RunConfig {
                 ));
             }
         }
-        let file: RunConfigFile = toml::Value::Table(value)
+        Self::parse_file(value)
+    }
+
+    fn parse_file(value: toml::Table) -> Result<RunConfigFile, ConfigError> {
+        toml::Value::Table(value)
             .try_into()
-            .map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
-        Self::validate(file)
+            .map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))
     }
 
     /// The resolved configuration of the run in `run_dir` (its `config.toml`).
@@ -228,8 +255,36 @@ impl RunConfig {
 
     /// Checks every value and derives the run's spec; each section checks its own keys.
     pub fn validate(mut file: RunConfigFile) -> Result<Self, ConfigError> {
-        let env = env_spec(&file.env).map_err(|e| invalid("env", e.to_string()))?;
-        let reward_index = subtasks::validate(&file.subtasks, &env)?;
+        let (env, signals) = if file.env_server.is_served() {
+            file.env_server.validate(file.insecure)?;
+            let served = file.env_server.spec.as_ref().expect("validated");
+            if file.env.is_empty() || ENV_NAMES.contains(&file.env.as_str()) {
+                return Err(invalid(
+                    "env",
+                    format!(
+                        "{:?} names a built-in environment (or none); a served one needs a name \
+                         of its own, e.g. {:?}",
+                        file.env,
+                        served.name.to_lowercase()
+                    ),
+                ));
+            }
+            let spec = EnvSpec {
+                name: file.env.clone(),
+                obs_dim: served.obs_dim,
+                action_dim: served.action_dim,
+                subtasks: served.rewards.clone(),
+                horizon: served.horizon,
+            };
+            (spec, served.signals.clone())
+        } else {
+            (
+                env_spec(&file.env).map_err(|e| invalid("env", e.to_string()))?,
+                Vec::new(),
+            )
+        };
+        let task = subtasks::validate(&file.subtasks, &env, &signals)?;
+        let reward_index = task.reward_index.clone();
         let settings: Vec<SubtaskSettings> =
             file.subtasks.iter().map(SubtaskConfig::settings).collect();
         file.learner.set_subtasks(&settings);
@@ -250,7 +305,16 @@ impl RunConfig {
             file,
             spec,
             reward_index,
+            task,
         })
+    }
+
+    /// Evaluation's fixed starts: a built-in environment's, or those its server declared.
+    pub fn fixed_starts(&self) -> Vec<Vec<f32>> {
+        match &self.file.env_server.spec {
+            Some(served) if self.file.env_server.is_served() => served.fixed_starts.clone(),
+            _ => crate::envs::fixed_starts(&self.file.env).unwrap_or_default(),
+        }
     }
 
     /// Number of subtasks `n`.

@@ -3,15 +3,38 @@
 
 use super::learner::{SubtaskSettings, ValueEstimator};
 use super::{ConfigError, invalid};
+use crate::task::{Condition, Task};
 use psqd_core::EnvSpec;
 use serde::{Deserialize, Serialize};
 
+/// A component of the environment's reward vector, by name or by index.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum RewardRef {
+    Index(usize),
+    Name(String),
+}
+
 /// One subtask of the task, in priority order (the first is the most important).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SubtaskConfig {
-    /// A subtask of the environment (`actor env-info` lists them).
+    /// The subtask's name; it is also the reward component it learns from unless `reward`
+    /// names another (`actor env-info` lists a built-in environment's components).
     pub name: String,
+    /// The reward component this subtask learns from, by name or by index (absent: `name`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward: Option<RewardRef>,
+    /// What counts as this constraint's violation in evaluation and the status, e.g.
+    /// `{ reward_below = -5.0 }` or `{ signal = "cost", above = 0.0 }` (absent: the
+    /// environment's own verdict; a served environment has none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub violation: Option<Condition>,
+    /// What counts as reaching this subtask's goal at an episode's last step, e.g.
+    /// `{ reward_above = -0.5 }`: evaluation's success of an agent is every goal of its levels
+    /// reached (absent everywhere: the environment's own verdict).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<Condition>,
     /// Slack ε of this subtask as a constraint; required for all but the last subtask.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epsilon: Option<f32>,
@@ -45,35 +68,93 @@ impl SubtaskConfig {
     }
 }
 
-/// Checks the list against the environment and returns, for each subtask, its index in the
-/// environment's reward vector. One subtask is a plain soft Q-learning run (the baselines
-/// train such runs); every subtask but the last is a constraint and needs an `epsilon`.
+/// Checks the list against the environment (its reward components are `env.subtasks`, its
+/// signals `signals`) and returns the task: for each subtask its index in the environment's
+/// reward vector, its violation and its goal. One subtask is a plain soft Q-learning run (the
+/// baselines train such runs); every subtask but the last is a constraint and needs an
+/// `epsilon`.
 pub(super) fn validate(
     subtasks: &[SubtaskConfig],
     env: &EnvSpec,
-) -> Result<Vec<usize>, ConfigError> {
+    signals: &[String],
+) -> Result<Task, ConfigError> {
     if subtasks.is_empty() {
         return Err(invalid(
             "subtasks",
             "need at least 1 subtask (in priority order), got none",
         ));
     }
-    let mut reward_index = Vec::new();
+    let mut task = Task::default();
     for (i, s) in subtasks.iter().enumerate() {
-        let key = format!("subtasks[{i}].name");
-        let idx = env.subtask_index(&s.name).ok_or_else(|| {
-            invalid(
-                &key,
-                format!(
-                    "{:?} is not a subtask of {} (it has {:?})",
-                    s.name, env.name, env.subtasks
-                ),
-            )
-        })?;
-        if reward_index.contains(&idx) {
-            return Err(invalid(key, format!("{:?} is listed twice", s.name)));
+        let (key, idx) = match &s.reward {
+            None => (
+                format!("subtasks[{i}].name"),
+                env.subtask_index(&s.name).ok_or_else(|| {
+                    invalid(
+                        format!("subtasks[{i}].name"),
+                        format!(
+                            "{:?} is not a reward component of {} (it has {:?}); name one, or \
+                             set subtasks[{i}].reward",
+                            s.name, env.name, env.subtasks
+                        ),
+                    )
+                })?,
+            ),
+            Some(RewardRef::Name(r)) => (
+                format!("subtasks[{i}].reward"),
+                env.subtask_index(r).ok_or_else(|| {
+                    invalid(
+                        format!("subtasks[{i}].reward"),
+                        format!(
+                            "{r:?} is not a reward component of {} (it has {:?})",
+                            env.name, env.subtasks
+                        ),
+                    )
+                })?,
+            ),
+            Some(RewardRef::Index(r)) if *r < env.subtasks.len() => {
+                (format!("subtasks[{i}].reward"), *r)
+            }
+            Some(RewardRef::Index(r)) => {
+                return Err(invalid(
+                    format!("subtasks[{i}].reward"),
+                    format!(
+                        "{r} is beyond the reward vector of {}: it has {} components {:?}",
+                        env.name,
+                        env.subtasks.len(),
+                        env.subtasks
+                    ),
+                ));
+            }
+        };
+        if task.reward_index.contains(&idx) {
+            return Err(invalid(
+                key,
+                format!("reward component {:?} is learnt twice", env.subtasks[idx]),
+            ));
         }
-        reward_index.push(idx);
+        if subtasks[..i].iter().any(|o| o.name == s.name) {
+            return Err(invalid(
+                format!("subtasks[{i}].name"),
+                format!("{:?} is listed twice", s.name),
+            ));
+        }
+        task.reward_index.push(idx);
+        let signal_index = |n: &str| signals.iter().position(|s| s == n);
+        let resolve = |c: &Option<Condition>, k: &str| {
+            c.as_ref()
+                .map(|c| c.resolve(signal_index))
+                .transpose()
+                .map_err(|m| invalid(format!("subtasks[{i}].{k}"), m))
+        };
+        if s.violation.is_some() && s.epsilon.is_none() {
+            return Err(invalid(
+                format!("subtasks[{i}].violation"),
+                "only a constraint (a subtask with an epsilon) has violations",
+            ));
+        }
+        task.violation.push(resolve(&s.violation, "violation")?);
+        task.goal.push(resolve(&s.goal, "goal")?);
         let last = i + 1 == subtasks.len();
         match (s.epsilon, last) {
             (None, false) => {
@@ -117,5 +198,5 @@ pub(super) fn validate(
             ));
         }
     }
-    Ok(reward_index)
+    Ok(task)
 }

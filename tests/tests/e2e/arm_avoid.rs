@@ -26,7 +26,7 @@ fn uniform_data(n_subtasks: usize, seed: u64) -> (ReplayBuffer, usize) {
     let mut buf = ReplayBuffer::new(6, 3, n_subtasks, TRANSITIONS).expect("capacity > 0");
     let (mut episode, mut hits) = (0u64, 0);
     while buf.len() < TRANSITIONS {
-        let mut obs = env.reset(seed ^ (episode << 20)).to_vec();
+        let mut obs = env.reset(seed ^ (episode << 20)).unwrap().to_vec();
         episode += 1;
         for _ in 0..50 {
             let a = [0; 3].map(|_| rng.uniform_range(-1.0, 1.0));

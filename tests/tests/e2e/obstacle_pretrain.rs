@@ -62,7 +62,7 @@ fn episode(
             env.reset_to(&s)
                 .expect("starts outside the obstacle are valid"),
         ),
-        None => obs.copy_from_slice(env.reset(seed)),
+        None => obs.copy_from_slice(env.reset(seed).unwrap()),
     }
     let mut out = Vec::new();
     let mut policy = policy;

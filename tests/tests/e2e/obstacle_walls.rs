@@ -46,7 +46,7 @@ fn uniform_data(seed: u64) -> ReplayBuffer {
     let mut episode = 0u64;
     while buf.len() < TRANSITIONS {
         let mut obs = [0.0f32; 2];
-        obs.copy_from_slice(env.reset(seed ^ (episode << 20)));
+        obs.copy_from_slice(env.reset(seed ^ (episode << 20)).unwrap());
         episode += 1;
         loop {
             let a = [rng.uniform_range(-1.0, 1.0), rng.uniform_range(-1.0, 1.0)];

@@ -1,0 +1,223 @@
+//! The client against the Rust server on loopback: a served environment steps as the same
+//! environment does in process, and bad answers, hangs and bad requests are caught.
+
+use super::server::EnvService;
+use super::*;
+use crate::env::{PointNav, make_env};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
+
+/// Serves `service` on a free loopback port from a thread of its own; the address.
+fn serve(service: EnvService) -> String {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+            tx.send(listener.local_addr().unwrap().to_string()).unwrap();
+            tonic::transport::Server::builder()
+                .add_service(psqd_proto::v1::env_server_server::EnvServerServer::new(
+                    service,
+                ))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+                .await
+                .unwrap();
+        });
+    });
+    rx.recv().unwrap()
+}
+
+fn config(addr: &str, service_spec: &EnvService) -> EnvServerConfig {
+    let _ = service_spec;
+    EnvServerConfig {
+        address: addr.to_owned(),
+        timeout_ms: 300,
+        start_timeout_ms: 2_000,
+        max_restarts: 2,
+        ..Default::default()
+    }
+}
+
+/// The spec as the coordinator would fetch and record it.
+fn with_spec(mut cfg: EnvServerConfig) -> EnvServerConfig {
+    cfg.spec = Some(fetch_spec(&cfg).unwrap());
+    cfg
+}
+
+#[test]
+fn a_served_point_nav_steps_exactly_as_point_nav_in_process() {
+    let service = EnvService::new(3, || make_env("point-nav").unwrap());
+    let addr = serve(service);
+    let cfg = with_spec(EnvServerConfig {
+        address: addr,
+        ..Default::default()
+    });
+    let spec = cfg.spec.clone().unwrap();
+    assert_eq!((spec.obs_dim, spec.action_dim, spec.state_dim), (2, 2, 2));
+    assert_eq!(spec.rewards, crate::env::point_nav::SUBTASKS);
+    assert_eq!(spec.fixed_starts.len(), 10);
+    let mut served = ServedEnvs::connect(&cfg, "served-point-nav", 3).unwrap();
+    assert_eq!(served.num_envs(), 3);
+    let mut local: Vec<PointNav> = (0..3).map(|_| PointNav::new()).collect();
+    for (i, env) in local.iter_mut().enumerate() {
+        let seed = 10 + i as u64;
+        let first = VecEnv::reset(&mut served, i, Start::Uniform(seed))
+            .unwrap()
+            .to_vec();
+        assert_eq!(first, env.reset_uniform(seed).unwrap());
+    }
+    let mut rng = psqd_core::Rng::new(1);
+    for _ in 0..30 {
+        let actions: Vec<f32> = (0..6).map(|_| rng.uniform_range(-1.0, 1.0)).collect();
+        served.step(&actions).unwrap();
+        for (i, env) in local.iter_mut().enumerate() {
+            let own = env.step(&actions[2 * i..2 * i + 2]).unwrap();
+            let got = served.outcome(i);
+            assert_eq!(
+                (got.obs, got.rewards, got.terminals, got.truncated),
+                (own.obs, own.rewards, own.terminals, own.truncated)
+            );
+        }
+    }
+    // Bad actions are refused here, before anything crosses.
+    assert!(matches!(
+        served.step(&[0.0; 5]),
+        Err(EnvError::ActionLength { .. })
+    ));
+    assert!(matches!(
+        served.step(&[0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0]),
+        Err(EnvError::NonFiniteAction { .. })
+    ));
+    // One instance's start from a state, and one the server refuses (inside the obstacle).
+    let mut one = ServedEnv::connect(&cfg, "served-point-nav", 3).unwrap();
+    assert_eq!(one.reset_to(&[8.0, -9.0]).unwrap(), [8.0, -9.0]);
+    let e = one.reset_to(&[4.0, 0.0]).unwrap_err();
+    assert!(
+        matches!(&e, EnvError::InvalidStart { reason, .. } if reason.contains("inside the obstacle")),
+        "{e}"
+    );
+}
+
+/// An environment that misbehaves on its `k`-th step: a NaN observation, or a hang.
+struct Faulty {
+    inner: PointNav,
+    steps: Arc<AtomicU32>,
+    nan_at: u32,
+    hang_at: u32,
+    obs: [f32; 2],
+}
+
+impl Env for Faulty {
+    fn spec(&self) -> &EnvSpec {
+        self.inner.spec()
+    }
+    fn reset(&mut self, seed: u64) -> Result<&[f32], EnvError> {
+        self.inner.reset(seed)
+    }
+    fn reset_uniform(&mut self, seed: u64) -> Result<&[f32], EnvError> {
+        self.inner.reset_uniform(seed)
+    }
+    fn reset_to(&mut self, start: &[f32]) -> Result<&[f32], EnvError> {
+        self.inner.reset_to(start)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step<'_>, EnvError> {
+        let k = self.steps.fetch_add(1, Ordering::SeqCst) + 1;
+        if k == self.hang_at {
+            std::thread::sleep(Duration::from_millis(1_000));
+        }
+        let s = self.inner.step(action)?;
+        self.obs.copy_from_slice(s.obs);
+        if k == self.nan_at {
+            self.obs[1] = f32::NAN;
+        }
+        Ok(Step {
+            obs: &self.obs,
+            ..s
+        })
+    }
+    fn t(&self) -> u32 {
+        self.inner.t()
+    }
+    fn is_over(&self) -> bool {
+        self.inner.is_over()
+    }
+    fn success(&self, level: usize) -> bool {
+        self.inner.success(level)
+    }
+}
+
+fn faulty(nan_at: u32, hang_at: u32) -> (String, Arc<AtomicU32>) {
+    let steps = Arc::new(AtomicU32::new(0));
+    let counter = steps.clone();
+    let service = EnvService::new(1, move || {
+        Box::new(Faulty {
+            inner: PointNav::new(),
+            steps: counter.clone(),
+            nan_at,
+            hang_at,
+            obs: [0.0; 2],
+        })
+    });
+    (serve(service), steps)
+}
+
+#[test]
+fn a_non_finite_observation_is_dropped_whole_with_a_clear_error() {
+    let (addr, _) = faulty(3, 0);
+    let service = EnvService::new(1, || make_env("point-nav").unwrap());
+    let cfg = with_spec(config(&addr, &service));
+    let mut env = ServedEnv::connect(&cfg, "faulty", 1).unwrap();
+    env.reset(1).unwrap();
+    let before = {
+        env.step(&[0.1, 0.1]).unwrap();
+        env.step(&[0.1, 0.1]).unwrap().obs.to_vec()
+    };
+    let e = env.step(&[0.1, 0.1]).unwrap_err();
+    assert!(
+        matches!(&e, EnvError::BadReply(m) if m.contains("obs[1] is NaN")),
+        "{e}"
+    );
+    // Nothing of the bad answer was taken.
+    assert_eq!(env.envs().outcome(0).obs, before);
+    assert_eq!(env.t(), 2);
+}
+
+#[test]
+fn a_hung_server_is_lost_and_reached_again_and_every_episode_starts_afresh() {
+    let (addr, steps) = faulty(0, 2);
+    let service = EnvService::new(1, || make_env("point-nav").unwrap());
+    let cfg = with_spec(config(&addr, &service));
+    let mut env = ServedEnv::connect(&cfg, "hangs", 1).unwrap();
+    env.reset(1).unwrap();
+    env.step(&[0.1, 0.1]).unwrap();
+    let e = env.step(&[0.1, 0.1]).unwrap_err();
+    assert!(
+        matches!(&e, EnvError::Restarted(m) if m.contains("hung")),
+        "{e}"
+    );
+    assert_eq!(env.envs().restarts(), 1);
+    // After a restart every instance must be reset first.
+    assert!(matches!(env.step(&[0.1, 0.1]), Err(EnvError::EpisodeOver)));
+    env.reset(2).unwrap();
+    env.step(&[0.1, 0.1]).unwrap();
+    assert!(steps.load(Ordering::SeqCst) >= 3);
+}
+
+#[test]
+fn a_server_serving_another_environment_is_refused_by_what_differs() {
+    let arm = serve(EnvService::new(1, || make_env("planar-arm").unwrap()));
+    let nav = serve(EnvService::new(1, || make_env("point-nav").unwrap()));
+    let mut cfg = with_spec(EnvServerConfig {
+        address: nav,
+        ..Default::default()
+    });
+    cfg.address = arm;
+    let e = ServedEnvs::connect(&cfg, "x", 1).err().unwrap().to_string();
+    assert!(
+        e.contains("another environment") && e.contains("obs_dim 6 ≠ 2"),
+        "{e}"
+    );
+}

@@ -1,0 +1,117 @@
+//! Environments served by another process, end to end: the Rust example env of `examples/rail/`
+//! through `coordinator up --config examples/rail.toml`, and a server killed in the middle of a
+//! run, which its actor starts again while the run goes on.
+
+use crate::harness::*;
+use std::path::Path;
+use std::time::Duration;
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the workspace root")
+}
+
+/// The rail example's config with this build's server and tiny budgets.
+fn rail_sets(extra: &[&str]) -> Vec<String> {
+    let server = bin("rail-env");
+    assert!(
+        server.is_file(),
+        "{} missing: run the suite with `cargo test --workspace`",
+        server.display()
+    );
+    let mut sets = fault(&[
+        "learner.sampler.grid.side=9",
+        "env_server.num_envs=4",
+        "eval.random_starts=3",
+    ]);
+    sets.push(format!(
+        "env_server.command=[{:?}]",
+        server.display().to_string()
+    ));
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    sets
+}
+
+/// The run's pids of `rail-env` servers (children of its actors).
+fn rail_servers() -> Vec<u32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").expect("/proc").flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let exe = std::fs::read_link(format!("/proc/{pid}/exe")).unwrap_or_default();
+        if exe == bin("rail-env") {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+#[test]
+fn the_rust_example_env_runs_the_whole_pipeline_through_coordinator_up() {
+    let dir = TempDir::new("rail");
+    let run_dir = dir.0.join("run");
+    let config = repo().join("examples/rail.toml");
+    let c = Coordinator::up(
+        &run_dir,
+        &["--config", config.to_str().unwrap()],
+        &rail_sets(&[]),
+    );
+    let (ok, log) = c.finish(Duration::from_secs(300));
+    assert!(ok, "the run failed:\n{}", log.join("\n"));
+    // The server's spec went into the resolved config; the learner sized its nets from it.
+    let resolved: toml::Table =
+        toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
+    let spec = &resolved["env_server"]["spec"];
+    assert_eq!(spec["obs_dim"].as_integer(), Some(1), "{spec}");
+    assert_eq!(spec["action_dim"].as_integer(), Some(1));
+    assert_eq!(spec["fixed_starts"].as_array().map(Vec::len), Some(5));
+    let s = summary(&run_dir);
+    let last = s["final_eval"].clone();
+    assert_eval_shape(&last, &["end", "goal", "effort"], 5);
+    // No server outlives its run.
+    assert!(
+        rail_servers().is_empty(),
+        "left behind: {:?}",
+        rail_servers()
+    );
+}
+
+#[test]
+fn a_server_killed_mid_run_is_started_again_and_the_run_completes() {
+    let dir = TempDir::new("rail-kill");
+    let run_dir = dir.0.join("run");
+    let config = repo().join("examples/rail.toml");
+    let mut c = Coordinator::up(
+        &run_dir,
+        &["--config", config.to_str().unwrap()],
+        &rail_sets(&["budgets.pretrain_env_steps=6000", "actors=1"]),
+    );
+    c.wait_for(
+        |l| l.contains("started") && l.contains("actor 0"),
+        Duration::from_secs(60),
+    );
+    let mut servers = Vec::new();
+    wait_until(
+        "the actor's env server runs",
+        Duration::from_secs(30),
+        || {
+            servers = rail_servers();
+            !servers.is_empty()
+        },
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    for pid in &servers {
+        signal(*pid, libc::SIGKILL);
+    }
+    let (ok, log) = c.finish(Duration::from_secs(300));
+    assert!(ok, "the run failed:\n{}", log.join("\n"));
+    let actor_log = std::fs::read_to_string(run_dir.join("logs/actor-0.log")).unwrap();
+    assert!(
+        actor_log.contains("env server lost; starting it again"),
+        "{actor_log}"
+    );
+    let s = summary(&run_dir);
+    assert_eval_shape(&s["final_eval"], &["end", "goal", "effort"], 5);
+}
