@@ -20,7 +20,7 @@ pub fn episode_rng(seed: u64, level: usize, episode: usize) -> Rng {
 /// How the policy proposes candidate actions.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ProposalKind {
-    /// The jittered grid (2-D actions).
+    /// The jittered grid (1-D and 2-D actions).
     Grid(GridSpec),
     /// The ASVGD sampler nets, `particles` candidates from each level's sampler.
     Asvgd { particles: usize },

@@ -3,10 +3,11 @@
 //!
 //! A policy holds one soft Q-net per priority level (`qs[0]` = highest priority), the slack
 //! `ε_i` of every constraint level, and the proposal mechanism:
-//! - **grid** (importance sampling): a 20×20 grid over `[−1,1]²` with fresh N(0, σ²) jitter per
-//!   call; the arbiter's categorical over its points;
+//! - **grid** (importance sampling): `side` points over `[−1,1]` for 1-D actions, a
+//!   `side × side` grid over `[−1,1]²` for 2-D ones, with fresh N(0, σ²) jitter per call; the
+//!   arbiter's categorical over its points;
 //! - **ASVGD**: one sampler net per level, `a = tanh(f_φ(s, ζ))`; N candidates from each with the
-//!   same ζ, resampled by the arbiter weights.
+//!   same ζ, resampled by the arbiter weights. Any action dimension.
 //!
 //! With one level the policy is that subtask's plain Boltzmann policy `π(a|s) ∝ exp Q(s,a)`
 //! (pre-training exploration).
@@ -16,11 +17,17 @@ use crate::nn::{Mlp, MlpCache};
 use crate::priority::{cap_at, masked_log_weights, priority_mask, sample_log_categorical};
 use serde::{Deserialize, Serialize};
 
-/// The jittered uniform grid of candidate actions (2-D actions only).
+/// Most action dimensions the grid runs in: `side` candidates in 1-D, `side²` in 2-D. In
+/// `d` dimensions it would need `side^d` candidates per state (1,000 for the default side of 10
+/// in 3-D, 10,000 in 4-D), every one through every Q net of every next state of a batch; higher
+/// dimensions take the ASVGD sampler instead.
+pub const GRID_MAX_DIM: usize = 2;
+
+/// The jittered uniform grid of candidate actions (1-D and 2-D actions, [`GRID_MAX_DIM`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GridSpec {
-    /// Points per side (20 → 400 candidates).
+    /// Points per side (20 → 400 candidates in 2-D, 20 in 1-D).
     pub side: usize,
     /// Standard deviation of the fresh Gaussian jitter added to every point on every call.
     pub jitter_std: f32,
@@ -36,16 +43,28 @@ impl Default for GridSpec {
 }
 
 impl GridSpec {
-    /// Number of candidates.
-    pub fn len(&self) -> usize {
-        self.side * self.side
+    /// Whether the grid runs with `action_dim`-dimensional actions: 1 ..= [`GRID_MAX_DIM`].
+    pub fn runs_in(action_dim: usize) -> bool {
+        (1..=GRID_MAX_DIM).contains(&action_dim)
     }
+
+    /// Number of candidates with `action_dim`-dimensional actions: `side^action_dim`.
+    pub fn points(&self, action_dim: usize) -> usize {
+        (0..action_dim).map(|_| self.side).product()
+    }
+
     pub fn is_empty(&self) -> bool {
         self.side == 0
     }
 
-    /// Writes `side²` jittered points (`K × 2`, row-major) into `out`, every one inside the
-    /// action box `[−1, 1]²`: a jittered coordinate past an edge is reflected back across it.
+    /// Writes the `side^d` jittered points (`K × d`, row-major, `d = action_dim`) into `out`,
+    /// every one inside the action box `[−1, 1]^d`: a jittered coordinate past an edge is
+    /// reflected back across it.
+    ///
+    /// The points of a side are `g_i = −1 + i · 2/(side − 1)`, `i = 0 … side − 1`, both ends
+    /// included. In 1-D, candidate `i` is `g_i`; in 2-D, candidate `k = i·side + j` is
+    /// `(g_i, g_j)`. Every coordinate draws its own jitter, candidate by candidate and the first
+    /// coordinate first.
     ///
     /// The edge points sit on the box's boundary, so without the reflection half of their
     /// jittered copies (36 of the 100 candidates of a 10 × 10 grid) would lie outside it. There a
@@ -53,22 +72,37 @@ impl GridSpec {
     /// was scored for: point-nav clips a step to norm 1. The arbiter then admitted entering steps
     /// that the net rated as staying out, and the `max` backup took its maximum over
     /// extrapolated values (`docs/algorithm.md`, "Candidates inside the action box").
-    pub fn fill(&self, rng: &mut Rng, out: &mut [f32]) {
-        debug_assert_eq!(out.len(), 2 * self.len());
+    ///
+    /// # Panics
+    /// When the grid does not run in `action_dim` ([`GridSpec::runs_in`]); the policy and the
+    /// learner's config refuse such a grid before anything fills one.
+    pub fn fill(&self, action_dim: usize, rng: &mut Rng, out: &mut [f32]) {
+        debug_assert_eq!(out.len(), action_dim * self.points(action_dim));
         let step = if self.side > 1 {
             2.0 / (self.side - 1) as f32
         } else {
             0.0
         };
-        let mut k = 0;
-        for i in 0..self.side {
-            for j in 0..self.side {
-                out[k] =
-                    reflect_into_box(-1.0 + step * i as f32 + self.jitter_std * rng.normal_f32());
-                out[k + 1] =
-                    reflect_into_box(-1.0 + step * j as f32 + self.jitter_std * rng.normal_f32());
-                k += 2;
+        let jittered = |i: usize, rng: &mut Rng| {
+            reflect_into_box(-1.0 + step * i as f32 + self.jitter_std * rng.normal_f32())
+        };
+        match action_dim {
+            1 => {
+                for (i, x) in out.iter_mut().enumerate().take(self.side) {
+                    *x = jittered(i, rng);
+                }
             }
+            2 => {
+                let mut k = 0;
+                for i in 0..self.side {
+                    for j in 0..self.side {
+                        out[k] = jittered(i, rng);
+                        out[k + 1] = jittered(j, rng);
+                        k += 2;
+                    }
+                }
+            }
+            d => panic!("the grid runs in 1-d and 2-d actions, not in {d}-d"),
         }
     }
 }
@@ -114,7 +148,9 @@ pub enum PolicyError {
     },
     #[error("{qs} q-nets but {samplers} sampler nets")]
     SamplerCount { qs: usize, samplers: usize },
-    #[error("the grid sampler needs 2-d actions, got {0}")]
+    #[error(
+        "the grid sampler runs with 1-d and 2-d actions, not {0}-d ones; use the asvgd sampler"
+    )]
     GridDims(usize),
     #[error("observation has {got} values, expected {expected}")]
     ObsDim { expected: usize, got: usize },
@@ -215,13 +251,13 @@ impl ArbiterPolicy {
         }
         let k = match &proposals {
             Proposals::Grid(g) => {
-                if action_dim != 2 {
+                if !GridSpec::runs_in(action_dim) {
                     return Err(PolicyError::GridDims(action_dim));
                 }
                 if g.is_empty() {
                     return Err(PolicyError::NoParticles);
                 }
-                g.len()
+                g.points(action_dim)
             }
             Proposals::Asvgd {
                 samplers,
@@ -339,7 +375,7 @@ impl ArbiterPolicy {
         let k = self.allowed.len();
         match &self.proposals {
             Proposals::Grid(g) => {
-                g.fill(rng, &mut self.candidates);
+                g.fill(da, rng, &mut self.candidates);
                 for (q, out) in self.qs.iter().zip(&mut self.q_values) {
                     let h = q.first_width();
                     self.state_part.resize(h, 0.0);
@@ -450,14 +486,109 @@ mod tests {
                 side: 10,
                 jitter_std: std,
             };
-            let mut pts = vec![0.0; 2 * g.len()];
+            let mut pts = vec![0.0; 2 * g.points(2)];
             let mut rng = Rng::new(3);
             for _ in 0..50 {
-                g.fill(&mut rng, &mut pts);
+                g.fill(2, &mut rng, &mut pts);
                 assert!(pts.iter().all(|v| (-1.0..=1.0).contains(v)), "{pts:?}");
             }
         }
     }
+
+    /// The 1-D grid of side 5 without jitter: `−1 + i·2/4`, both ends included, as each side of
+    /// the 2-D grid is; with jitter, one normal per point and every point inside `[−1, 1]`.
+    #[test]
+    fn the_1d_grid_has_side_points_over_the_action_interval() {
+        let mut g = GridSpec {
+            side: 5,
+            jitter_std: 0.0,
+        };
+        assert!(GridSpec::runs_in(1) && GridSpec::runs_in(2));
+        assert!(!GridSpec::runs_in(0) && !GridSpec::runs_in(3));
+        assert_eq!((g.points(1), g.points(2)), (5, 25));
+        let mut pts = vec![9.0; g.points(1)];
+        g.fill(1, &mut Rng::new(0), &mut pts);
+        assert_eq!(pts, [-1.0, -0.5, 0.0, 0.5, 1.0]);
+        g.jitter_std = 0.1;
+        let mut rng = Rng::new(4);
+        let mut draws = Rng::new(4);
+        g.fill(1, &mut rng, &mut pts);
+        for (i, &p) in pts.iter().enumerate() {
+            let z = draws.normal_f32();
+            assert_eq!(
+                p,
+                reflect_into_box(-1.0 + 0.5 * i as f32 + 0.1 * z),
+                "point {i}"
+            );
+        }
+        assert_eq!(rng.next_u64(), draws.next_u64(), "one draw per point");
+        // The 2-D grid's first coordinate runs over the same points, row by row.
+        g.jitter_std = 0.0;
+        let mut flat = vec![0.0; 2 * g.points(2)];
+        g.fill(2, &mut Rng::new(0), &mut flat);
+        let firsts: Vec<f32> = flat.chunks_exact(2).step_by(5).map(|p| p[0]).collect();
+        assert_eq!(firsts, [-1.0, -0.5, 0.0, 0.5, 1.0]);
+    }
+
+    /// The 2-D grid as the default run has always drawn it: candidate `k = i·side + j` at
+    /// `(g_i, g_j)`, the jitter of `x` drawn before that of `y`, point by point. Without jitter
+    /// the side-3 grid by hand; with it, the 10 × 10 grid of the default run against that
+    /// rule written out, to the bit, and the first candidates' values pinned.
+    #[test]
+    fn the_2d_grid_keeps_its_candidates_and_their_order() {
+        let g = GridSpec {
+            side: 3,
+            jitter_std: 0.0,
+        };
+        let mut pts = vec![0.0; 2 * g.points(2)];
+        g.fill(2, &mut Rng::new(0), &mut pts);
+        #[rustfmt::skip]
+        let by_hand = [
+            -1.0, -1.0,   -1.0, 0.0,   -1.0, 1.0,
+             0.0, -1.0,    0.0, 0.0,    0.0, 1.0,
+             1.0, -1.0,    1.0, 0.0,    1.0, 1.0,
+        ];
+        assert_eq!(pts, by_hand);
+
+        let g = GridSpec {
+            side: 10,
+            jitter_std: 0.1,
+        };
+        let mut rng = Rng::new(42);
+        let mut reference_rng = Rng::new(42);
+        let mut pts = vec![0.0; 2 * g.points(2)];
+        let mut reference = vec![0.0; 200];
+        for _ in 0..3 {
+            g.fill(2, &mut rng, &mut pts);
+            let step = 2.0 / 9.0f32;
+            let mut k = 0;
+            for i in 0..10 {
+                for j in 0..10 {
+                    reference[k] =
+                        reflect_into_box(-1.0 + step * i as f32 + 0.1 * reference_rng.normal_f32());
+                    reference[k + 1] =
+                        reflect_into_box(-1.0 + step * j as f32 + 0.1 * reference_rng.normal_f32());
+                    k += 2;
+                }
+            }
+            assert_eq!(pts, reference);
+        }
+        assert_eq!(rng.next_u64(), reference_rng.next_u64());
+        let mut pts = vec![0.0; 200];
+        g.fill(2, &mut Rng::new(0), &mut pts);
+        assert_eq!(pts[..6], PINNED_2D_GRID_START);
+    }
+
+    /// The first three candidates of the jittered 10 × 10 grid, σ = 0.1, from `Rng::new(0)`,
+    /// as the 2-D-only grid drew them before the grid ran in 1-D too.
+    const PINNED_2D_GRID_START: [f32; 6] = [
+        -0.934_573_53,
+        -0.940_270_25,
+        -0.905_831_63,
+        -0.770_988_1,
+        -0.884_036_3,
+        -0.540_487_35,
+    ];
 
     #[test]
     fn a_reflected_edge_point_keeps_the_folded_normal_mean() {
@@ -467,12 +598,12 @@ mod tests {
             side: 2,
             jitter_std: 0.1,
         };
-        let mut pts = vec![0.0; 2 * g.len()];
+        let mut pts = vec![0.0; 2 * g.points(2)];
         let mut rng = Rng::new(11);
         let n = 40_000;
         let mut sum = 0.0f64;
         for _ in 0..n {
-            g.fill(&mut rng, &mut pts);
+            g.fill(2, &mut rng, &mut pts);
             sum += f64::from(pts[6]) + f64::from(pts[7]);
         }
         let mean = sum / (2 * n) as f64;
@@ -536,6 +667,65 @@ mod tests {
             ArbiterPolicy::new(qs, vec![0.1], 2, 2, Proposals::Grid(GridSpec::default())),
             Err(PolicyError::EpsCount { .. })
         ));
+    }
+
+    /// The arbiter acts in every action dimension its proposals run in: the grid in 1-d (side
+    /// candidates) and 2-d (side²); ASVGD in 1, 2, 3 and 5; the grid refuses 3-d and 0-d.
+    #[test]
+    fn the_arbiter_acts_in_every_dimension_its_proposals_run_in() {
+        let sampler = |seed, ds, da| {
+            let spec = MlpSpec {
+                input_dim: ds + da,
+                hidden: vec![8],
+                output_dim: da,
+                activation: Activation::Tanh,
+            };
+            Mlp::new(spec, &mut Rng::new(seed)).unwrap()
+        };
+        let grid = GridSpec {
+            side: 7,
+            jitter_std: 0.1,
+        };
+        let cases = [(true, 3, 1), (true, 1, 2), (false, 1, 1), (false, 2, 2)];
+        let cases = cases.into_iter().chain([(false, 6, 3), (false, 4, 5)]);
+        for (on_grid, ds, da) in cases {
+            let qs = vec![q(1, ds + da), q(2, ds + da), q(3, ds + da)];
+            let (proposals, k) = if on_grid {
+                (Proposals::Grid(grid), grid.points(da))
+            } else {
+                let samplers = (0..3).map(|i| sampler(10 + i, ds, da)).collect();
+                let proposals = Proposals::Asvgd {
+                    samplers,
+                    particles: 5,
+                };
+                (proposals, 15)
+            };
+            let mut p = ArbiterPolicy::new(qs, vec![0.5, 0.5], ds, da, proposals).unwrap();
+            let mut rng = Rng::new(8);
+            let mut a = vec![0.0; da];
+            for t in 0..10 {
+                let obs: Vec<f32> = (0..ds).map(|i| (t + i) as f32 * 0.2 - 1.0).collect();
+                let info = p.act(&obs, &mut rng, &mut a).unwrap();
+                let (candidates, logw) = p.last_candidates();
+                assert_eq!((candidates.len(), logw.len()), (k * da, k), "{ds} → {da}");
+                assert_eq!(
+                    a,
+                    candidates[info.candidate * da..(info.candidate + 1) * da]
+                );
+                assert!(a.iter().all(|x| (-1.0..=1.0).contains(x)), "{a:?}");
+                assert!(p.allowed[info.candidate] && (1..=3).contains(&info.level));
+            }
+        }
+        assert_eq!((grid.points(1), grid.points(2)), (7, 49));
+        for da in [0, 3] {
+            let err = ArbiterPolicy::new(vec![q(1, 2 + da)], vec![], 2, da, Proposals::Grid(grid))
+                .unwrap_err();
+            assert_eq!(err, PolicyError::GridDims(da));
+        }
+        assert_eq!(
+            PolicyError::GridDims(3).to_string(),
+            "the grid sampler runs with 1-d and 2-d actions, not 3-d ones; use the asvgd sampler"
+        );
     }
 
     #[test]

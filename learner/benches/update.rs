@@ -82,7 +82,7 @@ fn flops(case: &Case, q: &MlpSpec, sampler: Option<&MlpSpec>) -> f64 {
     let online = 2.0 * b * qm * 3.0;
     match sampler {
         None => {
-            let k = case.cfg.sampler.grid.len() as f64;
+            let k = case.cfg.sampler.grid.points(case.action_dim) as f64;
             2.0 * b * k * qm * (1 + case.constraints) as f64 + online
         }
         Some(sp) => {
@@ -156,7 +156,7 @@ fn measure(case: &Case, threads: usize, seconds: f64) -> (f64, f64) {
             Some(sp),
         )
     } else {
-        let mut u = GridUpdater::new(case.obs_dim, &cfg);
+        let mut u = GridUpdater::new(case.obs_dim, case.action_dim, &cfg);
         (
             Box::new(move |rng: &mut Rng| {
                 buf.sample(cfg.batch_size, rng, &mut idx, &mut batch)

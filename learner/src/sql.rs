@@ -2,7 +2,9 @@
 //! step by step; constrained by higher-priority nets when adapting (PSQD).
 //!
 //! One update, for a batch `(s, a, r, s', done)`:
-//! 1. fresh jittered grid `a'_1..a'_K` (shared by the whole batch);
+//! 1. fresh jittered grid `a'_1..a'_K` (shared by the whole batch): `side` points for 1-D
+//!    actions, `side²` for 2-D ones (the grid runs in no more,
+//!    [`GRID_MAX_DIM`](psqd_core::policy::GRID_MAX_DIM));
 //! 2. for every next state: `Q_target(s', a'_j)` and each constraint's `Q_i(s', a'_j)` through the
 //!    split first layer; the state's priority mask `C(s', ·)` at its level;
 //! 3. `V(s')` by the configured estimator (quadrature over the grid, or the reference's samples
@@ -186,6 +188,7 @@ struct StateScratch {
 #[derive(Debug, Clone)]
 pub struct GridUpdater {
     obs_dim: usize,
+    action_dim: usize,
     grid: GridSpec,
     estimator: ValueEstimator,
     batch_mixing: bool,
@@ -254,10 +257,13 @@ fn td_target(
 }
 
 impl GridUpdater {
-    pub fn new(obs_dim: usize, cfg: &LearnerConfig) -> Self {
+    /// The workspace for `action_dim`-dimensional actions, which the grid must run in
+    /// ([`GridSpec::runs_in`]; `LearnerConfig::validate_for` refuses any other).
+    pub fn new(obs_dim: usize, action_dim: usize, cfg: &LearnerConfig) -> Self {
         let s = &cfg.sampler;
         Self {
             obs_dim,
+            action_dim,
             grid: s.grid,
             estimator: cfg.value_estimator,
             batch_mixing: s.batch_mixing,
@@ -268,7 +274,7 @@ impl GridUpdater {
             tau: cfg.tau,
             hard_every: cfg.hard_update_every,
             threads: cfg.threads_per_update.max(1),
-            candidates: vec![0.0; 2 * s.grid.len()],
+            candidates: vec![0.0; action_dim * s.grid.points(action_dim)],
             parts: Vec::new(),
             values: Vec::new(),
             levels: Vec::new(),
@@ -300,9 +306,10 @@ impl GridUpdater {
         n_sub: usize,
         rng: &mut Rng,
     ) -> Result<UpdateStats, UpdateError> {
-        let (ds, bsz, kk) = (self.obs_dim, batch.size, self.grid.len());
+        let (ds, bsz) = (self.obs_dim, batch.size);
+        let kk = self.grid.points(self.action_dim);
         // 1. One jittered grid for the whole batch.
-        self.grid.fill(rng, &mut self.candidates);
+        self.grid.fill(self.action_dim, rng, &mut self.candidates);
         // 2. Per-action parts of the first layer, once per update: [target, online, constraints…].
         let sampled = self.estimator == ValueEstimator::Sampled;
         let needs_policy = sampled;
@@ -324,6 +331,7 @@ impl GridUpdater {
         let job = StateJob {
             ds,
             kk,
+            da: self.action_dim,
             target: &nets.target,
             online: &nets.q,
             cons,
@@ -397,7 +405,7 @@ impl GridUpdater {
                 k,
                 self.reward_scale,
                 self.gamma,
-                self.estimator.log_volume(2),
+                self.estimator.log_volume(self.action_dim),
             );
         }
         // 4. TD target.
@@ -436,6 +444,8 @@ impl GridUpdater {
 struct StateJob<'a> {
     ds: usize,
     kk: usize,
+    /// The action dimension (the grid's).
+    da: usize,
     target: &'a Mlp,
     online: &'a Mlp,
     cons: &'a [Constraint],
@@ -534,14 +544,14 @@ impl StateJob<'_> {
                 ValueEstimator::Grid | ValueEstimator::Integral | ValueEstimator::Max => {
                     *lv = self.grid_q(b, scr, true, false);
                     // Over w_j = Q_target(s', a'_j) + ln C(s', a'_j) at all K points:
-                    // V(s') = max_j w_j for `max`, else logmeanexp_j w_j, plus the log area of
-                    // the action square for `integral` (the grid sampler's actions are 2-D).
+                    // V(s') = max_j w_j for `max`, else logmeanexp_j w_j, plus the log volume
+                    // of the action box [−1, 1]^d for `integral` (d ln 2).
                     scr.logw.resize(self.kk, 0.0);
                     masked_log_weights(&scr.q_target, &scr.allowed, &mut scr.logw);
                     *v = if self.estimator == ValueEstimator::Max {
                         max_of(&scr.logw)
                     } else {
-                        logmeanexp(&scr.logw) + self.estimator.log_volume(2)
+                        logmeanexp(&scr.logw) + self.estimator.log_volume(self.da)
                     };
                 }
                 ValueEstimator::Sampled => {
@@ -710,7 +720,7 @@ mod tests {
             let mut c = cfg(0.0);
             c.value_estimator = ValueEstimator::Max;
             c.bound_values = bound;
-            let mut u = GridUpdater::new(2, &c);
+            let mut u = GridUpdater::new(2, 2, &c);
             let mut batch = batch_at([0.0, 0.0], 2);
             batch.max_rewards = vec![-0.05];
             let stats = u
@@ -772,7 +782,7 @@ mod tests {
                 let mut c = cfg(0.1);
                 c.value_estimator = estimator;
                 c.hard_update_every = 2;
-                let mut u = GridUpdater::new(2, &c);
+                let mut u = GridUpdater::new(2, 2, &c);
                 u.set_threads(threads);
                 let mut nets = qnets(q0.clone());
                 let mut rng = Rng::new(3);
@@ -827,7 +837,7 @@ mod tests {
             "grid {exact} vs integral {continuous}"
         );
         let mut rng = Rng::new(0);
-        let mut u = GridUpdater::new(2, &cfg(0.0));
+        let mut u = GridUpdater::new(2, 2, &cfg(0.0));
         let stats = u
             .update(
                 &mut qnets(linear_q(c)),
@@ -886,7 +896,7 @@ mod tests {
                 .map(|&cd| (cd as f64).powi(2) * sigma * sigma / 2.0)
                 .sum::<f64>();
         assert!(unreflected - jittered > 5e-3, "{unreflected} vs {jittered}");
-        let mut u = GridUpdater::new(2, &cfg(sigma as f32));
+        let mut u = GridUpdater::new(2, 2, &cfg(sigma as f32));
         let mut sum = 0.0;
         for _ in 0..200 {
             sum += u
@@ -908,6 +918,82 @@ mod tests {
         );
     }
 
+    /// Q(s, a) = c·a for 1-d actions (two state inputs, as `linear_q`).
+    fn linear_q_1d(c: f32) -> Mlp {
+        let spec = MlpSpec {
+            input_dim: 3,
+            hidden: vec![],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
+        Mlp::from_params(spec, vec![0.0, 0.0, c, 0.0]).unwrap()
+    }
+
+    /// The 1-d grid of side 5 without jitter is `g = (−1, −½, 0, ½, 1)`, so for Q = 2a:
+    /// `grid` is ln[(e⁻² + e⁻¹ + 1 + e + e²)/5] ≈ 0.8425, `integral` that plus ln 2 (the
+    /// interval's length, not the square's area), `max` Q(1) = 2, `expected`
+    /// ln[Σ e^{2q}/Σ e^{q}]; under the constraint Q₁ = 4a with ε = 1 only a = 1 is allowed
+    /// (4g ≥ 3) and Q = −a gives ln(e⁻¹/5) = −1 − ln 5, the masked points counted in K.
+    #[test]
+    fn the_1d_grid_values_by_hand() {
+        let e = |x: f64| x.exp();
+        let sum_q = e(-2.0) + e(-1.0) + 1.0 + e(1.0) + e(2.0);
+        let sum_2q = e(-4.0) + e(-2.0) + 1.0 + e(2.0) + e(4.0);
+        let grid = (sum_q / 5.0).ln();
+        assert!((grid - 0.8425).abs() < 1e-4, "{grid}");
+        for (estimator, expected) in [
+            (ValueEstimator::Grid, grid),
+            (ValueEstimator::Integral, grid + std::f64::consts::LN_2),
+            (ValueEstimator::Max, 2.0),
+            (ValueEstimator::Expected, (sum_2q / sum_q).ln()),
+        ] {
+            let mut c = cfg(0.0);
+            c.sampler.grid.side = 5;
+            c.value_estimator = estimator;
+            let mut u = GridUpdater::new(2, 1, &c);
+            let mut batch = batch_at([0.3, -0.2], 3);
+            batch.actions = vec![0.5; 3];
+            let stats = u
+                .update(
+                    &mut qnets(linear_q_1d(2.0)),
+                    &[],
+                    &batch,
+                    0,
+                    1,
+                    &mut Rng::new(1),
+                )
+                .unwrap();
+            assert!(
+                (stats.mean_value as f64 - expected).abs() < 1e-5,
+                "{estimator:?}: {} vs {expected}",
+                stats.mean_value
+            );
+        }
+        let mut c = cfg(0.0);
+        c.sampler.grid.side = 5;
+        let cons = [Constraint::uncapped(Arc::new(linear_q_1d(4.0)), 1.0)];
+        let mut u = GridUpdater::new(2, 1, &c);
+        let mut batch = batch_at([0.0, 0.0], 2);
+        batch.actions = vec![0.0; 2];
+        let stats = u
+            .update(
+                &mut qnets(linear_q_1d(-1.0)),
+                &cons,
+                &batch,
+                0,
+                1,
+                &mut Rng::new(1),
+            )
+            .unwrap();
+        let expected = -1.0 - 5f64.ln();
+        assert_eq!(stats.mean_level, 2.0);
+        assert!(
+            (stats.mean_value as f64 - expected).abs() < 1e-5,
+            "{} vs {expected}",
+            stats.mean_value
+        );
+    }
+
     /// Constrained target: with Q₁(s,a) = 4a₀ and ε = 1, the mask keeps grid points with
     /// 4a₀ ≥ 4 − 1, i.e. a₀ ≥ 0.75 (the last 3 of 20 columns); V = ln[(1/K) Σ_allowed exp Q₂].
     #[test]
@@ -923,7 +1009,7 @@ mod tests {
         ] {
             let mut c = cfg(0.0);
             c.value_estimator = estimator;
-            let mut u = GridUpdater::new(2, &c);
+            let mut u = GridUpdater::new(2, 2, &c);
             let mut rng = Rng::new(1);
             let stats = u
                 .update(
@@ -1011,7 +1097,7 @@ mod tests {
                 eps: 1.0,
                 ceiling,
             }];
-            let mut u = GridUpdater::new(2, &cfg(0.0));
+            let mut u = GridUpdater::new(2, 2, &cfg(0.0));
             let stats = u
                 .update(
                     &mut qnets(linear_q(q2)),
@@ -1070,7 +1156,7 @@ mod tests {
             let mut c = cfg(0.1);
             c.value_estimator = ValueEstimator::Sampled;
             c.sampler.batch_mixing = mixing;
-            let mut u = GridUpdater::new(2, &c);
+            let mut u = GridUpdater::new(2, 2, &c);
             u.update(
                 &mut qnets(q.clone()),
                 &[],
@@ -1171,10 +1257,10 @@ mod tests {
     fn bandit_c(cfg: &LearnerConfig, value: fn(&[f32]) -> f32) -> f64 {
         let mut rng = Rng::new(11);
         let grid = cfg.sampler.grid;
-        let mut pts = vec![0.0; 2 * grid.len()];
+        let mut pts = vec![0.0; 2 * grid.points(2)];
         let mut l_sum = 0.0;
         for _ in 0..2000 {
-            grid.fill(&mut rng, &mut pts);
+            grid.fill(2, &mut rng, &mut pts);
             let rs: Vec<f32> = pts.chunks_exact(2).map(bandit_reward).collect();
             l_sum += value(&rs) as f64;
         }
@@ -1195,7 +1281,7 @@ mod tests {
                 .unwrap();
         }
         let mut nets = QNets::new(2, 2, &cfg, &mut rng).unwrap();
-        let mut u = GridUpdater::new(2, &cfg);
+        let mut u = GridUpdater::new(2, 2, &cfg);
         let (mut batch, mut idx) = (Batch::default(), Vec::new());
         for _ in 0..900 {
             buf.sample(cfg.batch_size, &mut rng, &mut idx, &mut batch)

@@ -406,7 +406,9 @@ impl Learner {
             let nets = QNets::new(spec.obs_dim, spec.action_dim, &cfg, &mut init)?;
             let sub_cfg = cfg.for_subtask(index);
             let updater = match cfg.sampler.kind {
-                SamplerKind::Grid => Updater::Grid(GridUpdater::new(spec.obs_dim, &sub_cfg)),
+                SamplerKind::Grid => {
+                    Updater::Grid(GridUpdater::new(spec.obs_dim, spec.action_dim, &sub_cfg))
+                }
                 SamplerKind::Asvgd => Updater::Asvgd(
                     AsvgdUpdater::new(spec.obs_dim, spec.action_dim, &sub_cfg),
                     SamplerNets::new(spec.obs_dim, spec.action_dim, &cfg, &mut init)?,
