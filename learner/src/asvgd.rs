@@ -1,5 +1,6 @@
-//! Soft Q-learning with an amortised SVGD sampler (`docs/algorithm.md`), for higher-dimensional
-//! actions (planar arm). One update = one sampler step and one Q step, both from the same batch.
+//! Soft Q-learning with an amortised SVGD sampler (`docs/algorithm.md`), for actions of any
+//! dimension (the planar arm's are 3-D, past what the grid runs in). One update = one sampler
+//! step and one Q step, both from the same batch.
 //!
 //! Sampler `a = tanh(f_φ(s, ζ))`, `ζ ~ N(0, I)`. Per state: `2N` draws, the first `N` "fixed"
 //! `x_i` (constants), the last `N` "updated" `y_j`;

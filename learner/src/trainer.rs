@@ -1533,6 +1533,131 @@ pub(crate) mod tests {
         ));
     }
 
+    /// Random transitions of a synthetic environment with `obs_dim`-d observations,
+    /// `action_dim`-d actions and `n_sub` subtasks: actions uniform in the box, reward `i`
+    /// `−|a_{i mod d}|`, an occasional terminal of the first subtask.
+    fn random_replay(obs_dim: usize, action_dim: usize, n_sub: usize) -> ReplayBuffer {
+        let mut rng = Rng::new(17);
+        let mut buf = ReplayBuffer::new(obs_dim, action_dim, n_sub, 1000).unwrap();
+        for _ in 0..200 {
+            let s: Vec<f32> = (0..obs_dim).map(|_| rng.normal_f32()).collect();
+            let a: Vec<f32> = (0..action_dim)
+                .map(|_| rng.uniform_range(-1.0, 1.0))
+                .collect();
+            let r: Vec<f32> = (0..n_sub).map(|i| -a[i % action_dim].abs()).collect();
+            let done: Vec<bool> = (0..n_sub)
+                .map(|i| i == 0 && rng.uniform_f32() < 0.1)
+                .collect();
+            let next: Vec<f32> = s.iter().map(|x| 0.9 * x + 0.1).collect();
+            buf.push(&s, &a, &r, &done, &next).unwrap();
+        }
+        buf
+    }
+
+    /// Nets sized from the spec in every action dimension each sampler runs in: the grid in
+    /// 1-d and 2-d, ASVGD in 1-, 2-, 3- and 5-d (5 is past what a run's transition record
+    /// holds, but the learner itself has no bound). With every value estimator, each learner
+    /// pre-trains three subtasks, adapts level 3 under two constraints, filters its replay,
+    /// acts with its arbiter and with a policy built from its snapshot as actors build theirs,
+    /// and restores its own state.
+    #[test]
+    fn every_sampler_trains_adapts_and_acts_in_the_dimensions_it_runs_in() {
+        use psqd_core::acting::{PolicyRecipe, ProposalKind};
+        use psqd_run::config::learner::ValueEstimator;
+        let runs = [
+            (SamplerKind::Grid, 1, 1),
+            (SamplerKind::Grid, 3, 2),
+            (SamplerKind::Asvgd, 2, 1),
+            (SamplerKind::Asvgd, 1, 2),
+            (SamplerKind::Asvgd, 6, 3),
+            (SamplerKind::Asvgd, 4, 5),
+        ];
+        let estimators = [
+            ValueEstimator::Grid,
+            ValueEstimator::Integral,
+            ValueEstimator::Sampled,
+            ValueEstimator::Expected,
+            ValueEstimator::Max,
+        ];
+        for (kind, obs_dim, action_dim) in runs {
+            for estimator in estimators {
+                let what = format!("{kind:?} {estimator:?} obs {obs_dim} action {action_dim}");
+                let spec = EnvSpec {
+                    name: format!("synthetic-{obs_dim}-{action_dim}"),
+                    obs_dim,
+                    action_dim,
+                    subtasks: vec!["a".into(), "b".into(), "c".into()],
+                    horizon: 10,
+                };
+                let mut cfg = LearnerConfig {
+                    hidden: vec![8, 8],
+                    batch_size: 8,
+                    eps: vec![1.0, 1.0],
+                    value_estimator: estimator,
+                    hard_update_every: 3,
+                    ..LearnerConfig::default()
+                };
+                cfg.sampler.kind = kind;
+                cfg.sampler.grid.side = 5;
+                cfg.sampler.hidden = vec![8];
+                cfg.sampler.svgd_particles = 4;
+                cfg.sampler.value_particles = 6;
+                let buf = random_replay(obs_dim, action_dim, 3);
+                let mut l = Learner::new(cfg.clone(), spec.clone()).unwrap();
+                for r in l.train(&buf, 4) {
+                    let r = r.unwrap_or_else(|e| panic!("{what}: {e}"));
+                    assert!(r.last.q_loss.is_finite() && r.last.mean_value.is_finite());
+                }
+                // The filter draws its uniform candidates in the spec's dimension.
+                l.filter_to_constraints(&buf, 3, &mut Rng::new(1)).unwrap();
+                l.begin_adaptation(3).unwrap();
+                let r = l.train(&buf, 3).pop().unwrap().unwrap();
+                assert!(
+                    (1.0..=3.0).contains(&r.last.mean_level) && r.last.q_loss.is_finite(),
+                    "{what}: {r:?}"
+                );
+                assert_eq!(l.unsound(), None, "{what}");
+                let obs: Vec<f32> = (0..obs_dim).map(|i| 0.1 * i as f32).collect();
+                let mut action = vec![0.0f32; action_dim];
+                let mut rng = Rng::new(3);
+                let recipe = PolicyRecipe {
+                    subtasks: spec.subtasks.clone(),
+                    eps: cfg.eps.clone(),
+                    proposals: match kind {
+                        SamplerKind::Grid => ProposalKind::Grid(cfg.sampler.grid),
+                        SamplerKind::Asvgd => ProposalKind::Asvgd {
+                            particles: cfg.sampler.value_particles,
+                        },
+                    },
+                    obs_dim,
+                    action_dim,
+                };
+                let snap = WeightsSnapshot::decode(&l.snapshot(1).encode()).unwrap();
+                for mut policy in [
+                    l.policy(&[0, 1, 2]).unwrap(),
+                    l.policy(&[1]).unwrap(),
+                    recipe.build(&snap, &[0, 1, 2]).unwrap(),
+                ] {
+                    let info = policy.act(&obs, &mut rng, &mut action).unwrap();
+                    assert!(
+                        action.iter().all(|a| (-1.0..=1.0).contains(a)),
+                        "{what}: {action:?}"
+                    );
+                    // The grid's side^d candidates, or each level's particles.
+                    let k = match kind {
+                        SamplerKind::Grid => 5usize.pow(action_dim as u32),
+                        SamplerKind::Asvgd => 6 * policy.levels(),
+                    };
+                    assert_eq!(policy.last_candidates().0.len(), k * action_dim, "{what}");
+                    assert!(info.candidate < k && info.level <= policy.levels());
+                }
+                let mut back = Learner::new(cfg, spec).unwrap();
+                back.restore_state(&l.save_state()).unwrap();
+                assert_eq!(back.save_state(), l.save_state(), "{what}");
+            }
+        }
+    }
+
     /// The ASVGD path end to end at the library level: pre-train both subtasks, adapt level 2
     /// (the sampler now sees the smooth constraint), act with the two-level arbiter, and round-trip
     /// the weights (q and sampler nets) through the snapshot format.

@@ -60,9 +60,10 @@ impl ValueEstimator {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SamplerKind {
-    /// Importance sampling over the jittered grid (2-D actions).
+    /// Importance sampling over the jittered grid: 1-D and 2-D actions (`side` and `side²`
+    /// candidates per state), no more.
     Grid,
-    /// Amortised SVGD sampler network.
+    /// Amortised SVGD sampler network: any action dimension.
     Asvgd,
 }
 
@@ -71,7 +72,7 @@ pub enum SamplerKind {
 #[serde(deny_unknown_fields, default)]
 pub struct SamplerConfig {
     pub kind: SamplerKind,
-    /// The IS grid: points per side and jitter std (20 × 20, N(0, 0.1²)).
+    /// The IS grid: points per side and jitter std (20 × 20 in 2-D, 20 in 1-D; N(0, 0.1²)).
     pub grid: GridSpec,
     /// Parity with the reference code: draw the sampled estimator's proposals from ONE
     /// categorical over the whole batch (mixing states) instead of one per state. Off by default;
@@ -245,8 +246,14 @@ pub enum ConfigError {
     EstimatorCount { subtasks: usize, got: usize },
     #[error("subtask_reward_scales has {got} entries but the task has {subtasks} subtasks")]
     ScaleCount { subtasks: usize, got: usize },
-    #[error("the grid sampler needs 2-d actions, the environment has {0}")]
-    GridDims(usize),
+    /// The grid sampler with actions it does not run in (more than
+    /// [`GRID_MAX_DIM`](psqd_core::policy::GRID_MAX_DIM) dimensions, or none); `candidates` is what it would need per state, `side^action_dim`.
+    #[error(
+        "\"grid\" with {action_dim}-d actions: the grid runs with 1-d and 2-d actions only \
+         (side or side × side candidates per state; side^{action_dim} = {candidates} here); use \
+         \"asvgd\", which runs in any action dimension"
+    )]
+    GridDims { action_dim: usize, candidates: u64 },
     #[error("bad learner config: {0}")]
     Parse(String),
 }
@@ -500,8 +507,12 @@ impl LearnerConfig {
                 got: self.subtask_reward_scales.len(),
             });
         }
-        if self.sampler.kind == SamplerKind::Grid && spec.action_dim != 2 {
-            return Err(ConfigError::GridDims(spec.action_dim));
+        if self.sampler.kind == SamplerKind::Grid && !GridSpec::runs_in(spec.action_dim) {
+            return Err(ConfigError::GridDims {
+                action_dim: spec.action_dim,
+                candidates: (self.sampler.grid.side as u64)
+                    .saturating_pow(u32::try_from(spec.action_dim).unwrap_or(u32::MAX)),
+            });
         }
         Ok(())
     }
@@ -586,10 +597,6 @@ mod tests {
                 got: 2
             }
         );
-        assert_eq!(
-            c.validate_for(&spec(3, 3)).unwrap_err(),
-            ConfigError::GridDims(3)
-        );
         LearnerConfig::planar_arm()
             .validate_for(&spec(3, 2))
             .unwrap();
@@ -598,6 +605,63 @@ mod tests {
             (partial.sampler.grid.side, partial.sampler.grid.jitter_std),
             (10, 0.1)
         );
+    }
+
+    /// The grid runs with 1-d and 2-d actions; from 3-d on it is refused with what it would
+    /// cost (`side^d` candidates per state: 20³ = 8,000 for the default side) and what to use
+    /// instead, while ASVGD takes every dimension.
+    #[test]
+    fn the_grid_runs_in_one_and_two_dimensions_and_asvgd_in_any() {
+        let spec = |action_dim| psqd_core::EnvSpec {
+            name: "x".into(),
+            obs_dim: 3,
+            action_dim,
+            subtasks: vec!["a".into(), "b".into()],
+            horizon: 10,
+        };
+        let grid = LearnerConfig {
+            eps: vec![1.0],
+            ..LearnerConfig::default()
+        };
+        let asvgd = LearnerConfig {
+            sampler: SamplerConfig {
+                kind: SamplerKind::Asvgd,
+                ..SamplerConfig::default()
+            },
+            ..grid.clone()
+        };
+        for d in [1, 2] {
+            grid.validate_for(&spec(d)).unwrap();
+        }
+        for (d, candidates) in [(3, 8_000), (4, 160_000), (5, 3_200_000)] {
+            let err = grid.validate_for(&spec(d)).unwrap_err();
+            assert_eq!(
+                err,
+                ConfigError::GridDims {
+                    action_dim: d,
+                    candidates
+                }
+            );
+        }
+        assert_eq!(
+            grid.validate_for(&spec(3)).unwrap_err().to_string(),
+            "\"grid\" with 3-d actions: the grid runs with 1-d and 2-d actions only (side or \
+             side × side candidates per state; side^3 = 8000 here); use \"asvgd\", which runs \
+             in any action dimension"
+        );
+        for d in [1, 2, 3, 5, 40] {
+            asvgd.validate_for(&spec(d)).unwrap();
+        }
+        // A side no u64 holds the power of is reported saturated, not wrapped.
+        let mut wide = grid.clone();
+        wide.sampler.grid.side = 1000;
+        assert!(matches!(
+            wide.validate_for(&spec(9)).unwrap_err(),
+            ConfigError::GridDims {
+                candidates: u64::MAX,
+                ..
+            }
+        ));
     }
 
     #[test]
