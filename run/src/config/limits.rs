@@ -1,6 +1,8 @@
 //! `[limits]`: bounds on what the learner accepts, and on a run's size.
 
 use super::{ConfigError, TransportKind, invalid};
+use psqd_core::EnvSpec;
+use psqd_core::wire::{MAX_ACTION_DIM, MAX_OBS_DIM, MAX_SUBTASKS, WireDims, WireError};
 use serde::{Deserialize, Serialize};
 
 /// Bounds on the values the learner accepts, beyond finiteness: a record outside them is
@@ -71,4 +73,55 @@ pub(super) fn validate_actors(actors: usize, transport: TransportKind) -> Result
         ));
     }
     Ok(())
+}
+
+/// The run's dimensions within what one transition record holds: observations of 1 to
+/// [`MAX_OBS_DIM`] values, actions of 1 to [`MAX_ACTION_DIM`], 1 to [`MAX_SUBTASKS`] subtasks.
+/// The shared-memory record has fixed arrays of those sizes, and the gRPC transport checks the
+/// same bounds on connect and on every batch, so a larger environment could not send a single
+/// transition; it is refused here, before anything starts, instead of by every actor.
+pub(super) fn validate_dims(spec: &EnvSpec) -> Result<(), ConfigError> {
+    let Err(e) = WireDims::from_spec(spec) else {
+        return Ok(());
+    };
+    let (key, what, max, limit) = match e {
+        WireError::DimTooLarge {
+            what: "n_subtasks",
+            value,
+            ..
+        } => (
+            "subtasks",
+            format!("{value} subtasks"),
+            MAX_SUBTASKS,
+            "MAX_SUBTASKS",
+        ),
+        WireError::DimTooLarge {
+            what: "action_dim",
+            value,
+            ..
+        } => (
+            "env",
+            format!("{}'s actions have {value} dimensions", spec.name),
+            MAX_ACTION_DIM,
+            "MAX_ACTION_DIM",
+        ),
+        WireError::DimTooLarge {
+            what: "obs_dim",
+            value,
+            ..
+        } => (
+            "env",
+            format!("{}'s observations have {value} values", spec.name),
+            MAX_OBS_DIM,
+            "MAX_OBS_DIM",
+        ),
+        other => return Err(invalid("env", other.to_string())),
+    };
+    Err(invalid(
+        key,
+        format!(
+            "{what}, but a transition record holds 1 to {max} (psqd_core::wire::{limit}, the \
+             shared-memory record's fixed size; gRPC checks the same bound)"
+        ),
+    ))
 }

@@ -227,8 +227,17 @@ impl RunConfig {
     }
 
     /// Checks every value and derives the run's spec; each section checks its own keys.
-    pub fn validate(mut file: RunConfigFile) -> Result<Self, ConfigError> {
+    pub fn validate(file: RunConfigFile) -> Result<Self, ConfigError> {
         let env = env_spec(&file.env).map_err(|e| invalid("env", e.to_string()))?;
+        Self::validate_for_env(file, env)
+    }
+
+    /// [`validate`](Self::validate) against the environment `env` (its dimensions and
+    /// subtasks) instead of the built-in one `file.env` names.
+    pub(crate) fn validate_for_env(
+        mut file: RunConfigFile,
+        env: EnvSpec,
+    ) -> Result<Self, ConfigError> {
         let reward_index = subtasks::validate(&file.subtasks, &env)?;
         let settings: Vec<SubtaskSettings> =
             file.subtasks.iter().map(SubtaskConfig::settings).collect();
@@ -237,9 +246,14 @@ impl RunConfig {
             subtasks: file.subtasks.iter().map(|s| s.name.clone()).collect(),
             ..env
         };
-        file.learner
-            .validate_for(&spec)
-            .map_err(|e| invalid("learner", e.to_string()))?;
+        limits::validate_dims(&spec)?;
+        file.learner.validate_for(&spec).map_err(|e| {
+            let key = match e {
+                learner::ConfigError::GridDims { .. } => "learner.sampler.kind",
+                _ => "learner",
+            };
+            invalid(key, e.to_string())
+        })?;
         network::validate(&file)?;
         limits::validate_actors(file.actors, file.transport)?;
         file.budgets.validate()?;
@@ -556,6 +570,97 @@ mod tests {
                 .to_string();
             assert!(err.contains(key), "{bad}: {err}");
         }
+    }
+
+    /// The environment's action dimension picks what runs: the grid in 1-d and 2-d, refused
+    /// from 3-d on with the key and the sampler to use instead; ASVGD in any dimension the
+    /// transition record holds, and past that (or past its observations or subtasks) the run is
+    /// refused with the limit named.
+    #[test]
+    fn the_action_dimension_decides_the_sampler_and_the_wire_bounds_the_dimensions() {
+        let env = |obs_dim, action_dim| EnvSpec {
+            name: "synthetic".into(),
+            obs_dim,
+            action_dim,
+            subtasks: vec!["obstacle".into(), "top_reach".into(), "side_reach".into()],
+            horizon: 100,
+        };
+        let grid = RunConfigFile::default();
+        let mut asvgd = RunConfigFile::default();
+        asvgd.learner.sampler.kind = SamplerKind::Asvgd;
+        let check = |file: &RunConfigFile, obs_dim, action_dim| {
+            RunConfig::validate_for_env(file.clone(), env(obs_dim, action_dim))
+                .map(|c| c.spec.action_dim)
+                .map_err(|e| e.to_string())
+        };
+        assert_eq!(check(&grid, 2, 1), Ok(1));
+        assert_eq!(check(&grid, 2, 2), Ok(2));
+        assert_eq!(
+            check(&grid, 2, 3).unwrap_err(),
+            "config key learner.sampler.kind: \"grid\" with 3-d actions: the grid runs with 1-d \
+             and 2-d actions only (side or side × side candidates per state; side^3 = 1000 here); \
+             use \"asvgd\", which runs in any action dimension"
+        );
+        for d in 1..=4 {
+            assert_eq!(check(&asvgd, 6, d), Ok(d));
+        }
+        assert_eq!(
+            check(&asvgd, 2, 5).unwrap_err(),
+            "config key env: synthetic's actions have 5 dimensions, but a transition record \
+             holds 1 to 4 (psqd_core::wire::MAX_ACTION_DIM, the shared-memory record's fixed \
+             size; gRPC checks the same bound)"
+        );
+        // The wire's bound comes first: a 5-d grid run hears of the record, not of the grid.
+        assert!(check(&grid, 2, 5).unwrap_err().contains("MAX_ACTION_DIM"));
+        let e = check(&asvgd, 9, 2).unwrap_err();
+        assert!(
+            e.starts_with("config key env: synthetic's observations have 9 values")
+                && e.contains("1 to 8 (psqd_core::wire::MAX_OBS_DIM"),
+            "{e}"
+        );
+        assert!(check(&asvgd, 2, 0).unwrap_err().contains("0 dimensions"));
+        // The built-in runs: point-nav's 2-d actions on the grid, the arm's 3-d ones on ASVGD.
+        let arm =
+            RunConfig::from_toml(include_str!("../../../deploy/planar-arm.toml"), &[]).unwrap();
+        assert_eq!(
+            (arm.spec.action_dim, arm.file.learner.sampler.kind),
+            (3, SamplerKind::Asvgd)
+        );
+        let e = RunConfig::from_toml(
+            include_str!("../../../deploy/planar-arm.toml"),
+            &["learner.sampler.kind=\"grid\"".into()],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.starts_with("config key learner.sampler.kind:"), "{e}");
+        let nav = RunConfig::default_with(&[]).unwrap();
+        assert_eq!(
+            (nav.spec.action_dim, nav.file.learner.sampler.kind),
+            (2, SamplerKind::Grid)
+        );
+        // Point-nav has five subtasks, one more than a record holds.
+        let all_five = [
+            "obstacle",
+            "top_reach",
+            "side_reach",
+            "left_reach",
+            "summed",
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let eps = if i < 4 { "epsilon = 1.0\n" } else { "" };
+            format!("[[subtasks]]\nname = \"{name}\"\n{eps}")
+        })
+        .collect::<String>();
+        let e = RunConfig::from_toml(&all_five, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("config key subtasks: 5 subtasks, but a transition record holds 1 to 4")
+                && e.contains("MAX_SUBTASKS"),
+            "{e}"
+        );
     }
 
     /// Every bad config names the offending key.
