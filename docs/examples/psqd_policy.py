@@ -81,10 +81,16 @@ class Policy:
         return mask, len(self.epsilon) + 1
 
     def grid(self, rng):
-        """The jittered grid of candidate actions psqd proposes (2-D actions)."""
+        """The jittered grid of candidate actions psqd proposes: side points for 1-D actions,
+        side x side for 2-D ones (psqd runs the grid in no more)."""
         side, std = self.proposals["side"], self.proposals["jitter_std"]
         ticks = np.linspace(-1.0, 1.0, side)
-        g = np.stack(np.meshgrid(ticks, ticks, indexing="ij"), axis=-1).reshape(-1, 2)
+        if self.action_dim == 1:
+            g = ticks.reshape(-1, 1)
+        elif self.action_dim == 2:
+            g = np.stack(np.meshgrid(ticks, ticks, indexing="ij"), axis=-1).reshape(-1, 2)
+        else:
+            raise ValueError(f"the grid runs with 1-D and 2-D actions, not {self.action_dim}-D")
         g = g + std * rng.standard_normal(g.shape)
         # A coordinate jittered past an edge of [-1, 1] is reflected back across it.
         g = np.where(g > 1.0, 2.0 - g, np.where(g < -1.0, -2.0 - g, g))
