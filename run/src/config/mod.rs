@@ -855,7 +855,10 @@ mod tests {
             s.reward = Some(RewardRef::Name(s.name.clone()));
         }
         // Conditions are inline tables, documented as one key each.
-        want.extend(["subtasks[].violation".to_owned(), "subtasks[].goal".to_owned()]);
+        want.extend([
+            "subtasks[].violation".to_owned(),
+            "subtasks[].goal".to_owned(),
+        ]);
         let mut full = toml::Table::try_from(&full).expect("a config serialises");
         if let Some(learner) = full.get_mut("learner").and_then(toml::Value::as_table_mut) {
             learner.remove("eps"); // derived from subtasks[].epsilon, as in `to_toml`

@@ -33,19 +33,42 @@ fn rail_sets(extra: &[&str]) -> Vec<String> {
     sets
 }
 
-/// The run's pids of `rail-env` servers (children of its actors).
-fn rail_servers() -> Vec<u32> {
+/// The parent of process `pid`, if it still runs.
+fn parent_of(pid: u32) -> Option<u32> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // `pid (comm) state ppid …`; comm may hold spaces, so split after its `)`.
+    stat.rsplit_once(')')?
+        .1
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+/// The `rail-env` servers that descend from process `root` (the run's coordinator).
+fn rail_servers_under(root: u32) -> Vec<u32> {
     let mut pids = Vec::new();
     for entry in std::fs::read_dir("/proc").expect("/proc").flatten() {
         let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
             continue;
         };
-        let exe = std::fs::read_link(format!("/proc/{pid}/exe")).unwrap_or_default();
-        if exe == bin("rail-env") {
-            pids.push(pid);
+        if std::fs::read_link(format!("/proc/{pid}/exe")).ok() != Some(bin("rail-env")) {
+            continue;
+        }
+        let mut p = pid;
+        while let Some(up) = parent_of(p).filter(|&u| u > 1) {
+            if up == root {
+                pids.push(pid);
+                break;
+            }
+            p = up;
         }
     }
     pids
+}
+
+fn alive(pid: u32) -> bool {
+    Path::new(&format!("/proc/{pid}")).exists()
 }
 
 #[test]
@@ -53,10 +76,24 @@ fn the_rust_example_env_runs_the_whole_pipeline_through_coordinator_up() {
     let dir = TempDir::new("rail");
     let run_dir = dir.0.join("run");
     let config = repo().join("examples/rail.toml");
-    let c = Coordinator::up(
+    let mut c = Coordinator::up(
         &run_dir,
         &["--config", config.to_str().unwrap()],
         &rail_sets(&[]),
+    );
+    c.wait_for(
+        |l| l.contains("started") && l.contains("actor 1"),
+        Duration::from_secs(60),
+    );
+    let root = c.child.id();
+    let mut servers = Vec::new();
+    wait_until(
+        "both actors' env servers run",
+        Duration::from_secs(30),
+        || {
+            servers = rail_servers_under(root);
+            servers.len() >= 2
+        },
     );
     let (ok, log) = c.finish(Duration::from_secs(300));
     assert!(ok, "the run failed:\n{}", log.join("\n"));
@@ -71,11 +108,8 @@ fn the_rust_example_env_runs_the_whole_pipeline_through_coordinator_up() {
     let last = s["final_eval"].clone();
     assert_eval_shape(&last, &["end", "goal", "effort"], 5);
     // No server outlives its run.
-    assert!(
-        rail_servers().is_empty(),
-        "left behind: {:?}",
-        rail_servers()
-    );
+    let left: Vec<u32> = servers.into_iter().filter(|&p| alive(p)).collect();
+    assert!(left.is_empty(), "env servers left behind: {left:?}");
 }
 
 #[test]
@@ -92,12 +126,13 @@ fn a_server_killed_mid_run_is_started_again_and_the_run_completes() {
         |l| l.contains("started") && l.contains("actor 0"),
         Duration::from_secs(60),
     );
+    let root = c.child.id();
     let mut servers = Vec::new();
     wait_until(
         "the actor's env server runs",
         Duration::from_secs(30),
         || {
-            servers = rail_servers();
+            servers = rail_servers_under(root);
             !servers.is_empty()
         },
     );
