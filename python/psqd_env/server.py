@@ -155,8 +155,8 @@ class Instances:
         high = np.asarray(act.high, dtype=np.float64)
         self.action_dim = int(act.shape[0])
         self.action_dtype = act.dtype
+        self.affine = False
         if args.identity_actions:
-            self.centre, self.half = None, None
             self.action_low = np.full(self.action_dim, -1.0)
             self.action_high = np.full(self.action_dim, 1.0)
         else:
@@ -164,6 +164,7 @@ class Instances:
                 raise ServeError(f"{args.env}'s action space has infinite bounds (low {low.tolist()}, high {high.tolist()}), which [-1, 1] cannot be mapped onto; --identity-actions passes psqd's actions unmapped")
             # low + (a + 1)/2·(high − low), written so that [-1, 1] maps onto itself exactly.
             self.centre, self.half = (low + high) / 2.0, (high - low) / 2.0
+            self.affine = not ((low == -1.0).all() and (high == 1.0).all())
             self.action_low, self.action_high = low, high
 
         obs = env.observation_space
@@ -252,7 +253,7 @@ class Instances:
         try:
             obs, _ = self.scratch.reset(seed=0)
             self._obs_array([obs], 1)
-            self._results([self.scratch.step(self._map(np.zeros((1, self.action_dim)))[0])])
+            self._results([self.scratch.step(self._map(np.zeros((1, self.action_dim), np.float32))[0])])
         except (Failed, KeyError, ValueError, TypeError) as e:
             raise ServeError(f"{self.name} does not serve what was asked: {_one_line(e)}") from None
 
@@ -327,11 +328,12 @@ class Instances:
         return self._obs_array(obs, n), rew, sig, term, components, np.asarray(truncated, dtype=bool)
 
     def _map(self, actions):
-        """psqd's actions `(n, action_dim)` as the env's, clipped to [-1, 1] and mapped."""
-        a = np.clip(actions, -1.0, 1.0)
-        if self.centre is not None:
-            a = self.centre + a * self.half
-        return a.astype(self.action_dtype, copy=False)
+        """psqd's actions `(n, action_dim)` as the env's, clipped to [-1, 1] and mapped (in
+        place when they are float32 and the Box is [-1, 1])."""
+        a = np.minimum(np.maximum(actions, -1.0, out=actions), 1.0, out=actions)
+        if self.affine:
+            a = a * self.half + self.centre
+        return a if a.dtype == self.action_dtype else a.astype(self.action_dtype)
 
     # --- the calls ---------------------------------------------------------------------------
 
@@ -384,16 +386,15 @@ class Instances:
         return out
 
     def step(self, actions):
-        """Steps every instance with its row of `actions` (flat); returns `(obs, rewards,
+        """Steps every instance with its row of `actions` (flat float32, which this changes);
+        returns `(obs, rewards,
         signals, terminated, truncated)`, arrays in the reply's order."""
         n, a = self.num_envs, self.action_dim
-        actions = np.fromiter(actions, dtype=np.float32, count=len(actions))
         if actions.size != n * a:
             raise Refused(f"{actions.size} action values for {n} instances of action_dim {a}: {n * a} expected")
         actions = actions.reshape(n, a)
-        finite = np.isfinite(actions).all(axis=1)
-        if not finite.all():
-            bad = np.flatnonzero(~finite)
+        if not np.isfinite(actions).all():
+            bad = np.flatnonzero(~np.isfinite(actions).all(axis=1))
             raise Refused(f"actions of instances {bad.tolist()} are not finite: {actions[bad[0]].tolist()}")
         if self.over.any():
             bad = np.flatnonzero(self.over).tolist()
@@ -436,32 +437,30 @@ def _one_line(e):
     return " ".join(str(e).split()) or type(e).__name__
 
 
-def make_servicer(inst):
-    """The `EnvServer` servicer over `inst`, calls served one at a time."""
+def make_handler(inst):
+    """The gRPC handler of `psqd.v1.EnvServer` over `inst`, calls served one at a time. Step's
+    messages go through `psqd_env.wire`; GetSpec's and Reset's through protobuf."""
     import grpc
 
+    from . import wire
     from .proto import load
 
-    pb, pb_grpc = load()
+    pb, _ = load()
     lock = threading.Lock()
-
-    def spec_reply():
-        return pb.EnvSpecReply(
-            name=inst.name,
-            obs_dim=inst.obs_dim,
-            action_dim=inst.action_dim,
-            num_envs=inst.num_envs,
-            rewards=inst.reward_names,
-            signals=inst.signal_keys,
-            horizon=inst.horizon,
-            state_dim=inst.state_dim,
-            uniform_reset=inst.uniform_reset,
-            fixed_starts=inst.fixed_starts.reshape(-1).tolist(),
-            action_low=np.asarray(inst.action_low, dtype=np.float32).tolist(),
-            action_high=np.asarray(inst.action_high, dtype=np.float32).tolist(),
-        )
-
-    spec = spec_reply()
+    spec = pb.EnvSpecReply(
+        name=inst.name,
+        obs_dim=inst.obs_dim,
+        action_dim=inst.action_dim,
+        num_envs=inst.num_envs,
+        rewards=inst.reward_names,
+        signals=inst.signal_keys,
+        horizon=inst.horizon,
+        state_dim=inst.state_dim,
+        uniform_reset=inst.uniform_reset,
+        fixed_starts=inst.fixed_starts.reshape(-1).tolist(),
+        action_low=np.asarray(inst.action_low, dtype=np.float32).tolist(),
+        action_high=np.asarray(inst.action_high, dtype=np.float32).tolist(),
+    )
 
     def serve(context, call):
         with lock:
@@ -477,31 +476,30 @@ def make_servicer(inst):
                 print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
                 context.abort(grpc.StatusCode.INTERNAL, msg)
 
-    class Servicer(pb_grpc.EnvServerServicer):
-        def GetSpec(self, request, context):
-            return spec
+    def get_spec(request, context):
+        return spec
 
-        def Reset(self, request, context):
-            def call():
-                obs = inst.reset(list(request.envs), list(request.seeds), request.mode, request.states)
-                return pb.ResetReply(obs=obs.reshape(-1).tolist())
+    def reset(request, context):
+        def call():
+            obs = inst.reset(list(request.envs), list(request.seeds), request.mode, request.states)
+            return pb.ResetReply(obs=obs.reshape(-1).tolist())
 
-            return serve(context, call)
+        return serve(context, call)
 
-        def Step(self, request, context):
-            def call():
-                obs, rewards, signals, terminated, truncated = inst.step(request.actions)
-                return pb.StepReply(
-                    obs=obs.reshape(-1).tolist(),
-                    rewards=rewards.reshape(-1).tolist(),
-                    signals=signals.reshape(-1).tolist(),
-                    terminated=terminated.reshape(-1).tolist(),
-                    truncated=truncated.tolist(),
-                )
+    def step(actions, context):
+        return serve(context, lambda: wire.encode_step_reply(*inst.step(actions)))
 
-            return serve(context, call)
+    def decode_step(data):
+        return wire.decode_step_request(data, pb.StepRequest.FromString)
 
-    return Servicer(), pb_grpc
+    return grpc.method_handlers_generic_handler(
+        "psqd.v1.EnvServer",
+        {
+            "GetSpec": grpc.unary_unary_rpc_method_handler(get_spec, pb.GetSpecRequest.FromString, pb.EnvSpecReply.SerializeToString),
+            "Reset": grpc.unary_unary_rpc_method_handler(reset, pb.ResetRequest.FromString, pb.ResetReply.SerializeToString),
+            "Step": grpc.unary_unary_rpc_method_handler(step, decode_step, None),
+        },
+    )
 
 
 def start(argv):
@@ -516,10 +514,8 @@ def start(argv):
     if args.workers < 1:
         raise ServeError(f"--workers must be at least 1, not {args.workers}")
     inst = Instances(args)
-    servicer, pb_grpc = make_servicer(inst)
     # No SO_REUSEPORT: a second server on a taken port fails instead of sharing it.
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=args.workers), options=[("grpc.so_reuseport", 0)])
-    pb_grpc.add_EnvServerServicer_to_server(servicer, server)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=args.workers), handlers=[make_handler(inst)], options=[("grpc.so_reuseport", 0)])
     try:
         bound = server.add_insecure_port(args.listen)
     except RuntimeError as e:
