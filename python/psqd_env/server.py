@@ -185,6 +185,8 @@ class Instances:
             self.fixed_starts = np.asarray(starts, dtype=np.float32).reshape(-1, self.state_dim)
 
         sources = _split(args.rewards) if args.rewards else (["psqd"] if hook_names is not None else ["reward"])
+        if not sources:
+            raise ServeError("--rewards names no reward source")
         self.reward_sources = []
         names = []
         for src in sources:
@@ -387,8 +389,7 @@ class Instances:
 
     def step(self, actions):
         """Steps every instance with its row of `actions` (flat float32, which this changes);
-        returns `(obs, rewards,
-        signals, terminated, truncated)`, arrays in the reply's order."""
+        returns `(obs, rewards, signals, terminated, truncated)`, arrays in the reply's order."""
         n, a = self.num_envs, self.action_dim
         if actions.size != n * a:
             raise Refused(f"{actions.size} action values for {n} instances of action_dim {a}: {n * a} expected")

@@ -149,6 +149,7 @@ class Options(unittest.TestCase):
             (["--env", MIRROR_ID, "--rewards", "mo"], "no vector reward"),
             (["--env", MIRROR_ID, "--rewards", "psqd"], "no psqd_reward_names"),
             (["--env", MIRROR_ID, "--rewards", "bonus"], "unknown reward source 'bonus'"),
+            (["--env", MIRROR_ID, "--rewards", ","], "no reward source"),
             (["--env", MIRROR_ID, "--rewards", "reward,info:cost", "--reward-names", "a"], "names 1 components"),
             (["--env", MIRROR_ID, "--rewards", "info:cost,info:cost"], "repeat"),
             (["--env", MIRROR_ID, "--num-envs", "0"], "--num-envs"),
