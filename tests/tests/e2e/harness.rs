@@ -476,65 +476,8 @@ pub fn assert_eval_shape(e: &serde_json::Value, subtasks: &[&str], fixed: usize)
     }
 }
 
-/// The Python packages the suite's Python checks need: the stock gRPC client (grpcio,
-/// grpcio-reflection, protobuf) and the policy-export example (safetensors, numpy).
-pub const PYTHON_PACKAGES: [&str; 5] = [
-    "grpcio",
-    "grpcio-reflection",
-    "protobuf",
-    "safetensors",
-    "numpy",
-];
-
-/// A Python interpreter with [`PYTHON_PACKAGES`]: `$PSQD_PYTHON` when set (`.ci/run` sets it),
-/// else a virtual environment made once under the build directory and installed into. Without
-/// one the calling test fails, with the reason; it never skips.
-pub fn python_env() -> String {
-    if let Ok(python) = std::env::var("PSQD_PYTHON") {
-        return python;
-    }
-    let venv = bin_dir().join("test-venv");
-    let python = venv.join("bin").join("python");
-    let imports = |py: &std::path::Path| {
-        Command::new(py)
-            .args([
-                "-c",
-                "import grpc, grpc_reflection, google.protobuf, safetensors, numpy",
-            ])
-            .output()
-            .is_ok_and(|o| o.status.success())
-    };
-    if !imports(&python) {
-        let made = Command::new("python3")
-            .args(["-m", "venv"])
-            .arg(&venv)
-            .status()
-            .unwrap_or_else(|e| panic!("the Python checks need python3 ({e}), or PSQD_PYTHON"));
-        assert!(
-            made.success(),
-            "python3 -m venv {} failed (is python3-venv installed?)",
-            venv.display()
-        );
-        let installed = Command::new(&python)
-            .args([
-                "-m",
-                "pip",
-                "install",
-                "--quiet",
-                "--disable-pip-version-check",
-            ])
-            .args(PYTHON_PACKAGES)
-            .status()
-            .expect("the virtual environment's python runs");
-        assert!(
-            installed.success() && imports(&python),
-            "cannot install {} into {}; set PSQD_PYTHON to a Python that has them",
-            PYTHON_PACKAGES.join(", "),
-            venv.display()
-        );
-    }
-    python.display().to_string()
-}
+/// The Python interpreter of the Python checks, shared with the other test binaries.
+pub use psqd_tests::python_env;
 
 /// `GET /metrics` of the run in `run_dir` (its address from `endpoint.json`): the status line
 /// and the body.
