@@ -8,10 +8,11 @@ For each env, `local` steps `num_envs` instances made by gymnasium.make, one `en
 loop, resetting an instance when its episode ends: the most the server can serve, since it runs
 exactly that loop. `served` starts `python/serve.py --env ID --num-envs N` as a subprocess and
 steps it through the protocol: one Step call steps every instance; instances whose episode is
-over are reset in one Reset call. Both count env steps (instances × calls). The served lines
-also give the CPU time per Step call of the client and of the server (on Linux), which say more
-than the rate on a machine that is busy with other work. Prints one JSON object per measurement
-on stdout.
+over are reset in one Reset call. `grpc-floor` is a server that answers every Step with one
+canned reply and steps nothing: what a round trip through gRPC's Python stack costs. All count
+env steps (instances × calls). The served lines also give the CPU time per Step call of the
+client and of the server (on Linux), which say more than the rate on a machine that is busy
+with other work. Prints one JSON object per measurement on stdout.
 """
 
 import argparse
@@ -83,7 +84,10 @@ def process_cpu_s(pid):
 
 
 def start_server(env_id, n, extra=()):
-    cmd = [sys.executable, os.path.join(HERE, "serve.py"), "--env", env_id, *extra, "--listen", "127.0.0.1:0", "--num-envs", str(n)]
+    if env_id == "canned":
+        cmd = [sys.executable, os.path.abspath(__file__), "--canned", str(n)]
+    else:
+        cmd = [sys.executable, os.path.join(HERE, "serve.py"), "--env", env_id, *extra, "--listen", "127.0.0.1:0", "--num-envs", str(n)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     prefix = "psqd-env-server listening on "
@@ -147,11 +151,41 @@ def bench_served(env_id, n, seconds, extra=()):
         proc.wait(timeout=10)
 
 
+def canned_server(n, dim):
+    """Serves Step with one canned reply (the size of the null env's), touching no env: what
+    gRPC itself costs. Runs in its own process (`bench_env.py --canned N`)."""
+    from concurrent import futures
+
+    import grpc
+
+    from psqd_env import proto, wire
+
+    pb, _ = proto.load()
+    reply = wire.encode_step_reply(np.zeros(n * dim), np.zeros(n), np.zeros(0), np.zeros(n, bool), np.zeros(n, bool))
+    spec = pb.EnvSpecReply(name="canned", obs_dim=dim, action_dim=dim, num_envs=n, rewards=["reward"], horizon=0)
+    handler = grpc.method_handlers_generic_handler(
+        "psqd.v1.EnvServer",
+        {
+            "GetSpec": grpc.unary_unary_rpc_method_handler(lambda r, c: spec, pb.GetSpecRequest.FromString, pb.EnvSpecReply.SerializeToString),
+            "Reset": grpc.unary_unary_rpc_method_handler(lambda r, c: pb.ResetReply(obs=[0.0] * (len(r.envs) * dim)), pb.ResetRequest.FromString, pb.ResetReply.SerializeToString),
+            "Step": grpc.unary_unary_rpc_method_handler(lambda r, c: reply, None, None),
+        },
+    )
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=1), handlers=[handler])
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    print(f"psqd-env-server listening on 127.0.0.1:{port}", flush=True)
+    server.wait_for_termination()
+
+
 def main():
+    if len(sys.argv) == 3 and sys.argv[1] == "--canned":
+        return canned_server(int(sys.argv[2]), 2)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--num-envs", type=int, default=16)
     ap.add_argument("--envs", default="psqd/PointNav-v0,psqd/Null-v0")
+    ap.add_argument("--no-canned", dest="canned", action="store_false", help="skip the gRPC floor: a server answering Step with a canned reply")
     args = ap.parse_args()
     common = {"cpu": cpu_name(), "cores": os.cpu_count(), "num_envs": args.num_envs}
     for env_id in [e for e in args.envs.split(",") if e]:
@@ -159,6 +193,9 @@ def main():
         print(json.dumps({"bench": f"{env_id}/local", "steps_per_s": round(rate), **common}), flush=True)
         served = bench_served(env_id, args.num_envs, args.seconds)
         print(json.dumps({"bench": f"{env_id}/served", **served, **common, "load_1min": load()}), flush=True)
+    if args.canned:
+        served = bench_served("canned", args.num_envs, args.seconds)
+        print(json.dumps({"bench": "grpc-floor/served", **served, **common, "load_1min": load()}), flush=True)
 
 
 def load():
