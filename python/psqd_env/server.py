@@ -263,12 +263,13 @@ class Instances:
 
     def _reward_extractor(self):
         """A function of one step's `(reward, info)` giving its reward components: a number or a
-        sequence, made into the `(n, num_rewards)` array once for all instances."""
+        sequence, made into the `(n, num_rewards)` array once for all instances; None when they
+        are the step's reward itself."""
         name = self.name
         if len(self.reward_sources) == 1:
             kind, _, key = self.reward_sources[0]
             if kind in ("reward", "mo"):
-                return lambda reward, info: reward
+                return None  # the rewards as they are
             if kind == "psqd":
                 return lambda reward, info: _info(info, "psqd_rewards", name)
             return lambda reward, info: _info(info, key, name)
@@ -306,18 +307,21 @@ class Instances:
         n = len(outs)
         obs, rewards, terminated, truncated, infos = zip(*outs)
         reward_of = self._reward_of
-        rew = [reward_of(r, info) for r, info in zip(rewards, infos)]
+        rew = rewards if reward_of is None else [reward_of(r, info) for r, info in zip(rewards, infos)]
         try:
             rew = np.asarray(rew, dtype=np.float32).reshape(n, self.num_rewards)
         except (ValueError, TypeError):
             sizes = sorted({np.size(x) for x in rew})
             raise Failed(f"{self.name}'s rewards ({','.join(_source_name(k, key) for k, _, key in self.reward_sources)}) have {sizes} values, not {self.num_rewards}") from None
         keys = self.signal_keys
-        sig = [[_info(info, k, self.name) for k in keys] for info in infos] if keys else []
-        try:
-            sig = np.asarray(sig, dtype=np.float32).reshape(n, len(keys))
-        except (ValueError, TypeError):
-            raise Failed(f"{self.name}'s signals {keys} are not all numbers: {sig[0]}") from None
+        if keys:
+            sig = [[_info(info, k, self.name) for k in keys] for info in infos]
+            try:
+                sig = np.asarray(sig, dtype=np.float32).reshape(n, len(keys))
+            except (ValueError, TypeError):
+                raise Failed(f"{self.name}'s signals {keys} are not all numbers: {sig[0]}") from None
+        else:
+            sig = _NO_VALUES
         term = np.asarray(terminated, dtype=bool)
         components = None
         if self.per_component:
@@ -420,6 +424,9 @@ class Instances:
         self.over = done | trunc
         # Truncation is an episode cut short, not one that terminated.
         return obs, rew, sig, term, trunc & ~done
+
+
+_NO_VALUES = np.zeros(0, dtype=np.float32)
 
 
 def _source_name(kind, key):

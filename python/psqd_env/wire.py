@@ -11,7 +11,16 @@ floats, unknown fields) is decoded by protobuf itself.
 import numpy as np
 
 
+_F4 = np.dtype("<f4")
+# Tags of StepReply's fields 1 to 5, each length-delimited (wire type 2).
+_TAGS = tuple(bytes(((number << 3) | 2,)) for number in range(6))
+
+
 def _varint(n):
+    if n < 0x80:
+        return bytes((n,))
+    if n < 0x4000:
+        return bytes(((n & 0x7F) | 0x80, n >> 7))
     out = bytearray()
     while n >= 0x80:
         out.append((n & 0x7F) | 0x80)
@@ -20,33 +29,22 @@ def _varint(n):
     return bytes(out)
 
 
-def _field(number, payload):
-    """A packed field: tag (wire type 2), length, payload; nothing for an empty payload."""
-    if not payload:
-        return b""
-    return bytes(((number << 3) | 2,)) + _varint(len(payload)) + payload
-
-
-def _floats(a):
-    a = np.asarray(a, dtype="<f4")
-    return a.tobytes()
-
-
-def _bools(a):
-    return np.asarray(a, dtype=bool).view(np.uint8).tobytes()
-
-
 def encode_step_reply(obs, rewards, signals, terminated, truncated):
-    """`StepReply` (fields 1 to 5) as bytes, from arrays in the reply's order (any shape)."""
-    return b"".join(
-        (
-            _field(1, _floats(obs)),
-            _field(2, _floats(rewards)),
-            _field(3, _floats(signals)),
-            _field(4, _bools(terminated)),
-            _field(5, _bools(truncated)),
-        )
+    """`StepReply` (fields 1 to 5) as bytes, from arrays in the reply's order (any shape). An
+    empty field is left out, as protobuf leaves it."""
+    parts = []
+    payloads = (
+        np.asarray(obs, dtype=_F4).tobytes(),
+        np.asarray(rewards, dtype=_F4).tobytes(),
+        np.asarray(signals, dtype=_F4).tobytes(),
+        # NumPy stores a bool as one byte, 0 or 1: a packed bool's varint.
+        np.asarray(terminated, dtype=bool).tobytes(),
+        np.asarray(truncated, dtype=bool).tobytes(),
     )
+    for number, payload in enumerate(payloads, 1):
+        if payload:
+            parts += (_TAGS[number], _varint(len(payload)), payload)
+    return b"".join(parts)
 
 
 def decode_step_request(data, fallback):

@@ -13,7 +13,8 @@ from .support import pb
 class Wire(unittest.TestCase):
     def test_replies_are_the_bytes_protobuf_makes(self):
         rng = np.random.default_rng(0)
-        for n, r, k in [(1, 1, 0), (16, 5, 1), (3, 2, 2), (200, 3, 0)]:
+        # Up to payloads of over 16 KiB, whose lengths take three bytes.
+        for n, r, k in [(1, 1, 0), (16, 5, 1), (3, 2, 2), (200, 3, 0), (700, 2, 1)]:
             with self.subTest(n=n, r=r, k=k):
                 obs = rng.normal(size=(n, 7)).astype(np.float32)
                 rewards = rng.normal(size=(n, r)).astype(np.float32)
