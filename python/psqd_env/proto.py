@@ -7,8 +7,8 @@ cache; a changed proto or toolchain gets a directory of its own.
 
 The proto is found relative to this package (`../../proto`); set `PSQD_PROTO_DIR` to the
 directory that holds `psqd/v1/env.proto` to use another. The cache lives under
-`$XDG_CACHE_HOME/psqd` (default `~/.cache/psqd`), or the system temp dir when that cannot be
-written; `PSQD_STUB_CACHE` names another.
+`psqd` in the user's cache directory (`$XDG_CACHE_HOME`, else `.cache` in the home directory), or
+in the system temp dir when that cannot be written; `PSQD_STUB_CACHE` names another.
 """
 
 import hashlib
