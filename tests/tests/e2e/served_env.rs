@@ -150,3 +150,88 @@ fn a_server_killed_mid_run_is_started_again_and_the_run_completes() {
     let s = summary(&run_dir);
     assert_eval_shape(&s["final_eval"], &["end", "goal", "effort"], 5);
 }
+
+/// `--set` overrides that serve the Python point-nav port with this suite's Python.
+fn python_port_sets(env_id: &str, extra: &[&str]) -> Vec<String> {
+    let python = python_env();
+    let serve = repo().join("python/serve.py");
+    let mut sets = fault(&["env_server.num_envs=2", "eval.random_starts=2"]);
+    sets.push(format!(
+        "env_server.command=[{python:?}, {:?}, \"--env\", {env_id:?}]",
+        serve.display().to_string()
+    ));
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    sets
+}
+
+#[test]
+fn the_python_point_nav_port_runs_the_whole_pipeline_through_coordinator_up() {
+    let dir = TempDir::new("py-nav");
+    let run_dir = dir.0.join("run");
+    let config = repo().join("examples/point-nav-py.toml");
+    let c = Coordinator::up(
+        &run_dir,
+        &["--config", config.to_str().unwrap()],
+        &python_port_sets("psqd/PointNav-v0", &[]),
+    );
+    let (ok, log) = c.finish(Duration::from_secs(300));
+    assert!(ok, "the run failed:\n{}", log.join("\n"));
+    let s = summary(&run_dir);
+    assert_eval_shape(
+        &s["final_eval"],
+        &["obstacle", "top_reach", "side_reach"],
+        10,
+    );
+    // Evaluation reached the port's fixed starts through the server, exactly.
+    let first = &s["final_eval"]["fixed_starts"][0]["start"];
+    assert_eq!(first, &serde_json::json!([-8.0, -9.0]), "{first}");
+}
+
+#[test]
+fn what_a_server_cannot_serve_stops_up_before_the_run_with_a_clear_error() {
+    let config = repo().join("examples/point-nav-py.toml");
+    let dir = TempDir::new("py-refused");
+    let refused = |sets: Vec<String>| {
+        let mut args: Vec<std::ffi::OsString> = vec![
+            "--config".into(),
+            config.clone().into(),
+            "--run-dir".into(),
+            dir.0.join("run").into(),
+        ];
+        for s in sets {
+            args.push("--set".into());
+            args.push(s.into());
+        }
+        let args: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
+        let (ok, err) = up_refused(&args);
+        assert!(!ok, "up went ahead");
+        err
+    };
+    // A discrete action space: the server's own error, quoted.
+    let err = refused(python_port_sets("CartPole-v1", &[]));
+    assert!(
+        err.contains("env server")
+            && err.contains("psqd-env-server: error:")
+            && err.contains("Box"),
+        "{err}"
+    );
+    // A reward component the server does not have.
+    let err = refused(python_port_sets(
+        "psqd/PointNav-v0",
+        &["subtasks.2.reward=7"],
+    ));
+    assert!(
+        err.contains("subtasks[2].reward") && err.contains("5 components"),
+        "{err}"
+    );
+    let err = refused(python_port_sets(
+        "psqd/PointNav-v0",
+        &["subtasks.2.reward=\"speed\""],
+    ));
+    assert!(
+        err.contains("subtasks[2].reward") && err.contains("\"speed\""),
+        "{err}"
+    );
+    // Nothing was started: no run directory.
+    assert!(!dir.0.join("run").exists());
+}

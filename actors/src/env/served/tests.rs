@@ -107,6 +107,7 @@ struct Faulty {
     steps: Arc<AtomicU32>,
     nan_at: u32,
     hang_at: u32,
+    short_at: u32,
     obs: [f32; 2],
 }
 
@@ -133,8 +134,9 @@ impl Env for Faulty {
         if k == self.nan_at {
             self.obs[1] = f32::NAN;
         }
+        let len = if k == self.short_at { 1 } else { 2 };
         Ok(Step {
-            obs: &self.obs,
+            obs: &self.obs[..len],
             ..s
         })
     }
@@ -149,7 +151,7 @@ impl Env for Faulty {
     }
 }
 
-fn faulty(nan_at: u32, hang_at: u32) -> (String, Arc<AtomicU32>) {
+fn faulty(nan_at: u32, hang_at: u32, short_at: u32) -> (String, Arc<AtomicU32>) {
     let steps = Arc::new(AtomicU32::new(0));
     let counter = steps.clone();
     let service = EnvService::new(1, move || {
@@ -158,6 +160,7 @@ fn faulty(nan_at: u32, hang_at: u32) -> (String, Arc<AtomicU32>) {
             steps: counter.clone(),
             nan_at,
             hang_at,
+            short_at,
             obs: [0.0; 2],
         })
     });
@@ -166,7 +169,7 @@ fn faulty(nan_at: u32, hang_at: u32) -> (String, Arc<AtomicU32>) {
 
 #[test]
 fn a_non_finite_observation_is_dropped_whole_with_a_clear_error() {
-    let (addr, _) = faulty(3, 0);
+    let (addr, _) = faulty(3, 0, 0);
     let service = EnvService::new(1, || make_env("point-nav").unwrap());
     let cfg = with_spec(config(&addr, &service));
     let mut env = ServedEnv::connect(&cfg, "faulty", 1).unwrap();
@@ -187,7 +190,7 @@ fn a_non_finite_observation_is_dropped_whole_with_a_clear_error() {
 
 #[test]
 fn a_hung_server_is_lost_and_reached_again_and_every_episode_starts_afresh() {
-    let (addr, steps) = faulty(0, 2);
+    let (addr, steps) = faulty(0, 2, 0);
     let service = EnvService::new(1, || make_env("point-nav").unwrap());
     let cfg = with_spec(config(&addr, &service));
     let mut env = ServedEnv::connect(&cfg, "hangs", 1).unwrap();
@@ -220,4 +223,20 @@ fn a_server_serving_another_environment_is_refused_by_what_differs() {
         e.contains("another environment") && e.contains("obs_dim 6 ≠ 2"),
         "{e}"
     );
+}
+
+#[test]
+fn an_answer_of_the_wrong_size_is_dropped_whole_with_a_clear_error() {
+    let (addr, _) = faulty(0, 0, 2);
+    let service = EnvService::new(1, || make_env("point-nav").unwrap());
+    let cfg = with_spec(config(&addr, &service));
+    let mut env = ServedEnv::connect(&cfg, "short", 1).unwrap();
+    env.reset(1).unwrap();
+    let before = env.step(&[0.1, 0.1]).unwrap().obs.to_vec();
+    let e = env.step(&[0.1, 0.1]).unwrap_err();
+    assert!(
+        matches!(&e, EnvError::BadReply(m) if m.contains("1 obs values, expected 2")),
+        "{e}"
+    );
+    assert_eq!(env.envs().outcome(0).obs, before);
 }
