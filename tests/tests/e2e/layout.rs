@@ -60,14 +60,15 @@ fn the_stated_dependency_direction_is_the_manifests() {
         "README.md and docs/architecture.md state different orders"
     );
     let floor_of = |c: &str| readme.iter().position(|f| f.iter().any(|x| x == c));
-    // Every crate of the workspace but the test harness is in the order.
+    // Every crate of the workspace but the test harness and the examples (a user's own code,
+    // which may use any crate) is in the order.
     let workspace: toml::Table = toml::from_str(&read("Cargo.toml")).unwrap();
     let members: Vec<String> = workspace["workspace"]["members"]
         .as_array()
         .unwrap()
         .iter()
         .map(|m| m.as_str().unwrap().to_owned())
-        .filter(|m| m != "tests" && !m.ends_with("testkit"))
+        .filter(|m| m != "tests" && !m.ends_with("testkit") && !m.starts_with("examples/"))
         .collect();
     for m in &members {
         let manifest = read(&format!("{m}/Cargo.toml"));
