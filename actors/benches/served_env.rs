@@ -99,7 +99,7 @@ fn main() {
     let budget = Duration::from_secs(4);
     let cpu = cpu();
     for num_envs in [16u32, 64] {
-        let null = served("psqd/Null-v0", num_envs, budget);
+        let null_env = served("psqd/Null-v0", num_envs, budget);
         let port = served("psqd/PointNav-v0", num_envs, budget);
         let limit = plain_loop("psqd/PointNav-v0", num_envs, budget.as_secs_f64());
         println!(
@@ -107,7 +107,7 @@ fn main() {
             serde_json::json!({
                 "bench": "served_env",
                 "num_envs": num_envs,
-                "null_steps_per_s": null.round(),
+                "null_steps_per_s": null_env.round(),
                 "point_nav_port_steps_per_s": port.round(),
                 "point_nav_plain_python_loop_steps_per_s": limit.round(),
                 "bridge_overhead": (limit / port - 1.0),
