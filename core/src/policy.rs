@@ -139,13 +139,26 @@ pub enum Proposals {
     },
 }
 
-/// What one action choice looked like (for logging and tests).
+/// What one action choice looked like (for logging, serving and tests).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActInfo {
     /// The state's priority level, 1-based (`n` when every constraint prefix was satisfiable).
     pub level: usize,
     /// Index of the chosen candidate.
     pub candidate: usize,
+    /// Candidates proposed in this call.
+    pub candidates: usize,
+    /// Of them, those inside the indifference spaces of every constraint above `level` (all
+    /// of them at level 1, and under [`Combine::Sum`], which has no masks).
+    pub allowed: usize,
+}
+
+impl ActInfo {
+    /// The share of this call's candidates that the constraints above the level allowed, in
+    /// `(0, 1]` (the best candidate of the top constraint is always allowed).
+    pub fn allowed_fraction(&self) -> f32 {
+        self.allowed as f32 / self.candidates as f32
+    }
 }
 
 /// How a policy weighs its candidates from the Q-values of its levels.
@@ -387,14 +400,14 @@ impl ArbiterPolicy {
             }
         }
         let levels = self.qs.len();
-        let m = match self.combine {
+        let (m, allowed) = match self.combine {
             Combine::Priority => {
                 for (q, &c) in self.q_values[..levels - 1].iter_mut().zip(&self.ceilings) {
                     cap_at(q, c);
                 }
                 let m = priority_mask(&self.q_values[..levels - 1], &self.eps, &mut self.allowed);
                 masked_log_weights(&self.q_values[m], &self.allowed, &mut self.logw);
-                m
+                (m, self.allowed.iter().filter(|&&ok| ok).count())
             }
             Combine::Sum => {
                 self.logw.copy_from_slice(&self.q_values[0]);
@@ -403,7 +416,7 @@ impl ArbiterPolicy {
                         *w += v;
                     }
                 }
-                levels - 1
+                (levels - 1, k)
             }
         };
         let j = sample_log_categorical(&self.logw, rng);
@@ -411,6 +424,8 @@ impl ArbiterPolicy {
         Ok(ActInfo {
             level: m + 1,
             candidate: j,
+            candidates: k,
+            allowed,
         })
     }
 }
@@ -599,21 +614,72 @@ mod tests {
         assert!(info.candidate < 20 && info.level == 2);
     }
 
+    /// A linear Q-net over `[s ‖ a]` (2-d state, 2-d action): `Q = c · a`.
+    fn linear(c: [f32; 2]) -> Mlp {
+        let spec = MlpSpec {
+            input_dim: 4,
+            hidden: vec![],
+            output_dim: 1,
+            activation: Activation::Tanh,
+        };
+        Mlp::from_params(spec, vec![0.0, 0.0, c[0], c[1], 0.0]).unwrap()
+    }
+
+    /// On an unjittered 5 × 5 grid (coordinates −1, −0.5, 0, 0.5, 1), `Q₁ = a_x` with ε = 0.6
+    /// keeps the columns `a_x ≥ 0.4`: 10 of 25 candidates. `Q₂ = a_y` with ε = 0.6 keeps the
+    /// rows `a_y ≥ 0.4` of those: 4 of 25, at level 3. `Q₂ = −a_x` with ε = 0.1 instead keeps
+    /// only `a_x = −1`, which Q₁ excluded: the state is at level 2 with Q₁'s 10 candidates.
+    #[test]
+    fn the_allowed_fraction_counts_the_candidates_inside_the_masks_above_the_level() {
+        let grid = Proposals::Grid(GridSpec {
+            side: 5,
+            jitter_std: 0.0,
+        });
+        let act = |qs: Vec<Mlp>, eps: Vec<f32>| {
+            let mut p = ArbiterPolicy::new(qs, eps, 2, 2, grid.clone()).unwrap();
+            let mut a = [0.0f32; 2];
+            let info = p.act(&[0.3, -0.7], &mut Rng::new(1), &mut a).unwrap();
+            (info, a)
+        };
+        let (info, a) = act(
+            vec![linear([1.0, 0.0]), linear([0.0, 1.0]), linear([1.0, 1.0])],
+            vec![0.6, 0.6],
+        );
+        assert_eq!((info.level, info.allowed, info.candidates), (3, 4, 25));
+        assert_eq!(info.allowed_fraction(), 0.16);
+        assert!(a[0] >= 0.5 && a[1] >= 0.5, "{a:?} outside both masks");
+        let (info, a) = act(
+            vec![linear([1.0, 0.0]), linear([-1.0, 0.0]), linear([0.0, -1.0])],
+            vec![0.6, 0.1],
+        );
+        assert_eq!((info.level, info.allowed), (2, 10));
+        assert_eq!(info.allowed_fraction(), 0.4);
+        assert!(a[0] >= 0.5, "{a:?} outside Q₁'s mask");
+        // One level: no constraint, every candidate allowed.
+        let (info, _) = act(vec![linear([1.0, 0.0])], vec![]);
+        assert_eq!((info.level, info.allowed_fraction()), (1, 1.0));
+        // The composition has no masks.
+        let mut sum = ArbiterPolicy::new(
+            vec![linear([1.0, 0.0]), linear([0.0, 1.0])],
+            vec![0.0],
+            2,
+            2,
+            grid.clone(),
+        )
+        .unwrap()
+        .with_combine(Combine::Sum);
+        let info = sum
+            .act(&[0.0, 0.0], &mut Rng::new(1), &mut [0.0; 2])
+            .unwrap();
+        assert_eq!(info.allowed_fraction(), 1.0);
+    }
+
     /// A constraint net `Q₁ = 0.4·a_x` whose rewards allow at most 0: everything above 0 is
     /// its error. Uncapped, its best is about 0.4 and ε = 0.5 keeps `0.4·a_x ≥ −0.1`, so the
     /// level-2 Q (which wants `a_x` small) never gets `a_x < −0.25`; capped at 0, the best is 0
     /// and every candidate (`0.4·a_x ≥ −0.4 > −0.5`) is allowed, and the agent goes left.
     #[test]
     fn a_ceiling_keeps_a_constraints_error_above_it_out_of_the_mask() {
-        let linear = |c: [f32; 2]| {
-            let spec = MlpSpec {
-                input_dim: 4,
-                hidden: vec![],
-                output_dim: 1,
-                activation: Activation::Tanh,
-            };
-            Mlp::from_params(spec, vec![0.0, 0.0, c[0], c[1], 0.0]).unwrap()
-        };
         let build = || {
             ArbiterPolicy::new(
                 vec![linear([0.4, 0.0]), linear([-5.0, 0.0])],
