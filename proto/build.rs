@@ -8,6 +8,7 @@ const PROTOS: &[&str] = &[
     "psqd/v1/learner.proto",
     "psqd/v1/coordinator.proto",
     "psqd/v1/env.proto",
+    "psqd/v1/policy.proto",
 ];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

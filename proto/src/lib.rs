@@ -20,6 +20,8 @@ pub const LEARNER_SERVICE: &str = "psqd.v1.Learner";
 pub const COORDINATOR_SERVICE: &str = "psqd.v1.Coordinator";
 /// The gRPC name of the environment service (`psqd.v1.EnvServer`) that served envs implement.
 pub const ENV_SERVICE: &str = "psqd.v1.EnvServer";
+/// The gRPC name of the served policy (`psqd.v1.Policy`, `coordinator serve`), for health checks.
+pub const POLICY_SERVICE: &str = "psqd.v1.Policy";
 
 #[cfg(test)]
 mod tests {
@@ -29,7 +31,7 @@ mod tests {
     #[test]
     fn descriptor_set_names_every_service() {
         let fds = prost_types_free_decode(FILE_DESCRIPTOR_SET);
-        for name in ["Learner", "Coordinator"] {
+        for name in ["Learner", "Coordinator", "Policy"] {
             assert!(fds.contains(name), "descriptor set lacks service {name}");
         }
     }
@@ -44,7 +46,7 @@ mod tests {
             file: Vec<Vec<u8>>,
         }
         let set = Set::decode(bytes).expect("descriptor set decodes");
-        assert_eq!(set.file.len(), 3, "three psqd.v1 files");
+        assert_eq!(set.file.len(), 5, "five psqd.v1 files");
         set.file
             .iter()
             .map(|f| String::from_utf8_lossy(f).into_owned())
