@@ -1,6 +1,7 @@
 //! The `coordinator` binary: `up` runs a whole PSQD run, `status` asks a running one, `eval`
 //! evaluates a run directory's checkpoints again, `export` writes a trained arbiter to a file,
-//! `results-table` prints RESULTS.md's headline table from `results/*.jsonl`.
+//! `serve` answers with it over gRPC, `results-table` prints RESULTS.md's headline table from
+//! `results/*.jsonl`.
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -197,6 +198,35 @@ enum Command {
         /// The file to write (FILE.safetensors).
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
+    },
+    /// Serve a finished run's agent over gRPC (psqd.v1.Policy: Act, GetPolicyInfo; health and
+    /// reflection too) until SIGINT or SIGTERM; docs/serving.md has a client.
+    Serve {
+        /// The run whose agent is served: the final agent, from the checkpoint that ended the
+        /// last adaptation.
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Where to listen; port 0 takes any free one (the address is printed).
+        #[arg(long, default_value = psqd_coordinator::serve::DEFAULT_LISTEN, value_name = "ADDR")]
+        listen: std::net::SocketAddr,
+        /// Serve an earlier phase's agent: a checkpoint's phase (pretrain: the zero-shot agent,
+        /// adapt[K]: the level-K one) or the evaluation of one (zero_shot_eval, eval[K],
+        /// final_eval).
+        #[arg(long, value_name = "NAME")]
+        phase: Option<String>,
+        /// The server's certificate chain (PEM), to serve TLS (with --tls-key).
+        #[arg(long, value_name = "FILE", requires = "tls_key")]
+        tls_cert: Option<PathBuf>,
+        /// The certificate's private key (PEM).
+        #[arg(long, value_name = "FILE", requires = "tls_cert")]
+        tls_key: Option<PathBuf>,
+        /// Accept clear text on an address beyond loopback.
+        #[arg(long)]
+        insecure: bool,
+        /// Seed of the random stream of requests that bring no seed (default: drawn from the
+        /// OS's random source).
+        #[arg(long)]
+        seed: Option<u64>,
     },
     /// Evaluate the phase-end checkpoints of a run directory again: every episode to
     /// OUT/eval/<phase>.jsonl, the aggregates to OUT/summary.json and OUT/report.md.
@@ -494,6 +524,22 @@ fn run(cli: Cli) -> Result<()> {
                 out.display()
             );
         }
+        Command::Serve {
+            run_dir,
+            listen,
+            phase,
+            tls_cert,
+            tls_key,
+            insecure,
+            seed,
+        } => psqd_coordinator::serve::serve(psqd_coordinator::serve::ServeArgs {
+            run_dir,
+            listen,
+            phase,
+            tls: tls_cert.zip(tls_key),
+            insecure,
+            seed,
+        })?,
         Command::Eval {
             run_dir,
             episodes,
