@@ -14,3 +14,4 @@ mod pacing;
 mod policy_export;
 mod remote_hosts;
 mod self_contained;
+mod serve;
