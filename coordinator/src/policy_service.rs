@@ -32,7 +32,7 @@ fn mode_of(mode: i32) -> Result<Mode, Status> {
 }
 
 /// The service over one agent. Requests act one at a time (the arbiter reuses its buffers); one
-/// action takes microseconds.
+/// action of the default point-nav agent takes under 0.1 ms (BENCHMARKS.md).
 #[derive(Debug, Clone)]
 pub struct PolicyService {
     agent: Arc<Mutex<Agent>>,

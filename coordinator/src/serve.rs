@@ -116,8 +116,8 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     Ok(())
 }
 
-/// How long requests in flight get to finish after SIGINT or SIGTERM (an action takes
-/// microseconds).
+/// How long requests in flight get to finish after SIGINT or SIGTERM (an action takes under a
+/// millisecond).
 pub const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Serves `service` on `listener` (TLS with `tls`), with health (`psqd.v1.Policy` and the
