@@ -14,4 +14,5 @@ mod pacing;
 mod policy_export;
 mod remote_hosts;
 mod self_contained;
+mod serve;
 mod served_env;
