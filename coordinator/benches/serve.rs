@@ -63,7 +63,7 @@ fn default_agent() -> PolicyExport {
 /// Candidates the agent proposes per observation.
 fn candidates(p: &PolicyExport) -> usize {
     match p.recipe.proposals {
-        psqd_core::acting::ProposalKind::Grid(g) => g.len(),
+        psqd_core::acting::ProposalKind::Grid(g) => g.points(p.recipe.action_dim),
         psqd_core::acting::ProposalKind::Asvgd { particles } => particles * p.level(),
     }
 }
