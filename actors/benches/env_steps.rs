@@ -58,14 +58,7 @@ fn python() -> PathBuf {
 
 fn main() {
     // `cargo bench` passes `--bench`; a filter argument is accepted and ignored.
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_owned())
-        })
-        .unwrap_or_default();
+    let cpu = psqd_core::host::cpu();
     let (point_nav, n) = measure(&mut PointNav::new(), 1.5, Duration::from_millis(700), 5);
     println!(
         r#"{{"bench":"point-nav/rust","steps":{n},"steps_per_s":{point_nav:.0},"threads":1,"cpu":"{cpu}"}}"#

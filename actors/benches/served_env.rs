@@ -84,20 +84,9 @@ fn plain_loop(env_id: &str, num_envs: u32, seconds: f64) -> f64 {
         .unwrap_or_else(|| panic!("bench_env.py printed no local figure:\n{text}"))
 }
 
-fn cpu() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|c| {
-            c.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_owned())
-        })
-        .unwrap_or_default()
-}
-
 fn main() {
     let budget = Duration::from_secs(4);
-    let cpu = cpu();
+    let cpu = psqd_core::host::cpu();
     for num_envs in [16u32, 64] {
         let null_env = served("psqd/Null-v0", num_envs, budget);
         let port = served("psqd/PointNav-v0", num_envs, budget);

@@ -16,8 +16,6 @@ use psqd_analysis::serve::{Agent, Mode};
 use psqd_coordinator::policy_service::PolicyService;
 use psqd_core::Rng;
 use psqd_core::export::PolicyExport;
-use psqd_core::nn::{Mlp, MlpSpec};
-use psqd_core::weights::WeightsSnapshot;
 use psqd_proto::v1 as pb;
 use psqd_proto::v1::policy_client::PolicyClient;
 use psqd_run::RunConfig;
@@ -37,27 +35,7 @@ fn percentiles(mut ns: Vec<u64>) -> serde_json::Value {
 /// The default point-nav agent with untrained nets of its shapes.
 fn default_agent() -> PolicyExport {
     let cfg = RunConfig::default_with(&[]).expect("the default config");
-    let l = &cfg.file.learner;
-    let spec = MlpSpec {
-        input_dim: cfg.spec.obs_dim + cfg.spec.action_dim,
-        hidden: l.hidden.clone(),
-        output_dim: 1,
-        activation: l.activation,
-    };
-    let mut rng = Rng::new(1);
-    let nets = cfg
-        .spec
-        .subtasks
-        .iter()
-        .map(|s| {
-            (
-                format!("q/{s}"),
-                Mlp::new(spec.clone(), &mut rng).expect("a net"),
-            )
-        })
-        .collect();
-    psqd_analysis::export::policy_of(&cfg, &WeightsSnapshot::of_nets(1, nets), cfg.n(), "bench")
-        .expect("the default agent")
+    psqd_analysis::export::untrained(&cfg, 1).expect("the default agent")
 }
 
 /// Candidates the agent proposes per observation.
@@ -66,15 +44,6 @@ fn candidates(p: &PolicyExport) -> usize {
         psqd_core::acting::ProposalKind::Grid(g) => g.points(p.recipe.action_dim),
         psqd_core::acting::ProposalKind::Asvgd { particles } => particles * p.level(),
     }
-}
-
-fn cpu() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .unwrap_or_default()
-        .lines()
-        .find(|l| l.starts_with("model name"))
-        .and_then(|l| l.split(':').nth(1))
-        .map_or_else(|| "?".into(), |s| s.trim().to_owned())
 }
 
 /// Observations spread over point-nav's domain, the same each run.
@@ -113,7 +82,7 @@ fn main() {
     };
     println!(
         "{}",
-        json!({"cpu": cpu(), "cores": std::thread::available_parallelism().map_or(0, |n| n.get()),
+        json!({"cpu": psqd_core::host::cpu(), "cores": std::thread::available_parallelism().map_or(0, |n| n.get()),
             "agent": agent_name, "levels": policy.level(),
             "candidates": candidates(&policy)})
     );

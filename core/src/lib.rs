@@ -4,6 +4,7 @@
 pub mod acting;
 pub mod durable;
 pub mod export;
+pub mod host;
 pub mod nn;
 pub mod policy;
 pub mod priority;

@@ -185,7 +185,7 @@ fn measure(case: &Case, threads: usize, seconds: f64) -> (f64, f64) {
 /// This core's peak FLOP/s, measured: independent multiply-add chains at the widest vector
 /// width the CPU has (16 lanes with AVX-512F, 8 with AVX2+FMA), best of five. It counts what the
 /// core really issues (one or two vector FMA units, any clock), so "of peak" means the same on
-/// every machine. Also the CPU's name and nominal clock from /proc/cpuinfo.
+/// every machine. Also the CPU (`psqd_core::host::cpu`) and its nominal clock from /proc/cpuinfo.
 fn peak_gflops_per_core() -> (f64, &'static str, f64, String) {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let field = |name: &str| {
@@ -197,7 +197,7 @@ fn peak_gflops_per_core() -> (f64, &'static str, f64, String) {
     let mhz = field("cpu MHz")
         .and_then(|v| v.parse::<f64>().ok())
         .unwrap_or(f64::NAN);
-    let model = field("model name").unwrap_or_else(|| "?".into());
+    let model = psqd_core::host::cpu();
     let (peak, width) = (0..5)
         .map(|_| measure_fma_peak())
         .fold((0.0, "?"), |best, m| if m.0 > best.0 { m } else { best });
