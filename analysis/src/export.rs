@@ -12,6 +12,38 @@ use psqd_run::acting::{Slack, recipe};
 use psqd_run::{Phase, RunConfig, RunDir};
 use std::path::{Path, PathBuf};
 
+/// The run's level-`n` agent before any training: every subtask's Q net of the learner's shape
+/// (`learner.hidden`, `learner.activation`), freshly initialised from `seed`, as version 0 of
+/// phase `untrained`. What a run would act with at its first step; tests and benchmarks of the
+/// acting path use it where no trained run is at hand.
+pub fn untrained(cfg: &RunConfig, seed: u64) -> Result<PolicyExport> {
+    let l = &cfg.file.learner;
+    let spec = psqd_core::nn::MlpSpec {
+        input_dim: cfg.spec.obs_dim + cfg.spec.action_dim,
+        hidden: l.hidden.clone(),
+        output_dim: 1,
+        activation: l.activation,
+    };
+    let mut rng = psqd_core::Rng::new(seed);
+    let nets = cfg
+        .spec
+        .subtasks
+        .iter()
+        .map(|s| {
+            Ok((
+                format!("q/{s}"),
+                psqd_core::nn::Mlp::new(spec.clone(), &mut rng)?,
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    policy_of(
+        cfg,
+        &WeightsSnapshot::of_nets(0, nets),
+        cfg.n(),
+        "untrained",
+    )
+}
+
 /// The level-`level` policy of a run with the nets of `weights`, taken from checkpoint `phase`.
 pub fn policy_of(
     cfg: &RunConfig,

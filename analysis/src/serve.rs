@@ -339,20 +339,7 @@ mod tests {
     #[test]
     fn a_seed_fixes_the_answer_and_a_bad_observation_changes_nothing() {
         let cfg = RunConfig::default_with(&[]).unwrap();
-        let spec = MlpSpec {
-            input_dim: 4,
-            hidden: cfg.file.learner.hidden.clone(),
-            output_dim: 1,
-            activation: Activation::Tanh,
-        };
-        let mut rng = Rng::new(5);
-        let nets = cfg
-            .spec
-            .subtasks
-            .iter()
-            .map(|s| (format!("q/{s}"), Mlp::new(spec.clone(), &mut rng).unwrap()))
-            .collect();
-        let policy = policy_of(&cfg, &WeightsSnapshot::of_nets(4, nets), 3, "adapt[3]").unwrap();
+        let policy = crate::export::untrained(&cfg, 5).unwrap();
         let mut agent = Agent::new(&policy, 1).unwrap();
         assert_eq!(
             agent.about().subtasks,

@@ -102,34 +102,12 @@ impl Policy for PolicyService {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use psqd_core::Rng;
-    use psqd_core::nn::{Activation, Mlp, MlpSpec};
-    use psqd_core::weights::WeightsSnapshot;
     use psqd_run::RunConfig;
 
     /// The default point-nav agent with untrained nets of its shapes.
     fn service() -> PolicyService {
         let cfg = RunConfig::default_with(&[]).unwrap();
-        let spec = MlpSpec {
-            input_dim: 4,
-            hidden: vec![8],
-            output_dim: 1,
-            activation: Activation::Tanh,
-        };
-        let mut rng = Rng::new(2);
-        let nets = cfg
-            .spec
-            .subtasks
-            .iter()
-            .map(|s| (format!("q/{s}"), Mlp::new(spec.clone(), &mut rng).unwrap()))
-            .collect();
-        let policy = psqd_analysis::export::policy_of(
-            &cfg,
-            &WeightsSnapshot::of_nets(12, nets),
-            3,
-            "adapt[3]",
-        )
-        .unwrap();
+        let policy = psqd_analysis::export::untrained(&cfg, 2).unwrap();
         PolicyService::new(Agent::new(&policy, 0).unwrap(), Path::new("runs/x"))
     }
 
@@ -150,7 +128,7 @@ mod tests {
         assert_eq!(info.epsilon.len(), 2);
         assert_eq!(
             (info.phase.as_str(), info.weights_version),
-            ("adapt[3]", 12)
+            ("untrained", 0)
         );
         assert_eq!(
             (info.proposals.as_str(), info.run_dir.as_str()),
@@ -167,7 +145,7 @@ mod tests {
                 r.allowed_fraction > 0.0 && r.allowed_fraction <= 1.0,
                 "{r:?}"
             );
-            assert_eq!((r.candidates, r.weights_version), (100, 12));
+            assert_eq!((r.candidates, r.weights_version), (100, 0));
         }
     }
 

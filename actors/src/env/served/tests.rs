@@ -30,8 +30,7 @@ fn serve(service: EnvService) -> String {
     rx.recv().unwrap()
 }
 
-fn config(addr: &str, service_spec: &EnvService) -> EnvServerConfig {
-    let _ = service_spec;
+fn config(addr: &str) -> EnvServerConfig {
     EnvServerConfig {
         address: addr.to_owned(),
         timeout_ms: 300,
@@ -170,8 +169,7 @@ fn faulty(nan_at: u32, hang_at: u32, short_at: u32) -> (String, Arc<AtomicU32>) 
 #[test]
 fn a_non_finite_observation_is_dropped_whole_with_a_clear_error() {
     let (addr, _) = faulty(3, 0, 0);
-    let service = EnvService::new(1, || make_env("point-nav").unwrap());
-    let cfg = with_spec(config(&addr, &service));
+    let cfg = with_spec(config(&addr));
     let mut env = ServedEnv::connect(&cfg, "faulty", 1).unwrap();
     env.reset(1).unwrap();
     let before = {
@@ -191,8 +189,7 @@ fn a_non_finite_observation_is_dropped_whole_with_a_clear_error() {
 #[test]
 fn a_hung_server_is_lost_and_reached_again_and_every_episode_starts_afresh() {
     let (addr, steps) = faulty(0, 2, 0);
-    let service = EnvService::new(1, || make_env("point-nav").unwrap());
-    let cfg = with_spec(config(&addr, &service));
+    let cfg = with_spec(config(&addr));
     let mut env = ServedEnv::connect(&cfg, "hangs", 1).unwrap();
     env.reset(1).unwrap();
     env.step(&[0.1, 0.1]).unwrap();
@@ -228,8 +225,7 @@ fn a_server_serving_another_environment_is_refused_by_what_differs() {
 #[test]
 fn an_answer_of_the_wrong_size_is_dropped_whole_with_a_clear_error() {
     let (addr, _) = faulty(0, 0, 2);
-    let service = EnvService::new(1, || make_env("point-nav").unwrap());
-    let cfg = with_spec(config(&addr, &service));
+    let cfg = with_spec(config(&addr));
     let mut env = ServedEnv::connect(&cfg, "short", 1).unwrap();
     env.reset(1).unwrap();
     let before = env.step(&[0.1, 0.1]).unwrap().obs.to_vec();
