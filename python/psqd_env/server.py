@@ -17,7 +17,9 @@ when it has more than one dimension. Rewards (`--rewards`, comma-separated sourc
 `reward` (the step's scalar reward, named "reward"), `mo` (MO-Gymnasium's vector reward,
 components named r0, r1, … unless `--reward-names` names them), `info:KEY` (the step's numeric
 `info[KEY]`, named KEY) and `psqd` (the env's own named vector, the hook below); `--reward-names`
-renames all components at once. Signals (`--signals info:KEY,…`): further per-step values from
+renames all components at once; `--sum NAME=A+B+…` (repeatable) appends a component that is the
+sum of named ones, e.g. the scalarised reward of an MO env for psqd's summed-reward baseline.
+Signals (`--signals info:KEY,…`): further per-step values from
 `info`, named by their keys. The horizon is the env's TimeLimit (`--horizon` replaces it; 0
 removes it). Terminals: one per instance, Gymnasium's `terminated`, except for the hook's
 per-component terminals. A step whose info lacks a requested key is answered INTERNAL; every
@@ -85,6 +87,7 @@ def parser():
     p.add_argument("--num-envs", type=int, default=1, metavar="N", help="instances stepped in lockstep (default 1)")
     p.add_argument("--rewards", metavar="SOURCES", help="comma-separated reward sources: reward, mo, info:KEY, psqd (default: psqd for an env with the hook, else reward)")
     p.add_argument("--reward-names", metavar="A,B,…", help="names of all reward components, in order")
+    p.add_argument("--sum", action="append", default=[], metavar="NAME=A+B+…", help="append a reward component NAME, the sum of the named components (repeatable; e.g. summed=r0+r1 for the summed-reward baseline)")
     p.add_argument("--signals", metavar="info:KEY,…", help="comma-separated info entries served as signals")
     p.add_argument("--horizon", type=int, metavar="H", help="truncate episodes after H steps (0: never); default the env's TimeLimit, else 0")
     p.add_argument("--identity-actions", action="store_true", help="pass psqd's actions in [-1, 1] to the env unmapped (for Box action spaces with infinite bounds)")
@@ -214,10 +217,16 @@ class Instances:
             names = given
         if len(set(names)) != len(names):
             raise ServeError(f"reward component names repeat: {names}; --reward-names renames them")
-        self.reward_names = names
-        self.num_rewards = len(names)
         # Per-component terminals exactly when the rewards are the hook's own vector.
         self.per_component = [s[0] for s in self.reward_sources] == ["psqd"]
+        self.num_sourced = len(names)
+        self.sums = _sums(args.sum, names) if args.sum else None
+        if self.sums is not None:
+            if self.per_component:
+                raise ServeError("--sum: the rewards are the env's own vector with per-component terminals, and a sum has none; the env can report the sum itself")
+            names = names + [s.strip().partition("=")[0].strip() for s in args.sum]
+        self.reward_names = names
+        self.num_rewards = len(names)
 
         if args.signals is not None:
             signal_specs = _split(args.signals)
@@ -263,7 +272,7 @@ class Instances:
 
     def _reward_extractor(self):
         """A function of one step's `(reward, info)` giving its reward components: a number or a
-        sequence, made into the `(n, num_rewards)` array once for all instances; None when they
+        sequence, made into the `(n, num_sourced)` array (the components before any `--sum`) once for all instances; None when they
         are the step's reward itself."""
         name = self.name
         if len(self.reward_sources) == 1:
@@ -309,10 +318,12 @@ class Instances:
         reward_of = self._reward_of
         rew = rewards if reward_of is None else [reward_of(r, info) for r, info in zip(rewards, infos)]
         try:
-            rew = np.asarray(rew, dtype=np.float32).reshape(n, self.num_rewards)
+            rew = np.asarray(rew, dtype=np.float32).reshape(n, self.num_sourced)
         except (ValueError, TypeError):
             sizes = sorted({np.size(x) for x in rew})
-            raise Failed(f"{self.name}'s rewards ({','.join(_source_name(k, key) for k, _, key in self.reward_sources)}) have {sizes} values, not {self.num_rewards}") from None
+            raise Failed(f"{self.name}'s rewards ({','.join(_source_name(k, key) for k, _, key in self.reward_sources)}) have {sizes} values, not {self.num_sourced}") from None
+        if self.sums is not None:
+            rew = np.concatenate([rew, rew @ self.sums], axis=1)
         keys = self.signal_keys
         if keys:
             sig = [[_info(info, k, self.name) for k in keys] for info in infos]
@@ -427,6 +438,27 @@ class Instances:
 
 
 _NO_VALUES = np.zeros(0, dtype=np.float32)
+
+
+def _sums(specs, names):
+    """The `(len(names), len(specs))` 0/1 matrix of `--sum NAME=A+B+…` over the components
+    `names`: column j adds up the parts of the j-th sum."""
+    m = np.zeros((len(names), len(specs)), dtype=np.float32)
+    taken = set(names)
+    for j, spec in enumerate(specs):
+        name, eq, parts = (x.strip() for x in spec.partition("="))
+        if not eq or not name or not parts:
+            raise ServeError(f"--sum {spec!r} is not NAME=A+B+…")
+        if name in taken:
+            raise ServeError(f"--sum {spec!r}: a reward component is already named {name!r}")
+        taken.add(name)
+        for part in (p.strip() for p in parts.split("+")):
+            if part not in names:
+                raise ServeError(f"--sum {spec!r}: no reward component {part!r} (the components: {', '.join(names)})")
+            if m[names.index(part), j]:
+                raise ServeError(f"--sum {spec!r} names {part!r} twice")
+            m[names.index(part), j] = 1.0
+    return m
 
 
 def _source_name(kind, key):

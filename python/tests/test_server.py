@@ -271,6 +271,31 @@ class MoGymnasium(unittest.TestCase):
         with Served(self, "--env", "mo-mountaincarcontinuous-v0", "--rewards", "mo") as s:
             self.assertEqual(list(s.spec().rewards), ["r0", "r1"])
 
+    def test_sums_are_appended_components_of_the_named_ones(self):
+        args = ["--env", "mo-mountaincarcontinuous-v0", "--num-envs", "2", "--rewards", "mo", "--reward-names", "time,fuel"]
+        with Served(self, *args, "--sum", "summed=time+fuel", "--sum", "fuel_again=fuel") as s:
+            self.assertEqual(list(s.spec().rewards), ["time", "fuel", "summed", "fuel_again"])
+            s.reset([0, 1], [0, 1])
+            out = s.step([[0.5], [-1.0]])
+            np.testing.assert_allclose(out["rewards"], [[-1.0, -0.25, -1.25, -0.25], [-1.0, -1.0, -2.0, -1.0]], rtol=1e-6)
+
+    def test_a_malformed_sum_is_refused_before_listening_with_the_reason(self):
+        base = ["--env", "mo-mountaincarcontinuous-v0", "--rewards", "mo", "--reward-names", "time,fuel"]
+        for sums, reason in [
+            (["summed"], "is not NAME=A+B"),
+            (["summed=time+speed"], "no reward component 'speed'"),
+            (["time=fuel"], "already named 'time'"),
+            (["s=fuel", "s=time"], "already named 's'"),
+            (["s=fuel+fuel"], "names 'fuel' twice"),
+        ]:
+            with self.subTest(sums=sums):
+                args = base + [a for x in sums for a in ("--sum", x)]
+                done = run_serve(*args, "--listen", "127.0.0.1:0")
+                self.assertNotEqual(done.returncode, 0)
+                self.assertIn(reason, done.stderr)
+        done = run_serve("--env", "psqd/PointNav-v0", "--sum", "s=obstacle+summed", "--listen", "127.0.0.1:0")
+        self.assertIn("per-component terminals", done.stderr)
+
 
 class LaunchContract(unittest.TestCase):
     """`serve.py` started as psqd starts it."""
