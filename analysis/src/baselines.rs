@@ -96,11 +96,14 @@ pub fn psqd_env_steps(cfg: &RunConfig) -> u64 {
 /// run's lowest-priority subtask (the goal it must reach), its value estimator the learner's
 /// default, and it listens on free loopback ports so that it can run beside anything.
 pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
-    let env = psqd_run::envs::env_spec(&cfg.file.env)?;
-    if env.subtask_index(SUMMED).is_none() {
+    let rewards = cfg.env_rewards();
+    if !rewards.iter().any(|r| r == SUMMED) {
         bail!(
-            "environment {} has no {SUMMED:?} subtask to train the summed-reward baseline on",
-            cfg.file.env
+            "environment {} has no reward component {SUMMED:?} to train the summed-reward \
+             baseline on (its components: {}); a served environment can declare one, e.g. \
+             python/serve.py's `--sum summed=A+B+…`",
+            cfg.file.env,
+            rewards.join(", ")
         );
     }
     let last = cfg.file.subtasks.last().expect("a run has a subtask");
@@ -431,6 +434,40 @@ mod tests {
             psqd_env_steps(&offline),
             30_000,
             "offline adaptation steps no env"
+        );
+    }
+
+    /// A served environment's `summed` is a component its server declared; without one the
+    /// baseline is refused, naming what the server has.
+    #[test]
+    fn a_served_env_trains_the_summed_baseline_on_its_declared_summed_component() {
+        let text = |rewards: &str| {
+            format!(
+                "env = \"lander\"\n\
+                 [env_server]\ncommand = [\"python3\", \"serve.py\"]\n\
+                 [env_server.spec]\nname = \"Lander-v0\"\nobs_dim = 8\naction_dim = 2\n\
+                 rewards = [{rewards}]\nhorizon = 1000\n\
+                 action_low = [-1.0, -1.0]\naction_high = [1.0, 1.0]\n\
+                 [[subtasks]]\nname = \"outcome\"\nepsilon = 1.0\n\
+                 [[subtasks]]\nname = \"fuel\"\nreward_scale = 10.0\n"
+            )
+        };
+        let cfg = |rewards: &str| {
+            RunConfig::validate(RunConfig::parse(&text(rewards), &[]).unwrap()).unwrap()
+        };
+        let with = cfg(r#""outcome", "fuel", "summed""#);
+        assert_eq!(with.env_rewards(), ["outcome", "fuel", "summed"]);
+        let summed = RunConfig::validate(summed_config(&with).unwrap()).unwrap();
+        assert_eq!(summed.spec.subtasks, [SUMMED]);
+        assert_eq!(summed.reward_index, [2]);
+        assert_eq!(summed.file.subtasks[0].reward_scale, Some(10.0));
+        assert_eq!(summed.file.env_server, with.file.env_server);
+        let err = summed_config(&cfg(r#""outcome", "fuel""#))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("no reward component \"summed\"") && err.contains("outcome, fuel"),
+            "{err}"
         );
     }
 

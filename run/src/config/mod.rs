@@ -332,6 +332,17 @@ impl RunConfig {
         }
     }
 
+    /// The environment's reward components, in its vector's order: a built-in environment's, or
+    /// those its server declared. The run's subtasks learn from some of them.
+    pub fn env_rewards(&self) -> Vec<String> {
+        match &self.file.env_server.spec {
+            Some(served) if self.file.env_server.is_served() => served.rewards.clone(),
+            _ => crate::envs::env_spec(&self.file.env)
+                .map(|s| s.subtasks)
+                .unwrap_or_default(),
+        }
+    }
+
     /// Number of subtasks `n`.
     pub fn n(&self) -> usize {
         self.spec.n_subtasks()
