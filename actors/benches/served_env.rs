@@ -45,6 +45,7 @@ fn served(env_id: &str, num_envs: u32, budget: Duration) -> f64 {
         seed += 1;
     }
     let mut actions = vec![0.0f32; n * a];
+    let mut starts = Vec::with_capacity(n);
     let start = Instant::now();
     let mut steps = 0u64;
     while start.elapsed() < budget {
@@ -53,11 +54,16 @@ fn served(env_id: &str, num_envs: u32, budget: Duration) -> f64 {
             .for_each(|x| *x = rng.uniform_range(-1.0, 1.0));
         envs.step(&actions).unwrap();
         steps += n as u64;
+        // The ended episodes restart in one call, as an actor restarts them.
+        starts.clear();
         for i in 0..n {
             if envs.is_over(i) || envs.outcome(i).terminals.iter().any(|&t| t) {
-                envs.reset(i, Start::Seed(seed)).unwrap();
+                starts.push((i, Start::Seed(seed)));
                 seed += 1;
             }
+        }
+        if !starts.is_empty() {
+            envs.reset_many(&starts, &mut |_, _| {}).unwrap();
         }
     }
     steps as f64 / start.elapsed().as_secs_f64()

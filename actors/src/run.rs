@@ -448,6 +448,8 @@ impl ActorLoop<'_> {
             .collect();
         let mut actions = vec![0.0f32; num_envs * action_dim];
         let mut end_on = vec![0usize; num_envs];
+        // The instances that begin an episode this step, and how: reset in one call.
+        let mut starts: Vec<(usize, Start)> = Vec::with_capacity(num_envs);
         let mut rewards = vec![0.0f32; n];
         let mut terminals = vec![false; n];
         let mut begun: u64 = 0;
@@ -486,42 +488,53 @@ impl ActorLoop<'_> {
             }
             let pretrain = control.phase == pb::Phase::Pretrain as i32;
             let version = snapshot.as_ref().map_or(0, |s| s.version);
+            // The episodes that begin now: each one's draws (the arbiter's share, then exploring
+            // starts) in instance order, then one reset for them all. With one instance the
+            // draws come in the order they always have: this episode's, then its first action's.
+            starts.clear();
+            for (i, slot) in slots.iter_mut().enumerate().filter(|(_, s)| !s.started) {
+                slot.episode = begun + starts.len() as u64;
+                // Drawn only when asked for, so that runs without it keep their random stream.
+                slot.arbiter = pretrain
+                    && slot.episode >= self.warmup_episodes
+                    && self.pretrain_arbiter_share > 0.0
+                    && self.rng.uniform_f64() < self.pretrain_arbiter_share;
+                let seed = self.seed ^ (u64::from(self.actor_id) << 40) ^ slot.episode;
+                let start = if self.exploring_starts > 0.0
+                    && self.rng.uniform_f64() < self.exploring_starts
+                {
+                    Start::Uniform(seed)
+                } else {
+                    Start::Seed(seed)
+                };
+                starts.push((i, start));
+            }
             let mut lost = None;
+            if !starts.is_empty() {
+                let reset = self.env.reset_many(&starts, &mut |i, first| {
+                    slots[i].obs.copy_from_slice(first);
+                });
+                match reset {
+                    Ok(()) => {
+                        for &(i, _) in &starts {
+                            let slot = &mut slots[i];
+                            slot.returns.iter_mut().for_each(|r| *r = 0.0);
+                            slot.started = true;
+                            arbiter_episodes += u64::from(slot.arbiter);
+                        }
+                        begun += starts.len() as u64;
+                    }
+                    Err(EnvError::Restarted(why)) => lost = Some(why),
+                    Err(e) => return Err(e.into()),
+                }
+            }
             for (i, slot) in slots.iter_mut().enumerate() {
-                if !slot.started {
-                    slot.episode = begun;
-                    // Drawn only when asked for, so that runs without it keep their random
-                    // stream.
-                    slot.arbiter = pretrain
-                        && slot.episode >= self.warmup_episodes
-                        && self.pretrain_arbiter_share > 0.0
-                        && self.rng.uniform_f64() < self.pretrain_arbiter_share;
-                    arbiter_episodes += u64::from(slot.arbiter);
+                if lost.is_some() {
+                    break;
                 }
                 let warmup = pretrain && slot.episode < self.warmup_episodes;
                 let (acting, ends) = choose_acting(&control, n, warmup, slot.arbiter);
                 end_on[i] = ends;
-                if !slot.started {
-                    let seed = self.seed ^ (u64::from(self.actor_id) << 40) ^ slot.episode;
-                    let start = if self.exploring_starts > 0.0
-                        && self.rng.uniform_f64() < self.exploring_starts
-                    {
-                        Start::Uniform(seed)
-                    } else {
-                        Start::Seed(seed)
-                    };
-                    match self.env.reset(i, start) {
-                        Ok(first) => slot.obs.copy_from_slice(first),
-                        Err(EnvError::Restarted(why)) => {
-                            lost = Some(why);
-                            break;
-                        }
-                        Err(e) => return Err(e.into()),
-                    }
-                    slot.returns.iter_mut().for_each(|r| *r = 0.0);
-                    slot.started = true;
-                    begun += 1;
-                }
                 let action = &mut actions[i * action_dim..(i + 1) * action_dim];
                 match (&acting, &snapshot) {
                     (Acting::Levels(levels), Some(snap)) => {

@@ -22,6 +22,21 @@ pub trait VecEnv: Send {
     /// Starts a new episode in instance `i` and returns its first observation.
     fn reset(&mut self, i: usize, start: Start) -> Result<&[f32], EnvError>;
 
+    /// Starts a new episode in each instance of `starts` (distinct instances), calling
+    /// `first(i, obs)` with each one's first observation, in `starts`' order. A served
+    /// environment resets them in one round trip per kind of start. On an error the instances
+    /// of `starts` must all be reset again.
+    fn reset_many(
+        &mut self,
+        starts: &[(usize, Start)],
+        first: &mut dyn FnMut(usize, &[f32]),
+    ) -> Result<(), EnvError> {
+        for &(i, start) in starts {
+            first(i, self.reset(i, start)?);
+        }
+        Ok(())
+    }
+
     /// Steps every instance, instance `i` with `actions[i·d..(i+1)·d]`. Every instance must be
     /// in an episode. An error changes nothing, except [`EnvError::Restarted`], after which
     /// every instance must be reset.

@@ -301,15 +301,29 @@ impl ServedEnvs {
         mode: ResetMode,
         state: &[f32],
     ) -> Result<&[f32], EnvError> {
-        if i >= self.n {
+        self.reset_group(vec![i as u32], vec![seed], mode, state)?;
+        let o = self.served.obs_dim;
+        Ok(&self.obs[i * o..(i + 1) * o])
+    }
+
+    /// Resets the instances `envs` (distinct) with `seeds` in one round trip; their first
+    /// observations go into `obs`. Nothing is taken of an answer that fails its checks.
+    fn reset_group(
+        &mut self,
+        envs: Vec<u32>,
+        seeds: Vec<u64>,
+        mode: ResetMode,
+        state: &[f32],
+    ) -> Result<(), EnvError> {
+        if let Some(&i) = envs.iter().find(|&&i| i as usize >= self.n) {
             return Err(EnvError::Server(format!(
                 "instance {i} of {} does not exist",
                 self.n
             )));
         }
         let request = pb::ResetRequest {
-            envs: vec![i as u32],
-            seeds: vec![seed],
+            envs: envs.clone(),
+            seeds,
             mode: mode as i32,
             states: state.to_vec(),
         };
@@ -327,11 +341,14 @@ impl ServedEnvs {
             Err(CallError::Lost(why)) => return Err(self.lose(why)),
         };
         let o = self.served.obs_dim;
-        check_values("obs", &reply.obs, o)?;
-        self.obs[i * o..(i + 1) * o].copy_from_slice(&reply.obs);
-        self.t[i] = 0;
-        self.over[i] = false;
-        Ok(&self.obs[i * o..(i + 1) * o])
+        check_values("obs", &reply.obs, envs.len() * o)?;
+        for (k, &i) in envs.iter().enumerate() {
+            let i = i as usize;
+            self.obs[i * o..(i + 1) * o].copy_from_slice(&reply.obs[k * o..(k + 1) * o]);
+            self.t[i] = 0;
+            self.over[i] = false;
+        }
+        Ok(())
     }
 
     /// Checks a step's answer whole before any of it is taken.
@@ -397,6 +414,38 @@ impl VecEnv for ServedEnvs {
             }
             Start::Uniform(s) => self.reset_with(i, s, ResetMode::Start, &[]),
         }
+    }
+
+    /// One Reset call for the instances that start from the start distribution, one for those
+    /// that start uniformly (where the server can; otherwise they join the first).
+    fn reset_many(
+        &mut self,
+        starts: &[(usize, Start)],
+        first: &mut dyn FnMut(usize, &[f32]),
+    ) -> Result<(), EnvError> {
+        let uniform = self.served.uniform_reset;
+        let group = |want_uniform: bool| {
+            starts
+                .iter()
+                .filter_map(|&(i, start)| match start {
+                    Start::Uniform(s) if uniform => want_uniform.then_some((i as u32, s)),
+                    Start::Seed(s) | Start::Uniform(s) => (!want_uniform).then_some((i as u32, s)),
+                })
+                .unzip::<_, _, Vec<u32>, Vec<u64>>()
+        };
+        for (mode, (envs, seeds)) in [
+            (ResetMode::Start, group(false)),
+            (ResetMode::Uniform, group(true)),
+        ] {
+            if !envs.is_empty() {
+                self.reset_group(envs, seeds, mode, &[])?;
+            }
+        }
+        let o = self.served.obs_dim;
+        for &(i, _) in starts {
+            first(i, &self.obs[i * o..(i + 1) * o]);
+        }
+        Ok(())
     }
 
     fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {

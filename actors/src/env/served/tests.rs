@@ -100,6 +100,49 @@ fn a_served_point_nav_steps_exactly_as_point_nav_in_process() {
     );
 }
 
+/// Several instances reset at once (one round trip per kind of start) start exactly as each
+/// reset alone would; a repeated instance is refused by the server and starts none.
+#[test]
+fn instances_reset_together_start_as_each_alone_would() {
+    let addr = serve(EnvService::new(4, || make_env("point-nav").unwrap()));
+    let cfg = with_spec(EnvServerConfig {
+        address: addr,
+        ..Default::default()
+    });
+    let mut served = ServedEnvs::connect(&cfg, "served-point-nav", 4).unwrap();
+    let starts = [
+        (3, Start::Uniform(7)),
+        (0, Start::Seed(5)),
+        (2, Start::Uniform(9)),
+    ];
+    let mut got = Vec::new();
+    served
+        .reset_many(&starts, &mut |i, obs| got.push((i, obs.to_vec())))
+        .unwrap();
+    let want: Vec<(usize, Vec<f32>)> = starts
+        .iter()
+        .map(|&(i, start)| {
+            let mut env = PointNav::new();
+            let obs = match start {
+                Start::Seed(s) => env.reset(s).unwrap().to_vec(),
+                Start::Uniform(s) => env.reset_uniform(s).unwrap().to_vec(),
+            };
+            (i, obs)
+        })
+        .collect();
+    assert_eq!(got, want, "in starts' order, each as alone");
+    for (i, obs) in &want {
+        assert!(!served.is_over(*i));
+        assert_eq!(served.outcome(*i).obs, &obs[..]);
+    }
+    assert!(served.is_over(1), "instance 1 was not reset");
+    let e = served
+        .reset_many(&[(1, Start::Seed(1)), (1, Start::Seed(2))], &mut |_, _| {})
+        .unwrap_err();
+    assert!(e.to_string().contains("refused a reset"), "{e}");
+    assert!(served.is_over(1), "a refused reset starts nothing");
+}
+
 /// An environment that misbehaves on its `k`-th step: a NaN observation, or a hang.
 struct Faulty {
     inner: PointNav,
