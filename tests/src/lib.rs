@@ -8,8 +8,9 @@ use std::process::Command;
 
 /// The Python packages the suite's Python checks need: the stock gRPC client (grpcio,
 /// grpcio-reflection, protobuf), the policy-export example (safetensors, numpy) and the env
-/// server under `python/` (grpcio-tools, which generates its stubs, gymnasium and mo-gymnasium).
-pub const PYTHON_PACKAGES: [&str; 8] = [
+/// server under `python/` (grpcio-tools, which generates its stubs, gymnasium and mo-gymnasium,
+/// and Box2D for the lunar lander of `examples/lunar-lander.toml`).
+pub const PYTHON_PACKAGES: [&str; 9] = [
     "grpcio",
     "grpcio-reflection",
     "grpcio-tools",
@@ -18,10 +19,11 @@ pub const PYTHON_PACKAGES: [&str; 8] = [
     "numpy",
     "gymnasium",
     "mo-gymnasium",
+    "box2d",
 ];
 
 /// The imports that prove [`PYTHON_PACKAGES`] are installed.
-const PYTHON_IMPORTS: &str = "import grpc, grpc_reflection, grpc_tools, google.protobuf, safetensors, numpy, gymnasium, mo_gymnasium";
+const PYTHON_IMPORTS: &str = "import grpc, grpc_reflection, grpc_tools, google.protobuf, safetensors, numpy, gymnasium, mo_gymnasium, Box2D";
 
 /// The repository's root (the tests crate's parent directory).
 pub fn repo_root() -> PathBuf {

@@ -1,6 +1,7 @@
 //! Environments served by another process, end to end: the Rust example env of `examples/rail/`
 //! through `coordinator up --config examples/rail.toml`, and a server killed in the middle of a
-//! run, which its actor starts again while the run goes on.
+//! run, which its actor starts again while the run goes on; the Python point-nav port and the
+//! MO-Gymnasium lunar lander of `examples/`, served from Python.
 
 use crate::harness::*;
 use std::path::Path;
@@ -234,4 +235,77 @@ fn what_a_server_cannot_serve_stops_up_before_the_run_with_a_clear_error() {
     );
     // Nothing was started: no run directory.
     assert!(!dir.0.join("run").exists());
+}
+
+/// The MO-Gymnasium lunar lander of `examples/lunar-lander.toml`, as written (its `python3` the
+/// suite's Python, first on PATH, run from the repository's root), through `coordinator up
+/// --baselines` on tiny budgets: the server's reward vector with its two sums in the resolved
+/// config, the evaluation by the example's rules, and the summed-reward baseline trained on the
+/// server's `summed` and evaluated on PSQD's episodes.
+#[test]
+fn the_lunar_lander_example_runs_the_pipeline_and_its_summed_baseline() {
+    let dir = TempDir::new("lander");
+    let run_dir = dir.0.join("run");
+    let python = std::path::PathBuf::from(python_env());
+    let path = format!(
+        "{}:{}",
+        python.parent().expect("the venv's bin").display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let mut cmd = std::process::Command::new(bin("coordinator"));
+    cmd.current_dir(repo()).env("PATH", path).args([
+        "up",
+        "--config",
+        "examples/lunar-lander.toml",
+        "--baselines",
+        "--listen",
+        "127.0.0.1:0",
+        "--progress",
+        "lines",
+        "--run-dir",
+    ]);
+    cmd.arg(&run_dir);
+    for s in fault(&[
+        "env_server.num_envs=2",
+        "eval.random_starts=2",
+        "budgets.warmup_episodes=1",
+    ]) {
+        cmd.arg("--set").arg(s);
+    }
+    let (ok, log) = Coordinator::spawn(cmd).finish(Duration::from_secs(600));
+    assert!(ok, "the run failed:\n{}", log.join("\n"));
+
+    let config: toml::Value =
+        toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
+    let spec = &config["env_server"]["spec"];
+    assert_eq!(spec["name"].as_str(), Some("mo-lunar-lander-continuous-v3"));
+    let rewards: Vec<&str> = spec["rewards"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r.as_str().unwrap())
+        .collect();
+    assert_eq!(
+        rewards,
+        ["outcome", "shaping", "main_fuel", "side_fuel", "fuel", "summed"]
+    );
+    assert_eq!(
+        (spec["obs_dim"].as_integer(), spec["action_dim"].as_integer()),
+        (Some(8), Some(2))
+    );
+    let s = summary(&run_dir);
+    assert_eq!(s["completed"], true, "{s}");
+    assert_eval_shape(&s["final_eval"], &["outcome", "shaping", "fuel"], 0);
+    assert_eq!(s["final_eval"]["episodes"], 2);
+
+    let summed = summary(&run_dir.join("baselines/sql_summed"));
+    assert_eq!(summed["subtasks"], serde_json::json!(["summed"]));
+    let results: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(run_dir.join("baselines/summary.json")).unwrap(),
+    )
+    .unwrap();
+    for b in results.as_array().unwrap() {
+        assert_eval_shape(&b["eval"], &["outcome", "shaping", "fuel"], 0);
+        assert_eq!(b["eval"]["episodes"], 2, "{}", b["name"]);
+    }
 }
