@@ -491,6 +491,9 @@ mod tests {
             weights_version: 1,
             random_starts: 100,
             seed: 1,
+            fallback_steps: 0,
+            fallback_episodes: 0,
+            fallback_levels: Vec::new(),
         };
         let b = BaselineResult {
             name: "sql_composition".into(),

@@ -16,7 +16,9 @@ use psqd_core::weights::WeightsSnapshot;
 use psqd_run::RunConfig;
 use psqd_run::RunDir;
 use psqd_run::acting::{Slack, recipe};
-pub use psqd_run::records::{EpisodeRecord, EvalResult, FixedStartResult, Named, StartKind};
+pub use psqd_run::records::{
+    EpisodeRecord, EvalResult, Fallback, FixedStartResult, LevelSteps, Named, StartKind,
+};
 use std::path::{Path, PathBuf};
 
 /// An evaluation: the aggregates and every episode they came from.
@@ -139,9 +141,16 @@ pub fn evaluate_policy(
         let mut rng = episode_rng(opts.seed, level, episode);
         let mut action = vec![0.0f32; cfg.spec.action_dim];
         let mut returns = vec![0.0f64; n];
+        let levels = policy.levels();
         loop {
             let obs = rec.states.last().expect("the start is recorded");
-            policy.act(obs, &mut rng, &mut action)?;
+            let acted = policy.act(obs, &mut rng, &mut action)?;
+            if acted.level < levels {
+                rec.fallbacks.push(Fallback {
+                    step: rec.actions.len() as u32,
+                    level: acted.level,
+                });
+            }
             if record_step(cfg, env, &action, &mut rec, &mut returns)? {
                 rec.steps = env.t();
                 rec.returns = named(cfg, &returns);
@@ -179,6 +188,23 @@ pub fn summarize(
 ) -> EvalResult {
     let n = cfg.n();
     let count = episodes.len().max(1) as f64;
+    let mut fallback_levels: Vec<LevelSteps> = Vec::new();
+    for f in episodes.iter().flat_map(|e| &e.fallbacks) {
+        match fallback_levels.iter_mut().find(|l| l.level == f.level) {
+            Some(l) => l.steps += 1,
+            None => fallback_levels.push(LevelSteps {
+                level: f.level,
+                subtask: cfg
+                    .spec
+                    .subtasks
+                    .get(f.level - 1)
+                    .cloned()
+                    .unwrap_or_default(),
+                steps: 1,
+            }),
+        }
+    }
+    fallback_levels.sort_by_key(|l| l.level);
     let mean: Vec<f64> = (0..n)
         .map(|i| episodes.iter().map(|e| e.returns.0[i].1).sum::<f64>() / count)
         .collect();
@@ -205,6 +231,9 @@ pub fn summarize(
         weights_version,
         random_starts: opts.random_starts,
         seed: opts.seed,
+        fallback_steps: episodes.iter().map(|e| e.fallbacks.len() as u64).sum(),
+        fallback_episodes: episodes.iter().filter(|e| !e.fallbacks.is_empty()).count() as u64,
+        fallback_levels,
     }
 }
 
@@ -252,6 +281,8 @@ pub fn replay_record(cfg: &RunConfig, rec: &EpisodeRecord) -> Result<EpisodeReco
     out.steps = env.t();
     out.returns = named(cfg, &returns);
     out.success = env.success(rec.level);
+    // Where the arbiter fell back is the policy's, which a replay of the actions does not run.
+    out.fallbacks = rec.fallbacks.clone();
     Ok(out)
 }
 

@@ -17,13 +17,14 @@ pub fn eval_line(e: &EvalResult) -> String {
         .map(|(k, v)| format!("{k} {v:.1}"))
         .collect();
     format!(
-        "psqd: {} (level {}): {} episodes, {} with violations ({} steps), {} successful; mean returns: {}",
+        "psqd: {} (level {}): {} episodes, {} with violations ({} steps), {} successful, {} fallback steps; mean returns: {}",
         e.phase,
         e.level,
         e.episodes,
         e.violation_episodes,
         e.violation_steps,
         e.success_episodes,
+        e.fallback_steps,
         returns.join(", ")
     )
 }
@@ -71,6 +72,7 @@ pub fn write_results(
         learner_counts(&RunDir::new(dir).checkpoints(), &mut rows);
         md.push_str(&phases_section(&rows));
     }
+    md.push_str(&fallback_section(dir, evals));
     md.push_str(&crate::baselines::report_section(dir, cfg, evals)?);
     // The figures a previous drawing left (`plots::draw_and_report` replaces this section).
     if let Some(drawn) = crate::plots::Drawn::read(dir) {
@@ -176,6 +178,71 @@ fn markdown(
                 fmt(&f.final_obs)
             );
         }
+    }
+    md
+}
+
+/// States listed per evaluation in the report's fallback section.
+const FALLBACK_STATES: usize = 5;
+
+/// `## Fallbacks`: per evaluation with any, the steps at which the constraints' indifference
+/// spaces had no action in common, by the level the arbiter acted at instead, and the first
+/// states where it did (all of them are in `eval/<phase>.jsonl`, and ringed in the trajectory
+/// figure); one line saying there were none otherwise.
+fn fallback_section(dir: &Path, evals: &[EvalResult]) -> String {
+    let mut md = String::from("\n## Fallbacks\n\n");
+    if evals.iter().all(|e| e.fallback_steps == 0) {
+        md.push_str(
+            "In no evaluation step did the constraints' indifference spaces lack a common \
+             action: the arbiter always acted at the evaluated level.\n",
+        );
+        return md;
+    }
+    let _ = writeln!(
+        md,
+        "Steps at which the indifference spaces of the constraints above the evaluated level \
+         had no action in common, so that the arbiter acted at a lower level (the deepest \
+         prefix of constraints it could meet, following that level's subtask; docs/algorithm.md, \
+         \"When the constraints cannot all be met\").\n"
+    );
+    let _ = writeln!(
+        md,
+        "| phase | level | episodes with any | fallback steps | acted at instead | first states |\n|---|---|---|---|---|---|"
+    );
+    for e in evals.iter().filter(|e| e.fallback_steps > 0) {
+        let levels: Vec<String> = e
+            .fallback_levels
+            .iter()
+            .map(|l| format!("level {} (`{}`): {}", l.level, l.subtask, l.steps))
+            .collect();
+        let states = crate::eval::read_records(&crate::eval::records_path(dir, &e.phase))
+            .map(|records| {
+                records
+                    .iter()
+                    .flat_map(|r| {
+                        r.fallbacks
+                            .iter()
+                            .filter_map(|f| r.states.get(f.step as usize))
+                    })
+                    .take(FALLBACK_STATES)
+                    .map(|s| {
+                        let v: Vec<String> = s.iter().map(|x| format!("{x:.2}")).collect();
+                        format!("({})", v.join(", "))
+                    })
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            })
+            .unwrap_or_else(|_| "(no records)".into());
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} of {} | {} | {} | {states} |",
+            e.phase,
+            e.level,
+            e.fallback_episodes,
+            e.episodes,
+            e.fallback_steps,
+            levels.join("; ")
+        );
     }
     md
 }

@@ -755,6 +755,12 @@ impl Hub {
                     updates: from_learner.map_or(0, |p| p.updates),
                     loss: from_learner.and_then(|p| p.loss),
                     last_eval_return: s.eval_returns[i],
+                    last_eval_fallback_steps: s.evals.last().map(|e| {
+                        e.fallback_levels
+                            .iter()
+                            .find(|l| l.level == i + 1)
+                            .map_or(0, |l| l.steps)
+                    }),
                     frozen: match s.run.phase {
                         // Online adaptation with `refine_constraints` trains the levels above.
                         Phase::Adapt(k) => i + 1 < k && !refining,
@@ -866,6 +872,46 @@ mod tests {
             PathBuf::from("/tmp/x"),
             RunState::start(),
         )
+    }
+
+    /// The status gives each subtask its latest evaluation's fallback steps at its level: 0
+    /// where none fell back to it, absent before any evaluation.
+    #[test]
+    fn the_status_counts_the_latest_evaluations_fallbacks_per_level() {
+        use psqd_analysis::eval::{EvalResult, LevelSteps, Named};
+        let h = hub();
+        let fallbacks = |s: &pb::RunStatus| -> Vec<Option<u64>> {
+            s.subtasks
+                .iter()
+                .map(|t| t.last_eval_fallback_steps)
+                .collect()
+        };
+        assert_eq!(fallbacks(&h.status()), [None, None, None]);
+        let eval = |phase: &str, levels: Vec<LevelSteps>| EvalResult {
+            phase: phase.into(),
+            level: 3,
+            episodes: 10,
+            violation_episodes: 0,
+            success_episodes: 10,
+            violation_steps: 0,
+            returns: Named(vec![]),
+            fixed_starts: Vec::new(),
+            weights_version: 1,
+            random_starts: 0,
+            seed: 0,
+            fallback_steps: levels.iter().map(|l| l.steps).sum(),
+            fallback_episodes: u64::from(!levels.is_empty()),
+            fallback_levels: levels,
+        };
+        let at2 = LevelSteps {
+            level: 2,
+            subtask: "top_reach".into(),
+            steps: 6,
+        };
+        h.record_eval(eval("zero_shot_eval", vec![at2]));
+        assert_eq!(fallbacks(&h.status()), [Some(0), Some(6), Some(0)]);
+        h.record_eval(eval("final_eval", vec![]));
+        assert_eq!(fallbacks(&h.status()), [Some(0), Some(0), Some(0)]);
     }
 
     #[test]

@@ -362,6 +362,19 @@ pub fn render(hub: &Hub) -> String {
         },
     );
     t.each(
+        "eval_fallback_steps",
+        "gauge",
+        "Evaluation steps at which the constraints' indifference spaces had no action in common and the arbiter fell back to a lower level.",
+        evals,
+        |t, e| {
+            t.sample(
+                "eval_fallback_steps",
+                &[("phase", &e.phase)],
+                e.fallback_steps as f64,
+            )
+        },
+    );
+    t.each(
         "eval_success_episodes",
         "gauge",
         "Evaluation episodes that reached the level's goal.",
@@ -581,6 +594,9 @@ mod tests {
                 weights_version: 30,
                 random_starts: 100,
                 seed: 12345,
+                fallback_steps: 7,
+                fallback_episodes: 2,
+                fallback_levels: Vec::new(),
             });
         }
         let id = h.register_actor(None, 77, "host-a".into()).unwrap();
@@ -644,6 +660,10 @@ mod tests {
                 &["phase=\"zero_shot_eval\""]
             ),
             20.0
+        );
+        assert_eq!(
+            value(&text, "eval_fallback_steps", &["phase=\"zero_shot_eval\""]),
+            7.0
         );
         assert_eq!(
             value(

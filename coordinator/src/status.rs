@@ -149,13 +149,21 @@ pub fn to_table(s: &pb::RunStatus) -> String {
     );
     let _ = writeln!(
         out,
-        "\n{:<12} {:>4} {:>6} {:>10} {:>10} {:>10} {:>12} {:>7}",
-        "subtask", "prio", "eps", "env steps", "updates", "loss", "eval return", "frozen"
+        "\n{:<12} {:>4} {:>6} {:>10} {:>10} {:>10} {:>12} {:>10} {:>7}",
+        "subtask",
+        "prio",
+        "eps",
+        "env steps",
+        "updates",
+        "loss",
+        "eval return",
+        "fallbacks",
+        "frozen"
     );
     for t in &s.subtasks {
         let _ = writeln!(
             out,
-            "{:<12} {:>4} {:>6} {:>10} {:>10} {:>10} {:>12} {:>7}",
+            "{:<12} {:>4} {:>6} {:>10} {:>10} {:>10} {:>12} {:>10} {:>7}",
             t.name,
             t.priority + 1,
             t.epsilon.map_or("-".into(), |e| format!("{e}")),
@@ -163,6 +171,8 @@ pub fn to_table(s: &pb::RunStatus) -> String {
             t.updates,
             t.loss.map_or("-".into(), |l| format!("{l:.4}")),
             t.last_eval_return.map_or("-".into(), |r| format!("{r:.2}")),
+            t.last_eval_fallback_steps
+                .map_or("-".into(), |f| f.to_string()),
             if t.frozen { "yes" } else { "" }
         );
     }

@@ -656,6 +656,7 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
                 updates: t.steps(),
                 loss: losses[i],
                 last_eval_return: None,
+                last_eval_fallback_steps: None,
                 frozen: training && !active.contains(&i),
             })
             .collect();

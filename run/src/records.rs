@@ -83,6 +83,38 @@ pub struct EvalResult {
     pub random_starts: usize,
     #[serde(default)]
     pub seed: u64,
+    /// Steps at which the arbiter fell back below the evaluated level (the constraints' indifference
+    /// spaces had no candidate in common), and the episodes with any.
+    #[serde(default)]
+    pub fallback_steps: u64,
+    #[serde(default)]
+    pub fallback_episodes: u64,
+    /// The fallback steps by the level the arbiter acted at instead, shallowest first; absent
+    /// when there were none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fallback_levels: Vec<LevelSteps>,
+}
+
+/// Steps an agent acted at one priority level below its own.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LevelSteps {
+    /// The level acted at, 1-based: the arbiter followed this level's subtask under the
+    /// constraints above it, since the next constraint's indifference space shared no candidate
+    /// with theirs.
+    pub level: usize,
+    /// That level's subtask.
+    pub subtask: String,
+    pub steps: u64,
+}
+
+/// One step at which the arbiter fell back (`docs/algorithm.md`, "When the constraints cannot
+/// all be met").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Fallback {
+    /// `t` of the state `states[t]` the arbiter acted in (its action is `actions[t]`).
+    pub step: u32,
+    /// The level it acted at, below the episode's.
+    pub level: usize,
 }
 
 /// Where an episode started from.
@@ -117,6 +149,9 @@ pub struct EpisodeRecord {
     /// 1-based step `t` of the first violation (`states[t]` is the violating state).
     pub first_violation_step: Option<u32>,
     pub success: bool,
+    /// The steps at which the arbiter fell back below the episode's level; absent when none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fallbacks: Vec<Fallback>,
 }
 
 impl EpisodeRecord {
@@ -137,6 +172,7 @@ impl EpisodeRecord {
             violation_steps: 0,
             first_violation_step: None,
             success: false,
+            fallbacks: Vec::new(),
         }
     }
 }

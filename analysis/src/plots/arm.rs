@@ -198,6 +198,7 @@ mod tests {
             violation_steps: 0,
             first_violation_step: None,
             success: false,
+            fallbacks: Vec::new(),
             states,
         }
     }

@@ -131,6 +131,9 @@ pub const STRONG: [RGBColor; 10] = [
 /// What a violating episode is drawn in.
 pub const VIOLATION: RGBColor = RGBColor(214, 39, 40);
 
+/// Where the arbiter fell back below the agent's level.
+pub const FALLBACK: RGBColor = RGBColor(255, 127, 14);
+
 /// Obstacles and forbidden zones.
 pub const FORBIDDEN: RGBColor = RGBColor(120, 120, 120);
 

@@ -6,7 +6,7 @@
 //! start. An episode that violated is drawn in red whatever its start, with a cross on the
 //! state of its first violation. The title counts the violating and the successful episodes.
 
-use super::canvas::{FORBIDDEN, GOAL, VIOLATION, render_png, segments, strong, text};
+use super::canvas::{FALLBACK, FORBIDDEN, GOAL, VIOLATION, render_png, segments, strong, text};
 use crate::eval::{EpisodeRecord, StartKind};
 use anyhow::{Result, bail};
 use plotters::prelude::*;
@@ -55,7 +55,8 @@ pub fn draw_trajectories(panels: &[Panel], path: &Path) -> Result<()> {
         }
         legend.draw(&Text::new(
             "strong: fixed starts (dot = start); faint: random starts; red: violating \
-             (cross = first violation); green: goal lines y = 7, x = 7",
+             (cross = first violation); orange ring: the arbiter fell back; green: goal lines \
+             y = 7, x = 7",
             (10, 8),
             text(13.0),
         ))?;
@@ -127,6 +128,13 @@ fn draw_panel(p: &Panel, area: &super::canvas::Area<'_>) -> Result<()> {
         let start = xy(&e.start);
         let dot = if is_fixed { 4 } else { 2 };
         chart.draw_series(std::iter::once(Circle::new(start, dot, colour.filled())))?;
+        // Where the constraints had no action in common and the arbiter fell back.
+        chart.draw_series(
+            e.fallbacks
+                .iter()
+                .filter_map(|f| e.states.get(f.step as usize))
+                .map(|s| Circle::new(xy(s), 3, FALLBACK.stroke_width(1))),
+        )?;
         if let Some(s) = e
             .first_violation_step
             .and_then(|t| e.states.get(t as usize))
@@ -172,6 +180,7 @@ mod tests {
             violation_steps: u64::from(first.is_some()),
             first_violation_step: first,
             success: last[0] >= REACH && last[1] >= REACH,
+            fallbacks: Vec::new(),
             states,
         }
     }

@@ -326,6 +326,9 @@ mod tests {
                 weights_version: 1,
                 random_starts: 100,
                 seed: 12345,
+                fallback_steps: 0,
+                fallback_episodes: 0,
+                fallback_levels: Vec::new(),
             }],
         }
     }

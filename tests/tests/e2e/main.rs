@@ -4,6 +4,7 @@ mod arm_avoid;
 mod baselines;
 mod coordinator_up;
 mod during_eval;
+mod fallback;
 mod faults;
 mod harness;
 mod layout;
