@@ -186,14 +186,17 @@ def main():
     ap.add_argument("--num-envs", type=int, default=16)
     ap.add_argument("--envs", default="psqd/PointNav-v0,psqd/Null-v0")
     ap.add_argument("--no-canned", dest="canned", action="store_false", help="skip the gRPC floor: a server answering Step with a canned reply")
+    ap.add_argument("--local-only", action="store_true", help="only the plain loop: no server, no gRPC floor")
     args = ap.parse_args()
     common = {"cpu": cpu_name(), "cores": os.cpu_count(), "num_envs": args.num_envs}
     for env_id in [e for e in args.envs.split(",") if e]:
         rate = bench_local(env_id, args.num_envs, args.seconds)
         print(json.dumps({"bench": f"{env_id}/local", "steps_per_s": round(rate), **common}), flush=True)
+        if args.local_only:
+            continue
         served = bench_served(env_id, args.num_envs, args.seconds)
         print(json.dumps({"bench": f"{env_id}/served", **served, **common, "load_1min": load()}), flush=True)
-    if args.canned:
+    if args.canned and not args.local_only:
         served = bench_served("canned", args.num_envs, args.seconds)
         print(json.dumps({"bench": "grpc-floor/served", **served, **common, "load_1min": load()}), flush=True)
 

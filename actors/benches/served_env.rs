@@ -1,7 +1,8 @@
 //! Env steps per second per actor through the env bridge (`psqd.v1.EnvServer`): psqd's client
 //! (`ServedEnvs`, what an actor steps) against `python/serve.py`, for the null env (the
-//! bridge's own cost) and the Python point-nav port, with the port stepped in a plain Python
-//! loop (`python/bench_env.py`, the limit) measured in the same run.
+//! bridge's own cost), the Python point-nav port and Gymnasium's Box2D lunar lander (an env
+//! whose step costs what physics does), each of the last two also stepped in a plain Python
+//! loop (`python/bench_env.py`, the limit), all measured in the same run.
 //!
 //! `cargo bench -p psqd-actors --bench served_env` prints one JSON object per line. Set
 //! `PSQD_PYTHON` to a Python with the packages of `python/README.md` (default `python3`).
@@ -13,6 +14,9 @@ use psqd_run::config::EnvServerConfig;
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
+
+/// Gymnasium's continuous lunar lander (Box2D), the physics of `examples/lunar-lander.toml`.
+const LANDER: &str = "LunarLanderContinuous-v3";
 
 fn python() -> String {
     std::env::var("PSQD_PYTHON").unwrap_or_else(|_| "python3".into())
@@ -79,7 +83,7 @@ fn plain_loop(env_id: &str, num_envs: u32, seconds: f64) -> f64 {
             "--num-envs",
             &num_envs.to_string(),
         ])
-        .args(["--envs", env_id, "--no-canned"])
+        .args(["--envs", env_id, "--local-only"])
         .output()
         .expect("python runs bench_env.py");
     let text = String::from_utf8_lossy(&out.stdout);
@@ -97,6 +101,9 @@ fn main() {
         let null_env = served("psqd/Null-v0", num_envs, budget);
         let port = served("psqd/PointNav-v0", num_envs, budget);
         let limit = plain_loop("psqd/PointNav-v0", num_envs, budget.as_secs_f64());
+        // An env whose step costs what a physics step does: Gymnasium's Box2D lander.
+        let lander = served(LANDER, num_envs, budget);
+        let lander_limit = plain_loop(LANDER, num_envs, budget.as_secs_f64());
         println!(
             "{}",
             serde_json::json!({
@@ -106,6 +113,9 @@ fn main() {
                 "point_nav_port_steps_per_s": port.round(),
                 "point_nav_plain_python_loop_steps_per_s": limit.round(),
                 "bridge_overhead": (limit / port - 1.0),
+                "lander_steps_per_s": lander.round(),
+                "lander_plain_python_loop_steps_per_s": lander_limit.round(),
+                "lander_bridge_overhead": (lander_limit / lander - 1.0),
                 "cpu": cpu,
             })
         );
