@@ -576,7 +576,8 @@ impl Hub {
         match s.actors.get_mut(&id) {
             Some(a) => {
                 a.gone = false;
-                a.steps_before_restart += a.env_steps;
+                // Counts a peer reports may be anything: they saturate, never wrap or panic.
+                a.steps_before_restart = a.steps_before_restart.saturating_add(a.env_steps);
                 a.env_steps = 0;
                 a.pid = pid;
                 a.host = host;
@@ -657,8 +658,8 @@ impl Hub {
         let total: u64 = s
             .actors
             .values()
-            .map(|a| a.env_steps + a.steps_before_restart)
-            .sum();
+            .map(|a| a.env_steps.saturating_add(a.steps_before_restart))
+            .fold(0u64, u64::saturating_add);
         s.env_rate.push(total);
         Ok(self.actor_control(&s, r.actor_id))
     }
@@ -697,7 +698,9 @@ impl Hub {
             Some(entry) if entry.pid == pid => entry.last_seen = now,
             slot => {
                 if let Some(old) = slot.replace(LearnerEntry::registered(pid, now)) {
-                    s.rejected_before += old.report.rejected_batches;
+                    s.rejected_before = s
+                        .rejected_before
+                        .saturating_add(old.report.rejected_batches);
                     if old.report.last_rejection.is_some() {
                         s.last_rejection = old.report.last_rejection;
                     }
@@ -794,7 +797,7 @@ impl Hub {
                     alive: a.last_seen.elapsed() < heartbeat_timeout,
                     pid: a.pid,
                     host: a.host.clone(),
-                    env_steps: a.env_steps + a.steps_before_restart,
+                    env_steps: a.env_steps.saturating_add(a.steps_before_restart),
                     episodes: a.episodes,
                     weights_version: a.weights_version,
                     weights_lag: latest.saturating_sub(a.weights_version),
@@ -805,7 +808,9 @@ impl Hub {
             last_checkpoint: s.last_checkpoint.clone(),
             run_dir: self.run_dir.display().to_string(),
             phase_eta_seconds: self.phase_eta(&s),
-            rejected_batches: s.rejected_before + report.map_or(0, |r| r.rejected_batches),
+            rejected_batches: s
+                .rejected_before
+                .saturating_add(report.map_or(0, |r| r.rejected_batches)),
             last_rejection: report
                 .and_then(|r| r.last_rejection.clone())
                 .or_else(|| s.last_rejection.clone()),
@@ -1075,6 +1080,33 @@ mod tests {
         assert!(!h.actors_live());
         assert_eq!(h.register_actor(Some(2), 300, "other".into()), Ok(2));
         assert!(h.actors_live());
+    }
+
+    /// Counts that peers report are added up saturating: a restarted actor that reports the
+    /// largest count neither wraps the run's total nor panics the coordinator.
+    #[test]
+    fn counts_peers_report_saturate_instead_of_overflowing() {
+        let h = hub();
+        let beat = |steps| {
+            h.actor_heartbeat(&pb::ActorReport {
+                run_id: "r1".into(),
+                actor_id: 0,
+                env_steps: steps,
+                ..Default::default()
+            })
+            .unwrap();
+        };
+        h.register_actor(Some(0), 1, "h".into()).unwrap();
+        beat(u64::MAX);
+        h.actor_gone(0);
+        h.register_actor(Some(0), 2, "h".into()).unwrap();
+        beat(u64::MAX);
+        h.register_actor(Some(1), 3, "h".into()).unwrap();
+        let s = h.status();
+        assert_eq!(
+            s.actors.iter().find(|a| a.actor_id == 0).unwrap().env_steps,
+            u64::MAX
+        );
     }
 
     /// A heartbeat thread that still runs proves nothing: only the loop's counter moving does.

@@ -258,7 +258,11 @@ impl Bars {
 /// One line of progress (`--progress lines`): phase, steps, the phase against its own budget
 /// with its ETA, rates, losses.
 pub fn progress_line(s: &pb::RunStatus, phase: Option<&PhaseProgress>) -> String {
-    let steps: u64 = s.actors.iter().map(|a| a.env_steps).sum();
+    let steps: u64 = s
+        .actors
+        .iter()
+        .map(|a| a.env_steps)
+        .fold(0, u64::saturating_add);
     let losses: Vec<String> = s
         .subtasks
         .iter()
