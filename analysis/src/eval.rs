@@ -17,7 +17,7 @@ use psqd_run::RunConfig;
 use psqd_run::RunDir;
 use psqd_run::acting::{Slack, recipe};
 pub use psqd_run::records::{
-    EpisodeRecord, EvalResult, Fallback, FixedStartResult, LevelSteps, Named, StartKind,
+    EpisodeRecord, EvalResult, Fallback, FixedStartResult, Named, StartKind,
 };
 use std::path::{Path, PathBuf};
 
@@ -188,23 +188,16 @@ pub fn summarize(
 ) -> EvalResult {
     let n = cfg.n();
     let count = episodes.len().max(1) as f64;
-    let mut fallback_levels: Vec<LevelSteps> = Vec::new();
+    let mut fallback_levels = vec![0u64; level.saturating_sub(1)];
     for f in episodes.iter().flat_map(|e| &e.fallbacks) {
-        match fallback_levels.iter_mut().find(|l| l.level == f.level) {
-            Some(l) => l.steps += 1,
-            None => fallback_levels.push(LevelSteps {
-                level: f.level,
-                subtask: cfg
-                    .spec
-                    .subtasks
-                    .get(f.level - 1)
-                    .cloned()
-                    .unwrap_or_default(),
-                steps: 1,
-            }),
+        if let Some(c) = f
+            .level
+            .checked_sub(1)
+            .and_then(|k| fallback_levels.get_mut(k))
+        {
+            *c += 1;
         }
     }
-    fallback_levels.sort_by_key(|l| l.level);
     let mean: Vec<f64> = (0..n)
         .map(|i| episodes.iter().map(|e| e.returns.0[i].1).sum::<f64>() / count)
         .collect();

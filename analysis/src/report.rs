@@ -72,7 +72,7 @@ pub fn write_results(
         learner_counts(&RunDir::new(dir).checkpoints(), &mut rows);
         md.push_str(&phases_section(&rows));
     }
-    md.push_str(&fallback_section(dir, evals));
+    md.push_str(&fallback_section(dir, cfg, evals));
     md.push_str(&crate::baselines::report_section(dir, cfg, evals)?);
     // The figures a previous drawing left (`plots::draw_and_report` replaces this section).
     if let Some(drawn) = crate::plots::Drawn::read(dir) {
@@ -189,7 +189,7 @@ const FALLBACK_STATES: usize = 5;
 /// spaces had no action in common, by the level the arbiter acted at instead, and the first
 /// states where it did (all of them are in `eval/<phase>.jsonl`, and ringed in the trajectory
 /// figure); one line saying there were none otherwise.
-fn fallback_section(dir: &Path, evals: &[EvalResult]) -> String {
+fn fallback_section(dir: &Path, cfg: &RunConfig, evals: &[EvalResult]) -> String {
     let mut md = String::from("\n## Fallbacks\n\n");
     if evals.iter().all(|e| e.fallback_steps == 0) {
         md.push_str(
@@ -213,7 +213,9 @@ fn fallback_section(dir: &Path, evals: &[EvalResult]) -> String {
         let levels: Vec<String> = e
             .fallback_levels
             .iter()
-            .map(|l| format!("level {} (`{}`): {}", l.level, l.subtask, l.steps))
+            .enumerate()
+            .filter(|&(_, &steps)| steps > 0)
+            .map(|(k, steps)| format!("level {} (`{}`): {steps}", k + 1, cfg.spec.subtasks[k]))
             .collect();
         let states = crate::eval::read_records(&crate::eval::records_path(dir, &e.phase))
             .map(|records| {

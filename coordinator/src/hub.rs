@@ -758,12 +758,10 @@ impl Hub {
                     updates: from_learner.map_or(0, |p| p.updates),
                     loss: from_learner.and_then(|p| p.loss),
                     last_eval_return: s.eval_returns[i],
-                    last_eval_fallback_steps: s.evals.last().map(|e| {
-                        e.fallback_levels
-                            .iter()
-                            .find(|l| l.level == i + 1)
-                            .map_or(0, |l| l.steps)
-                    }),
+                    last_eval_fallback_steps: s
+                        .evals
+                        .last()
+                        .map(|e| e.fallback_levels.get(i).copied().unwrap_or(0)),
                     frozen: match s.run.phase {
                         // Online adaptation with `refine_constraints` trains the levels above.
                         Phase::Adapt(k) => i + 1 < k && !refining,
@@ -883,7 +881,7 @@ mod tests {
     /// where none fell back to it, absent before any evaluation.
     #[test]
     fn the_status_counts_the_latest_evaluations_fallbacks_per_level() {
-        use psqd_analysis::eval::{EvalResult, LevelSteps, Named};
+        use psqd_analysis::eval::{EvalResult, Named};
         let h = hub();
         let fallbacks = |s: &pb::RunStatus| -> Vec<Option<u64>> {
             s.subtasks
@@ -892,7 +890,7 @@ mod tests {
                 .collect()
         };
         assert_eq!(fallbacks(&h.status()), [None, None, None]);
-        let eval = |phase: &str, levels: Vec<LevelSteps>| EvalResult {
+        let eval = |phase: &str, levels: Vec<u64>| EvalResult {
             phase: phase.into(),
             level: 3,
             episodes: 10,
@@ -904,18 +902,13 @@ mod tests {
             weights_version: 1,
             random_starts: 0,
             seed: 0,
-            fallback_steps: levels.iter().map(|l| l.steps).sum(),
-            fallback_episodes: u64::from(!levels.is_empty()),
+            fallback_steps: levels.iter().sum(),
+            fallback_episodes: u64::from(levels.iter().any(|&l| l > 0)),
             fallback_levels: levels,
         };
-        let at2 = LevelSteps {
-            level: 2,
-            subtask: "top_reach".into(),
-            steps: 6,
-        };
-        h.record_eval(eval("zero_shot_eval", vec![at2]));
+        h.record_eval(eval("zero_shot_eval", vec![0, 6]));
         assert_eq!(fallbacks(&h.status()), [Some(0), Some(6), Some(0)]);
-        h.record_eval(eval("final_eval", vec![]));
+        h.record_eval(eval("final_eval", vec![0, 0]));
         assert_eq!(fallbacks(&h.status()), [Some(0), Some(0), Some(0)]);
     }
 

@@ -89,22 +89,12 @@ pub struct EvalResult {
     pub fallback_steps: u64,
     #[serde(default)]
     pub fallback_episodes: u64,
-    /// The fallback steps by the level the arbiter acted at instead, shallowest first; absent
-    /// when there were none.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub fallback_levels: Vec<LevelSteps>,
-}
-
-/// Steps an agent acted at one priority level below its own.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct LevelSteps {
-    /// The level acted at, 1-based: the arbiter followed this level's subtask under the
-    /// constraints above it, since the next constraint's indifference space shared no candidate
-    /// with theirs.
-    pub level: usize,
-    /// That level's subtask.
-    pub subtask: String,
-    pub steps: u64,
+    /// The fallback steps by the level the arbiter acted at instead: `[k]` counts the steps at
+    /// level `k + 1` (following subtask `k` under the constraints above it, since the next
+    /// constraint's indifference space shared no candidate with theirs), one entry per level
+    /// below the evaluated one.
+    #[serde(default)]
+    pub fallback_levels: Vec<u64>,
 }
 
 /// One step at which the arbiter fell back (`docs/algorithm.md`, "When the constraints cannot

@@ -21,24 +21,22 @@ fn constraints_that_share_no_action_are_counted_as_fallbacks_where_they_happen()
     let (ok, log) = c.finish(Duration::from_secs(300));
     assert!(ok, "the run failed:\n{}", log.join("\n"));
 
-    let subtasks = ["obstacle", "side_reach", "left_reach", "top_reach"];
     let s = summary(&run_dir);
     let last = &s["final_eval"];
     assert_eq!(last["level"], 4);
     let steps = last["fallback_steps"].as_u64().expect("fallback_steps");
     assert!(steps > 0, "no fallback counted: {last}");
-    let levels = last["fallback_levels"].as_array().expect("fallback_levels");
-    let mut by_level = 0;
-    for l in levels {
-        let level = l["level"].as_u64().unwrap() as usize;
-        assert!(
-            (2..4).contains(&level),
-            "acted at {level}, below the agent's 4: {l}"
-        );
-        assert_eq!(l["subtask"], subtasks[level - 1], "{l}");
-        by_level += l["steps"].as_u64().unwrap();
-    }
-    assert_eq!(by_level, steps, "{last}");
+    // One count per level below the agent's 4; none at level 1 (the top constraint alone
+    // always has its best action).
+    let levels: Vec<u64> = last["fallback_levels"]
+        .as_array()
+        .expect("fallback_levels")
+        .iter()
+        .map(|l| l.as_u64().unwrap())
+        .collect();
+    assert_eq!(levels.len(), 3, "{last}");
+    assert_eq!(levels[0], 0, "{last}");
+    assert_eq!(levels.iter().sum::<u64>(), steps, "{last}");
 
     // Each fallback is in its episode's record, at a step the episode has, below its level.
     let records = jsonl(&run_dir.join("eval/final_eval.jsonl"));
@@ -69,6 +67,10 @@ fn constraints_that_share_no_action_are_counted_as_fallbacks_where_they_happen()
     );
     let md = std::fs::read_to_string(run_dir.join("report.md")).unwrap();
     assert!(md.contains("## Fallbacks"), "{md}");
+    assert!(
+        md.contains("(`side_reach`)") || md.contains("(`left_reach`)"),
+        "{md}"
+    );
     assert!(
         md.lines().any(|l| l.starts_with("| final_eval | 4 | ")
             && l.contains(&format!("| {steps} |"))

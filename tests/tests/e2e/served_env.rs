@@ -287,10 +287,20 @@ fn the_lunar_lander_example_runs_the_pipeline_and_its_summed_baseline() {
         .collect();
     assert_eq!(
         rewards,
-        ["outcome", "shaping", "main_fuel", "side_fuel", "fuel", "summed"]
+        [
+            "outcome",
+            "shaping",
+            "main_fuel",
+            "side_fuel",
+            "fuel",
+            "summed"
+        ]
     );
     assert_eq!(
-        (spec["obs_dim"].as_integer(), spec["action_dim"].as_integer()),
+        (
+            spec["obs_dim"].as_integer(),
+            spec["action_dim"].as_integer()
+        ),
         (Some(8), Some(2))
     );
     let s = summary(&run_dir);
@@ -300,10 +310,9 @@ fn the_lunar_lander_example_runs_the_pipeline_and_its_summed_baseline() {
 
     let summed = summary(&run_dir.join("baselines/sql_summed"));
     assert_eq!(summed["subtasks"], serde_json::json!(["summed"]));
-    let results: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(run_dir.join("baselines/summary.json")).unwrap(),
-    )
-    .unwrap();
+    let results: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("baselines/summary.json")).unwrap())
+            .unwrap();
     for b in results.as_array().unwrap() {
         assert_eval_shape(&b["eval"], &["outcome", "shaping", "fuel"], 0);
         assert_eq!(b["eval"]["episodes"], 2, "{}", b["name"]);
