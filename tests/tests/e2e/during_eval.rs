@@ -11,10 +11,11 @@ use std::time::Duration;
 
 const RUN: Duration = Duration::from_secs(400);
 
-/// Random starts per evaluation: with the fault config's nets an episode takes about a
-/// millisecond, so an evaluation of this many takes about 9 s on an idle machine, well over
-/// the stall timeout below and the time a restart takes (their records are about 30 MB).
-const LONG_EVAL: &str = "eval.random_starts=8000";
+/// Random starts per evaluation: with the fault config's nets an episode takes 0.4 to 1 ms
+/// (a Zen 5 to a Zen 1 core), so an evaluation of this many takes 5 to 12 s on an idle
+/// machine, well over the stall timeout below and the time a restart takes (their records are
+/// about 45 MB).
+const LONG_EVAL: &str = "eval.random_starts=12000";
 
 /// A fault run in `<tag>/run` whose evaluations take long; returns the coordinator once its
 /// children run, with the pid of actor 1.
@@ -54,7 +55,7 @@ fn is_zero_shot_result(l: &str) -> bool {
 #[test]
 fn an_actor_stopped_during_an_evaluation_is_restarted_and_the_run_completes() {
     let (_tmp, dir, mut c, actor) =
-        long_eval_run("eval-sigstop", &["supervision.heartbeat_timeout_ms=3000"]);
+        long_eval_run("eval-sigstop", &["supervision.heartbeat_timeout_ms=1500"]);
     let seen = prove_scans_see(&dir);
     wait_for_zero_shot_eval(&mut c);
     signal(actor, libc::SIGSTOP);
