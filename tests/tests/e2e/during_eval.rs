@@ -11,18 +11,18 @@ use std::time::Duration;
 
 const RUN: Duration = Duration::from_secs(400);
 
-/// Random starts per evaluation: with the fault config's nets an episode takes 0.4 to 1 ms
-/// (a Zen 5 to a Zen 1 core), so an evaluation of this many takes 5 to 12 s on an idle
-/// machine, well over the stall timeout below and the time a restart takes (their records are
-/// about 45 MB).
-const LONG_EVAL: &str = "eval.random_starts=12000";
+/// Evaluations made long: many random starts, each step acting over a 10 × 10 grid of
+/// candidates (four times the fault config's). An evaluation then takes about 5 s on a Zen 5
+/// core and more on slower ones, well over the stall timeout below and the time a restart
+/// takes; its records are about 30 MB.
+const LONG_EVAL: [&str; 2] = ["eval.random_starts=8000", "learner.sampler.grid.side=10"];
 
 /// A fault run in `<tag>/run` whose evaluations take long; returns the coordinator once its
 /// children run, with the pid of actor 1.
 fn long_eval_run(tag: &str, sets: &[&str]) -> (TempDir, std::path::PathBuf, Coordinator, u32) {
     let tmp = TempDir::new(tag);
     let dir = tmp.0.join("run");
-    let mut all = vec![LONG_EVAL];
+    let mut all = LONG_EVAL.to_vec();
     all.extend_from_slice(sets);
     let mut c = Coordinator::up(&dir, &["--actors", "2"], &fault(&all));
     let actor = pid_of(&c.wait_for(
