@@ -281,11 +281,17 @@ struct OwnedRunDir {
 
 impl OwnedRunDir {
     /// Creates the directory of a fresh run (a default one under `runs/` is never shared with
-    /// another run, even one started in the same second), then locks it.
+    /// another run, even one started in the same second), then locks it. A directory this
+    /// creates is its owner's alone (mode 0700): checkpoints, the replay, the token and the
+    /// logs are nobody else's to read. One that already existed keeps its mode.
     fn claim(plan: &Plan) -> Result<Self> {
         let path = match &plan.dir {
             Some(d) => {
+                let created = !d.exists();
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+                if created {
+                    make_private(d)?;
+                }
                 d.clone()
             }
             None => new_run_dir(Path::new("runs"), &plan.cfg.file.env, unix_secs())?,
@@ -310,12 +316,22 @@ fn new_run_dir(base: &Path, env: &str, secs: u64) -> Result<PathBuf> {
         };
         let dir = base.join(name);
         match std::fs::create_dir(&dir) {
-            Ok(()) => return Ok(dir),
+            Ok(()) => {
+                make_private(&dir)?;
+                return Ok(dir);
+            }
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
             Err(e) => return Err(e).with_context(|| format!("creating {}", dir.display())),
         }
     }
     bail!("no free run directory name under {}", base.display())
+}
+
+/// Mode 0700 on the run directory `dir`.
+fn make_private(dir: &Path) -> Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+        .with_context(|| format!("making {} private (mode 0700)", dir.display()))
 }
 
 /// Takes the run directory's lock, or says who holds it.
@@ -765,6 +781,11 @@ mod tests {
         assert_ne!(a, b);
         assert_eq!(a, base.join("point-nav-1700000000"));
         assert_eq!(b, base.join("point-nav-1700000000-1"));
+        use std::os::unix::fs::PermissionsExt;
+        for d in [&a, &b] {
+            let mode = std::fs::metadata(d).unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode, 0o700, "{}: {mode:o}", d.display());
+        }
         std::fs::remove_dir_all(&base).unwrap();
     }
 

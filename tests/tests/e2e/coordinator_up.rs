@@ -52,6 +52,12 @@ fn assert_summary_keys(s: &serde_json::Value) {
 }
 
 fn assert_complete_run(dir: &std::path::Path) {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(dir).unwrap().permissions().mode() & 0o777;
+    assert_eq!(
+        mode, 0o700,
+        "the run directory it created is its owner's alone: {mode:o}"
+    );
     let s = summary(dir);
     assert_eq!(s["completed"], true, "{s}");
     assert_summary_keys(&s);
