@@ -25,6 +25,7 @@ use psqd_run::Phase;
 use psqd_run::RunConfig;
 use psqd_run::acting::{Slack, recipe};
 use psqd_run::schedule::Schedule;
+use psqd_run::task::Reward;
 use psqd_transport::control::join_run;
 use psqd_transport::{TransitionSink, TransportConfig, TransportKind, WeightsSubscriber};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -153,7 +154,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         Box::new(Local::new(1, || make_env(&run_cfg.file.env))?)
     };
     let run_spec = run_cfg.spec.clone();
-    let reward_index = run_cfg.reward_index.clone();
+    let rewards = run_cfg.task.rewards.clone();
     let kind = match pb::TransportKind::try_from(reg.transport) {
         Ok(pb::TransportKind::Shm) => TransportKind::Shm,
         Ok(pb::TransportKind::Grpc) => TransportKind::Grpc,
@@ -194,7 +195,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         actor_id,
         env: env.as_mut(),
         dims: WireDims::from_spec(&run_spec)?,
-        reward_index,
+        rewards,
         recipe,
         warmup_episodes: run_cfg.file.budgets.warmup_episodes,
         exploring_starts: run_cfg.file.budgets.exploring_starts,
@@ -406,7 +407,7 @@ struct ActorLoop<'a> {
     actor_id: u32,
     env: &'a mut dyn VecEnv,
     dims: WireDims,
-    reward_index: Vec<usize>,
+    rewards: Vec<Reward>,
     recipe: PolicyRecipe,
     warmup_episodes: u64,
     /// The fraction of episodes that start uniformly over the free state space.
@@ -714,10 +715,10 @@ impl ActorLoop<'_> {
             for (i, slot) in slots.iter_mut().enumerate() {
                 let step_index = self.env.t_before(i);
                 let step = self.env.outcome(i);
-                for (j, &e) in self.reward_index.iter().enumerate() {
-                    rewards[j] = step.rewards[e];
-                    terminals[j] = step.terminals[e];
-                    slot.returns[j] += f64::from(step.rewards[e]);
+                for (j, r) in self.rewards.iter().enumerate() {
+                    rewards[j] = r.of(step.rewards);
+                    terminals[j] = r.terminal(step.terminals);
+                    slot.returns[j] += f64::from(rewards[j]);
                 }
                 // A training episode cut short is truncated like one at the horizon: the
                 // learner bootstraps through its last transition, and the next episode starts

@@ -4,6 +4,9 @@
 //! - `sql_summed`: soft Q-learning of one Q on the summed reward (the environment's `summed`
 //!   subtask), trained by a run of its own for as many environment steps as the PSQD run took
 //!   in all (pre-training and every online adaptation);
+//! - `sql_weighted`: the same on a weighted sum of the subtasks' rewards, `Σ_i w_i r_i`, with
+//!   the weights of `[baselines] weights` (or `coordinator baselines --weights`): the
+//!   constrained baseline a practitioner tunes, the constraint's weight raised until it is kept;
 //! - `sql_composition`: the PSQD run's pre-trained Qs summed, `π ∝ exp Σ_i Q_i`, no masks;
 //! - `lowest_alone`: the lowest-priority subtask's pre-trained Q alone, its Boltzmann policy.
 //!
@@ -18,27 +21,32 @@ use psqd_core::acting::PolicyRecipe;
 use psqd_core::policy::{ArbiterPolicy, Combine};
 use psqd_core::weights::WeightsSnapshot;
 use psqd_run::acting::{Slack, recipe};
-use psqd_run::config::{RunConfig, RunConfigFile, SubtaskConfig};
+use psqd_run::config::{RewardRef, RunConfig, RunConfigFile, SubtaskConfig};
 use psqd_run::{Phase, RunDir};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 /// The environment subtask whose reward is the task's rewards summed.
 pub const SUMMED: &str = "summed";
+/// The subtask of the weighted-sum run.
+pub const WEIGHTED: &str = "weighted";
 
 /// One baseline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Baseline {
     SqlSummed,
+    SqlWeighted,
     SqlComposition,
     LowestAlone,
 }
 
 impl Baseline {
     /// Every baseline, in the order of the report's table.
-    pub const ALL: [Baseline; 3] = [
+    pub const ALL: [Baseline; 4] = [
         Baseline::SqlSummed,
+        Baseline::SqlWeighted,
         Baseline::SqlComposition,
         Baseline::LowestAlone,
     ];
@@ -47,6 +55,7 @@ impl Baseline {
     pub fn name(self) -> &'static str {
         match self {
             Baseline::SqlSummed => "sql_summed",
+            Baseline::SqlWeighted => "sql_weighted",
             Baseline::SqlComposition => "sql_composition",
             Baseline::LowestAlone => "lowest_alone",
         }
@@ -56,6 +65,7 @@ impl Baseline {
     pub fn describe(self) -> &'static str {
         match self {
             Baseline::SqlSummed => "SQL on the summed reward, same env-step budget",
+            Baseline::SqlWeighted => "SQL on a weighted sum of the rewards, same env-step budget",
             Baseline::SqlComposition => "sum of the pre-trained Qs, no masks",
             Baseline::LowestAlone => "the lowest-priority subtask's pre-trained Q alone",
         }
@@ -92,9 +102,7 @@ pub fn psqd_env_steps(cfg: &RunConfig) -> u64 {
 }
 
 /// The configuration of the summed-reward SQL run: the PSQD run's own settings with the one
-/// subtask `summed`, pre-trained for [`psqd_env_steps`]. Its temperature is that of the PSQD
-/// run's lowest-priority subtask (the goal it must reach), its value estimator the learner's
-/// default, and it listens on free loopback ports so that it can run beside anything.
+/// subtask `summed`, pre-trained for [`psqd_env_steps`] (see [`scalar_run`]).
 pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
     let rewards = cfg.env_rewards();
     if !rewards.iter().any(|r| r == SUMMED) {
@@ -106,10 +114,61 @@ pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
             rewards.join(", ")
         );
     }
+    Ok(scalar_run(cfg, SUMMED, None))
+}
+
+/// The weighted sum `Σ_i weights[i] · r_i` of the run's subtasks' rewards, by environment
+/// component (a subtask that is itself a weighted sum adds its own weights in); components
+/// weighed 0 are left out. `weights` must pass [`check_weights`](psqd_run::config::baselines::check_weights).
+pub fn weighted_reward(cfg: &RunConfig, weights: &[f32]) -> Result<BTreeMap<String, f32>> {
+    psqd_run::config::baselines::check_weights(weights, cfg.n())
+        .map_err(|m| anyhow::anyhow!("baseline weights {weights:?}: {m}"))?;
+    if weights.is_empty() {
+        bail!("the weighted-sum baseline needs weights: one per subtask, in priority order");
+    }
+    let names = cfg.env_rewards();
+    let mut sum = BTreeMap::<String, f32>::new();
+    for (reward, &w) in cfg.task.rewards.iter().zip(weights) {
+        for &(c, v) in reward.terms() {
+            *sum.entry(names[c].clone()).or_default() += w * v;
+        }
+    }
+    sum.retain(|_, w| *w != 0.0);
+    Ok(sum)
+}
+
+/// The configuration of the weighted-sum SQL run: the PSQD run's own settings with the one
+/// subtask `weighted`, learning from [`weighted_reward`], pre-trained for [`psqd_env_steps`]
+/// (see [`scalar_run`]).
+pub fn weighted_config(cfg: &RunConfig, weights: &[f32]) -> Result<RunConfigFile> {
+    let reward = weighted_reward(cfg, weights)?;
+    Ok(scalar_run(cfg, WEIGHTED, Some(RewardRef::Weighted(reward))))
+}
+
+/// What the weighted-sum baseline is, its weights written out: "SQL on 4·obstacle + …".
+pub fn weighted_description(cfg: &RunConfig, weights: &[f32]) -> String {
+    let terms = cfg
+        .spec
+        .subtasks
+        .iter()
+        .zip(weights)
+        .map(|(s, w)| format!("{w}·{s}"))
+        .collect::<Vec<_>>()
+        .join(" + ");
+    format!("SQL on {terms}, same env-step budget")
+}
+
+/// A soft Q-learning run of the one subtask `name` (learning from `reward`, absent: the
+/// component of that name) on the PSQD run's own settings, pre-trained for
+/// [`psqd_env_steps`]. Its temperature is that of the PSQD run's lowest-priority subtask (the
+/// goal it must reach), its value estimator the learner's default, and it listens on free
+/// loopback ports so that it can run beside anything.
+fn scalar_run(cfg: &RunConfig, name: &str, reward: Option<RewardRef>) -> RunConfigFile {
     let last = cfg.file.subtasks.last().expect("a run has a subtask");
     let mut file = cfg.file.clone();
     file.subtasks = vec![SubtaskConfig {
-        name: SUMMED.into(),
+        name: name.into(),
+        reward,
         epsilon: None,
         adapt_epsilon: None,
         value_estimator: None,
@@ -117,10 +176,11 @@ pub fn summed_config(cfg: &RunConfig) -> Result<RunConfigFile> {
         ..Default::default()
     }];
     file.budgets.pretrain_env_steps = psqd_env_steps(cfg);
+    file.baselines = Default::default();
     file.listen = SocketAddr::from(([127, 0, 0, 1], 0));
     file.learner_listen = SocketAddr::from(([127, 0, 0, 1], 0));
     file.metrics_listen = SocketAddr::from(([127, 0, 0, 1], 0));
-    Ok(file)
+    file
 }
 
 /// The nets of checkpoint `tag` of the run in `run_dir`: the newest checkpoint that phase `tag`
@@ -154,8 +214,8 @@ pub fn policy(
             .build(weights, &(0..n).collect::<Vec<_>>())?
             .with_combine(Combine::Sum),
         Baseline::LowestAlone => recipe(cfg, Slack::Agent).build(weights, &[n - 1])?,
-        Baseline::SqlSummed => PolicyRecipe {
-            subtasks: vec![SUMMED.into()],
+        Baseline::SqlSummed | Baseline::SqlWeighted => PolicyRecipe {
+            subtasks: vec![scalar_subtask(baseline).into()],
             eps: Vec::new(),
             ..recipe(cfg, Slack::Agent)
         }
@@ -163,12 +223,22 @@ pub fn policy(
     })
 }
 
+/// The subtask a baseline trained by a run of its own learns.
+fn scalar_subtask(baseline: Baseline) -> &'static str {
+    match baseline {
+        Baseline::SqlWeighted => WEIGHTED,
+        _ => SUMMED,
+    }
+}
+
 /// Evaluates `baseline` from `weights` on the PSQD run's final evaluation episodes, writes its
 /// records to `RUN_DIR/baselines/eval/<name>.jsonl`, and returns its result and records.
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     run_dir: &Path,
     cfg: &RunConfig,
     baseline: Baseline,
+    description: String,
     checkpoint: PathBuf,
     weights: &WeightsSnapshot,
     env_steps: u64,
@@ -179,7 +249,7 @@ pub fn evaluate(
     write_records(&dir(run_dir), baseline.name(), &ev.episodes)?;
     let result = BaselineResult {
         name: baseline.name().into(),
-        description: baseline.describe().into(),
+        description,
         env_steps,
         checkpoint,
         eval: ev.result,
@@ -272,32 +342,64 @@ pub fn report_section(run_dir: &Path, cfg: &RunConfig, psqd: &[EvalResult]) -> R
 }
 
 /// Runs every baseline of the finished PSQD run in `run_dir`: trains the summed-reward run
-/// with the `coordinator` binary `exe` (in `RUN_DIR/baselines/sql_summed`, resumed or reused if
-/// an earlier call got that far), evaluates all three, and writes
+/// and, with weights (`weights`, else the run's `[baselines] weights`), the weighted-sum run
+/// with the `coordinator` binary `exe` (in `RUN_DIR/baselines/sql_summed` and `sql_weighted`,
+/// each resumed or reused if an earlier call got that far), evaluates them all, and writes
 /// `RUN_DIR/baselines/summary.json`. The report's section follows from that file.
-pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<BaselineResult>> {
+pub fn run(
+    exe: &Path,
+    run_dir: &Path,
+    weights: Option<&[f32]>,
+    extra_up_args: &[String],
+) -> Result<Vec<BaselineResult>> {
     let cfg = RunConfig::load(run_dir)?;
+    let weights = weights.unwrap_or(&cfg.file.baselines.weights).to_vec();
+    // Every run to train is checked, against what its directory already holds too, before
+    // anything trains.
+    let mut scalar = vec![(Baseline::SqlSummed, summed_config(&cfg)?, None)];
+    if !weights.is_empty() {
+        let file = weighted_config(&cfg, &weights)?;
+        scalar.push((
+            Baseline::SqlWeighted,
+            file,
+            Some(weighted_description(&cfg, &weights)),
+        ));
+    }
+    let scalar = scalar
+        .into_iter()
+        .map(|(b, file, description)| {
+            let wanted = RunConfig::validate(file)?;
+            check_reusable(&dir(run_dir).join(b.name()), &wanted, b)?;
+            Ok((b, wanted, description))
+        })
+        .collect::<Result<Vec<_>>>()?;
     let opts = EvalOptions::from_config(&cfg);
     let pretrain = Phase::Pretrain.name();
     let (pre_ck, pre) = phase_weights(run_dir, &pretrain)?;
     let pre_steps = cfg.file.budgets.pretrain_env_steps;
-    let summed_dir = dir(run_dir).join(Baseline::SqlSummed.name());
-    train_summed(exe, &cfg, &summed_dir, extra_up_args)?;
-    let (ck, w) = phase_weights(&summed_dir, &pretrain)?;
-    let mut evaluated = vec![evaluate(
-        run_dir,
-        &cfg,
-        Baseline::SqlSummed,
-        ck,
-        &w,
-        psqd_env_steps(&cfg),
-        opts,
-    )?];
+    let mut evaluated = Vec::new();
+    for (b, wanted, description) in scalar {
+        let b_dir = dir(run_dir).join(b.name());
+        train(exe, &wanted, &b_dir, b, extra_up_args)?;
+        let (ck, w) = phase_weights(&b_dir, &pretrain)?;
+        let description = description.unwrap_or_else(|| b.describe().into());
+        evaluated.push(evaluate(
+            run_dir,
+            &cfg,
+            b,
+            description,
+            ck,
+            &w,
+            psqd_env_steps(&cfg),
+            opts,
+        )?);
+    }
     for b in [Baseline::SqlComposition, Baseline::LowestAlone] {
         evaluated.push(evaluate(
             run_dir,
             &cfg,
             b,
+            b.describe().into(),
             pre_ck.clone(),
             &pre,
             pre_steps,
@@ -322,9 +424,34 @@ pub fn run(exe: &Path, run_dir: &Path, extra_up_args: &[String]) -> Result<Vec<B
     Ok(results)
 }
 
-/// Trains the summed-reward run in `dir` unless it is already complete: a fresh `up`, or
-/// `up --resume` of one that stopped.
-fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Result<()> {
+/// Refuses a run already in `dir` that learns from another reward (other weights) than
+/// `wanted`, rather than reuse or resume it.
+fn check_reusable(dir: &Path, wanted: &RunConfig, baseline: Baseline) -> Result<()> {
+    if !RunDir::new(dir).config().is_file() {
+        return Ok(());
+    }
+    let had = RunConfig::load(dir)?;
+    if had.file.subtasks != wanted.file.subtasks {
+        bail!(
+            "{} was trained on another reward ({}); remove it to train {} on {}",
+            dir.display(),
+            reward_text(&had),
+            baseline.name(),
+            reward_text(wanted)
+        );
+    }
+    Ok(())
+}
+
+/// Trains `baseline`'s run of `wanted` in `dir` unless it is already complete: a fresh `up`,
+/// or `up --resume` of one that stopped.
+fn train(
+    exe: &Path,
+    wanted: &RunConfig,
+    dir: &Path,
+    baseline: Baseline,
+    extra: &[String],
+) -> Result<()> {
     if crate::summary::is_complete(dir) {
         eprintln!("psqd: {} is complete; reusing its nets", dir.display());
         return Ok(());
@@ -334,21 +461,21 @@ fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Re
     if RunDir::new(dir).state().exists() {
         cmd.arg("--resume").arg(dir);
     } else {
-        let file = summed_config(cfg)?;
-        let summed = RunConfig::validate(file)?;
         if let Some(parent) = dir.parent() {
             std::fs::create_dir_all(parent)
                 .with_context(|| format!("creating {}", parent.display()))?;
         }
         let config = dir.with_extension("toml");
-        psqd_core::durable::write_atomic(&config, summed.to_toml().as_bytes())
+        psqd_core::durable::write_atomic(&config, wanted.to_toml().as_bytes())
             .with_context(|| format!("writing {}", config.display()))?;
         cmd.arg("--config").arg(&config).arg("--run-dir").arg(dir);
     }
     cmd.args(extra);
     eprintln!(
-        "psqd: training the summed-reward baseline ({} env steps) in {}",
-        psqd_env_steps(cfg),
+        "psqd: training the {} baseline on {} ({} env steps) in {}",
+        baseline.name(),
+        reward_text(wanted),
+        wanted.file.budgets.pretrain_env_steps,
         dir.display()
     );
     let status = cmd
@@ -356,12 +483,27 @@ fn train_summed(exe: &Path, cfg: &RunConfig, dir: &Path, extra: &[String]) -> Re
         .with_context(|| format!("starting {}", exe.display()))?;
     if !status.success() {
         bail!(
-            "the summed-reward baseline run in {} failed ({status}); `coordinator baselines` \
-             resumes it",
+            "the {} baseline run in {} failed ({status}); `coordinator baselines` resumes it",
+            baseline.name(),
             dir.display()
         );
     }
     Ok(())
+}
+
+/// What a one-subtask run learns from, as its config writes it.
+fn reward_text(cfg: &RunConfig) -> String {
+    let s = &cfg.file.subtasks[0];
+    match &s.reward {
+        None => s.name.clone(),
+        Some(RewardRef::Name(n)) => n.clone(),
+        Some(RewardRef::Index(i)) => format!("component {i}"),
+        Some(RewardRef::Weighted(w)) => w
+            .iter()
+            .map(|(n, w)| format!("{w}·{n}"))
+            .collect::<Vec<_>>()
+            .join(" + "),
+    }
 }
 
 #[cfg(test)]
@@ -437,6 +579,44 @@ mod tests {
         );
     }
 
+    /// The weighted run learns `Σ_i w_i r_i` of the PSQD run's subtasks by component, with the
+    /// summed run's budget and temperature; weights that cannot weigh the task are refused.
+    #[test]
+    fn the_weighted_run_learns_the_subtasks_rewards_weighed() {
+        use psqd_run::task::Reward;
+        let cfg = RunConfig::default_with(&[]).unwrap();
+        let file = weighted_config(&cfg, &[4.0, 1.0, 0.0]).unwrap();
+        let weighted = RunConfig::validate(file).unwrap();
+        assert_eq!(weighted.spec.subtasks, [WEIGHTED]);
+        // obstacle is component 0, top_reach 1; side_reach weighed 0 is left out.
+        assert_eq!(
+            weighted.task.rewards,
+            [Reward::weighted(vec![(0, 4.0), (1, 1.0)]).unwrap()]
+        );
+        assert_eq!(weighted.file.budgets.pretrain_env_steps, 60_000);
+        assert_eq!(weighted.file.subtasks[0].reward_scale, Some(3.0));
+        assert_eq!(weighted.file.learner_listen.port(), 0);
+        // Weights [1, 1, 1] are the summed reward: the same value on every step, and terminal
+        // where `summed` is (with the obstacle).
+        let ones = RunConfig::validate(weighted_config(&cfg, &[1.0; 3]).unwrap()).unwrap();
+        let r = &ones.task.rewards[0];
+        for (rewards, terminals) in [
+            ([-11.0f32, -1.0, -1.0, -1.0], [true, false, false, false]),
+            ([-0.25, 0.0, -1.0, 0.0], [false, false, false, false]),
+        ] {
+            let summed: f32 = rewards[..3].iter().sum();
+            assert_eq!(r.of(&rewards), summed);
+            assert_eq!(r.terminal(&terminals), terminals[0]);
+        }
+        assert_eq!(
+            weighted_description(&cfg, &[4.0, 1.0, 1.0]),
+            "SQL on 4·obstacle + 1·top_reach + 1·side_reach, same env-step budget"
+        );
+        for bad in [&[1.0, 1.0][..], &[0.0, 0.0, 0.0], &[]] {
+            assert!(weighted_config(&cfg, bad).is_err(), "{bad:?}");
+        }
+    }
+
     /// A served environment's `summed` is a component its server declared; without one the
     /// baseline is refused, naming what the server has.
     #[test]
@@ -459,7 +639,7 @@ mod tests {
         assert_eq!(with.env_rewards(), ["outcome", "fuel", "summed"]);
         let summed = RunConfig::validate(summed_config(&with).unwrap()).unwrap();
         assert_eq!(summed.spec.subtasks, [SUMMED]);
-        assert_eq!(summed.reward_index, [2]);
+        assert_eq!(summed.task.rewards, [psqd_run::task::Reward::component(2)]);
         assert_eq!(summed.file.subtasks[0].reward_scale, Some(10.0));
         assert_eq!(summed.file.env_server, with.file.env_server);
         let err = summed_config(&cfg(r#""outcome", "fuel""#))

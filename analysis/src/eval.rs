@@ -60,12 +60,12 @@ fn record_step(
     returns: &mut [f64],
 ) -> Result<bool> {
     let step = env.step(action)?;
-    for (i, &e) in cfg.reward_index.iter().enumerate() {
-        returns[i] += f64::from(step.rewards[e]);
+    for (i, r) in cfg.task.rewards.iter().enumerate() {
+        returns[i] += f64::from(r.of(step.rewards));
     }
     let (truncated, top_terminal, violation) = (
         step.truncated,
-        step.terminals[cfg.reward_index[0]],
+        cfg.task.rewards[0].terminal(step.terminals),
         step.violation,
     );
     rec.states.push(step.obs.to_vec());

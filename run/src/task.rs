@@ -1,5 +1,5 @@
-//! The task as data: which reward component each subtask learns from, and what counts as a
-//! constraint's violation and as a subtask's goal, so that evaluation counts violations and
+//! The task as data: which reward component each subtask learns from (or which weighted sum of
+//! components), and what counts as a constraint's violation and as a subtask's goal, so that evaluation counts violations and
 //! successes for any environment. Pure logic: the actors and evaluation apply it to each step.
 
 use serde::{Deserialize, Serialize};
@@ -88,11 +88,79 @@ impl Test {
     }
 }
 
+/// What a subtask learns from: one component of the environment's reward vector, or a weighted
+/// sum of several (the weighted-sum baseline's scalarised task). Its step is terminal when the
+/// step is terminal for any component it weighs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reward {
+    /// `(component, weight)`, never empty; one component is weighed 1.
+    terms: Vec<(usize, f32)>,
+}
+
+impl Reward {
+    /// Component `index` as it is.
+    pub fn component(index: usize) -> Self {
+        Self {
+            terms: vec![(index, 1.0)],
+        }
+    }
+
+    /// `Σ weight · rewards[component]` over `terms`; `Err` if it is empty, names a component
+    /// twice, or has a weight that is not finite or is zero (leave such a component out).
+    pub fn weighted(terms: Vec<(usize, f32)>) -> Result<Self, String> {
+        if terms.is_empty() {
+            return Err("a weighted reward needs at least one component".into());
+        }
+        for (k, &(c, w)) in terms.iter().enumerate() {
+            if !(w.is_finite() && w != 0.0) {
+                return Err(format!(
+                    "weight {w} of component {c} must be finite and ≠ 0"
+                ));
+            }
+            if terms[..k].iter().any(|&(o, _)| o == c) {
+                return Err(format!("component {c} is weighed twice"));
+            }
+        }
+        Ok(Self { terms })
+    }
+
+    /// The component it is, when it is one component as it is.
+    pub fn single(&self) -> Option<usize> {
+        match self.terms[..] {
+            [(c, 1.0)] => Some(c),
+            _ => None,
+        }
+    }
+
+    /// `(component, weight)` of every component it weighs.
+    pub fn terms(&self) -> &[(usize, f32)] {
+        &self.terms
+    }
+
+    /// Its value on a step whose reward vector is `rewards`. One component weighed 1 is that
+    /// component exactly; a sum adds in the order the terms were given.
+    #[inline]
+    pub fn of(&self, rewards: &[f32]) -> f32 {
+        if let [(c, w)] = self.terms[..]
+            && w == 1.0
+        {
+            return rewards[c];
+        }
+        self.terms.iter().map(|&(c, w)| w * rewards[c]).sum()
+    }
+
+    /// Whether a step whose terminals are `terminals` is terminal for it.
+    #[inline]
+    pub fn terminal(&self, terminals: &[bool]) -> bool {
+        self.terms.iter().any(|&(c, _)| terminals[c])
+    }
+}
+
 /// The run's subtasks as the environment sees them, in priority order.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Task {
-    /// For each subtask, its component in the environment's reward vector.
-    pub reward_index: Vec<usize>,
+    /// For each subtask, what it learns from the environment's reward vector.
+    pub rewards: Vec<Reward>,
     /// For each subtask, what counts as its violation (constraints only).
     pub violation: Vec<Option<Test>>,
     /// For each subtask, what counts as reaching its goal.
@@ -109,8 +177,8 @@ impl Task {
         }
         self.violation
             .iter()
-            .zip(&self.reward_index)
-            .any(|(t, &r)| t.is_some_and(|t| t.holds(env_rewards[r], signals)))
+            .zip(&self.rewards)
+            .any(|(t, r)| t.is_some_and(|t| t.holds(r.of(env_rewards), signals)))
     }
 
     /// Whether the last step of an episode reached what the agent over the first `level`
@@ -123,13 +191,13 @@ impl Task {
         signals: &[f32],
         env_success: bool,
     ) -> bool {
-        let goals = self.goal.iter().zip(&self.reward_index).take(level);
+        let goals = self.goal.iter().zip(&self.rewards).take(level);
         if goals.clone().all(|(g, _)| g.is_none()) {
             return env_success;
         }
         goals
-            .filter_map(|(g, &r)| g.map(|g| (g, r)))
-            .all(|(g, r)| g.holds(env_rewards[r], signals))
+            .filter_map(|(g, r)| g.map(|g| (g, r)))
+            .all(|(g, r)| g.holds(r.of(env_rewards), signals))
     }
 }
 
@@ -183,7 +251,7 @@ mod tests {
     /// A task of three subtasks learning from components 2, 0 and 1 of the env's rewards.
     fn task() -> Task {
         Task {
-            reward_index: vec![2, 0, 1],
+            rewards: [2, 0, 1].map(Reward::component).to_vec(),
             violation: vec![Some(Test::RewardBelow(-5.0)), None, None],
             goal: vec![
                 None,
@@ -219,5 +287,41 @@ mod tests {
         // Level 3: both goals.
         assert!(!t.success(3, &[0.0, -1.0, 0.0], &[], true));
         assert!(t.success(3, &[0.0, 0.0, -3.0], &[], false));
+    }
+
+    #[test]
+    fn a_weighted_reward_sums_its_components_and_ends_with_any_of_them() {
+        let r = Reward::weighted(vec![(0, 4.0), (2, 0.5)]).unwrap();
+        // 4 · (−11) + 0.5 · (−1) by hand.
+        assert_eq!(r.of(&[-11.0, 7.0, -1.0]), -44.5);
+        assert!(r.terminal(&[true, false, false]) && r.terminal(&[false, false, true]));
+        assert!(!r.terminal(&[false, true, false]));
+        assert_eq!(r.single(), None);
+        // One component weighed 1 is that component, bit for bit (−0.0 stays −0.0).
+        let one = Reward::component(1);
+        assert_eq!(one.single(), Some(1));
+        assert_eq!(one.of(&[0.0, -0.0]).to_bits(), (-0.0f32).to_bits());
+        assert_eq!(Reward::weighted(vec![(1, 1.0)]).unwrap(), one);
+        for (bad, says) in [
+            (vec![], "at least one"),
+            (vec![(0, 1.0), (0, 2.0)], "twice"),
+            (vec![(0, 0.0)], "≠ 0"),
+            (vec![(0, f32::NAN)], "finite"),
+        ] {
+            let err = Reward::weighted(bad.clone()).unwrap_err();
+            assert!(err.contains(says), "{bad:?}: {err}");
+        }
+    }
+
+    #[test]
+    fn tests_read_a_weighted_subtasks_sum() {
+        let t = Task {
+            rewards: vec![Reward::weighted(vec![(0, 2.0), (1, 1.0)]).unwrap()],
+            violation: vec![Some(Test::RewardBelow(-5.0))],
+            goal: vec![None],
+        };
+        // 2 · (−2) + (−1) = −5 is not below −5; 2 · (−2) + (−1.5) is.
+        assert!(!t.violation(&[-2.0, -1.0], &[], false));
+        assert!(t.violation(&[-2.0, -1.5], &[], false));
     }
 }

@@ -97,14 +97,14 @@ impl Env for TaskEnv {
 mod tests {
     use super::*;
     use crate::env::PointNav;
-    use psqd_run::task::Test;
+    use psqd_run::task::{Reward, Test};
 
     /// Point-nav's own verdicts, and the same written as a task: entering the obstacle
     /// (`obstacle` ≤ −10) is the violation, `top_reach` and `side_reach` at 0 the goals.
     #[test]
     fn a_task_written_as_data_judges_point_nav_as_its_own_code_does() {
         let task = Task {
-            reward_index: vec![0, 1, 2],
+            rewards: [0, 1, 2].map(Reward::component).to_vec(),
             violation: vec![Some(Test::RewardBelow(-5.0)), None, None],
             goal: vec![
                 None,

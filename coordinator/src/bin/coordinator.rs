@@ -94,13 +94,18 @@ enum Command {
         baselines: bool,
     },
     /// Run the baselines of a finished PSQD run on its budget and its evaluation episodes:
-    /// SQL on the summed reward (trained in RUN_DIR/baselines/sql_summed), the sum of the
-    /// pre-trained Qs without masks, and the lowest-priority subtask alone. Writes
-    /// RUN_DIR/baselines/ and adds the comparison table to RUN_DIR/report.md.
+    /// SQL on the summed reward (trained in RUN_DIR/baselines/sql_summed), SQL on a weighted
+    /// sum when weights are given (RUN_DIR/baselines/sql_weighted), the sum of the pre-trained
+    /// Qs without masks, and the lowest-priority subtask alone. Writes RUN_DIR/baselines/ and
+    /// adds the comparison table to RUN_DIR/report.md.
     Baselines {
         /// The finished PSQD run.
         #[arg(long)]
         run_dir: PathBuf,
+        /// Weights of the weighted-sum baseline, one per subtask in priority order (e.g.
+        /// 4,1,1), in place of the run's `[baselines] weights`.
+        #[arg(long, value_delimiter = ',', num_args = 1..)]
+        weights: Option<Vec<f32>>,
         /// Progress display of the summed-reward run.
         #[arg(long, value_enum, default_value_t = ProgressArg::Auto)]
         progress: ProgressArg,
@@ -334,10 +339,19 @@ fn parse_seeds(s: &str) -> Result<Vec<u64>> {
 
 /// `coordinator baselines`: every baseline of the finished run in `run_dir`, its table
 /// printed and written into the run's report.
-fn run_baselines(run_dir: &std::path::Path, progress: ProgressArg) -> Result<()> {
+fn run_baselines(
+    run_dir: &std::path::Path,
+    weights: Option<&[f32]>,
+    progress: ProgressArg,
+) -> Result<()> {
     let exe = std::env::current_exe().context("locating the coordinator binary")?;
     let progress = progress_name(progress);
-    let results = baselines::run(&exe, run_dir, &["--progress".into(), progress.into()])?;
+    let results = baselines::run(
+        &exe,
+        run_dir,
+        weights,
+        &["--progress".into(), progress.into()],
+    )?;
     for b in &results {
         println!("{}", report::eval_line(&b.eval));
     }
@@ -400,7 +414,7 @@ fn run(cli: Cli) -> Result<()> {
             if !out.completed {
                 eprintln!("psqd: {} holds the stopped run", out.run_dir.display());
             } else if baselines {
-                run_baselines(&out.run_dir, progress_arg)?;
+                run_baselines(&out.run_dir, None, progress_arg)?;
             }
         }
         Command::Status {
@@ -491,7 +505,11 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
-        Command::Baselines { run_dir, progress } => run_baselines(&run_dir, progress)?,
+        Command::Baselines {
+            run_dir,
+            weights,
+            progress,
+        } => run_baselines(&run_dir, weights.as_deref(), progress)?,
         Command::ResultsTable { dir } => {
             let lines = headline::read_dir(&dir).map_err(anyhow::Error::msg)?;
             if lines.is_empty() {

@@ -8,6 +8,7 @@
 //! default (a test keeps the two in step). `--set key=value` overrides any key by its dotted
 //! path before validation. Each section lives in its own file and checks itself.
 
+pub mod baselines;
 pub mod budgets;
 pub mod env_server;
 pub mod eval;
@@ -18,6 +19,7 @@ mod overrides;
 pub mod processes;
 pub mod subtasks;
 
+pub use baselines::BaselinesConfig;
 pub use budgets::BudgetConfig;
 pub use env_server::{EnvServerConfig, ServedSpec};
 pub use eval::EvalConfig;
@@ -102,6 +104,9 @@ pub struct RunConfigFile {
     pub limits: LimitsConfig,
     /// Learner hyper-parameters; its `eps` comes from `subtasks[].epsilon`.
     pub learner: LearnerConfig,
+    /// The baselines the run is compared with (`coordinator baselines`).
+    #[serde(skip_serializing_if = "BaselinesConfig::is_default")]
+    pub baselines: BaselinesConfig,
 }
 
 fn is_builtin(server: &EnvServerConfig) -> bool {
@@ -167,6 +172,7 @@ impl Default for RunConfigFile {
             supervision: SupervisionConfig::default(),
             limits: LimitsConfig::default(),
             learner,
+            baselines: BaselinesConfig::default(),
         }
     }
 }
@@ -177,8 +183,6 @@ pub struct RunConfig {
     pub file: RunConfigFile,
     /// The run's spec: the environment's dims with the subtasks in the run's priority order.
     pub spec: EnvSpec,
-    /// For each run subtask, its index in the environment's reward vector.
-    pub reward_index: Vec<usize>,
     /// The subtasks' reward components, violations and goals.
     pub task: Task,
 }
@@ -300,7 +304,6 @@ impl RunConfig {
         signals: &[String],
     ) -> Result<Self, ConfigError> {
         let task = subtasks::validate(&file.subtasks, &env, signals)?;
-        let reward_index = task.reward_index.clone();
         let settings: Vec<SubtaskSettings> =
             file.subtasks.iter().map(SubtaskConfig::settings).collect();
         file.learner.set_subtasks(&settings);
@@ -328,12 +331,8 @@ impl RunConfig {
         file.actor.validate()?;
         file.limits.validate()?;
         file.supervision.validate(&file.actor)?;
-        Ok(Self {
-            file,
-            spec,
-            reward_index,
-            task,
-        })
+        file.baselines.validate(file.subtasks.len())?;
+        Ok(Self { file, spec, task })
     }
 
     /// Evaluation's fixed starts: a built-in environment's, or those its server declared.
@@ -416,6 +415,7 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::task::Reward;
 
     /// Beyond loopback without TLS needs `insecure = true`; a wildcard learner address needs an
     /// advertised one.
@@ -501,7 +501,7 @@ mod tests {
     fn default_is_point_nav_with_three_prioritised_subtasks() {
         let c = RunConfig::default_with(&[]).unwrap();
         assert_eq!(c.spec.subtasks, ["obstacle", "top_reach", "side_reach"]);
-        assert_eq!(c.reward_index, [0, 1, 2]);
+        assert_eq!(c.task.rewards, [0, 1, 2].map(Reward::component));
         assert_eq!(c.file.learner.eps, [0.5, 1.5]);
         assert_eq!(c.file.transport, TransportKind::Shm);
         assert_eq!(c.file.listen, "127.0.0.1:50051".parse().unwrap());
@@ -542,8 +542,57 @@ mod tests {
         )
         .unwrap();
         assert_eq!(c.spec.subtasks, ["obstacle", "side_reach"]);
-        assert_eq!(c.reward_index, [0, 2]);
+        assert_eq!(c.task.rewards, [0, 2].map(Reward::component));
         assert_eq!(c.file.learner.eps, [0.5]);
+    }
+
+    /// A subtask may learn from a weighted sum of components; it round-trips through the
+    /// resolved config, and a bad one is refused naming the key.
+    #[test]
+    fn a_subtask_learns_from_a_weighted_sum_of_components() {
+        let text = r#"
+            [[subtasks]]
+            name = "weighted"
+            reward = { obstacle = 4.0, top_reach = 1.0, side_reach = 0.5 }
+            [baselines]
+            weights = [2.0]
+            "#;
+        let c = RunConfig::from_toml(text, &[]).unwrap();
+        // The map is by name, so its terms come in the names' order.
+        assert_eq!(
+            c.task.rewards,
+            [Reward::weighted(vec![(0, 4.0), (2, 0.5), (1, 1.0)]).unwrap()]
+        );
+        assert_eq!(c.file.baselines.weights, [2.0]);
+        assert_eq!(RunConfig::from_toml(&c.to_toml(), &[]).unwrap(), c);
+        let err = |reward: &str| {
+            let t = format!("[[subtasks]]\nname = \"w\"\nreward = {reward}");
+            RunConfig::from_toml(&t, &[]).unwrap_err().to_string()
+        };
+        let e = err("{ obstacle = 1.0, walls = 2.0 }");
+        assert!(
+            e.contains("subtasks[0].reward.walls") && e.contains("\"walls\""),
+            "{e}"
+        );
+        let e = err("{ obstacle = 0.0 }");
+        assert!(e.contains("subtasks[0].reward") && e.contains("≠ 0"), "{e}");
+        let e = err("{}");
+        assert!(e.contains("at least one"), "{e}");
+        // The default serialises without a [baselines] table; weights of the wrong length
+        // are refused.
+        assert!(
+            !RunConfig::default_with(&[])
+                .unwrap()
+                .to_toml()
+                .contains("baselines")
+        );
+        let e = RunConfig::default_with(&["baselines.weights=[1.0, 2.0]".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("baselines.weights") && e.contains("2 weights for 3 subtasks"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -864,7 +913,7 @@ mod tests {
             c.spec.subtasks,
             ["obstacle", "top_reach", "side_reach", "left_reach"]
         );
-        assert_eq!(c.reward_index, [0, 1, 2, 3]);
+        assert_eq!(c.task.rewards, [0, 1, 2, 3].map(Reward::component));
         assert_eq!(c.file.learner.eps, [0.5, 3.0, 1.0]);
         let default = RunConfig::default_with(&[]).unwrap();
         assert_eq!(c.file.budgets, default.file.budgets);
@@ -874,7 +923,10 @@ mod tests {
     #[test]
     fn one_subtask_is_a_plain_soft_q_learning_run_and_none_is_an_error() {
         let c = RunConfig::from_toml("[[subtasks]]\nname = \"summed\"", &[]).unwrap();
-        assert_eq!((c.n(), c.reward_index.clone()), (1, vec![4]));
+        assert_eq!(
+            (c.n(), c.task.rewards.clone()),
+            (1, vec![Reward::component(4)])
+        );
         assert!(c.file.learner.eps.is_empty());
         let err = RunConfig::from_toml("subtasks = []", &[])
             .unwrap_err()
@@ -948,6 +1000,7 @@ mod tests {
             s.reward_scale = Some(1.0);
             s.reward = Some(RewardRef::Name(s.name.clone()));
         }
+        full.baselines.weights = vec![1.0; full.subtasks.len()];
         // Conditions are inline tables, documented as one key each.
         want.extend([
             "subtasks[].violation".to_owned(),

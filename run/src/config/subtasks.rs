@@ -3,16 +3,19 @@
 
 use super::learner::{SubtaskSettings, ValueEstimator};
 use super::{ConfigError, invalid};
-use crate::task::{Condition, Task};
+use crate::task::{Condition, Reward, Task};
 use psqd_core::EnvSpec;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
-/// A component of the environment's reward vector, by name or by index.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+/// A component of the environment's reward vector, by name or by index, or a weighted sum of
+/// components by name (`{ obstacle = 4.0, top_reach = 1.0 }`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum RewardRef {
     Index(usize),
     Name(String),
+    Weighted(BTreeMap<String, f32>),
 }
 
 /// One subtask of the task, in priority order (the first is the most important).
@@ -22,7 +25,9 @@ pub struct SubtaskConfig {
     /// The subtask's name; it is also the reward component it learns from unless `reward`
     /// names another (`actor env-info` lists a built-in environment's components).
     pub name: String,
-    /// The reward component this subtask learns from, by name or by index (absent: `name`).
+    /// The reward component this subtask learns from, by name or by index, or a weighted sum
+    /// of components, e.g. `{ obstacle = 4.0, top_reach = 1.0 }`, terminal where any of them
+    /// is (absent: `name`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reward: Option<RewardRef>,
     /// What counts as this constraint's violation in evaluation and the status, e.g.
@@ -86,38 +91,34 @@ pub(super) fn validate(
     }
     let mut task = Task::default();
     for (i, s) in subtasks.iter().enumerate() {
-        let (key, idx) = match &s.reward {
-            None => (
-                format!("subtasks[{i}].name"),
-                env.subtask_index(&s.name).ok_or_else(|| {
-                    invalid(
-                        format!("subtasks[{i}].name"),
-                        format!(
-                            "{:?} is not a reward component of {} (it has {:?}); name one, or \
-                             set subtasks[{i}].reward",
-                            s.name, env.name, env.subtasks
-                        ),
-                    )
-                })?,
-            ),
-            Some(RewardRef::Name(r)) => (
-                format!("subtasks[{i}].reward"),
-                env.subtask_index(r).ok_or_else(|| {
-                    invalid(
-                        format!("subtasks[{i}].reward"),
-                        format!(
-                            "{r:?} is not a reward component of {} (it has {:?})",
-                            env.name, env.subtasks
-                        ),
-                    )
-                })?,
-            ),
-            Some(RewardRef::Index(r)) if *r < env.subtasks.len() => {
-                (format!("subtasks[{i}].reward"), *r)
-            }
+        let component = |key: String, name: &str| {
+            env.subtask_index(name).ok_or_else(|| {
+                invalid(
+                    key,
+                    format!(
+                        "{name:?} is not a reward component of {} (it has {:?})",
+                        env.name, env.subtasks
+                    ),
+                )
+            })
+        };
+        let key = format!("subtasks[{i}].reward");
+        let reward = match &s.reward {
+            None => Reward::component(env.subtask_index(&s.name).ok_or_else(|| {
+                invalid(
+                    format!("subtasks[{i}].name"),
+                    format!(
+                        "{:?} is not a reward component of {} (it has {:?}); name one, or \
+                         set subtasks[{i}].reward",
+                        s.name, env.name, env.subtasks
+                    ),
+                )
+            })?),
+            Some(RewardRef::Name(r)) => Reward::component(component(key.clone(), r)?),
+            Some(RewardRef::Index(r)) if *r < env.subtasks.len() => Reward::component(*r),
             Some(RewardRef::Index(r)) => {
                 return Err(invalid(
-                    format!("subtasks[{i}].reward"),
+                    key,
                     format!(
                         "{r} is beyond the reward vector of {}: it has {} components {:?}",
                         env.name,
@@ -126,12 +127,25 @@ pub(super) fn validate(
                     ),
                 ));
             }
+            Some(RewardRef::Weighted(weights)) => {
+                let terms = weights
+                    .iter()
+                    .map(|(name, &w)| Ok((component(format!("{key}.{name}"), name)?, w)))
+                    .collect::<Result<Vec<_>, ConfigError>>()?;
+                Reward::weighted(terms).map_err(|m| invalid(key.clone(), m))?
+            }
         };
-        if task.reward_index.contains(&idx) {
-            return Err(invalid(
-                key,
-                format!("reward component {:?} is learnt twice", env.subtasks[idx]),
-            ));
+        if task.rewards.contains(&reward) {
+            let what = match reward.single() {
+                Some(c) => format!("reward component {:?}", env.subtasks[c]),
+                None => "this weighted reward".into(),
+            };
+            let key = if s.reward.is_some() {
+                key
+            } else {
+                format!("subtasks[{i}].name")
+            };
+            return Err(invalid(key, format!("{what} is learnt twice")));
         }
         if subtasks[..i].iter().any(|o| o.name == s.name) {
             return Err(invalid(
@@ -139,7 +153,7 @@ pub(super) fn validate(
                 format!("{:?} is listed twice", s.name),
             ));
         }
-        task.reward_index.push(idx);
+        task.rewards.push(reward);
         let signal_index = |n: &str| signals.iter().position(|s| s == n);
         let resolve = |c: &Option<Condition>, k: &str| {
             c.as_ref()

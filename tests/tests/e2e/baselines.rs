@@ -1,6 +1,7 @@
 //! `coordinator up --baselines` with tiny budgets, as real processes: the PSQD run, then the
-//! summed-reward SQL run through its own phases, then all three baselines evaluated on PSQD's
-//! own episodes, with their records, summary, trajectories figure and the report's table.
+//! summed-reward and the weighted-sum SQL runs through their own phases, then all four
+//! baselines evaluated on PSQD's own episodes, with their records, summary, trajectories figure
+//! and the report's table.
 
 use crate::harness::*;
 use std::time::Duration;
@@ -29,7 +30,7 @@ fn table_after(md: &str, heading: &str) -> Vec<Vec<String>> {
 fn baselines_train_and_meet_psqds_episodes() {
     let tmp = TempDir::new("baselines");
     let dir = tmp.0.join("run");
-    let sets = fault(&["eval.random_starts=3"]);
+    let sets = fault(&["eval.random_starts=3", "baselines.weights=[4.0, 1.0, 0.5]"]);
     let c = Coordinator::up(&dir, &["--baselines"], &sets);
     let seen = prove_scans_see(&dir);
     let (ok, log) = c.finish(Duration::from_secs(300));
@@ -52,6 +53,21 @@ fn baselines_train_and_meet_psqds_episodes() {
     psqd_learner::checkpoint::verify(&ck).unwrap();
     assert!(checkpoint_of(&summed, "adapt[2]").is_none());
 
+    // The weighted run learns 4·obstacle + top_reach + 0.5·side_reach on the same budget.
+    let weighted = dir.join("baselines/sql_weighted");
+    let w = summary(&weighted);
+    assert_eq!(w["completed"], true, "{w}");
+    assert_eq!(w["subtasks"], serde_json::json!(["weighted"]));
+    assert_eq!(w["budgets"]["pretrain_env_steps"], 2300);
+    let resolved = std::fs::read_to_string(weighted.join("config.toml")).unwrap();
+    let cfg: toml::Table = toml::from_str(&resolved).unwrap();
+    assert_eq!(
+        cfg["subtasks"][0]["reward"],
+        toml::from_str::<toml::Value>("obstacle = 4.0\nside_reach = 0.5\ntop_reach = 1.0").unwrap(),
+        "{resolved}"
+    );
+    assert!(!resolved.contains("[baselines]"), "{resolved}");
+
     // Every baseline met the PSQD run's final-evaluation episodes: the same starts, in order.
     let results: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("baselines/summary.json")).unwrap())
@@ -61,7 +77,19 @@ fn baselines_train_and_meet_psqds_episodes() {
         .iter()
         .map(|b| b["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["sql_summed", "sql_composition", "lowest_alone"]);
+    assert_eq!(
+        names,
+        [
+            "sql_summed",
+            "sql_weighted",
+            "sql_composition",
+            "lowest_alone"
+        ]
+    );
+    assert_eq!(
+        results[1]["description"],
+        "SQL on 4·obstacle + 1·top_reach + 0.5·side_reach, same env-step budget"
+    );
     let psqd = jsonl(&dir.join("eval/final_eval.jsonl"));
     for b in results {
         let name = b["name"].as_str().unwrap();
@@ -79,7 +107,7 @@ fn baselines_train_and_meet_psqds_episodes() {
         assert_eq!(b["eval"]["violation_episodes"].as_u64(), Some(violating));
     }
     let pre = checkpoint_of(&dir, "pretrain").unwrap();
-    for b in &results[1..] {
+    for b in &results[2..] {
         assert_eq!(
             std::path::Path::new(b["checkpoint"].as_str().unwrap()),
             pre,
@@ -91,7 +119,7 @@ fn baselines_train_and_meet_psqds_episodes() {
     // summaries.
     let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
     let rows = table_after(&md, "## Baselines");
-    assert_eq!(rows.len(), 2 + 2 + 3, "header, rule, 5 agents:\n{md}");
+    assert_eq!(rows.len(), 2 + 2 + 4, "header, rule, 6 agents:\n{md}");
     assert_eq!(rows[0][0], "agent");
     assert_eq!(rows[0].len(), 5 + SUBTASKS.len());
     let psqd_summary = summary(&dir);
@@ -99,8 +127,9 @@ fn baselines_train_and_meet_psqds_episodes() {
         ("PSQD zero-shot", &psqd_summary["zero_shot_eval"]),
         ("PSQD adapted", &psqd_summary["final_eval"]),
         ("sql_summed", &results[0]["eval"]),
-        ("sql_composition", &results[1]["eval"]),
-        ("lowest_alone", &results[2]["eval"]),
+        ("sql_weighted", &results[1]["eval"]),
+        ("sql_composition", &results[2]["eval"]),
+        ("lowest_alone", &results[3]["eval"]),
     ];
     for (row, (agent, e)) in rows[2..].iter().zip(expect) {
         assert!(row[0].starts_with(agent), "{row:?}");
@@ -119,4 +148,47 @@ fn baselines_train_and_meet_psqds_episodes() {
     assert!(md.contains("](baselines/trajectories.png)"), "{md}");
     let png = std::fs::read(dir.join("baselines/trajectories.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
+
+    // Other weights are refused rather than the trained run reused, and nothing is lost;
+    // the same weights reuse both trained runs.
+    let before = std::fs::read(dir.join("baselines/summary.json")).unwrap();
+    let again = |weights: &str| {
+        std::process::Command::new(bin("coordinator"))
+            .args([
+                "baselines",
+                "--progress",
+                "off",
+                "--weights",
+                weights,
+                "--run-dir",
+            ])
+            .arg(&dir)
+            .output()
+            .unwrap()
+    };
+    let out = again("2,1,1");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("was trained on another reward") && err.contains("2·obstacle"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(dir.join("baselines/summary.json")).unwrap(),
+        before
+    );
+    let out = again("4,1,0.5");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert_eq!(
+        err.matches("is complete; reusing its nets").count(),
+        2,
+        "{err}"
+    );
+    let bad = again("1,1");
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && err.contains("2 weights for 3 subtasks"),
+        "{err}"
+    );
 }
