@@ -2,7 +2,8 @@
 //! (`ServedEnvs`, what an actor steps) against `python/serve.py`, for the null env (the
 //! bridge's own cost), the Python point-nav port and Gymnasium's Box2D lunar lander (an env
 //! whose step costs what physics does), each of the last two also stepped in a plain Python
-//! loop (`python/bench_env.py`, the limit), all measured in the same run.
+//! loop (`python/bench_env.py`, the limit), all measured in the same run, over gRPC and over
+//! the local socket (`env_server.protocol = "unix"`).
 //!
 //! `cargo bench -p psqd-actors --bench served_env` prints one JSON object per line. Set
 //! `PSQD_PYTHON` to a Python with the packages of `python/README.md` (default `python3`).
@@ -10,7 +11,7 @@
 use psqd_actors::env::served::{ServedEnvs, fetch_spec};
 use psqd_actors::env::vec_env::{Start, VecEnv};
 use psqd_core::Rng;
-use psqd_run::config::EnvServerConfig;
+use psqd_run::config::{EnvProtocol, EnvServerConfig};
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -28,7 +29,7 @@ fn repo() -> &'static Path {
 
 /// Steps `num_envs` served instances of `env_id` with random actions for `budget`, resetting
 /// each instance whose episode ends; steps per second (all instances together).
-fn served(env_id: &str, num_envs: u32, budget: Duration) -> f64 {
+fn served(protocol: EnvProtocol, env_id: &str, num_envs: u32, budget: Duration) -> f64 {
     let mut cfg = EnvServerConfig {
         command: vec![
             python(),
@@ -37,6 +38,7 @@ fn served(env_id: &str, num_envs: u32, budget: Duration) -> f64 {
             env_id.into(),
         ],
         num_envs,
+        protocol,
         ..Default::default()
     };
     cfg.spec = Some(fetch_spec(&cfg).expect("the env server answers"));
@@ -97,27 +99,30 @@ fn plain_loop(env_id: &str, num_envs: u32, seconds: f64) -> f64 {
 fn main() {
     let budget = Duration::from_secs(4);
     let cpu = psqd_core::host::cpu();
-    for num_envs in [16u32, 64] {
-        let null_env = served("psqd/Null-v0", num_envs, budget);
-        let port = served("psqd/PointNav-v0", num_envs, budget);
+    for num_envs in [16u32, 64, 256] {
         let limit = plain_loop("psqd/PointNav-v0", num_envs, budget.as_secs_f64());
         // An env whose step costs what a physics step does: Gymnasium's Box2D lander.
-        let lander = served(LANDER, num_envs, budget);
         let lander_limit = plain_loop(LANDER, num_envs, budget.as_secs_f64());
-        println!(
-            "{}",
-            serde_json::json!({
-                "bench": "served_env",
-                "num_envs": num_envs,
-                "null_steps_per_s": null_env.round(),
-                "point_nav_port_steps_per_s": port.round(),
-                "point_nav_plain_python_loop_steps_per_s": limit.round(),
-                "bridge_overhead": (limit / port - 1.0),
-                "lander_steps_per_s": lander.round(),
-                "lander_plain_python_loop_steps_per_s": lander_limit.round(),
-                "lander_bridge_overhead": (lander_limit / lander - 1.0),
-                "cpu": cpu,
-            })
-        );
+        for protocol in [EnvProtocol::Grpc, EnvProtocol::Unix] {
+            let null_env = served(protocol, "psqd/Null-v0", num_envs, budget);
+            let port = served(protocol, "psqd/PointNav-v0", num_envs, budget);
+            let lander = served(protocol, LANDER, num_envs, budget);
+            println!(
+                "{}",
+                serde_json::json!({
+                    "bench": "served_env",
+                    "protocol": format!("{protocol:?}").to_lowercase(),
+                    "num_envs": num_envs,
+                    "null_steps_per_s": null_env.round(),
+                    "point_nav_port_steps_per_s": port.round(),
+                    "point_nav_plain_python_loop_steps_per_s": limit.round(),
+                    "bridge_overhead": (limit / port - 1.0),
+                    "lander_steps_per_s": lander.round(),
+                    "lander_plain_python_loop_steps_per_s": lander_limit.round(),
+                    "lander_bridge_overhead": (lander_limit / lander - 1.0),
+                    "cpu": cpu,
+                })
+            );
+        }
     }
 }

@@ -3,9 +3,10 @@
 A psqd actor starts this server and resets and steps the environment through it (the protocol
 is `proto/psqd/v1/env.proto`); everything else — acting, batching, pacing — stays in psqd.
 
-Launch contract. psqd runs `<command…> --listen 127.0.0.1:0 --num-envs N`. The server binds,
-then prints one line to stdout, `psqd-env-server listening on HOST:PORT` (the bound port), and
-nothing else to stdout; logs go to stderr. It exits 0 on SIGTERM or SIGINT. A server that cannot
+Launch contract. psqd runs `<command…> --listen 127.0.0.1:0 --num-envs N` (with
+`env_server.protocol = "unix"`, `--listen unix:PATH`: the same calls over a Unix socket,
+`psqd_env/unix.py`). The server binds, then prints one line to stdout, `psqd-env-server
+listening on HOST:PORT` (the bound port; `unix:PATH` for a socket), and nothing else to stdout; logs go to stderr. It exits 0 on SIGTERM or SIGINT. A server that cannot
 serve what it is asked (an unknown env id, an action space that is not a 1-D Box, infinite
 action bounds, a reward source the env does not have) exits non-zero before that line, with one
 line on stderr starting `psqd-env-server: error:`.
@@ -83,7 +84,7 @@ def parser():
     )
     p.add_argument("--env", required=True, help="Gymnasium id (MO-Gymnasium's too, if installed), e.g. psqd/PointNav-v0 or mo-mountaincarcontinuous-v0; 'module:id' imports module first")
     p.add_argument("--env-kwargs", default="{}", metavar="JSON", help="keyword arguments for gymnasium.make, a JSON object")
-    p.add_argument("--listen", required=True, metavar="HOST:PORT", help="address to bind; port 0 picks a free one")
+    p.add_argument("--listen", required=True, metavar="HOST:PORT|unix:PATH", help="address to bind, port 0 picking a free one; or unix:PATH, a Unix socket at PATH (the local socket, psqd_env/unix.py)")
     p.add_argument("--num-envs", type=int, default=1, metavar="N", help="instances stepped in lockstep (default 1)")
     p.add_argument("--rewards", metavar="SOURCES", help="comma-separated reward sources: reward, mo, info:KEY, psqd (default: psqd for an env with the hook, else reward)")
     p.add_argument("--reward-names", metavar="A,B,…", help="names of all reward components, in order")
@@ -477,11 +478,11 @@ def _one_line(e):
     return " ".join(str(e).split()) or type(e).__name__
 
 
-def make_handler(inst):
-    """The gRPC handler of `psqd.v1.EnvServer` over `inst`, calls served one at a time. Step's
-    messages go through `psqd_env.wire`; GetSpec's and Reset's through protobuf."""
-    import grpc
-
+def make_calls(inst):
+    """The three calls of `psqd.v1.EnvServer` over `inst`, as `answer(method, request bytes) ->
+    (status, reply bytes)`, served one at a time whatever the transport: status 0 and the reply,
+    or 3 (INVALID_ARGUMENT: refused, nothing changed) or 13 (INTERNAL: failed) and the reason.
+    Step's messages go through `psqd_env.wire`; GetSpec's and Reset's through protobuf."""
     from . import wire
     from .proto import load
 
@@ -500,62 +501,80 @@ def make_handler(inst):
         fixed_starts=inst.fixed_starts.reshape(-1).tolist(),
         action_low=np.asarray(inst.action_low, dtype=np.float32).tolist(),
         action_high=np.asarray(inst.action_high, dtype=np.float32).tolist(),
-    )
+    ).SerializeToString()
 
-    def serve(context, call):
+    def reset(data):
+        request = pb.ResetRequest.FromString(data)
+        obs = inst.reset(list(request.envs), list(request.seeds), request.mode, request.states)
+        return pb.ResetReply(obs=obs.reshape(-1).tolist()).SerializeToString()
+
+    def step(data):
+        return wire.encode_step_reply(*inst.step(wire.decode_step_request(data, pb.StepRequest.FromString)))
+
+    calls = {"GetSpec": lambda data: spec, "Reset": reset, "Step": step}
+
+    def answer(method, data):
         with lock:
             try:
-                return call()
+                return 0, calls[method](data)
             except Refused as e:
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+                return 3, str(e).encode()
             except Failed as e:
                 print(f"{PROG}: {e}", file=sys.stderr, flush=True)
-                context.abort(grpc.StatusCode.INTERNAL, str(e))
-            except Exception as e:
+                return 13, str(e).encode()
+            except Exception as e:  # a request protobuf cannot parse, an env that raises
                 msg = f"{type(e).__name__}: {_one_line(e)}"
                 print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
-                context.abort(grpc.StatusCode.INTERNAL, msg)
+                return 13, msg.encode()
 
-    def get_spec(request, context):
-        return spec
+    return answer
 
-    def reset(request, context):
-        def call():
-            obs = inst.reset(list(request.envs), list(request.seeds), request.mode, request.states)
-            return pb.ResetReply(obs=obs.reshape(-1).tolist())
 
-        return serve(context, call)
+def make_handler(answer):
+    """The gRPC handler of `psqd.v1.EnvServer` over `answer` (`make_calls`)."""
+    import grpc
 
-    def step(actions, context):
-        return serve(context, lambda: wire.encode_step_reply(*inst.step(actions)))
+    codes = {3: grpc.StatusCode.INVALID_ARGUMENT, 13: grpc.StatusCode.INTERNAL}
 
-    def decode_step(data):
-        return wire.decode_step_request(data, pb.StepRequest.FromString)
+    def handler(method):
+        def call(data, context):
+            status, payload = answer(method, data)
+            if status:
+                context.abort(codes[status], payload.decode())
+            return payload
 
-    return grpc.method_handlers_generic_handler(
-        "psqd.v1.EnvServer",
-        {
-            "GetSpec": grpc.unary_unary_rpc_method_handler(get_spec, pb.GetSpecRequest.FromString, pb.EnvSpecReply.SerializeToString),
-            "Reset": grpc.unary_unary_rpc_method_handler(reset, pb.ResetRequest.FromString, pb.ResetReply.SerializeToString),
-            "Step": grpc.unary_unary_rpc_method_handler(step, decode_step, None),
-        },
-    )
+        # Requests and replies pass as bytes: `answer` decodes and encodes them.
+        return grpc.unary_unary_rpc_method_handler(call, None, None)
+
+    return grpc.method_handlers_generic_handler("psqd.v1.EnvServer", {m: handler(m) for m in ("GetSpec", "Reset", "Step")})
 
 
 def start(argv):
-    """Builds the instances and starts serving; returns `(grpc server, bound "HOST:PORT")`.
-    Raises ServeError for what cannot be served."""
-    import grpc
-
+    """Builds the instances and starts serving; returns `(server, bound address, instances)`, the
+    address `HOST:PORT` or `unix:PATH`. Raises ServeError for what cannot be served."""
     args = parser().parse_args(argv)
-    host, sep, port = args.listen.rpartition(":")
-    if not sep or not host or not port.isdigit():
-        raise ServeError(f"--listen {args.listen!r} is not HOST:PORT")
     if args.workers < 1:
         raise ServeError(f"--workers must be at least 1, not {args.workers}")
+    if args.listen.startswith("unix:"):
+        path = args.listen[len("unix:") :]
+        if not path:
+            raise ServeError("--listen unix: needs the socket's path, e.g. unix:/tmp/env.sock")
+        inst = Instances(args)
+        from .unix import UnixServer
+
+        try:
+            server = UnixServer(path, make_calls(inst)).start()
+        except OSError as e:
+            raise ServeError(f"cannot listen on {args.listen}: {_one_line(e)}") from None
+        return server, f"unix:{path}", inst
+    import grpc
+
+    host, sep, port = args.listen.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ServeError(f"--listen {args.listen!r} is not HOST:PORT or unix:PATH")
     inst = Instances(args)
     # No SO_REUSEPORT: a second server on a taken port fails instead of sharing it.
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=args.workers), handlers=[make_handler(inst)], options=[("grpc.so_reuseport", 0)])
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=args.workers), handlers=[make_handler(make_calls(inst))], options=[("grpc.so_reuseport", 0)])
     try:
         bound = server.add_insecure_port(args.listen)
     except RuntimeError as e:

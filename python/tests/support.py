@@ -1,9 +1,13 @@
-"""What the server's tests share: an in-process server on 127.0.0.1 port 0 with a client, and
-the way to start `serve.py` as psqd does."""
+"""What the server's tests share: an in-process server on 127.0.0.1 port 0 (or on a Unix
+socket, for a test case whose `transport` is "unix") with a client, and the way to start
+`serve.py` as psqd does."""
 
 import os
+import shutil
+import socket
 import subprocess
 import sys
+import tempfile
 
 import grpc
 import numpy as np
@@ -19,18 +23,94 @@ LISTENING = "psqd-env-server listening on "
 START, UNIFORM, STATE = pb.RESET_MODE_START, pb.RESET_MODE_UNIFORM, pb.RESET_MODE_STATE
 
 
+class SocketError(grpc.RpcError):
+    """A call over the local socket that was not answered OK, with grpc's `code()` and
+    `details()`."""
+
+    def __init__(self, status, details):
+        super().__init__(details)
+        self._code = next(c for c in grpc.StatusCode if c.value[0] == status)
+        self._details = details
+
+    def code(self):
+        return self._code
+
+    def details(self):
+        return self._details
+
+
+class UnixStub:
+    """A client of `psqd_env.unix`, with the gRPC stub's three methods."""
+
+    def __init__(self, path):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(10)
+        self.sock.connect(path)
+
+    def call(self, method, request):
+        payload = request.SerializeToString()
+        self.sock.sendall((len(payload) + 1).to_bytes(4, "little") + bytes((method,)) + payload)
+        status, message = read_frame(self.sock)
+        if status:
+            raise SocketError(status, message.decode())
+        return message
+
+    def GetSpec(self, request, timeout=None):
+        return pb.EnvSpecReply.FromString(self.call(1, request))
+
+    def Reset(self, request, timeout=None):
+        return pb.ResetReply.FromString(self.call(2, request))
+
+    def Step(self, request, timeout=None):
+        return pb.StepReply.FromString(self.call(3, request))
+
+    def close(self):
+        self.sock.close()
+
+
+def read_frame(sock):
+    """One frame from `sock`: `(status or method byte, message)`."""
+
+    def exactly(n):
+        out = b""
+        while len(out) < n:
+            chunk = sock.recv(n - len(out))
+            if not chunk:
+                raise EOFError("the connection closed")
+            out += chunk
+        return out
+
+    n = int.from_bytes(exactly(4), "little")
+    body = exactly(n)
+    return body[0], body[1:]
+
+
 class Served:
-    """`psqd_env.server` serving in this process, and a client of it."""
+    """`psqd_env.server` serving in this process, and a client of it, over the test case's
+    `transport`: "grpc" (the default) or "unix"."""
 
     def __init__(self, test, *argv):
         self.test = test
-        self.server, self.addr, self.inst = server.start(["--listen", "127.0.0.1:0", *argv])
-        self.channel = grpc.insecure_channel(self.addr)
-        self.stub = pb_grpc.EnvServerStub(self.channel)
+        self.dir = None
+        if getattr(test, "transport", "grpc") == "unix":
+            self.dir = tempfile.mkdtemp(prefix="psqd-env-test-")
+            path = os.path.join(self.dir, "env.sock")
+            self.server, self.addr, self.inst = server.start(["--listen", f"unix:{path}", *argv])
+            self.channel = None
+            self.stub = UnixStub(path)
+        else:
+            self.server, self.addr, self.inst = server.start(["--listen", "127.0.0.1:0", *argv])
+            self.channel = grpc.insecure_channel(self.addr)
+            self.stub = pb_grpc.EnvServerStub(self.channel)
 
     def close(self):
-        self.channel.close()
+        if self.channel is None:
+            self.stub.close()
+        else:
+            self.channel.close()
         self.server.stop(None)
+        if self.dir is not None:
+            shutil.rmtree(self.dir)
 
     def __enter__(self):
         return self

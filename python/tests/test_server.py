@@ -297,6 +297,20 @@ class MoGymnasium(unittest.TestCase):
         self.assertIn("per-component terminals", done.stderr)
 
 
+class GenericEnvOverTheLocalSocket(GenericEnv):
+    """The same calls and answers over `--listen unix:PATH`."""
+
+    transport = "unix"
+
+
+class MissingInfoOverTheLocalSocket(MissingInfo):
+    transport = "unix"
+
+
+class PointNavOverTheLocalSocket(PointNav):
+    transport = "unix"
+
+
 class LaunchContract(unittest.TestCase):
     """`serve.py` started as psqd starts it."""
 

@@ -13,6 +13,20 @@ use std::net::ToSocketAddrs;
 pub const MAX_DIM: usize = 1024;
 /// Most instances one server steps per round trip.
 pub const MAX_NUM_ENVS: u32 = 256;
+/// Longest path of a Unix socket (`sockaddr_un` holds 108 bytes with the terminating NUL).
+pub const MAX_SOCKET_PATH: usize = 107;
+
+/// How the calls of `psqd.v1.EnvServer` reach the server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EnvProtocol {
+    /// gRPC over TCP: any host, any language with a gRPC library.
+    #[default]
+    Grpc,
+    /// The same messages, each framed by its length, over a Unix socket on this host
+    /// (`docs/your-own-task.md`, "The local socket"): no HTTP/2 stack on either side.
+    Unix,
+}
 
 /// How to reach the served environment, and what it serves.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -23,10 +37,14 @@ pub struct EnvServerConfig {
     /// `--listen 127.0.0.1:0 --num-envs N` and reads the bound address from its stdout. Each
     /// process gets a server of its own, restarted if it dies or hangs.
     pub command: Vec<String>,
-    /// The address (`HOST:PORT`) of a server that is already running, instead of `command`:
-    /// every process connects to it. Beyond loopback it needs `insecure = true` (the protocol
-    /// runs without TLS).
+    /// The address of a server that is already running, instead of `command`: every process
+    /// connects to it. `HOST:PORT` for gRPC, which beyond loopback needs `insecure = true` (the
+    /// protocol runs without TLS); the socket's absolute path for `protocol = "unix"`.
     pub address: String,
+    /// `grpc`, or `unix`: the same calls over a Unix socket, for a server on this host
+    /// (`python/serve.py` speaks both). A started server is then asked to listen with
+    /// `--listen unix:PATH`, on a fresh socket in a directory of its own.
+    pub protocol: EnvProtocol,
     /// Instances one server steps in lockstep for an actor (one round trip steps them all).
     /// Evaluation steps one.
     pub num_envs: u32,
@@ -50,6 +68,7 @@ impl Default for EnvServerConfig {
         Self {
             command: Vec::new(),
             address: String::new(),
+            protocol: EnvProtocol::Grpc,
             num_envs: 8,
             timeout_ms: 10_000,
             start_timeout_ms: 60_000,
@@ -209,7 +228,18 @@ impl EnvServerConfig {
         if self.command.first().is_some_and(|c| c.is_empty()) {
             return Err(invalid("env_server.command", "the program name is empty"));
         }
-        if !self.address.is_empty() {
+        if !self.address.is_empty() && self.protocol == EnvProtocol::Unix {
+            if !self.address.starts_with('/') || self.address.len() > MAX_SOCKET_PATH {
+                return Err(invalid(
+                    "env_server.address",
+                    format!(
+                        "{:?} is not the absolute path of a Unix socket of at most \
+                         {MAX_SOCKET_PATH} bytes (protocol = \"unix\")",
+                        self.address
+                    ),
+                ));
+            }
+        } else if !self.address.is_empty() {
             let addrs: Vec<_> = self
                 .address
                 .to_socket_addrs()
@@ -294,6 +324,21 @@ mod tests {
         };
         let e = err(&|c| c.address = "127.0.0.1:9".into());
         assert!(e.contains("not both"), "{e}");
+        let unix = |address: &str| {
+            let mut c = served();
+            c.command.clear();
+            c.protocol = EnvProtocol::Unix;
+            c.address = address.into();
+            c.validate(false).map_err(|e| e.to_string())
+        };
+        assert_eq!(unix("/run/env.sock"), Ok(()));
+        for bad in ["127.0.0.1:9", "env.sock", &format!("/{}", "a".repeat(107))] {
+            let e = unix(bad).unwrap_err();
+            assert!(
+                e.contains("env_server.address") && e.contains("absolute path"),
+                "{e}"
+            );
+        }
         let e = err(&|c| c.spec.as_mut().unwrap().obs_dim = 0);
         assert!(
             e.contains("env_server.spec.obs_dim") && e.contains("1..=1024"),

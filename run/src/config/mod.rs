@@ -21,7 +21,7 @@ pub mod subtasks;
 
 pub use baselines::BaselinesConfig;
 pub use budgets::BudgetConfig;
-pub use env_server::{EnvServerConfig, ServedSpec};
+pub use env_server::{EnvProtocol, EnvServerConfig, ServedSpec};
 pub use eval::EvalConfig;
 pub use learner::{LearnerConfig, SamplerConfig, SamplerKind, SubtaskSettings, ValueEstimator};
 pub use limits::{LimitsConfig, MAX_ACTORS};

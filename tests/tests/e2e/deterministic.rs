@@ -2,7 +2,7 @@
 //! same config, seed and actor count write byte-identical evaluations, phase checkpoints and
 //! exported policies, over shared memory and over gRPC alike (the schedule, not the transport,
 //! fixes the order in which transitions are taken in), with a built-in environment and with a
-//! served one stepping several instances per actor. Another seed writes other bytes, so the
+//! served one stepping several instances per actor, over gRPC and the local socket alike. Another seed writes other bytes, so the
 //! comparison sees a difference where there is one.
 
 use crate::harness::*;
@@ -117,7 +117,8 @@ fn deterministic_runs_repeat_byte_for_byte_over_shm_and_grpc() {
 }
 
 /// A served environment with three instances per actor: a chunk is whole vector steps, and
-/// a phase takes its budget rounded up to them.
+/// a phase takes its budget rounded up to them. The rerun reaches its servers over the local
+/// socket instead of gRPC, and writes the same bytes: the protocol carries the same messages.
 #[test]
 fn a_deterministic_served_env_run_repeats_byte_for_byte() {
     let tmp = TempDir::new("deterministic-served");
@@ -125,7 +126,11 @@ fn a_deterministic_served_env_run_repeats_byte_for_byte() {
     let args = ["--config", config.to_str().unwrap()];
     let sets = rail_sets(&["deterministic=true", "env_server.num_envs=3"]);
     let a = run(tmp.0.as_path(), "rail-1", &args, &sets);
-    let b = run(tmp.0.as_path(), "rail-2", &args, &sets);
+    let mut over_unix = sets.clone();
+    over_unix.push("env_server.protocol=\"unix\"".into());
+    let b = run(tmp.0.as_path(), "rail-2", &args, &over_unix);
+    let resolved = std::fs::read_to_string(tmp.0.join("rail-2/config.toml")).unwrap();
+    assert!(resolved.contains("protocol = \"unix\""), "{resolved}");
     assert_eq!(differing(&a, &b), Vec::<String>::new());
     let state: serde_json::Value =
         serde_json::from_slice(&a["checkpoints/pretrain/state.json"]).unwrap();

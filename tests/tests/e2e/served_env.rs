@@ -115,13 +115,21 @@ fn the_rust_example_env_runs_the_whole_pipeline_through_coordinator_up() {
 
 #[test]
 fn a_server_killed_mid_run_is_started_again_and_the_run_completes() {
-    let dir = TempDir::new("rail-kill");
+    for protocol in ["grpc", "unix"] {
+        killed_mid_run(protocol);
+    }
+}
+
+/// The actor's server SIGKILLed mid-run, reached over `protocol`.
+fn killed_mid_run(protocol: &str) {
+    let dir = TempDir::new(&format!("rail-kill-{protocol}"));
     let run_dir = dir.0.join("run");
     let config = repo().join("examples/rail.toml");
+    let protocol_set = format!("env_server.protocol={protocol:?}");
     let mut c = Coordinator::up(
         &run_dir,
         &["--config", config.to_str().unwrap()],
-        &rail_sets(&["budgets.pretrain_env_steps=6000", "actors=1"]),
+        &rail_sets(&["budgets.pretrain_env_steps=6000", "actors=1", &protocol_set]),
     );
     c.wait_for(
         |l| l.contains("started") && l.contains("actor 0"),
@@ -142,11 +150,11 @@ fn a_server_killed_mid_run_is_started_again_and_the_run_completes() {
         signal(*pid, libc::SIGKILL);
     }
     let (ok, log) = c.finish(Duration::from_secs(300));
-    assert!(ok, "the run failed:\n{}", log.join("\n"));
+    assert!(ok, "{protocol}: the run failed:\n{}", log.join("\n"));
     let actor_log = std::fs::read_to_string(run_dir.join("logs/actor-0.log")).unwrap();
     assert!(
         actor_log.contains("env server lost; starting it again"),
-        "{actor_log}"
+        "{protocol}: {actor_log}"
     );
     let s = summary(&run_dir);
     assert_eval_shape(&s["final_eval"], &["end", "goal", "effort"], 5);
@@ -165,6 +173,7 @@ fn python_port_sets(env_id: &str, extra: &[&str]) -> Vec<String> {
     sets
 }
 
+/// Over the local socket (the lander's test below reaches its servers over gRPC).
 #[test]
 fn the_python_point_nav_port_runs_the_whole_pipeline_through_coordinator_up() {
     let dir = TempDir::new("py-nav");
@@ -173,7 +182,7 @@ fn the_python_point_nav_port_runs_the_whole_pipeline_through_coordinator_up() {
     let c = Coordinator::up(
         &run_dir,
         &["--config", config.to_str().unwrap()],
-        &python_port_sets("psqd/PointNav-v0", &[]),
+        &python_port_sets("psqd/PointNav-v0", &["env_server.protocol=\"unix\""]),
     );
     let (ok, log) = c.finish(Duration::from_secs(300));
     assert!(ok, "the run failed:\n{}", log.join("\n"));

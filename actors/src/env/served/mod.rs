@@ -9,6 +9,8 @@
 //! nothing of it reaches the replay. An answer of the wrong size or with non-finite values is
 //! dropped whole ([`EnvError::BadReply`]).
 
+mod conn;
+pub mod frame;
 pub mod process;
 pub mod server;
 #[cfg(test)]
@@ -16,19 +18,17 @@ mod tests;
 
 use super::vec_env::{Start, VecEnv};
 use super::{Env, EnvError, EnvSpec, Step};
+use conn::{CallError, Conn};
 use process::ServerProcess;
-use psqd_proto::v1::env_server_client::EnvServerClient;
 use psqd_proto::v1::{self as pb, ResetMode};
 use psqd_run::config::{EnvServerConfig, ServedSpec};
 use std::time::{Duration, Instant};
-use tonic::transport::{Channel, Endpoint};
 
 /// Asks the configured server what it serves (starting one for the question), with the
 /// horizon psqd truncates at.
 pub fn fetch_spec(cfg: &EnvServerConfig) -> Result<ServedSpec, EnvError> {
-    let rt = runtime()?;
-    let (client, _process) = open(&rt, cfg, 1)?;
-    let reply = get_spec(&rt, client, cfg)?;
+    let (mut conn, _process) = open(cfg, 1)?;
+    let reply = get_spec(&mut conn, cfg)?;
     Ok(served_spec(reply, cfg.horizon))
 }
 
@@ -56,40 +56,20 @@ pub fn served_spec(r: pb::EnvSpecReply, horizon: u32) -> ServedSpec {
     }
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime, EnvError> {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .map_err(|e| EnvError::Server(format!("cannot start an async runtime: {e}")))
-}
-
-/// A client of the configured server: a fresh child from `command`, or a connection to
+/// A connection to the configured server: a fresh child from `command`, or the server at
 /// `address` (retried until `start_timeout_ms`, since such a server may still be starting).
-fn open(
-    rt: &tokio::runtime::Runtime,
-    cfg: &EnvServerConfig,
-    num_envs: u32,
-) -> Result<(EnvServerClient<Channel>, Option<ServerProcess>), EnvError> {
+fn open(cfg: &EnvServerConfig, num_envs: u32) -> Result<(Conn, Option<ServerProcess>), EnvError> {
     let start_timeout = Duration::from_millis(cfg.start_timeout_ms);
     let (addr, process) = if cfg.command.is_empty() {
         (cfg.address.clone(), None)
     } else {
-        let p = ServerProcess::start(&cfg.command, num_envs, start_timeout)?;
+        let p = ServerProcess::start(&cfg.command, num_envs, cfg.protocol, start_timeout)?;
         (p.addr.clone(), Some(p))
     };
-    let endpoint = Endpoint::from_shared(format!("http://{addr}"))
-        .map_err(|e| EnvError::Server(format!("{addr:?} is not an address: {e}")))?
-        .connect_timeout(Duration::from_millis(cfg.timeout_ms))
-        .tcp_nodelay(true);
     let started = Instant::now();
     loop {
-        match rt.block_on(endpoint.connect()) {
-            Ok(channel) => {
-                let client = EnvServerClient::new(channel)
-                    .max_decoding_message_size(64 << 20)
-                    .max_encoding_message_size(64 << 20);
-                return Ok((client, process));
-            }
+        match Conn::connect(cfg.protocol, &addr, Duration::from_millis(cfg.timeout_ms)) {
+            Ok(conn) => return Ok((conn, process)),
             Err(e) if started.elapsed() < start_timeout && process.is_none() => {
                 tracing::info!(%addr, error = %e, "env server not reachable yet; retrying");
                 std::thread::sleep(Duration::from_millis(200));
@@ -104,28 +84,13 @@ fn open(
     }
 }
 
-fn get_spec(
-    rt: &tokio::runtime::Runtime,
-    mut client: EnvServerClient<Channel>,
-    cfg: &EnvServerConfig,
-) -> Result<pb::EnvSpecReply, EnvError> {
+fn get_spec(conn: &mut Conn, cfg: &EnvServerConfig) -> Result<pb::EnvSpecReply, EnvError> {
     let timeout = Duration::from_millis(cfg.start_timeout_ms);
-    match rt.block_on(async {
-        tokio::time::timeout(timeout, client.get_spec(pb::GetSpecRequest {})).await
-    }) {
-        Ok(Ok(r)) => Ok(r.into_inner()),
-        Ok(Err(s)) => Err(EnvError::Server(format!("GetSpec failed: {}", s.message()))),
-        Err(_) => Err(EnvError::Server(format!(
-            "GetSpec took longer than {timeout:?}"
-        ))),
-    }
-}
-
-/// One failed call, sorted: the server refused what we asked (our mistake, or a bad start),
-/// or the server is lost (dead, hung, or failing inside).
-enum CallError {
-    Refused(String),
-    Lost(String),
+    conn.get_spec(timeout).map_err(|e| match e {
+        CallError::Refused(m) | CallError::Lost(m) => {
+            EnvError::Server(format!("GetSpec failed: {m}"))
+        }
+    })
 }
 
 /// The `num_envs` instances of one env server, stepped in lockstep.
@@ -134,9 +99,10 @@ pub struct ServedEnvs {
     served: ServedSpec,
     spec: EnvSpec,
     n: usize,
-    rt: tokio::runtime::Runtime,
-    client: Option<EnvServerClient<Channel>>,
+    conn: Option<Conn>,
     process: Option<ServerProcess>,
+    /// The last Step's answer; its buffers are reused.
+    reply: pb::StepReply,
     restarts: u32,
     obs: Vec<f32>,
     rewards: Vec<f32>,
@@ -178,9 +144,9 @@ impl ServedEnvs {
             served,
             spec,
             n: 0,
-            rt: runtime()?,
-            client: None,
+            conn: None,
             process: None,
+            reply: pb::StepReply::default(),
             restarts: 0,
             obs: Vec::new(),
             rewards: Vec::new(),
@@ -197,11 +163,11 @@ impl ServedEnvs {
 
     /// (Re)opens the server and sizes the buffers to the instances it serves.
     fn open(&mut self, num_envs: u32) -> Result<(), EnvError> {
-        self.client = None;
+        self.conn = None;
         self.process = None;
-        let (client, process) = open(&self.rt, &self.cfg, num_envs)?;
+        let (mut conn, process) = open(&self.cfg, num_envs)?;
         let tail = || process.as_ref().map_or(String::new(), ServerProcess::tail);
-        let reply = get_spec(&self.rt, client.clone(), &self.cfg)
+        let reply = get_spec(&mut conn, &self.cfg)
             .map_err(|e| EnvError::Server(format!("{e}{}", tail())))?;
         let n = reply.num_envs as usize;
         if n == 0 || process.is_some() && n != num_envs as usize {
@@ -229,7 +195,7 @@ impl ServedEnvs {
         self.t = vec![0; n];
         self.t_before = vec![0; n];
         self.over = vec![true; n];
-        self.client = Some(client);
+        self.conn = Some(conn);
         self.process = process;
         Ok(())
     }
@@ -250,7 +216,7 @@ impl ServedEnvs {
             let status = p.exited().map_or(String::new(), |s| format!(" ({s})"));
             format!("{status}{}", p.tail())
         });
-        self.client = None;
+        self.conn = None;
         self.process = None;
         self.over.iter_mut().for_each(|o| *o = true);
         if self.restarts >= self.cfg.max_restarts {
@@ -269,27 +235,12 @@ impl ServedEnvs {
         }
     }
 
-    fn call<T>(
-        &mut self,
-        f: impl AsyncFnOnce(&mut EnvServerClient<Channel>) -> Result<tonic::Response<T>, tonic::Status>,
-    ) -> Result<T, CallError> {
+    /// The connection and the calls' deadline; no connection is a lost server.
+    fn conn(&mut self) -> Result<(&mut Conn, Duration), CallError> {
         let timeout = Duration::from_millis(self.cfg.timeout_ms);
-        let Some(client) = self.client.as_mut() else {
-            return Err(CallError::Lost("no connection".into()));
-        };
-        match self
-            .rt
-            .block_on(async { tokio::time::timeout(timeout, f(client)).await })
-        {
-            Ok(Ok(r)) => Ok(r.into_inner()),
-            Ok(Err(s)) if s.code() == tonic::Code::InvalidArgument => {
-                Err(CallError::Refused(s.message().to_owned()))
-            }
-            Ok(Err(s)) => Err(CallError::Lost(format!("{:?}: {}", s.code(), s.message()))),
-            Err(_) => Err(CallError::Lost(format!(
-                "no answer within env_server.timeout_ms = {} ms (hung)",
-                self.cfg.timeout_ms
-            ))),
+        match self.conn.as_mut() {
+            Some(c) => Ok((c, timeout)),
+            None => Err(CallError::Lost("no connection".into())),
         }
     }
 
@@ -327,7 +278,7 @@ impl ServedEnvs {
             mode: mode as i32,
             states: state.to_vec(),
         };
-        let reply = match self.call(async |c| c.reset(request).await) {
+        let reply = match self.conn().and_then(|(c, t)| c.reset(request, t)) {
             Ok(r) => r,
             Err(CallError::Refused(m)) if mode == ResetMode::State => {
                 return Err(EnvError::InvalidStart {
@@ -462,17 +413,20 @@ impl VecEnv for ServedEnvs {
         if self.over.iter().any(|&o| o) {
             return Err(EnvError::EpisodeOver);
         }
-        let request = pb::StepRequest {
-            actions: actions.to_vec(),
-        };
-        let reply = match self.call(async |c| c.step(request).await) {
-            Ok(r) => r,
+        let mut reply = std::mem::take(&mut self.reply);
+        let stepped = self
+            .conn()
+            .and_then(|(c, t)| c.step(actions, t, &mut reply));
+        self.reply = reply;
+        match stepped {
+            Ok(()) => {}
             Err(CallError::Refused(m)) => {
                 return Err(EnvError::Server(format!("the server refused a step: {m}")));
             }
             Err(CallError::Lost(why)) => return Err(self.lose(why)),
-        };
-        self.check_step(&reply)?;
+        }
+        let reply = &self.reply;
+        self.check_step(reply)?;
         let k = self.served.rewards.len();
         self.obs.copy_from_slice(&reply.obs);
         self.rewards.copy_from_slice(&reply.rewards);

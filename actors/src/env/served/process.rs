@@ -1,12 +1,15 @@
 //! Starting an env server as a child process: the user's command with `--listen 127.0.0.1:0
-//! --num-envs N` appended, its bound address read from the line `psqd-env-server listening on
-//! HOST:PORT` on its stdout. Its stderr is passed on to ours line by line (the last lines are
+//! --num-envs N` appended (`--listen unix:PATH` for the local socket, PATH in a fresh
+//! directory only this user can enter, removed with the handle), its bound address read from
+//! the line `psqd-env-server listening on HOST:PORT` (or `unix:PATH`) on its stdout. Its stderr is passed on to ours line by line (the last lines are
 //! kept for the error that reports its death). The child dies with its parent
 //! (`PR_SET_PDEATHSIG`) and with this handle.
 
 use super::super::EnvError;
+use psqd_run::config::EnvProtocol;
 use std::io::{BufRead, BufReader, Read};
 use std::os::unix::process::CommandExt;
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::Duration;
@@ -19,9 +22,11 @@ const KEPT_LINES: usize = 8;
 /// A running env server.
 pub struct ServerProcess {
     child: Child,
-    /// Where it listens, as it said.
+    /// Where it listens, as it said: `HOST:PORT`, or the socket's path.
     pub addr: String,
     stderr_tail: Arc<Mutex<Vec<String>>>,
+    /// The directory of its socket (`unix`), removed with the handle.
+    socket_dir: Option<PathBuf>,
 }
 
 impl std::fmt::Debug for ServerProcess {
@@ -33,25 +38,31 @@ impl std::fmt::Debug for ServerProcess {
 }
 
 impl ServerProcess {
-    /// Starts `command` serving `num_envs` instances and waits up to `start_timeout` for its
-    /// address. A server that exits first, or says nothing in time, is an error that quotes
-    /// the end of its stderr.
+    /// Starts `command` serving `num_envs` instances over `protocol` and waits up to
+    /// `start_timeout` for its address. A server that exits first, says nothing in time, or
+    /// listens elsewhere than asked is an error that quotes the end of its stderr.
     pub fn start(
         command: &[String],
         num_envs: u32,
+        protocol: EnvProtocol,
         start_timeout: Duration,
     ) -> Result<Self, EnvError> {
         let (program, args) = command
             .split_first()
             .ok_or_else(|| EnvError::Server("env_server.command is empty".into()))?;
+        let (listen, socket_dir) = match protocol {
+            EnvProtocol::Grpc => ("127.0.0.1:0".to_owned(), None),
+            EnvProtocol::Unix => {
+                let dir = socket_dir()?;
+                (
+                    format!("unix:{}", dir.join("env.sock").display()),
+                    Some(dir),
+                )
+            }
+        };
         let mut cmd = Command::new(program);
         cmd.args(args)
-            .args([
-                "--listen",
-                "127.0.0.1:0",
-                "--num-envs",
-                &num_envs.to_string(),
-            ])
+            .args(["--listen", &listen, "--num-envs", &num_envs.to_string()])
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -65,9 +76,15 @@ impl ServerProcess {
                 Ok(())
             });
         }
-        let mut child = cmd
-            .spawn()
-            .map_err(|e| EnvError::Server(format!("cannot start env server {command:?}: {e}")))?;
+        let remove_dir = || {
+            if let Some(d) = &socket_dir {
+                let _ = std::fs::remove_dir_all(d);
+            }
+        };
+        let mut child = cmd.spawn().map_err(|e| {
+            remove_dir();
+            EnvError::Server(format!("cannot start env server {command:?}: {e}"))
+        })?;
         let stderr_tail = Arc::new(Mutex::new(Vec::new()));
         forward_stderr(child.stderr.take().expect("piped"), stderr_tail.clone());
         let (tx, rx) = mpsc::channel();
@@ -91,12 +108,25 @@ impl ServerProcess {
             child,
             addr: String::new(),
             stderr_tail,
+            socket_dir,
         };
         match rx.recv_timeout(start_timeout) {
-            Ok(addr) => {
-                server.addr = addr;
-                Ok(server)
-            }
+            Ok(addr) => match (protocol, addr.strip_prefix("unix:")) {
+                (EnvProtocol::Grpc, None) => {
+                    server.addr = addr;
+                    Ok(server)
+                }
+                (EnvProtocol::Unix, Some(path)) if listen.ends_with(path) => {
+                    server.addr = path.to_owned();
+                    Ok(server)
+                }
+                _ => Err(EnvError::Server(format!(
+                    "env server {command:?} was asked to listen on {listen} \
+                     (env_server.protocol = {protocol:?}) and listens on {addr}: does it speak \
+                     that protocol?{}",
+                    server.tail()
+                ))),
+            },
             Err(mpsc::RecvTimeoutError::Timeout) => Err(EnvError::Server(format!(
                 "env server {command:?} did not print `{LISTENING}HOST:PORT` within {start_timeout:?}{}",
                 server.tail()
@@ -147,7 +177,39 @@ impl Drop for ServerProcess {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+        if let Some(d) = &self.socket_dir {
+            let _ = std::fs::remove_dir_all(d);
+        }
     }
+}
+
+/// A fresh directory for one server's socket, which only this user can enter.
+fn socket_dir() -> Result<PathBuf, EnvError> {
+    use std::os::unix::fs::DirBuilderExt;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let base = std::env::temp_dir();
+    for _ in 0..100 {
+        let dir = base.join(format!(
+            "psqd-env-{}-{}",
+            std::process::id(),
+            NEXT.fetch_add(1, Ordering::Relaxed)
+        ));
+        match std::fs::DirBuilder::new().mode(0o700).create(&dir) {
+            Ok(()) => return Ok(dir),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => {
+                return Err(EnvError::Server(format!(
+                    "cannot make a directory for the env server's socket in {}: {e}",
+                    base.display()
+                )));
+            }
+        }
+    }
+    Err(EnvError::Server(format!(
+        "cannot make a directory for the env server's socket in {}: every name was taken",
+        base.display()
+    )))
 }
 
 /// Passes the server's stderr on to ours, keeping the last lines.
@@ -181,6 +243,7 @@ mod tests {
         let s = ServerProcess::start(
             &sh("echo starting; echo \"psqd-env-server listening on 127.0.0.1:4242 $*\"; sleep 5"),
             3,
+            EnvProtocol::Grpc,
             Duration::from_secs(5),
         )
         .unwrap();
@@ -192,21 +255,32 @@ mod tests {
         let e = ServerProcess::start(
             &sh("echo 'psqd-env-server: error: the action space Discrete(2) is not a Box' >&2; exit 2"),
             1,
+            EnvProtocol::Grpc,
             Duration::from_secs(5),
         )
         .err()
         .unwrap()
         .to_string();
         assert!(e.contains("exited") && e.contains("is not a Box"), "{e}");
-        let e = ServerProcess::start(&sh("sleep 5"), 1, Duration::from_millis(200))
-            .err()
-            .unwrap()
-            .to_string();
+        let e = ServerProcess::start(
+            &sh("sleep 5"),
+            1,
+            EnvProtocol::Grpc,
+            Duration::from_millis(200),
+        )
+        .err()
+        .unwrap()
+        .to_string();
         assert!(e.contains("did not print"), "{e}");
-        let e = ServerProcess::start(&["/no/such/server".into()], 1, Duration::from_secs(1))
-            .err()
-            .unwrap()
-            .to_string();
+        let e = ServerProcess::start(
+            &["/no/such/server".into()],
+            1,
+            EnvProtocol::Grpc,
+            Duration::from_secs(1),
+        )
+        .err()
+        .unwrap()
+        .to_string();
         assert!(e.contains("cannot start"), "{e}");
     }
 
@@ -215,6 +289,7 @@ mod tests {
         let s = ServerProcess::start(
             &sh("echo 'psqd-env-server listening on 127.0.0.1:1'; exec sleep 30"),
             1,
+            EnvProtocol::Grpc,
             Duration::from_secs(5),
         )
         .unwrap();
@@ -225,6 +300,41 @@ mod tests {
             unsafe { libc::kill(pid, 0) },
             0,
             "the server outlived its handle"
+        );
+    }
+
+    /// The local socket: the server is asked for `unix:PATH` in a fresh private directory,
+    /// which goes with the handle; one that listens elsewhere is refused.
+    #[test]
+    fn a_unix_server_gets_a_private_socket_path_and_must_listen_there() {
+        use std::os::unix::fs::PermissionsExt;
+        // `$2` is the listen argument psqd appends.
+        let s = ServerProcess::start(
+            &sh("echo \"psqd-env-server listening on $2\"; exec sleep 30"),
+            1,
+            EnvProtocol::Unix,
+            Duration::from_secs(5),
+        )
+        .unwrap();
+        let path = std::path::PathBuf::from(&s.addr);
+        assert_eq!(path.file_name().unwrap(), "env.sock");
+        let dir = path.parent().unwrap().to_owned();
+        let mode = std::fs::metadata(&dir).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o700, "{}", dir.display());
+        drop(s);
+        assert!(!dir.exists(), "{} outlived its server", dir.display());
+        let e = ServerProcess::start(
+            &sh("echo 'psqd-env-server listening on 127.0.0.1:9'; exec sleep 30"),
+            1,
+            EnvProtocol::Unix,
+            Duration::from_secs(5),
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(
+            e.contains("listens on 127.0.0.1:9") && e.contains("unix:"),
+            "{e}"
         );
     }
 }

@@ -1,7 +1,8 @@
 //! Serving a Rust [`Env`] over `psqd.v1.EnvServer`, so that an environment of one's own runs
 //! in psqd without being compiled into it: `examples/` has one. [`main`] is the whole server
-//! process: it reads `--listen ADDR --num-envs N`, binds, prints the listening line and serves
-//! until SIGTERM or SIGINT.
+//! process: it reads `--listen ADDR --num-envs N` (`ADDR` is `HOST:PORT` for gRPC or
+//! `unix:PATH` for the local socket, [`super::frame`]), binds, prints the listening line and
+//! serves until SIGTERM or SIGINT.
 //!
 //! The server passes on what its environments return, unchecked: the client checks every
 //! answer.
@@ -161,10 +162,19 @@ impl EnvServer for EnvService {
     }
 }
 
+/// Where a server listens.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Listen {
+    /// gRPC on `HOST:PORT`.
+    Tcp(std::net::SocketAddr),
+    /// The local socket at a path.
+    Unix(std::path::PathBuf),
+}
+
 /// The flags psqd appends to a server's command.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ServerArgs {
-    pub listen: std::net::SocketAddr,
+    pub listen: Listen,
     pub num_envs: usize,
 }
 
@@ -172,7 +182,7 @@ impl ServerArgs {
     /// `--listen ADDR` and `--num-envs N` from `args`; other arguments are the caller's.
     pub fn parse(args: &[String]) -> Result<Self, String> {
         let mut out = Self {
-            listen: std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
+            listen: Listen::Tcp(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
             num_envs: 1,
         };
         let mut it = args.iter();
@@ -181,9 +191,13 @@ impl ServerArgs {
             match a.as_str() {
                 "--listen" => {
                     let v = value()?;
-                    out.listen = v
-                        .parse()
-                        .map_err(|e| format!("--listen {v:?} is not HOST:PORT ({e})"))?;
+                    out.listen = match v.strip_prefix("unix:") {
+                        Some("") => return Err("--listen unix: needs the socket's path".into()),
+                        Some(path) => Listen::Unix(path.into()),
+                        None => Listen::Tcp(v.parse().map_err(|e| {
+                            format!("--listen {v:?} is not HOST:PORT or unix:PATH ({e})")
+                        })?),
+                    };
                 }
                 "--num-envs" => {
                     let v = value()?;
@@ -207,11 +221,6 @@ pub fn serve(args: &ServerArgs, service: EnvService) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let listener = tokio::net::TcpListener::bind(args.listen).await?;
-        let addr = listener.local_addr()?;
-        println!("{LISTENING}{addr}");
-        use std::io::Write as _;
-        std::io::stdout().flush()?;
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         let stop = async move {
             tokio::select! {
@@ -219,15 +228,125 @@ pub fn serve(args: &ServerArgs, service: EnvService) -> anyhow::Result<()> {
                 _ = tokio::signal::ctrl_c() => {}
             }
         };
-        tonic::transport::Server::builder()
-            .add_service(EnvServerServer::new(service))
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(listener),
-                stop,
-            )
-            .await?;
+        let listening = |addr: &dyn std::fmt::Display| -> std::io::Result<()> {
+            println!("{LISTENING}{addr}");
+            use std::io::Write as _;
+            std::io::stdout().flush()
+        };
+        match &args.listen {
+            Listen::Tcp(addr) => {
+                let listener = tokio::net::TcpListener::bind(addr).await?;
+                listening(&listener.local_addr()?)?;
+                tonic::transport::Server::builder()
+                    .add_service(EnvServerServer::new(service))
+                    .serve_with_incoming_shutdown(
+                        tokio_stream::wrappers::TcpListenerStream::new(listener),
+                        stop,
+                    )
+                    .await?;
+            }
+            Listen::Unix(path) => {
+                if path.exists() {
+                    anyhow::bail!(
+                        "cannot listen on unix:{}: it exists (a socket of another server, or a \
+                         stale one to remove)",
+                        path.display()
+                    );
+                }
+                let listener = tokio::net::UnixListener::bind(path)?;
+                listening(&format_args!("unix:{}", path.display()))?;
+                let service = std::sync::Arc::new(service);
+                tokio::select! {
+                    _ = stop => {}
+                    r = accept_unix(listener, service) => r?,
+                }
+                let _ = std::fs::remove_file(path);
+            }
+        }
         anyhow::Ok(())
     })
+}
+
+/// Serves every connection to `listener`, each in a task of its own.
+pub(crate) async fn accept_unix(
+    listener: tokio::net::UnixListener,
+    service: std::sync::Arc<EnvService>,
+) -> std::io::Result<()> {
+    loop {
+        let (stream, _) = listener.accept().await?;
+        let service = service.clone();
+        tokio::spawn(async move {
+            if let Err(e) = serve_unix(stream, &service).await {
+                tracing::debug!(error = %e, "an env client's connection ended");
+            }
+        });
+    }
+}
+
+/// Answers the calls of one connection in order, until it closes.
+async fn serve_unix(
+    mut stream: tokio::net::UnixStream,
+    service: &EnvService,
+) -> std::io::Result<()> {
+    use super::frame::{self, Method};
+    use prost::Message as _;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut buf = Vec::new();
+    let mut out = Vec::new();
+    loop {
+        let mut header = [0u8; 4];
+        match stream.read_exact(&mut header).await {
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(()),
+            Err(e) => return Err(e),
+        }
+        let len = match frame::length(header) {
+            Ok(len) => len,
+            Err(m) => {
+                answer(&mut out, 13, m.as_bytes());
+                return stream.write_all(&out).await;
+            }
+        };
+        buf.resize(len, 0);
+        stream.read_exact(&mut buf).await?;
+        let message = &buf[1..];
+        fn reply<M: prost::Message>(r: Result<Response<M>, Status>) -> (u8, Vec<u8>) {
+            match r {
+                Ok(r) => (frame::OK, r.into_inner().encode_to_vec()),
+                Err(s) => (s.code() as u8, s.message().as_bytes().to_vec()),
+            }
+        }
+        fn undecodable(e: prost::DecodeError) -> (u8, Vec<u8>) {
+            (
+                frame::REFUSED,
+                format!("an undecodable request: {e}").into_bytes(),
+            )
+        }
+        let (status, payload) = match buf[0] {
+            m if m == Method::GetSpec as u8 => {
+                reply(service.get_spec(Request::new(pb::GetSpecRequest {})).await)
+            }
+            m if m == Method::Reset as u8 => match pb::ResetRequest::decode(message) {
+                Ok(r) => reply(service.reset(Request::new(r)).await),
+                Err(e) => undecodable(e),
+            },
+            m if m == Method::Step as u8 => match pb::StepRequest::decode(message) {
+                Ok(r) => reply(service.step(Request::new(r)).await),
+                Err(e) => undecodable(e),
+            },
+            m => (12, format!("unknown method {m}").into_bytes()),
+        };
+        answer(&mut out, status, &payload);
+        stream.write_all(&out).await?;
+    }
+}
+
+/// One answer frame into `out` (cleared).
+fn answer(out: &mut Vec<u8>, status: u8, payload: &[u8]) {
+    out.clear();
+    out.extend_from_slice(&(payload.len() as u32 + 1).to_le_bytes());
+    out.push(status);
+    out.extend_from_slice(payload);
 }
 
 /// The whole server process for an environment made by `make`: flags from the command line,

@@ -1,11 +1,54 @@
-//! The client against the Rust server on loopback: a served environment steps as the same
-//! environment does in process, and bad answers, hangs and bad requests are caught.
+//! The client against the Rust server, over gRPC on loopback and over the local socket: a
+//! served environment steps as the same environment does in process, and bad answers, hangs
+//! and bad requests are caught, whichever the protocol.
 
 use super::server::EnvService;
 use super::*;
 use crate::env::{PointNav, make_env};
+use psqd_run::config::EnvProtocol;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
+
+const PROTOCOLS: [EnvProtocol; 2] = [EnvProtocol::Grpc, EnvProtocol::Unix];
+
+/// Serves `service` over `protocol` from a thread of its own; the config that reaches it.
+fn serve_over(protocol: EnvProtocol, service: EnvService) -> EnvServerConfig {
+    let address = match protocol {
+        EnvProtocol::Grpc => serve(service),
+        EnvProtocol::Unix => serve_unix(service),
+    };
+    EnvServerConfig {
+        address,
+        protocol,
+        ..Default::default()
+    }
+}
+
+/// Serves `service` on a fresh Unix socket from a thread of its own; the socket's path.
+fn serve_unix(service: EnvService) -> String {
+    static NEXT: AtomicU32 = AtomicU32::new(0);
+    let path = std::env::temp_dir().join(format!(
+        "psqd-served-test-{}-{}.sock",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::SeqCst)
+    ));
+    let _ = std::fs::remove_file(&path);
+    let listener = std::os::unix::net::UnixListener::bind(&path).unwrap();
+    listener.set_nonblocking(true).unwrap();
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let listener = tokio::net::UnixListener::from_std(listener).unwrap();
+            super::server::accept_unix(listener, Arc::new(service))
+                .await
+                .unwrap();
+        });
+    });
+    path.display().to_string()
+}
 
 /// Serves `service` on a free loopback port from a thread of its own; the address.
 fn serve(service: EnvService) -> String {
@@ -30,13 +73,13 @@ fn serve(service: EnvService) -> String {
     rx.recv().unwrap()
 }
 
-fn config(addr: &str) -> EnvServerConfig {
+/// Short deadlines, for the faults.
+fn impatient(cfg: EnvServerConfig) -> EnvServerConfig {
     EnvServerConfig {
-        address: addr.to_owned(),
         timeout_ms: 300,
         start_timeout_ms: 2_000,
         max_restarts: 2,
-        ..Default::default()
+        ..cfg
     }
 }
 
@@ -48,12 +91,14 @@ fn with_spec(mut cfg: EnvServerConfig) -> EnvServerConfig {
 
 #[test]
 fn a_served_point_nav_steps_exactly_as_point_nav_in_process() {
+    for protocol in PROTOCOLS {
+        steps_as_in_process(protocol);
+    }
+}
+
+fn steps_as_in_process(protocol: EnvProtocol) {
     let service = EnvService::new(3, || make_env("point-nav").unwrap());
-    let addr = serve(service);
-    let cfg = with_spec(EnvServerConfig {
-        address: addr,
-        ..Default::default()
-    });
+    let cfg = with_spec(serve_over(protocol, service));
     let spec = cfg.spec.clone().unwrap();
     assert_eq!((spec.obs_dim, spec.action_dim, spec.state_dim), (2, 2, 2));
     assert_eq!(spec.rewards, crate::env::point_nav::SUBTASKS);
@@ -104,11 +149,14 @@ fn a_served_point_nav_steps_exactly_as_point_nav_in_process() {
 /// reset alone would; a repeated instance is refused by the server and starts none.
 #[test]
 fn instances_reset_together_start_as_each_alone_would() {
-    let addr = serve(EnvService::new(4, || make_env("point-nav").unwrap()));
-    let cfg = with_spec(EnvServerConfig {
-        address: addr,
-        ..Default::default()
-    });
+    for protocol in PROTOCOLS {
+        reset_together(protocol);
+    }
+}
+
+fn reset_together(protocol: EnvProtocol) {
+    let service = EnvService::new(4, || make_env("point-nav").unwrap());
+    let cfg = with_spec(serve_over(protocol, service));
     let mut served = ServedEnvs::connect(&cfg, "served-point-nav", 4).unwrap();
     let starts = [
         (3, Start::Uniform(7)),
@@ -193,7 +241,12 @@ impl Env for Faulty {
     }
 }
 
-fn faulty(nan_at: u32, hang_at: u32, short_at: u32) -> (String, Arc<AtomicU32>) {
+fn faulty(
+    protocol: EnvProtocol,
+    nan_at: u32,
+    hang_at: u32,
+    short_at: u32,
+) -> (EnvServerConfig, Arc<AtomicU32>) {
     let steps = Arc::new(AtomicU32::new(0));
     let counter = steps.clone();
     let service = EnvService::new(1, move || {
@@ -206,13 +259,19 @@ fn faulty(nan_at: u32, hang_at: u32, short_at: u32) -> (String, Arc<AtomicU32>) 
             obs: [0.0; 2],
         })
     });
-    (serve(service), steps)
+    (impatient(serve_over(protocol, service)), steps)
 }
 
 #[test]
 fn a_non_finite_observation_is_dropped_whole_with_a_clear_error() {
-    let (addr, _) = faulty(3, 0, 0);
-    let cfg = with_spec(config(&addr));
+    for protocol in PROTOCOLS {
+        non_finite_dropped(protocol);
+    }
+}
+
+fn non_finite_dropped(protocol: EnvProtocol) {
+    let (cfg, _) = faulty(protocol, 3, 0, 0);
+    let cfg = with_spec(cfg);
     let mut env = ServedEnv::connect(&cfg, "faulty", 1).unwrap();
     env.reset(1).unwrap();
     let before = {
@@ -231,8 +290,14 @@ fn a_non_finite_observation_is_dropped_whole_with_a_clear_error() {
 
 #[test]
 fn a_hung_server_is_lost_and_reached_again_and_every_episode_starts_afresh() {
-    let (addr, steps) = faulty(0, 2, 0);
-    let cfg = with_spec(config(&addr));
+    for protocol in PROTOCOLS {
+        hung_is_lost(protocol);
+    }
+}
+
+fn hung_is_lost(protocol: EnvProtocol) {
+    let (cfg, steps) = faulty(protocol, 0, 2, 0);
+    let cfg = with_spec(cfg);
     let mut env = ServedEnv::connect(&cfg, "hangs", 1).unwrap();
     env.reset(1).unwrap();
     env.step(&[0.1, 0.1]).unwrap();
@@ -267,8 +332,14 @@ fn a_server_serving_another_environment_is_refused_by_what_differs() {
 
 #[test]
 fn an_answer_of_the_wrong_size_is_dropped_whole_with_a_clear_error() {
-    let (addr, _) = faulty(0, 0, 2);
-    let cfg = with_spec(config(&addr));
+    for protocol in PROTOCOLS {
+        wrong_size_dropped(protocol);
+    }
+}
+
+fn wrong_size_dropped(protocol: EnvProtocol) {
+    let (cfg, _) = faulty(protocol, 0, 0, 2);
+    let cfg = with_spec(cfg);
     let mut env = ServedEnv::connect(&cfg, "short", 1).unwrap();
     env.reset(1).unwrap();
     let before = env.step(&[0.1, 0.1]).unwrap().obs.to_vec();
@@ -278,4 +349,34 @@ fn an_answer_of_the_wrong_size_is_dropped_whole_with_a_clear_error() {
         "{e}"
     );
     assert_eq!(env.envs().outcome(0).obs, before);
+}
+
+/// A local-socket server that closes the connection in the middle of a step is lost: the
+/// client reconnects and every episode starts afresh; refusals keep the connection.
+#[test]
+fn over_the_local_socket_a_closed_connection_is_lost_and_a_refusal_is_not() {
+    let cfg = impatient(serve_over(
+        EnvProtocol::Unix,
+        EnvService::new(2, || make_env("point-nav").unwrap()),
+    ));
+    let cfg = with_spec(cfg);
+    let mut envs = ServedEnvs::connect(&cfg, "local", 2).unwrap();
+    // A repeated instance is refused by the server: the connection stays.
+    let e = envs
+        .reset_many(&[(0, Start::Seed(1)), (0, Start::Seed(2))], &mut |_, _| {})
+        .unwrap_err();
+    assert!(e.to_string().contains("refused a reset"), "{e}");
+    envs.reset_many(&[(0, Start::Seed(1)), (1, Start::Seed(2))], &mut |_, _| {})
+        .unwrap();
+    envs.step(&[0.1; 4]).unwrap();
+    assert_eq!(envs.restarts(), 0);
+    // The connection closes under the client: the next call finds the server lost and
+    // reaches it again.
+    if let Some(Conn::Unix(c)) = envs.conn.as_mut() {
+        c.shutdown();
+    }
+    let e = envs.step(&[0.1; 4]).unwrap_err();
+    assert!(matches!(&e, EnvError::Restarted(_)), "{e}");
+    assert_eq!(envs.restarts(), 1);
+    assert!(matches!(envs.step(&[0.1; 4]), Err(EnvError::EpisodeOver)));
 }
