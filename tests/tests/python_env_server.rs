@@ -1,6 +1,7 @@
-//! The Python env server's own tests (`python/tests`): the server end to end over gRPC, its
-//! launch contract, and the point-nav port against hand-derived values. They run under the
-//! suite's Python ([`psqd_tests::python_env`]) and fail, never skip, without its packages.
+//! The Python env server's own tests (`python/tests`): the server end to end over gRPC and
+//! over the local socket, its launch contract, and the point-nav port against hand-derived
+//! values. They run under the suite's Python ([`psqd_tests::python_env`]) and fail, never
+//! skip, without its packages.
 
 use std::process::Command;
 
