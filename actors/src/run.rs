@@ -42,6 +42,9 @@ pub struct ActorArgs {
     pub token: String,
     /// The run's CA, when its servers serve TLS.
     pub ca: Option<std::path::PathBuf>,
+    /// Without a CA, reach a coordinator or learner beyond loopback in clear text anyway (the
+    /// run's `insecure = true` also lets the learner be reached so).
+    pub insecure: bool,
     /// Rejoin under this id (a restarted actor).
     pub actor_id: Option<u32>,
     /// The learner's address, instead of the one the coordinator names.
@@ -57,6 +60,7 @@ impl std::fmt::Debug for ActorArgs {
             .field("run_id", &self.run_id)
             .field("token", &"<redacted>")
             .field("ca", &self.ca)
+            .field("insecure", &self.insecure)
             .field("actor_id", &self.actor_id)
             .field("learner", &self.learner)
             .field("coordinator_timeout", &self.coordinator_timeout)
@@ -113,6 +117,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     let (mut client, run_id) = rt.block_on(join_run(
         &args.coordinator,
         tls.as_ref(),
+        args.insecure,
         args.run_id.as_deref(),
         args.coordinator_timeout,
     ))?;
@@ -167,6 +172,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
             .clone()
             .unwrap_or_else(|| reg.learner_addr.clone());
         tcfg.grpc.client_tls = tls.clone();
+        tcfg.grpc.insecure = args.insecure || run_cfg.file.insecure;
         tcfg.grpc.token = (!args.token.is_empty()).then(|| args.token.clone());
         // A learner lost (restarted, a link down) is waited for as long as the coordinator is.
         tcfg.grpc.reconnect_timeout = args.coordinator_timeout;

@@ -209,3 +209,60 @@ fn bad_credentials_files_are_refused_before_joining() {
     assert!(e.contains("holds no PEM certificate"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// No silent clear text: without a CA, a coordinator beyond loopback is refused before
+/// anything is sent (a TEST-NET address that would otherwise time out), unless `--insecure`;
+/// with a CA, an `http://` address is refused even on loopback.
+#[test]
+fn clear_text_beyond_loopback_and_http_with_a_ca_are_refused_before_dialling() {
+    let run = |extra: &[&str]| {
+        let mut args = vec!["run", "--coordinator-timeout-s", "1"];
+        args.extend_from_slice(extra);
+        let started = std::time::Instant::now();
+        let out = actor(&args, "");
+        assert!(!out.status.success(), "{args:?} must fail");
+        (
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+            started.elapsed(),
+        )
+    };
+    let (e, took) = run(&["--coordinator", "192.0.2.1:50051", "--token", "t"]);
+    assert!(
+        e.contains("the coordinator 192.0.2.1:50051 is not a loopback address")
+            && e.contains("--insecure"),
+        "{e}"
+    );
+    assert!(
+        took < std::time::Duration::from_secs(1),
+        "refused before dialling: {took:?}"
+    );
+    // With --insecure it dials (and gives up, since nothing answers there).
+    let (e, _) = run(&[
+        "--coordinator",
+        "192.0.2.1:50051",
+        "--token",
+        "t",
+        "--insecure",
+    ]);
+    assert!(
+        !e.contains("not a loopback address") && e.contains("cannot reach the coordinator"),
+        "{e}"
+    );
+    let dir = std::env::temp_dir().join(format!("psqd-actor-cli-ca-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ca = dir.join("ca.pem");
+    // Any certificate will do: the address is refused before the CA is used.
+    let certs = psqd_transport::certs::make(&[]).unwrap();
+    std::fs::write(&ca, certs.ca_pem).unwrap();
+    let ca = ca.to_str().unwrap();
+    for insecure in [&[][..], &["--insecure"][..]] {
+        let mut args = vec!["--coordinator", "http://127.0.0.1:1", "--ca", ca];
+        args.extend_from_slice(insecure);
+        let (e, _) = run(&args);
+        assert!(
+            e.contains("http:// address, but a CA (--ca)"),
+            "{insecure:?}: {e}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -188,6 +188,11 @@ impl Coordinator for CoordinatorService {
         self.hub
             .authorize(&r.run_id, &r.token, Access::Control("register a learner"))
             .map_err(to_status)?;
+        // Actors dial what the learner registers: it must be an address.
+        if !r.listen_addr.is_empty() {
+            psqd_run::config::network::check_dial_addr(&r.listen_addr)
+                .map_err(|e| Status::invalid_argument(format!("the learner's listen_addr: {e}")))?;
+        }
         // The newest checkpoint on disk (a phase end, or a periodic one mid-phase) once the run
         // has one; the learner verifies it and falls back past a corrupt one.
         let on_disk =
@@ -320,6 +325,21 @@ mod tests {
         }))
         .await
         .unwrap();
+        // An address actors could not dial is refused, and the one registered stands.
+        for bad in ["0.0.0.0:5", "learner", "h:x"] {
+            let e = svc
+                .register_learner(Request::new(pb::RegisterLearnerRequest {
+                    run_id: "r1".into(),
+                    token: "tok".into(),
+                    pid: 7,
+                    listen_addr: bad.into(),
+                    ..Default::default()
+                }))
+                .await
+                .unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad}: {e:?}");
+            assert!(e.message().contains("listen_addr"), "{e:?}");
+        }
         let ok = svc
             .register_actor(Request::new(actor()))
             .await

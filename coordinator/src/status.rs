@@ -61,6 +61,9 @@ async fn connect(
     timeout: Duration,
     call_timeout: Option<Duration>,
 ) -> Result<tonic::transport::Channel> {
+    // The status API takes no token: only http:// with a CA is refused.
+    psqd_transport::clear_text::refuse_clear_text("the coordinator", addr, tls.is_some(), true)
+        .map_err(anyhow::Error::msg)?;
     let mut endpoint = psqd_transport::tls::endpoint(addr, tls)
         .with_context(|| format!("bad address {addr:?}"))?
         .connect_timeout(timeout);

@@ -65,6 +65,9 @@ pub struct SpawnSpec {
     /// The run's CA, when its servers serve TLS: children verify the coordinator (and actors
     /// the learner) with it.
     pub tls_ca: Option<PathBuf>,
+    /// The run accepts clear text beyond loopback (`insecure = true`): children are told so
+    /// (`--insecure`), since without a CA they otherwise refuse an address beyond loopback.
+    pub insecure: bool,
     pub max_restarts: u32,
     pub backoff: Duration,
     /// A child that ran this long before dying had recovered: its restart budget starts over.
@@ -81,6 +84,7 @@ impl std::fmt::Debug for SpawnSpec {
             .field("control_token", &"<redacted>")
             .field("run_dir", &self.run_dir)
             .field("tls_ca", &self.tls_ca)
+            .field("insecure", &self.insecure)
             .finish_non_exhaustive()
     }
 }
@@ -148,6 +152,9 @@ impl Supervisor {
             .arg(&s.run_id);
         if let Some(ca) = &s.tls_ca {
             cmd.arg("--ca").arg(ca);
+        }
+        if s.insecure {
+            cmd.arg("--insecure");
         }
         // Tokens travel in the environment, not on the command line other users can read. The
         // learner speaks to the coordinator with the control token and takes the actors'
@@ -409,6 +416,7 @@ mod tests {
     fn supervisor(bins: &Path, stable_after: Duration) -> Supervisor {
         Supervisor::new(SpawnSpec {
             tls_ca: None,
+            insecure: false,
             bin_dir: bins.to_owned(),
             coordinator: "127.0.0.1:1".into(),
             run_id: "r-test".into(),

@@ -729,6 +729,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
         control_token: hub.control_token.clone(),
         run_dir: run_dir.to_owned(),
         tls_ca: tls.client.as_ref().map(|c| c.path().to_owned()),
+        insecure: cfg.file.insecure,
         max_restarts: supervision.max_restarts,
         backoff: Duration::from_millis(supervision.backoff_ms),
         stable_after: Duration::from_secs(supervision.stable_after_s),

@@ -48,6 +48,8 @@ pub struct LearnerArgs {
     pub coordinator_timeout: Duration,
     /// The run's CA, when its servers serve TLS.
     pub ca: Option<PathBuf>,
+    /// Without a CA, reach a coordinator beyond loopback in clear text anyway.
+    pub insecure: bool,
 }
 
 /// The learner's configuration from the run's: its `[learner]` table, seeded by the run, with
@@ -101,6 +103,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let (mut client, run_id) = rt.block_on(join_run(
         &args.coordinator,
         tls.as_ref(),
+        args.insecure,
         args.run_id.as_deref(),
         args.coordinator_timeout,
     ))?;
@@ -134,6 +137,8 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     tcfg.limits.values = run_cfg.file.limits.values();
     if kind == TransportKind::Grpc {
         tcfg.grpc.listen = args.listen.unwrap_or(run_cfg.file.learner_listen);
+        // `--listen` passes the run's rule for its server addresses, as learner_listen did.
+        psqd_run::config::network::check_bind(&run_cfg.file, "--listen", tcfg.grpc.listen)?;
         let data_token = if args.actor_token.is_empty() {
             &args.token
         } else {

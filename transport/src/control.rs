@@ -39,16 +39,23 @@ pub enum JoinError {
     },
     #[error("the coordinator at {addr} did not tell its run id: {source}")]
     RunId { addr: String, source: tonic::Status },
+    #[error("{0}")]
+    ClearText(String),
 }
 
 /// Connects to the coordinator and settles the run to join: `run_id`, or else the
-/// coordinator's current run (a process started by hand on another host).
+/// coordinator's current run (a process started by hand on another host). Clear text beyond
+/// loopback is refused before anything is sent, unless `insecure`
+/// ([`crate::clear_text::refuse_clear_text`]).
 pub async fn join_run(
     addr: &str,
     tls: Option<&ClientTls>,
+    insecure: bool,
     run_id: Option<&str>,
     timeout: Duration,
 ) -> Result<(CoordinatorClient<Channel>, String), JoinError> {
+    crate::clear_text::refuse_clear_text("the coordinator", addr, tls.is_some(), insecure)
+        .map_err(JoinError::ClearText)?;
     let mut client = connect_coordinator(addr, tls, timeout)
         .await
         .map_err(|source| JoinError::Connect {

@@ -38,6 +38,7 @@
 //! ```
 
 pub mod certs;
+pub mod clear_text;
 pub mod control;
 pub mod error;
 pub mod grpc;

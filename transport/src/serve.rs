@@ -89,6 +89,13 @@ pub fn check_health(
         .enable_all()
         .build()
         .map_err(|e| TransportError::grpc("start runtime", e))?;
+    // A health check carries no token: only http:// with a CA is refused.
+    crate::clear_text::refuse_clear_text("the server", addr, tls.is_some(), true).map_err(
+        |detail| TransportError::Config {
+            key: "addr",
+            detail,
+        },
+    )?;
     rt.block_on(async {
         let channel = crate::tls::endpoint(addr, tls)
             .map_err(|e| TransportError::Config {

@@ -81,6 +81,10 @@ enum Command {
         /// verified with it.
         #[arg(long, env = "PSQD_TLS_CA", value_name = "FILE")]
         ca: Option<std::path::PathBuf>,
+        /// Without --ca, reach a coordinator or learner beyond loopback in clear text anyway:
+        /// the token crosses the network unencrypted. Refused otherwise.
+        #[arg(long)]
+        insecure: bool,
         /// Rejoin under this actor id.
         #[arg(long)]
         actor_id: Option<u32>,
@@ -195,6 +199,7 @@ fn run(cli: Cli) -> Result<()> {
             token,
             token_file,
             ca,
+            insecure,
             actor_id,
             learner,
             coordinator_timeout_s,
@@ -216,6 +221,7 @@ fn run(cli: Cli) -> Result<()> {
                 run_id,
                 token,
                 ca,
+                insecure,
                 actor_id,
                 learner,
                 coordinator_timeout: std::time::Duration::from_secs(coordinator_timeout_s),

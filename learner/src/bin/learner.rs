@@ -53,6 +53,10 @@ enum Cmd {
         /// The run's CA (PEM) when its servers serve TLS: the coordinator is verified with it.
         #[arg(long, env = "PSQD_TLS_CA", value_name = "FILE")]
         ca: Option<PathBuf>,
+        /// Without --ca, reach a coordinator beyond loopback in clear text anyway: the token
+        /// crosses the network unencrypted. Refused otherwise.
+        #[arg(long)]
+        insecure: bool,
     },
     /// Print the default learner config as TOML (`--preset planar-arm` for the arm).
     DefaultConfig {
@@ -116,6 +120,7 @@ fn main() -> Result<()> {
             listen,
             coordinator_timeout_s,
             ca,
+            insecure,
         } => {
             psqd_learner::process::run_learner(psqd_learner::process::LearnerArgs {
                 coordinator,
@@ -126,6 +131,7 @@ fn main() -> Result<()> {
                 listen,
                 coordinator_timeout: std::time::Duration::from_secs(coordinator_timeout_s),
                 ca,
+                insecure,
             })?;
         }
         Cmd::DefaultConfig { preset } => {

@@ -429,6 +429,14 @@ mod tests {
         assert!(e.contains("listen") && e.contains("insecure = true"), "{e}");
         let e = err(&["transport=\"grpc\"", "learner_listen=\"10.1.2.3:0\""]);
         assert!(e.contains("learner_listen") && e.contains("no TLS"), "{e}");
+        // The metrics endpoint follows the same rule.
+        let e = err(&["metrics_listen=\"0.0.0.0:9464\""]);
+        assert!(e.contains("metrics_listen") && e.contains("no TLS"), "{e}");
+        RunConfig::default_with(&[
+            "metrics_listen=\"0.0.0.0:9464\"".into(),
+            "insecure=true".into(),
+        ])
+        .unwrap();
         // Over shared memory the learner binds nothing, so its address is not checked.
         RunConfig::default_with(&["learner_listen=\"10.1.2.3:0\"".into()]).unwrap();
         let e = err(&[

@@ -116,26 +116,55 @@ pub fn advertised(advertise: &str, bound_port: u16) -> Result<String, String> {
     }
 }
 
+/// Whether `addr`, an address a learner registers for actors to dial, is one: `HOST:PORT`
+/// with a port > 0 and a host that is not a wildcard (`0.0.0.0`, `[::]` reach nobody).
+pub fn check_dial_addr(addr: &str) -> Result<(), String> {
+    let full = advertised(addr, 0)?;
+    let port = full.rsplit_once(':').map_or("", |(_, p)| p);
+    if full != addr || port == "0" {
+        return Err(format!(
+            "{addr:?} has no port: an address to dial is HOST:PORT"
+        ));
+    }
+    let host = full[..full.len() - port.len() - 1]
+        .trim_start_matches('[')
+        .trim_end_matches(']');
+    if host
+        .parse::<std::net::IpAddr>()
+        .is_ok_and(|ip| ip.is_unspecified())
+    {
+        return Err(format!(
+            "{addr:?} is a wildcard address, which reaches nobody"
+        ));
+    }
+    Ok(())
+}
+
+/// Whether the run may bind `addr` (named `key` in the error): loopback, or with TLS, or
+/// with `insecure = true`. Every server address of a run passes this, the learner's
+/// `--listen` too.
+pub fn check_bind(file: &RunConfigFile, key: &str, addr: SocketAddr) -> Result<(), ConfigError> {
+    if addr.ip().is_loopback() || file.insecure || file.tls.enabled() {
+        return Ok(());
+    }
+    Err(invalid(
+        key,
+        format!(
+            "{addr} is not a loopback address, and the run has no TLS: its tokens and data \
+             would cross the network in clear text. Set [tls] cert, key and ca (`coordinator \
+             certs` makes them), or bind loopback and tunnel the port, or set insecure = true \
+             to accept clear text"
+        ),
+    ))
+}
+
 /// Checks the addresses against the run's TLS and `insecure`: nothing beyond loopback speaks
 /// clear text unless the config says so, and a wildcard learner address needs an advertised one.
 pub(super) fn validate(file: &RunConfigFile) -> Result<(), ConfigError> {
-    let tls = &file.tls;
-    tls.validate()?;
-    let beyond_loopback = |key: &'static str, addr: SocketAddr| {
-        if addr.ip().is_loopback() || file.insecure || tls.enabled() {
-            return Ok(());
-        }
-        Err(invalid(
-            key,
-            format!(
-                "{addr} is not a loopback address, and the run has no TLS: its tokens and \
-                 data would cross the network in clear text. Set [tls] cert, key and ca \
-                 (`coordinator certs` makes them), or bind loopback and tunnel the port, or \
-                 set insecure = true to accept clear text"
-            ),
-        ))
-    };
+    file.tls.validate()?;
+    let beyond_loopback = |key: &str, addr: SocketAddr| check_bind(file, key, addr);
     beyond_loopback("listen", file.listen)?;
+    beyond_loopback("metrics_listen", file.metrics_listen)?;
     if file.transport == TransportKind::Grpc {
         let learner_listen = file.learner_listen;
         beyond_loopback("learner_listen", learner_listen)?;
@@ -159,6 +188,25 @@ pub(super) fn validate(file: &RunConfigFile) -> Result<(), ConfigError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_dial_address_is_host_and_port_and_not_a_wildcard() {
+        for ok in ["127.0.0.1:5", "learner.internal:7000", "[fd00::5]:9000"] {
+            assert_eq!(check_dial_addr(ok), Ok(()), "{ok}");
+        }
+        for (bad, says) in [
+            ("127.0.0.1", "no port"),
+            ("learner:0", "no port"),
+            ("0.0.0.0:50052", "wildcard"),
+            ("[::]:50052", "wildcard"),
+            (":50052", "no host"),
+            ("h:x", "port"),
+            ("::1:5", "brackets"),
+        ] {
+            let e = check_dial_addr(bad).unwrap_err();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+    }
 
     #[test]
     fn the_advertised_learner_address_keeps_a_given_port_or_takes_the_bound_one() {

@@ -576,6 +576,7 @@ fn forged_registration(
         .block_on(psqd_transport::control::join_run(
             addr,
             None,
+            false,
             Some(run_id),
             Duration::from_secs(10),
         ))

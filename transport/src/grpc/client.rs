@@ -24,6 +24,16 @@ use crate::{
 
 /// Connects to the learner, retrying until `connect_timeout` (the learner may start later).
 async fn connect(cfg: &TransportConfig) -> Result<LearnerClient<Channel>, TransportError> {
+    crate::clear_text::refuse_clear_text(
+        "the learner",
+        &cfg.grpc.learner_addr,
+        cfg.grpc.client_tls.is_some(),
+        cfg.grpc.insecure,
+    )
+    .map_err(|detail| TransportError::Config {
+        key: "grpc.learner_addr",
+        detail,
+    })?;
     let endpoint = crate::tls::endpoint(&cfg.grpc.learner_addr, cfg.grpc.client_tls.as_ref())
         .map_err(|e| TransportError::Config {
             key: "grpc.learner_addr",

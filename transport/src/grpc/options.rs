@@ -20,6 +20,8 @@ pub struct GrpcOptions {
     pub server_tls: Option<crate::tls::ServerTls>,
     /// Actors reach the learner over TLS, trusting this CA.
     pub client_tls: Option<crate::tls::ClientTls>,
+    /// Without `client_tls`, actors may reach a learner beyond loopback in clear text.
+    pub insecure: bool,
     /// Batches of each actor in flight: sent and not yet wholly taken by the learner's `recv`
     /// (the stream's credit window, granted by the learner).
     pub queue_batches: usize,
@@ -41,6 +43,7 @@ impl Default for GrpcOptions {
             token: None,
             server_tls: None,
             client_tls: None,
+            insecure: false,
             queue_batches: 16,
             connect_timeout: Duration::from_secs(30),
             reconnect_timeout: Duration::from_secs(60),
