@@ -14,7 +14,7 @@ def counts(ev):
     return {k: ev[k] for k in ("episodes", "violation_episodes", "success_episodes")}
 
 
-def line(run, commit, machine):
+def line(run, commit, machine, baselines_commit=None):
     s = json.loads((run / "summary.json").read_text())
     if not s.get("completed"):
         sys.exit(f"{run}: the run did not complete")
@@ -33,6 +33,8 @@ def line(run, commit, machine):
     b = run / "baselines" / "summary.json"
     if b.is_file():
         out["baselines"] = [dict(name=x["name"], **counts(x["eval"])) for x in json.loads(b.read_text())]
+        if baselines_commit and baselines_commit != commit:
+            out["baselines_commit"] = baselines_commit
     return out
 
 
@@ -40,7 +42,8 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("--commit", required=True)
     p.add_argument("--machine", required=True)
+    p.add_argument("--baselines-commit", help="the commit the baselines ran at, when not --commit")
     p.add_argument("runs", nargs="+", type=pathlib.Path)
     a = p.parse_args()
     for r in a.runs:
-        print(json.dumps(line(r, a.commit, a.machine), ensure_ascii=False))
+        print(json.dumps(line(r, a.commit, a.machine, a.baselines_commit), ensure_ascii=False))

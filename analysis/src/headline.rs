@@ -74,6 +74,8 @@ pub struct RunLine {
     pub seed: u64,
     pub eval_seed: u64,
     pub commit: String,
+    /// The commit the baselines were trained and evaluated with, when not `commit`.
+    pub baselines_commit: Option<String>,
     pub machine: String,
     pub transport: String,
     pub wall_seconds: f64,
@@ -137,6 +139,10 @@ pub fn parse_line(line: &str) -> Result<RunLine, String> {
         seed: u64_field(&v, "seed")?,
         eval_seed: u64_field(&v, "eval_seed")?,
         commit: str_field(&v, "commit")?,
+        baselines_commit: match v.get("baselines_commit") {
+            None | Some(Value::Null) => None,
+            Some(_) => Some(str_field(&v, "baselines_commit")?),
+        },
         machine: str_field(&v, "machine")?,
         transport: str_field(&v, "transport")?,
         wall_seconds: field(&v, "wall_seconds")?
@@ -231,7 +237,11 @@ pub fn render(lines: &[RunLine]) -> String {
     for (env, runs) in by_env {
         let seeds = seed_list(&runs.iter().map(|r| r.seed).collect::<Vec<_>>());
         let machine = distinct(runs.iter().map(|r| r.machine.clone()));
-        let commit = distinct(runs.iter().map(|r| r.commit.clone()));
+        let mut commit = distinct(runs.iter().map(|r| r.commit.clone()));
+        let baselines_at = distinct(runs.iter().filter_map(|r| r.baselines_commit.clone()));
+        if !baselines_at.is_empty() {
+            commit = format!("{commit} (baselines: commit {baselines_at})");
+        }
         let mut agents: Vec<(String, Counts, Vec<u64>)> = Vec::new();
         let mut add = |name: &str, c: Counts, seed: u64| {
             if let Some(a) = agents.iter_mut().find(|a| a.0 == name) {
@@ -403,6 +413,20 @@ mod tests {
         // Environments come in the order of their first line.
         let lines: Vec<RunLine> = [A, C, B].iter().map(|l| parse_line(l).unwrap()).collect();
         assert!(render(&lines).starts_with("**point-nav**: seeds 20, 21 (2 runs)"));
+        // Baselines trained at another commit say which.
+        let later = A.replace(",\"machine\"", ",\"baselines_commit\":\"def\",\"machine\"");
+        let lines: Vec<RunLine> = [&later, B].iter().map(|l| parse_line(l).unwrap()).collect();
+        assert_eq!(
+            parse_line(&later).unwrap().baselines_commit.as_deref(),
+            Some("def")
+        );
+        assert!(
+            render(&lines).starts_with(
+                "**point-nav**: seeds 20, 21 (2 runs), M, commit abc (baselines: commit def)."
+            ),
+            "{}",
+            render(&lines)
+        );
         // A baseline on fewer seeds than its environment names its own.
         let short = B.replace(",\"baselines\":[", ",\"other\":[");
         let lines: Vec<RunLine> = [A, &short].iter().map(|l| parse_line(l).unwrap()).collect();
