@@ -68,6 +68,8 @@ mod tests {
             }),
             count: 1,
             records: vec![7u8; 61].into(),
+            sink_id: 0x5eed,
+            sink_seq: 4,
         };
         let decoded = v1::TransitionBatch::decode(batch.encode_to_vec().as_slice()).unwrap();
         assert_eq!(decoded, batch);

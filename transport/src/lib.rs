@@ -124,8 +124,9 @@ pub struct SinkStats {
     pub undelivered: u64,
     /// New connections after the learner was lost (gRPC: it restarted, or a link went down).
     pub reconnects: u64,
-    /// Batches sent again on a new connection because the lost one had not confirmed them
-    /// (delivery is at least once across a reconnect; these may have reached the learner twice).
+    /// Batches sent again on a new connection because the lost one had not confirmed them (a
+    /// learner that had taken one in already confirms the copy without taking it twice; a
+    /// restarted learner takes it in).
     pub resent_batches: u64,
 }
 
@@ -139,6 +140,9 @@ pub struct SourceStats {
     pub rejected_batches: u64,
     /// Why the latest rejected batch was rejected.
     pub last_rejection: Option<String>,
+    /// Batches sent again after a reconnect that had already been taken: confirmed, not taken
+    /// twice (gRPC).
+    pub duplicate_batches: u64,
 }
 
 pub use psqd_run::config::TransportKind;

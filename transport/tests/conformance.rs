@@ -1187,6 +1187,7 @@ mod grpc_raw {
             }),
             count: records.len() as u32,
             records: packed(records).into(),
+            ..Default::default()
         }
     }
 
@@ -1458,6 +1459,96 @@ fn grpc_sink_reconnects_to_a_restarted_learner_and_loses_nothing() {
     assert!(
         stats.resent_batches >= (seen - picked_up) / size as u64,
         "{stats:?}"
+    );
+}
+
+/// A TCP forwarder on loopback to `target` whose live connections [`Cut::cut`] shuts, as a
+/// link that goes down does, while it keeps accepting new ones.
+struct Cut {
+    addr: std::net::SocketAddr,
+    live: std::sync::Arc<std::sync::Mutex<Vec<std::net::TcpStream>>>,
+}
+
+impl Cut {
+    fn to(target: std::net::SocketAddr) -> Self {
+        use std::net::{TcpListener, TcpStream};
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = listener.local_addr().unwrap();
+        let live = std::sync::Arc::new(std::sync::Mutex::new(Vec::<TcpStream>::new()));
+        let conns = std::sync::Arc::clone(&live);
+        std::thread::spawn(move || {
+            for client in listener.incoming() {
+                let Ok(client) = client else { return };
+                let Ok(server) = TcpStream::connect(target) else {
+                    continue;
+                };
+                let mut l = conns.lock().unwrap();
+                l.push(client.try_clone().unwrap());
+                l.push(server.try_clone().unwrap());
+                drop(l);
+                for (mut from, mut to) in [
+                    (client.try_clone().unwrap(), server.try_clone().unwrap()),
+                    (server, client),
+                ] {
+                    std::thread::spawn(move || {
+                        let _ = std::io::copy(&mut from, &mut to);
+                        let _ = to.shutdown(std::net::Shutdown::Both);
+                    });
+                }
+            }
+        });
+        Self { addr, live }
+    }
+
+    fn cut(&self) {
+        for c in self.live.lock().unwrap().drain(..) {
+            let _ = c.shutdown(std::net::Shutdown::Both);
+        }
+    }
+}
+
+/// A link that goes down while the learner holds batches it has taken in but not yet passed
+/// on (so their confirmation never reached the actor): the sink reconnects through the same
+/// learner and sends them again, and the learner confirms the copies without taking them in
+/// twice. Every transition arrives exactly once, in order.
+#[test]
+fn a_batch_sent_again_after_a_cut_link_is_taken_in_once() {
+    let mut cfg = run_config(TransportKind::Grpc, "dedupe");
+    cfg.grpc.reconnect_timeout = Duration::from_secs(30);
+    let mut ports = learner(&mut cfg);
+    let proxy = Cut::to(ports.grpc_addr.unwrap());
+    cfg.grpc.learner_addr = format!("http://{}", proxy.addr);
+    let size = 4usize;
+    let (stop_tx, sent_rx, sender) = endless_sender(&cfg, size);
+    // Well within the credit window (16 batches), so nothing waits for the learner to take.
+    let mut sent = 0;
+    while sent < 10 * size as u64 {
+        sent = sent_rx.recv_timeout(DEADLINE).expect("the sink sends");
+    }
+    // The server has read them into the learner's queue; nothing is taken yet, so nothing is
+    // confirmed: cut the link under them.
+    std::thread::sleep(Duration::from_millis(300));
+    proxy.cut();
+    // The sink finds the stream lost, reconnects and sends its unconfirmed batches again.
+    let resumed = Instant::now();
+    while sent < 30 * size as u64 && resumed.elapsed() < DEADLINE {
+        if let Ok(n) = sent_rx.recv_timeout(Duration::from_millis(100)) {
+            sent = n;
+        }
+    }
+    stop_tx.send(()).unwrap();
+    let got = collect(ports.source.as_mut(), 0, None, || sender.is_finished());
+    let (last, stats) = sender.join().unwrap().unwrap();
+    assert_eq!(stats.reconnects, 1, "{stats:?}");
+    assert!(
+        stats.resent_batches >= 10,
+        "the cut left batches unconfirmed: {stats:?}"
+    );
+    assert_records_of_actor_0(&got, 0..last);
+    let source = ports.source.stats();
+    assert!(
+        source.duplicate_batches >= 10,
+        "the copies were confirmed, not taken: {source:?}"
     );
 }
 

@@ -84,8 +84,9 @@ struct SinkStream {
 /// Actor side: a credit-paced stream of packed batches to the learner. When the connection is
 /// lost (the learner restarted, a link went down), it connects again with backoff for up to
 /// `reconnect_timeout` and sends again what the lost stream had not confirmed, oldest first,
-/// before anything new: nothing is lost across a reconnect, and what was unconfirmed may
-/// arrive twice.
+/// before anything new: nothing is lost across a reconnect. Every batch carries the sink's id
+/// and its index over the sink's life (`sink_id`, `sink_seq`), so a learner that took a batch
+/// whose confirmation the lost stream never delivered confirms the copy without taking it twice.
 #[derive(Debug)]
 pub struct GrpcSink {
     /// Drives the stream and the credit task; dropped (and they with it) with the sink.
@@ -101,6 +102,8 @@ pub struct GrpcSink {
     run_id: String,
     dims: WireDims,
     actor_id: u32,
+    /// This sink's id in every batch (random, nonzero).
+    sink_id: u64,
     max_batch: usize,
     stats: SinkStats,
 }
@@ -167,6 +170,14 @@ impl SinkStream {
     }
 }
 
+/// A fresh sink id from the OS's secure random source, never 0 (which means none).
+fn sink_id() -> Result<u64, TransportError> {
+    let mut bytes = [0u8; 8];
+    getrandom::fill(&mut bytes)
+        .map_err(|e| TransportError::Disconnected(format!("no random sink id: {e}")))?;
+    Ok(u64::from_le_bytes(bytes).max(1))
+}
+
 impl GrpcSink {
     /// Connects and opens the stream; returns once the learner has granted its first credit
     /// (the ready-handshake), within `connect_timeout`.
@@ -183,6 +194,7 @@ impl GrpcSink {
             run_id: cfg.run_id.clone(),
             dims: cfg.dims,
             actor_id,
+            sink_id: sink_id()?,
             max_batch: cfg.limits.max_batch,
             stats: SinkStats::default(),
         })
@@ -269,6 +281,9 @@ impl TransitionSink for GrpcSink {
             }),
             count: batch.len() as u32,
             records: records.into(),
+            sink_id: self.sink_id,
+            // The batches this sink sent before this one, over all its streams.
+            sink_seq: self.stats.batches,
         };
         loop {
             self.trim_confirmed();

@@ -50,6 +50,9 @@ struct Ingest {
     /// One log line per kind of rejection per interval: a peer that sends nothing but bad
     /// batches or wrong tokens must not fill the disk.
     log: crate::log_limit::SharedLogLimit<std::mem::Discriminant<TransportError>>,
+    /// Per actor and sink (`sink_id`), the `sink_seq` of the next batch not yet taken in, over
+    /// all of that sink's streams: a batch below it is one sent again after a reconnect.
+    next_sink_seq: Mutex<HashMap<(u32, u64), u64>>,
 }
 
 impl Ingest {
@@ -117,6 +120,23 @@ impl Ingest {
         Ok(records)
     }
 
+    /// Whether `batch` is one its sink sent before, on a stream now lost, and that was taken in
+    /// then; otherwise it is marked taken in. Batches without a sink id are never duplicates.
+    fn already_taken(&self, batch: &v1::TransitionBatch) -> bool {
+        if batch.sink_id == 0 {
+            return false;
+        }
+        let mut next = self.next_sink_seq.lock().unwrap_or_else(|p| p.into_inner());
+        let next = next.entry((batch.actor_id, batch.sink_id)).or_insert(0);
+        if batch.sink_seq < *next {
+            let mut stats = self.rejected.lock().unwrap_or_else(|p| p.into_inner());
+            stats.duplicate_batches += 1;
+            return true;
+        }
+        *next = batch.sink_seq + 1;
+        false
+    }
+
     fn reject(&self, err: TransportError) -> Status {
         if let Some(left_out) = self.log.admit(std::mem::discriminant(&err)) {
             tracing::warn!(
@@ -161,6 +181,12 @@ impl Ingest {
                 .map_err(|e| self.reject(e))?;
             summary.batches += 1;
             summary.transitions += records.len() as u64;
+            if self.already_taken(&batch) {
+                // Taken in from the lost stream before its confirmation got through: confirm
+                // the copy, and take it in once only.
+                credit.taken(records.len());
+                continue;
+            }
             let queued = Queued {
                 records,
                 credit: Arc::clone(&credit),
@@ -297,6 +323,7 @@ pub fn open_learner(
             batches: batches_tx,
             rejected: Arc::clone(&rejected),
             log: Default::default(),
+            next_sink_seq: Mutex::default(),
         }),
         token: cfg.grpc.token.clone(),
         weights: weights_rx,
@@ -440,6 +467,7 @@ impl TransitionSource for GrpcSource {
         SourceStats {
             rejected_batches: rejected.rejected_batches,
             last_rejection: rejected.last_rejection.clone(),
+            duplicate_batches: rejected.duplicate_batches,
             ..self.stats.clone()
         }
     }
