@@ -155,6 +155,18 @@ def run_serve(*argv, timeout=120):
     return subprocess.run([sys.executable, SERVE, *argv], capture_output=True, text=True, timeout=timeout)
 
 
+def stop_serve(proc, sig):
+    """Sends `sig` to a `start_serve` process and waits for its end (killing it if it outlives
+    30 s); returns its stdout and stderr from then on."""
+    try:
+        proc.send_signal(sig)
+        return proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
 def start_serve(*argv):
     """Starts `serve.py argv` (psqd appends `--listen 127.0.0.1:0 --num-envs N`); returns the
     process and the first line of its stdout."""

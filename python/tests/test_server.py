@@ -14,7 +14,7 @@ import psqd_env
 from psqd_env import point_nav, server
 
 from .fixture_envs import MIRROR_ID
-from .support import LISTENING, START, STATE, UNIFORM, Served, pb, pb_grpc, run_serve, start_serve
+from .support import LISTENING, START, STATE, UNIFORM, Served, pb, pb_grpc, run_serve, start_serve, stop_serve
 
 INTERNAL = grpc.StatusCode.INTERNAL
 
@@ -325,12 +325,8 @@ class LaunchContract(unittest.TestCase):
                     with grpc.insecure_channel(line[len(LISTENING) :].strip()) as ch:
                         spec = pb_grpc.EnvServerStub(ch).GetSpec(pb.GetSpecRequest(), timeout=10)
                     self.assertEqual((spec.name, spec.num_envs, spec.horizon), ("psqd/Null-v0", 4, 100))
-                    proc.send_signal(sig)
-                    out, err = proc.communicate(timeout=30)
                 finally:
-                    if proc.poll() is None:
-                        proc.kill()
-                        proc.communicate()
+                    out, err = stop_serve(proc, sig)
                 self.assertEqual(proc.returncode, 0, err)
                 self.assertEqual(out, "", "nothing after the listening line on stdout")
 

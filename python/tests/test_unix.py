@@ -11,7 +11,7 @@ import unittest
 
 from psqd_env import unix
 
-from .support import LISTENING, UnixStub, pb, read_frame, run_serve, start_serve
+from .support import LISTENING, UnixStub, pb, read_frame, run_serve, start_serve, stop_serve
 
 
 def request(method, payload=b""):
@@ -99,12 +99,8 @@ class LaunchContract(unittest.TestCase):
             reply = stub.Step(pb.StepRequest(actions=[0.0] * 4 * spec.action_dim))
             self.assertEqual(len(reply.truncated), 4)
             stub.close()
-            proc.send_signal(signal.SIGTERM)
-            out, err = proc.communicate(timeout=30)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
+            out, err = stop_serve(proc, signal.SIGTERM)
         self.assertEqual(proc.returncode, 0, err)
         self.assertEqual(out, "")
         self.assertFalse(os.path.exists(path), "the socket outlived its server")

@@ -35,17 +35,11 @@ fn serve_unix(service: EnvService) -> String {
     let _ = std::fs::remove_file(&path);
     let listener = std::os::unix::net::UnixListener::bind(&path).unwrap();
     listener.set_nonblocking(true).unwrap();
-    std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
+    in_thread(async move {
+        let listener = tokio::net::UnixListener::from_std(listener).unwrap();
+        super::server::accept_unix(listener, Arc::new(service))
+            .await
             .unwrap();
-        rt.block_on(async move {
-            let listener = tokio::net::UnixListener::from_std(listener).unwrap();
-            super::server::accept_unix(listener, Arc::new(service))
-                .await
-                .unwrap();
-        });
     });
     path.display().to_string()
 }
@@ -53,24 +47,29 @@ fn serve_unix(service: EnvService) -> String {
 /// Serves `service` on a free loopback port from a thread of its own; the address.
 fn serve(service: EnvService) -> String {
     let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
+    in_thread(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        tx.send(listener.local_addr().unwrap().to_string()).unwrap();
+        tonic::transport::Server::builder()
+            .add_service(psqd_proto::v1::env_server_server::EnvServerServer::new(
+                service,
+            ))
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+            .await
             .unwrap();
-        rt.block_on(async move {
-            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-            tx.send(listener.local_addr().unwrap().to_string()).unwrap();
-            tonic::transport::Server::builder()
-                .add_service(psqd_proto::v1::env_server_server::EnvServerServer::new(
-                    service,
-                ))
-                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
-                .await
-                .unwrap();
-        });
     });
     rx.recv().unwrap()
+}
+
+/// Runs `serving` to its end on a runtime of its own, in a thread of its own.
+fn in_thread(serving: impl std::future::Future<Output = ()> + Send + 'static) {
+    std::thread::spawn(move || {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap()
+            .block_on(serving);
+    });
 }
 
 /// Short deadlines, for the faults.
