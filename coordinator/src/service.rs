@@ -39,6 +39,15 @@ pub struct CoordinatorService {
 /// `WatchStatus` streams the coordinator serves at once; one more is refused with
 /// `RESOURCE_EXHAUSTED` until one ends.
 pub const MAX_WATCHERS: usize = 32;
+/// Statuses a `WatchStatus` stream holds for a client that has not read them yet.
+const WATCH_BUFFER: usize = 4;
+
+/// How long a `WatchStatus` stream of interval `ms` waits for its client to read before it
+/// ends, giving its slot back: twenty intervals, at least 1 s and at most a minute.
+fn watch_stall(ms: u32) -> Duration {
+    (Duration::from_millis(u64::from(ms)) * 20)
+        .clamp(Duration::from_secs(1), Duration::from_secs(60))
+}
 
 impl CoordinatorService {
     pub fn new(hub: Arc<Hub>) -> Self {
@@ -113,8 +122,9 @@ impl Coordinator for CoordinatorService {
                     self.max_watchers
                 ))
             })?;
-        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let (tx, rx) = tokio::sync::mpsc::channel(WATCH_BUFFER);
         let hub = self.hub.clone();
+        let stall = watch_stall(ms);
         tokio::spawn(async move {
             // Held for as long as the stream is served.
             let _permit = permit;
@@ -127,8 +137,20 @@ impl Coordinator for CoordinatorService {
                     || status.phase == pb::Phase::Failed as i32;
                 let changed = last_phase != Some(status.phase_name.clone());
                 last_phase = Some(status.phase_name.clone());
-                if (changed || !done) && tx.send(Ok(status)).await.is_err() {
-                    break;
+                if changed || !done {
+                    match tokio::time::timeout(stall, tx.send(Ok(status))).await {
+                        Ok(Ok(())) => {}
+                        // The client went away.
+                        Ok(Err(_)) => break,
+                        // A client that stops reading holds its slot no longer.
+                        Err(_) => {
+                            tracing::info!(
+                                stalled_ms = stall.as_millis() as u64,
+                                "a status watcher read nothing for a while; its stream ends"
+                            );
+                            break;
+                        }
+                    }
                 }
                 if done {
                     break;
@@ -481,5 +503,36 @@ mod tests {
             }
         }
         assert!(again.is_some(), "the dropped stream's slot never came back");
+    }
+
+    /// Clients that open status streams and never read them do not keep the slots: once a
+    /// stream's buffer is full and stays full for its stall time, it ends.
+    #[tokio::test]
+    async fn status_streams_nobody_reads_give_their_slots_back() {
+        let (_, hub) = service();
+        let svc = CoordinatorService::with_watchers(hub, 2);
+        let watch = || Request::new(pb::WatchStatusRequest { interval_ms: 50 });
+        // Held, never read.
+        let _a = svc.watch_status(watch()).await.unwrap();
+        let _b = svc.watch_status(watch()).await.unwrap();
+        assert!(
+            svc.watch_status(watch()).await.is_err(),
+            "both slots are taken"
+        );
+        assert_eq!(watch_stall(50), Duration::from_secs(1));
+        // The buffer fills in 4 ticks (200 ms), then 1 s of stall ends each stream.
+        let started = std::time::Instant::now();
+        let mut again = None;
+        while again.is_none() && started.elapsed() < Duration::from_secs(10) {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            again = svc.watch_status(watch()).await.ok();
+        }
+        assert!(again.is_some(), "a stream nobody reads kept its slot");
+        assert!(
+            started.elapsed() >= Duration::from_secs(1),
+            "{:?}",
+            started.elapsed()
+        );
+        assert_eq!(watch_stall(60_000), Duration::from_secs(60));
     }
 }
