@@ -60,10 +60,12 @@ fn served(protocol: EnvProtocol, env_id: &str, num_envs: u32, budget: Duration) 
             .for_each(|x| *x = rng.uniform_range(-1.0, 1.0));
         envs.step(&actions).unwrap();
         steps += n as u64;
-        // The ended episodes restart in one call, as an actor restarts them.
+        // The ended episodes restart in one call, as an actor restarts them: those the server
+        // says are over (truncated, or every component terminated), as the plain loop restarts
+        // its instances, so both sides step the same episodes.
         starts.clear();
         for i in 0..n {
-            if envs.is_over(i) || envs.outcome(i).terminals.iter().any(|&t| t) {
+            if envs.is_over(i) {
                 starts.push((i, Start::Seed(seed)));
                 seed += 1;
             }

@@ -49,6 +49,7 @@ The hook: a Gymnasium env may offer psqd more through optional attributes of its
 import argparse
 import json
 import math
+import operator
 import signal
 import sys
 import threading
@@ -242,6 +243,9 @@ class Instances:
             raise ServeError(f"signals repeat: {self.signal_keys}")
 
         self._reward_of = self._reward_extractor()
+        # The one info key the rewards come from, when they come from one: read for every
+        # instance at once (`_results`), the per-instance path kept for its error message.
+        self._reward_key = self._single_info_key()
         self._probe()
         # The served instances, once the scratch one has shown that it can be served.
         self.envs = [gym.make(args.env, disable_env_checker=True, **kwargs) for _ in range(self.num_envs)]
@@ -270,6 +274,12 @@ class Instances:
             raise ServeError(f"{self.name} does not serve what was asked: {_one_line(e)}") from None
 
     # --- what the steps of the instances give ------------------------------------------------
+
+    def _single_info_key(self):
+        if len(self.reward_sources) != 1:
+            return None
+        kind, _, key = self.reward_sources[0]
+        return {"psqd": "psqd_rewards", "info": key}.get(kind)
 
     def _reward_extractor(self):
         """A function of one step's `(reward, info)` giving its reward components: a number or a
@@ -317,7 +327,9 @@ class Instances:
         n = len(outs)
         obs, rewards, terminated, truncated, infos = zip(*outs)
         reward_of = self._reward_of
-        rew = rewards if reward_of is None else [reward_of(r, info) for r, info in zip(rewards, infos)]
+        rew = _gather(infos, self._reward_key) if self._reward_key is not None else None
+        if rew is None:
+            rew = rewards if reward_of is None else [reward_of(r, info) for r, info in zip(rewards, infos)]
         try:
             rew = np.asarray(rew, dtype=np.float32).reshape(n, self.num_sourced)
         except (ValueError, TypeError):
@@ -327,7 +339,9 @@ class Instances:
             rew = np.concatenate([rew, rew @ self.sums], axis=1)
         keys = self.signal_keys
         if keys:
-            sig = [[_info(info, k, self.name) for k in keys] for info in infos]
+            sig = _gather(infos, *keys)
+            if sig is None:  # a key missing somewhere: say which
+                sig = [[_info(info, k, self.name) for k in keys] for info in infos]
             try:
                 sig = np.asarray(sig, dtype=np.float32).reshape(n, len(keys))
             except (ValueError, TypeError):
@@ -338,7 +352,7 @@ class Instances:
         components = None
         if self.per_component:
             r = self.num_rewards
-            flags = [info.get("psqd_terminals") for info in infos]
+            flags = list(map(_GET_TERMINALS, infos))
             try:
                 components = np.asarray([np.full(r, t) if f is None else f for f, t in zip(flags, terminated)], dtype=bool).reshape(n, r)
             except ValueError:
@@ -439,6 +453,16 @@ class Instances:
 
 
 _NO_VALUES = np.zeros(0, dtype=np.float32)
+_GET_TERMINALS = operator.methodcaller("get", "psqd_terminals")
+
+
+def _gather(infos, *keys):
+    """`info[key]` of every instance's info (a tuple per info for several keys), or None when
+    one lacks a key or is not a mapping: the caller's per-instance path then says which."""
+    try:
+        return list(map(operator.itemgetter(*keys), infos))
+    except (KeyError, TypeError, IndexError):
+        return None
 
 
 def _sums(specs, names):
