@@ -507,6 +507,8 @@ def make_calls(inst):
     (status, reply bytes)`, served one at a time whatever the transport: status 0 and the reply,
     or 3 (INVALID_ARGUMENT: refused, nothing changed) or 13 (INTERNAL: failed) and the reason.
     Step's messages go through `psqd_env.wire`; GetSpec's and Reset's through protobuf."""
+    from google.protobuf.message import DecodeError
+
     from . import wire
     from .proto import load
 
@@ -543,10 +545,12 @@ def make_calls(inst):
                 return 0, calls[method](data)
             except Refused as e:
                 return 3, str(e).encode()
+            except DecodeError as e:  # a request protobuf cannot parse: refused, as the Rust server does
+                return 3, f"an undecodable request: {_one_line(e)}".encode()
             except Failed as e:
                 print(f"{PROG}: {e}", file=sys.stderr, flush=True)
                 return 13, str(e).encode()
-            except Exception as e:  # a request protobuf cannot parse, an env that raises
+            except Exception as e:  # an env that raises
                 msg = f"{type(e).__name__}: {_one_line(e)}"
                 print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
                 return 13, msg.encode()

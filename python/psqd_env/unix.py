@@ -83,19 +83,23 @@ class UnixServer:
                     if k == 0:
                         return
                     have += k
-                method = METHODS.get(buf[4])
+                code = buf[4]
+                method = METHODS.get(code)
                 message = bytes(view[5:total])
                 if have > total:  # the client sent ahead: keep the rest for the next call
                     buf[: have - total] = buf[total:have]
                 have -= total
                 if method is None:
-                    status, payload = UNIMPLEMENTED, f"unknown method {buf[4]}".encode()
+                    status, payload = UNIMPLEMENTED, f"unknown method {code}".encode()
                 else:
                     status, payload = self.answer(method, message)
                 conn.sendall(frame(status, payload))
         except OSError:
             return  # the client went away, or stop() closed the connection
         finally:
+            with self.lock:
+                if conn in self.conns:
+                    self.conns.remove(conn)
             conn.close()
 
     def stop(self, grace=None):

@@ -48,7 +48,9 @@ class UnixStub:
         self.sock.connect(path)
 
     def call(self, method, request):
-        payload = request.SerializeToString()
+        return self.call_raw(method, request.SerializeToString())
+
+    def call_raw(self, method, payload):
         self.sock.sendall((len(payload) + 1).to_bytes(4, "little") + bytes((method,)) + payload)
         status, message = read_frame(self.sock)
         if status:

@@ -302,6 +302,14 @@ class GenericEnvOverTheLocalSocket(GenericEnv):
 
     transport = "unix"
 
+    def test_an_undecodable_request_is_refused_and_the_connection_stays(self):
+        # A Reset whose first field claims more bytes than follow.
+        with self.assertRaises(grpc.RpcError) as cm:
+            self.s.stub.call_raw(2, b"\x0a\x7f\x01")
+        self.assertEqual(cm.exception.code(), grpc.StatusCode.INVALID_ARGUMENT, cm.exception.details())
+        self.assertIn("undecodable", cm.exception.details())
+        self.assertEqual(self.s.spec().num_envs, 3)
+
 
 class MissingInfoOverTheLocalSocket(MissingInfo):
     transport = "unix"

@@ -58,8 +58,10 @@ class Framing(unittest.TestCase):
     def test_refusals_and_unknown_methods_are_status_codes_and_the_connection_stays(self):
         self.sock.sendall(request(2, b"x"))
         self.assertEqual(read_frame(self.sock), (unix.REFUSED, b"no such instance"))
-        self.sock.sendall(request(9))
+        # Sent ahead of another call: the method named is this frame's.
+        self.sock.sendall(request(9) + request(1))
         self.assertEqual(read_frame(self.sock), (unix.UNIMPLEMENTED, b"unknown method 9"))
+        self.assertEqual(read_frame(self.sock), (unix.OK, b"GetSpec:0"))
         self.sock.sendall(request(1))
         self.assertEqual(read_frame(self.sock), (unix.OK, b"GetSpec:0"))
 

@@ -32,14 +32,17 @@ pub fn is_loopback(addr: &str) -> bool {
     }
 }
 
-/// Refuses what would send a token in clear text: an `http://` address although a CA was
-/// given (`tls`), or, without one, an address beyond loopback unless `insecure`. `what` names
+/// Refuses what would send a token in clear text: an address of any scheme but `https://`
+/// although a CA was given (`tls`), or, without one, an address beyond loopback unless `insecure`. `what` names
 /// the peer in the message.
 pub fn refuse_clear_text(what: &str, addr: &str, tls: bool, insecure: bool) -> Result<(), String> {
-    if tls && addr.starts_with("http://") {
+    if tls
+        && let Some((scheme, _)) = addr.split_once("://")
+        && !scheme.eq_ignore_ascii_case("https")
+    {
         return Err(format!(
-            "{what} {addr} is an http:// address, but a CA (--ca) was given: tonic would speak \
-             clear text and the token would leave unencrypted. Give HOST:PORT or https://"
+            "{what} {addr} is an {scheme}:// address, but a CA (--ca) was given: tonic would \
+             speak clear text and the token would leave unencrypted. Give HOST:PORT or https://"
         ));
     }
     if !tls && !insecure && !is_loopback(addr) {
@@ -104,11 +107,17 @@ mod tests {
             e.contains("the coordinator 10.0.0.2:5") && e.contains("--insecure"),
             "{e}"
         );
-        // With a CA, http:// is refused even on loopback and even when clear text is accepted.
+        // With a CA, any scheme but https is refused, in any case, even on loopback and even
+        // when clear text is accepted.
         for insecure in [false, true] {
-            let e =
-                refuse_clear_text("the learner", "http://127.0.0.1:5", true, insecure).unwrap_err();
-            assert!(e.contains("http://") && e.contains("--ca"), "{e}");
+            for addr in ["http://127.0.0.1:5", "HTTP://10.0.0.2:5", "Http://h:1"] {
+                let e = refuse_clear_text("the learner", addr, true, insecure).unwrap_err();
+                assert!(e.contains("://") && e.contains("--ca"), "{addr}: {e}");
+            }
         }
+        assert_eq!(
+            refuse_clear_text("the learner", "HTTPS://10.0.0.2:5", true, false),
+            Ok(())
+        );
     }
 }

@@ -24,16 +24,6 @@ use crate::{
 
 /// Connects to the learner, retrying until `connect_timeout` (the learner may start later).
 async fn connect(cfg: &TransportConfig) -> Result<LearnerClient<Channel>, TransportError> {
-    crate::clear_text::refuse_clear_text(
-        "the learner",
-        &cfg.grpc.learner_addr,
-        cfg.grpc.client_tls.is_some(),
-        cfg.grpc.insecure,
-    )
-    .map_err(|detail| TransportError::Config {
-        key: "grpc.learner_addr",
-        detail,
-    })?;
     let endpoint = crate::tls::endpoint(&cfg.grpc.learner_addr, cfg.grpc.client_tls.as_ref())
         .map_err(|e| TransportError::Config {
             key: "grpc.learner_addr",
@@ -170,6 +160,22 @@ impl SinkStream {
     }
 }
 
+/// Refuses clear text to a learner beyond loopback ([`crate::clear_text`]): checked once, when
+/// a sink or subscriber opens, not on every reconnect (a resolver's hiccup is not a reason to
+/// stop reconnecting).
+fn refuse_clear_text(cfg: &TransportConfig) -> Result<(), TransportError> {
+    crate::clear_text::refuse_clear_text(
+        "the learner",
+        &cfg.grpc.learner_addr,
+        cfg.grpc.client_tls.is_some(),
+        cfg.grpc.insecure,
+    )
+    .map_err(|detail| TransportError::Config {
+        key: "grpc.learner_addr",
+        detail,
+    })
+}
+
 /// A fresh sink id from the OS's secure random source, never 0 (which means none).
 fn sink_id() -> Result<u64, TransportError> {
     let mut bytes = [0u8; 8];
@@ -182,6 +188,7 @@ impl GrpcSink {
     /// Connects and opens the stream; returns once the learner has granted its first credit
     /// (the ready-handshake), within `connect_timeout`.
     pub fn open(cfg: &TransportConfig, actor_id: u32) -> Result<Self, TransportError> {
+        refuse_clear_text(cfg)?;
         let runtime = runtime(1, "psqd-actor-grpc")?;
         let stream = open_stream(&runtime, cfg)?;
         Ok(Self {
@@ -370,6 +377,7 @@ pub struct GrpcWeightsSubscriber {
 impl GrpcWeightsSubscriber {
     /// Connects and starts watching; returns once the learner answered (ready-handshake).
     pub fn open(cfg: &TransportConfig, actor_id: u32) -> Result<Self, TransportError> {
+        refuse_clear_text(cfg)?;
         let runtime = runtime(1, "psqd-weights-grpc")?;
         let stream = runtime.block_on(watch(cfg, actor_id, 0))?;
         let slot: SharedSlot = Arc::default();

@@ -30,11 +30,14 @@ use crate::{
 /// The learner's latest weights, as the server streams them.
 type Latest = Option<Arc<v1::WeightsSnapshot>>;
 
-/// A decoded batch on its way to the learner, with the credit it returns once taken.
+/// A decoded batch on its way to the learner, with the credit it returns once taken; or, with
+/// no records, the copy of `copy_of` transitions of a batch already queued, confirmed when
+/// `recv` reaches it (after the original, so the actor forgets nothing not yet taken).
 #[derive(Debug)]
 struct Queued {
     records: Vec<Transition>,
     credit: Arc<StreamCredit>,
+    copy_of: usize,
 }
 
 /// What the server's stream handlers share: the run's checks and the learner's queue.
@@ -181,15 +184,20 @@ impl Ingest {
                 .map_err(|e| self.reject(e))?;
             summary.batches += 1;
             summary.transitions += records.len() as u64;
-            if self.already_taken(&batch) {
-                // Taken in from the lost stream before its confirmation got through: confirm
-                // the copy, and take it in once only.
-                credit.taken(records.len());
-                continue;
-            }
-            let queued = Queued {
-                records,
-                credit: Arc::clone(&credit),
+            // Taken in from the lost stream before its confirmation got through: the copy is
+            // confirmed, in its turn, and taken in once only.
+            let queued = if self.already_taken(&batch) {
+                Queued {
+                    records: Vec::new(),
+                    credit: Arc::clone(&credit),
+                    copy_of: records.len(),
+                }
+            } else {
+                Queued {
+                    records,
+                    credit: Arc::clone(&credit),
+                    copy_of: 0,
+                }
             };
             self.batches
                 .send(queued)
@@ -420,6 +428,10 @@ impl GrpcSource {
         out: &mut Vec<Transition>,
         room: usize,
     ) -> usize {
+        if queued.copy_of > 0 {
+            queued.credit.taken(queued.copy_of);
+            return 0;
+        }
         let len = queued.records.len();
         let end = len.min(offset.saturating_add(room));
         out.extend_from_slice(&queued.records[offset..end]);

@@ -60,7 +60,7 @@ impl Conn {
                     .max_encoding_message_size(frame::MAX_FRAME);
                 Ok(Conn::Grpc(Box::new(GrpcConn { rt, client })))
             }
-            EnvProtocol::Unix => Ok(Conn::Unix(UnixConn::connect(addr)?)),
+            EnvProtocol::Unix => Ok(Conn::Unix(UnixConn::connect(addr, timeout)?)),
         }
     }
 
@@ -161,8 +161,27 @@ pub struct UnixConn {
 }
 
 impl UnixConn {
-    fn connect(path: &str) -> Result<Self, String> {
-        let stream = UnixStream::connect(path).map_err(|e| format!("{path}: {e}"))?;
+    /// Connects within `timeout`: a blocking connect to a socket whose backlog is full waits
+    /// without end, so it runs in a thread of its own, left to end by itself if it is late.
+    fn connect(path: &str, timeout: Duration) -> Result<Self, String> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let target = path.to_owned();
+        std::thread::Builder::new()
+            .name("env-socket-connect".into())
+            .spawn(move || {
+                let _ = tx.send(UnixStream::connect(&target));
+            })
+            .map_err(|e| format!("{path}: cannot start a thread to connect: {e}"))?;
+        let stream = match rx.recv_timeout(timeout) {
+            Ok(r) => r.map_err(|e| format!("{path}: {e}"))?,
+            Err(_) => {
+                return Err(format!(
+                    "{path}: no connection within {} ms (the server's backlog is full, or it \
+                     hangs)",
+                    timeout.as_millis()
+                ));
+            }
+        };
         Ok(Self {
             stream,
             buf: Vec::with_capacity(4096),
@@ -187,10 +206,7 @@ impl UnixConn {
         frame::begin(&mut self.buf, method);
         put(&mut self.buf);
         frame::finish(&mut self.buf).map_err(CallError::Refused)?;
-        self.stream
-            .set_write_timeout(Some(timeout))
-            .and_then(|()| self.stream.write_all(&self.buf))
-            .map_err(|e| io_lost(e, timeout, "sending"))?;
+        write_full(&mut self.stream, &self.buf, deadline, timeout)?;
         let mut header = [0u8; 4];
         read_full(&mut self.stream, &mut header, deadline, timeout)?;
         let len = frame::length(header).map_err(CallError::Lost)?;
@@ -208,6 +224,32 @@ impl UnixConn {
             }
         }
     }
+}
+
+/// Writes all of `buf` to `stream` by `deadline`.
+fn write_full(
+    stream: &mut UnixStream,
+    buf: &[u8],
+    deadline: Instant,
+    timeout: Duration,
+) -> Result<(), CallError> {
+    let mut sent = 0;
+    while sent < buf.len() {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(hung(timeout));
+        }
+        stream
+            .set_write_timeout(Some(left))
+            .map_err(|e| io_lost(e, timeout, "sending on"))?;
+        match stream.write(&buf[sent..]) {
+            Ok(0) => return Err(CallError::Lost("the server closed the connection".into())),
+            Ok(n) => sent += n,
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(e) => return Err(io_lost(e, timeout, "sending on")),
+        }
+    }
+    Ok(())
 }
 
 /// Fills `buf` from `stream` by `deadline`.

@@ -116,7 +116,7 @@ impl ServerProcess {
                     server.addr = addr;
                     Ok(server)
                 }
-                (EnvProtocol::Unix, Some(path)) if listen.ends_with(path) => {
+                (EnvProtocol::Unix, Some(path)) if addr == listen => {
                     server.addr = path.to_owned();
                     Ok(server)
                 }

@@ -24,6 +24,23 @@ fn serve_over(protocol: EnvProtocol, service: EnvService) -> EnvServerConfig {
     }
 }
 
+/// The socket file of a test's server over the local socket, removed when the test ends.
+struct SocketFile(Option<std::path::PathBuf>);
+
+impl SocketFile {
+    fn of(cfg: &EnvServerConfig) -> Self {
+        Self((cfg.protocol == EnvProtocol::Unix).then(|| cfg.address.clone().into()))
+    }
+}
+
+impl Drop for SocketFile {
+    fn drop(&mut self) {
+        if let Some(p) = &self.0 {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
+
 /// Serves `service` on a fresh Unix socket from a thread of its own; the socket's path.
 fn serve_unix(service: EnvService) -> String {
     static NEXT: AtomicU32 = AtomicU32::new(0);
@@ -98,6 +115,7 @@ fn a_served_point_nav_steps_exactly_as_point_nav_in_process() {
 fn steps_as_in_process(protocol: EnvProtocol) {
     let service = EnvService::new(3, || make_env("point-nav").unwrap());
     let cfg = with_spec(serve_over(protocol, service));
+    let _socket = SocketFile::of(&cfg);
     let spec = cfg.spec.clone().unwrap();
     assert_eq!((spec.obs_dim, spec.action_dim, spec.state_dim), (2, 2, 2));
     assert_eq!(spec.rewards, crate::env::point_nav::SUBTASKS);
@@ -156,6 +174,7 @@ fn instances_reset_together_start_as_each_alone_would() {
 fn reset_together(protocol: EnvProtocol) {
     let service = EnvService::new(4, || make_env("point-nav").unwrap());
     let cfg = with_spec(serve_over(protocol, service));
+    let _socket = SocketFile::of(&cfg);
     let mut served = ServedEnvs::connect(&cfg, "served-point-nav", 4).unwrap();
     let starts = [
         (3, Start::Uniform(7)),
@@ -271,6 +290,7 @@ fn a_non_finite_observation_is_dropped_whole_with_a_clear_error() {
 fn non_finite_dropped(protocol: EnvProtocol) {
     let (cfg, _) = faulty(protocol, 3, 0, 0);
     let cfg = with_spec(cfg);
+    let _socket = SocketFile::of(&cfg);
     let mut env = ServedEnv::connect(&cfg, "faulty", 1).unwrap();
     env.reset(1).unwrap();
     let before = {
@@ -297,6 +317,7 @@ fn a_hung_server_is_lost_and_reached_again_and_every_episode_starts_afresh() {
 fn hung_is_lost(protocol: EnvProtocol) {
     let (cfg, steps) = faulty(protocol, 0, 2, 0);
     let cfg = with_spec(cfg);
+    let _socket = SocketFile::of(&cfg);
     let mut env = ServedEnv::connect(&cfg, "hangs", 1).unwrap();
     env.reset(1).unwrap();
     env.step(&[0.1, 0.1]).unwrap();
@@ -339,6 +360,7 @@ fn an_answer_of_the_wrong_size_is_dropped_whole_with_a_clear_error() {
 fn wrong_size_dropped(protocol: EnvProtocol) {
     let (cfg, _) = faulty(protocol, 0, 0, 2);
     let cfg = with_spec(cfg);
+    let _socket = SocketFile::of(&cfg);
     let mut env = ServedEnv::connect(&cfg, "short", 1).unwrap();
     env.reset(1).unwrap();
     let before = env.step(&[0.1, 0.1]).unwrap().obs.to_vec();
@@ -359,6 +381,7 @@ fn over_the_local_socket_a_closed_connection_is_lost_and_a_refusal_is_not() {
         EnvService::new(2, || make_env("point-nav").unwrap()),
     ));
     let cfg = with_spec(cfg);
+    let _socket = SocketFile::of(&cfg);
     let mut envs = ServedEnvs::connect(&cfg, "local", 2).unwrap();
     // A repeated instance is refused by the server: the connection stays.
     let e = envs
