@@ -147,15 +147,16 @@ pub fn weighted_config(cfg: &RunConfig, weights: &[f32]) -> Result<RunConfigFile
 
 /// What the weighted-sum baseline is, its weights written out: "SQL on 4·obstacle + …".
 pub fn weighted_description(cfg: &RunConfig, weights: &[f32]) -> String {
-    let terms = cfg
-        .spec
-        .subtasks
-        .iter()
-        .zip(weights)
-        .map(|(s, w)| format!("{w}·{s}"))
-        .collect::<Vec<_>>()
-        .join(" + ");
+    let terms = weighed(weights.iter().copied().zip(cfg.spec.subtasks.iter()));
     format!("SQL on {terms}, same env-step budget")
+}
+
+/// `w1·a + w2·b + …`.
+fn weighed<'a>(terms: impl Iterator<Item = (f32, &'a String)>) -> String {
+    terms
+        .map(|(w, name)| format!("{w}·{name}"))
+        .collect::<Vec<_>>()
+        .join(" + ")
 }
 
 /// A soft Q-learning run of the one subtask `name` (learning from `reward`, absent: the
@@ -498,11 +499,7 @@ fn reward_text(cfg: &RunConfig) -> String {
         None => s.name.clone(),
         Some(RewardRef::Name(n)) => n.clone(),
         Some(RewardRef::Index(i)) => format!("component {i}"),
-        Some(RewardRef::Weighted(w)) => w
-            .iter()
-            .map(|(n, w)| format!("{w}·{n}"))
-            .collect::<Vec<_>>()
-            .join(" + "),
+        Some(RewardRef::Weighted(w)) => weighed(w.iter().map(|(n, &w)| (w, n))),
     }
 }
 

@@ -622,11 +622,11 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
             }
             let r = s.rounds.as_mut().expect("checked");
             if pacer.owed() == 0 && r.next_ready() {
-                // Rounds before the ready one are trained; the ready one is the next to take
-                // in, so its global index is both.
-                let (trained, held) = (r.taken(), r.taken());
+                // Rounds before the ready one are trained, and the ready one is held: its
+                // global index counts the one and names the other.
+                let trained = r.taken();
                 if trained > published_rounds
-                    && psqd_run::schedule::Schedule::may_publish(trained, held)
+                    && psqd_run::schedule::Schedule::may_publish(trained, trained)
                 {
                     *s.version += 1;
                     let mut snap = s.learner.snapshot(*s.version);

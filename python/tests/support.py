@@ -12,7 +12,7 @@ import tempfile
 import grpc
 import numpy as np
 
-from psqd_env import proto, server
+from psqd_env import proto, server, unix
 
 from . import fixture_envs  # noqa: F401  (registers psqd-test/…)
 
@@ -51,7 +51,7 @@ class UnixStub:
         return self.call_raw(method, request.SerializeToString())
 
     def call_raw(self, method, payload):
-        self.sock.sendall((len(payload) + 1).to_bytes(4, "little") + bytes((method,)) + payload)
+        self.sock.sendall(unix.frame(method, payload))
         status, message = read_frame(self.sock)
         if status:
             raise SocketError(status, message.decode())

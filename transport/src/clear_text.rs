@@ -9,20 +9,17 @@ use std::net::{IpAddr, ToSocketAddrs};
 pub fn is_loopback(addr: &str) -> bool {
     let rest = addr.split_once("://").map_or(addr, |(_, r)| r);
     let hostport = rest.split('/').next().unwrap_or(rest);
-    let (host, port) = match hostport.strip_prefix('[') {
-        Some(v6) => match v6.split_once(']') {
-            Some((h, p)) => (h, p.strip_prefix(':').unwrap_or("")),
-            None => return false,
-        },
-        None => hostport.rsplit_once(':').unwrap_or((hostport, "")),
+    let Ok((host, port)) = psqd_run::config::network::split_host_port(hostport) else {
+        return false;
     };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
     if let Ok(ip) = host.parse::<IpAddr>() {
         return ip.is_loopback();
     }
     if host.eq_ignore_ascii_case("localhost") {
         return true;
     }
-    let port = port.parse::<u16>().unwrap_or(0);
+    let port = port.and_then(|p| p.parse::<u16>().ok()).unwrap_or(0);
     match (host, port).to_socket_addrs() {
         Ok(addrs) => {
             let addrs: Vec<_> = addrs.collect();

@@ -83,53 +83,62 @@ impl TlsConfig {
     }
 }
 
-/// The address the learner registers for actors from its `learner_advertise` setting and the
-/// port it bound: `HOST:PORT` as given, or `HOST` with the bound port. The host must not be
-/// empty; a port, if given, must be a number.
-pub fn advertised(advertise: &str, bound_port: u16) -> Result<String, String> {
-    let brackets =
-        || format!("{advertise:?}: write an IPv6 address in brackets, e.g. \"[::1]:7000\"");
-    let (host, port) = if let Some(rest) = advertise.strip_prefix('[') {
+/// `HOST[:PORT]` split into its host (an IPv6 host keeps its brackets) and its port, if given,
+/// unparsed. `Err` says what is malformed: an IPv6 address without brackets, or no host.
+pub fn split_host_port(addr: &str) -> Result<(&str, Option<&str>), String> {
+    let brackets = || format!("{addr:?}: write an IPv6 address in brackets, e.g. \"[::1]:7000\"");
+    let (host, port) = if let Some(rest) = addr.strip_prefix('[') {
         // `[v6]` or `[v6]:port`.
         let end = rest.find(']').ok_or_else(brackets)?;
-        let host = &advertise[..end + 2];
+        let host = &addr[..end + 2];
         match &rest[end + 1..] {
             "" => (host, None),
             tail => (host, Some(tail.strip_prefix(':').ok_or_else(brackets)?)),
         }
     } else {
-        match advertise.rsplit_once(':') {
+        match addr.rsplit_once(':') {
             Some((h, p)) if !h.contains(':') => (h, Some(p)),
             Some(_) => return Err(brackets()),
-            None => (advertise, None),
+            None => (addr, None),
         }
     };
     if host.is_empty() {
-        return Err(format!("{advertise:?} names no host"));
+        return Err(format!("{addr:?} names no host"));
     }
-    match port {
-        Some(p) => p
+    Ok((host, port))
+}
+
+/// The address the learner registers for actors from its `learner_advertise` setting and the
+/// port it bound: `HOST:PORT` as given, or `HOST` with the bound port. The host must not be
+/// empty; a port, if given, must be a number.
+pub fn advertised(advertise: &str, bound_port: u16) -> Result<String, String> {
+    match split_host_port(advertise)? {
+        (_, Some(p)) => p
             .parse::<u16>()
             .map(|_| advertise.to_owned())
             .map_err(|e| format!("{advertise:?}: port {p:?}: {e}")),
-        None => Ok(format!("{host}:{bound_port}")),
+        (host, None) => Ok(format!("{host}:{bound_port}")),
     }
 }
 
 /// Whether `addr`, an address a learner registers for actors to dial, is one: `HOST:PORT`
 /// with a port > 0 and a host that is not a wildcard (`0.0.0.0`, `[::]` reach nobody).
 pub fn check_dial_addr(addr: &str) -> Result<(), String> {
-    let full = advertised(addr, 0)?;
-    let port = full.rsplit_once(':').map_or("", |(_, p)| p);
-    if full != addr || port == "0" {
-        return Err(format!(
-            "{addr:?} has no port: an address to dial is HOST:PORT"
-        ));
+    let (host, port) = split_host_port(addr)?;
+    match port.map(|p| {
+        p.parse::<u16>()
+            .map_err(|e| format!("{addr:?}: port {p:?}: {e}"))
+    }) {
+        None | Some(Ok(0)) => {
+            return Err(format!(
+                "{addr:?} has no port: an address to dial is HOST:PORT"
+            ));
+        }
+        Some(Err(e)) => return Err(e),
+        Some(Ok(_)) => {}
     }
-    let host = full[..full.len() - port.len() - 1]
-        .trim_start_matches('[')
-        .trim_end_matches(']');
-    if host
+    let ip = host.trim_start_matches('[').trim_end_matches(']');
+    if ip
         .parse::<std::net::IpAddr>()
         .is_ok_and(|ip| ip.is_unspecified())
     {

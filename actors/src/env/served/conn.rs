@@ -203,7 +203,7 @@ impl UnixConn {
         timeout: Duration,
     ) -> Result<&[u8], CallError> {
         let deadline = Instant::now() + timeout;
-        frame::begin(&mut self.buf, method);
+        frame::begin(&mut self.buf, method as u8);
         put(&mut self.buf);
         frame::finish(&mut self.buf).map_err(CallError::Refused)?;
         write_full(&mut self.stream, &self.buf, deadline, timeout)?;
@@ -233,23 +233,10 @@ fn write_full(
     deadline: Instant,
     timeout: Duration,
 ) -> Result<(), CallError> {
-    let mut sent = 0;
-    while sent < buf.len() {
-        let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return Err(hung(timeout));
-        }
-        stream
-            .set_write_timeout(Some(left))
-            .map_err(|e| io_lost(e, timeout, "sending on"))?;
-        match stream.write(&buf[sent..]) {
-            Ok(0) => return Err(CallError::Lost("the server closed the connection".into())),
-            Ok(n) => sent += n,
-            Err(e) if e.kind() == ErrorKind::Interrupted => {}
-            Err(e) => return Err(io_lost(e, timeout, "sending on")),
-        }
-    }
-    Ok(())
+    by_deadline(buf.len(), deadline, timeout, "sending on", |at, left| {
+        stream.set_write_timeout(Some(left))?;
+        stream.write(&buf[at..])
+    })
 }
 
 /// Fills `buf` from `stream` by `deadline`.
@@ -259,22 +246,32 @@ fn read_full(
     deadline: Instant,
     timeout: Duration,
 ) -> Result<(), CallError> {
-    let mut filled = 0;
-    while filled < buf.len() {
+    by_deadline(buf.len(), deadline, timeout, "reading", |at, left| {
+        stream.set_read_timeout(Some(left))?;
+        stream.read(&mut buf[at..])
+    })
+}
+
+/// Moves `len` bytes by `deadline` with `io(done, time left)`, one read or write a call: 0
+/// bytes moved is a closed connection, and no time left a hung server.
+fn by_deadline(
+    len: usize,
+    deadline: Instant,
+    timeout: Duration,
+    doing: &str,
+    mut io: impl FnMut(usize, Duration) -> std::io::Result<usize>,
+) -> Result<(), CallError> {
+    let mut done = 0;
+    while done < len {
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
             return Err(hung(timeout));
         }
-        stream
-            .set_read_timeout(Some(left))
-            .map_err(|e| io_lost(e, timeout, "reading"))?;
-        match stream.read(&mut buf[filled..]) {
-            Ok(0) => {
-                return Err(CallError::Lost("the server closed the connection".into()));
-            }
-            Ok(n) => filled += n,
+        match io(done, left) {
+            Ok(0) => return Err(CallError::Lost("the server closed the connection".into())),
+            Ok(n) => done += n,
             Err(e) if e.kind() == ErrorKind::Interrupted => {}
-            Err(e) => return Err(io_lost(e, timeout, "reading")),
+            Err(e) => return Err(io_lost(e, timeout, doing)),
         }
     }
     Ok(())

@@ -25,12 +25,12 @@ pub const MAX_FRAME: usize = 64 << 20;
 /// Bytes before a frame's message: the length and the method or status byte.
 pub const HEADER: usize = 5;
 
-/// Starts a request frame of `method` in `buf` (cleared); the message is appended after it and
-/// [`finish`] writes the length.
-pub fn begin(buf: &mut Vec<u8>, method: Method) {
+/// Starts a frame in `buf` (cleared) whose first byte is `kind`: a request's [`Method`], or an
+/// answer's status. The message is appended after it and [`finish`] writes the length.
+pub fn begin(buf: &mut Vec<u8>, kind: u8) {
     buf.clear();
     buf.extend_from_slice(&[0; 4]);
-    buf.push(method as u8);
+    buf.push(kind);
 }
 
 /// Writes the length of the frame in `buf`; `Err` if it is over [`MAX_FRAME`].
@@ -102,7 +102,7 @@ mod tests {
     #[test]
     fn a_frame_carries_its_length_and_method() {
         let mut buf = Vec::new();
-        begin(&mut buf, Method::Step);
+        begin(&mut buf, Method::Step as u8);
         put_step_request(&mut buf, &[2.0]);
         finish(&mut buf).unwrap();
         // 1 method byte + tag + varint + 4 float bytes.

@@ -341,12 +341,17 @@ async fn serve_unix(
     }
 }
 
-/// One answer frame into `out` (cleared).
+/// One answer frame into `out` (cleared); a payload too large for a frame is answered as the
+/// server's failure.
 fn answer(out: &mut Vec<u8>, status: u8, payload: &[u8]) {
-    out.clear();
-    out.extend_from_slice(&(payload.len() as u32 + 1).to_le_bytes());
-    out.push(status);
+    use super::frame;
+    frame::begin(out, status);
     out.extend_from_slice(payload);
+    if let Err(m) = frame::finish(out) {
+        frame::begin(out, 13);
+        out.extend_from_slice(m.as_bytes());
+        frame::finish(out).expect("a short text fits a frame");
+    }
 }
 
 /// The whole server process for an environment made by `make`: flags from the command line,
