@@ -16,6 +16,7 @@ use crate::env::{EnvError, make_env};
 use anyhow::{Context, Result, bail};
 use psqd_core::acting::PolicyRecipe;
 use psqd_core::policy::ArbiterPolicy;
+use psqd_core::secret::Secret;
 use psqd_core::weights::WeightsSnapshot;
 use psqd_core::wire::TransitionParts;
 use psqd_core::{Rng, Transition, WireDims};
@@ -27,6 +28,7 @@ use psqd_run::acting::{Slack, recipe};
 use psqd_run::schedule::Schedule;
 use psqd_run::task::Reward;
 use psqd_transport::control::join_run;
+use psqd_transport::grpc::ActorCredential;
 use psqd_transport::{TransitionSink, TransportConfig, TransportKind, WeightsSubscriber};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -40,6 +42,9 @@ pub struct ActorArgs {
     /// The run to join; asked from the coordinator when absent.
     pub run_id: Option<String>,
     pub token: String,
+    /// The ticket of the slot the coordinator's supervisor started this process for (a
+    /// spawned actor only): without it, that slot refuses the actor.
+    pub ticket: Option<psqd_core::secret::Secret>,
     /// The run's CA, when its servers serve TLS.
     pub ca: Option<std::path::PathBuf>,
     /// Without a CA, reach a coordinator or learner beyond loopback in clear text anyway (the
@@ -59,6 +64,7 @@ impl std::fmt::Debug for ActorArgs {
             .field("coordinator", &self.coordinator)
             .field("run_id", &self.run_id)
             .field("token", &"<redacted>")
+            .field("ticket", &self.ticket)
             .field("ca", &self.ca)
             .field("insecure", &self.insecure)
             .field("actor_id", &self.actor_id)
@@ -131,6 +137,11 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
             pb::TransportKind::Shm as i32,
             pb::TransportKind::Grpc as i32,
         ],
+        actor_credential: args
+            .ticket
+            .as_ref()
+            .map(|t| t.expose().to_owned())
+            .unwrap_or_default(),
     };
     let reg = rt
         .block_on(register(
@@ -140,6 +151,9 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         ))
         .context("the coordinator refused to register this actor")?;
     let actor_id = reg.actor_id;
+    // What makes this process the actor `actor_id`: its heartbeats and its stream to the
+    // learner show it, and joining again renews it.
+    let credential = ActorCredential::new(Secret::new(reg.actor_credential.clone()));
     // A coordinator that restarted (and resumed the run) knows this actor no longer: the
     // heartbeat registers again with this request, under the same id.
     let rejoin = RegisterActorRequest {
@@ -174,6 +188,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         tcfg.grpc.client_tls = tls.clone();
         tcfg.grpc.insecure = args.insecure || run_cfg.file.insecure;
         tcfg.grpc.token = (!args.token.is_empty()).then(|| args.token.clone());
+        tcfg.grpc.actor_credential = Some(credential.clone());
         // A learner lost (restarted, a link down) is waited for as long as the coordinator is.
         tcfg.grpc.reconnect_timeout = args.coordinator_timeout;
     }
@@ -184,16 +199,18 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     *shared.control.lock().expect("fresh mutex") = reg.control.unwrap_or_default();
     let heartbeat = {
         let shared = shared.clone();
-        let (run_id, token) = (run_id.clone(), args.token.clone());
+        let who = Who {
+            run_id: run_id.clone(),
+            token: args.token.clone(),
+            actor_id,
+            credential,
+            rejoin,
+        };
         let period = Duration::from_millis(run_cfg.file.actor.heartbeat_ms);
         let timeout = args.coordinator_timeout;
         std::thread::Builder::new()
             .name("heartbeat".into())
-            .spawn(move || {
-                heartbeat_loop(
-                    rt, client, &run_id, &token, actor_id, &rejoin, &shared, period, timeout,
-                )
-            })?
+            .spawn(move || heartbeat_loop(rt, client, &who, &shared, period, timeout))?
     };
     // Actors act in pre-training (no mask) and in adaptation, under the training slack.
     let recipe = recipe(&run_cfg, Slack::Training);
@@ -259,8 +276,19 @@ fn hostname() -> String {
         .unwrap_or_default()
 }
 
+/// Who the heartbeat speaks for.
+struct Who {
+    run_id: String,
+    token: String,
+    actor_id: u32,
+    /// Its current credential, renewed when it joins again.
+    credential: ActorCredential,
+    /// The registration to repeat when the coordinator no longer knows this actor.
+    rejoin: RegisterActorRequest,
+}
+
 /// This actor's report as of now; `recent_returns` drains the returns since the last one.
-fn report(run_id: &str, token: &str, actor_id: u32, shared: &Shared) -> ActorReport {
+fn report(who: &Who, shared: &Shared) -> ActorReport {
     let recent_returns = {
         let mut r = shared.returns.lock().expect("returns lock");
         let (sums, count) = &mut *r;
@@ -274,9 +302,10 @@ fn report(run_id: &str, token: &str, actor_id: u32, shared: &Shared) -> ActorRep
         out
     };
     ActorReport {
-        run_id: run_id.to_owned(),
-        token: token.to_owned(),
-        actor_id,
+        run_id: who.run_id.clone(),
+        token: who.token.clone(),
+        actor_id: who.actor_id,
+        actor_credential: who.credential.get().expose().to_owned(),
         progress: shared.progress.load(Ordering::Relaxed),
         waiting_on_learner: shared.waiting_on_learner.load(Ordering::Relaxed),
         env_steps: shared.env_steps.load(Ordering::Relaxed),
@@ -292,24 +321,21 @@ fn report(run_id: &str, token: &str, actor_id: u32, shared: &Shared) -> ActorRep
 /// and the actor acts on with the last control; after `timeout` without an answer it stops the
 /// actor. A coordinator that no longer knows this actor (it restarted) is joined again under the
 /// same id. The last report, once the acting loop has finished, says so.
-#[allow(clippy::too_many_arguments)]
 fn heartbeat_loop(
     rt: tokio::runtime::Runtime,
     mut client: CoordinatorClient<tonic::transport::Channel>,
-    run_id: &str,
-    token: &str,
-    actor_id: u32,
-    rejoin: &RegisterActorRequest,
+    who: &Who,
     shared: &Shared,
     period: Duration,
     timeout: Duration,
 ) {
+    let actor_id = who.actor_id;
     let call_timeout = period.max(Duration::from_secs(1));
     let mut last_ok = Instant::now();
     let mut pause = period;
     let mut lost = false;
     while !shared.stop.load(Ordering::SeqCst) {
-        let report = report(run_id, token, actor_id, shared);
+        let report = report(who, shared);
         let answer = rt.block_on(async {
             tokio::time::timeout(call_timeout, client.actor_heartbeat(report)).await
         });
@@ -325,11 +351,17 @@ fn heartbeat_loop(
             }
             Ok(Err(status)) if status.code() == tonic::Code::InvalidArgument => {
                 // Unknown to the coordinator: join again under this id, or stop.
+                let rejoin = RegisterActorRequest {
+                    actor_credential: who.credential.get().expose().to_owned(),
+                    ..who.rejoin.clone()
+                };
                 match rt.block_on(async {
-                    tokio::time::timeout(call_timeout, client.register_actor(rejoin.clone())).await
+                    tokio::time::timeout(call_timeout, client.register_actor(rejoin)).await
                 }) {
                     Ok(Ok(reg)) if reg.get_ref().actor_id == actor_id => {
                         tracing::info!(actor_id, "joined the run again");
+                        who.credential
+                            .set(Secret::new(reg.into_inner().actor_credential));
                         last_ok = Instant::now();
                     }
                     other => {
@@ -366,7 +398,7 @@ fn heartbeat_loop(
         std::thread::sleep(pause);
     }
     if shared.finished.load(Ordering::SeqCst) {
-        let mut last = report(run_id, token, actor_id, shared);
+        let mut last = report(who, shared);
         last.finished = true;
         let _ = rt.block_on(async {
             tokio::time::timeout(call_timeout, client.actor_heartbeat(last)).await

@@ -226,7 +226,7 @@ fn clear_text_beyond_loopback_and_http_with_a_ca_are_refused_before_dialling() {
             started.elapsed(),
         )
     };
-    let (e, took) = run(&["--coordinator", "192.0.2.1:50051", "--token", "t"]);
+    let (e, took) = run(&["--coordinator", "192.0.2.1:50051"]);
     assert!(
         e.contains("the coordinator 192.0.2.1:50051 is not a loopback address")
             && e.contains("--insecure"),
@@ -237,13 +237,7 @@ fn clear_text_beyond_loopback_and_http_with_a_ca_are_refused_before_dialling() {
         "refused before dialling: {took:?}"
     );
     // With --insecure it dials (and gives up, since nothing answers there).
-    let (e, _) = run(&[
-        "--coordinator",
-        "192.0.2.1:50051",
-        "--token",
-        "t",
-        "--insecure",
-    ]);
+    let (e, _) = run(&["--coordinator", "192.0.2.1:50051", "--insecure"]);
     assert!(
         !e.contains("not a loopback address") && e.contains("cannot reach the coordinator"),
         "{e}"
@@ -265,4 +259,43 @@ fn clear_text_beyond_loopback_and_http_with_a_ca_are_refused_before_dialling() {
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Tokens come from files only: one on the command line (which every user of the host can
+/// read in `ps`) or in the environment (which reaches every child) is refused, saying how to
+/// pass it, before anything is dialled.
+#[test]
+fn a_token_on_the_command_line_or_in_the_environment_is_refused() {
+    let out = actor(
+        &[
+            "run",
+            "--coordinator-timeout-s",
+            "1",
+            "--token",
+            "0123456789abcdef0123456789abcdef",
+        ],
+        "",
+    );
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        e.contains("--token is not taken") && e.contains("--token-file"),
+        "{e}"
+    );
+    assert!(
+        !e.contains("0123456789abcdef"),
+        "the token is not echoed: {e}"
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_actor"))
+        .args(["run", "--coordinator-timeout-s", "1"])
+        .env("PSQD_TOKEN", "0123456789abcdef0123456789abcdef")
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        e.contains("PSQD_TOKEN is set, and tokens are not read from the environment"),
+        "{e}"
+    );
 }

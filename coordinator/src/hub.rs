@@ -6,6 +6,9 @@
 //! report, a stop request) is also passed to the listener set with [`Hub::listen`].
 
 use crate::phase::RunState;
+use crate::tickets::SpawnTickets;
+use psqd_core::credential::Credentials;
+use psqd_core::secret::Secret;
 use psqd_proto::v1 as pb;
 use psqd_run::Phase;
 use psqd_run::RunConfig;
@@ -39,6 +42,10 @@ pub struct ActorEntry {
     /// The process holding the slot is known to be gone (its supervisor saw it die), so a
     /// successor may take the slot before the heartbeat timeout.
     pub gone: bool,
+    /// The credential of the slot's latest registration: its heartbeats, its `finished` and
+    /// its streams to the learner are taken with it only, and it alone takes the live slot
+    /// again.
+    pub credential: Secret,
 }
 
 /// The learner as the coordinator knows it.
@@ -98,6 +105,8 @@ struct HubState {
     rejected_before: u64,
     last_rejection: Option<String>,
     env_rate: Rate,
+    /// The epoch of the last credential issued (each registration takes the next).
+    credential_epoch: u64,
 }
 
 /// What the hub tells its listener (the live loop) as it happens.
@@ -186,6 +195,12 @@ pub struct Hub {
     pub config_toml: String,
     pub run_dir: PathBuf,
     pub started: Instant,
+    /// Issues actors' credentials, keyed by the control token (the learner checks them with
+    /// the same key).
+    credentials: Credentials,
+    /// The tickets of the slots this coordinator spawns actors for: those slots take only the
+    /// process the supervisor started with the slot's current ticket.
+    tickets: std::sync::Arc<SpawnTickets>,
     state: Mutex<HubState>,
     listener: Mutex<Option<Listener>>,
 }
@@ -226,6 +241,13 @@ pub enum HubError {
          actor misses its heartbeats for the timeout, or register without an id"
     )]
     SlotTaken { id: u32, pid: u32, host: String },
+    #[error(
+        "actor id {0} belongs to an actor this coordinator spawns; only the process it started \
+         with that slot's ticket takes it (register without an id to join as another actor)"
+    )]
+    Spawned(u32),
+    #[error("this report is not actor {0}'s: its credential is missing, old or another's")]
+    NotThisActor(u32),
     #[error("actor id {id} is out of range (the run has {max} actor slots)")]
     ActorIdRange { id: u32, max: u32 },
     #[error("{0}")]
@@ -233,6 +255,22 @@ pub enum HubError {
 }
 
 pub use crate::health::Seen;
+
+/// The status as a caller without any of the run's tokens sees it: no actor's pid or host,
+/// no run directory, no rejection text. Progress, counts and evaluations stay: what dashboards
+/// and probes need, without telling a stranger where the processes run or what peers sent.
+pub fn redacted(mut status: pb::RunStatus) -> pb::RunStatus {
+    for a in &mut status.actors {
+        a.pid = 0;
+        a.host.clear();
+    }
+    status.run_dir.clear();
+    status.last_rejection = None;
+    if let Some(ck) = &mut status.last_checkpoint {
+        ck.path.clear();
+    }
+    status
+}
 
 /// Most actors one run takes (the run contract's limit, which sizes the transport too).
 pub const MAX_ACTORS: u32 = psqd_run::config::MAX_ACTORS as u32;
@@ -247,7 +285,10 @@ impl Hub {
     ) -> Self {
         let n = config.n();
         let config_toml = config.to_toml();
+        let credentials = Credentials::new(&Secret::new(token.clone()), &run_id);
         Self {
+            credentials,
+            tickets: Default::default(),
             run_id,
             control_token: token.clone(),
             token,
@@ -272,6 +313,7 @@ impl Hub {
                 learners_joined: 0,
                 last_rejection: None,
                 env_rate: Rate::default(),
+                credential_epoch: 0,
             }),
             listener: Mutex::new(None),
         }
@@ -465,7 +507,14 @@ impl Hub {
 
     /// The same hub with its own control token (the learner's and the operator's).
     pub fn with_control_token(mut self, control_token: String) -> Self {
+        self.credentials = Credentials::new(&Secret::new(control_token.clone()), &self.run_id);
         self.control_token = control_token;
+        self
+    }
+
+    /// The same hub, taking the spawned slots' tickets from `tickets` (the supervisor's).
+    pub fn with_spawn_tickets(mut self, tickets: std::sync::Arc<SpawnTickets>) -> Self {
+        self.tickets = tickets;
         self
     }
 
@@ -540,13 +589,17 @@ impl Hub {
         }
     }
 
-    /// Registers (or re-registers) an actor; returns its id.
+    /// Registers (or re-registers) an actor; returns its id and its new credential.
+    /// `presented` is what the caller showed: its last credential (to take back a slot it
+    /// still holds) or its spawn ticket. Neither pid nor host makes a caller an actor: both are
+    /// public, and anyone can claim them.
     pub fn register_actor(
         &self,
         wanted: Option<u32>,
         pid: u32,
         host: String,
-    ) -> Result<u32, HubError> {
+        presented: &str,
+    ) -> Result<(u32, Secret), HubError> {
         // A host name is at most 255 bytes (RFC 1123); anything longer would be stored, shown
         // by the status and echoed into logs at the peer's choosing.
         if host.len() > 255 {
@@ -585,7 +638,7 @@ impl Hub {
         let now = Instant::now();
         let timeout = Duration::from_millis(self.config.file.supervision.heartbeat_timeout_ms);
         if let Some(a) = s.actors.get(&id) {
-            let same = a.pid == pid && a.host == host;
+            let same = !presented.is_empty() && a.credential.matches(presented);
             if !same && !a.gone && a.last_seen.elapsed() < timeout {
                 return Err(HubError::SlotTaken {
                     id,
@@ -594,6 +647,17 @@ impl Hub {
                 });
             }
         }
+        // A spawned slot, even free, takes only its process: else a token holder could take
+        // it while its actor restarts, and the supervisor's new actor would be refused.
+        let same_process = s
+            .actors
+            .get(&id)
+            .is_some_and(|a| !presented.is_empty() && a.credential.matches(presented));
+        if !same_process && !self.tickets.admits(id, presented) {
+            return Err(HubError::Spawned(id));
+        }
+        s.credential_epoch += 1;
+        let credential = self.credentials.issue(id, s.credential_epoch);
         match s.actors.get_mut(&id) {
             Some(a) => {
                 a.gone = false;
@@ -606,6 +670,7 @@ impl Hub {
                 a.progress = 0;
                 a.progress_at = None;
                 a.heartbeat_at = None;
+                a.credential = credential.clone();
             }
             None => {
                 s.actors.insert(
@@ -625,11 +690,12 @@ impl Hub {
                         recent_returns: Vec::new(),
                         waiting_on_learner: false,
                         gone: false,
+                        credential: credential.clone(),
                     },
                 );
             }
         }
-        Ok(id)
+        Ok((id, credential))
     }
 
     /// Marks actor `id`'s process as gone (its supervisor saw it die): a successor may take its
@@ -657,6 +723,10 @@ impl Hub {
             .actors
             .get_mut(&r.actor_id)
             .ok_or(HubError::UnknownActor(r.actor_id))?;
+        // Only the slot's current holder reports for it (and says it finished).
+        if !a.credential.matches(&r.actor_credential) {
+            return Err(HubError::NotThisActor(r.actor_id));
+        }
         a.env_steps = r.env_steps;
         a.episodes = r.episodes;
         a.weights_version = r.weights_version;
@@ -837,6 +907,14 @@ impl Hub {
         }
     }
 
+    /// Whether `token` is one of the run's (the actors' or the control token): its holder sees
+    /// the whole status.
+    pub fn holds_a_token(&self, token: &str) -> bool {
+        let actor = psqd_core::secret::ct_eq(token.as_bytes(), self.token.as_bytes());
+        let control = psqd_core::secret::ct_eq(token.as_bytes(), self.control_token.as_bytes());
+        !token.is_empty() && (actor | control)
+    }
+
     /// Seconds left in the current training phase at the current rate, when known.
     fn phase_eta(&self, s: &HubState) -> Option<f64> {
         let p = self.phase_progress_of(s)?;
@@ -888,6 +966,22 @@ impl Hub {
 mod tests {
     use super::*;
 
+    /// Registers as a caller that shows nothing (no credential, no ticket).
+    fn join(h: &Hub, wanted: Option<u32>, pid: u32, host: &str) -> Result<u32, HubError> {
+        h.register_actor(wanted, pid, host.into(), "")
+            .map(|(id, _)| id)
+    }
+
+    /// A heartbeat of actor `id` with its current credential.
+    fn report_of(h: &Hub, id: u32) -> pb::ActorReport {
+        pb::ActorReport {
+            run_id: "r1".into(),
+            actor_id: id,
+            actor_credential: h.lock().actors[&id].credential.expose().to_owned(),
+            ..Default::default()
+        }
+    }
+
     fn hub() -> Hub {
         let cfg = RunConfig::default_with(&[]).unwrap();
         Hub::new(
@@ -937,9 +1031,9 @@ mod tests {
     #[test]
     fn actors_explore_with_their_own_subtask_in_pretraining_then_the_level_arbiter() {
         let h = hub();
-        let a0 = h.register_actor(Some(0), 1, "h".into()).unwrap();
-        let a1 = h.register_actor(Some(1), 2, "h".into()).unwrap();
-        let a3 = h.register_actor(Some(3), 3, "h".into()).unwrap();
+        let a0 = join(&h, Some(0), 1, "h").unwrap();
+        let a1 = join(&h, Some(1), 2, "h").unwrap();
+        let a3 = join(&h, Some(3), 3, "h").unwrap();
         assert_eq!((a0, a1, a3), (0, 1, 3));
         let s = h.lock();
         assert_eq!(h.actor_control(&s, 1).acting_subtask, Some(1));
@@ -1060,16 +1154,16 @@ mod tests {
             PathBuf::from("/tmp/x"),
             RunState::start(),
         );
-        assert_eq!(h.register_actor(Some(1), 7, "h".into()), Ok(1));
+        assert_eq!(join(&h, Some(1), 7, "h"), Ok(1));
         for wanted in [Some(2), None] {
-            let e = h.register_actor(wanted, 8, "h".into()).unwrap_err();
+            let e = join(&h, wanted, 8, "h").unwrap_err();
             assert!(
                 e.to_string().contains("deterministic") && e.to_string().contains("0..2"),
                 "{e}"
             );
         }
         let free = hub();
-        assert_eq!(free.register_actor(None, 8, "h".into()), Ok(2));
+        assert_eq!(join(&free, None, 8, "h"), Ok(2));
     }
 
     #[test]
@@ -1081,10 +1175,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.len() < 200 && e.contains("10000 bytes in all"), "{e}");
-        let e = h
-            .register_actor(None, 1, "h".repeat(256))
-            .unwrap_err()
-            .to_string();
+        let e = join(&h, None, 1, &"h".repeat(256)).unwrap_err().to_string();
         assert!(e.contains("256 bytes") && e.len() < 200, "{e}");
         assert_eq!(
             h.authorize("r2", "tok", Access::Actor),
@@ -1108,7 +1199,7 @@ mod tests {
         );
         assert!(h.authorize("r1", "ctl", Access::Actor).is_ok());
         assert_eq!(
-            h.register_actor(Some(99), 1, String::new()),
+            join(&h, Some(99), 1, ""),
             Err(HubError::ActorIdRange {
                 id: 99,
                 max: MAX_ACTORS
@@ -1130,21 +1221,19 @@ mod tests {
     fn joiners_get_ids_past_the_spawned_actors_and_finished_ones_free_their_slots() {
         let h = hub();
         assert_eq!(h.config.file.actors, 2);
-        assert_eq!(h.register_actor(None, 100, "far".into()), Ok(2));
-        assert_eq!(h.register_actor(Some(0), 200, "here".into()), Ok(0));
-        assert_eq!(h.register_actor(None, 101, "far".into()), Ok(3));
+        assert_eq!(join(&h, None, 100, "far"), Ok(2));
+        assert_eq!(join(&h, Some(0), 200, "here"), Ok(0));
+        assert_eq!(join(&h, None, 101, "far"), Ok(3));
         assert!(h.actors_live());
         for id in [0, 2, 3] {
             h.actor_heartbeat(&pb::ActorReport {
-                run_id: "r1".into(),
-                actor_id: id,
                 finished: true,
-                ..Default::default()
+                ..report_of(&h, id)
             })
             .unwrap();
         }
         assert!(!h.actors_live());
-        assert_eq!(h.register_actor(Some(2), 300, "other".into()), Ok(2));
+        assert_eq!(join(&h, Some(2), 300, "other"), Ok(2));
         assert!(h.actors_live());
     }
 
@@ -1155,19 +1244,17 @@ mod tests {
         let h = hub();
         let beat = |steps| {
             h.actor_heartbeat(&pb::ActorReport {
-                run_id: "r1".into(),
-                actor_id: 0,
                 env_steps: steps,
-                ..Default::default()
+                ..report_of(&h, 0)
             })
             .unwrap();
         };
-        h.register_actor(Some(0), 1, "h".into()).unwrap();
+        join(&h, Some(0), 1, "h").unwrap();
         beat(u64::MAX);
         h.actor_gone(0);
-        h.register_actor(Some(0), 2, "h".into()).unwrap();
+        join(&h, Some(0), 2, "h").unwrap();
         beat(u64::MAX);
-        h.register_actor(Some(1), 3, "h".into()).unwrap();
+        join(&h, Some(1), 3, "h").unwrap();
         let s = h.status();
         assert_eq!(
             s.actors.iter().find(|a| a.actor_id == 0).unwrap().env_steps,
@@ -1179,14 +1266,13 @@ mod tests {
     #[test]
     fn only_a_moving_loop_counter_counts_as_progress() {
         let h = hub();
-        let id = h.register_actor(None, 7, String::new()).unwrap();
+        let id = join(&h, None, 7, "").unwrap();
         let at = |pid| h.actor_seen(&h.lock(), id, pid).progress_at;
         assert_eq!(at(7), None, "starting");
         let beat = |progress| {
             h.actor_heartbeat(&pb::ActorReport {
-                actor_id: id,
                 progress,
-                ..Default::default()
+                ..report_of(&h, id)
             })
             .unwrap()
         };
@@ -1203,10 +1289,9 @@ mod tests {
         let before = at(7).unwrap();
         std::thread::sleep(Duration::from_millis(2));
         h.actor_heartbeat(&pb::ActorReport {
-            actor_id: id,
             progress: 6,
             waiting_on_learner: true,
-            ..Default::default()
+            ..report_of(&h, id)
         })
         .unwrap();
         assert!(at(7).unwrap() > before);
@@ -1233,20 +1318,18 @@ mod tests {
     #[test]
     fn a_restarted_actor_keeps_its_counted_steps() {
         let h = hub();
-        let id = h.register_actor(None, 1, String::new()).unwrap();
+        let id = join(&h, None, 1, "").unwrap();
         h.actor_heartbeat(&pb::ActorReport {
-            actor_id: id,
             env_steps: 500,
-            ..Default::default()
+            ..report_of(&h, id)
         })
         .unwrap();
         // The supervisor saw it die; its successor takes the slot.
         h.actor_gone(id);
-        assert_eq!(h.register_actor(Some(id), 2, String::new()).unwrap(), id);
+        assert_eq!(join(&h, Some(id), 2, "").unwrap(), id);
         h.actor_heartbeat(&pb::ActorReport {
-            actor_id: id,
             env_steps: 20,
-            ..Default::default()
+            ..report_of(&h, id)
         })
         .unwrap();
         let st = h.status();
@@ -1254,9 +1337,10 @@ mod tests {
         assert_eq!(st.actors[0].pid, 2);
     }
 
-    /// A live actor's slot cannot be taken by another process: the same process may register
-    /// again, a successor may once the supervisor saw the holder die or once the holder missed
-    /// its heartbeats for the timeout.
+    /// A live actor's slot cannot be taken by another process: its holder may register again
+    /// with its credential, a successor may once the supervisor saw the holder die or once the
+    /// holder missed its heartbeats for the timeout. The holder's pid and host, which the
+    /// status shows, do not make a caller the holder.
     #[test]
     fn a_live_actors_slot_is_not_taken_over() {
         let cfg = RunConfig::default_with(&[
@@ -1271,38 +1355,133 @@ mod tests {
             PathBuf::from("/tmp/x"),
             RunState::start(),
         );
-        assert_eq!(h.register_actor(Some(3), 10, "a".into()), Ok(3));
+        let (id, holder) = h.register_actor(Some(3), 10, "a".into(), "").unwrap();
+        assert_eq!(id, 3);
         assert_eq!(
-            h.register_actor(Some(3), 11, "b".into()),
+            join(&h, Some(3), 11, "b"),
             Err(HubError::SlotTaken {
                 id: 3,
                 pid: 10,
                 host: "a".into()
             })
         );
-        assert_eq!(h.lock().actors[&3].pid, 10, "the holder keeps its slot");
         assert_eq!(
-            h.register_actor(Some(3), 10, "a".into()),
-            Ok(3),
-            "a retry of the holder"
+            join(&h, Some(3), 10, "a").unwrap_err(),
+            HubError::SlotTaken {
+                id: 3,
+                pid: 10,
+                host: "a".into()
+            },
+            "the holder's pid and host, without its credential"
+        );
+        assert_eq!(h.lock().actors[&3].pid, 10, "the holder keeps its slot");
+        let (again, renewed) = h
+            .register_actor(Some(3), 10, "a".into(), holder.expose())
+            .unwrap();
+        assert_eq!(again, 3, "a retry of the holder");
+        assert_ne!(renewed, holder, "each registration a new credential");
+        assert_eq!(
+            h.actor_heartbeat(&pb::ActorReport {
+                actor_credential: holder.expose().to_owned(),
+                ..report_of(&h, 3)
+            }),
+            Err(HubError::NotThisActor(3)),
+            "the credential before it is spent"
         );
         assert_eq!(
-            h.register_actor(None, 11, "b".into()),
+            join(&h, None, 11, "b"),
             Ok(2),
             "without an id: a free slot past the spawned actors' ids"
         );
         h.actor_gone(3);
         assert_eq!(
-            h.register_actor(Some(3), 12, "a".into()),
+            join(&h, Some(3), 12, "a"),
             Ok(3),
             "the supervisor's successor"
         );
-        assert!(h.register_actor(Some(3), 13, "c".into()).is_err());
+        assert!(join(&h, Some(3), 13, "c").is_err());
         std::thread::sleep(Duration::from_millis(250));
+        assert_eq!(join(&h, Some(3), 13, "c"), Ok(3), "lost after the timeout");
+    }
+
+    /// A holder of the actors' token who claims actor 0, with the pid and host the status
+    /// shows, is refused: its registration, its heartbeats and its forged `finished`. The real
+    /// actor's slot, counters and liveness stay as they were.
+    #[test]
+    fn another_actor_is_not_impersonated_nor_finished_for_it() {
+        let h = hub().with_control_token("ctl".into());
+        let (id, real) = h
+            .register_actor(Some(0), 4242, "node-a".into(), "")
+            .unwrap();
+        h.actor_heartbeat(&pb::ActorReport {
+            env_steps: 100,
+            ..report_of(&h, id)
+        })
+        .unwrap();
+        let shown = h.status();
+        let a = &shown.actors[0];
         assert_eq!(
-            h.register_actor(Some(3), 13, "c".into()),
-            Ok(3),
-            "lost after the timeout"
+            join(&h, Some(0), a.pid, &a.host),
+            Err(HubError::SlotTaken {
+                id: 0,
+                pid: 4242,
+                host: "node-a".into()
+            })
         );
+        let forged = |credential: &str| pb::ActorReport {
+            run_id: "r1".into(),
+            actor_id: 0,
+            env_steps: 7,
+            finished: true,
+            actor_credential: credential.into(),
+            ..Default::default()
+        };
+        // No credential, a made-up one, one for another actor, one under another key.
+        let (_, other) = h.register_actor(None, 1, "node-b".into(), "").unwrap();
+        let foreign = Credentials::new(&Secret::new("tok"), "r1").issue(0, 1);
+        for c in ["", "0.1.00", other.expose(), foreign.expose()] {
+            assert_eq!(
+                h.actor_heartbeat(&forged(c)),
+                Err(HubError::NotThisActor(0)),
+                "{c:?}"
+            );
+        }
+        let a = &h.lock().actors[&0];
+        assert!(!a.gone, "a forged finished frees no slot");
+        assert_eq!(a.env_steps, 100);
+        assert!(a.credential == real);
+    }
+
+    /// A spawned slot takes only the process its supervisor started with the slot's ticket,
+    /// even while it is free (its actor died and restarts); a slot nobody spawns takes any
+    /// holder of the actors' token.
+    #[test]
+    fn a_spawned_slot_takes_only_the_ticket_holder() {
+        let tickets = std::sync::Arc::new(SpawnTickets::default());
+        let h = hub().with_spawn_tickets(tickets.clone());
+        let first = tickets.renew(0).unwrap();
+        assert_eq!(join(&h, Some(0), 1, "h"), Err(HubError::Spawned(0)));
+        let (id, _) = h
+            .register_actor(Some(0), 1, "h".into(), first.expose())
+            .unwrap();
+        assert_eq!(id, 0);
+        h.actor_gone(0);
+        assert_eq!(
+            join(&h, Some(0), 9, "x"),
+            Err(HubError::Spawned(0)),
+            "while it restarts"
+        );
+        let second = tickets.renew(0).unwrap();
+        assert_eq!(
+            h.register_actor(Some(0), 2, "h".into(), first.expose())
+                .unwrap_err(),
+            HubError::Spawned(0),
+            "the dead process's ticket"
+        );
+        assert!(
+            h.register_actor(Some(0), 2, "h".into(), second.expose())
+                .is_ok()
+        );
+        assert_eq!(join(&h, Some(1), 5, "h"), Ok(1), "not spawned");
     }
 }

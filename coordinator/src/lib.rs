@@ -17,4 +17,5 @@ pub mod service;
 pub mod status;
 pub mod stop;
 pub mod supervisor;
+pub mod tickets;
 pub mod up;

@@ -599,9 +599,10 @@ mod tests {
                 fallback_levels: Vec::new(),
             });
         }
-        let id = h.register_actor(None, 77, "host-a".into()).unwrap();
+        let (id, credential) = h.register_actor(None, 77, "host-a".into(), "").unwrap();
         h.actor_heartbeat(&pb::ActorReport {
             actor_id: id,
+            actor_credential: credential.expose().to_owned(),
             env_steps: 900,
             episodes: 9,
             weights_version: 28,

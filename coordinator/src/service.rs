@@ -18,7 +18,9 @@ use tonic::{Request, Response, Status};
 fn to_status(e: HubError) -> Status {
     match e {
         HubError::BadToken => Status::unauthenticated(e.to_string()),
-        HubError::Forbidden(_) => Status::permission_denied(e.to_string()),
+        HubError::Forbidden(_) | HubError::Spawned(_) | HubError::NotThisActor(_) => {
+            Status::permission_denied(e.to_string())
+        }
         HubError::SlotTaken { .. } => Status::already_exists(e.to_string()),
         HubError::UnknownRun(_)
         | HubError::UnknownActor(_)
@@ -63,6 +65,21 @@ impl CoordinatorService {
         }
     }
 
+    /// The status as the caller of `metadata` may see it: whole for a holder of one of the
+    /// run's tokens (`psqd-token`), else [`crate::hub::redacted`].
+    fn status_for(hub: &Hub, metadata: &tonic::metadata::MetadataMap) -> pb::RunStatus {
+        let token = metadata
+            .get(psqd_transport::grpc::TOKEN_METADATA)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("");
+        let status = hub.status();
+        if hub.holds_a_token(token) {
+            status
+        } else {
+            crate::hub::redacted(status)
+        }
+    }
+
     fn env_spec(&self) -> pb::EnvSpec {
         let s = &self.hub.config.spec;
         pb::EnvSpec {
@@ -98,9 +115,12 @@ impl CoordinatorService {
 impl Coordinator for CoordinatorService {
     async fn get_status(
         &self,
-        _: Request<pb::GetStatusRequest>,
+        request: Request<pb::GetStatusRequest>,
     ) -> Result<Response<pb::RunStatus>, Status> {
-        Ok(Response::new(self.hub.status()))
+        Ok(Response::new(Self::status_for(
+            &self.hub,
+            request.metadata(),
+        )))
     }
 
     type WatchStatusStream = ReceiverStream<Result<pb::RunStatus, Status>>;
@@ -109,6 +129,7 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<pb::WatchStatusRequest>,
     ) -> Result<Response<Self::WatchStatusStream>, Status> {
+        let metadata = request.metadata().clone();
         let ms = match request.into_inner().interval_ms {
             0 => 1000,
             ms => ms.clamp(50, 60_000),
@@ -132,7 +153,7 @@ impl Coordinator for CoordinatorService {
             let mut tick = tokio::time::interval(Duration::from_millis(u64::from(ms)));
             loop {
                 tick.tick().await;
-                let status = hub.status();
+                let status = Self::status_for(&hub, &metadata);
                 let done = status.phase == pb::Phase::Done as i32
                     || status.phase == pb::Phase::Failed as i32;
                 let changed = last_phase != Some(status.phase_name.clone());
@@ -182,9 +203,9 @@ impl Coordinator for CoordinatorService {
                 "the learner has not registered yet; retry shortly",
             ));
         }
-        let actor_id = self
+        let (actor_id, credential) = self
             .hub
-            .register_actor(r.actor_id, r.pid, r.host)
+            .register_actor(r.actor_id, r.pid, r.host, &r.actor_credential)
             .map_err(to_status)?;
         let control = self.hub.control_for_actor(actor_id);
         tracing::info!(actor_id, pid = r.pid, "actor registered");
@@ -199,6 +220,7 @@ impl Coordinator for CoordinatorService {
             config_toml: self.hub.config_toml.clone(),
             batch_size: self.hub.config.file.actor.batch_size as u32,
             control: Some(control),
+            actor_credential: credential.expose().to_owned(),
         }))
     }
 

@@ -2,6 +2,7 @@
 //! as JSON (the same object `metrics.jsonl` holds).
 
 use anyhow::{Context, Result};
+use psqd_core::secret::Secret;
 use psqd_proto::v1 as pb;
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use psqd_run::metrics::status_json;
@@ -58,12 +59,19 @@ pub fn endpoint_of(run_dir: &std::path::Path) -> Result<(String, Option<std::pat
 async fn connect(
     addr: &str,
     tls: Option<&ClientTls>,
+    token: Option<&Secret>,
     timeout: Duration,
     call_timeout: Option<Duration>,
 ) -> Result<tonic::transport::Channel> {
-    // The status API takes no token: only http:// with a CA is refused.
-    psqd_transport::clear_text::refuse_clear_text("the coordinator", addr, tls.is_some(), true)
-        .map_err(anyhow::Error::msg)?;
+    // Without a token, the status API answers anyone: only http:// with a CA is refused. With
+    // one, clear text beyond loopback is refused too, as for every other client.
+    psqd_transport::clear_text::refuse_clear_text(
+        "the coordinator",
+        addr,
+        tls.is_some(),
+        token.is_none(),
+    )
+    .map_err(anyhow::Error::msg)?;
     let mut endpoint = psqd_transport::tls::endpoint(addr, tls)
         .with_context(|| format!("bad address {addr:?}"))?
         .connect_timeout(timeout);
@@ -76,11 +84,28 @@ async fn connect(
         .with_context(|| format!("no coordinator answers at {addr}"))
 }
 
+/// `message` with `token` in its metadata: the coordinator then shows the whole status
+/// (pids, hosts, the run directory, rejections), else the public part.
+fn with_token<T>(message: T, token: Option<&Secret>) -> Result<tonic::Request<T>> {
+    let mut request = tonic::Request::new(message);
+    if let Some(token) = token {
+        let value = token
+            .expose()
+            .parse()
+            .map_err(|_| anyhow::anyhow!("the token is not valid ASCII metadata"))?;
+        request
+            .metadata_mut()
+            .insert(psqd_transport::grpc::TOKEN_METADATA, value);
+    }
+    Ok(request)
+}
+
 /// Streams `WatchStatus` from `addr`, calling `each` with every status (one per `interval`),
 /// until the run ends its stream or `each` returns an error.
 pub fn watch(
     addr: &str,
     tls: Option<&ClientTls>,
+    token: Option<&Secret>,
     interval: Duration,
     mut each: impl FnMut(&pb::RunStatus) -> Result<()>,
 ) -> Result<()> {
@@ -88,11 +113,15 @@ pub fn watch(
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let channel = connect(addr, tls, Duration::from_secs(5), None).await?;
-        let mut stream = CoordinatorClient::new(channel)
-            .watch_status(pb::WatchStatusRequest {
+        let channel = connect(addr, tls, token, Duration::from_secs(5), None).await?;
+        let request = with_token(
+            pb::WatchStatusRequest {
                 interval_ms: interval.as_millis().clamp(1, u128::from(u32::MAX)) as u32,
-            })
+            },
+            token,
+        )?;
+        let mut stream = CoordinatorClient::new(channel)
+            .watch_status(request)
             .await
             .with_context(|| format!("WatchStatus at {addr}"))?
             .into_inner();
@@ -108,14 +137,19 @@ pub fn watch(
 }
 
 /// Fetches the status from `addr` (`HOST:PORT` or a URL).
-pub fn fetch(addr: &str, tls: Option<&ClientTls>, timeout: Duration) -> Result<pb::RunStatus> {
+pub fn fetch(
+    addr: &str,
+    tls: Option<&ClientTls>,
+    token: Option<&Secret>,
+    timeout: Duration,
+) -> Result<pb::RunStatus> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let channel = connect(addr, tls, timeout, Some(timeout)).await?;
+        let channel = connect(addr, tls, token, timeout, Some(timeout)).await?;
         let status = CoordinatorClient::new(channel)
-            .get_status(pb::GetStatusRequest {})
+            .get_status(with_token(pb::GetStatusRequest {}, token)?)
             .await
             .with_context(|| format!("GetStatus at {addr}"))?;
         Ok(status.into_inner())

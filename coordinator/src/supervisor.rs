@@ -51,16 +51,15 @@ pub enum ChildEvent {
     Restarted { role: Role, restarts: u32, pid: u32 },
 }
 
-/// How to start children. Its `Debug` leaves the tokens out.
-#[derive(Clone)]
+/// How to start children. The tokens are the run directory's files, which children read.
+#[derive(Debug, Clone)]
 pub struct SpawnSpec {
     pub bin_dir: PathBuf,
     pub coordinator: String,
     pub run_id: String,
-    /// The actors' token: what actors present, and what the learner's data service accepts.
-    pub token: String,
-    /// The learner's own token (the run's control token).
-    pub control_token: String,
+    /// Each actor started gets a new ticket for its slot (in `RUN_DIR/tickets/`), which the
+    /// hub then asks of whoever registers for that slot.
+    pub tickets: std::sync::Arc<crate::tickets::SpawnTickets>,
     pub run_dir: PathBuf,
     /// The run's CA, when its servers serve TLS: children verify the coordinator (and actors
     /// the learner) with it.
@@ -72,21 +71,6 @@ pub struct SpawnSpec {
     pub backoff: Duration,
     /// A child that ran this long before dying had recovered: its restart budget starts over.
     pub stable_after: Duration,
-}
-
-impl std::fmt::Debug for SpawnSpec {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SpawnSpec")
-            .field("bin_dir", &self.bin_dir)
-            .field("coordinator", &self.coordinator)
-            .field("run_id", &self.run_id)
-            .field("token", &"<redacted>")
-            .field("control_token", &"<redacted>")
-            .field("run_dir", &self.run_dir)
-            .field("tls_ca", &self.tls_ca)
-            .field("insecure", &self.insecure)
-            .finish_non_exhaustive()
-    }
 }
 
 /// The set of children of one run.
@@ -156,18 +140,22 @@ impl Supervisor {
         if s.insecure {
             cmd.arg("--insecure");
         }
-        // Tokens travel in the environment, not on the command line other users can read. The
-        // learner speaks to the coordinator with the control token and takes the actors'
-        // transitions with theirs; actors only ever hold theirs.
+        // Tokens travel in the run's files (0600 in a 0700 directory), never on the command
+        // line other users can read nor in the environment. The learner speaks to the
+        // coordinator with the control token and takes the actors' transitions with theirs;
+        // actors only ever hold theirs, and each its slot's ticket.
+        let dir = RunDir::new(&s.run_dir);
         match role {
             Role::Learner => {
-                cmd.env("PSQD_TOKEN", &s.control_token);
-                cmd.env("PSQD_ACTOR_TOKEN", &s.token);
+                cmd.arg("--token-file").arg(dir.control_token());
+                cmd.arg("--actor-token-file").arg(dir.token());
             }
-            Role::Actor(_) => {
-                cmd.env("PSQD_TOKEN", &s.token);
+            Role::Actor(id) => {
+                cmd.arg("--token-file").arg(dir.token());
+                cmd.arg("--ticket-file").arg(dir.ticket(id));
             }
         }
+        cmd.env_remove("PSQD_TOKEN").env_remove("PSQD_ACTOR_TOKEN");
         let log = RunDir::new(&s.run_dir).log(&match role {
             Role::Learner => "learner".to_owned(),
             Role::Actor(id) => format!("actor-{id}"),
@@ -208,6 +196,9 @@ impl Supervisor {
     pub fn start(&mut self, role: Role) -> Result<u32> {
         std::fs::create_dir_all(RunDir::new(&self.spec.run_dir).logs())
             .context("creating the logs directory")?;
+        if let Role::Actor(id) = role {
+            self.write_ticket(id)?;
+        }
         let child = self
             .command(role)
             .spawn()
@@ -233,6 +224,27 @@ impl Supervisor {
         }
         tracing::info!(%role, pid, "started");
         Ok(pid)
+    }
+
+    /// A new ticket for spawned actor `id`, in its file (0600, in a 0700 directory) for the
+    /// process about to start: the ticket of the one before no longer admits anyone.
+    fn write_ticket(&self, id: u32) -> Result<()> {
+        use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
+        let dir = RunDir::new(&self.spec.run_dir);
+        std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o700)
+            .create(dir.tickets())
+            .context("creating the tickets directory")?;
+        std::fs::set_permissions(dir.tickets(), std::fs::Permissions::from_mode(0o700))
+            .context("making the tickets directory private")?;
+        let ticket = self.spec.tickets.renew(id)?;
+        psqd_core::durable::write_atomic_with_mode(
+            &dir.ticket(id),
+            ticket.expose().as_bytes(),
+            0o600,
+        )
+        .with_context(|| format!("writing actor {id}'s ticket"))
     }
 
     /// Notices dead children and restarts them when their backoff has passed. A child that
@@ -420,8 +432,7 @@ mod tests {
             bin_dir: bins.to_owned(),
             coordinator: "127.0.0.1:1".into(),
             run_id: "r-test".into(),
-            token: "t".into(),
-            control_token: "c".into(),
+            tickets: Default::default(),
             run_dir: bins.join("run"),
             max_restarts: 2,
             backoff: Duration::from_millis(1),

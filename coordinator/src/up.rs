@@ -671,6 +671,8 @@ fn run(ses: Session<'_>) -> Result<bool> {
         awaiting_checkpoint: false,
     };
     let wall_before = start.wall_before;
+    // The slots this coordinator spawns actors for take only the processes it starts.
+    let tickets = Arc::new(crate::tickets::SpawnTickets::default());
     let hub = Arc::new(
         Hub::new(
             run_id.to_owned(),
@@ -679,7 +681,8 @@ fn run(ses: Session<'_>) -> Result<bool> {
             run_dir.to_owned(),
             start_state,
         )
-        .with_control_token(control_token),
+        .with_control_token(control_token)
+        .with_spawn_tickets(tickets.clone()),
     );
     hub.start_session(start.at.resume_checkpoint.clone(), &start.evals);
     // The Prometheus endpoint; it ends with the runtime.
@@ -725,8 +728,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
         bin_dir: default_bin_dir()?,
         coordinator: dial_addr(addr).to_string(),
         run_id: run_id.to_owned(),
-        token: hub.token.clone(),
-        control_token: hub.control_token.clone(),
+        tickets,
         run_dir: run_dir.to_owned(),
         tls_ca: tls.client.as_ref().map(|c| c.path().to_owned()),
         insecure: cfg.file.insecure,

@@ -2,6 +2,7 @@
 //! model, the priority math and the wire types.
 
 pub mod acting;
+pub mod credential;
 pub mod durable;
 pub mod export;
 pub mod host;

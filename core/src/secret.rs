@@ -1,6 +1,44 @@
 //! Run secrets: tokens drawn from the operating system's secure random source (no fallback),
 //! and comparisons whose time does not depend on where two secrets differ.
 
+/// A secret string (a run token, an actor's credential). Its `Debug` and `Display` print
+/// `***`, so no log line or error carries it by accident; [`Secret::expose`] is the one way
+/// to the text, for the wire.
+#[derive(Clone, Default, PartialEq, Eq)]
+pub struct Secret(String);
+
+impl Secret {
+    pub fn new(text: impl Into<String>) -> Self {
+        Self(text.into())
+    }
+
+    /// The secret's text, to put on the wire or compare.
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// Whether `text` is this secret, compared in constant time ([`ct_eq`]).
+    pub fn matches(&self, text: &str) -> bool {
+        ct_eq(self.0.as_bytes(), text.as_bytes())
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("***")
+    }
+}
+
+impl std::fmt::Display for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("***")
+    }
+}
+
 /// Why no token could be drawn.
 #[derive(Debug, thiserror::Error)]
 #[error("the operating system's secure random source failed: {0}")]
@@ -51,6 +89,37 @@ pub enum TokenFileError {
     NotAToken { path: std::path::PathBuf },
 }
 
+/// Why a token was refused where it was given.
+#[derive(Debug, thiserror::Error)]
+pub enum TokenSourceError {
+    #[error(
+        "--token is not taken: a token on the command line is visible to every user of the host \
+         (ps, /proc). Write it to a file only you can read (`chmod 600`) and pass --token-file FILE"
+    )]
+    CommandLine,
+    #[error(
+        "{0} is set, and tokens are not read from the environment (a process's environment \
+         reaches its children and its crash reports). Write the token to a file only you can \
+         read and pass it with its --…-file flag, then unset {0}"
+    )]
+    Environment(&'static str),
+}
+
+/// Refuses a token given on the command line (`given`) or in one of the variables `vars`:
+/// tokens come from files (or descriptors) only.
+pub fn refuse_token_outside_files(
+    given: bool,
+    vars: &[&'static str],
+) -> Result<(), TokenSourceError> {
+    if given {
+        return Err(TokenSourceError::CommandLine);
+    }
+    match vars.iter().find(|v| std::env::var_os(v).is_some()) {
+        Some(v) => Err(TokenSourceError::Environment(v)),
+        None => Ok(()),
+    }
+}
+
 /// The token in a file someone else made (a mounted secret, `coordinator token`): the file must
 /// not be readable by every user (group-readable is allowed, as a cluster's mounted secrets
 /// can be) and must hold a token, surrounding whitespace aside.
@@ -98,6 +167,22 @@ mod tests {
         assert!(!ct_eq(b"abc", b"xbc"));
         assert!(!ct_eq(b"abc", b"abcd"));
         assert!(!ct_eq(b"abc", b""));
+    }
+
+    #[test]
+    fn a_secret_never_prints_its_text() {
+        let s = Secret::new("s3cret-text");
+        assert_eq!(format!("{s:?}"), "***");
+        assert_eq!(format!("{s}"), "***");
+        #[derive(Debug)]
+        #[allow(dead_code)]
+        struct Holder {
+            token: Secret,
+        }
+        let shown = format!("{:?}", Holder { token: s.clone() });
+        assert!(!shown.contains("s3cret"), "{shown}");
+        assert_eq!(s.expose(), "s3cret-text");
+        assert!(s.matches("s3cret-text") && !s.matches("s3cret-tex"));
     }
 
     #[test]

@@ -145,6 +145,11 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             &args.actor_token
         };
         tcfg.grpc.token = (!data_token.is_empty()).then(|| data_token.clone());
+        // The control token keys the actors' credentials. A learner that holds it, apart from
+        // the actors' token, takes from each stream the batches of its own actor only.
+        if !args.token.is_empty() && *data_token != args.token {
+            tcfg.grpc.credential_key = Some(psqd_core::secret::Secret::new(args.token.clone()));
+        }
         let t = &run_cfg.file.tls;
         if t.enabled() {
             tcfg.grpc.server_tls = Some(psqd_transport::tls::ServerTls::read(

@@ -7,6 +7,7 @@
 //! RUN_DIR/config.toml      resolved configuration
 //! RUN_DIR/run_state.json   where the run is (for --resume), the evaluations so far
 //! RUN_DIR/token            the actors' token; control.token the learner's and the operator's
+//! RUN_DIR/tickets/         each spawned actor's ticket (`actor-<id>`), new at each start
 //! RUN_DIR/endpoint.json    where the live run answers (`coordinator status --run-dir`)
 //! RUN_DIR/checkpoints/     one directory per phase end (+ periodic/interrupted), LATEST
 //! RUN_DIR/eval/<phase>.jsonl  every evaluated episode, whole
@@ -55,6 +56,16 @@ impl RunDir {
     /// The learner's and the operator's token, new each session.
     pub fn control_token(&self) -> PathBuf {
         self.0.join(CONTROL_TOKEN_FILE)
+    }
+
+    /// The spawned actors' tickets.
+    pub fn tickets(&self) -> PathBuf {
+        self.0.join("tickets")
+    }
+
+    /// The ticket of the process started for spawned actor `id`.
+    pub fn ticket(&self, id: u32) -> PathBuf {
+        self.tickets().join(format!("actor-{id}"))
     }
 
     pub fn endpoint(&self) -> PathBuf {

@@ -38,6 +38,15 @@ pub enum TransportError {
     WeightsTooLarge { max: usize, found: usize },
     #[error("the run's token is missing or wrong")]
     Unauthenticated,
+    #[error(
+        "the server at {addr} presented a certificate this client refuses ({why}): it must name \
+         the host dialled and be signed by the run's CA"
+    )]
+    Certificate { addr: String, why: String },
+    #[error("not this actor: {0}")]
+    Credential(String),
+    #[error("a batch of actor {batch} on actor {stream}'s stream")]
+    NotThisStream { stream: u32, batch: u32 },
     #[error("no {what} appeared within {waited_ms} ms")]
     NotReady { what: &'static str, waited_ms: u128 },
     #[error("the peer went away: {0}")]
@@ -105,9 +114,10 @@ impl TransportError {
             | StaleVersion { .. }
             | WeightsTooLarge { .. } => tonic::Code::InvalidArgument,
             Unauthenticated => tonic::Code::Unauthenticated,
+            Credential(_) | NotThisStream { .. } => tonic::Code::PermissionDenied,
             NotReady { .. } | Disconnected(_) => tonic::Code::Unavailable,
             Rejected { code, .. } => *code,
-            Config { .. } => tonic::Code::FailedPrecondition,
+            Config { .. } | Certificate { .. } => tonic::Code::FailedPrecondition,
             Shm { .. } | Grpc { .. } => tonic::Code::Internal,
         }
     }

@@ -173,6 +173,25 @@ impl ClientTls {
 }
 
 /// `HOST:PORT` as a URL: `https://` with TLS, `http://` without; full URLs pass through.
+/// Why the TLS handshake behind `err` refused the server's certificate (it names another
+/// host, is signed by another CA, has expired), if that is what failed: such a connect is
+/// not retried, since the same server gives the same answer.
+pub fn refused_certificate(err: &(dyn std::error::Error + 'static)) -> Option<String> {
+    let mut cause = Some(err);
+    while let Some(e) = cause {
+        let tls = e.downcast_ref::<rustls::Error>().or_else(|| {
+            e.downcast_ref::<std::io::Error>()
+                .and_then(|io| io.get_ref())
+                .and_then(|inner| inner.downcast_ref::<rustls::Error>())
+        });
+        if let Some(rustls::Error::InvalidCertificate(why)) = tls {
+            return Some(format!("{why:?}"));
+        }
+        cause = e.source();
+    }
+    None
+}
+
 pub fn url(addr: &str, tls: bool) -> String {
     if addr.contains("://") {
         addr.to_owned()

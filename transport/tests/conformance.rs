@@ -1595,3 +1595,50 @@ fn grpc_over_tls_serves_only_clients_that_trust_the_runs_ca() {
     assert!(none.is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Over TLS the learner's certificate must name the host the sink dialled: a learner at
+/// 127.0.0.2 whose certificate names only localhost, 127.0.0.1 and ::1 is refused by a sink
+/// that trusts its CA, and one whose certificate also names 127.0.0.2 is served.
+#[test]
+fn grpc_over_tls_refuses_a_certificate_for_another_host() {
+    use psqd_transport::tls::{ClientTls, ServerTls};
+    let dir = std::env::temp_dir().join(format!("psqd-tls-hostname-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let served = |hosts: &[String], sub: &str| {
+        let certs = psqd_transport::certs::make(hosts).unwrap();
+        let at = dir.join(sub);
+        psqd_transport::certs::write(&at, &certs).unwrap();
+        let mut cfg = run_config(TransportKind::Grpc, "tls-host");
+        cfg.grpc.connect_timeout = Duration::from_secs(2);
+        cfg.grpc.listen = "127.0.0.2:0".parse().unwrap();
+        cfg.grpc.server_tls =
+            Some(ServerTls::read(&at.join("server.pem"), &at.join("server.key")).unwrap());
+        let ports = open_learner(&cfg).unwrap();
+        cfg.grpc.learner_addr = ports.grpc_addr.unwrap().to_string();
+        cfg.grpc.client_tls = Some(ClientTls::read(&at.join("ca.pem")).unwrap());
+        (cfg, ports)
+    };
+    let (cfg, _ports) = served(&[], "loopback-names");
+    assert!(cfg.grpc.learner_addr.starts_with("127.0.0.2:"));
+    let started = std::time::Instant::now();
+    let Err(e) = open_sink(&cfg, 0) else {
+        panic!("served under another host's certificate");
+    };
+    let text = e.to_string();
+    assert!(
+        text.contains("refuses (NotValidForName") && text.contains("127.0.0.2"),
+        "not refused for the certificate's names: {text}"
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(2),
+        "a refused certificate is not retried until the connect timeout"
+    );
+    let (cfg, mut ports) = served(&["127.0.0.2".to_owned()], "named");
+    let actor = spawn_actor(&cfg, 0, 5, 4);
+    let received = collect(ports.source.as_mut(), 20, None, all_finished(&[]));
+    assert_eq!(
+        (actor.join().unwrap().unwrap().transitions, received.len()),
+        (20, 20)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

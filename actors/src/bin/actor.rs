@@ -71,12 +71,18 @@ enum Command {
         /// The run to join (default: the coordinator's current run).
         #[arg(long)]
         run_id: Option<String>,
-        /// The run's actor token (`RUN_DIR/token`).
-        #[arg(long, env = "PSQD_TOKEN", default_value = "", hide_env_values = true)]
-        token: String,
-        /// Read the actor token from this file instead (e.g. a mounted secret).
-        #[arg(long, value_name = "FILE", conflicts_with = "token")]
+        /// Not taken: a token on the command line is visible to every user of the host.
+        #[arg(long, hide = true)]
+        token: Option<String>,
+        /// The file of the run's actor token (`RUN_DIR/token`, or a mounted secret; not readable
+        /// by every user). Tokens are read from files only, never from the command line or the
+        /// environment.
+        #[arg(long, value_name = "FILE")]
         token_file: Option<std::path::PathBuf>,
+        /// The file of this process's spawn ticket: the coordinator writes one for each actor
+        /// it starts, and the slot it starts it for takes no other process.
+        #[arg(long, value_name = "FILE")]
+        ticket_file: Option<std::path::PathBuf>,
         /// The run's CA (PEM), when its servers serve TLS: the coordinator and the learner are
         /// verified with it.
         #[arg(long, env = "PSQD_TLS_CA", value_name = "FILE")]
@@ -198,16 +204,22 @@ fn run(cli: Cli) -> Result<()> {
             run_id,
             token,
             token_file,
+            ticket_file,
             ca,
             insecure,
             actor_id,
             learner,
             coordinator_timeout_s,
         } => {
+            psqd_core::secret::refuse_token_outside_files(token.is_some(), &["PSQD_TOKEN"])?;
             let token = match token_file {
                 Some(path) => psqd_core::secret::read_token_file(&path)?,
-                None => token,
+                None => String::new(),
             };
+            let ticket = ticket_file
+                .map(|path| psqd_core::secret::read_token_file(&path))
+                .transpose()?
+                .map(psqd_core::secret::Secret::new);
             tracing_subscriber::fmt()
                 .with_env_filter(
                     tracing_subscriber::EnvFilter::try_from_default_env()
@@ -220,6 +232,7 @@ fn run(cli: Cli) -> Result<()> {
                 coordinator,
                 run_id,
                 token,
+                ticket,
                 ca,
                 insecure,
                 actor_id,

@@ -131,6 +131,11 @@ enum Command {
         /// The run's CA (PEM), when its servers serve TLS (with --run-dir: taken from the run).
         #[arg(long, value_name = "FILE")]
         ca: Option<PathBuf>,
+        /// A file of one of the run's tokens: the status then shows what it keeps from
+        /// others (actors' pids and hosts, the run directory, rejections). With --run-dir, the
+        /// run's own token file is used when it can be read.
+        #[arg(long, value_name = "FILE")]
+        token_file: Option<PathBuf>,
     },
     /// Make a private CA and a server certificate for a run's TLS ([tls] cert, key, ca):
     /// OUT/ca.pem, OUT/server.pem and OUT/server.key (0600). The certificate covers every
@@ -424,7 +429,16 @@ fn run(cli: Cli) -> Result<()> {
             interval_ms,
             json,
             ca,
+            token_file,
         } => {
+            let token = match (&token_file, &run_dir) {
+                (Some(path), _) => Some(psqd_core::secret::read_token_file(path)?),
+                (None, Some(dir)) => {
+                    psqd_core::secret::read_token_file(&psqd_run::RunDir::new(dir).token()).ok()
+                }
+                (None, None) => None,
+            }
+            .map(psqd_core::secret::Secret::new);
             let (addr, run_ca) = match run_dir {
                 Some(dir) => status::endpoint_of(&dir)?,
                 None => (addr, None),
@@ -436,6 +450,7 @@ fn run(cli: Cli) -> Result<()> {
                 return status::watch(
                     &addr,
                     tls.as_ref(),
+                    token.as_ref(),
                     Duration::from_millis(interval_ms),
                     |s| {
                         if json {
@@ -448,7 +463,7 @@ fn run(cli: Cli) -> Result<()> {
                     },
                 );
             }
-            let s = status::fetch(&addr, tls.as_ref(), Duration::from_secs(5))?;
+            let s = status::fetch(&addr, tls.as_ref(), token.as_ref(), Duration::from_secs(5))?;
             if json {
                 println!("{}", status::to_json(&s));
             } else {

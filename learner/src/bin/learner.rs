@@ -30,17 +30,20 @@ enum Cmd {
         /// The run to join (default: the coordinator's current run).
         #[arg(long)]
         run_id: Option<String>,
-        /// The learner's token for the coordinator (the run's control token).
-        #[arg(long, env = "PSQD_TOKEN", default_value = "", hide_env_values = true)]
-        token: String,
-        /// The token the gRPC data service takes transitions with (the actors'; default: --token).
-        #[arg(
-            long,
-            env = "PSQD_ACTOR_TOKEN",
-            default_value = "",
-            hide_env_values = true
-        )]
-        actor_token: String,
+        /// Not taken: a token on the command line is visible to every user of the host.
+        #[arg(long, hide = true)]
+        token: Option<String>,
+        /// Not taken, as --token.
+        #[arg(long, hide = true)]
+        actor_token: Option<String>,
+        /// The file of the learner's token for the coordinator (the run's control token,
+        /// `RUN_DIR/control.token`). Tokens are read from files only.
+        #[arg(long, value_name = "FILE")]
+        token_file: Option<PathBuf>,
+        /// The file of the token the gRPC data service takes transitions with (the actors',
+        /// `RUN_DIR/token`; default: the --token-file token).
+        #[arg(long, value_name = "FILE")]
+        actor_token_file: Option<PathBuf>,
         /// Where checkpoints are written.
         #[arg(long, default_value = "psqd-checkpoints")]
         checkpoint_dir: PathBuf,
@@ -116,12 +119,25 @@ fn main() -> Result<()> {
             run_id,
             token,
             actor_token,
+            token_file,
+            actor_token_file,
             checkpoint_dir,
             listen,
             coordinator_timeout_s,
             ca,
             insecure,
         } => {
+            psqd_core::secret::refuse_token_outside_files(
+                token.is_some() || actor_token.is_some(),
+                &["PSQD_TOKEN", "PSQD_ACTOR_TOKEN"],
+            )?;
+            let read = |file: Option<PathBuf>| -> Result<String> {
+                Ok(match file {
+                    Some(path) => psqd_core::secret::read_token_file(&path)?,
+                    None => String::new(),
+                })
+            };
+            let (token, actor_token) = (read(token_file)?, read(actor_token_file)?);
             psqd_learner::process::run_learner(psqd_learner::process::LearnerArgs {
                 coordinator,
                 run_id,

@@ -485,7 +485,7 @@ fn grpc_batches_beyond_the_value_limits_are_refused_counted_and_never_ingested()
         "the refusals in the status",
         Duration::from_secs(10),
         || {
-            let st = status_of(&c.addr);
+            let st = status_of_dir(&dir);
             st["rejected_batches"].as_u64() >= Some(2)
                 && st["last_rejection"]
                     .as_str()
@@ -591,6 +591,7 @@ fn forged_registration(
                 pid: std::process::id(),
                 host: "forger".into(),
                 transports: vec![pb::TransportKind::Grpc as i32],
+                actor_credential: String::new(),
             }))
             .ok()
             .map(|r| r.into_inner());
@@ -606,7 +607,19 @@ fn forged_grpc_sink(
     id: u32,
 ) -> Box<dyn psqd_transport::TransitionSink> {
     let (reg, token) = forged_registration(addr, run_dir, run_id, id);
-    let env = reg.env.unwrap();
+    sink_as(run_id, &reg, token, Some(&reg.actor_credential), id).unwrap()
+}
+
+/// A gRPC sink to the learner `reg` names, showing `credential` (or none) and sending as
+/// actor `id`.
+fn sink_as(
+    run_id: &str,
+    reg: &psqd_proto::v1::RegisterActorResponse,
+    token: String,
+    credential: Option<&str>,
+    id: u32,
+) -> Result<Box<dyn psqd_transport::TransitionSink>, psqd_transport::TransportError> {
+    let env = reg.env.clone().unwrap();
     let spec = psqd_core::EnvSpec {
         name: env.name,
         obs_dim: env.obs_dim as usize,
@@ -619,7 +632,136 @@ fn forged_grpc_sink(
             .unwrap();
     cfg.grpc.learner_addr = reg.learner_addr.clone();
     cfg.grpc.token = Some(token);
-    psqd_transport::open_sink(&cfg, id).unwrap()
+    cfg.grpc.actor_credential = credential
+        .map(|c| psqd_transport::grpc::ActorCredential::new(psqd_core::secret::Secret::new(c)));
+    psqd_transport::open_sink(&cfg, id)
+}
+
+/// A holder of the actors' token tries to be actor 0 of a live gRPC run, as it could at
+/// first: register under its id with the pid and host the status showed, say it finished,
+/// and stream transitions in its name. Each is refused; a stranger's status shows no pid or
+/// host; and the run completes with one actor-0 process from start to end.
+#[test]
+fn an_actors_token_cannot_act_as_another_actor() {
+    use psqd_core::wire::{Transition, TransitionParts, WireDims};
+    use psqd_proto::v1 as pb;
+    let (_tmp, dir, mut c, seen) = live_run(
+        "impersonation",
+        &["--transport", "grpc"],
+        &["budgets.pretrain_env_steps=3000"],
+    );
+    let actor0 = child_pid(&mut c, "actor 0");
+    wait_for_steps(&mut c);
+    // The run's owner sees the pids and hosts; a stranger does not.
+    let owner = status_of_dir(&dir);
+    let a0 = owner["actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["actor_id"] == 0)
+        .unwrap()
+        .clone();
+    assert_eq!(a0["pid"].as_u64(), Some(u64::from(actor0)), "{owner}");
+    let stranger = status_of(&c.addr);
+    for a in stranger["actors"].as_array().unwrap() {
+        assert_eq!(a["pid"].as_u64(), Some(0), "{stranger}");
+        assert_eq!(a["host"].as_str(), Some(""), "{stranger}");
+    }
+    assert_eq!(stranger["run_dir"].as_str(), Some(""), "{stranger}");
+
+    let token = std::fs::read_to_string(dir.join("token")).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let (mut client, _) = rt
+        .block_on(psqd_transport::control::join_run(
+            &c.addr,
+            None,
+            false,
+            Some(&seen.run_id),
+            Duration::from_secs(10),
+        ))
+        .unwrap();
+    let as_actor0 = pb::RegisterActorRequest {
+        run_id: seen.run_id.clone(),
+        token: token.clone(),
+        actor_id: Some(0),
+        pid: a0["pid"].as_u64().unwrap() as u32,
+        host: a0["host"].as_str().unwrap().to_owned(),
+        transports: vec![pb::TransportKind::Grpc as i32],
+        actor_credential: String::new(),
+    };
+    let e = rt
+        .block_on(client.register_actor(as_actor0))
+        .expect_err("registered as actor 0 with its pid and host");
+    // Its slot is held; and were it free (its actor restarting), it is a spawned slot, which
+    // takes only the supervisor's process (the hub's tests show that).
+    assert_eq!(e.code(), tonic::Code::AlreadyExists, "{e:?}");
+    let forged_finish = pb::ActorReport {
+        run_id: seen.run_id.clone(),
+        token: token.clone(),
+        actor_id: 0,
+        finished: true,
+        ..Default::default()
+    };
+    let e = rt
+        .block_on(client.actor_heartbeat(forged_finish))
+        .expect_err("a finished for actor 0 was taken");
+    assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+
+    // As actor 9 (what the token rightly gets), streaming in actor 0's name, or with no
+    // credential at all.
+    let (reg, token) = forged_registration(&c.addr, &dir, &seen.run_id, 9);
+    let dims = WireDims::new(2, 2, 3).unwrap();
+    let record = |actor_id| {
+        Transition::new(
+            dims,
+            TransitionParts {
+                obs: &[0.5, -0.5],
+                next_obs: &[0.6, -0.4],
+                action: &[0.1, 0.0],
+                rewards: &[-1.0, -1.0, -1.0],
+                terminals: &[false; 3],
+                truncated: false,
+                actor_id,
+                episode_id: 0,
+                step: 0,
+                weights_version: 0,
+            },
+        )
+        .unwrap()
+    };
+    for (credential, id, says) in [
+        (
+            Some(reg.actor_credential.as_str()),
+            0,
+            "a batch of actor 0 on actor 9's stream",
+        ),
+        (None, 9, "no actor credential"),
+    ] {
+        // Refused at the stream's opening (no credential) or at its first batch.
+        let err = match sink_as(&seen.run_id, &reg, token.clone(), credential, id) {
+            Err(e) => e,
+            Ok(mut sink) => {
+                let sent = sink.send(&[record(id)]);
+                sent.err()
+                    .or(sink.close().err())
+                    .expect("the learner took a batch in another actor's name")
+            }
+        };
+        assert!(err.to_string().contains(says), "{err}");
+    }
+    let mut own = sink_as(&seen.run_id, &reg, token, Some(&reg.actor_credential), 9).unwrap();
+    own.send(&[record(9)]).expect("actor 9's own batch");
+    own.close().expect("actor 9's own stream closes");
+    let log = completes(c, &dir, &seen);
+    assert!(
+        log.lines()
+            .filter(|l| l.contains("started") && l.contains("actor 0"))
+            .all(|l| pid_of(l) == actor0),
+        "actor 0 was restarted: {log}"
+    );
 }
 
 /// A process that joins the run's shared memory and sends a hello marker for actor 5000 (no
@@ -633,7 +775,7 @@ fn forged_shm_hello_is_refused_and_the_learner_trains_on() {
     {
         let _forger = forge_shm_hello(&seen.run_id, 5000);
         wait_until("the refusal in the status", Duration::from_secs(20), || {
-            status_of(&c.addr)["last_rejection"]
+            status_of_dir(&dir)["last_rejection"]
                 .as_str()
                 .is_some_and(|r| r.contains("actor id 5000"))
         });

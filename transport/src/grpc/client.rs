@@ -43,6 +43,12 @@ async fn connect(cfg: &TransportConfig) -> Result<LearnerClient<Channel>, Transp
     let channel = loop {
         match endpoint.connect().await {
             Ok(channel) => break channel,
+            Err(err) if let Some(why) = crate::tls::refused_certificate(&err) => {
+                return Err(TransportError::Certificate {
+                    addr: cfg.grpc.learner_addr.clone(),
+                    why,
+                });
+            }
             Err(err) if started.elapsed() < cfg.grpc.connect_timeout => {
                 tracing::debug!(%err, "learner not reachable yet");
                 tokio::time::sleep(backoff).await;
@@ -105,10 +111,13 @@ fn open_stream(runtime: &Runtime, cfg: &TransportConfig) -> Result<SinkStream, T
     let mut client = runtime.block_on(connect(cfg))?;
     // The window the learner grants may be larger than ours: then `send` waits here too.
     let (queue, rx) = mpsc::channel(cfg.grpc.queue_batches.max(1));
-    let request = with_token(
+    let mut request = with_token(
         tokio_stream::wrappers::ReceiverStream::new(rx),
         &cfg.grpc.token,
     )?;
+    if let Some(credential) = &cfg.grpc.actor_credential {
+        super::identity::show(request.metadata_mut(), credential)?;
+    }
     let left = cfg.grpc.connect_timeout.saturating_sub(started.elapsed());
     let stream = runtime.block_on(async {
         match tokio::time::timeout(left, client.stream_transitions(request)).await {

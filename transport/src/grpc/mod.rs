@@ -7,12 +7,13 @@
 //! [`max_weights_message`]).
 //!
 //! The code, by concept: `options.rs` ([`GrpcOptions`], the message limits), `token.rs` (the
-//! run's token on each call), `server.rs` (the learner: [`open_learner`], [`GrpcSource`],
+//! run's token on each call), `identity.rs` (which actor a stream is), `server.rs` (the learner: [`open_learner`], [`GrpcSource`],
 //! [`GrpcWeightsPublisher`]), `client.rs` (the actor: [`GrpcSink`], [`GrpcWeightsSubscriber`])
 //! and `credit.rs`.
 
 mod client;
 mod credit;
+mod identity;
 mod options;
 mod server;
 mod token;
@@ -22,6 +23,7 @@ use tokio::runtime::Runtime;
 use crate::TransportError;
 
 pub use client::{GrpcSink, GrpcWeightsSubscriber};
+pub use identity::{ActorCredential, CREDENTIAL_METADATA};
 pub use options::{GrpcOptions, max_batch_message, max_weights_message};
 pub use server::{GrpcSource, GrpcWeightsPublisher, open_learner};
 pub use token::TOKEN_METADATA;

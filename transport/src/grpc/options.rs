@@ -16,6 +16,11 @@ pub struct GrpcOptions {
     pub learner_addr: String,
     /// Shared secret of the run; `None` accepts any caller (loopback only).
     pub token: Option<String>,
+    /// The learner's side: the run's control token, which keys the actors' credentials. Set,
+    /// each stream must show a credential, and carries the batches of its actor only.
+    pub credential_key: Option<psqd_core::secret::Secret>,
+    /// The actor's side: the credential its stream shows (the heartbeat renews it).
+    pub actor_credential: Option<super::ActorCredential>,
     /// The learner's server serves TLS with this identity.
     pub server_tls: Option<crate::tls::ServerTls>,
     /// Actors reach the learner over TLS, trusting this CA.
@@ -41,6 +46,8 @@ impl Default for GrpcOptions {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             learner_addr: String::new(),
             token: None,
+            credential_key: None,
+            actor_credential: None,
             server_tls: None,
             client_tls: None,
             insecure: false,

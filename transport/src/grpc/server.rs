@@ -26,6 +26,7 @@ use crate::error::decode_status_to_invalid;
 use crate::{
     SourceStats, TransitionSource, TransportConfig, TransportError, WeightsPublisher, check_weights,
 };
+use psqd_core::credential::{Credentials, Issued};
 
 /// The learner's latest weights, as the server streams them.
 type Latest = Option<Arc<v1::WeightsSnapshot>>;
@@ -56,6 +57,8 @@ struct Ingest {
     /// Per actor and sink (`sink_id`), the `sink_seq` of the next batch not yet taken in, over
     /// all of that sink's streams: a batch below it is one sent again after a reconnect.
     next_sink_seq: Mutex<HashMap<(u32, u64), u64>>,
+    /// Which actor each stream is (set when the run keys actors' credentials).
+    identities: Option<super::identity::Identities>,
 }
 
 impl Ingest {
@@ -154,12 +157,40 @@ impl Ingest {
         err.into()
     }
 
+    /// Which actor a stream with this metadata is (`None`: the run checks no credentials).
+    fn identify(&self, metadata: &tonic::metadata::MetadataMap) -> Result<Option<Issued>, Status> {
+        match &self.identities {
+            None => Ok(None),
+            Some(ids) => ids.admit(metadata).map(Some).map_err(|e| self.reject(e)),
+        }
+    }
+
+    /// Whether `batch` may come on the stream of `who`: its actor's, while that credential
+    /// is its actor's latest.
+    fn check_sender(
+        &self,
+        who: Option<Issued>,
+        batch: &v1::TransitionBatch,
+    ) -> Result<(), TransportError> {
+        let (Some(who), Some(ids)) = (who, &self.identities) else {
+            return Ok(());
+        };
+        if batch.actor_id != who.actor_id {
+            return Err(TransportError::NotThisStream {
+                stream: who.actor_id,
+                batch: batch.actor_id,
+            });
+        }
+        ids.current(who)
+    }
+
     /// Reads one actor's stream into the learner's queue, never more than the stream's credit
     /// window ahead of the learner; returns what it read once the actor closed its side.
     async fn read(
         &self,
         mut stream: Streaming<v1::TransitionBatch>,
         credit: Arc<StreamCredit>,
+        who: Option<Issued>,
     ) -> Result<v1::PushTransitionsResponse, Status> {
         let mut next_seq = HashMap::new();
         let mut summary = v1::PushTransitionsResponse::default();
@@ -179,6 +210,7 @@ impl Ingest {
                 }
                 Err(status) => return Err(status),
             };
+            self.check_sender(who, &batch).map_err(|e| self.reject(e))?;
             let records = self
                 .decode(&batch, &mut next_seq)
                 .map_err(|e| self.reject(e))?;
@@ -231,8 +263,9 @@ impl Learner for LearnerService {
         request: Request<Streaming<v1::TransitionBatch>>,
     ) -> Result<Response<v1::PushTransitionsResponse>, Status> {
         check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
+        let who = self.ingest.identify(request.metadata())?;
         let credit = Arc::new(StreamCredit::new(self.ingest.window));
-        let summary = self.ingest.read(request.into_inner(), credit).await?;
+        let summary = self.ingest.read(request.into_inner(), credit, who).await?;
         Ok(Response::new(summary))
     }
 
@@ -243,13 +276,14 @@ impl Learner for LearnerService {
         request: Request<Streaming<v1::TransitionBatch>>,
     ) -> Result<Response<Self::StreamTransitionsStream>, Status> {
         check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
+        let who = self.ingest.identify(request.metadata())?;
         let window = self.ingest.window;
         let credit = Arc::new(StreamCredit::new(window));
         let reader = {
             let ingest = Arc::clone(&self.ingest);
             let credit = Arc::clone(&credit);
             let stream = request.into_inner();
-            tokio::spawn(async move { ingest.read(stream, credit).await })
+            tokio::spawn(async move { ingest.read(stream, credit, who).await })
         };
         let (tx, rx) = mpsc::channel(4);
         tokio::spawn(grant_credit(reader, credit, window, tx));
@@ -321,21 +355,25 @@ pub fn open_learner(
     let (batches_tx, batches_rx) = mpsc::channel(window * cfg.limits.max_actors.max(1));
     let (weights_tx, weights_rx) = watch::channel(None);
     let rejected = Arc::new(Mutex::new(SourceStats::default()));
-    let service = LearnerService {
-        ingest: Arc::new(Ingest {
-            run_id: cfg.run_id.clone(),
-            dims: cfg.dims,
-            values: cfg.limits.values,
-            max_batch: cfg.limits.max_batch,
-            window,
-            batches: batches_tx,
-            rejected: Arc::clone(&rejected),
-            log: Default::default(),
-            next_sink_seq: Mutex::default(),
-        }),
-        token: cfg.grpc.token.clone(),
-        weights: weights_rx,
-    };
+    let service =
+        LearnerService {
+            ingest: Arc::new(Ingest {
+                run_id: cfg.run_id.clone(),
+                dims: cfg.dims,
+                values: cfg.limits.values,
+                max_batch: cfg.limits.max_batch,
+                window,
+                batches: batches_tx,
+                rejected: Arc::clone(&rejected),
+                log: Default::default(),
+                next_sink_seq: Mutex::default(),
+                identities: cfg.grpc.credential_key.as_ref().map(|key| {
+                    super::identity::Identities::new(Credentials::new(key, &cfg.run_id))
+                }),
+            }),
+            token: cfg.grpc.token.clone(),
+            weights: weights_rx,
+        };
     let server = LearnerServer::new(service)
         .max_decoding_message_size(max_batch_message(cfg))
         .max_encoding_message_size(max_weights_message(cfg));
