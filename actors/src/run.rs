@@ -179,7 +179,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         Ok(pb::TransportKind::Grpc) => TransportKind::Grpc,
         _ => bail!("the coordinator named no transport"),
     };
-    let mut tcfg = TransportConfig::new(&run_id, &run_spec, kind)?;
+    let mut tcfg = TransportConfig::of_run(&run_id, &run_cfg, kind)?;
     if kind == TransportKind::Grpc {
         tcfg.grpc.learner_addr = args
             .learner

@@ -248,7 +248,7 @@ pub enum HubError {
     Spawned(u32),
     #[error("this report is not actor {0}'s: its credential is missing, old or another's")]
     NotThisActor(u32),
-    #[error("actor id {id} is out of range (the run has {max} actor slots)")]
+    #[error("actor id {id} is out of range (the run has {max} actor slots, limits.max_actors)")]
     ActorIdRange { id: u32, max: u32 },
     #[error("{0}")]
     Invalid(String),
@@ -271,9 +271,6 @@ pub fn redacted(mut status: pb::RunStatus) -> pb::RunStatus {
     }
     status
 }
-
-/// Most actors one run takes (the run contract's limit, which sizes the transport too).
-pub const MAX_ACTORS: u32 = psqd_run::config::MAX_ACTORS as u32;
 
 impl Hub {
     pub fn new(
@@ -610,20 +607,21 @@ impl Hub {
             )));
         }
         let mut s = self.lock();
+        // The run's limit, which sizes the transport too (`limits.max_actors`).
+        let max = self.config.file.limits.max_actors as u32;
         let id = match wanted {
-            Some(id) if id >= MAX_ACTORS => {
-                return Err(HubError::ActorIdRange {
-                    id,
-                    max: MAX_ACTORS,
-                });
+            Some(id) if id >= max => {
+                return Err(HubError::ActorIdRange { id, max });
             }
             Some(id) => id,
             // Ids below `actors` belong to the processes this coordinator spawns: an actor from
             // another host that comes first must not take one.
-            None => (self.config.file.actors as u32..MAX_ACTORS)
+            None => (self.config.file.actors as u32..max)
                 .find(|i| !s.actors.contains_key(i))
                 .ok_or_else(|| {
-                    HubError::Invalid(format!("the run already has {MAX_ACTORS} actors"))
+                    HubError::Invalid(format!(
+                        "the run already has {max} actors (limits.max_actors)"
+                    ))
                 })?,
         };
         // A deterministic run's schedule names its actors: another one's data has no place in it.
@@ -1200,10 +1198,7 @@ mod tests {
         assert!(h.authorize("r1", "ctl", Access::Actor).is_ok());
         assert_eq!(
             join(&h, Some(99), 1, ""),
-            Err(HubError::ActorIdRange {
-                id: 99,
-                max: MAX_ACTORS
-            })
+            Err(HubError::ActorIdRange { id: 99, max: 16 })
         );
         let r = pb::ActorReport {
             actor_id: 5,

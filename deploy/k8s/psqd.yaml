@@ -81,6 +81,8 @@ data:
     max_abs_obs = 1e4
     max_abs_action = 2.0
     max_abs_reward = 1e4
+    max_actors = 16
+    ingest_bytes = 268435456
 
     [learner]
     hidden = [32, 32, 32]

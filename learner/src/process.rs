@@ -133,8 +133,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         Ok(pb::TransportKind::Grpc) => TransportKind::Grpc,
         _ => bail!("the coordinator named no transport"),
     };
-    let mut tcfg = TransportConfig::new(&run_id, &spec, kind)?;
-    tcfg.limits.values = run_cfg.file.limits.values();
+    let mut tcfg = TransportConfig::of_run(&run_id, &run_cfg, kind)?;
     if kind == TransportKind::Grpc {
         tcfg.grpc.listen = args.listen.unwrap_or(run_cfg.file.learner_listen);
         // `--listen` passes the run's rule for its server addresses, as learner_listen did.

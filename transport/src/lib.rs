@@ -37,6 +37,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod admission;
 pub mod certs;
 pub mod clear_text;
 pub mod control;
@@ -154,8 +155,10 @@ pub struct Limits {
     pub max_batch: usize,
     /// Largest weights snapshot payload in bytes.
     pub max_weights_bytes: usize,
-    /// Most actors that send at the same time.
+    /// Most actors that send at the same time (`limits.max_actors`).
     pub max_actors: usize,
+    /// Bytes the learner's gRPC ingest holds at most, over all streams (`limits.ingest_bytes`).
+    pub ingest_bytes: u64,
     /// Bounds on the values of a record the learner accepts (default: finite only).
     pub values: ValueLimits,
 }
@@ -165,7 +168,8 @@ impl Default for Limits {
         Self {
             max_batch: 1024,
             max_weights_bytes: 8 << 20,
-            max_actors: psqd_run::config::MAX_ACTORS,
+            max_actors: psqd_run::config::DEFAULT_MAX_ACTORS,
+            ingest_bytes: psqd_run::config::DEFAULT_INGEST_BYTES,
             values: ValueLimits::FINITE,
         }
     }
@@ -202,6 +206,21 @@ impl TransportConfig {
 }
 
 impl TransportConfig {
+    /// The data plane of run `run_id` as its configuration `run` sizes it: the same for the
+    /// learner and every actor (the shared memory's capacities must agree on both sides).
+    pub fn of_run(
+        run_id: &str,
+        run: &psqd_run::RunConfig,
+        kind: TransportKind,
+    ) -> Result<Self, TransportError> {
+        let mut cfg = Self::new(run_id, &run.spec, kind)?;
+        let limits = &run.file.limits;
+        cfg.limits.values = limits.values();
+        cfg.limits.max_actors = limits.max_actors;
+        cfg.limits.ingest_bytes = limits.ingest_bytes;
+        Ok(cfg)
+    }
+
     /// Most batches of one actor in flight (sent, not yet wholly taken by the learner) before
     /// its `send` blocks: the bound of the pacing contract for this config's transport.
     pub fn in_flight_batches(&self) -> usize {

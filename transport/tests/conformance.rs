@@ -1217,6 +1217,111 @@ mod grpc_raw {
         })
     }
 
+    /// The resident set of process `pid`, in bytes.
+    fn rss_bytes(pid: u32) -> u64 {
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+        let kb: u64 = status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            .unwrap();
+        kb * 1024
+    }
+
+    /// 128 streams, each sending batches of 1024 transitions as fast as HTTP/2 lets it and
+    /// ignoring its credit, into a learner process that takes nothing for 8 s: the learner's
+    /// memory grows by no more than its ingest budget (64 MiB; without the budget each stream
+    /// would have its 16 batches and its 4 MiB HTTP/2 window). Then it takes their batches.
+    #[test]
+    fn many_greedy_streams_stay_within_the_learners_ingest_budget() {
+        use std::io::BufRead;
+        const STREAMS: u32 = 128;
+        const CHANNELS: usize = 16;
+        const BUDGET: u64 = 64 << 20;
+        let cfg = run_config(TransportKind::Grpc, "budget");
+        let mut learner = Command::new(HELPER)
+            .args(["learner", "--kind", "grpc", "--run", &cfg.run_id])
+            .args(["--listen", "127.0.0.1:0", "--max-actors", "200"])
+            .args(["--ingest-bytes", &BUDGET.to_string(), "--hold-ms", "8000"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut lines = std::io::BufReader::new(learner.stdout.take().unwrap()).lines();
+        let mut line =
+            || serde_json::from_str::<serde_json::Value>(&lines.next().unwrap().unwrap()).unwrap();
+        let addr = format!("http://{}", line()["listening"].as_str().unwrap());
+        let baseline = rss_bytes(learner.id());
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let run_id = cfg.run_id.clone();
+        let streams = rt.block_on(async move {
+            let mut channels = Vec::new();
+            for _ in 0..CHANNELS {
+                let channel = tonic::transport::Endpoint::from_shared(addr.clone())
+                    .unwrap()
+                    .connect()
+                    .await
+                    .unwrap();
+                channels.push(channel);
+            }
+            let mut streams = Vec::new();
+            for actor in 0..STREAMS {
+                let mut client = LearnerClient::new(channels[actor as usize % CHANNELS].clone());
+                let run_id = run_id.clone();
+                let batches = tokio_stream::iter((0u64..).map(move |seq| {
+                    let records: Vec<Transition> = (0..1024)
+                        .map(|i| testing::numbered(dims(), actor, 0, seq * 1024 + i))
+                        .collect();
+                    v1::TransitionBatch {
+                        actor_id: actor,
+                        batch_seq: seq,
+                        ..batch(&run_id, &records)
+                    }
+                }));
+                // The credit is read and ignored: a dropped answer would cancel the stream.
+                streams.push(tokio::spawn(async move {
+                    let mut credits = client.stream_transitions(batches).await?.into_inner();
+                    while credits.message().await?.is_some() {}
+                    Ok::<_, tonic::Status>(())
+                }));
+            }
+            streams
+        });
+        let held = line();
+        let grown = held["hwm_kb"].as_u64().unwrap() * 1024 - baseline;
+        assert!(
+            grown <= BUDGET,
+            "the learner grew by {} MiB with {STREAMS} streams, over its {} MiB budget",
+            grown >> 20,
+            BUDGET >> 20
+        );
+        // Then it takes what they send, many times what the budget holds at once: no stream
+        // waiting for a slot blocks the others.
+        let wanted = 4 * u64::from(STREAMS) * 1024;
+        let started = Instant::now();
+        let mut received = 0;
+        while received < wanted && started.elapsed() < DEADLINE {
+            received = line()["received"].as_u64().unwrap();
+        }
+        assert!(
+            received >= wanted,
+            "the learner took only {received} transitions"
+        );
+        let _ = learner.kill();
+        let _ = learner.wait();
+        for s in streams {
+            s.abort();
+        }
+        eprintln!(
+            "{STREAMS} greedy streams: the learner grew by {} KiB",
+            grown >> 10
+        );
+    }
+
     #[test]
     fn grpc_learner_rejects_malformed_batches_with_invalid_argument() {
         let mut cfg = run_config(TransportKind::Grpc, "raw");

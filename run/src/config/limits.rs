@@ -18,6 +18,12 @@ pub struct LimitsConfig {
     pub max_abs_action: f32,
     /// Largest |reward| of any subtask.
     pub max_abs_reward: f32,
+    /// Most actors one run takes, spawned and joined: the coordinator's slots, the learner's
+    /// streams and the shared memory's publishers are all sized by it.
+    pub max_actors: usize,
+    /// Bytes the learner's gRPC ingest may hold across all streams and connections: batches
+    /// read and not yet trained on, and the HTTP/2 windows (see docs/operations.md, "Memory").
+    pub ingest_bytes: u64,
 }
 
 impl Default for LimitsConfig {
@@ -26,9 +32,22 @@ impl Default for LimitsConfig {
             max_abs_obs: 1e4,
             max_abs_action: 2.0,
             max_abs_reward: 1e4,
+            max_actors: DEFAULT_MAX_ACTORS,
+            ingest_bytes: DEFAULT_INGEST_BYTES,
         }
     }
 }
+
+/// The default of `limits.max_actors`.
+pub const DEFAULT_MAX_ACTORS: usize = 16;
+/// The largest `limits.max_actors`: an actor id must fit the shared-memory record's 12 bits.
+pub const MAX_ACTORS_LIMIT: usize = 4095;
+/// The default of `limits.ingest_bytes`, 256 MiB: with the replay and the nets it fits the
+/// 2 GiB the Kubernetes manifests give the learner's pod.
+pub const DEFAULT_INGEST_BYTES: u64 = 256 << 20;
+/// The smallest `limits.ingest_bytes`: room for the HTTP/2 windows of every stream at their
+/// smallest (32 MiB) and as much again for batches.
+pub const MIN_INGEST_BYTES: u64 = 64 << 20;
 
 impl LimitsConfig {
     /// The same bounds as the wire check takes them.
@@ -42,8 +61,23 @@ impl LimitsConfig {
 }
 
 impl LimitsConfig {
-    /// Every bound positive and finite.
+    /// Every bound positive and finite, the run's size within what the transport holds.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=MAX_ACTORS_LIMIT).contains(&self.max_actors) {
+            return Err(invalid(
+                "limits.max_actors",
+                format!("{} is not in 1..={MAX_ACTORS_LIMIT}", self.max_actors),
+            ));
+        }
+        if self.ingest_bytes < MIN_INGEST_BYTES {
+            return Err(invalid(
+                "limits.ingest_bytes",
+                format!(
+                    "{} is below the smallest budget, {MIN_INGEST_BYTES} (64 MiB)",
+                    self.ingest_bytes
+                ),
+            ));
+        }
         self.values().validate().map_err(|e| match e {
             psqd_core::wire::WireError::BadLimit { key, value } => {
                 invalid(key, format!("{value} must be positive and finite"))
@@ -53,16 +87,16 @@ impl LimitsConfig {
     }
 }
 
-/// Most actors one run takes: the coordinator's slots, the learner's streams and the shared
-/// memory publishers are all sized by it.
-pub const MAX_ACTORS: usize = 16;
-
-/// Local actors within [`MAX_ACTORS`]; none only when actors join over gRPC.
-pub(super) fn validate_actors(actors: usize, transport: TransportKind) -> Result<(), ConfigError> {
-    if actors > MAX_ACTORS {
+/// Local actors within `limits.max_actors`; none only when actors join over gRPC.
+pub(super) fn validate_actors(
+    actors: usize,
+    transport: TransportKind,
+    max_actors: usize,
+) -> Result<(), ConfigError> {
+    if actors > max_actors {
         return Err(invalid(
             "actors",
-            format!("{actors} is not in 0..={MAX_ACTORS}"),
+            format!("{actors} is not in 0..={max_actors} (limits.max_actors)"),
         ));
     }
     if actors == 0 && transport != TransportKind::Grpc {

@@ -24,7 +24,7 @@ pub use budgets::BudgetConfig;
 pub use env_server::{EnvProtocol, EnvServerConfig, ServedSpec};
 pub use eval::EvalConfig;
 pub use learner::{LearnerConfig, SamplerConfig, SamplerKind, SubtaskSettings, ValueEstimator};
-pub use limits::{LimitsConfig, MAX_ACTORS};
+pub use limits::{DEFAULT_INGEST_BYTES, DEFAULT_MAX_ACTORS, LimitsConfig, MIN_INGEST_BYTES};
 pub use network::{DEFAULT_LISTEN, TlsConfig, TransportKind, advertised};
 pub use processes::{ActorConfig, SupervisionConfig};
 pub use subtasks::{RewardRef, SubtaskConfig};
@@ -320,7 +320,8 @@ impl RunConfig {
             invalid(key, e.to_string())
         })?;
         network::validate(&file)?;
-        limits::validate_actors(file.actors, file.transport)?;
+        file.limits.validate()?;
+        limits::validate_actors(file.actors, file.transport, file.limits.max_actors)?;
         if file.deterministic && file.actors == 0 {
             return Err(invalid(
                 "deterministic",
@@ -329,7 +330,6 @@ impl RunConfig {
         }
         file.budgets.validate()?;
         file.actor.validate()?;
-        file.limits.validate()?;
         file.supervision.validate(&file.actor)?;
         file.baselines.validate(file.subtasks.len())?;
         Ok(Self { file, spec, task })

@@ -518,7 +518,7 @@ fn a_flood_of_wrong_tokens_is_refused_counted_and_logged_once() {
         &["budgets.pretrain_env_steps=3000"],
     );
     wait_for_steps(&mut c);
-    let (reg, _) = forged_registration(&c.addr, &dir, &seen.run_id, 9);
+    let (reg, _) = register_as(&c.addr, &dir, &seen.run_id, Some(9));
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -558,55 +558,13 @@ fn a_flood_of_wrong_tokens_is_refused_counted_and_logged_once() {
     completes(c, &dir, &seen);
 }
 
-/// Registers as actor `id` with the run's token (retrying until the learner registered), and
-/// returns the answer and the token.
-fn forged_registration(
-    addr: &str,
-    run_dir: &Path,
-    run_id: &str,
-    id: u32,
-) -> (psqd_proto::v1::RegisterActorResponse, String) {
-    use psqd_proto::v1 as pb;
-    let token = std::fs::read_to_string(run_dir.join("token")).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    let (mut client, _) = rt
-        .block_on(psqd_transport::control::join_run(
-            addr,
-            None,
-            false,
-            Some(run_id),
-            Duration::from_secs(10),
-        ))
-        .unwrap();
-    let mut reg = None;
-    wait_until("the learner to register", Duration::from_secs(30), || {
-        reg = rt
-            .block_on(client.register_actor(pb::RegisterActorRequest {
-                run_id: run_id.into(),
-                token: token.clone(),
-                actor_id: Some(id),
-                pid: std::process::id(),
-                host: "forger".into(),
-                transports: vec![pb::TransportKind::Grpc as i32],
-                actor_credential: String::new(),
-            }))
-            .ok()
-            .map(|r| r.into_inner());
-        reg.is_some()
-    });
-    (reg.unwrap(), token)
-}
-
 fn forged_grpc_sink(
     addr: &str,
     run_dir: &Path,
     run_id: &str,
     id: u32,
 ) -> Box<dyn psqd_transport::TransitionSink> {
-    let (reg, token) = forged_registration(addr, run_dir, run_id, id);
+    let (reg, token) = register_as(addr, run_dir, run_id, Some(id));
     sink_as(run_id, &reg, token, Some(&reg.actor_credential), id).unwrap()
 }
 
@@ -712,7 +670,7 @@ fn an_actors_token_cannot_act_as_another_actor() {
 
     // As actor 9 (what the token rightly gets), streaming in actor 0's name, or with no
     // credential at all.
-    let (reg, token) = forged_registration(&c.addr, &dir, &seen.run_id, 9);
+    let (reg, token) = register_as(&c.addr, &dir, &seen.run_id, Some(9));
     let dims = WireDims::new(2, 2, 3).unwrap();
     let record = |actor_id| {
         Transition::new(

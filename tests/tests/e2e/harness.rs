@@ -526,3 +526,45 @@ pub fn task_spec() -> psqd_core::EnvSpec {
     spec.subtasks.truncate(TASK_SUBTASKS);
     spec
 }
+
+/// Registers as an actor (`id`, or the next free one) with the run's token, as an actor on
+/// another host would (retrying until the learner registered); returns the answer and the token.
+pub fn register_as(
+    addr: &str,
+    run_dir: &Path,
+    run_id: &str,
+    id: Option<u32>,
+) -> (psqd_proto::v1::RegisterActorResponse, String) {
+    use psqd_proto::v1 as pb;
+    let token = std::fs::read_to_string(run_dir.join("token")).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let (mut client, _) = rt
+        .block_on(psqd_transport::control::join_run(
+            addr,
+            None,
+            false,
+            Some(run_id),
+            Duration::from_secs(10),
+        ))
+        .unwrap();
+    let mut reg = None;
+    wait_until("the learner to register", Duration::from_secs(30), || {
+        reg = rt
+            .block_on(client.register_actor(pb::RegisterActorRequest {
+                run_id: run_id.into(),
+                token: token.clone(),
+                actor_id: id,
+                pid: std::process::id(),
+                host: "forger".into(),
+                transports: vec![pb::TransportKind::Grpc as i32],
+                actor_credential: String::new(),
+            }))
+            .ok()
+            .map(|r| r.into_inner());
+        reg.is_some()
+    });
+    (reg.unwrap(), token)
+}

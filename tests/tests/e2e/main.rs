@@ -11,6 +11,7 @@ mod faults;
 mod harness;
 mod layout;
 mod learning_result;
+mod many_actors;
 mod obstacle_pretrain;
 mod obstacle_walls;
 mod pacing;

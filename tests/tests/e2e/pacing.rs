@@ -16,7 +16,7 @@ const PRETRAIN: u64 = 2000;
 const ADAPT: u64 = 800;
 const RATIO: u64 = 1;
 
-fn checkpoint_state(dir: &Path, phase: &str) -> serde_json::Value {
+pub(crate) fn checkpoint_state(dir: &Path, phase: &str) -> serde_json::Value {
     let root = dir.join("checkpoints");
     let ck = psqd_learner::checkpoint::find(&root, phase)
         .expect("the checkpoints are readable")

@@ -6,7 +6,10 @@
 //!     [--arrivals fixed | poisson]`
 //! `psqd-transport-helper weights --kind shm --run R [--addr URL] --until-version 50 [--hold]`
 //! `psqd-transport-helper learner --kind shm --run R`: receives until killed, printing
-//! `{"received":N}` (transitions so far) after every batch that arrives.
+//! `{"received":N}` (transitions so far) after every batch that arrives. With
+//! `--hold-ms H [--ingest-bytes B]` it first prints `{"listening":ADDR}`, takes nothing for H
+//! ms (its senders fill whatever it lets them), then prints its memory as
+//! `{"rss_kb":R,"hwm_kb":P}` (from /proc/self/status) and receives as above.
 //!
 //! gRPC over TLS: the learner takes `--listen ADDR --tls-cert PEM --tls-key PEM`, actors and
 //! subscribers `--ca PEM` (with `--addr HOST:PORT`).
@@ -88,6 +91,7 @@ impl Args {
         let mut cfg = TransportConfig::new(&run, &spec, kind).map_err(|e| e.to_string())?;
         cfg.limits.max_actors = self.get("max-actors", Some(cfg.limits.max_actors))?;
         cfg.limits.max_batch = self.get("max-batch", Some(cfg.limits.max_batch))?;
+        cfg.limits.ingest_bytes = self.get("ingest-bytes", Some(cfg.limits.ingest_bytes))?;
         cfg.limits.max_weights_bytes =
             self.get("max-weights-bytes", Some(cfg.limits.max_weights_bytes))?;
         cfg.shm.buffer_batches = self.get("buffer-batches", Some(cfg.shm.buffer_batches))?;
@@ -124,7 +128,7 @@ fn run() -> Result<(), String> {
     match args.mode.as_str() {
         "actor" => actor(&args, &cfg).map_err(|e| e.to_string()),
         "weights" => weights(&args, &cfg).map_err(|e| e.to_string()),
-        "learner" => learner(&cfg).map_err(|e| e.to_string()),
+        "learner" => learner(&args, &cfg).map_err(|e| e.to_string()),
         other => Err(format!("unknown mode {other:?}")),
     }
 }
@@ -226,12 +230,42 @@ fn weights(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
 }
 
 /// A learner process to kill: receives forever, reporting its running total.
-fn learner(cfg: &TransportConfig) -> Result<(), TransportError> {
+fn learner(args: &Args, cfg: &TransportConfig) -> Result<(), TransportError> {
     use std::io::Write;
     let mut ports = psqd_transport::open_learner(cfg)?;
-    eprintln!("ready");
-    let (mut out, mut total) = (Vec::new(), 0usize);
+    let hold = args.flags.get("hold-ms").map(|ms| ms.parse::<u64>());
     let mut stdout = std::io::stdout().lock();
+    let print = |out: &mut std::io::StdoutLock, line: String| {
+        writeln!(out, "{line}")
+            .and_then(|()| out.flush())
+            .map_err(|e| config_err(format!("stdout: {e}")))
+    };
+    if let Some(hold) = hold {
+        let hold = hold.map_err(|e| config_err(format!("--hold-ms: {e}")))?;
+        let addr = ports.grpc_addr.map(|a| a.to_string()).unwrap_or_default();
+        print(&mut stdout, format!("{{\"listening\":\"{addr}\"}}"))?;
+        eprintln!("ready");
+        std::thread::sleep(Duration::from_millis(hold));
+        let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+        let kb = |key: &str| {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(key))
+                .and_then(|v| v.trim().trim_end_matches(" kB").trim().parse::<u64>().ok())
+                .unwrap_or(0)
+        };
+        print(
+            &mut stdout,
+            format!(
+                "{{\"rss_kb\":{},\"hwm_kb\":{}}}",
+                kb("VmRSS:"),
+                kb("VmHWM:")
+            ),
+        )?;
+    } else {
+        eprintln!("ready");
+    }
+    let (mut out, mut total) = (Vec::new(), 0usize);
     loop {
         out.clear();
         let n = ports
@@ -239,9 +273,7 @@ fn learner(cfg: &TransportConfig) -> Result<(), TransportError> {
             .recv(&mut out, usize::MAX, Duration::from_millis(100))?;
         if n > 0 {
             total += n;
-            writeln!(stdout, "{{\"received\":{total}}}")
-                .and_then(|()| stdout.flush())
-                .map_err(|e| config_err(format!("stdout: {e}")))?;
+            print(&mut stdout, format!("{{\"received\":{total}}}"))?;
         }
     }
 }

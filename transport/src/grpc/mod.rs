@@ -3,14 +3,16 @@
 //! (server streaming).
 //!
 //! Pacing is application-level credit per stream, stated once with both its halves in
-//! `credit.rs`. Message sizes are limited explicitly on both ends ([`max_batch_message`],
-//! [`max_weights_message`]).
+//! `credit.rs`; what the learner holds over all streams is bounded by `budget.rs`. Message
+//! sizes are limited explicitly on both ends ([`max_batch_message`], [`max_weights_message`]).
 //!
 //! The code, by concept: `options.rs` ([`GrpcOptions`], the message limits), `token.rs` (the
-//! run's token on each call), `identity.rs` (which actor a stream is), `server.rs` (the learner: [`open_learner`], [`GrpcSource`],
+//! run's token on each call), `identity.rs` (which actor a stream is), `budget.rs` (the
+//! ingest budget), `server.rs` (the learner: [`open_learner`], [`GrpcSource`],
 //! [`GrpcWeightsPublisher`]), `client.rs` (the actor: [`GrpcSink`], [`GrpcWeightsSubscriber`])
 //! and `credit.rs`.
 
+mod budget;
 mod client;
 mod credit;
 mod identity;

@@ -18,6 +18,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
+use super::budget::IngestBudget;
 use super::credit::{StreamCredit, grant_credit};
 use super::options::{max_batch_message, max_weights_message};
 use super::runtime;
@@ -27,6 +28,10 @@ use crate::{
     SourceStats, TransitionSource, TransportConfig, TransportError, WeightsPublisher, check_weights,
 };
 use psqd_core::credential::{Credentials, Issued};
+
+/// How long a connection to the learner may go without a call that passes the token check
+/// before it is closed: a client cannot hold a connection slot without the run's token.
+pub const AUTH_DEADLINE: Duration = Duration::from_secs(10);
 
 /// The learner's latest weights, as the server streams them.
 type Latest = Option<Arc<v1::WeightsSnapshot>>;
@@ -38,6 +43,9 @@ type Latest = Option<Arc<v1::WeightsSnapshot>>;
 struct Queued {
     records: Vec<Transition>,
     credit: Arc<StreamCredit>,
+    /// Its slot of the ingest budget, given back when the batch is dropped (taken, or left
+    /// with a failed stream).
+    _budget: tokio::sync::OwnedSemaphorePermit,
     copy_of: usize,
 }
 
@@ -49,6 +57,8 @@ struct Ingest {
     max_batch: usize,
     /// Credit window of every stream, in batches.
     window: usize,
+    /// The ingest budget's batch slots, shared by every stream ([`IngestBudget`]).
+    budget: Arc<tokio::sync::Semaphore>,
     batches: mpsc::Sender<Queued>,
     rejected: Arc<Mutex<SourceStats>>,
     /// One log line per kind of rejection per interval: a peer that sends nothing but bad
@@ -196,6 +206,12 @@ impl Ingest {
         let mut summary = v1::PushTransitionsResponse::default();
         loop {
             credit.spend().await?;
+            // A slot of the run's budget too: over all streams, no more batches are held than
+            // the budget has room for (FIFO, so every stream gets its turn).
+            let slot = Arc::clone(&self.budget)
+                .acquire_owned()
+                .await
+                .map_err(|_| Status::internal("ingest budget closed"))?;
             let batch = match stream.message().await {
                 Ok(Some(batch)) => batch,
                 Ok(None) => break,
@@ -222,12 +238,14 @@ impl Ingest {
                 Queued {
                     records: Vec::new(),
                     credit: Arc::clone(&credit),
+                    _budget: slot,
                     copy_of: records.len(),
                 }
             } else {
                 Queued {
                     records,
                     credit: Arc::clone(&credit),
+                    _budget: slot,
                     copy_of: 0,
                 }
             };
@@ -244,6 +262,9 @@ impl Ingest {
 struct LearnerService {
     ingest: Arc<Ingest>,
     token: Option<String>,
+    /// Marks the connections that made an authenticated call (the others are closed at
+    /// [`AUTH_DEADLINE`]).
+    authenticated: crate::admission::Authenticated,
     weights: watch::Receiver<Latest>,
 }
 
@@ -264,6 +285,7 @@ impl Learner for LearnerService {
     ) -> Result<Response<v1::PushTransitionsResponse>, Status> {
         check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
         let who = self.ingest.identify(request.metadata())?;
+        self.authenticated.mark(request.remote_addr());
         let credit = Arc::new(StreamCredit::new(self.ingest.window));
         let summary = self.ingest.read(request.into_inner(), credit, who).await?;
         Ok(Response::new(summary))
@@ -277,6 +299,7 @@ impl Learner for LearnerService {
     ) -> Result<Response<Self::StreamTransitionsStream>, Status> {
         check_token(&self.token, request.metadata()).map_err(|e| self.reject(e))?;
         let who = self.ingest.identify(request.metadata())?;
+        self.authenticated.mark(request.remote_addr());
         let window = self.ingest.window;
         let credit = Arc::new(StreamCredit::new(window));
         let reader = {
@@ -299,6 +322,7 @@ impl Learner for LearnerService {
         request: Request<v1::WatchWeightsRequest>,
     ) -> Result<Response<Self::WatchWeightsStream>, Status> {
         check_token(&self.token, request.metadata())?;
+        self.authenticated.mark(request.remote_addr());
         let request = request.into_inner();
         if request.run_id != self.ingest.run_id {
             return Err(TransportError::UnknownRun {
@@ -351,10 +375,14 @@ pub fn open_learner(
 ) -> Result<(GrpcSource, GrpcWeightsPublisher, SocketAddr), TransportError> {
     let runtime = runtime(2, "psqd-learner-grpc")?;
     let window = cfg.grpc.queue_batches.max(1);
-    // Every stream's window fits: within the credit, the server never waits on this queue.
-    let (batches_tx, batches_rx) = mpsc::channel(window * cfg.limits.max_actors.max(1));
+    let budget = IngestBudget::of(cfg);
+    tracing::debug!(?budget, bound = budget.bound(), "ingest budget");
+    // Every batch the budget admits fits: the server never waits on this queue.
+    let (batches_tx, batches_rx) = mpsc::channel(budget.batches);
     let (weights_tx, weights_rx) = watch::channel(None);
     let rejected = Arc::new(Mutex::new(SourceStats::default()));
+    let admission = crate::admission::Admission::new(crate::admission::MAX_CONNECTIONS)
+        .with_deadline(AUTH_DEADLINE);
     let service =
         LearnerService {
             ingest: Arc::new(Ingest {
@@ -363,6 +391,7 @@ pub fn open_learner(
                 values: cfg.limits.values,
                 max_batch: cfg.limits.max_batch,
                 window,
+                budget: Arc::new(tokio::sync::Semaphore::new(budget.batches)),
                 batches: batches_tx,
                 rejected: Arc::clone(&rejected),
                 log: Default::default(),
@@ -372,13 +401,13 @@ pub fn open_learner(
                 }),
             }),
             token: cfg.grpc.token.clone(),
+            authenticated: admission.authenticated.clone(),
             weights: weights_rx,
         };
     let server = LearnerServer::new(service)
         .max_decoding_message_size(max_batch_message(cfg))
         .max_encoding_message_size(max_weights_message(cfg));
     let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
-    let window = cfg.grpc.window_bytes;
     let listen = cfg.grpc.listen;
     let builder = crate::serve::limited_server(cfg.grpc.server_tls.as_ref())?;
     let addr = runtime.block_on(async move {
@@ -389,8 +418,9 @@ pub fn open_learner(
             .local_addr()
             .map_err(|e| TransportError::grpc("learner address", e))?;
         let router = builder
-            .initial_stream_window_size(window)
-            .initial_connection_window_size(window.saturating_mul(4))
+            .max_concurrent_streams(super::budget::STREAMS_PER_CONNECTION)
+            .initial_stream_window_size(budget.stream_window)
+            .initial_connection_window_size(budget.connection_window)
             .add_service(server);
         let (router, _health) =
             crate::serve::add_health_and_reflection(router, &[psqd_proto::LEARNER_SERVICE]).await?;
@@ -398,7 +428,7 @@ pub fn open_learner(
             let shutdown = async {
                 let _ = shutdown_rx.await;
             };
-            let incoming = crate::serve::limit_connections(incoming, crate::serve::MAX_CONNECTIONS);
+            let incoming = crate::admission::admit(incoming, admission);
             if let Err(err) = router
                 .serve_with_incoming_shutdown(incoming, shutdown)
                 .await
