@@ -4,6 +4,7 @@
 //! evaluation and the report. [`up`] puts it together. [`serve`] answers with a finished run's
 //! agent ([`policy_service`]).
 
+pub mod child_log;
 pub mod health;
 pub mod hub;
 pub mod live;

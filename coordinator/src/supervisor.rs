@@ -5,6 +5,7 @@
 //! one that ran for `stable_after` before dying gets its restart budget back. Every child gets
 //! `PR_SET_PDEATHSIG`, so none outlives the coordinator even when it is killed with SIGKILL.
 
+use crate::child_log::{MAX_LOG_BYTES, RotatingLog};
 use anyhow::{Context, Result, bail};
 use psqd_run::RunDir;
 use std::os::unix::process::CommandExt;
@@ -156,19 +157,10 @@ impl Supervisor {
             }
         }
         cmd.env_remove("PSQD_TOKEN").env_remove("PSQD_ACTOR_TOKEN");
-        let log = RunDir::new(&s.run_dir).log(&match role {
-            Role::Learner => "learner".to_owned(),
-            Role::Actor(id) => format!("actor-{id}"),
-        });
-        let stderr = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&log)
-            .map(Stdio::from)
-            .unwrap_or_else(|_| Stdio::null());
+        // Its stderr comes through a pipe to its log file, which is bounded (`child_log.rs`).
         cmd.stdin(Stdio::null())
             .stdout(Stdio::null())
-            .stderr(stderr);
+            .stderr(Stdio::piped());
         // Own process group: a Ctrl-C at the terminal reaches the coordinator, which drains the
         // children in order, instead of killing them all mid-write.
         cmd.process_group(0);
@@ -199,11 +191,21 @@ impl Supervisor {
         if let Role::Actor(id) = role {
             self.write_ticket(id)?;
         }
-        let child = self
+        let mut child = self
             .command(role)
             .spawn()
             .with_context(|| format!("starting the {role}"))?;
         let pid = child.id();
+        if let Some(stderr) = child.stderr.take() {
+            let path = RunDir::new(&self.spec.run_dir).log(&match role {
+                Role::Learner => "learner".to_owned(),
+                Role::Actor(id) => format!("actor-{id}"),
+            });
+            let log = RotatingLog::open(&path, MAX_LOG_BYTES)
+                .with_context(|| format!("opening {}", path.display()))?;
+            crate::child_log::copy_in_background(stderr, log)
+                .context("starting the thread of a child's log")?;
+        }
         let now = Instant::now();
         match self.slots.iter_mut().find(|s| s.role == role) {
             Some(slot) => {

@@ -5,6 +5,7 @@ pub mod acting;
 pub mod credential;
 pub mod durable;
 pub mod export;
+pub mod fault;
 pub mod host;
 pub mod nn;
 pub mod peer_text;

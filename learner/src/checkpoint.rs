@@ -275,6 +275,7 @@ pub fn write_with(
         std::fs::create_dir(&tmp)?;
         for (file, bytes) in &files {
             durable::write_new_synced(&tmp.join(file), bytes)?;
+            psqd_core::fault::point(&format!("checkpoint:wrote:{file}"));
         }
         // 2. The manifest last: its presence says the files before it are complete.
         let json = serde_json::to_vec_pretty(&manifest).expect("plain data serialises");
@@ -282,7 +283,9 @@ pub fn write_with(
         durable::sync_dir(&tmp)?;
         // 3. The final name, durably: the checkpoint exists from here on.
         std::fs::rename(&tmp, &dir)?;
-        durable::sync_dir(root)
+        durable::sync_dir(root)?;
+        psqd_core::fault::point("checkpoint:renamed");
+        Ok(())
     })();
     if let Err(e) = written {
         let _ = std::fs::remove_dir_all(&tmp);

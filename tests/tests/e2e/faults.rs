@@ -862,3 +862,145 @@ fn second_sigint_exits_at_once_and_the_last_good_checkpoint_stays() {
     resume_completes(&dir);
     assert_resumed_from(&dir, &name_of(&newest));
 }
+
+/// The learner is killed with SIGKILL in the middle of writing a checkpoint, between two of
+/// its files (fault point `checkpoint:wrote:replay.bin`: the weights, the learner's state and
+/// the replay are on disk, the state and the manifest are not). Its supervisor restarts it;
+/// it resumes from the newest complete checkpoint, the torn one never becomes `LATEST` and is
+/// cleared away, and the run completes.
+#[test]
+fn learner_killed_mid_checkpoint_write_resumes_from_the_last_complete_one() {
+    let tmp = TempDir::new("kill-mid-checkpoint");
+    let dir = tmp.0.join("run");
+    let arm = tmp.0.join("arm");
+    let fault_spec = format!("checkpoint:wrote:replay.bin@{}", arm.display());
+    let mut c = Coordinator::up_with_env(
+        &dir,
+        &[],
+        &fault(&["budgets.pretrain_env_steps=30000"]),
+        &[("PSQD_FAULT", OsStr::new(&fault_spec))],
+    );
+    let seen = prove_scans_see(&dir);
+    let learner = child_pid(&mut c, "role=learner");
+    wait_until("a periodic checkpoint", Duration::from_secs(90), || {
+        checkpoint_of(&dir, "periodic").is_some()
+    });
+    // Armed: the next checkpoint the learner writes is its last.
+    std::fs::write(&arm, b"").unwrap();
+    let died = c.wait_for(
+        |l| l.contains("child died") && l.contains("role=learner"),
+        Duration::from_secs(60),
+    );
+    assert!(died.contains("signal: 9"), "{died}");
+    assert!(!arm.exists(), "the fault point was not reached");
+    // What it left: a temporary directory with some files and no manifest, never LATEST.
+    let (latest, _) = latest_verified(&dir);
+    let restarted = pid_of(&c.wait_for(
+        |l| l.contains("started") && l.contains("role=learner"),
+        Duration::from_secs(60),
+    ));
+    assert_ne!(restarted, learner);
+    let log = completes(c, &dir, &seen);
+    assert!(log.contains("learner"), "{log}");
+    // The restarted learner resumed from a complete checkpoint no older than LATEST at the kill.
+    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    let resumed = learner_log
+        .lines()
+        .rfind(|l| l.contains("learner resumed"))
+        .unwrap_or_else(|| panic!("the learner never resumed:\n{learner_log}"));
+    let name = name_of(&latest);
+    let seq = |n: &str| n[..6].parse::<u64>().unwrap();
+    let from = resumed
+        .split(|c: char| c == '/' || c.is_whitespace() || c == '"')
+        .find(|w| {
+            w.len() > 7 && w[..6].bytes().all(|b| b.is_ascii_digit()) && w.as_bytes()[6] == b'-'
+        })
+        .unwrap_or_else(|| panic!("no checkpoint name in {resumed:?}"));
+    assert!(
+        seq(from) >= seq(&name),
+        "resumed from {from}, older than {name}"
+    );
+    let debris: Vec<_> = std::fs::read_dir(checkpoints(&dir))
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+        .map(|e| e.path())
+        .collect();
+    assert!(debris.is_empty(), "the torn checkpoint is left: {debris:?}");
+}
+
+/// The checkpoints live on a 32 MiB tmpfs, filled up by a ballast file mid pre-training: the
+/// learner's periodic checkpoints hit ENOSPC and are skipped with a warning, the learner trains
+/// on without a restart, and once the ballast is gone the phase checkpoints are written and
+/// the run completes.
+#[test]
+fn a_full_disk_skips_periodic_checkpoints_and_the_run_completes() {
+    let tmp = TempDir::new("enospc");
+    let dir = tmp.0.join("run");
+    let ck = checkpoints(&dir);
+    std::fs::create_dir_all(&ck).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=32m", "psqd-e2e-enospc"])
+        .arg(&ck)
+        .status()
+        .expect("mount runs");
+    assert!(
+        mounted.success(),
+        "mounting a tmpfs needs root (this test never skips)"
+    );
+    struct Unmount(PathBuf);
+    impl Drop for Unmount {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount")
+                .arg("-l")
+                .arg(&self.0)
+                .status();
+        }
+    }
+    let _unmount = Unmount(ck.clone());
+    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=40000"]));
+    let seen = prove_scans_see(&dir);
+    let learner = child_pid(&mut c, "role=learner");
+    wait_until("a periodic checkpoint", Duration::from_secs(90), || {
+        checkpoint_of(&dir, "periodic").is_some()
+    });
+    // Fill the file system: what is left is too little for any checkpoint.
+    let ballast = ck.join("ballast");
+    let filled = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "dd if=/dev/zero of={} bs=64k 2>/dev/null; sync",
+            ballast.display()
+        ))
+        .status()
+        .unwrap();
+    assert!(filled.success() || ballast.exists());
+    let learner_log = dir.join("logs/learner.log");
+    wait_until(
+        "a skipped periodic checkpoint",
+        Duration::from_secs(60),
+        || {
+            std::fs::read_to_string(&learner_log)
+                .is_ok_and(|l| l.contains("no space for a periodic checkpoint: skipped"))
+        },
+    );
+    std::fs::remove_file(&ballast).unwrap();
+    let log = completes(c, &dir, &seen);
+    assert!(
+        !log.lines()
+            .any(|l| l.contains("child died") && l.contains("role=learner")),
+        "the learner died of the full disk:\n{log}"
+    );
+    assert!(
+        log.lines()
+            .filter(|l| l.contains("started") && l.contains("role=learner"))
+            .all(|l| pid_of(l) == learner),
+        "{log}"
+    );
+    for phase in ["pretrain", "adapt[2]", "adapt[3]"] {
+        assert!(
+            checkpoint_of(&dir, phase).is_some(),
+            "no {phase} checkpoint"
+        );
+    }
+}

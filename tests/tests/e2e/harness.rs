@@ -93,7 +93,18 @@ pub fn fault(extra: &[&str]) -> Vec<String> {
 impl Coordinator {
     /// Starts `coordinator up` on a free port with `--set` overrides; waits for its address.
     pub fn up(run_dir: &Path, args: &[&str], sets: &[String]) -> Self {
+        Self::up_with_env(run_dir, args, sets, &[])
+    }
+
+    /// [`Coordinator::up`] with `env` set for the coordinator (and so its children).
+    pub fn up_with_env(
+        run_dir: &Path,
+        args: &[&str],
+        sets: &[String],
+        env: &[(&str, &std::ffi::OsStr)],
+    ) -> Self {
         let mut cmd = Command::new(bin("coordinator"));
+        cmd.envs(env.iter().copied());
         cmd.arg("up")
             .arg("--run-dir")
             .arg(run_dir)
