@@ -34,14 +34,14 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// How to reach the run. Its `Debug` leaves the token out.
-#[derive(Clone)]
+/// How to reach the run. Its `Debug` prints no secret.
+#[derive(Debug, Clone)]
 pub struct ActorArgs {
     /// The coordinator's address, `HOST:PORT` or a URL.
     pub coordinator: String,
     /// The run to join; asked from the coordinator when absent.
     pub run_id: Option<String>,
-    pub token: String,
+    pub token: Secret,
     /// The ticket of the slot the coordinator's supervisor started this process for (a
     /// spawned actor only): without it, that slot refuses the actor.
     pub ticket: Option<psqd_core::secret::Secret>,
@@ -56,22 +56,6 @@ pub struct ActorArgs {
     pub learner: Option<String>,
     /// Give up when the coordinator has not answered for this long.
     pub coordinator_timeout: Duration,
-}
-
-impl std::fmt::Debug for ActorArgs {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ActorArgs")
-            .field("coordinator", &self.coordinator)
-            .field("run_id", &self.run_id)
-            .field("token", &"<redacted>")
-            .field("ticket", &self.ticket)
-            .field("ca", &self.ca)
-            .field("insecure", &self.insecure)
-            .field("actor_id", &self.actor_id)
-            .field("learner", &self.learner)
-            .field("coordinator_timeout", &self.coordinator_timeout)
-            .finish()
-    }
 }
 
 /// Progress shared between the environment loop and the heartbeat thread.
@@ -129,7 +113,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     ))?;
     let request = RegisterActorRequest {
         run_id: run_id.clone(),
-        token: args.token.clone(),
+        token: args.token.expose().to_owned(),
         actor_id: args.actor_id,
         pid: std::process::id(),
         host: hostname(),
@@ -201,7 +185,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         let shared = shared.clone();
         let who = Who {
             run_id: run_id.clone(),
-            token: args.token.clone(),
+            token: args.token.expose().to_owned(),
             actor_id,
             credential,
             rejoin,

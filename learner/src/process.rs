@@ -18,6 +18,7 @@ use crate::replay::ReplayBuffer;
 use crate::rounds::Rounds;
 use crate::trainer::Learner;
 use anyhow::{Context, Result, bail};
+use psqd_core::secret::Secret;
 use psqd_core::{EnvSpec, Rng, Transition};
 use psqd_proto::v1::{
     self as pb, LearnerControl, LearnerReport, RegisterLearnerRequest, SubtaskProgress,
@@ -37,10 +38,10 @@ pub struct LearnerArgs {
     pub coordinator: String,
     pub run_id: Option<String>,
     /// The learner's token for the coordinator.
-    pub token: String,
+    pub token: Secret,
     /// The token the gRPC data service takes transitions and weights subscriptions with (the
     /// actors'); empty: `token`.
-    pub actor_token: String,
+    pub actor_token: Secret,
     /// Where checkpoints are written (the run directory's `checkpoints/` when spawned by `up`).
     pub checkpoint_dir: PathBuf,
     /// Where the gRPC data service listens (transport = grpc).
@@ -112,7 +113,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let reg_probe = rt
         .block_on(client.register_learner(RegisterLearnerRequest {
             run_id: run_id.clone(),
-            token: args.token.clone(),
+            token: args.token.expose().to_owned(),
             pid: std::process::id(),
             host: String::new(),
             listen_addr: String::new(),
@@ -147,7 +148,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         // The control token keys the actors' credentials. A learner that holds it, apart from
         // the actors' token, takes from each stream the batches of its own actor only.
         if !args.token.is_empty() && *data_token != args.token {
-            tcfg.grpc.credential_key = Some(psqd_core::secret::Secret::new(args.token.clone()));
+            tcfg.grpc.credential_key = Some(args.token.clone());
         }
         let t = &run_cfg.file.tls;
         if t.enabled() {
@@ -163,7 +164,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         rt.block_on(
             client.register_learner(RegisterLearnerRequest {
                 run_id: run_id.clone(),
-                token: args.token.clone(),
+                token: args.token.expose().to_owned(),
                 pid: std::process::id(),
                 host: String::new(),
                 listen_addr: match run_cfg.file.learner_advertise.as_str() {
@@ -293,7 +294,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
             while !shared.stop.load(Ordering::SeqCst) {
                 let mut report = shared.report.lock().expect("report").clone();
                 report.run_id = run_id.clone();
-                report.token = token.clone();
+                report.token = token.expose().to_owned();
                 match rt.block_on(async {
                     tokio::time::timeout(Duration::from_secs(2), client.learner_heartbeat(report)).await
                 }) {

@@ -1325,7 +1325,7 @@ mod grpc_raw {
     #[test]
     fn grpc_learner_rejects_malformed_batches_with_invalid_argument() {
         let mut cfg = run_config(TransportKind::Grpc, "raw");
-        cfg.grpc.token = Some("s3cret".into());
+        cfg.grpc.token = Some(psqd_core::secret::Secret::new("s3cret"));
         let mut ports = learner(&mut cfg);
         let addr = cfg.grpc.learner_addr.clone();
         let rt = runtime();

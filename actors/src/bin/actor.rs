@@ -212,10 +212,10 @@ fn run(cli: Cli) -> Result<()> {
             coordinator_timeout_s,
         } => {
             psqd_core::secret::refuse_token_outside_files(token.is_some(), &["PSQD_TOKEN"])?;
-            let token = match token_file {
+            let token = psqd_core::secret::Secret::new(match token_file {
                 Some(path) => psqd_core::secret::read_token_file(&path)?,
                 None => String::new(),
-            };
+            });
             let ticket = ticket_file
                 .map(|path| psqd_core::secret::read_token_file(&path))
                 .transpose()?

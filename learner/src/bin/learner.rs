@@ -138,6 +138,10 @@ fn main() -> Result<()> {
                 })
             };
             let (token, actor_token) = (read(token_file)?, read(actor_token_file)?);
+            let (token, actor_token) = (
+                psqd_core::secret::Secret::new(token),
+                psqd_core::secret::Secret::new(actor_token),
+            );
             psqd_learner::process::run_learner(psqd_learner::process::LearnerArgs {
                 coordinator,
                 run_id,

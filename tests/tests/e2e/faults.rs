@@ -589,7 +589,7 @@ fn sink_as(
         psqd_transport::TransportConfig::new(run_id, &spec, psqd_transport::TransportKind::Grpc)
             .unwrap();
     cfg.grpc.learner_addr = reg.learner_addr.clone();
-    cfg.grpc.token = Some(token);
+    cfg.grpc.token = Some(psqd_core::secret::Secret::new(token.trim()));
     cfg.grpc.actor_credential = credential
         .map(|c| psqd_transport::grpc::ActorCredential::new(psqd_core::secret::Secret::new(c)));
     psqd_transport::open_sink(&cfg, id)

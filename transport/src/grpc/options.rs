@@ -15,7 +15,7 @@ pub struct GrpcOptions {
     /// Where actors find the learner, e.g. `http://10.0.0.2:50052`.
     pub learner_addr: String,
     /// Shared secret of the run; `None` accepts any caller (loopback only).
-    pub token: Option<String>,
+    pub token: Option<psqd_core::secret::Secret>,
     /// The learner's side: the run's control token, which keys the actors' credentials. Set,
     /// each stream must show a credential, and carries the batches of its actor only.
     pub credential_key: Option<psqd_core::secret::Secret>,
@@ -73,4 +73,27 @@ pub fn max_batch_message(cfg: &TransportConfig) -> usize {
 /// Largest `WeightsSnapshot` message this run accepts.
 pub fn max_weights_message(cfg: &TransportConfig) -> usize {
     cfg.limits.max_weights_bytes + MESSAGE_OVERHEAD
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use psqd_core::secret::Secret;
+
+    /// A transport config printed whole (a log line, an error) carries no token or key.
+    #[test]
+    fn its_debug_shows_no_secret() {
+        let options = GrpcOptions {
+            token: Some(Secret::new("token-text-0123")),
+            credential_key: Some(Secret::new("control-text-0123")),
+            actor_credential: Some(super::super::ActorCredential::new(Secret::new(
+                "3.1.credential-text",
+            ))),
+            ..GrpcOptions::default()
+        };
+        let shown = format!("{options:?}");
+        for secret in ["token-text", "control-text", "credential-text"] {
+            assert!(!shown.contains(secret), "{shown}");
+        }
+    }
 }

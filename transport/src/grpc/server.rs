@@ -261,7 +261,7 @@ impl Ingest {
 /// The learner's `Learner` service: validates, then queues for the learner thread.
 struct LearnerService {
     ingest: Arc<Ingest>,
-    token: Option<String>,
+    token: Option<psqd_core::secret::Secret>,
     /// Marks the connections that made an authenticated call (the others are closed at
     /// [`AUTH_DEADLINE`]).
     authenticated: crate::admission::Authenticated,

@@ -1,6 +1,7 @@
 //! The run's token on every gRPC call: the client sets it in the request's metadata, the server
 //! checks it in constant time.
 
+use psqd_core::secret::Secret;
 use tonic::Request;
 use tonic::metadata::MetadataMap;
 
@@ -11,16 +12,14 @@ pub const TOKEN_METADATA: &str = "psqd-token";
 
 /// Checks the caller's token against the run's (`None`: any caller is accepted).
 pub(super) fn check_token(
-    expected: &Option<String>,
+    expected: &Option<Secret>,
     metadata: &MetadataMap,
 ) -> Result<(), TransportError> {
     let Some(expected) = expected else {
         return Ok(());
     };
     match metadata.get(TOKEN_METADATA).map(|v| v.to_str()) {
-        Some(Ok(found)) if psqd_core::secret::ct_eq(found.as_bytes(), expected.as_bytes()) => {
-            Ok(())
-        }
+        Some(Ok(found)) if expected.matches(found) => Ok(()),
         _ => Err(TransportError::Unauthenticated),
     }
 }
@@ -28,11 +27,11 @@ pub(super) fn check_token(
 /// `message` as a request that carries the run's token, if it has one.
 pub(super) fn with_token<T>(
     message: T,
-    token: &Option<String>,
+    token: &Option<Secret>,
 ) -> Result<Request<T>, TransportError> {
     let mut request = Request::new(message);
     if let Some(token) = token {
-        let value = token.parse().map_err(|_| TransportError::Config {
+        let value = token.expose().parse().map_err(|_| TransportError::Config {
             key: "grpc.token",
             detail: "the token is not valid ASCII metadata".into(),
         })?;
@@ -50,10 +49,10 @@ mod tests {
         let mut md = MetadataMap::new();
         assert!(check_token(&None, &md).is_ok());
         assert!(matches!(
-            check_token(&Some("s3cret".into()), &md),
+            check_token(&Some(Secret::new("s3cret")), &md),
             Err(TransportError::Unauthenticated)
         ));
         md.insert(TOKEN_METADATA, "s3cret".parse().unwrap());
-        assert!(check_token(&Some("s3cret".into()), &md).is_ok());
+        assert!(check_token(&Some(Secret::new("s3cret")), &md).is_ok());
     }
 }
