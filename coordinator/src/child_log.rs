@@ -47,7 +47,11 @@ impl RotatingLog {
             bytes = &bytes[bytes.len() - self.max_bytes as usize..];
         }
         if self.written > 0 && self.written + bytes.len() as u64 > self.max_bytes {
-            std::fs::rename(&self.path, Self::rotated(&self.path))?;
+            match std::fs::rename(&self.path, Self::rotated(&self.path)) {
+                // Rotated before, its new file never made (a full disk): make it now.
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                other => other?,
+            }
             self.file = OpenOptions::new()
                 .create(true)
                 .append(true)

@@ -243,7 +243,7 @@ pub enum HubError {
     SlotTaken { id: u32, pid: u32, host: String },
     #[error(
         "actor id {0} belongs to an actor this coordinator spawns; only the process it started \
-         with that slot's ticket takes it (register without an id to join as another actor)"
+         with that slot's ticket takes it (join with an id of your own, or none)"
     )]
     Spawned(u32),
     #[error("this report is not actor {0}'s: its credential is missing, old or another's")]
@@ -635,23 +635,28 @@ impl Hub {
         }
         let now = Instant::now();
         let timeout = Duration::from_millis(self.config.file.supervision.heartbeat_timeout_ms);
-        if let Some(a) = s.actors.get(&id) {
-            let same = !presented.is_empty() && a.credential.matches(presented);
-            if !same && !a.gone && a.last_seen.elapsed() < timeout {
-                return Err(HubError::SlotTaken {
-                    id,
-                    pid: a.pid,
-                    host: a.host.clone(),
-                });
-            }
+        // The slot's holder itself: its credential, or (a spawned slot's process retrying a
+        // registration whose answer it lost) the slot's current ticket.
+        let same = !presented.is_empty()
+            && (s
+                .actors
+                .get(&id)
+                .is_some_and(|a| a.credential.matches(presented))
+                || self.tickets.is_current(id, presented));
+        if let Some(a) = s.actors.get(&id)
+            && !same
+            && !a.gone
+            && a.last_seen.elapsed() < timeout
+        {
+            return Err(HubError::SlotTaken {
+                id,
+                pid: a.pid,
+                host: a.host.clone(),
+            });
         }
         // A spawned slot, even free, takes only its process: else a token holder could take
         // it while its actor restarts, and the supervisor's new actor would be refused.
-        let same_process = s
-            .actors
-            .get(&id)
-            .is_some_and(|a| !presented.is_empty() && a.credential.matches(presented));
-        if !same_process && !self.tickets.admits(id, presented) {
+        if !same && !self.tickets.admits(id, presented) {
             return Err(HubError::Spawned(id));
         }
         s.credential_epoch += 1;
@@ -1460,6 +1465,11 @@ mod tests {
             .register_actor(Some(0), 1, "h".into(), first.expose())
             .unwrap();
         assert_eq!(id, 0);
+        // Its answer lost, the same process asks again with its ticket: the same slot.
+        let (again, _) = h
+            .register_actor(Some(0), 1, "h".into(), first.expose())
+            .unwrap();
+        assert_eq!(again, 0);
         h.actor_gone(0);
         assert_eq!(
             join(&h, Some(0), 9, "x"),

@@ -6,6 +6,7 @@ use psqd_core::secret::Secret;
 use psqd_proto::v1 as pb;
 use psqd_proto::v1::coordinator_client::CoordinatorClient;
 use psqd_run::metrics::status_json;
+use psqd_transport::grpc::with_token;
 use psqd_transport::tls::ClientTls;
 use std::fmt::Write as _;
 use std::time::Duration;
@@ -84,22 +85,6 @@ async fn connect(
         .with_context(|| format!("no coordinator answers at {addr}"))
 }
 
-/// `message` with `token` in its metadata: the coordinator then shows the whole status
-/// (pids, hosts, the run directory, rejections), else the public part.
-fn with_token<T>(message: T, token: Option<&Secret>) -> Result<tonic::Request<T>> {
-    let mut request = tonic::Request::new(message);
-    if let Some(token) = token {
-        let value = token
-            .expose()
-            .parse()
-            .map_err(|_| anyhow::anyhow!("the token is not valid ASCII metadata"))?;
-        request
-            .metadata_mut()
-            .insert(psqd_transport::grpc::TOKEN_METADATA, value);
-    }
-    Ok(request)
-}
-
 /// Streams `WatchStatus` from `addr`, calling `each` with every status (one per `interval`),
 /// until the run ends its stream or `each` returns an error.
 pub fn watch(
@@ -114,11 +99,12 @@ pub fn watch(
         .build()?;
     rt.block_on(async {
         let channel = connect(addr, tls, token, Duration::from_secs(5), None).await?;
+        // With a token the coordinator shows the whole status, else the public part.
         let request = with_token(
             pb::WatchStatusRequest {
                 interval_ms: interval.as_millis().clamp(1, u128::from(u32::MAX)) as u32,
             },
-            token,
+            &token.cloned(),
         )?;
         let mut stream = CoordinatorClient::new(channel)
             .watch_status(request)
@@ -149,7 +135,7 @@ pub fn fetch(
     rt.block_on(async {
         let channel = connect(addr, tls, token, timeout, Some(timeout)).await?;
         let status = CoordinatorClient::new(channel)
-            .get_status(with_token(pb::GetStatusRequest {}, token)?)
+            .get_status(with_token(pb::GetStatusRequest {}, &token.cloned())?)
             .await
             .with_context(|| format!("GetStatus at {addr}"))?;
         Ok(status.into_inner())

@@ -79,6 +79,9 @@ pub struct SpawnSpec {
 pub struct Supervisor {
     spec: SpawnSpec,
     slots: Vec<Slot>,
+    /// The threads copying the children's stderr into their logs; waited for (briefly) at
+    /// the end, so a child's last lines are in its log.
+    logs: Vec<std::thread::JoinHandle<()>>,
 }
 
 /// Where the `actor` and `learner` binaries are: `PSQD_BIN_DIR`, else next to this executable.
@@ -112,6 +115,7 @@ impl Supervisor {
         Ok(Self {
             spec,
             slots: Vec::new(),
+            logs: Vec::new(),
         })
     }
 
@@ -191,20 +195,29 @@ impl Supervisor {
         if let Role::Actor(id) = role {
             self.write_ticket(id)?;
         }
-        let mut child = self
-            .command(role)
+        let path = RunDir::new(&self.spec.run_dir).log(&match role {
+            Role::Learner => "learner".to_owned(),
+            Role::Actor(id) => format!("actor-{id}"),
+        });
+        // Opened before the child starts: a log that cannot be opened leaves the child without
+        // one (its stderr goes nowhere), as before, rather than failing the run.
+        let log = RotatingLog::open(&path, MAX_LOG_BYTES)
+            .inspect_err(|e| tracing::warn!(%role, path = %path.display(), error = %e, "no log for the child"))
+            .ok();
+        let mut cmd = self.command(role);
+        if log.is_none() {
+            cmd.stderr(Stdio::null());
+        }
+        let mut child = cmd
             .spawn()
             .with_context(|| format!("starting the {role}"))?;
         let pid = child.id();
-        if let Some(stderr) = child.stderr.take() {
-            let path = RunDir::new(&self.spec.run_dir).log(&match role {
-                Role::Learner => "learner".to_owned(),
-                Role::Actor(id) => format!("actor-{id}"),
-            });
-            let log = RotatingLog::open(&path, MAX_LOG_BYTES)
-                .with_context(|| format!("opening {}", path.display()))?;
-            crate::child_log::copy_in_background(stderr, log)
-                .context("starting the thread of a child's log")?;
+        if let (Some(stderr), Some(log)) = (child.stderr.take(), log) {
+            self.logs.retain(|t| !t.is_finished());
+            self.logs.push(
+                crate::child_log::copy_in_background(stderr, log)
+                    .context("starting the thread of a child's log")?,
+            );
         }
         let now = Instant::now();
         match self.slots.iter_mut().find(|s| s.role == role) {
@@ -405,6 +418,12 @@ impl Drop for Supervisor {
                 let _ = child.kill();
                 let _ = child.wait();
             }
+        }
+        // The children are gone, so their pipes end; what they wrote last reaches their logs.
+        // (A grandchild that still holds a pipe is not waited for past 2 s.)
+        let until = Instant::now() + Duration::from_secs(2);
+        while self.logs.iter().any(|t| !t.is_finished()) && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(10));
         }
     }
 }

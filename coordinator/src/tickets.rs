@@ -22,10 +22,26 @@ impl SpawnTickets {
         Ok(ticket)
     }
 
+    /// Marks slots `ids` as spawned before their first process starts: until its first ticket
+    /// is drawn, such a slot admits nobody (its ticket is one nobody was given).
+    pub fn reserve(&self, ids: impl IntoIterator<Item = u32>) -> Result<(), RandomError> {
+        for id in ids {
+            let unknown = Secret::new(random_token()?);
+            self.lock().entry(id).or_insert(unknown);
+        }
+        Ok(())
+    }
+
     /// Whether a caller that `presented` this may register for slot `id`: any caller for a
     /// slot that is not spawned, else only the holder of its current ticket.
     pub fn admits(&self, id: u32, presented: &str) -> bool {
         self.lock().get(&id).is_none_or(|t| t.matches(presented))
+    }
+
+    /// Whether `presented` is slot `id`'s current ticket (a spawned slot's own process, e.g.
+    /// retrying a registration whose answer it never got).
+    pub fn is_current(&self, id: u32, presented: &str) -> bool {
+        self.lock().get(&id).is_some_and(|t| t.matches(presented))
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<u32, Secret>> {
@@ -53,5 +69,16 @@ mod tests {
         );
         assert!(t.admits(0, second.expose()));
         assert!(t.admits(1, ""), "other slots are not touched");
+        assert!(t.is_current(0, second.expose()) && !t.is_current(1, ""));
+    }
+
+    #[test]
+    fn a_reserved_slot_admits_nobody_until_its_first_ticket() {
+        let t = SpawnTickets::default();
+        t.reserve(0..2).unwrap();
+        assert!(!t.admits(0, "") && !t.admits(1, "anything"));
+        assert!(t.admits(2, ""), "beyond the spawned ones");
+        let first = t.renew(1).unwrap();
+        assert!(t.admits(1, first.expose()));
     }
 }

@@ -206,6 +206,17 @@ pub fn resolved_config(args: &UpArgs) -> Result<String> {
 }
 
 /// Resolves the config (fresh run) or reads it back (resume); writes nothing.
+/// Over gRPC, whether the learner's ingest budget has room for the run's actors: refused here,
+/// before anything starts, rather than by the learner.
+fn check_ingest_budget(cfg: &RunConfig) -> Result<()> {
+    if cfg.file.transport != psqd_transport::TransportKind::Grpc {
+        return Ok(());
+    }
+    let tcfg = psqd_transport::TransportConfig::of_run("check", cfg, cfg.file.transport)?;
+    psqd_transport::grpc::check_ingest_budget(&tcfg)
+        .context("the run's config; nothing was started or written")
+}
+
 fn plan(args: &UpArgs) -> Result<Plan> {
     let mut overrides = args.set.clone();
     if let Some(n) = args.actors {
@@ -223,6 +234,7 @@ fn plan(args: &UpArgs) -> Result<Plan> {
         })?;
         let mut cfg = RunConfig::from_toml(&text, &overrides)?;
         absolute_paths(&mut cfg)?;
+        check_ingest_budget(&cfg)?;
         let state = read_state(dir)?;
         if state.phase == Phase::Done.name() {
             bail!("{}: {}", dir.display(), resume::ResumeError::Complete);
@@ -251,6 +263,7 @@ fn plan(args: &UpArgs) -> Result<Plan> {
     }
     let mut cfg = RunConfig::validate(file).with_context(|| origin)?;
     absolute_paths(&mut cfg)?;
+    check_ingest_budget(&cfg)?;
     if let Some(dir) = &args.run_dir {
         refuse_if_it_holds_a_run(dir)?;
     }
@@ -673,6 +686,10 @@ fn run(ses: Session<'_>) -> Result<bool> {
     let wall_before = start.wall_before;
     // The slots this coordinator spawns actors for take only the processes it starts.
     let tickets = Arc::new(crate::tickets::SpawnTickets::default());
+    // Reserved before the API serves: no one takes a spawned slot before its actor starts.
+    tickets
+        .reserve(0..cfg.file.actors as u32)
+        .context("drawing the spawned slots' tickets")?;
     let hub = Arc::new(
         Hub::new(
             run_id.to_owned(),
@@ -692,6 +709,7 @@ fn run(ses: Session<'_>) -> Result<bool> {
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
     let server = {
         let svc = CoordinatorService::new(hub.clone());
+        let max_actors = cfg.file.limits.max_actors;
         let mut builder = psqd_transport::serve::limited_server(tls.server.as_ref())?;
         rt.spawn(async move {
             // Requests to the coordinator are small: 1 MiB is far above any of them.
@@ -704,9 +722,9 @@ fn run(ses: Session<'_>) -> Result<bool> {
             .await?;
             router
                 .serve_with_incoming_shutdown(
-                    psqd_transport::serve::limit_connections(
+                    psqd_transport::serve::admit(
                         tokio_stream::wrappers::TcpListenerStream::new(listener),
-                        psqd_transport::serve::MAX_CONNECTIONS,
+                        psqd_transport::serve::Admission::for_actors(max_actors),
                     ),
                     async {
                         let _ = shutdown_rx.await;

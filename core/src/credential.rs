@@ -95,10 +95,13 @@ impl Credentials {
         }
         let actor_id: u32 = actor.parse().map_err(|_| CredentialError::Malformed)?;
         let epoch: u64 = epoch.parse().map_err(|_| CredentialError::Malformed)?;
+        let hex = |d: u8| (d as char).to_digit(16).map(|v| v as u8);
         let mut tag = [0u8; MAC_BYTES];
-        for (i, byte) in tag.iter_mut().enumerate() {
-            *byte = u8::from_str_radix(&mac[2 * i..2 * i + 2], 16)
-                .map_err(|_| CredentialError::Malformed)?;
+        for (byte, pair) in tag.iter_mut().zip(mac.as_bytes().chunks_exact(2)) {
+            *byte = match (hex(pair[0]), hex(pair[1])) {
+                (Some(hi), Some(lo)) => hi << 4 | lo,
+                _ => return Err(CredentialError::Malformed),
+            };
         }
         hmac::verify(&self.key, self.message(actor_id, epoch).as_bytes(), &tag)
             .map_err(|_| CredentialError::Forged)?;
@@ -180,6 +183,8 @@ mod tests {
             &format!("0.1.{}", "0".repeat(63)),
             &format!("0.1.{}", "g".repeat(64)),
             &format!("+0.1.{}", "0".repeat(64)),
+            // 64 bytes, not 64 hex digits: refused, never cut inside a character.
+            &format!("0.1.{}a", "€".repeat(21)),
         ] {
             assert_eq!(c.verify(bad), Err(CredentialError::Malformed), "{bad:?}");
         }

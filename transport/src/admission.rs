@@ -14,11 +14,17 @@ use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
-/// Connections a psqd gRPC server holds at once; one more is closed as soon as it is accepted
-/// (a run has at most a few hundred peers: actors, the learner, operators, probes).
+/// Connections a psqd gRPC server holds at once at the least; one more is closed as soon as
+/// it is accepted. A run of more actors gets more ([`Admission::for_actors`]).
 pub const MAX_CONNECTIONS: usize = 256;
-/// Connections one peer address holds at once, on the same terms.
+/// Connections one peer address holds at once at the least, on the same terms. Peers on
+/// loopback (the run's own host) are not limited per address.
 pub const MAX_CONNECTIONS_PER_PEER: usize = 64;
+/// Connections each actor of a run may hold on one server: its transitions and its weights,
+/// each on a connection of its own.
+const CONNECTIONS_PER_ACTOR: usize = 2;
+/// What a run's server keeps beyond one address's share, for every other peer.
+const CONNECTIONS_FOR_OTHERS: usize = 192;
 
 /// The connections of one server that have made an authenticated call, by peer address: the
 /// server's handlers mark them ([`Authenticated::mark`]); the connection's deadline reads it.
@@ -56,6 +62,9 @@ impl Authenticated {
 pub struct Admission {
     pub max: usize,
     pub per_peer: usize,
+    /// Loopback peers are not held to `per_peer` (the run's own host, where every process
+    /// has one address).
+    pub loopback_unlimited: bool,
     /// A connection must make an authenticated call within this (`None`: no deadline, for a
     /// server whose calls need no token, like the coordinator's status API).
     pub deadline: Option<Duration>,
@@ -68,8 +77,21 @@ impl Admission {
         Self {
             max,
             per_peer: MAX_CONNECTIONS_PER_PEER,
+            loopback_unlimited: true,
             deadline: None,
             authenticated: Authenticated::default(),
+        }
+    }
+
+    /// The limits of a server of a run of `max_actors` (`limits.max_actors`): one address may
+    /// carry all of the run's actors (one host, or all of them behind one NAT), and the server
+    /// keeps [`CONNECTIONS_FOR_OTHERS`] more for everyone else. For the default 16 actors that
+    /// is 64 per address and 256 in all.
+    pub fn for_actors(max_actors: usize) -> Self {
+        let per_peer = MAX_CONNECTIONS_PER_PEER.max(CONNECTIONS_PER_ACTOR * max_actors + 8);
+        Self {
+            per_peer,
+            ..Self::new(MAX_CONNECTIONS.max(per_peer + CONNECTIONS_FOR_OTHERS))
         }
     }
 
@@ -106,6 +128,8 @@ pub struct Limited<IO> {
     io: IO,
     _slot: tokio::sync::OwnedSemaphorePermit,
     peer: Option<(SocketAddr, PeerCounts, Authenticated)>,
+    /// Whether it counts against its address's share (loopback does not).
+    counted: bool,
     deadline: Option<Deadline>,
 }
 
@@ -121,11 +145,13 @@ impl<IO> std::fmt::Debug for Limited<IO> {
 impl<IO> Drop for Limited<IO> {
     fn drop(&mut self) {
         if let Some((addr, counts, authenticated)) = &self.peer {
-            let mut counts = counts.lock().unwrap_or_else(|p| p.into_inner());
-            if let Some(n) = counts.get_mut(&addr.ip()) {
-                *n -= 1;
-                if *n == 0 {
-                    counts.remove(&addr.ip());
+            if self.counted {
+                let mut counts = counts.lock().unwrap_or_else(|p| p.into_inner());
+                if let Some(n) = counts.get_mut(&addr.ip()) {
+                    *n -= 1;
+                    if *n == 0 {
+                        counts.remove(&addr.ip());
+                    }
                 }
             }
             authenticated.forget(*addr);
@@ -234,7 +260,10 @@ where
             return refuse(Refused::Full);
         };
         let addr = io.peer();
-        if let Some(addr) = addr {
+        // The run's own host (its actors, probes, the operator) is not held to one address's
+        // share: there every process has the same address.
+        let counted = addr.is_some_and(|a| !(admission.loopback_unlimited && a.ip().is_loopback()));
+        if let Some(addr) = addr.filter(|_| counted) {
             let mut c = counts.lock().unwrap_or_else(|p| p.into_inner());
             let n = c.entry(addr.ip()).or_insert(0);
             if *n >= admission.per_peer {
@@ -254,6 +283,7 @@ where
             io,
             _slot: slot,
             peer: addr.map(|a| (a, Arc::clone(&counts), admission.authenticated.clone())),
+            counted,
             deadline,
         }))
     })
@@ -349,6 +379,7 @@ mod tests {
         rt().block_on(async {
             let (addr, mut held) = serve(Admission {
                 per_peer: 2,
+                loopback_unlimited: false,
                 ..Admission::new(10)
             })
             .await;
@@ -376,6 +407,34 @@ mod tests {
                 .unwrap();
             assert!(!closed(again).await);
         });
+    }
+
+    /// By default loopback is not held to one address's share, only to the total.
+    #[test]
+    fn loopback_peers_are_not_limited_per_address_but_by_the_total() {
+        rt().block_on(async {
+            let (addr, mut held) = serve(Admission {
+                per_peer: 2,
+                ..Admission::new(4)
+            })
+            .await;
+            let (mut clients, mut admitted) = (Vec::new(), Vec::new());
+            for _ in 0..4 {
+                clients.push(tokio::net::TcpStream::connect(addr).await.unwrap());
+                admitted.push(held.recv().await.unwrap());
+            }
+            let c = tokio::net::TcpStream::connect(addr).await.unwrap();
+            assert!(closed(c).await, "the total still holds");
+        });
+    }
+
+    #[test]
+    fn a_run_of_more_actors_gets_room_for_all_of_them_on_one_address() {
+        let default = Admission::for_actors(16);
+        assert_eq!((default.per_peer, default.max), (64, 256));
+        let many = Admission::for_actors(130);
+        assert_eq!(many.per_peer, 2 * 130 + 8);
+        assert_eq!(many.max, 2 * 130 + 8 + 192);
     }
 
     /// A connection that makes no authenticated call is closed at its deadline; one that does

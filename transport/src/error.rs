@@ -3,6 +3,9 @@
 use psqd_core::wire::WireError;
 
 /// Everything that can go wrong moving transitions and weights; messages carry the value.
+/// How a refused actor credential's message starts (its `Display` and the check of it).
+pub const NOT_THIS_ACTOR: &str = "not this actor";
+
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
     #[error("invalid transition: {0}")]
@@ -86,6 +89,19 @@ impl TransportError {
     /// True for errors that mean the connection was lost (the peer restarted, a link went
     /// down, the call broke in transit) rather than a refusal: trying again on a new connection
     /// may succeed.
+    /// Whether the learner refused this actor's credential at a stream's opening: after a
+    /// coordinator's restart the credential is the old session's until the actor has joined
+    /// the new one (its heartbeat does that), so a reconnect retries it.
+    pub fn is_refused_credential(&self) -> bool {
+        match self {
+            Self::Credential(_) => true,
+            Self::Rejected { code, message } => {
+                *code == tonic::Code::PermissionDenied && message.starts_with(NOT_THIS_ACTOR)
+            }
+            _ => false,
+        }
+    }
+
     pub fn is_connection_loss(&self) -> bool {
         match self {
             Self::Disconnected(_) | Self::NotReady { .. } => true,
@@ -182,5 +198,11 @@ mod tests {
         assert!(status.message().contains("\"b\""), "{}", status.message());
         let status: tonic::Status = TransportError::Unauthenticated.into();
         assert_eq!(status.code(), tonic::Code::Unauthenticated);
+        // A refused credential, as the actor's sink sees it come back: retried on reconnect.
+        let status: tonic::Status = TransportError::Credential("replaced".into()).into();
+        assert!(status.message().starts_with(NOT_THIS_ACTOR), "{status:?}");
+        let back = TransportError::from_status(&status);
+        assert!(back.is_refused_credential(), "{back:?}");
+        assert!(!TransportError::Unauthenticated.is_refused_credential());
     }
 }

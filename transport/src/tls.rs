@@ -172,7 +172,6 @@ impl ClientTls {
     }
 }
 
-/// `HOST:PORT` as a URL: `https://` with TLS, `http://` without; full URLs pass through.
 /// Why the TLS handshake behind `err` refused the server's certificate (it names another
 /// host, is signed by another CA, has expired), if that is what failed: such a connect is
 /// not retried, since the same server gives the same answer.
@@ -192,6 +191,7 @@ pub fn refused_certificate(err: &(dyn std::error::Error + 'static)) -> Option<St
     None
 }
 
+/// `HOST:PORT` as a URL: `https://` with TLS, `http://` without; full URLs pass through.
 pub fn url(addr: &str, tls: bool) -> String {
     if addr.contains("://") {
         addr.to_owned()

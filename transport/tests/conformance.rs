@@ -1230,18 +1230,18 @@ mod grpc_raw {
 
     /// 128 streams, each sending batches of 1024 transitions as fast as HTTP/2 lets it and
     /// ignoring its credit, into a learner process that takes nothing for 8 s: the learner's
-    /// memory grows by no more than its ingest budget (64 MiB; without the budget each stream
+    /// memory grows by no more than its ingest budget (128 MiB; without the budget each stream
     /// would have its 16 batches and its 4 MiB HTTP/2 window). Then it takes their batches.
     #[test]
     fn many_greedy_streams_stay_within_the_learners_ingest_budget() {
         use std::io::BufRead;
         const STREAMS: u32 = 128;
-        const CHANNELS: usize = 16;
-        const BUDGET: u64 = 64 << 20;
+        const CHANNELS: usize = 32;
+        const BUDGET: u64 = 128 << 20;
         let cfg = run_config(TransportKind::Grpc, "budget");
         let mut learner = Command::new(HELPER)
             .args(["learner", "--kind", "grpc", "--run", &cfg.run_id])
-            .args(["--listen", "127.0.0.1:0", "--max-actors", "200"])
+            .args(["--listen", "127.0.0.1:0", "--max-actors", "128"])
             .args(["--ingest-bytes", &BUDGET.to_string(), "--hold-ms", "8000"])
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
@@ -1293,6 +1293,12 @@ mod grpc_raw {
         });
         let held = line();
         let grown = held["hwm_kb"].as_u64().unwrap() * 1024 - baseline;
+        // The streams did fill it, so the bound was put to the test.
+        assert!(
+            grown >= BUDGET / 8,
+            "the learner grew by {} KiB only: the streams did not fill it",
+            grown >> 10
+        );
         assert!(
             grown <= BUDGET,
             "the learner grew by {} MiB with {STREAMS} streams, over its {} MiB budget",

@@ -431,19 +431,31 @@ fn run(cli: Cli) -> Result<()> {
             ca,
             token_file,
         } => {
+            let (addr, run_ca) = match &run_dir {
+                Some(dir) => status::endpoint_of(dir)?,
+                None => (addr, None),
+            };
+            let tls = psqd_transport::tls::ClientTls::read_opt(ca.or(run_ca).as_deref())?;
             let token = match (&token_file, &run_dir) {
                 (Some(path), _) => Some(psqd_core::secret::read_token_file(path)?),
+                // The run's own token, when this user may read it and it would not cross the
+                // network in clear text (else the status without what it keeps from others).
                 (None, Some(dir)) => {
-                    psqd_core::secret::read_token_file(&psqd_run::RunDir::new(dir).token()).ok()
+                    psqd_core::secret::read_token_file(&psqd_run::RunDir::new(dir).token())
+                        .ok()
+                        .filter(|_| {
+                            psqd_transport::clear_text::refuse_clear_text(
+                                "the coordinator",
+                                &addr,
+                                tls.is_some(),
+                                false,
+                            )
+                            .is_ok()
+                        })
                 }
                 (None, None) => None,
             }
             .map(psqd_core::secret::Secret::new);
-            let (addr, run_ca) = match run_dir {
-                Some(dir) => status::endpoint_of(&dir)?,
-                None => (addr, None),
-            };
-            let tls = psqd_transport::tls::ClientTls::read_opt(ca.or(run_ca).as_deref())?;
             if watch {
                 use std::io::Write as _;
                 let mut out = std::io::stdout().lock();

@@ -885,7 +885,9 @@ fn learner_killed_mid_checkpoint_write_resumes_from_the_last_complete_one() {
     wait_until("a periodic checkpoint", Duration::from_secs(90), || {
         checkpoint_of(&dir, "periodic").is_some()
     });
-    // Armed: the next checkpoint the learner writes is its last.
+    // Armed: the next checkpoint the learner writes is its last. What LATEST names now is
+    // complete, so the restarted learner resumes from it or a newer one.
+    let (latest, _) = latest_verified(&dir);
     std::fs::write(&arm, b"").unwrap();
     let died = c.wait_for(
         |l| l.contains("child died") && l.contains("role=learner"),
@@ -893,8 +895,6 @@ fn learner_killed_mid_checkpoint_write_resumes_from_the_last_complete_one() {
     );
     assert!(died.contains("signal: 9"), "{died}");
     assert!(!arm.exists(), "the fault point was not reached");
-    // What it left: a temporary directory with some files and no manifest, never LATEST.
-    let (latest, _) = latest_verified(&dir);
     let restarted = pid_of(&c.wait_for(
         |l| l.contains("started") && l.contains("role=learner"),
         Duration::from_secs(60),
@@ -902,7 +902,8 @@ fn learner_killed_mid_checkpoint_write_resumes_from_the_last_complete_one() {
     assert_ne!(restarted, learner);
     let log = completes(c, &dir, &seen);
     assert!(log.contains("learner"), "{log}");
-    // The restarted learner resumed from a complete checkpoint no older than LATEST at the kill.
+    // The restarted learner resumed from a checkpoint no older than the complete one LATEST
+    // named when the fault was armed (the torn one was never named).
     let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     let resumed = learner_log
         .lines()

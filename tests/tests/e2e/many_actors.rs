@@ -13,10 +13,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 const STREAMS: u32 = 128;
-/// Connections the load client spreads its streams over (the learner takes 8 streams on one).
-const CHANNELS: usize = 16;
+/// Connections the load client spreads its streams over (the learner takes 4 streams on one).
+const CHANNELS: usize = 32;
 const BATCH: usize = 1024;
-const BUDGET: u64 = 64 << 20;
+const BUDGET: u64 = 128 << 20;
 const PRETRAIN: u64 = 200_000;
 
 /// The resident set and its peak (VmRSS, VmHWM) of process `pid`, in bytes.
@@ -123,9 +123,12 @@ fn many_actor_streams_keep_the_budget_pacing_and_a_responsive_status_api() {
                 tokio_stream::iter((0u64..).map(move |seq| batch(&run_id, &reg, actor, seq)));
             let mut request = tonic::Request::new(batches);
             let md = request.metadata_mut();
-            md.insert("psqd-token", token.trim().parse().unwrap());
             md.insert(
-                "psqd-actor-credential",
+                psqd_transport::grpc::TOKEN_METADATA,
+                token.trim().parse().unwrap(),
+            );
+            md.insert(
+                psqd_transport::grpc::CREDENTIAL_METADATA,
                 regs[i].0.actor_credential.parse().unwrap(),
             );
             // The credit the learner grants is read and ignored: the stream stays open (a

@@ -263,7 +263,9 @@ impl GrpcSink {
                     self.confirmed = 0;
                     return Ok(());
                 }
-                Err(e) if e.is_connection_loss() => {
+                // A refused credential is retried too: after a coordinator's restart the new
+                // learner knows only the new session's, which the heartbeat is fetching.
+                Err(e) if e.is_connection_loss() || e.is_refused_credential() => {
                     last = e;
                     std::thread::sleep(backoff);
                     backoff = (backoff * 2).min(Duration::from_secs(2));

@@ -60,11 +60,40 @@ pub(super) fn show(
     Ok(())
 }
 
-/// The learner's side: checks streams' credentials and remembers each actor's latest epoch.
+/// Streams one actor may have open at once: its stream, and the one that replaces it after a
+/// reconnect while the server has not yet seen the old one go.
+pub(super) const STREAMS_PER_ACTOR: usize = 2;
+
+/// The learner's side: checks streams' credentials, remembers each actor's latest epoch and
+/// counts its open streams.
 #[derive(Debug)]
 pub(super) struct Identities {
     credentials: Credentials,
     latest: Mutex<HashMap<u32, u64>>,
+    open: Mutex<HashMap<u32, usize>>,
+}
+
+/// One open stream of an actor; dropped when the stream ends.
+#[derive(Debug)]
+pub(super) struct Claim {
+    pub(super) who: Issued,
+    identities: Arc<Identities>,
+}
+
+impl Drop for Claim {
+    fn drop(&mut self) {
+        let mut open = self
+            .identities
+            .open
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = open.get_mut(&self.who.actor_id) {
+            *n -= 1;
+            if *n == 0 {
+                open.remove(&self.who.actor_id);
+            }
+        }
+    }
 }
 
 impl Identities {
@@ -72,12 +101,33 @@ impl Identities {
         Self {
             credentials,
             latest: Mutex::new(HashMap::new()),
+            open: Mutex::new(HashMap::new()),
         }
+    }
+
+    /// The stream with this metadata, claimed for its actor: a valid credential, not older than
+    /// the latest one of its actor (which it then becomes, if newer), and at most
+    /// [`STREAMS_PER_ACTOR`] open streams of that actor.
+    pub(super) fn claim(self: &Arc<Self>, metadata: &MetadataMap) -> Result<Claim, TransportError> {
+        let who = self.admit(metadata)?;
+        let mut open = self.open.lock().unwrap_or_else(|p| p.into_inner());
+        let n = open.entry(who.actor_id).or_insert(0);
+        if *n >= STREAMS_PER_ACTOR {
+            return Err(TransportError::Credential(format!(
+                "actor {} already has {STREAMS_PER_ACTOR} open streams",
+                who.actor_id
+            )));
+        }
+        *n += 1;
+        Ok(Claim {
+            who,
+            identities: Arc::clone(self),
+        })
     }
 
     /// Who the stream with this metadata is: a valid credential, not older than the latest
     /// one of its actor (which it then becomes, if newer).
-    pub(super) fn admit(&self, metadata: &MetadataMap) -> Result<Issued, TransportError> {
+    fn admit(&self, metadata: &MetadataMap) -> Result<Issued, TransportError> {
         let text = match metadata.get(CREDENTIAL_METADATA).map(|v| v.to_str()) {
             None => "",
             Some(Ok(text)) => text,
@@ -146,6 +196,22 @@ mod tests {
             ids.admit(&metadata(&c.issue(4, 1))).is_ok(),
             "another actor"
         );
+    }
+
+    #[test]
+    fn an_actor_holds_at_most_two_streams_and_a_closed_one_frees_its_place() {
+        let c = Credentials::new(&Secret::new("ctl"), "r1");
+        let ids = Arc::new(Identities::new(Credentials::new(&Secret::new("ctl"), "r1")));
+        let md = metadata(&c.issue(7, 1));
+        let first = ids.claim(&md).unwrap();
+        let _second = ids.claim(&md).unwrap();
+        assert!(matches!(ids.claim(&md), Err(TransportError::Credential(_))));
+        assert!(
+            ids.claim(&metadata(&c.issue(8, 1))).is_ok(),
+            "another actor"
+        );
+        drop(first);
+        assert!(ids.claim(&md).is_ok(), "a closed stream frees its place");
     }
 
     #[test]

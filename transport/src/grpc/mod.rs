@@ -24,11 +24,12 @@ use tokio::runtime::Runtime;
 
 use crate::TransportError;
 
+pub use budget::check_ingest_budget;
 pub use client::{GrpcSink, GrpcWeightsSubscriber};
 pub use identity::{ActorCredential, CREDENTIAL_METADATA};
 pub use options::{GrpcOptions, max_batch_message, max_weights_message};
 pub use server::{GrpcSource, GrpcWeightsPublisher, open_learner};
-pub use token::TOKEN_METADATA;
+pub use token::{TOKEN_METADATA, with_token};
 
 /// A multi-threaded tokio runtime with `threads` workers named `name`, for the ports' own use.
 fn runtime(threads: usize, name: &str) -> Result<Runtime, TransportError> {

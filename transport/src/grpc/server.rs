@@ -68,7 +68,7 @@ struct Ingest {
     /// all of that sink's streams: a batch below it is one sent again after a reconnect.
     next_sink_seq: Mutex<HashMap<(u32, u64), u64>>,
     /// Which actor each stream is (set when the run keys actors' credentials).
-    identities: Option<super::identity::Identities>,
+    identities: Option<Arc<super::identity::Identities>>,
 }
 
 impl Ingest {
@@ -167,11 +167,15 @@ impl Ingest {
         err.into()
     }
 
-    /// Which actor a stream with this metadata is (`None`: the run checks no credentials).
-    fn identify(&self, metadata: &tonic::metadata::MetadataMap) -> Result<Option<Issued>, Status> {
+    /// Which actor a stream with this metadata is, claimed for as long as the stream lives
+    /// (`None`: the run checks no credentials).
+    fn identify(
+        &self,
+        metadata: &tonic::metadata::MetadataMap,
+    ) -> Result<Option<super::identity::Claim>, Status> {
         match &self.identities {
             None => Ok(None),
-            Some(ids) => ids.admit(metadata).map(Some).map_err(|e| self.reject(e)),
+            Some(ids) => ids.claim(metadata).map(Some).map_err(|e| self.reject(e)),
         }
     }
 
@@ -200,8 +204,9 @@ impl Ingest {
         &self,
         mut stream: Streaming<v1::TransitionBatch>,
         credit: Arc<StreamCredit>,
-        who: Option<Issued>,
+        claim: Option<super::identity::Claim>,
     ) -> Result<v1::PushTransitionsResponse, Status> {
+        let who = claim.as_ref().map(|c| c.who);
         let mut next_seq = HashMap::new();
         let mut summary = v1::PushTransitionsResponse::default();
         loop {
@@ -376,34 +381,38 @@ pub fn open_learner(
     let runtime = runtime(2, "psqd-learner-grpc")?;
     let window = cfg.grpc.queue_batches.max(1);
     let budget = IngestBudget::of(cfg);
-    tracing::debug!(?budget, bound = budget.bound(), "ingest budget");
+    budget.check(cfg)?;
+    tracing::debug!(?budget, bound = budget.bound(cfg), "ingest budget");
     // Every batch the budget admits fits: the server never waits on this queue.
     let (batches_tx, batches_rx) = mpsc::channel(budget.batches);
     let (weights_tx, weights_rx) = watch::channel(None);
     let rejected = Arc::new(Mutex::new(SourceStats::default()));
-    let admission = crate::admission::Admission::new(crate::admission::MAX_CONNECTIONS)
-        .with_deadline(AUTH_DEADLINE);
-    let service =
-        LearnerService {
-            ingest: Arc::new(Ingest {
-                run_id: cfg.run_id.clone(),
-                dims: cfg.dims,
-                values: cfg.limits.values,
-                max_batch: cfg.limits.max_batch,
-                window,
-                budget: Arc::new(tokio::sync::Semaphore::new(budget.batches)),
-                batches: batches_tx,
-                rejected: Arc::clone(&rejected),
-                log: Default::default(),
-                next_sink_seq: Mutex::default(),
-                identities: cfg.grpc.credential_key.as_ref().map(|key| {
-                    super::identity::Identities::new(Credentials::new(key, &cfg.run_id))
-                }),
+    // The same connections the budget sized its windows for.
+    let admission =
+        crate::admission::Admission::for_actors(cfg.limits.max_actors).with_deadline(AUTH_DEADLINE);
+    let service = LearnerService {
+        ingest: Arc::new(Ingest {
+            run_id: cfg.run_id.clone(),
+            dims: cfg.dims,
+            values: cfg.limits.values,
+            max_batch: cfg.limits.max_batch,
+            window,
+            budget: Arc::new(tokio::sync::Semaphore::new(budget.batches)),
+            batches: batches_tx,
+            rejected: Arc::clone(&rejected),
+            log: Default::default(),
+            next_sink_seq: Mutex::default(),
+            identities: cfg.grpc.credential_key.as_ref().map(|key| {
+                Arc::new(super::identity::Identities::new(Credentials::new(
+                    key,
+                    &cfg.run_id,
+                )))
             }),
-            token: cfg.grpc.token.clone(),
-            authenticated: admission.authenticated.clone(),
-            weights: weights_rx,
-        };
+        }),
+        token: cfg.grpc.token.clone(),
+        authenticated: admission.authenticated.clone(),
+        weights: weights_rx,
+    };
     let server = LearnerServer::new(service)
         .max_decoding_message_size(max_batch_message(cfg))
         .max_encoding_message_size(max_weights_message(cfg));

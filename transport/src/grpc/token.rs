@@ -25,10 +25,7 @@ pub(super) fn check_token(
 }
 
 /// `message` as a request that carries the run's token, if it has one.
-pub(super) fn with_token<T>(
-    message: T,
-    token: &Option<Secret>,
-) -> Result<Request<T>, TransportError> {
+pub fn with_token<T>(message: T, token: &Option<Secret>) -> Result<Request<T>, TransportError> {
     let mut request = Request::new(message);
     if let Some(token) = token {
         let value = token.expose().parse().map_err(|_| TransportError::Config {
