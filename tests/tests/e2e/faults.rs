@@ -627,20 +627,7 @@ fn an_actors_token_cannot_act_as_another_actor() {
     }
     assert_eq!(stranger["run_dir"].as_str(), Some(""), "{stranger}");
 
-    let token = std::fs::read_to_string(dir.join("token")).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    let (mut client, _) = rt
-        .block_on(psqd_transport::control::join_run(
-            &c.addr,
-            None,
-            false,
-            Some(&seen.run_id),
-            Duration::from_secs(10),
-        ))
-        .unwrap();
+    let (rt, mut client, token) = control_client(&c.addr, &dir, &seen.run_id);
     let as_actor0 = pb::RegisterActorRequest {
         run_id: seen.run_id.clone(),
         token: token.clone(),

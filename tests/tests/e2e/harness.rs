@@ -538,6 +538,34 @@ pub fn task_spec() -> psqd_core::EnvSpec {
     spec
 }
 
+/// A client of the run's coordinator at `addr`, as an actor on another host has it: a runtime
+/// to drive it, the client, and the run's actors' token (from `run_dir`).
+pub fn control_client(
+    addr: &str,
+    run_dir: &Path,
+    run_id: &str,
+) -> (
+    tokio::runtime::Runtime,
+    psqd_proto::v1::coordinator_client::CoordinatorClient<tonic::transport::Channel>,
+    String,
+) {
+    let token = std::fs::read_to_string(run_dir.join("token")).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let (client, _) = rt
+        .block_on(psqd_transport::control::join_run(
+            addr,
+            None,
+            false,
+            Some(run_id),
+            Duration::from_secs(10),
+        ))
+        .unwrap();
+    (rt, client, token)
+}
+
 /// Registers as an actor (`id`, or the next free one) with the run's token, as an actor on
 /// another host would (retrying until the learner registered); returns the answer and the token.
 pub fn register_as(
@@ -547,20 +575,7 @@ pub fn register_as(
     id: Option<u32>,
 ) -> (psqd_proto::v1::RegisterActorResponse, String) {
     use psqd_proto::v1 as pb;
-    let token = std::fs::read_to_string(run_dir.join("token")).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    let (mut client, _) = rt
-        .block_on(psqd_transport::control::join_run(
-            addr,
-            None,
-            false,
-            Some(run_id),
-            Duration::from_secs(10),
-        ))
-        .unwrap();
+    let (rt, mut client, token) = control_client(addr, run_dir, run_id);
     let mut reg = None;
     wait_until("the learner to register", Duration::from_secs(30), || {
         reg = rt

@@ -10,6 +10,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
@@ -59,6 +60,19 @@ impl std::fmt::Debug for ShmSink {
     }
 }
 
+/// While the learner's queue is full, a send waits here between its retries: a few quick
+/// ones, then sleeps that double from 20 µs to 1.28 ms. Left to itself, iceoryx2's wait yields
+/// 10,000 times before it sleeps at all, and on a machine of few cores those yields take the
+/// CPU from the learner the actor waits for.
+fn wait_for_room(info: &BackpressureInfo) -> BackpressureAction {
+    const QUICK_RETRIES: u64 = 8;
+    if info.retries >= QUICK_RETRIES {
+        let doublings = (info.retries - QUICK_RETRIES).min(6);
+        std::thread::sleep(Duration::from_micros(20 << doublings));
+    }
+    BackpressureAction::Retry
+}
+
 impl ShmSink {
     /// Connects to the run's transition service and returns once the learner is connected to
     /// this sink (the ready-handshake, see [`ShmSink::handshake`]).
@@ -76,6 +90,7 @@ impl ShmSink {
             .initial_max_slice_len(cfg.limits.max_batch)
             .allocation_strategy(AllocationStrategy::Static)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(wait_for_room)
             // The slot loaned ahead for the next batch, and one for a batch of another length
             // or a marker.
             .max_loaned_samples(2)
