@@ -469,11 +469,21 @@ fn grpc_batches_beyond_the_value_limits_are_refused_counted_and_never_ingested()
         )
         .unwrap()
     };
+    // One actor, registered once (a second registration of its live slot would wait for the
+    // heartbeat timeout): a stream for each bad batch.
+    let (reg, token) = register_as(&c.addr, &dir, &seen.run_id, Some(9));
     for (t, key) in [
         (record(3e38, 0.1), "limits.max_abs_reward"),
         (record(-1.0, 5.0), "limits.max_abs_action"),
     ] {
-        let mut sink = forged_grpc_sink(&c.addr, &dir, &seen.run_id, 9);
+        let mut sink = sink_as(
+            &seen.run_id,
+            &reg,
+            token.clone(),
+            Some(&reg.actor_credential),
+            9,
+        )
+        .unwrap();
         let sent = sink.send(&[t]);
         let err = sent
             .err()
@@ -503,8 +513,6 @@ fn grpc_batches_beyond_the_value_limits_are_refused_counted_and_never_ingested()
     assert!(batch.actions.iter().all(|a| a.abs() <= 2.0));
 }
 
-/// Registers actor `id` with the run's token and opens a gRPC sink to the learner, as an
-/// actor on another host would, but without the actor's own checks beyond finiteness.
 /// A client with a wrong token calls the learner's data service as fast as it can: every call
 /// is refused and counted, and the learner's log gets one line for the lot (one per kind of
 /// rejection per 10 s), not one per call, so such a client cannot fill the run's disk.
@@ -556,16 +564,6 @@ fn a_flood_of_wrong_tokens_is_refused_counted_and_logged_once() {
         "{lines} log lines for {CALLS} refused calls:\n{log}"
     );
     completes(c, &dir, &seen);
-}
-
-fn forged_grpc_sink(
-    addr: &str,
-    run_dir: &Path,
-    run_id: &str,
-    id: u32,
-) -> Box<dyn psqd_transport::TransitionSink> {
-    let (reg, token) = register_as(addr, run_dir, run_id, Some(id));
-    sink_as(run_id, &reg, token, Some(&reg.actor_credential), id).unwrap()
 }
 
 /// A gRPC sink to the learner `reg` names, showing `credential` (or none) and sending as
