@@ -913,9 +913,7 @@ impl Hub {
     /// Whether `token` is one of the run's (the actors' or the control token): its holder sees
     /// the whole status.
     pub fn holds_a_token(&self, token: &str) -> bool {
-        let actor = psqd_core::secret::ct_eq(token.as_bytes(), self.token.as_bytes());
-        let control = psqd_core::secret::ct_eq(token.as_bytes(), self.control_token.as_bytes());
-        !token.is_empty() && (actor | control)
+        !token.is_empty() && self.authorize(&self.run_id, token, Access::Actor).is_ok()
     }
 
     /// Seconds left in the current training phase at the current rate, when known.

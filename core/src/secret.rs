@@ -89,6 +89,14 @@ pub enum TokenFileError {
     NotAToken { path: std::path::PathBuf },
 }
 
+/// The token in `file` ([`read_token_file`]), or the empty secret without one.
+pub fn token_from(file: Option<&std::path::Path>) -> Result<Secret, TokenFileError> {
+    Ok(Secret::new(match file {
+        Some(path) => read_token_file(path)?,
+        None => String::new(),
+    }))
+}
+
 /// Why a token was refused where it was given.
 #[derive(Debug, thiserror::Error)]
 pub enum TokenSourceError {

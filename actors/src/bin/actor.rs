@@ -212,14 +212,10 @@ fn run(cli: Cli) -> Result<()> {
             coordinator_timeout_s,
         } => {
             psqd_core::secret::refuse_token_outside_files(token.is_some(), &["PSQD_TOKEN"])?;
-            let token = psqd_core::secret::Secret::new(match token_file {
-                Some(path) => psqd_core::secret::read_token_file(&path)?,
-                None => String::new(),
-            });
+            let token = psqd_core::secret::token_from(token_file.as_deref())?;
             let ticket = ticket_file
-                .map(|path| psqd_core::secret::read_token_file(&path))
-                .transpose()?
-                .map(psqd_core::secret::Secret::new);
+                .map(|path| psqd_core::secret::token_from(Some(&path)))
+                .transpose()?;
             tracing_subscriber::fmt()
                 .with_env_filter(
                     tracing_subscriber::EnvFilter::try_from_default_env()

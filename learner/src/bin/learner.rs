@@ -131,17 +131,8 @@ fn main() -> Result<()> {
                 token.is_some() || actor_token.is_some(),
                 &["PSQD_TOKEN", "PSQD_ACTOR_TOKEN"],
             )?;
-            let read = |file: Option<PathBuf>| -> Result<String> {
-                Ok(match file {
-                    Some(path) => psqd_core::secret::read_token_file(&path)?,
-                    None => String::new(),
-                })
-            };
-            let (token, actor_token) = (read(token_file)?, read(actor_token_file)?);
-            let (token, actor_token) = (
-                psqd_core::secret::Secret::new(token),
-                psqd_core::secret::Secret::new(actor_token),
-            );
+            let token = psqd_core::secret::token_from(token_file.as_deref())?;
+            let actor_token = psqd_core::secret::token_from(actor_token_file.as_deref())?;
             psqd_learner::process::run_learner(psqd_learner::process::LearnerArgs {
                 coordinator,
                 run_id,
