@@ -18,6 +18,7 @@
 //! Boltzmann policy of the target Q, `V = ln Σ_j π_j exp Q_target`), always with the hard mask.
 
 use crate::replay::Batch;
+use crate::split::StateSplit;
 use crate::sql::{Constraint, QNets, UpdateError, UpdateStats};
 use psqd_core::Rng;
 use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec, tanh_inplace};
@@ -118,7 +119,7 @@ pub struct AsvgdUpdater {
     bound_values: bool,
     tau: f32,
     hard_every: u64,
-    threads: usize,
+    split: StateSplit,
     values: Vec<f32>,
     levels: Vec<u32>,
     seeds: Vec<u64>,
@@ -356,7 +357,7 @@ impl AsvgdUpdater {
             bound_values: cfg.bound_values,
             tau: cfg.tau,
             hard_every: cfg.hard_update_every,
-            threads: cfg.threads_per_update.max(1),
+            split: StateSplit::new(cfg.threads_per_update),
             values: Vec::new(),
             levels: Vec::new(),
             seeds: Vec::new(),
@@ -370,8 +371,9 @@ impl AsvgdUpdater {
 
     /// Sets the number of threads used inside one update.
     pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.max(1);
-        self.scratch.resize(self.threads, Scratch::default());
+        self.split.set_threads(threads);
+        self.scratch
+            .resize(self.split.threads(), Scratch::default());
     }
 
     /// Runs `f(b, scratch, rng)` for every state `b` of the batch, split over the threads; each
@@ -380,41 +382,24 @@ impl AsvgdUpdater {
     where
         F: Fn(usize, &mut Scratch, &mut Rng) -> (f32, u32) + Sync,
     {
-        let threads = self.threads.min(bsz).max(1);
-        let chunk = bsz.div_ceil(threads);
+        let (threads, chunk) = self.split.chunks(bsz);
         self.seeds.clear();
         self.seeds.extend((0..threads).map(|_| rng.next_u64()));
-        let seeds = std::mem::take(&mut self.seeds);
         self.values.resize(bsz, 0.0);
         self.levels.resize(bsz, 1);
-        let run = |t: usize, vals: &mut [f32], lv: &mut [u32], scr: &mut Scratch, seed: u64| {
-            let mut rng = Rng::new(seed);
-            for (i, (v, l)) in vals.iter_mut().zip(lv.iter_mut()).enumerate() {
-                (*v, *l) = f(t * chunk + i, scr, &mut rng);
-            }
-        };
-        if threads == 1 {
-            run(
-                0,
-                &mut self.values,
-                &mut self.levels,
-                &mut self.scratch[0],
-                seeds[0],
-            );
-        } else {
-            std::thread::scope(|sc| {
-                for (((vals, lv), scr), (t, &seed)) in self
-                    .values
-                    .chunks_mut(chunk)
-                    .zip(self.levels.chunks_mut(chunk))
-                    .zip(self.scratch.iter_mut())
-                    .zip(seeds.iter().enumerate())
-                {
-                    let run = &run;
-                    sc.spawn(move || run(t, vals, lv, scr, seed));
+        let seeds = std::mem::take(&mut self.seeds);
+        self.split.run(
+            &mut self.values,
+            &mut self.levels,
+            &mut self.scratch,
+            &seeds,
+            |t, vals, lv, scr, seed| {
+                let mut rng = Rng::new(seed);
+                for (i, (v, l)) in vals.iter_mut().zip(lv.iter_mut()).enumerate() {
+                    (*v, *l) = f(t * chunk + i, scr, &mut rng);
                 }
-            });
-        }
+            },
+        );
         // Hand the buffer back so the next update reuses its allocation.
         self.seeds = seeds;
     }

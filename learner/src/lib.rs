@@ -9,6 +9,7 @@ pub mod pacing;
 pub mod process;
 pub mod replay;
 pub mod rounds;
+mod split;
 pub mod sql;
 pub mod trainer;
 

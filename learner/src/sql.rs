@@ -15,6 +15,7 @@
 //! 6. target update: polyak after every step, hard copy every `hard_update_every` steps.
 
 use crate::replay::Batch;
+use crate::split::StateSplit;
 use psqd_core::Rng;
 use psqd_core::nn::{Adam, AdamConfig, Mlp, MlpCache, MlpError, MlpSpec};
 use psqd_core::policy::GridSpec;
@@ -198,7 +199,7 @@ pub struct GridUpdater {
     bound_values: bool,
     tau: f32,
     hard_every: u64,
-    threads: usize,
+    split: StateSplit,
     candidates: Vec<f32>,
     /// Per-action first-layer parts: `[target, online, constraint…]`, each `K × width`.
     parts: Vec<Vec<f32>>,
@@ -273,7 +274,7 @@ impl GridUpdater {
             bound_values: cfg.bound_values,
             tau: cfg.tau,
             hard_every: cfg.hard_update_every,
-            threads: cfg.threads_per_update.max(1),
+            split: StateSplit::new(cfg.threads_per_update),
             candidates: vec![0.0; action_dim * s.grid.points(action_dim)],
             parts: Vec::new(),
             values: Vec::new(),
@@ -292,8 +293,9 @@ impl GridUpdater {
 
     /// Sets the number of threads used inside one update.
     pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.max(1);
-        self.scratch.resize(self.threads, StateScratch::default());
+        self.split.set_threads(threads);
+        self.scratch
+            .resize(self.split.threads(), StateScratch::default());
     }
 
     /// One SQL/PSQD gradient step of `nets` (subtask column `k` of an `n_sub`-subtask batch).
@@ -355,37 +357,20 @@ impl GridUpdater {
             // 3. Soft values, states split over threads. Only the sampled estimator draws: each
             //    chunk has its own derived RNG, so its result depends on the seed and the thread
             //    count; every other estimator's result is the same for any thread count.
-            let threads = self.threads.min(bsz).max(1);
-            let chunk = bsz.div_ceil(threads);
+            let (threads, chunk) = self.split.chunks(bsz);
             self.seeds.clear();
             if sampled {
                 self.seeds.extend((0..threads).map(|_| rng.next_u64()));
             } else {
                 self.seeds.resize(threads, 0);
             }
-            let seeds = &self.seeds;
-            if threads == 1 {
-                job.run(
-                    0,
-                    &mut self.values,
-                    &mut self.levels,
-                    &mut self.scratch[0],
-                    &mut Rng::new(seeds[0]),
-                );
-            } else {
-                std::thread::scope(|sc| {
-                    for (((vals, lv), scr), (t, &seed)) in self
-                        .values
-                        .chunks_mut(chunk)
-                        .zip(self.levels.chunks_mut(chunk))
-                        .zip(self.scratch.iter_mut())
-                        .zip(seeds.iter().enumerate())
-                    {
-                        let job = &job;
-                        sc.spawn(move || job.run(t * chunk, vals, lv, scr, &mut Rng::new(seed)));
-                    }
-                });
-            }
+            self.split.run(
+                &mut self.values,
+                &mut self.levels,
+                &mut self.scratch,
+                &self.seeds,
+                |t, vals, lv, scr, seed| job.run(t * chunk, vals, lv, scr, &mut Rng::new(seed)),
+            );
         }
         if let Some(&v) = self
             .values
