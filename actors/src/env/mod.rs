@@ -281,4 +281,45 @@ mod alloc_tests {
             assert_eq!(n, 0, "{name}: {n} allocations in 50 steps");
         }
     }
+
+    /// Acting, the other half of an actor's step: once its buffers have grown, the arbiter
+    /// chooses actions over the candidate grid (point-nav's, at the default nets' widths)
+    /// without touching the heap. (With sampler proposals the samplers' output layer, a few
+    /// actions wide, still goes through sgemm, which allocates its packing buffer per call.)
+    #[test]
+    fn acting_allocates_nothing() {
+        use psqd_core::Rng;
+        use psqd_core::nn::{Activation, Mlp, MlpSpec};
+        use psqd_core::policy::{ArbiterPolicy, GridSpec, Proposals};
+        let (ds, da) = (2, 2);
+        let net = |seed| {
+            let spec = MlpSpec {
+                input_dim: ds + da,
+                hidden: vec![32, 32, 32],
+                output_dim: 1,
+                activation: Activation::Tanh,
+            };
+            Mlp::new(spec, &mut Rng::new(seed)).unwrap()
+        };
+        for side in [10, 20] {
+            let proposals = Proposals::Grid(GridSpec {
+                side,
+                ..GridSpec::default()
+            });
+            let qs = (0..3).map(net).collect();
+            let mut policy = ArbiterPolicy::new(qs, vec![0.5, 0.5], ds, da, proposals).unwrap();
+            let (mut rng, mut action) = (Rng::new(4), vec![0.0; da]);
+            policy.act(&[0.1, -0.2], &mut rng, &mut action).unwrap();
+            let n = alloc_count::allocations(|| {
+                for t in 0..50 {
+                    let obs = [t as f32 * 0.03 - 0.7, 0.4 - t as f32 * 0.01];
+                    std::hint::black_box(policy.act(&obs, &mut rng, &mut action).unwrap());
+                }
+            });
+            assert_eq!(
+                n, 0,
+                "a {side} × {side} grid: {n} allocations in 50 actions"
+            );
+        }
+    }
 }

@@ -1,4 +1,5 @@
-//! AVX-512 kernels: `dense` for the narrow layers whose width is a multiple of 16, and `tanh`.
+//! AVX-512 kernels: `dense` for the narrow layers whose width is a multiple of 16, and `tanh`,
+//! also applied by the dense kernels to their outputs in the registers, before the store.
 //!
 //! The portable kernel of `gemm.rs`, compiled for AVX2, holds 2 rows of a 32-wide layer's
 //! accumulators in AVX2's 16 registers. Here a block of `R` rows keeps `R × L` 16-lane
@@ -11,13 +12,16 @@
 
 use std::arch::x86_64::*;
 
-/// `c (m×N) = a (m×k) · w (k×N) + bias`, `N = 16·L`, in blocks of `R` rows.
+/// `c (m×N) = a (m×k) · w (k×N) + bias`, `N = 16·L`, in blocks of `R` rows, then the rows
+/// left in blocks of 4, 2 and 1 (a lone row's chain of multiply-adds waits on itself, so the
+/// four rows left of 100 cost as much one by one as 28 in blocks); with `T`, `tanh` applied in
+/// the registers before the store.
 ///
 /// # Safety
-/// The CPU supports AVX-512F, `a.len() ≥ m·k`, `w.len() ≥ k·16L`, `bias.len() ≥ 16L` and
-/// `c.len() ≥ m·16L`.
+/// The CPU supports AVX-512F, `R ≤ 8`, `a.len() ≥ m·k`, `w.len() ≥ k·16L`, `bias.len() ≥ 16L`
+/// and `c.len() ≥ m·16L`.
 #[target_feature(enable = "avx512f")]
-pub(super) unsafe fn dense<const L: usize, const R: usize>(
+pub(super) unsafe fn dense<const L: usize, const R: usize, const T: bool>(
     m: usize,
     k: usize,
     a: &[f32],
@@ -27,6 +31,7 @@ pub(super) unsafe fn dense<const L: usize, const R: usize>(
 ) {
     let n = 16 * L;
     debug_assert!(a.len() >= m * k && w.len() >= k * n && bias.len() >= n && c.len() >= m * n);
+    debug_assert!(R <= 8);
     let (a, w, c) = (a.as_ptr(), w.as_ptr(), c.as_mut_ptr());
     // SAFETY (every pointer below): offsets stay under the lengths the caller guarantees.
     let mut b = [_mm512_setzero_ps(); L];
@@ -36,37 +41,58 @@ pub(super) unsafe fn dense<const L: usize, const R: usize>(
     let full = m - m % R;
     let mut r = 0;
     while r < full {
-        let mut acc = [b; R];
-        for i in 0..k {
-            let mut wi = [_mm512_setzero_ps(); L];
-            for (j, v) in wi.iter_mut().enumerate() {
-                *v = unsafe { _mm512_loadu_ps(w.add(i * n + 16 * j)) };
-            }
-            for (rr, acc_r) in acc.iter_mut().enumerate() {
-                let x = _mm512_set1_ps(unsafe { *a.add((r + rr) * k + i) });
-                for j in 0..L {
-                    acc_r[j] = _mm512_fmadd_ps(x, wi[j], acc_r[j]);
-                }
-            }
-        }
-        for (rr, acc_r) in acc.iter().enumerate() {
-            for (j, v) in acc_r.iter().enumerate() {
-                unsafe { _mm512_storeu_ps(c.add((r + rr) * n + 16 * j), *v) };
-            }
-        }
+        unsafe { rows::<L, R, T>(k, a.add(r * k), w, &b, c.add(r * n)) };
         r += R;
     }
-    for r in full..m {
-        let mut acc = b;
-        for i in 0..k {
-            let x = _mm512_set1_ps(unsafe { *a.add(r * k + i) });
-            for (j, acc_j) in acc.iter_mut().enumerate() {
-                *acc_j =
-                    _mm512_fmadd_ps(x, unsafe { _mm512_loadu_ps(w.add(i * n + 16 * j)) }, *acc_j);
+    let left = m - full;
+    if R > 4 && left & 4 != 0 {
+        unsafe { rows::<L, 4, T>(k, a.add(r * k), w, &b, c.add(r * n)) };
+        r += 4;
+    }
+    if R > 2 && left & 2 != 0 {
+        unsafe { rows::<L, 2, T>(k, a.add(r * k), w, &b, c.add(r * n)) };
+        r += 2;
+    }
+    if R > 1 && left & 1 != 0 {
+        unsafe { rows::<L, 1, T>(k, a.add(r * k), w, &b, c.add(r * n)) };
+    }
+}
+
+/// `R` rows of `dense`: `a` at the block's first row (`k` apart), `c` at its first output row
+/// (`16·L` apart), `b` the bias. Each output is the bias, then `k` multiply-adds in order, then
+/// (`T`) `tanh`: the same operations whatever the block size.
+///
+/// # Safety
+/// The CPU supports AVX-512F and the `R` rows of `a` and `c` and the `k` rows of `w` lie inside
+/// the caller's buffers.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn rows<const L: usize, const R: usize, const T: bool>(
+    k: usize,
+    a: *const f32,
+    w: *const f32,
+    b: &[__m512; L],
+    c: *mut f32,
+) {
+    let n = 16 * L;
+    // SAFETY (every pointer below): the caller guarantees the offsets.
+    let mut acc = [*b; R];
+    for i in 0..k {
+        let mut wi = [_mm512_setzero_ps(); L];
+        for (j, v) in wi.iter_mut().enumerate() {
+            *v = unsafe { _mm512_loadu_ps(w.add(i * n + 16 * j)) };
+        }
+        for (rr, acc_r) in acc.iter_mut().enumerate() {
+            let x = _mm512_set1_ps(unsafe { *a.add(rr * k + i) });
+            for j in 0..L {
+                acc_r[j] = _mm512_fmadd_ps(x, wi[j], acc_r[j]);
             }
         }
-        for (j, v) in acc.iter().enumerate() {
-            unsafe { _mm512_storeu_ps(c.add(r * n + 16 * j), *v) };
+    }
+    for (rr, acc_r) in acc.iter().enumerate() {
+        for (j, v) in acc_r.iter().enumerate() {
+            let v = if T { tanh16(*v) } else { *v };
+            unsafe { _mm512_storeu_ps(c.add(rr * n + 16 * j), v) };
         }
     }
 }
@@ -122,7 +148,7 @@ fn tanh16(x: __m512) -> __m512 {
 #[inline]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)] // a GEMM block: three operands with their strides
-unsafe fn block<const L: usize, const R: usize>(
+unsafe fn block<const L: usize, const R: usize, const T: bool>(
     k: usize,
     a: *const f32,
     (ars, acs): (usize, usize),
@@ -154,13 +180,15 @@ unsafe fn block<const L: usize, const R: usize>(
     }
     for (rr, acc_r) in acc.iter().enumerate() {
         for (j, v) in acc_r.iter().enumerate() {
-            unsafe { _mm512_storeu_ps(c.add(rr * ldc + 16 * j), *v) };
+            let v = if T { tanh16(*v) } else { *v };
+            unsafe { _mm512_storeu_ps(c.add(rr * ldc + 16 * j), v) };
         }
     }
 }
 
 /// `c (m×n) = start + A·w` for a width `n` that is a multiple of 16, `A` (`m×k`) read through
-/// the strides `(ars, acs)`, `w` row-major `k×n`, `start` the bias (`n` values) or zeros.
+/// the strides `(ars, acs)`, `w` row-major `k×n`, `start` the bias (`n` values) or zeros;
+/// with `T`, `tanh` of it, applied in the registers before the store.
 /// Column panels of 64 (6 rows × 4 registers of accumulators, 24 of the 32), then of 16.
 ///
 /// The wide layers of the arm's nets (256) went to matrixmultiply's sgemm, whose kernels stop
@@ -174,7 +202,7 @@ unsafe fn block<const L: usize, const R: usize>(
 /// `i < k`; `w.len() ≥ k·n`; `start`, if given, has `n` values; `c.len() ≥ m·n`.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)] // the shape, three operands and A's strides
-pub(super) unsafe fn gemm_wide(
+pub(super) unsafe fn gemm_wide<const T: bool>(
     m: usize,
     k: usize,
     n: usize,
@@ -199,10 +227,10 @@ pub(super) unsafe fn gemm_wide(
             let left = m - r;
             unsafe {
                 match (wide, left) {
-                    (true, 6..) => block::<4, 6>(k, ar, strides, wj, n, sj, cr, n),
-                    (true, _) => block::<4, 1>(k, ar, strides, wj, n, sj, cr, n),
-                    (false, 8..) => block::<1, 8>(k, ar, strides, wj, n, sj, cr, n),
-                    (false, _) => block::<1, 1>(k, ar, strides, wj, n, sj, cr, n),
+                    (true, 6..) => block::<4, 6, T>(k, ar, strides, wj, n, sj, cr, n),
+                    (true, _) => block::<4, 1, T>(k, ar, strides, wj, n, sj, cr, n),
+                    (false, 8..) => block::<1, 8, T>(k, ar, strides, wj, n, sj, cr, n),
+                    (false, _) => block::<1, 1, T>(k, ar, strides, wj, n, sj, cr, n),
                 }
             }
             r += match (wide, left) {

@@ -1,7 +1,10 @@
 //! Safe wrappers over `matrixmultiply::sgemm` for the three products an MLP needs, all on
 //! row-major buffers: `C = A·B`, `C = Aᵀ·B` and `C = A·Bᵀ`. On CPUs with AVX-512 the wide
 //! layers (at least [`WIDE`] outputs, or inputs for `A·Bᵀ`, a multiple of 16) go to the kernels
-//! of `avx512.rs` instead: matrixmultiply's kernels stop at AVX2.
+//! of `avx512.rs` instead: matrixmultiply's kernels stop at AVX2. A dense layer may apply its
+//! `tanh` before it stores its outputs ([`dense_with`]).
+
+use super::rational::tanh_f32;
 
 /// The width from which a layer counts as wide for the AVX-512 kernels (the arm's nets are 256
 /// wide; the point-nav nets, 32, keep their measured paths).
@@ -47,6 +50,20 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
     }
 }
 
+/// `c (m×n) = a (m×k) · b (k×n)`, without the packing buffer sgemm allocates on every call:
+/// for the widths the dense kernels take, those kernels with a zero bias, whose outputs are
+/// sgemm's to the bit (each one `k` multiply-adds in order from +0, as sgemm's kernels compute
+/// it); other widths go to sgemm. For the first layer's action part, which an actor computes
+/// for every action it takes.
+pub fn gemm_nn_no_alloc(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    static ZERO: [f32; 1024] = [0.0; 1024];
+    let ours = matches!(n, 8 | 16 | 32 | 64) || (n >= WIDE && n.is_multiple_of(16) && avx512());
+    if ours && n <= ZERO.len() {
+        return dense_with(m, k, n, a, b, &ZERO[..n], c, Epilogue::Linear);
+    }
+    gemm_nn(m, k, n, a, b, 0.0, c)
+}
+
 /// `c (m×n) = aᵀ · b + beta·c` where `a` is stored `k×m` and `b` is `k×n`.
 pub fn gemm_tn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
     assert!(
@@ -56,7 +73,7 @@ pub fn gemm_tn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
     #[cfg(target_arch = "x86_64")]
     if beta == 0.0 && n >= WIDE && n.is_multiple_of(16) && avx512() {
         // SAFETY: AVX-512F is there; element (i, r) of aᵀ is a[i + r·m], inside `a` as asserted.
-        unsafe { super::avx512::gemm_wide(m, k, n, a, (1, m), b, None, c) };
+        unsafe { super::avx512::gemm_wide::<false>(m, k, n, a, (1, m), b, None, c) };
         return;
     }
     // SAFETY: as above; element (i, r) of aᵀ is a[r·m + i].
@@ -113,38 +130,82 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
     }
 }
 
+/// What a dense kernel does to each output before it stores it: nothing, or `tanh`, in the
+/// registers that hold the output (one pass over the layer instead of two).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Epilogue {
+    Linear,
+    Tanh,
+}
+
 /// `c (m×n) = a (m×k) · w (k×n) + bias` (bias broadcast over rows).
 ///
 /// For the narrow layers of the point-nav nets (n ≤ 64) sgemm spends more time packing its
 /// operands than multiplying (inner dimension 32), so those shapes use a register-blocked
 /// kernel that reads `a` and `w` in place: R rows × n columns of accumulators (2 rows measured fastest here), one broadcast of
-/// `a[r][i]` against row `i` of `w`. Wider layers go to sgemm.
+/// `a[r][i]` against row `i` of `w`. Wider layers go to sgemm. (The nets call [`dense_with`].)
+#[cfg(test)]
 pub fn dense(m: usize, k: usize, n: usize, a: &[f32], w: &[f32], bias: &[f32], c: &mut [f32]) {
+    dense_with(m, k, n, a, w, bias, c, Epilogue::Linear)
+}
+
+/// [`dense`], then `then` applied to every output. Every kernel applies `tanh` by the same
+/// operations as [`super::tanh::tanh_inplace`], so `dense_with(…, Tanh)` and `dense` followed
+/// by `tanh_inplace` agree to the bit.
+#[allow(clippy::too_many_arguments)] // the shape, three operands and the epilogue
+pub fn dense_with(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    c: &mut [f32],
+    then: Epilogue,
+) {
     assert!(
         a.len() >= m * k && w.len() >= k * n && bias.len() >= n && c.len() >= m * n,
         "dense: buffer too short"
     );
+    if then == Epilogue::Tanh {
+        return dense_for::<true>(m, k, n, a, w, bias, c);
+    }
+    dense_for::<false>(m, k, n, a, w, bias, c)
+}
+
+fn dense_for<const T: bool>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    c: &mut [f32],
+) {
     match n {
-        1 => dense_dispatch::<1>(m, k, a, w, bias, c),
-        8 => dense_dispatch::<8>(m, k, a, w, bias, c),
-        16 => dense_dispatch::<16>(m, k, a, w, bias, c),
-        32 => dense_dispatch::<32>(m, k, a, w, bias, c),
-        64 => dense_dispatch::<64>(m, k, a, w, bias, c),
+        1 => dense_dispatch::<1, T>(m, k, a, w, bias, c),
+        8 => dense_dispatch::<8, T>(m, k, a, w, bias, c),
+        16 => dense_dispatch::<16, T>(m, k, a, w, bias, c),
+        32 => dense_dispatch::<32, T>(m, k, a, w, bias, c),
+        64 => dense_dispatch::<64, T>(m, k, a, w, bias, c),
         #[cfg(target_arch = "x86_64")]
         _ if n >= WIDE && n.is_multiple_of(16) && avx512() => {
-            // SAFETY: AVX-512F is there and the lengths are asserted above.
-            unsafe { super::avx512::gemm_wide(m, k, n, a, (k, 1), w, Some(bias), c) };
+            // SAFETY: AVX-512F is there and `dense_with` checked the lengths.
+            unsafe { super::avx512::gemm_wide::<T>(m, k, n, a, (k, 1), w, Some(bias), c) };
         }
         _ => {
             for row in c[..m * n].chunks_exact_mut(n) {
                 row.copy_from_slice(&bias[..n]);
             }
             gemm_nn(m, k, n, a, w, 1.0, c);
+            if T {
+                super::tanh::tanh_inplace(&mut c[..m * n]);
+            }
         }
     }
 }
 
-fn dense_dispatch<const N: usize>(
+fn dense_dispatch<const N: usize, const T: bool>(
     m: usize,
     k: usize,
     a: &[f32],
@@ -160,25 +221,25 @@ fn dense_dispatch<const N: usize>(
             // the row of `w` and the broadcast.
             unsafe {
                 match N {
-                    16 => super::avx512::dense::<1, 8>(m, k, a, w, bias, c),
-                    32 => super::avx512::dense::<2, 8>(m, k, a, w, bias, c),
-                    _ => super::avx512::dense::<4, 6>(m, k, a, w, bias, c),
+                    16 => super::avx512::dense::<1, 8, T>(m, k, a, w, bias, c),
+                    32 => super::avx512::dense::<2, 8, T>(m, k, a, w, bias, c),
+                    _ => super::avx512::dense::<4, 6, T>(m, k, a, w, bias, c),
                 }
             }
             return;
         }
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU supports the features the function was compiled for.
-            unsafe { dense_avx2::<N>(m, k, a, w, bias, c) };
+            unsafe { dense_avx2::<N, T>(m, k, a, w, bias, c) };
             return;
         }
     }
-    dense_kernel::<N>(m, k, a, w, bias, c)
+    dense_kernel::<N, T>(m, k, a, w, bias, c)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn dense_avx2<const N: usize>(
+fn dense_avx2<const N: usize, const T: bool>(
     m: usize,
     k: usize,
     a: &[f32],
@@ -186,11 +247,22 @@ fn dense_avx2<const N: usize>(
     bias: &[f32],
     c: &mut [f32],
 ) {
-    dense_kernel::<N>(m, k, a, w, bias, c)
+    dense_kernel::<N, T>(m, k, a, w, bias, c)
+}
+
+/// `tanh` of a row of accumulators where `T` asks for it (the scalar function, which LLVM
+/// vectorises over the row).
+#[inline(always)]
+fn finish<const N: usize, const T: bool>(acc: &mut [f32; N]) {
+    if T {
+        for x in acc.iter_mut() {
+            *x = tanh_f32(*x);
+        }
+    }
 }
 
 #[inline(always)]
-fn dense_kernel<const N: usize>(
+fn dense_kernel<const N: usize, const T: bool>(
     m: usize,
     k: usize,
     a: &[f32],
@@ -217,6 +289,9 @@ fn dense_kernel<const N: usize>(
                 .map(|(x, y)| x * y)
                 .sum();
             *out = bias[0] + tail + acc.iter().sum::<f32>();
+            if T {
+                *out = tanh_f32(*out);
+            }
         }
         return;
     }
@@ -227,6 +302,7 @@ fn dense_kernel<const N: usize>(
     if k == 0 {
         for out in c[..m * N].as_chunks_mut::<N>().0 {
             *out = *bias;
+            finish::<N, T>(out);
         }
         return;
     }
@@ -244,6 +320,8 @@ fn dense_kernel<const N: usize>(
                 acc1[o] = x1.mul_add(wi[o], acc1[o]);
             }
         }
+        finish::<N, T>(&mut acc0);
+        finish::<N, T>(&mut acc1);
         out[0] = acc0;
         out[1] = acc1;
     }
@@ -254,6 +332,7 @@ fn dense_kernel<const N: usize>(
                 acc[o] = x.mul_add(wi[o], acc[o]);
             }
         }
+        finish::<N, T>(&mut acc);
         c[full * N..m * N].copy_from_slice(&acc);
     }
 }
@@ -278,7 +357,7 @@ mod tests {
                 let mut fast = vec![0.0; m * N];
                 let mut portable = vec![0.0; m * N];
                 dense(m, k, N, &a, &w, &b, &mut fast);
-                dense_kernel::<N>(m, k, &a, &w, &b, &mut portable);
+                dense_kernel::<N, false>(m, k, &a, &w, &b, &mut portable);
                 assert_eq!(fast, portable, "m {m} k {k} n {N}");
             }
         }
@@ -289,12 +368,92 @@ mod tests {
         check::<64>(&mut rng);
     }
 
+    /// `tanh` applied by a dense kernel before its store gives what `dense` followed by
+    /// `tanh_inplace` gives, to the bit, for every width and kernel (the narrow ones, the wide
+    /// AVX-512 one, sgemm's), with row counts that leave every tail of the row blocks.
+    #[test]
+    fn the_tanh_epilogue_matches_dense_then_tanh_to_the_bit() {
+        let mut rng = crate::Rng::new(11);
+        for n in [1usize, 3, 8, 16, 32, 64, 100, 128, 256] {
+            for m in [1usize, 2, 3, 4, 5, 6, 7, 8, 9, 12, 13, 15, 100] {
+                let k = 1 + (m * 7 + n) % 40;
+                let mut a = vec![0.0; m * k];
+                let mut w = vec![0.0; k * n];
+                let mut b = vec![0.0; n];
+                rng.fill_normal(&mut a);
+                rng.fill_normal(&mut w);
+                rng.fill_normal(&mut b);
+                let mut fused = vec![f32::NAN; m * n];
+                dense_with(m, k, n, &a, &w, &b, &mut fused, Epilogue::Tanh);
+                let mut apart = vec![f32::NAN; m * n];
+                dense(m, k, n, &a, &w, &b, &mut apart);
+                super::super::tanh::tanh_inplace(&mut apart);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&fused), bits(&apart), "m {m} k {k} n {n}");
+            }
+        }
+    }
+
+    /// The row blocks' tails: every row count up to two blocks gives the portable kernel's
+    /// bits, with and without `tanh`.
+    #[test]
+    fn every_row_count_matches_the_portable_kernel_to_the_bit() {
+        fn check<const N: usize>(rng: &mut crate::Rng) {
+            for m in 0..=17 {
+                let k = 32;
+                let mut a = vec![0.0; m * k];
+                let mut w = vec![0.0; k * N];
+                let mut b = vec![0.0; N];
+                rng.fill_normal(&mut a);
+                rng.fill_normal(&mut w);
+                rng.fill_normal(&mut b);
+                for then in [Epilogue::Linear, Epilogue::Tanh] {
+                    let mut fast = vec![f32::NAN; m * N];
+                    dense_with(m, k, N, &a, &w, &b, &mut fast, then);
+                    let mut portable = vec![f32::NAN; m * N];
+                    if then == Epilogue::Tanh {
+                        dense_kernel::<N, true>(m, k, &a, &w, &b, &mut portable);
+                    } else {
+                        dense_kernel::<N, false>(m, k, &a, &w, &b, &mut portable);
+                    }
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&fast), bits(&portable), "m {m} n {N} {then:?}");
+                }
+            }
+        }
+        let mut rng = crate::Rng::new(12);
+        check::<16>(&mut rng);
+        check::<32>(&mut rng);
+        check::<64>(&mut rng);
+    }
+
+    /// The allocation-free product gives sgemm's bits at the widths it takes over, and is
+    /// sgemm itself at the others.
+    #[test]
+    fn the_product_without_packing_matches_sgemm_to_the_bit() {
+        let mut rng = crate::Rng::new(13);
+        for n in [1usize, 8, 16, 24, 32, 64, 128, 256] {
+            for (m, k) in [(1usize, 1usize), (100, 2), (400, 2), (13, 3), (9, 6)] {
+                let mut a = vec![0.0; m * k];
+                let mut b = vec![0.0; k * n];
+                rng.fill_normal(&mut a);
+                rng.fill_normal(&mut b);
+                let mut ours = vec![f32::NAN; m * n];
+                gemm_nn_no_alloc(m, k, n, &a, &b, &mut ours);
+                let mut theirs = vec![f32::NAN; m * n];
+                gemm_nn(m, k, n, &a, &b, 0.0, &mut theirs);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&ours), bits(&theirs), "m {m} k {k} n {n}");
+            }
+        }
+    }
+
     #[test]
     fn an_empty_inner_dimension_gives_the_bias() {
         let bias = [1.0f32, -2.0, 3.0, 0.5, 0.0, 7.0, -1.0, 2.0];
         for m in [0usize, 1, 2, 5] {
             let mut c = vec![f32::NAN; m * 8];
-            dense_kernel::<8>(m, 0, &[], &[], &bias, &mut c);
+            dense_kernel::<8, false>(m, 0, &[], &[], &bias, &mut c);
             assert!(c.chunks_exact(8).all(|row| row == bias), "m {m}");
         }
     }

@@ -12,7 +12,7 @@
 //!   `[s‖a]` over K candidates shared by many states, `x·W₀ = s·W₀[s-rows] + a·W₀[a-rows]`, so the
 //!   per-action part is computed once per update and the per-state part once per state.
 
-use super::gemm::{dense, gemm_nn, gemm_nt, gemm_tn};
+use super::gemm::{Epilogue, dense_with, gemm_nn_no_alloc, gemm_nt, gemm_tn};
 use super::tanh::tanh_inplace;
 use crate::Rng;
 use serde::{Deserialize, Serialize};
@@ -303,31 +303,36 @@ impl Mlp {
     pub fn forward<'c>(&self, x: &[f32], rows: usize, cache: &'c mut MlpCache) -> &'c [f32] {
         debug_assert_eq!(x.len(), rows * self.spec.input_dim);
         cache.reserve(self, rows);
-        let (w, b) = self.layer(0);
-        let l0 = self.layers[0];
-        let out = &mut cache.acts[0][..rows * l0.fan_out];
-        dense(rows, l0.fan_in, l0.fan_out, x, w, b, out);
+        let out = &mut cache.acts[0][..rows * self.layers[0].fan_out];
+        self.dense_layer(0, rows, x, out);
         self.finish_forward(rows, cache)
     }
 
-    /// Applies layer 0's activation to the pre-activation already in `acts[0]`, then runs the
-    /// remaining layers.
+    /// Layer `l` over `rows` rows of `input`, its activation included if it is a hidden layer
+    /// (`tanh` inside the dense kernel, before its outputs are stored).
+    fn dense_layer(&self, l: usize, rows: usize, input: &[f32], out: &mut [f32]) {
+        let ly = self.layers[l];
+        let (w, b) = self.layer(l);
+        let hidden = l + 1 < self.layers.len();
+        let then = match self.spec.activation {
+            Activation::Tanh if hidden => Epilogue::Tanh,
+            _ => Epilogue::Linear,
+        };
+        dense_with(rows, ly.fan_in, ly.fan_out, input, w, b, out, then);
+        if hidden && then == Epilogue::Linear {
+            self.spec.activation.apply(out);
+        }
+    }
+
+    /// Runs the layers after the first, whose activations are already in `acts[0]`.
     fn finish_forward<'c>(&self, rows: usize, cache: &'c mut MlpCache) -> &'c [f32] {
         let n = self.layers.len();
-        for l in 0..n {
+        for l in 1..n {
             let ly = self.layers[l];
-            if l > 0 {
-                let (w, b) = self.layer(l);
-                let (done, rest) = cache.acts.split_at_mut(l);
-                let input = &done[l - 1][..rows * ly.fan_in];
-                let out = &mut rest[0][..rows * ly.fan_out];
-                dense(rows, ly.fan_in, ly.fan_out, input, w, b, out);
-            }
-            if l + 1 < n {
-                self.spec
-                    .activation
-                    .apply(&mut cache.acts[l][..rows * ly.fan_out]);
-            }
+            let (done, rest) = cache.acts.split_at_mut(l);
+            let input = &done[l - 1][..rows * ly.fan_in];
+            let out = &mut rest[0][..rows * ly.fan_out];
+            self.dense_layer(l, rows, input, out);
         }
         &cache.acts[n - 1][..rows * self.spec.output_dim]
     }
@@ -356,13 +361,12 @@ impl Mlp {
         debug_assert!(a_dim <= l0.fan_in && out.len() >= k * l0.fan_out);
         let (w, _) = self.layer(0);
         let w_a = &w[(l0.fan_in - a_dim) * l0.fan_out..];
-        gemm_nn(
+        gemm_nn_no_alloc(
             k,
             a_dim,
             l0.fan_out,
             actions,
             w_a,
-            0.0,
             &mut out[..k * l0.fan_out],
         );
     }
@@ -380,21 +384,19 @@ impl Mlp {
         let n = rows.map_or(action_part.len() / h, <[usize]>::len);
         cache.reserve(self, n);
         let pre = &mut cache.acts[0][..n * h];
-        match rows {
-            None => {
-                for (dst, src) in pre.chunks_exact_mut(h).zip(action_part.chunks_exact(h)) {
-                    for ((d, &a), &s) in dst.iter_mut().zip(src).zip(state_part) {
-                        *d = a + s;
-                    }
+        let hidden = self.layers.len() > 1;
+        // The sums, then the activation, a few rows at a time while they are in L1.
+        const ROWS: usize = 16;
+        for (c, block) in pre.chunks_mut(ROWS * h).enumerate() {
+            for (i, dst) in block.chunks_exact_mut(h).enumerate() {
+                let r = rows.map_or(c * ROWS + i, |idx| idx[c * ROWS + i]);
+                let src = &action_part[r * h..(r + 1) * h];
+                for ((d, &a), &s) in dst.iter_mut().zip(src).zip(state_part) {
+                    *d = a + s;
                 }
             }
-            Some(idx) => {
-                for (dst, &r) in pre.chunks_exact_mut(h).zip(idx) {
-                    let src = &action_part[r * h..(r + 1) * h];
-                    for ((d, &a), &s) in dst.iter_mut().zip(src).zip(state_part) {
-                        *d = a + s;
-                    }
-                }
+            if hidden {
+                self.spec.activation.apply(block);
             }
         }
         self.finish_forward(n, cache)
