@@ -305,3 +305,151 @@ pub(super) unsafe fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32],
         }
     }
 }
+
+/// Where [`sgemm_order`] starts each output: from nothing (sgemm's `beta = 0`), or from what
+/// `c` already holds (`beta = 1`; `dense` puts its bias there first).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Start {
+    Zero,
+    C,
+}
+
+/// How one block of `k` meets the output: stored as it is, or added to what `c` holds.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Meet {
+    Store,
+    AddC,
+}
+
+/// The k-blocks of matrixmultiply's sgemm (its `S_KC`): it sums `k` in blocks of this many.
+const SGEMM_KC: usize = 256;
+
+/// `R` rows by `16·L` columns of one k-block of [`sgemm_order`]: the `kb` products of each
+/// output multiply-added in order from +0, then met with the output as `meet` says, the last
+/// register's lanes outside `mask` neither read nor written.
+///
+/// # Safety
+/// The CPU supports AVX-512F and every offset the strides reach for `r < R`, `i < kb` and the
+/// masked columns lies inside the caller's buffers.
+#[inline]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)] // a GEMM block: three operands with their strides
+unsafe fn sgemm_block<const L: usize, const R: usize>(
+    kb: usize,
+    a: *const f32,
+    (ars, acs): (usize, usize),
+    b: *const f32,
+    ldb: usize,
+    mask: __mmask16,
+    meet: Meet,
+    c: *mut f32,
+    ldc: usize,
+) {
+    let lane_mask = |j: usize| if j + 1 == L { mask } else { 0xFFFF };
+    // SAFETY (every pointer below): the caller guarantees the offsets; masked lanes are not
+    // touched.
+    let mut acc = [[_mm512_setzero_ps(); L]; R];
+    for i in 0..kb {
+        let mut bi = [_mm512_setzero_ps(); L];
+        for (j, v) in bi.iter_mut().enumerate() {
+            *v = unsafe { _mm512_maskz_loadu_ps(lane_mask(j), b.add(i * ldb + 16 * j)) };
+        }
+        for (rr, acc_r) in acc.iter_mut().enumerate() {
+            let x = _mm512_set1_ps(unsafe { *a.add(rr * ars + i * acs) });
+            for j in 0..L {
+                acc_r[j] = _mm512_fmadd_ps(x, bi[j], acc_r[j]);
+            }
+        }
+    }
+    for (rr, acc_r) in acc.iter().enumerate() {
+        for (j, &v) in acc_r.iter().enumerate() {
+            let m = lane_mask(j);
+            let p = unsafe { c.add(rr * ldc + 16 * j) };
+            let v = match meet {
+                Meet::Store => v,
+                Meet::AddC => _mm512_add_ps(v, unsafe { _mm512_maskz_loadu_ps(m, p) }),
+            };
+            unsafe { _mm512_mask_storeu_ps(p, m, v) };
+        }
+    }
+}
+
+/// `c (m×n) = start + A·B` by sgemm's arithmetic, without its packing: `A` (`m×k`) read
+/// through the strides `(ars, acs)`, `B` row-major with rows `ldb` apart, `c` row-major `m×n`.
+///
+/// matrixmultiply's AVX-512 sgemm sums `k` in blocks of 256: within a block each output's
+/// products are multiply-added in order from +0; the first block's sum is the output (or is
+/// added to what `c` holds, one rounding, when the start is `c`) and each later block's sum is
+/// added to it. Here every output takes the same operations in the same order, so the two agree
+/// to the bit (tested against sgemm in `gemm.rs`). Small products were dominated by sgemm packing its operands, and
+/// allocating a buffer for them, on every call. Panels of 64 columns (6 rows × 4 registers),
+/// then of 16, the last of them masked.
+///
+/// # Safety
+/// The CPU supports AVX-512F; `k > 0`; `A` holds every `a[r·ars + i·acs]` for `r < m`,
+/// `i < k`; `b` every `b[i·ldb + j]` for `i < k`, `j < n`; `c.len() ≥ m·n`.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)] // the shape, three operands and their strides
+pub(super) unsafe fn sgemm_order(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    strides: (usize, usize),
+    b: &[f32],
+    ldb: usize,
+    start: Start,
+    c: &mut [f32],
+) {
+    debug_assert!(k > 0 && c.len() >= m * n);
+    let (ars, acs) = strides;
+    let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    let mut k0 = 0;
+    // SAFETY (every call): offsets stay inside the buffers as the contract above states.
+    while k0 < k {
+        let kb = SGEMM_KC.min(k - k0);
+        let (ak, bk) = unsafe { (ap.add(k0 * acs), bp.add(k0 * ldb)) };
+        let mut j = 0;
+        while j < n {
+            let meet = if k0 == 0 && start == Start::Zero {
+                Meet::Store
+            } else {
+                Meet::AddC
+            };
+            let (bj, left) = (unsafe { bk.add(j) }, n - j);
+            let wide = left >= 64;
+            let width = if wide { 64 } else { left.min(16) };
+            let mask: __mmask16 = if width >= 16 {
+                0xFFFF
+            } else {
+                (1u16 << width) - 1
+            };
+            let mut r = 0;
+            while r < m {
+                let (ar, cr) = unsafe { (ak.add(r * ars), cp.add(r * n + j)) };
+                let s = (ars, acs);
+                let rows = match (wide, m - r) {
+                    (true, 6..) => {
+                        unsafe { sgemm_block::<4, 6>(kb, ar, s, bj, ldb, mask, meet, cr, n) };
+                        6
+                    }
+                    (true, _) => {
+                        unsafe { sgemm_block::<4, 1>(kb, ar, s, bj, ldb, mask, meet, cr, n) };
+                        1
+                    }
+                    (false, 8..) => {
+                        unsafe { sgemm_block::<1, 8>(kb, ar, s, bj, ldb, mask, meet, cr, n) };
+                        8
+                    }
+                    (false, _) => {
+                        unsafe { sgemm_block::<1, 1>(kb, ar, s, bj, ldb, mask, meet, cr, n) };
+                        1
+                    }
+                };
+                r += rows;
+            }
+            j += width;
+        }
+        k0 += kb;
+    }
+}

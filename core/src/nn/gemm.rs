@@ -29,6 +29,12 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         a.len() >= m * k && b.len() >= k * n && c.len() >= m * n,
         "gemm_nn: buffer too short"
     );
+    #[cfg(target_arch = "x86_64")]
+    if let Some(start) = sgemm_start(k, beta) {
+        // SAFETY: AVX-512F is there (`sgemm_start`), `k > 0`, and the lengths are asserted.
+        unsafe { super::avx512::sgemm_order(m, k, n, a, (k, 1), b, n, start, c) };
+        return;
+    }
     // SAFETY: the asserts above keep every index the strides reach inside the slices.
     unsafe {
         matrixmultiply::sgemm(
@@ -47,6 +53,22 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
             n as isize,
             1,
         )
+    }
+}
+
+/// Where an sgemm call with this `k` and `beta` can be [`super::avx512::sgemm_order`]
+/// instead, with the same bits and without sgemm's packing and its buffer: on AVX-512, `k > 0`,
+/// `beta` 0 or 1 (the only ones the nets use).
+#[cfg(target_arch = "x86_64")]
+fn sgemm_start(k: usize, beta: f32) -> Option<super::avx512::Start> {
+    use super::avx512::Start;
+    if k == 0 || !avx512() {
+        return None;
+    }
+    match beta {
+        0.0 => Some(Start::Zero),
+        1.0 => Some(Start::C),
+        _ => None,
     }
 }
 
@@ -74,6 +96,12 @@ pub fn gemm_tn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
     if beta == 0.0 && n >= WIDE && n.is_multiple_of(16) && avx512() {
         // SAFETY: AVX-512F is there; element (i, r) of aᵀ is a[i + r·m], inside `a` as asserted.
         unsafe { super::avx512::gemm_wide::<false>(m, k, n, a, (1, m), b, None, c) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if let Some(start) = sgemm_start(k, beta) {
+        // SAFETY: AVX-512F is there, `k > 0`, and aᵀ's elements lie in `a` as asserted.
+        unsafe { super::avx512::sgemm_order(m, k, n, a, (1, m), b, n, start, c) };
         return;
     }
     // SAFETY: as above; element (i, r) of aᵀ is a[r·m + i].
@@ -107,6 +135,26 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
     if beta == 0.0 && k >= WIDE && k.is_multiple_of(16) && avx512() {
         // SAFETY: AVX-512F is there and the lengths are asserted above.
         unsafe { super::avx512::gemm_nt(m, k, n, a, b, c) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if let Some(start) = sgemm_start(k, beta) {
+        // bᵀ laid out row-major (`k×n`) in this thread's scratch, which grows once and stays.
+        thread_local! {
+            static BT: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        BT.with_borrow_mut(|bt| {
+            if bt.len() < k * n {
+                bt.resize(k * n, 0.0);
+            }
+            for (j, row) in b[..n * k].chunks_exact(k).enumerate() {
+                for (o, &x) in row.iter().enumerate() {
+                    bt[o * n + j] = x;
+                }
+            }
+            // SAFETY: AVX-512F is there, `k > 0`, `bt` holds k×n and the rest is asserted.
+            unsafe { super::avx512::sgemm_order(m, k, n, a, (k, 1), &bt[..k * n], n, start, c) };
+        });
         return;
     }
     // SAFETY: as above; element (o, i) of bᵀ is b[i·k + o].
@@ -427,6 +475,90 @@ mod tests {
         check::<64>(&mut rng);
     }
 
+    /// matrixmultiply's sgemm itself, on row-major `a` (`m×k`, strides `(ars, acs)`) and `b`
+    /// (`k×n`, strides `(rbs, cbs)`): the reference the products must match to the bit.
+    #[allow(clippy::too_many_arguments)]
+    fn sgemm(
+        (m, k, n): (usize, usize, usize),
+        a: &[f32],
+        (ars, acs): (usize, usize),
+        b: &[f32],
+        (rbs, cbs): (usize, usize),
+        beta: f32,
+        c: &mut [f32],
+    ) {
+        // SAFETY: the callers pass buffers holding every element the strides reach.
+        unsafe {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                ars as isize,
+                acs as isize,
+                b.as_ptr(),
+                rbs as isize,
+                cbs as isize,
+                beta,
+                c.as_mut_ptr(),
+                n as isize,
+                1,
+            )
+        }
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// `A·B` (from zero and onto `c`), `Aᵀ·B` and `A·Bᵀ`, wherever they do not go to the wide
+    /// kernels, give sgemm's bits: with `k` past sgemm's block of 256 (so in two or three
+    /// blocks), widths that leave every column remainder, and row counts that leave every row
+    /// remainder.
+    #[test]
+    fn the_products_match_sgemm_to_the_bit() {
+        let mut rng = crate::Rng::new(14);
+        for (m, k) in [
+            (1usize, 1usize),
+            (5, 2),
+            (6, 9),
+            (7, 64),
+            (13, 300),
+            (32, 520),
+            (9, 700),
+        ] {
+            for n in [1usize, 2, 3, 9, 16, 17, 33, 64, 65, 100] {
+                let mut a = vec![0.0; m * k];
+                let mut b = vec![0.0; k * n];
+                let mut c0 = vec![0.0; m * n];
+                rng.fill_normal(&mut a);
+                rng.fill_normal(&mut b);
+                rng.fill_normal(&mut c0);
+                let what = format!("m {m} k {k} n {n}");
+                for beta in [0.0, 1.0] {
+                    let (mut ours, mut theirs) = (c0.clone(), c0.clone());
+                    gemm_nn(m, k, n, &a, &b, beta, &mut ours);
+                    sgemm((m, k, n), &a, (k, 1), &b, (n, 1), beta, &mut theirs);
+                    assert_eq!(bits(&ours), bits(&theirs), "nn, beta {beta}, {what}");
+                }
+                // Aᵀ·B with A stored k×m.
+                let at = transpose(m, k, &a);
+                let (mut ours, mut theirs) = (vec![f32::NAN; m * n], vec![0.0; m * n]);
+                gemm_tn(m, k, n, &at, &b, 0.0, &mut ours);
+                sgemm((m, k, n), &at, (1, m), &b, (n, 1), 0.0, &mut theirs);
+                assert_eq!(bits(&ours), bits(&theirs), "tn, {what}");
+                // A·Bᵀ with B stored n×k (k a multiple of 16 from 128 on goes to `gemm_nt`'s
+                // dot products instead; none of these is).
+                let bt = transpose(k, n, &b);
+                let (mut ours, mut theirs) = (vec![f32::NAN; m * n], vec![0.0; m * n]);
+                gemm_nt(m, k, n, &a, &bt, 0.0, &mut ours);
+                sgemm((m, k, n), &a, (k, 1), &bt, (1, k), 0.0, &mut theirs);
+                assert_eq!(bits(&ours), bits(&theirs), "nt, {what}");
+            }
+        }
+    }
+
     /// The allocation-free product gives sgemm's bits at the widths it takes over, and is
     /// sgemm itself at the others.
     #[test]
@@ -441,8 +573,7 @@ mod tests {
                 let mut ours = vec![f32::NAN; m * n];
                 gemm_nn_no_alloc(m, k, n, &a, &b, &mut ours);
                 let mut theirs = vec![f32::NAN; m * n];
-                gemm_nn(m, k, n, &a, &b, 0.0, &mut theirs);
-                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                sgemm((m, k, n), &a, (k, 1), &b, (n, 1), 0.0, &mut theirs);
                 assert_eq!(bits(&ours), bits(&theirs), "m {m} k {k} n {n}");
             }
         }
