@@ -2,6 +2,8 @@
 //! (a) point-nav pre-training update — batch 64, 400 IS particles, 32-32-32 tanh;
 //! (b) the constrained update of level 3 — target Q_3 plus two frozen constraint nets over the grid;
 //! (c) the planar-arm ASVGD update — 256-256 tanh nets, batch 32, 100 particles;
+//! (arm) the update the arm's default run makes: `reach` under `avoid`, with the learner
+//! settings of `deploy/planar-arm.toml` (64-64 nets, batch 32, 16 SVGD and 32 value particles);
 //! each with 1 and 2 threads, and in the same run the PyTorch CPU equivalent
 //! (`bench/pytorch_update.py`, same shapes, same thread count) for the ratio, plus achieved GFLOP/s
 //! against this core's peak, measured in the same run (an FMA loop at the widest vector width).
@@ -13,7 +15,10 @@ use psqd_core::Rng;
 use psqd_core::nn::MlpSpec;
 use psqd_learner::asvgd::{AsvgdUpdater, SamplerNets};
 use psqd_learner::sql::GridUpdater;
-use psqd_learner::{Batch, Constraint, LearnerConfig, QNets, ReplayBuffer, ValueEstimator};
+use psqd_learner::{
+    Batch, Constraint, LearnerConfig, QNets, ReplayBuffer, SamplerKind, ValueEstimator,
+};
+use psqd_run::config::RunConfig;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -28,6 +33,8 @@ struct Case {
 }
 
 fn cases() -> Vec<Case> {
+    let arm = RunConfig::from_toml(include_str!("../../deploy/planar-arm.toml"), &[])
+        .expect("the arm's run config");
     let a = LearnerConfig::default();
     let mut c = LearnerConfig::planar_arm();
     c.batch_size = 32;
@@ -70,6 +77,14 @@ fn cases() -> Vec<Case> {
             action_dim: 3,
             cfg: c,
             constraints: 0,
+        },
+        Case {
+            name: "arm",
+            what: "the arm's default run: reach's update under avoid (deploy/planar-arm.toml: 64-64 tanh, B=32, 16 SVGD and 32 value particles)",
+            obs_dim: arm.spec.obs_dim,
+            action_dim: arm.spec.action_dim,
+            cfg: arm.file.learner.clone(),
+            constraints: 1,
         },
     ]
 }
@@ -141,7 +156,8 @@ fn measure(case: &Case, threads: usize, seconds: f64) -> (f64, f64) {
     let (mut batch, mut idx) = (Batch::default(), Vec::new());
     let k = case.constraints;
     let spec = nets.q.spec().clone();
-    let (mut step, sampler_spec): (UpdateFn, Option<MlpSpec>) = if case.name == "c" {
+    let asvgd = case.cfg.sampler.kind == SamplerKind::Asvgd;
+    let (mut step, sampler_spec): (UpdateFn, Option<MlpSpec>) = if asvgd {
         let mut u = AsvgdUpdater::new(case.obs_dim, case.action_dim, &cfg);
         let mut s =
             SamplerNets::new(case.obs_dim, case.action_dim, &cfg, &mut rng).expect("sampler");

@@ -453,3 +453,61 @@ pub(super) unsafe fn sgemm_order(
         k0 += kb;
     }
 }
+
+/// `dst (cols×rows) = srcᵀ` for a row-major `src (rows×cols)`: 8×8 tiles through the AVX
+/// registers (unpack, shuffle, swap the lanes), the edges one by one.
+///
+/// # Safety
+/// The CPU supports AVX-512F (and with it AVX), `src.len() ≥ rows·cols` and
+/// `dst.len() ≥ rows·cols`.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn transpose(rows: usize, cols: usize, src: &[f32], dst: &mut [f32]) {
+    debug_assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
+    let (r8, c8) = (rows - rows % 8, cols - cols % 8);
+    let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
+    // SAFETY (every pointer below): tiles start below (r8, c8), so their 8 rows and 8 columns
+    // lie inside both buffers.
+    for i in (0..r8).step_by(8) {
+        for j in (0..c8).step_by(8) {
+            let mut r = [_mm256_setzero_ps(); 8];
+            for (t, v) in r.iter_mut().enumerate() {
+                *v = unsafe { _mm256_loadu_ps(s.add((i + t) * cols + j)) };
+            }
+            let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+            let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+            let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+            let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+            let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+            let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+            let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+            let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+            let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+            let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+            let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+            let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+            let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+            let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+            let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+            let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+            let out = [
+                _mm256_permute2f128_ps::<0x20>(u0, u4),
+                _mm256_permute2f128_ps::<0x20>(u1, u5),
+                _mm256_permute2f128_ps::<0x20>(u2, u6),
+                _mm256_permute2f128_ps::<0x20>(u3, u7),
+                _mm256_permute2f128_ps::<0x31>(u0, u4),
+                _mm256_permute2f128_ps::<0x31>(u1, u5),
+                _mm256_permute2f128_ps::<0x31>(u2, u6),
+                _mm256_permute2f128_ps::<0x31>(u3, u7),
+            ];
+            for (t, v) in out.iter().enumerate() {
+                unsafe { _mm256_storeu_ps(d.add((j + t) * rows + i), *v) };
+            }
+        }
+    }
+    for r in 0..rows {
+        let cols_left = if r < r8 { c8..cols } else { 0..cols };
+        for c in cols_left {
+            dst[c * rows + r] = src[r * cols + c];
+        }
+    }
+}

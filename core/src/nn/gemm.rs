@@ -147,13 +147,12 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
             if bt.len() < k * n {
                 bt.resize(k * n, 0.0);
             }
-            for (j, row) in b[..n * k].chunks_exact(k).enumerate() {
-                for (o, &x) in row.iter().enumerate() {
-                    bt[o * n + j] = x;
-                }
+            // SAFETY: AVX-512F is there, `k > 0`, `b` and `bt` hold n×k values and the rest is
+            // asserted.
+            unsafe {
+                super::avx512::transpose(n, k, b, bt);
+                super::avx512::sgemm_order(m, k, n, a, (k, 1), &bt[..k * n], n, start, c);
             }
-            // SAFETY: AVX-512F is there, `k > 0`, `bt` holds k×n and the rest is asserted.
-            unsafe { super::avx512::sgemm_order(m, k, n, a, (k, 1), &bt[..k * n], n, start, c) };
         });
         return;
     }
@@ -515,7 +514,8 @@ mod tests {
     /// `A·B` (from zero and onto `c`), `Aᵀ·B` and `A·Bᵀ`, wherever they do not go to the wide
     /// kernels, give sgemm's bits: with `k` past sgemm's block of 256 (so in two or three
     /// blocks), widths that leave every column remainder, and row counts that leave every row
-    /// remainder.
+    /// remainder (on AVX-512, `A·Bᵀ` goes through the tiled transpose, so every edge of its
+    /// tiles is here too).
     #[test]
     fn the_products_match_sgemm_to_the_bit() {
         let mut rng = crate::Rng::new(14);
