@@ -5,7 +5,8 @@
 //! count only, never on which thread ran what. The threads used to be started and joined for
 //! every update (two thread starts per gradient step at two threads, a tenth of the learner's
 //! time in the kernel); here they are a pool, kept between updates, and the chunks go to it by
-//! `rayon::join`, which allocates nothing.
+//! `rayon::join`. (Handing the work to the pool pushes onto rayon's queue, which allocates a
+//! small block about once in 63 updates.)
 
 use std::sync::Arc;
 

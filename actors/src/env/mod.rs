@@ -284,8 +284,9 @@ mod alloc_tests {
 
     /// Acting, the other half of an actor's step: once its buffers have grown, the arbiter
     /// chooses actions over the candidate grid (point-nav's, at the default nets' widths)
-    /// without touching the heap. (With sampler proposals the samplers' output layer, a few
-    /// actions wide, still goes through sgemm, which allocates its packing buffer per call.)
+    /// without touching the heap. (With sampler proposals, on a CPU without AVX-512, the
+    /// samplers' output layer, a few actions wide, still goes through sgemm, which allocates
+    /// its packing buffer per call.)
     #[test]
     fn acting_allocates_nothing() {
         use psqd_core::Rng;

@@ -402,6 +402,9 @@ pub(super) unsafe fn sgemm_order(
     c: &mut [f32],
 ) {
     debug_assert!(k > 0 && c.len() >= m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
     let (ars, acs) = strides;
     let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
     let mut k0 = 0;

@@ -1,8 +1,8 @@
 //! Safe wrappers over `matrixmultiply::sgemm` for the three products an MLP needs, all on
 //! row-major buffers: `C = A·B`, `C = Aᵀ·B` and `C = A·Bᵀ`. On CPUs with AVX-512 the wide
 //! layers (at least [`WIDE`] outputs, or inputs for `A·Bᵀ`, a multiple of 16) go to the kernels
-//! of `avx512.rs` instead: matrixmultiply's kernels stop at AVX2. A dense layer may apply its
-//! `tanh` before it stores its outputs ([`dense_with`]).
+//! of `avx512.rs` instead, and so do the other products, by sgemm's own arithmetic without its
+//! packing. A dense layer may apply its `tanh` before it stores its outputs ([`dense_with`]).
 
 use super::rational::tanh_f32;
 
@@ -73,17 +73,31 @@ fn sgemm_start(k: usize, beta: f32) -> Option<super::avx512::Start> {
 }
 
 /// `c (m×n) = a (m×k) · b (k×n)`, without the packing buffer sgemm allocates on every call:
-/// for the widths the dense kernels take, those kernels with a zero bias, whose outputs are
-/// sgemm's to the bit (each one `k` multiply-adds in order from +0, as sgemm's kernels compute
-/// it); other widths go to sgemm. For the first layer's action part, which an actor computes
-/// for every action it takes.
+/// for the widths the dense kernels take and `k` within one of sgemm's blocks (256), those
+/// kernels with a zero bias, whose outputs are then sgemm's to the bit on a CPU with FMA (each
+/// one `k` multiply-adds in order from +0, as sgemm's FMA kernels compute it); anything else
+/// goes to [`gemm_nn`]. For the first layer's action part, which an actor computes for every
+/// action it takes.
 pub fn gemm_nn_no_alloc(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
     static ZERO: [f32; 1024] = [0.0; 1024];
     let ours = matches!(n, 8 | 16 | 32 | 64) || (n >= WIDE && n.is_multiple_of(16) && avx512());
-    if ours && n <= ZERO.len() {
+    if ours && n <= ZERO.len() && k <= 256 && fma() {
         return dense_with(m, k, n, a, b, &ZERO[..n], c, Epilogue::Linear);
     }
     gemm_nn(m, k, n, a, b, 0.0, c)
+}
+
+/// Whether the CPU multiply-adds in one rounding (sgemm's kernels then do, as ours do).
+#[inline]
+fn fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// `c (m×n) = aᵀ · b + beta·c` where `a` is stored `k×m` and `b` is `k×n`.
@@ -515,7 +529,8 @@ mod tests {
     /// kernels, give sgemm's bits: with `k` past sgemm's block of 256 (so in two or three
     /// blocks), widths that leave every column remainder, and row counts that leave every row
     /// remainder (on AVX-512, `A·Bᵀ` goes through the tiled transpose, so every edge of its
-    /// tiles is here too).
+    /// tiles is here too). On a CPU without AVX-512 both sides are sgemm: the kernels this
+    /// holds to sgemm's bits run only where AVX-512 does.
     #[test]
     fn the_products_match_sgemm_to_the_bit() {
         let mut rng = crate::Rng::new(14);
@@ -565,7 +580,14 @@ mod tests {
     fn the_product_without_packing_matches_sgemm_to_the_bit() {
         let mut rng = crate::Rng::new(13);
         for n in [1usize, 8, 16, 24, 32, 64, 128, 256] {
-            for (m, k) in [(1usize, 1usize), (100, 2), (400, 2), (13, 3), (9, 6)] {
+            for (m, k) in [
+                (1usize, 1usize),
+                (100, 2),
+                (400, 2),
+                (13, 3),
+                (9, 6),
+                (5, 300),
+            ] {
                 let mut a = vec![0.0; m * k];
                 let mut b = vec![0.0; k * n];
                 rng.fill_normal(&mut a);
