@@ -10,32 +10,50 @@ use super::rational::tanh_f32;
 /// wide; the point-nav nets, 32, keep their measured paths).
 pub const WIDE: usize = 128;
 
-/// Whether the AVX-512 kernels may run here (checked once per process by the standard library).
-#[inline]
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+/// Whether the CPU has `$feature` (checked once per process by the standard library); never
+/// off x86-64, where none of these kernels exists.
+macro_rules! detected {
+    ($feature:tt) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::is_x86_feature_detected!($feature)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }};
 }
 
-/// `c (m×n) = a (m×k) · b (k×n) + beta·c`.
-pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
-    assert!(
-        a.len() >= m * k && b.len() >= k * n && c.len() >= m * n,
-        "gemm_nn: buffer too short"
-    );
-    #[cfg(target_arch = "x86_64")]
-    if let Some(start) = sgemm_start(k, beta) {
-        // SAFETY: AVX-512F is there (`sgemm_start`), `k > 0`, and the lengths are asserted.
-        unsafe { super::avx512::sgemm_order(m, k, n, a, (k, 1), b, n, start, c) };
-        return;
-    }
-    // SAFETY: the asserts above keep every index the strides reach inside the slices.
+/// Whether the AVX-512 kernels may run here.
+#[inline]
+fn avx512() -> bool {
+    detected!("avx512f")
+}
+
+/// Whether the CPU multiply-adds in one rounding (sgemm's kernels then do, as ours do).
+#[inline]
+fn fma() -> bool {
+    detected!("fma")
+}
+
+/// matrixmultiply's sgemm on `a` (`m×k`, strides `(ars, acs)`) and `b` (`k×n`, strides
+/// `(rbs, cbs)`) into the row-major `c` (`m×n`): `c = a·b + beta·c`.
+///
+/// # Safety
+/// Every element the strides reach for `r < m`, `i < k`, `j < n` lies inside `a` and `b`, and
+/// `c.len() ≥ m·n`.
+#[allow(clippy::too_many_arguments)] // the shape, three operands and their strides
+unsafe fn sgemm(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    (ars, acs): (usize, usize),
+    b: &[f32],
+    (rbs, cbs): (usize, usize),
+    beta: f32,
+    c: &mut [f32],
+) {
+    // SAFETY: the caller's contract.
     unsafe {
         matrixmultiply::sgemm(
             m,
@@ -43,17 +61,46 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
             n,
             1.0,
             a.as_ptr(),
-            k as isize,
-            1,
+            ars as isize,
+            acs as isize,
             b.as_ptr(),
-            n as isize,
-            1,
+            rbs as isize,
+            cbs as isize,
             beta,
             c.as_mut_ptr(),
             n as isize,
             1,
         )
     }
+}
+
+/// `c (m×n) = a (m×k) · b (k×n) + beta·c`, with sgemm's bits and without its packing buffer,
+/// which it allocates on every call, wherever that can be had:
+/// - from zero, at the widths the dense kernels take, with `k` within one of sgemm's blocks
+///   (256) and FMA: those kernels with a zero bias (each output `k` multiply-adds in order from
+///   +0, as sgemm's FMA kernels compute it). The first layer's action part, which an actor
+///   computes for every action it takes, is such a product;
+/// - on AVX-512, every other `beta` of 0 or 1: [`super::avx512::sgemm_order`];
+/// - sgemm itself elsewhere.
+pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
+    assert!(
+        a.len() >= m * k && b.len() >= k * n && c.len() >= m * n,
+        "gemm_nn: buffer too short"
+    );
+    static ZERO: [f32; 1024] = [0.0; 1024];
+    let dense_width =
+        matches!(n, 8 | 16 | 32 | 64) || (n >= WIDE && n.is_multiple_of(16) && avx512());
+    if beta == 0.0 && dense_width && n <= ZERO.len() && k <= 256 && fma() {
+        return dense_with(m, k, n, a, b, &ZERO[..n], c, Epilogue::Linear);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if let Some(start) = sgemm_start(k, beta) {
+        // SAFETY: AVX-512F is there (`sgemm_start`), `k > 0`, and the lengths are asserted.
+        unsafe { super::avx512::sgemm_order(m, k, n, a, (k, 1), b, n, start, c) };
+        return;
+    }
+    // SAFETY: the asserts above keep every index the strides reach inside the slices.
+    unsafe { sgemm((m, k, n), a, (k, 1), b, (n, 1), beta, c) }
 }
 
 /// Where an sgemm call with this `k` and `beta` can be [`super::avx512::sgemm_order`]
@@ -69,34 +116,6 @@ fn sgemm_start(k: usize, beta: f32) -> Option<super::avx512::Start> {
         0.0 => Some(Start::Zero),
         1.0 => Some(Start::C),
         _ => None,
-    }
-}
-
-/// `c (m×n) = a (m×k) · b (k×n)`, without the packing buffer sgemm allocates on every call:
-/// for the widths the dense kernels take and `k` within one of sgemm's blocks (256), those
-/// kernels with a zero bias, whose outputs are then sgemm's to the bit on a CPU with FMA (each
-/// one `k` multiply-adds in order from +0, as sgemm's FMA kernels compute it); anything else
-/// goes to [`gemm_nn`]. For the first layer's action part, which an actor computes for every
-/// action it takes.
-pub fn gemm_nn_no_alloc(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    static ZERO: [f32; 1024] = [0.0; 1024];
-    let ours = matches!(n, 8 | 16 | 32 | 64) || (n >= WIDE && n.is_multiple_of(16) && avx512());
-    if ours && n <= ZERO.len() && k <= 256 && fma() {
-        return dense_with(m, k, n, a, b, &ZERO[..n], c, Epilogue::Linear);
-    }
-    gemm_nn(m, k, n, a, b, 0.0, c)
-}
-
-/// Whether the CPU multiply-adds in one rounding (sgemm's kernels then do, as ours do).
-#[inline]
-fn fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 
@@ -119,24 +138,7 @@ pub fn gemm_tn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         return;
     }
     // SAFETY: as above; element (i, r) of aᵀ is a[r·m + i].
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            1,
-            m as isize,
-            b.as_ptr(),
-            n as isize,
-            1,
-            beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
+    unsafe { sgemm((m, k, n), a, (1, m), b, (n, 1), beta, c) }
 }
 
 /// `c (m×n) = a · bᵀ + beta·c` where `a` is `m×k` and `b` is stored `n×k`.
@@ -171,24 +173,7 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         return;
     }
     // SAFETY: as above; element (o, i) of bᵀ is b[i·k + o].
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            k as isize,
-            1,
-            b.as_ptr(),
-            1,
-            k as isize,
-            beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
+    unsafe { sgemm((m, k, n), a, (k, 1), b, (1, k), beta, c) }
 }
 
 /// What a dense kernel does to each output before it stores it: nothing, or `tanh`, in the
@@ -488,37 +473,19 @@ mod tests {
         check::<64>(&mut rng);
     }
 
-    /// matrixmultiply's sgemm itself, on row-major `a` (`m×k`, strides `(ars, acs)`) and `b`
-    /// (`k×n`, strides `(rbs, cbs)`): the reference the products must match to the bit.
+    /// matrixmultiply's sgemm itself: the reference the products must match to the bit.
     #[allow(clippy::too_many_arguments)]
     fn sgemm(
-        (m, k, n): (usize, usize, usize),
+        shape: (usize, usize, usize),
         a: &[f32],
-        (ars, acs): (usize, usize),
+        a_strides: (usize, usize),
         b: &[f32],
-        (rbs, cbs): (usize, usize),
+        b_strides: (usize, usize),
         beta: f32,
         c: &mut [f32],
     ) {
         // SAFETY: the callers pass buffers holding every element the strides reach.
-        unsafe {
-            matrixmultiply::sgemm(
-                m,
-                k,
-                n,
-                1.0,
-                a.as_ptr(),
-                ars as isize,
-                acs as isize,
-                b.as_ptr(),
-                rbs as isize,
-                cbs as isize,
-                beta,
-                c.as_mut_ptr(),
-                n as isize,
-                1,
-            )
-        }
+        unsafe { super::sgemm(shape, a, a_strides, b, b_strides, beta, c) }
     }
 
     fn bits(v: &[f32]) -> Vec<u32> {
@@ -574,8 +541,8 @@ mod tests {
         }
     }
 
-    /// The allocation-free product gives sgemm's bits at the widths it takes over, and is
-    /// sgemm itself at the others.
+    /// A product from zero gives sgemm's bits where the dense kernels take it over, and is
+    /// sgemm's own elsewhere.
     #[test]
     fn the_product_without_packing_matches_sgemm_to_the_bit() {
         let mut rng = crate::Rng::new(13);
@@ -593,7 +560,7 @@ mod tests {
                 rng.fill_normal(&mut a);
                 rng.fill_normal(&mut b);
                 let mut ours = vec![f32::NAN; m * n];
-                gemm_nn_no_alloc(m, k, n, &a, &b, &mut ours);
+                gemm_nn(m, k, n, &a, &b, 0.0, &mut ours);
                 let mut theirs = vec![f32::NAN; m * n];
                 sgemm((m, k, n), &a, (k, 1), &b, (n, 1), 0.0, &mut theirs);
                 assert_eq!(bits(&ours), bits(&theirs), "m {m} k {k} n {n}");

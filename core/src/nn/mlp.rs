@@ -12,7 +12,7 @@
 //!   `[s‖a]` over K candidates shared by many states, `x·W₀ = s·W₀[s-rows] + a·W₀[a-rows]`, so the
 //!   per-action part is computed once per update and the per-state part once per state.
 
-use super::gemm::{Epilogue, dense_with, gemm_nn_no_alloc, gemm_nt, gemm_tn};
+use super::gemm::{Epilogue, dense_with, gemm_nn, gemm_nt, gemm_tn};
 use super::tanh::tanh_inplace;
 use crate::Rng;
 use serde::{Deserialize, Serialize};
@@ -361,12 +361,13 @@ impl Mlp {
         debug_assert!(a_dim <= l0.fan_in && out.len() >= k * l0.fan_out);
         let (w, _) = self.layer(0);
         let w_a = &w[(l0.fan_in - a_dim) * l0.fan_out..];
-        gemm_nn_no_alloc(
+        gemm_nn(
             k,
             a_dim,
             l0.fan_out,
             actions,
             w_a,
+            0.0,
             &mut out[..k * l0.fan_out],
         );
     }
