@@ -116,6 +116,33 @@ pub(super) unsafe fn tanh_inplace(xs: &mut [f32]) {
     }
 }
 
+/// `out`'s row `r` (rows of `b.len()`) = `tanh(a(r) + b)`, 16 lanes at a time; each row's
+/// tail through the scalar `tanh_f32`.
+///
+/// # Safety
+/// The CPU supports AVX-512F.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn tanh_of_sums<'a>(b: &[f32], a: impl Fn(usize) -> &'a [f32], out: &mut [f32]) {
+    let h = b.len();
+    let body = h - h % 16;
+    for (r, dst) in out.chunks_exact_mut(h).enumerate() {
+        let src = &a(r)[..h];
+        for j in (0..body).step_by(16) {
+            // SAFETY: `j + 16 ≤ body ≤ h`, the length of `src`, `b` and `dst`.
+            unsafe {
+                let x = _mm512_add_ps(
+                    _mm512_loadu_ps(src.as_ptr().add(j)),
+                    _mm512_loadu_ps(b.as_ptr().add(j)),
+                );
+                _mm512_storeu_ps(dst.as_mut_ptr().add(j), tanh16(x));
+            }
+        }
+        for ((d, &x), &y) in dst[body..].iter_mut().zip(&src[body..]).zip(&b[body..]) {
+            *d = super::rational::tanh_f32(x + y);
+        }
+    }
+}
+
 /// `tanh_f32` of `rational.rs` on 16 lanes, operation for operation.
 #[inline]
 #[target_feature(enable = "avx512f")]

@@ -296,6 +296,45 @@ fn dense_avx2<const N: usize, const T: bool>(
     dense_kernel::<N, T>(m, k, a, w, bias, c)
 }
 
+#[inline(always)]
+fn row_times_loop(x: &[f32], w: &[f32], out: &mut [f32]) {
+    for (&xi, w_i) in x.iter().zip(w.chunks_exact(out.len())) {
+        for (o, &wo) in out.iter_mut().zip(w_i) {
+            *o = xi.mul_add(wo, *o);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn row_times_avx2(x: &[f32], w: &[f32], out: &mut [f32]) {
+    row_times_loop(x, w, out)
+}
+
+/// `out += x·W` for one row `x` against the first `x.len()` rows of the row-major `w`
+/// (rows of `out.len()`): for each `i` in order, `out[o] = x[i]·w[i][o] + out[o]` in one
+/// rounding. A plain loop, where sgemm would pack its operands for a product of one row;
+/// compiled for FMA where the CPU has it, so the multiply-adds are instructions, not calls.
+pub fn row_times(x: &[f32], w: &[f32], out: &mut [f32]) {
+    assert!(
+        w.len() >= x.len() * out.len(),
+        "row_times: {} weights for {} inputs and {} outputs",
+        w.len(),
+        x.len(),
+        out.len()
+    );
+    if out.is_empty() {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if detected!("avx2") && fma() {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        unsafe { row_times_avx2(x, w, out) };
+        return;
+    }
+    row_times_loop(x, w, out)
+}
+
 /// `tanh` of a row of accumulators where `T` asks for it (the scalar function, which LLVM
 /// vectorises over the row).
 #[inline(always)]
@@ -639,6 +678,56 @@ mod tests {
             gemm_nt(m, k, n, &a, &bt, 0.0, &mut c);
             check("nt", &c, None);
         }
+    }
+
+    /// The FMA copy the CPU selects gives the portable loop's bits (each step one rounding), for
+    /// any width and input count, and only the first `x.len()` rows of `w` are read.
+    #[test]
+    fn row_times_is_the_portable_loop_to_the_bit() {
+        let mut rng = crate::Rng::new(8);
+        for (k, n) in [
+            (0usize, 5usize),
+            (1, 1),
+            (2, 32),
+            (3, 17),
+            (6, 64),
+            (9, 100),
+        ] {
+            let mut x = vec![0.0; k];
+            let mut w = vec![0.0; (k + 1) * n];
+            let mut start = vec![0.0; n];
+            rng.fill_normal(&mut x);
+            rng.fill_normal(&mut w);
+            rng.fill_normal(&mut start);
+            w[k * n..].fill(f32::NAN);
+            let mut got = start.clone();
+            row_times(&x, &w, &mut got);
+            let mut want = start.clone();
+            for i in 0..k {
+                for o in 0..n {
+                    want[o] = x[i].mul_add(w[i * n + o], want[o]);
+                }
+            }
+            assert_eq!(
+                got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "k {k}, n {n}"
+            );
+            if k > 0 {
+                let hand: f32 = start[0] + (0..k).map(|i| x[i] * w[i * n]).sum::<f32>();
+                assert!(
+                    (got[0] - hand).abs() < 1e-4,
+                    "k {k}: {} against {hand}",
+                    got[0]
+                );
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "row_times: 5 weights for 2 inputs and 3 outputs")]
+    fn row_times_refuses_too_few_weights() {
+        row_times(&[1.0, 2.0], &[0.0; 5], &mut [0.0; 3]);
     }
 
     #[test]

@@ -12,8 +12,8 @@
 //!   `[s‖a]` over K candidates shared by many states, `x·W₀ = s·W₀[s-rows] + a·W₀[a-rows]`, so the
 //!   per-action part is computed once per update and the per-state part once per state.
 
-use super::gemm::{Epilogue, dense_with, gemm_nn, gemm_nt, gemm_tn};
-use super::tanh::tanh_inplace;
+use super::gemm::{Epilogue, dense_with, gemm_nn, gemm_nt, gemm_tn, row_times};
+use super::tanh::{tanh_inplace, tanh_of_sums};
 use crate::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -344,13 +344,7 @@ impl Mlp {
         debug_assert!(s_dim <= l0.fan_in && out.len() == l0.fan_out);
         let (w, b) = self.layer(0);
         out.copy_from_slice(b);
-        // One row against a few rows of W₀: a plain loop (sgemm would pack for a 1-row product,
-        // once per state of every update).
-        for (&x, w_i) in state.iter().zip(w.chunks_exact(l0.fan_out)) {
-            for (o, &wo) in out.iter_mut().zip(w_i) {
-                *o = x.mul_add(wo, *o);
-            }
-        }
+        row_times(state, w, out);
     }
 
     /// Per-action part of the first layer for `k` candidates `actions` (`k × a_dim`, the last
@@ -386,13 +380,20 @@ impl Mlp {
         cache.reserve(self, n);
         let pre = &mut cache.acts[0][..n * h];
         let hidden = self.layers.len() > 1;
+        let row = |i: usize| {
+            let r = rows.map_or(i, |idx| idx[i]);
+            &action_part[r * h..(r + 1) * h]
+        };
+        if hidden && self.spec.activation == Activation::Tanh {
+            // The sums and their `tanh` in one pass.
+            tanh_of_sums(&state_part[..h], row, pre);
+            return self.finish_forward(n, cache);
+        }
         // The sums, then the activation, a few rows at a time while they are in L1.
         const ROWS: usize = 16;
         for (c, block) in pre.chunks_mut(ROWS * h).enumerate() {
             for (i, dst) in block.chunks_exact_mut(h).enumerate() {
-                let r = rows.map_or(c * ROWS + i, |idx| idx[c * ROWS + i]);
-                let src = &action_part[r * h..(r + 1) * h];
-                for ((d, &a), &s) in dst.iter_mut().zip(src).zip(state_part) {
+                for ((d, &a), &s) in dst.iter_mut().zip(row(c * ROWS + i)).zip(state_part) {
                     *d = a + s;
                 }
             }

@@ -39,6 +39,48 @@ pub fn tanh_inplace(xs: &mut [f32]) {
     tanh_loop(xs)
 }
 
+#[inline(always)]
+fn sums_loop<'a>(b: &[f32], a: impl Fn(usize) -> &'a [f32], out: &mut [f32]) {
+    for (r, dst) in out.chunks_exact_mut(b.len()).enumerate() {
+        for ((d, &x), &y) in dst.iter_mut().zip(a(r)).zip(b) {
+            *d = tanh_f32(x + y);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn sums_loop_avx2<'a>(b: &[f32], a: impl Fn(usize) -> &'a [f32], out: &mut [f32]) {
+    sums_loop(b, a, out)
+}
+
+/// `tanh` of sums of rows: row `r` of `out` (rows of `b.len()`) is `tanh(a(r) + b)`, each
+/// element's sum rounded once and its `tanh` by [`tanh_f32`], so the result is the sums'
+/// [`tanh_inplace`] to the bit, in one pass over the rows. A first layer split into a
+/// per-action and a per-state part puts its rows together this way.
+pub fn tanh_of_sums<'a>(b: &[f32], a: impl Fn(usize) -> &'a [f32], out: &mut [f32]) {
+    assert!(
+        !b.is_empty() && out.len().is_multiple_of(b.len()),
+        "tanh_of_sums: rows of {} in {} outputs",
+        b.len(),
+        out.len()
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F.
+            unsafe { super::avx512::tanh_of_sums(b, a, out) };
+            return;
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { sums_loop_avx2(b, a, out) };
+            return;
+        }
+    }
+    sums_loop(b, a, out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -84,6 +126,43 @@ mod tests {
                 assert_eq!(y.to_bits(), tanh_f32(*x).to_bits(), "tanh({x})");
             }
         }
+    }
+
+    /// Each row's `tanh(a + b)` is the sum's `tanh_f32`, whatever the width (vector body and
+    /// tail) and wherever the rows come from.
+    #[test]
+    fn tanh_of_sums_is_the_sums_tanh_to_the_bit() {
+        let mut rng = crate::Rng::new(5);
+        for h in [1usize, 3, 16, 17, 32, 48, 100] {
+            let rows = 9;
+            let mut a = vec![0.0f32; rows * h];
+            let mut b = vec![0.0f32; h];
+            rng.fill_normal(&mut a);
+            rng.fill_normal(&mut b);
+            a.iter_mut().for_each(|x| *x *= 4.0);
+            a[0] = f32::NAN;
+            let order = [4usize, 0, 8, 8, 1];
+            let mut out = vec![0.0f32; order.len() * h];
+            tanh_of_sums(&b, |r| &a[order[r] * h..(order[r] + 1) * h], &mut out);
+            for (r, &src) in order.iter().enumerate() {
+                for j in 0..h {
+                    let want = tanh_f32(a[src * h + j] + b[j]);
+                    let got = out[r * h + j];
+                    assert!(
+                        got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                        "h {h}, row {r}, column {j}: {got} against {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "rows of 3 in 7 outputs")]
+    fn tanh_of_sums_refuses_a_ragged_output() {
+        let b = [0.0f32; 3];
+        let a = [0.0f32; 3];
+        tanh_of_sums(&b, |_| &a, &mut [0.0; 7]);
     }
 
     #[test]
