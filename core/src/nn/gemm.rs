@@ -432,7 +432,7 @@ mod tests {
     #[test]
     fn the_selected_kernel_matches_the_portable_one_to_the_bit() {
         fn check<const N: usize>(rng: &mut crate::Rng) {
-            for (m, k) in [(1usize, 3usize), (7, 32), (8, 4), (17, 32), (100, 64)] {
+            for (m, k) in [(1usize, 3usize), (7, 32), (8, 4), (17, 32), (100, 64), (33, 13)] {
                 let mut a = vec![0.0; m * k];
                 let mut w = vec![0.0; k * N];
                 let mut b = vec![0.0; N];
@@ -447,6 +447,7 @@ mod tests {
             }
         }
         let mut rng = crate::Rng::new(5);
+        check::<1>(&mut rng);
         check::<8>(&mut rng);
         check::<16>(&mut rng);
         check::<32>(&mut rng);
