@@ -116,6 +116,100 @@ pub(super) unsafe fn tanh_inplace(xs: &mut [f32]) {
     }
 }
 
+/// `c (m×1) = a (m×k) · w (k×1) + bias` for `k` a multiple of 8, 16 rows at a time, by the
+/// portable kernel's operations in its order: eight partial sums, sum `j` the multiply-adds of
+/// inputs `j, j + 8, …` from +0, then `(bias + zero) + (((zero + s₀) + s₁) + … + s₇)`, where
+/// `zero` is the portable code's empty sum (`Sum`'s starting value, also its empty tail); with
+/// `T`, `tanh` of that. Rows `p` and `p + 8` of a block share a register for the partial sums,
+/// and an 8×8 transpose in each half turns them into one register per partial sum with a row
+/// in each lane. Returns the rows done (the blocks of 16); the rest are the caller's.
+///
+/// # Safety
+/// The CPU supports AVX-512F, `k` is a multiple of 8, `a.len() ≥ m·k`, `w.len() ≥ k` and
+/// `c.len() ≥ m`.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn dot_rows<const T: bool>(
+    m: usize,
+    k: usize,
+    a: &[f32],
+    w: &[f32],
+    bias: f32,
+    zero: f32,
+    c: &mut [f32],
+) -> usize {
+    debug_assert!(k.is_multiple_of(8) && a.len() >= m * k && w.len() >= k && c.len() >= m);
+    // The 128-bit blocks `lo` (0x20) or `hi` (0x31) of two registers' 256-bit halves, side by
+    // side in each half: AVX's `permute2f128` on both halves at once.
+    let lo = _mm512_set_epi32(27, 26, 25, 24, 11, 10, 9, 8, 19, 18, 17, 16, 3, 2, 1, 0);
+    let hi = _mm512_set_epi32(31, 30, 29, 28, 15, 14, 13, 12, 23, 22, 21, 20, 7, 6, 5, 4);
+    let blocks = m / 16;
+    for blk in 0..blocks {
+        let mut acc = [_mm512_setzero_ps(); 8];
+        for chunk in (0..k).step_by(8) {
+            // SAFETY: `chunk + 8 ≤ k`, and rows `16·blk + p`, `16·blk + p + 8` (`p < 8`) lie
+            // inside `a` (`m ≥ 16·(blk + 1)`).
+            unsafe {
+                let wv = _mm512_broadcast_f64x4(_mm256_castps_pd(_mm256_loadu_ps(
+                    w.as_ptr().add(chunk),
+                )));
+                for (p, s) in acc.iter_mut().enumerate() {
+                    let row = a.as_ptr().add((16 * blk + p) * k + chunk);
+                    let low = _mm512_castps_pd(_mm512_castps256_ps512(_mm256_loadu_ps(row)));
+                    let high = _mm256_castps_pd(_mm256_loadu_ps(row.add(8 * k)));
+                    let x = _mm512_castpd_ps(_mm512_insertf64x4::<1>(low, high));
+                    *s = _mm512_fmadd_ps(x, _mm512_castpd_ps(wv), *s);
+                }
+            }
+        }
+        // The 8×8 transpose of each half: `acc[p]` holds rows p and p + 8's partial sums,
+        // `col[j]` then partial sum j of rows 0 … 15.
+        let u = [
+            _mm512_unpacklo_ps(acc[0], acc[1]),
+            _mm512_unpackhi_ps(acc[0], acc[1]),
+            _mm512_unpacklo_ps(acc[2], acc[3]),
+            _mm512_unpackhi_ps(acc[2], acc[3]),
+            _mm512_unpacklo_ps(acc[4], acc[5]),
+            _mm512_unpackhi_ps(acc[4], acc[5]),
+            _mm512_unpacklo_ps(acc[6], acc[7]),
+            _mm512_unpackhi_ps(acc[6], acc[7]),
+        ];
+        let v = [
+            _mm512_shuffle_ps::<0x44>(u[0], u[2]),
+            _mm512_shuffle_ps::<0xEE>(u[0], u[2]),
+            _mm512_shuffle_ps::<0x44>(u[1], u[3]),
+            _mm512_shuffle_ps::<0xEE>(u[1], u[3]),
+            _mm512_shuffle_ps::<0x44>(u[4], u[6]),
+            _mm512_shuffle_ps::<0xEE>(u[4], u[6]),
+            _mm512_shuffle_ps::<0x44>(u[5], u[7]),
+            _mm512_shuffle_ps::<0xEE>(u[5], u[7]),
+        ];
+        let col = [
+            _mm512_permutex2var_ps(v[0], lo, v[4]),
+            _mm512_permutex2var_ps(v[1], lo, v[5]),
+            _mm512_permutex2var_ps(v[2], lo, v[6]),
+            _mm512_permutex2var_ps(v[3], lo, v[7]),
+            _mm512_permutex2var_ps(v[0], hi, v[4]),
+            _mm512_permutex2var_ps(v[1], hi, v[5]),
+            _mm512_permutex2var_ps(v[2], hi, v[6]),
+            _mm512_permutex2var_ps(v[3], hi, v[7]),
+        ];
+        let mut sum = _mm512_set1_ps(zero);
+        for s in col {
+            sum = _mm512_add_ps(sum, s);
+        }
+        let mut out = _mm512_add_ps(
+            _mm512_add_ps(_mm512_set1_ps(bias), _mm512_set1_ps(zero)),
+            sum,
+        );
+        if T {
+            out = tanh16(out);
+        }
+        // SAFETY: `16·blk + 16 ≤ m ≤ c.len()`.
+        unsafe { _mm512_storeu_ps(c.as_mut_ptr().add(16 * blk), out) };
+    }
+    16 * blocks
+}
+
 /// `out`'s row `r` (rows of `b.len()`) = `tanh(a(r) + b)`, 16 lanes at a time; each row's
 /// tail through the scalar `tanh_f32`.
 ///

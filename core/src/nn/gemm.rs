@@ -261,6 +261,16 @@ fn dense_dispatch<const N: usize, const T: bool>(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
+        if N == 1 && k.is_multiple_of(8) && avx512() && fma() {
+            let zero = std::iter::empty::<f32>().sum::<f32>();
+            // SAFETY: the CPU supports AVX-512F, `k` is a multiple of 8 and `dense` checked
+            // the lengths.
+            let done = unsafe { super::avx512::dot_rows::<T>(m, k, a, w, bias[0], zero, c) };
+            // SAFETY: the CPU has FMA too. The rows after the blocks of 16 get the portable
+            // kernel's operations, as the blocks' rows do.
+            unsafe { dense_avx2::<N, T>(m - done, k, &a[done * k..], w, bias, &mut c[done..]) };
+            return;
+        }
         if matches!(N, 16 | 32 | 64) && std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports AVX-512F, `dense` checked the lengths, and each arm's
             // 16·L is N. Rows per block: R·L accumulators of the 32 registers, with room for
@@ -432,7 +442,14 @@ mod tests {
     #[test]
     fn the_selected_kernel_matches_the_portable_one_to_the_bit() {
         fn check<const N: usize>(rng: &mut crate::Rng) {
-            for (m, k) in [(1usize, 3usize), (7, 32), (8, 4), (17, 32), (100, 64), (33, 13)] {
+            for (m, k) in [
+                (1usize, 3usize),
+                (7, 32),
+                (8, 4),
+                (17, 32),
+                (100, 64),
+                (33, 13),
+            ] {
                 let mut a = vec![0.0; m * k];
                 let mut w = vec![0.0; k * N];
                 let mut b = vec![0.0; N];
