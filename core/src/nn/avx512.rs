@@ -1,5 +1,6 @@
-//! AVX-512 kernels: `dense` for the narrow layers whose width is a multiple of 16, and `tanh`,
-//! also applied by the dense kernels to their outputs in the registers, before the store.
+//! AVX-512 kernels: `dense` for the narrow layers whose width is a multiple of 16, `dot_rows`
+//! for the 1-wide output layer, and `tanh`, also applied by the dense kernels to their outputs
+//! in the registers, before the store, and by `tanh_of_sums` to a split first layer's rows.
 //!
 //! The portable kernel of `gemm.rs`, compiled for AVX2, holds 2 rows of a 32-wide layer's
 //! accumulators in AVX2's 16 registers. Here a block of `R` rows keeps `R × L` 16-lane
