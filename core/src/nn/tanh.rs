@@ -42,7 +42,7 @@ pub fn tanh_inplace(xs: &mut [f32]) {
 #[inline(always)]
 fn sums_loop<'a>(b: &[f32], a: impl Fn(usize) -> &'a [f32], out: &mut [f32]) {
     for (r, dst) in out.chunks_exact_mut(b.len()).enumerate() {
-        for ((d, &x), &y) in dst.iter_mut().zip(a(r)).zip(b) {
+        for ((d, &x), &y) in dst.iter_mut().zip(&a(r)[..b.len()]).zip(b) {
             *d = tanh_f32(x + y);
         }
     }
