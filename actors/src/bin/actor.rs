@@ -125,6 +125,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    psqd_core::nn::Kernels::from_env().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::EnvInfo { env } => {
             let spec = env_spec(&env)?;

@@ -369,6 +369,7 @@ fn run_baselines(
 }
 
 fn run(cli: Cli) -> Result<()> {
+    psqd_core::nn::Kernels::from_env().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::Up {
             config,

@@ -8,9 +8,13 @@
 //! `a[r][i]` broadcast once, so the loop issues more multiply-adds per load. `tanh` is the
 //! rational approximation of `rational.rs` on 16 lanes (LLVM keeps the portable loop at 8 lanes
 //! even where AVX-512 is enabled). Each computes every output by the same operations in the
-//! same order as the portable code, so the two agree to the bit. Callers check `avx512f` at
-//! run time.
+//! same order as the portable code, so the two agree to the bit.
+//!
+//! Below them, the wide layers' products (`gemm_wide`, `gemm_nt`), which sum in their own
+//! order, and `sgemm_order`, the 16-lane form of `avx2.rs`'s kernel of the same name, which
+//! keeps sgemm's. Callers check that the AVX-512 kernels are selected (`kernels.rs`).
 
+use super::avx2::{Meet, SGEMM_KC, Start};
 use std::arch::x86_64::*;
 
 /// `c (m×N) = a (m×k) · w (k×N) + bias`, `N = 16·L`, in blocks of `R` rows, then the rows
@@ -428,24 +432,6 @@ pub(super) unsafe fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32],
     }
 }
 
-/// Where [`sgemm_order`] starts each output: from nothing (sgemm's `beta = 0`), or from what
-/// `c` already holds (`beta = 1`; `dense` puts its bias there first).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Start {
-    Zero,
-    C,
-}
-
-/// How one block of `k` meets the output: stored as it is, or added to what `c` holds.
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum Meet {
-    Store,
-    AddC,
-}
-
-/// The k-blocks of matrixmultiply's sgemm (its `S_KC`): it sums `k` in blocks of this many.
-const SGEMM_KC: usize = 256;
-
 /// `R` rows by `16·L` columns of one k-block of [`sgemm_order`]: the `kb` products of each
 /// output multiply-added in order from +0, then met with the output as `meet` says, the last
 /// register's lanes outside `mask` neither read nor written.
@@ -499,13 +485,13 @@ unsafe fn sgemm_block<const L: usize, const R: usize>(
 /// `c (m×n) = start + A·B` by sgemm's arithmetic, without its packing: `A` (`m×k`) read
 /// through the strides `(ars, acs)`, `B` row-major with rows `ldb` apart, `c` row-major `m×n`.
 ///
-/// matrixmultiply's AVX-512 sgemm sums `k` in blocks of 256: within a block each output's
+/// matrixmultiply's FMA sgemm sums `k` in blocks of 256: within a block each output's
 /// products are multiply-added in order from +0; the first block's sum is the output (or is
 /// added to what `c` holds, one rounding, when the start is `c`) and each later block's sum is
-/// added to it. Here every output takes the same operations in the same order, so the two agree
-/// to the bit (tested against sgemm in `gemm.rs`). Small products were dominated by sgemm packing its operands, and
-/// allocating a buffer for them, on every call. Panels of 64 columns (6 rows × 4 registers),
-/// then of 16, the last of them masked.
+/// added to it. Here every output takes the same operations in the same order, so the two
+/// agree to the bit (tested against sgemm in `gemm.rs`). Small products were dominated by
+/// sgemm packing its operands, and allocating a buffer for them, on every call. Panels of 64
+/// columns (6 rows × 4 registers), then of 16, the last of them masked.
 ///
 /// # Safety
 /// The CPU supports AVX-512F; `k > 0`; `A` holds every `a[r·ars + i·acs]` for `r < m`,
@@ -536,11 +522,7 @@ pub(super) unsafe fn sgemm_order(
         let (ak, bk) = unsafe { (ap.add(k0 * acs), bp.add(k0 * ldb)) };
         let mut j = 0;
         while j < n {
-            let meet = if k0 == 0 && start == Start::Zero {
-                Meet::Store
-            } else {
-                Meet::AddC
-            };
+            let meet = Meet::of(k0, start);
             let (bj, left) = (unsafe { bk.add(j) }, n - j);
             let wide = left >= 64;
             let width = if wide { 64 } else { left.min(16) };
@@ -576,63 +558,5 @@ pub(super) unsafe fn sgemm_order(
             j += width;
         }
         k0 += kb;
-    }
-}
-
-/// `dst (cols×rows) = srcᵀ` for a row-major `src (rows×cols)`: 8×8 tiles through the AVX
-/// registers (unpack, shuffle, swap the lanes), the edges one by one.
-///
-/// # Safety
-/// The CPU supports AVX-512F (and with it AVX), `src.len() ≥ rows·cols` and
-/// `dst.len() ≥ rows·cols`.
-#[target_feature(enable = "avx512f")]
-pub(super) unsafe fn transpose(rows: usize, cols: usize, src: &[f32], dst: &mut [f32]) {
-    debug_assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
-    let (r8, c8) = (rows - rows % 8, cols - cols % 8);
-    let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
-    // SAFETY (every pointer below): tiles start below (r8, c8), so their 8 rows and 8 columns
-    // lie inside both buffers.
-    for i in (0..r8).step_by(8) {
-        for j in (0..c8).step_by(8) {
-            let mut r = [_mm256_setzero_ps(); 8];
-            for (t, v) in r.iter_mut().enumerate() {
-                *v = unsafe { _mm256_loadu_ps(s.add((i + t) * cols + j)) };
-            }
-            let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-            let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-            let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-            let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-            let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-            let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-            let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-            let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-            let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-            let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-            let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-            let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-            let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-            let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-            let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-            let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-            let out = [
-                _mm256_permute2f128_ps::<0x20>(u0, u4),
-                _mm256_permute2f128_ps::<0x20>(u1, u5),
-                _mm256_permute2f128_ps::<0x20>(u2, u6),
-                _mm256_permute2f128_ps::<0x20>(u3, u7),
-                _mm256_permute2f128_ps::<0x31>(u0, u4),
-                _mm256_permute2f128_ps::<0x31>(u1, u5),
-                _mm256_permute2f128_ps::<0x31>(u2, u6),
-                _mm256_permute2f128_ps::<0x31>(u3, u7),
-            ];
-            for (t, v) in out.iter().enumerate() {
-                unsafe { _mm256_storeu_ps(d.add((j + t) * rows + i), *v) };
-            }
-        }
-    }
-    for r in 0..rows {
-        let cols_left = if r < r8 { c8..cols } else { 0..cols };
-        for c in cols_left {
-            dst[c * rows + r] = src[r * cols + c];
-        }
     }
 }

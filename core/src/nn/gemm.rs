@@ -1,8 +1,9 @@
 //! Safe wrappers over `matrixmultiply::sgemm` for the three products an MLP needs, all on
-//! row-major buffers: `C = A·B`, `C = Aᵀ·B` and `C = A·Bᵀ`. On CPUs with AVX-512 the wide
+//! row-major buffers: `C = A·B`, `C = Aᵀ·B` and `C = A·Bᵀ`. With the AVX-512 kernels the wide
 //! layers (at least [`WIDE`] outputs, or inputs for `A·Bᵀ`, a multiple of 16) go to the kernels
-//! of `avx512.rs` instead, and so do the other products, by sgemm's own arithmetic without its
-//! packing. A dense layer may apply its `tanh` before it stores its outputs ([`dense_with`]).
+//! of `avx512.rs` instead; with the AVX-512 or the AVX2 kernels (`kernels.rs`) the other
+//! products take sgemm's own arithmetic without its packing (`sgemm_order`). A dense layer may
+//! apply its `tanh` before it stores its outputs ([`dense_with`]).
 
 use super::rational::tanh_f32;
 
@@ -10,31 +11,21 @@ use super::rational::tanh_f32;
 /// wide; the point-nav nets, 32, keep their measured paths).
 pub const WIDE: usize = 128;
 
-/// Whether the CPU has `$feature` (checked once per process by the standard library); never
-/// off x86-64, where none of these kernels exists.
-macro_rules! detected {
-    ($feature:tt) => {{
-        #[cfg(target_arch = "x86_64")]
-        {
-            std::is_x86_feature_detected!($feature)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
-    }};
-}
+use super::kernels::{avx2, avx512};
 
-/// Whether the AVX-512 kernels may run here.
-#[inline]
-fn avx512() -> bool {
-    detected!("avx512f")
-}
-
-/// Whether the CPU multiply-adds in one rounding (sgemm's kernels then do, as ours do).
+/// Whether sgemm's kernels multiply-add in one rounding: matrixmultiply picks its FMA kernels
+/// where the CPU has FMA, whatever `PSQD_KERNELS` says, and a product that stands in for sgemm
+/// must round as it does.
 #[inline]
 fn fma() -> bool {
-    detected!("fma")
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// matrixmultiply's sgemm on `a` (`m×k`, strides `(ars, acs)`) and `b` (`k×n`, strides
@@ -80,7 +71,7 @@ unsafe fn sgemm(
 ///   (256) and FMA: those kernels with a zero bias (each output `k` multiply-adds in order from
 ///   +0, as sgemm's FMA kernels compute it). The first layer's action part, which an actor
 ///   computes for every action it takes, is such a product;
-/// - on AVX-512, every other `beta` of 0 or 1: [`super::avx512::sgemm_order`];
+/// - with the AVX-512 or AVX2 kernels, every other `beta` of 0 or 1: [`sgemm_order`];
 /// - sgemm itself elsewhere.
 pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
     assert!(
@@ -95,27 +86,53 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
     }
     #[cfg(target_arch = "x86_64")]
     if let Some(start) = sgemm_start(k, beta) {
-        // SAFETY: AVX-512F is there (`sgemm_start`), `k > 0`, and the lengths are asserted.
-        unsafe { super::avx512::sgemm_order(m, k, n, a, (k, 1), b, n, start, c) };
+        // SAFETY: the kernels run (`sgemm_start`), `k > 0`, and the lengths are asserted.
+        unsafe { sgemm_order((m, k, n), a, (k, 1), b, n, start, c) };
         return;
     }
     // SAFETY: the asserts above keep every index the strides reach inside the slices.
     unsafe { sgemm((m, k, n), a, (k, 1), b, (n, 1), beta, c) }
 }
 
-/// Where an sgemm call with this `k` and `beta` can be [`super::avx512::sgemm_order`]
-/// instead, with the same bits and without sgemm's packing and its buffer: on AVX-512, `k > 0`,
+/// Where an sgemm call with this `k` and `beta` can be [`sgemm_order`] instead, with the same
+/// bits and without sgemm's packing and its buffer: with the AVX-512 or AVX2 kernels, `k > 0`,
 /// `beta` 0 or 1 (the only ones the nets use).
 #[cfg(target_arch = "x86_64")]
-fn sgemm_start(k: usize, beta: f32) -> Option<super::avx512::Start> {
-    use super::avx512::Start;
-    if k == 0 || !avx512() {
+fn sgemm_start(k: usize, beta: f32) -> Option<super::avx2::Start> {
+    use super::avx2::Start;
+    if k == 0 || !avx2() {
         return None;
     }
     match beta {
         0.0 => Some(Start::Zero),
         1.0 => Some(Start::C),
         _ => None,
+    }
+}
+
+/// sgemm's arithmetic without its packing, 16 lanes wide with the AVX-512 kernels and 8 with
+/// AVX2's (the same bits either way).
+///
+/// # Safety
+/// The AVX2 kernels (at least) run here, and the contract of [`super::avx2::sgemm_order`].
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)] // the shape, three operands and their strides
+unsafe fn sgemm_order(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    strides: (usize, usize),
+    b: &[f32],
+    ldb: usize,
+    start: super::avx2::Start,
+    c: &mut [f32],
+) {
+    // SAFETY: the caller's contract; the AVX-512 kernels run only where AVX-512F does.
+    unsafe {
+        if avx512() {
+            super::avx512::sgemm_order(m, k, n, a, strides, b, ldb, start, c)
+        } else {
+            super::avx2::sgemm_order(m, k, n, a, strides, b, ldb, start, c)
+        }
     }
 }
 
@@ -133,8 +150,8 @@ pub fn gemm_tn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
     }
     #[cfg(target_arch = "x86_64")]
     if let Some(start) = sgemm_start(k, beta) {
-        // SAFETY: AVX-512F is there, `k > 0`, and aᵀ's elements lie in `a` as asserted.
-        unsafe { super::avx512::sgemm_order(m, k, n, a, (1, m), b, n, start, c) };
+        // SAFETY: the kernels run, `k > 0`, and aᵀ's elements lie in `a` as asserted.
+        unsafe { sgemm_order((m, k, n), a, (1, m), b, n, start, c) };
         return;
     }
     // SAFETY: as above; element (i, r) of aᵀ is a[r·m + i].
@@ -163,11 +180,11 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
             if bt.len() < k * n {
                 bt.resize(k * n, 0.0);
             }
-            // SAFETY: AVX-512F is there, `k > 0`, `b` and `bt` hold n×k values and the rest is
-            // asserted.
+            // SAFETY: the kernels run (and with them AVX), `k > 0`, `b` and `bt` hold n×k values
+            // and the rest is asserted.
             unsafe {
-                super::avx512::transpose(n, k, b, bt);
-                super::avx512::sgemm_order(m, k, n, a, (k, 1), &bt[..k * n], n, start, c);
+                super::avx2::transpose(n, k, b, bt);
+                sgemm_order((m, k, n), a, (k, 1), &bt[..k * n], n, start, c);
             }
         });
         return;
@@ -261,17 +278,18 @@ fn dense_dispatch<const N: usize, const T: bool>(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
-        if N == 1 && k.is_multiple_of(8) && avx512() && fma() {
+        if N == 1 && k.is_multiple_of(8) && avx512() {
             let zero = std::iter::empty::<f32>().sum::<f32>();
             // SAFETY: the CPU supports AVX-512F, `k` is a multiple of 8 and `dense` checked
             // the lengths.
             let done = unsafe { super::avx512::dot_rows::<T>(m, k, a, w, bias[0], zero, c) };
-            // SAFETY: the CPU has FMA too. The rows after the blocks of 16 get the portable
+            // SAFETY: the AVX-512 kernels run only where the CPU has FMA, and every AVX-512F
+            // CPU has AVX2. The rows after the blocks of 16 get the portable
             // kernel's operations, as the blocks' rows do.
             unsafe { dense_avx2::<N, T>(m - done, k, &a[done * k..], w, bias, &mut c[done..]) };
             return;
         }
-        if matches!(N, 16 | 32 | 64) && std::is_x86_feature_detected!("avx512f") {
+        if matches!(N, 16 | 32 | 64) && avx512() {
             // SAFETY: the CPU supports AVX-512F, `dense` checked the lengths, and each arm's
             // 16·L is N. Rows per block: R·L accumulators of the 32 registers, with room for
             // the row of `w` and the broadcast.
@@ -284,7 +302,7 @@ fn dense_dispatch<const N: usize, const T: bool>(
             }
             return;
         }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if avx2() {
             // SAFETY: the CPU supports the features the function was compiled for.
             unsafe { dense_avx2::<N, T>(m, k, a, w, bias, c) };
             return;
@@ -337,7 +355,7 @@ pub fn row_times(x: &[f32], w: &[f32], out: &mut [f32]) {
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if detected!("avx2") && fma() {
+    if avx2() {
         // SAFETY: the CPU supports the features the function was compiled for.
         unsafe { row_times_avx2(x, w, out) };
         return;
@@ -553,8 +571,8 @@ mod tests {
     /// kernels, give sgemm's bits: with `k` past sgemm's block of 256 (so in two or three
     /// blocks), widths that leave every column remainder, and row counts that leave every row
     /// remainder (on AVX-512, `A·Bᵀ` goes through the tiled transpose, so every edge of its
-    /// tiles is here too). On a CPU without AVX-512 both sides are sgemm: the kernels this
-    /// holds to sgemm's bits run only where AVX-512 does.
+    /// tiles is here too). With the portable kernels both sides are sgemm; `avx2.rs` holds its
+    /// kernel to sgemm's bits whatever `PSQD_KERNELS` selects.
     #[test]
     fn the_products_match_sgemm_to_the_bit() {
         let mut rng = crate::Rng::new(14);

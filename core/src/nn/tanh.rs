@@ -25,12 +25,12 @@ fn tanh_loop_avx2(xs: &mut [f32]) {
 pub fn tanh_inplace(xs: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx512f") {
+        if super::kernels::avx512() {
             // SAFETY: the CPU supports AVX-512F.
             unsafe { super::avx512::tanh_inplace(xs) };
             return;
         }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if super::kernels::avx2() {
             // SAFETY: the CPU supports the features the function was compiled for.
             unsafe { tanh_loop_avx2(xs) };
             return;
@@ -67,12 +67,12 @@ pub fn tanh_of_sums<'a>(b: &[f32], a: impl Fn(usize) -> &'a [f32], out: &mut [f3
     );
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx512f") {
+        if super::kernels::avx512() {
             // SAFETY: the CPU supports AVX-512F.
             unsafe { super::avx512::tanh_of_sums(b, a, out) };
             return;
         }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if super::kernels::avx2() {
             // SAFETY: the CPU supports the features the function was compiled for.
             unsafe { sums_loop_avx2(b, a, out) };
             return;

@@ -113,7 +113,9 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    match Cli::parse().cmd {
+    let cli = Cli::parse();
+    psqd_core::nn::Kernels::from_env().map_err(anyhow::Error::msg)?;
+    match cli.cmd {
         Cmd::Run {
             coordinator,
             run_id,
