@@ -165,7 +165,8 @@ def main():
             torch.set_num_threads(t)
             ups = measure(makers[case](), args.seconds)
             print(json.dumps({"impl": "pytorch", "case": case, "threads": t, "updates_per_s": ups,
-                              "torch": torch.__version__}), flush=True)
+                              "torch": torch.__version__,
+                              "capability": torch.backends.cpu.get_cpu_capability()}), flush=True)
 
 
 if __name__ == "__main__":

@@ -199,7 +199,8 @@ fn measure(case: &Case, threads: usize, seconds: f64) -> (f64, f64) {
 }
 
 /// This core's peak FLOP/s, measured: independent multiply-add chains at the widest vector
-/// width the CPU has (16 lanes with AVX-512F, 8 with AVX2+FMA), best of five. It counts what the
+/// width the kernels use (16 lanes with AVX-512, 8 with AVX2+FMA; `PSQD_KERNELS` may narrow
+/// it), best of five. It counts what the
 /// core really issues (one or two vector FMA units, any clock), so "of peak" means the same on
 /// every machine. Also the CPU (`psqd_core::host::cpu`) and its nominal clock from /proc/cpuinfo.
 fn peak_gflops_per_core() -> (f64, &'static str, f64, String) {
@@ -221,18 +222,16 @@ fn peak_gflops_per_core() -> (f64, &'static str, f64, String) {
 }
 
 fn measure_fma_peak() -> (f64, &'static str) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F.
-            return (unsafe { fma_loop_avx512() }, "avx512f");
-        }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports AVX2 and FMA.
-            return (unsafe { fma_loop_avx2() }, "avx2+fma");
-        }
+    use psqd_core::nn::Kernels;
+    match psqd_core::nn::kernels::selected() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: these kernels run only where the CPU supports AVX-512F.
+        Kernels::Avx512 => (unsafe { fma_loop_avx512() }, "avx512f"),
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: these kernels run only where the CPU supports AVX2 and FMA.
+        Kernels::Avx2 => (unsafe { fma_loop_avx2() }, "avx2+fma"),
+        _ => (fma_loop_portable(), "scalar"),
     }
-    (fma_loop_portable(), "scalar")
 }
 
 const FMA_STEPS: usize = 4_000_000;
@@ -296,7 +295,22 @@ fn fma_loop_portable() -> f64 {
 
 fn torch_results(python: &PathBuf, seconds: f64) -> Vec<serde_json::Value> {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/pytorch_update.py");
+    // PyTorch's vector kernels, MKL's and oneDNN's at the same width as psqd's.
+    let isa: &[(&str, &str)] = match psqd_core::nn::kernels::selected() {
+        psqd_core::nn::Kernels::Avx512 => &[],
+        psqd_core::nn::Kernels::Avx2 => &[
+            ("ATEN_CPU_CAPABILITY", "avx2"),
+            ("MKL_ENABLE_INSTRUCTIONS", "AVX2"),
+            ("DNNL_MAX_CPU_ISA", "AVX2"),
+        ],
+        psqd_core::nn::Kernels::Portable => &[
+            ("ATEN_CPU_CAPABILITY", "default"),
+            ("MKL_ENABLE_INSTRUCTIONS", "SSE4_2"),
+            ("DNNL_MAX_CPU_ISA", "SSE41"),
+        ],
+    };
     let out = std::process::Command::new(python)
+        .envs(isa.iter().copied())
         .arg(&script)
         .args([
             "--threads",
@@ -344,7 +358,7 @@ fn main() {
     println!(
         "{}",
         serde_json::json!({"cpu": model, "mhz": mhz, "peak_gflops_per_core": peak,
-            "peak_measured_with": width})
+            "peak_measured_with": width, "kernels": psqd_core::nn::kernels::selected().name()})
     );
     let mut rust = Vec::new();
     for case in cases() {
