@@ -41,13 +41,6 @@ impl Meet {
 /// The k-blocks of matrixmultiply's sgemm (its `S_KC`): it sums `k` in blocks of this many.
 pub(super) const SGEMM_KC: usize = 256;
 
-/// Columns of `B` that [`sgemm_order`] takes at a time (a k-block of them, 128 KB, stays in
-/// L2), and rows of `A` (48, a k-block of them 48 KB) that go through every panel of those
-/// columns before the next rows: without them, a tall `A` (the arm's 3,200 rows of particles)
-/// was read from memory once per 16 columns, and the kernel ran at half sgemm's speed.
-const COLUMN_CHUNK: usize = 128;
-const ROW_GROUP: usize = 48;
-
 /// The first `n` of 8 lanes, as the mask `_mm256_maskload_ps` takes (`n ≤ 8`).
 #[inline]
 #[target_feature(enable = "avx2")]
@@ -120,8 +113,7 @@ unsafe fn sgemm_block<const L: usize, const R: usize, const MASKED: bool>(
 /// `c (m×n) = start + A·B` by sgemm's arithmetic, without its packing: `A` (`m×k`) read
 /// through the strides `(ars, acs)`, `B` row-major with rows `ldb` apart, `c` row-major `m×n`.
 /// Panels of 16 columns (6 rows × 2 registers: 12 accumulators of AVX2's 16 registers), then
-/// of 8, then the last columns masked, over chunks of [`COLUMN_CHUNK`] columns and groups of
-/// [`ROW_GROUP`] rows. Every output's operations are those of sgemm whatever the blocking.
+/// of 8, then the last columns masked.
 ///
 /// # Safety
 /// The CPU supports AVX2 and FMA; `k > 0`; `A` holds every `a[r·ars + i·acs]` for `r < m`,
@@ -149,64 +141,47 @@ pub(super) unsafe fn sgemm_order(
         let kb = SGEMM_KC.min(k - k0);
         let meet = Meet::of(k0, start);
         let (ak, bk) = unsafe { (ap.add(k0 * acs), bp.add(k0 * ldb)) };
-        for jc in (0..n).step_by(COLUMN_CHUNK) {
-            let jc_end = n.min(jc + COLUMN_CHUNK);
-            for r0 in (0..m).step_by(ROW_GROUP) {
-                let group_end = m.min(r0 + ROW_GROUP);
-                let mut j = jc;
-                while j < jc_end {
-                    let (bj, left) = (unsafe { bk.add(j) }, jc_end - j);
-                    let mask = first_lanes(left.min(8));
-                    let mut r = r0;
-                    while r < group_end {
-                        let (ar, cr) = unsafe { (ak.add(r * ars), cp.add(r * n + j)) };
-                        let s = (ars, acs);
-                        r += match (left, group_end - r) {
-                            (16.., 6..) => {
-                                unsafe {
-                                    sgemm_block::<2, 6, false>(kb, ar, s, bj, ldb, all, meet, cr, n)
-                                };
-                                6
-                            }
-                            (16.., _) => {
-                                unsafe {
-                                    sgemm_block::<2, 1, false>(kb, ar, s, bj, ldb, all, meet, cr, n)
-                                };
-                                1
-                            }
-                            (8.., 8..) => {
-                                unsafe {
-                                    sgemm_block::<1, 8, false>(kb, ar, s, bj, ldb, all, meet, cr, n)
-                                };
-                                8
-                            }
-                            (8.., _) => {
-                                unsafe {
-                                    sgemm_block::<1, 1, false>(kb, ar, s, bj, ldb, all, meet, cr, n)
-                                };
-                                1
-                            }
-                            (_, 8..) => {
-                                unsafe {
-                                    sgemm_block::<1, 8, true>(kb, ar, s, bj, ldb, mask, meet, cr, n)
-                                };
-                                8
-                            }
-                            (_, _) => {
-                                unsafe {
-                                    sgemm_block::<1, 1, true>(kb, ar, s, bj, ldb, mask, meet, cr, n)
-                                };
-                                1
-                            }
-                        };
+        let mut j = 0;
+        while j < n {
+            let (bj, left) = (unsafe { bk.add(j) }, n - j);
+            let mask = first_lanes(left.min(8));
+            let mut r = 0;
+            while r < m {
+                let (ar, cr) = unsafe { (ak.add(r * ars), cp.add(r * n + j)) };
+                let s = (ars, acs);
+                let rows = match (left, m - r) {
+                    (16.., 6..) => {
+                        unsafe { sgemm_block::<2, 6, false>(kb, ar, s, bj, ldb, all, meet, cr, n) };
+                        6
                     }
-                    j += match left {
-                        16.. => 16,
-                        8.. => 8,
-                        _ => left,
-                    };
-                }
+                    (16.., _) => {
+                        unsafe { sgemm_block::<2, 1, false>(kb, ar, s, bj, ldb, all, meet, cr, n) };
+                        1
+                    }
+                    (8.., 8..) => {
+                        unsafe { sgemm_block::<1, 8, false>(kb, ar, s, bj, ldb, all, meet, cr, n) };
+                        8
+                    }
+                    (8.., _) => {
+                        unsafe { sgemm_block::<1, 1, false>(kb, ar, s, bj, ldb, all, meet, cr, n) };
+                        1
+                    }
+                    (_, 8..) => {
+                        unsafe { sgemm_block::<1, 8, true>(kb, ar, s, bj, ldb, mask, meet, cr, n) };
+                        8
+                    }
+                    (_, _) => {
+                        unsafe { sgemm_block::<1, 1, true>(kb, ar, s, bj, ldb, mask, meet, cr, n) };
+                        1
+                    }
+                };
+                r += rows;
             }
+            j += match left {
+                16.. => 16,
+                8.. => 8,
+                _ => left,
+            };
         }
         k0 += kb;
     }
@@ -278,8 +253,9 @@ mod tests {
     }
 
     /// This kernel against matrixmultiply's sgemm on `A·B` and `Aᵀ·B`, from zero and onto `c`,
-    /// with `k` in one, two and three of sgemm's blocks, every column remainder of 16 and 8 and
-    /// every row remainder of 6 and 8. Whatever `PSQD_KERNELS` says: this calls the kernel
+    /// with `k` in one, two and three of sgemm's blocks, widths that end in every masked tail
+    /// (0 to 7 columns) after panels of 16 and of 8, and heights that leave whole blocks of 6
+    /// and 8 rows and single rows after them (tall ones too, with `k` past a block). Whatever `PSQD_KERNELS` says: this calls the kernel
     /// itself, so it fails on a CPU without AVX2 and FMA rather than pass untried.
     #[test]
     fn the_8_lane_product_matches_sgemm_to_the_bit() {
@@ -296,11 +272,11 @@ mod tests {
             (9, 300),
             (32, 520),
             (17, 64),
-            (101, 40),
+            (96, 40),
+            (101, 300),
         ] {
-            // Widths and heights past the column chunk and the row group, with every remainder.
             for n in [
-                1usize, 3, 7, 8, 9, 15, 16, 17, 24, 31, 33, 64, 100, 136, 263,
+                1usize, 2, 3, 5, 6, 7, 8, 9, 13, 15, 16, 17, 24, 31, 33, 64, 100, 136, 263,
             ] {
                 let (mut a, mut b, mut c0) = (vec![0.0; m * k], vec![0.0; k * n], vec![0.0; m * n]);
                 rng.fill_normal(&mut a);

@@ -13,14 +13,15 @@ pub const WIDE: usize = 128;
 
 use super::kernels::{avx2, avx512};
 
-/// Whether sgemm's kernels multiply-add in one rounding: matrixmultiply picks its FMA kernels
-/// where the CPU has FMA, whatever `PSQD_KERNELS` says, and a product that stands in for sgemm
-/// must round as it does.
+/// Whether sgemm's kernels multiply-add in one rounding: matrixmultiply picks its AVX-512
+/// kernel, or its FMA kernel where the CPU has FMA and AVX2, whatever `PSQD_KERNELS` says, and
+/// a product that stands in for sgemm must round as it does.
 #[inline]
 fn fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("fma")
+        std::is_x86_feature_detected!("avx512f")
+            || (std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("avx2"))
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -85,7 +86,7 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         return dense_with(m, k, n, a, b, &ZERO[..n], c, Epilogue::Linear);
     }
     #[cfg(target_arch = "x86_64")]
-    if let Some(start) = sgemm_start((m, k, n), beta) {
+    if let Some(start) = sgemm_start(k, beta) {
         // SAFETY: the kernels run (`sgemm_start`), `k > 0`, and the lengths are asserted.
         unsafe { sgemm_order((m, k, n), a, (k, 1), b, n, start, c) };
         return;
@@ -94,17 +95,15 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
     unsafe { sgemm((m, k, n), a, (k, 1), b, (n, 1), beta, c) }
 }
 
-/// Where an sgemm call of this shape and `beta` can be [`sgemm_order`] instead, with the same
+/// Where an sgemm call with this `k` and `beta` can be [`sgemm_order`] instead, with the same
 /// bits and without sgemm's packing and its buffer: with the AVX-512 or AVX2 kernels, `k > 0`,
-/// `beta` 0 or 1 (the only ones the nets use). With AVX2's alone, a tall `A` against a wide `B`
-/// stays with sgemm: that kernel reads `B` where it lies, whose rows a wide layer's width apart
-/// fall on few of L1's sets, so each group of rows reads `B` from L2 again, and sgemm's packing
-/// pays (measured on the arm's 256-wide case: sgemm 16–23 updates/s, the unpacked kernel
-/// 12–14). Which one runs never changes a bit of the result.
+/// `beta` 0 or 1 (the only ones the nets use). So under `PSQD_KERNELS=avx2` no product of the
+/// nets reaches matrixmultiply, whose own dispatch would pick its AVX-512 kernel wherever the
+/// CPU has one.
 #[cfg(target_arch = "x86_64")]
-fn sgemm_start((m, k, n): (usize, usize, usize), beta: f32) -> Option<super::avx2::Start> {
+fn sgemm_start(k: usize, beta: f32) -> Option<super::avx2::Start> {
     use super::avx2::Start;
-    if k == 0 || !avx2() || (!avx512() && m > TALL && n >= WIDE) {
+    if k == 0 || !avx2() {
         return None;
     }
     match beta {
@@ -113,10 +112,6 @@ fn sgemm_start((m, k, n): (usize, usize, usize), beta: f32) -> Option<super::avx
         _ => None,
     }
 }
-
-/// The rows from which `A` counts as tall for AVX2's unpacked kernel: two of its row groups.
-#[cfg(target_arch = "x86_64")]
-const TALL: usize = 96;
 
 /// sgemm's arithmetic without its packing, 16 lanes wide with the AVX-512 kernels and 8 with
 /// AVX2's (the same bits either way).
@@ -157,7 +152,7 @@ pub fn gemm_tn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if let Some(start) = sgemm_start((m, k, n), beta) {
+    if let Some(start) = sgemm_start(k, beta) {
         // SAFETY: the kernels run, `k > 0`, and aᵀ's elements lie in `a` as asserted.
         unsafe { sgemm_order((m, k, n), a, (1, m), b, n, start, c) };
         return;
@@ -179,7 +174,7 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if let Some(start) = sgemm_start((m, k, n), beta) {
+    if let Some(start) = sgemm_start(k, beta) {
         // bᵀ laid out row-major (`k×n`) in this thread's scratch, which grows once and stays.
         thread_local! {
             static BT: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
@@ -579,8 +574,9 @@ mod tests {
     /// kernels, give sgemm's bits: with `k` past sgemm's block of 256 (so in two or three
     /// blocks), widths that leave every column remainder, and row counts that leave every row
     /// remainder (on AVX-512, `A·Bᵀ` goes through the tiled transpose, so every edge of its
-    /// tiles is here too). With the portable kernels both sides are sgemm; `avx2.rs` holds its
-    /// kernel to sgemm's bits whatever `PSQD_KERNELS` selects.
+    /// tiles is here too). With the portable kernels the dense shortcut of `A·B` (widths 8 to
+    /// 64, from zero) is the portable loop and the rest is sgemm on both sides; `avx2.rs` holds
+    /// its kernel to sgemm's bits whatever `PSQD_KERNELS` selects.
     #[test]
     fn the_products_match_sgemm_to_the_bit() {
         let mut rng = crate::Rng::new(14);

@@ -2,12 +2,15 @@
 //! with FMA, or the portable loops), or a narrower one that `PSQD_KERNELS` names
 //! (`avx512`, `avx2` or `portable`), so that one machine can run, measure and test each path.
 //! A value the CPU cannot honour, or one that is not a kernel's name, is an error, never a
-//! silent fallback. Every kernel computes the same operations in the same order as the portable
-//! loop where a test holds it to that loop's bits, so the choice changes speed, not results,
-//! except for the wide (≥ 128) layers, whose AVX-512 kernel sums in another order than sgemm.
+//! silent fallback. The dense layers' and `tanh`'s kernels compute each output by the portable
+//! loops' operations in their order, and `sgemm_order` by sgemm's (tests hold each to those
+//! bits), so the choice changes speed, not results, except for the wide layers (at least 128
+//! outputs, a multiple of 16), whose AVX-512 kernels sum in another order than sgemm.
 //!
-//! The portable loops are for CPUs without AVX2 and for testing: they multiply-add with
-//! `f32::mul_add`, which compiled for x86-64 without FMA is a call to libm's `fmaf` per
+//! The cap reaches psqd's own kernels, not matrixmultiply's: sgemm, which the portable path
+//! calls for its products (and every path for a `beta` other than 0 or 1), picks its kernels by
+//! the CPU. The portable loops are for CPUs without AVX2 and for testing: they multiply-add
+//! with `f32::mul_add`, which compiled for x86-64 without FMA is a call to libm's `fmaf` per
 //! element, not a vector instruction, so there they run the learner tens of times slower.
 
 use std::sync::OnceLock;
@@ -33,15 +36,17 @@ impl Kernels {
         }
     }
 
-    /// The widest this CPU runs: AVX-512F (whose CPUs all have FMA), AVX2 with FMA, or none.
+    /// The widest this CPU runs: AVX-512F (with AVX2 and FMA, which the AVX-512 kernels' edges
+    /// use), AVX2 with FMA, or none.
     pub fn of_cpu() -> Kernels {
         #[cfg(target_arch = "x86_64")]
         {
             let fma = std::is_x86_feature_detected!("fma");
-            if std::is_x86_feature_detected!("avx512f") && fma {
+            let avx2 = std::is_x86_feature_detected!("avx2");
+            if std::is_x86_feature_detected!("avx512f") && avx2 && fma {
                 return Kernels::Avx512;
             }
-            if std::is_x86_feature_detected!("avx2") && fma {
+            if avx2 && fma {
                 return Kernels::Avx2;
             }
         }
@@ -148,5 +153,14 @@ mod tests {
             std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
         );
         assert!(selected() <= cpu);
+    }
+
+    /// The CI runs the tests again under each narrower cap: they must run what it names.
+    #[test]
+    fn the_cap_in_the_environment_is_what_runs() {
+        match std::env::var(ENV) {
+            Ok(cap) => assert_eq!(selected().name(), cap.trim()),
+            Err(_) => assert_eq!(selected(), Kernels::of_cpu()),
+        }
     }
 }
