@@ -317,8 +317,8 @@ unsafe fn block<const L: usize, const R: usize, const T: bool>(
 /// with `T`, `tanh` of it, applied in the registers before the store.
 /// Column panels of 64 (6 rows × 4 registers of accumulators, 24 of the 32), then of 16.
 ///
-/// The wide layers of the arm's nets (256) went to matrixmultiply's sgemm, whose kernels stop
-/// at AVX2 and which packs both operands on every call; here `w` is read in place, a panel of
+/// The wide layers of the arm's nets (256) went to matrixmultiply's sgemm, which packs both
+/// operands on every call and applies no bias or `tanh`; here `w` is read in place, a panel of
 /// it (64 columns) is reused by every row block, and `A`'s values are broadcast from where they
 /// lie, so the same kernel serves `A·W` (`ars = k`, `acs = 1`) and `Aᵀ·B` (`ars = 1`,
 /// `acs = m`).
