@@ -255,8 +255,9 @@ mod tests {
     /// This kernel against matrixmultiply's sgemm on `A·B` and `Aᵀ·B`, from zero and onto `c`,
     /// with `k` in one, two and three of sgemm's blocks, widths that end in every masked tail
     /// (0 to 7 columns) after panels of 16 and of 8, and heights that leave whole blocks of 6
-    /// and 8 rows and single rows after them (tall ones too, with `k` past a block). Whatever `PSQD_KERNELS` says: this calls the kernel
-    /// itself, so it fails on a CPU without AVX2 and FMA rather than pass untried.
+    /// and 8 rows and single rows after them (tall ones too, with `k` past a block). Whatever
+    /// `PSQD_KERNELS` says: this calls the kernel itself, so it fails on a CPU without AVX2 and
+    /// FMA rather than pass untried.
     #[test]
     fn the_8_lane_product_matches_sgemm_to_the_bit() {
         assert!(
@@ -289,21 +290,14 @@ mod tests {
                         // every element the strides reach (A has m·k values either way).
                         unsafe {
                             sgemm_order(m, k, n, &a, strides, &b, n, start, &mut ours);
-                            matrixmultiply::sgemm(
-                                m,
-                                k,
-                                n,
-                                1.0,
-                                a.as_ptr(),
-                                strides.0 as isize,
-                                strides.1 as isize,
-                                b.as_ptr(),
-                                n as isize,
-                                1,
+                            super::super::gemm::sgemm(
+                                (m, k, n),
+                                &a,
+                                strides,
+                                &b,
+                                (n, 1),
                                 beta,
-                                theirs.as_mut_ptr(),
-                                n as isize,
-                                1,
+                                &mut theirs,
                             );
                         }
                         assert_eq!(

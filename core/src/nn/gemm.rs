@@ -36,7 +36,7 @@ fn fma() -> bool {
 /// Every element the strides reach for `r < m`, `i < k`, `j < n` lies inside `a` and `b`, and
 /// `c.len() ≥ m·n`.
 #[allow(clippy::too_many_arguments)] // the shape, three operands and their strides
-unsafe fn sgemm(
+pub(super) unsafe fn sgemm(
     (m, k, n): (usize, usize, usize),
     a: &[f32],
     (ars, acs): (usize, usize),
