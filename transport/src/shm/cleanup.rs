@@ -82,7 +82,34 @@ fn clean_domain(config: &Config, run_id: &str) -> Result<bool, TransportError> {
             let _ = std::fs::remove_dir(dir);
         }
     }
+    for file in orphan_service_files(run_id) {
+        remove_if_present(&file, "remove orphaned service segment")?;
+    }
     Ok(true)
+}
+
+/// Segments of the run's services left in shared memory once no node of the run exists
+/// (`/dev/shm/psqd_<run>_<service hash>_<id>.event_mgmt`, say): a process killed while it
+/// was creating a port has made the segment but not yet recorded it where its node's cleanup
+/// looks. With no node left, no process of the run can be using them. The service hash (40 hex
+/// digits) keeps a run whose id extends this one (`<run>_x`) from matching.
+fn orphan_service_files(run_id: &str) -> Vec<std::path::PathBuf> {
+    let prefix = run_prefix(run_id);
+    let Ok(rd) = std::fs::read_dir(SHM_DIR) else {
+        return Vec::new();
+    };
+    rd.flatten()
+        .filter(|e| {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            name.strip_prefix(&prefix).is_some_and(|rest| {
+                rest.split_once(['_', '.']).is_some_and(|(hash, _)| {
+                    hash.len() == 40 && hash.bytes().all(|b| b.is_ascii_hexdigit())
+                })
+            })
+        })
+        .map(|e| e.path())
+        .collect()
 }
 
 /// Removes `file`; one that is already gone is fine.
@@ -244,4 +271,30 @@ pub fn remove_dead_runs() -> DeadRunCleanup {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A service segment that no node recorded goes with the run's domain; one of a run whose
+    /// id extends this one stays.
+    #[test]
+    fn an_orphaned_service_segment_goes_with_the_domain() {
+        let run = format!("cleanup-test-{}", std::process::id());
+        let hash = "33c1ac61b54bf6edd0a0a8390f0c2fd7cf74d745";
+        let orphan =
+            std::path::Path::new(SHM_DIR).join(format!("psqd_{run}_{hash}_5545.event_mgmt"));
+        let other =
+            std::path::Path::new(SHM_DIR).join(format!("psqd_{run}_x_{hash}_5545.event_mgmt"));
+        std::fs::write(&orphan, b"").unwrap();
+        std::fs::write(&other, b"").unwrap();
+        let result = remove_run_domain(&run);
+        let (orphan_left, other_left) = (orphan.exists(), other.exists());
+        let _ = std::fs::remove_file(&other);
+        let _ = std::fs::remove_file(&orphan);
+        result.unwrap();
+        assert!(!orphan_left, "{} was left", orphan.display());
+        assert!(other_left, "{} of another run was removed", other.display());
+    }
 }
