@@ -12,10 +12,14 @@ Same shapes and the same work per update as learner/benches/update.rs:
      particles' sampler forward without a graph) and a Q step with V(s') from 100 sampler
      proposals, polyak tau 0.005.
 Prints one JSON line per (case, threads): {"impl": "pytorch", "case", "threads", "updates_per_s"}.
+With --serve it measures on request instead: each line "CASE THREADS SECONDS" on stdin is
+answered by one such JSON line on stdout, each case keeping its nets and optimiser state
+between requests, so the Rust bench can alternate its slices with psqd's.
 """
 import argparse
 import json
 import math
+import sys
 import time
 
 import torch
@@ -152,21 +156,48 @@ def measure(step, seconds):
     return n / (time.perf_counter() - t0)
 
 
+def result(case, t, ups):
+    return json.dumps({"impl": "pytorch", "case": case, "threads": t, "updates_per_s": ups,
+                       "torch": torch.__version__,
+                       "capability": torch.backends.cpu.get_cpu_capability()})
+
+
+def serve(makers):
+    """Answers "CASE THREADS SECONDS" lines until stdin closes."""
+    steps = {}
+    for line in sys.stdin:
+        fields = line.split()
+        if not fields:
+            continue
+        try:
+            case, t, seconds = fields[0], int(fields[1]), float(fields[2])
+            if case not in makers or t < 1 or not seconds > 0:
+                raise ValueError
+        except (IndexError, ValueError):
+            print(json.dumps({"error": f"bad request {line.strip()!r}: want CASE THREADS SECONDS "
+                                       f"with CASE in {sorted(makers)}"}), flush=True)
+            continue
+        torch.set_num_threads(t)
+        if case not in steps:
+            steps[case] = makers[case]()
+        print(result(case, t, measure(steps[case], seconds)), flush=True)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--threads", default="1,2")
     p.add_argument("--cases", default="a,b,c")
     p.add_argument("--seconds", type=float, default=4.0)
+    p.add_argument("--serve", action="store_true", help="measure slices on request (see above)")
     args = p.parse_args()
     torch.manual_seed(0)
     makers = {"a": lambda: grid_case(0), "b": lambda: grid_case(2), "c": asvgd_case}
+    if args.serve:
+        return serve(makers)
     for case in args.cases.split(","):
         for t in [int(x) for x in args.threads.split(",")]:
             torch.set_num_threads(t)
-            ups = measure(makers[case](), args.seconds)
-            print(json.dumps({"impl": "pytorch", "case": case, "threads": t, "updates_per_s": ups,
-                              "torch": torch.__version__,
-                              "capability": torch.backends.cpu.get_cpu_capability()}), flush=True)
+            print(result(case, t, measure(makers[case](), args.seconds)), flush=True)
 
 
 if __name__ == "__main__":

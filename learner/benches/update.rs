@@ -6,10 +6,19 @@
 //! settings of `deploy/planar-arm.toml` (64-64 nets, batch 32, 16 SVGD and 32 value particles);
 //! each with 1 and 2 threads, and in the same run the PyTorch CPU equivalent
 //! (`bench/pytorch_update.py`, same shapes, same thread count) for the ratio, plus achieved GFLOP/s
-//! against this core's peak, measured in the same run (an FMA loop at the widest vector width).
+//! against this core's peak (an FMA loop at the widest vector width).
 //!
-//! `cargo bench -p psqd-learner --bench update [-- --seconds S --python PATH]`; the Python
-//! interpreter defaults to `$PSQD_TORCH_PYTHON`, then `<workspace>/.venv/bin/python`.
+//! The run is `R` rounds (`--rounds`, default 3). Each round measures the peak, then for every
+//! case and thread count a slice of `S` seconds (`--seconds`, default 4) of psqd and one of
+//! PyTorch, side by side (which goes first alternates by round), so both sides of a ratio, and
+//! one thread beside two, meet the VM in the same state. Each round prints a line; the summary
+//! gives every rate, fraction of the peak and ratio as the median over the rounds with their
+//! span (`[min, max]`). PyTorch runs as one `--serve` process, its nets kept between slices.
+//!
+//! `cargo bench -p psqd-learner --bench update [-- --seconds S --rounds R --python PATH
+//! --no-torch --cases a,b,c,arm]`; the Python interpreter defaults to `$PSQD_TORCH_PYTHON`,
+//! then `<workspace>/.venv/bin/python`. Without PyTorch the bench stops with the reason unless
+//! `--no-torch` says to measure psqd alone.
 
 use psqd_core::Rng;
 use psqd_core::nn::MlpSpec;
@@ -19,7 +28,9 @@ use psqd_learner::{
     Batch, Constraint, LearnerConfig, QNets, ReplayBuffer, SamplerKind, ValueEstimator,
 };
 use psqd_run::config::RunConfig;
+use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -134,7 +145,32 @@ fn fill_buffer(case: &Case, n_sub: usize, rng: &mut Rng) -> ReplayBuffer {
     buf
 }
 
-fn measure(case: &Case, threads: usize, seconds: f64) -> (f64, f64) {
+/// A case at one thread count, built once and measured in slices: its update, its random
+/// stream and the FLOPs of one update.
+struct Runner {
+    step: UpdateFn,
+    rng: Rng,
+    flops: f64,
+}
+
+impl Runner {
+    /// Updates per second over `seconds`, after a fifth as long of updates not timed.
+    fn slice(&mut self, seconds: f64) -> f64 {
+        let t0 = Instant::now();
+        while t0.elapsed().as_secs_f64() < 0.2 * seconds {
+            (self.step)(&mut self.rng);
+        }
+        let t0 = Instant::now();
+        let mut n = 0u64;
+        while t0.elapsed().as_secs_f64() < seconds {
+            (self.step)(&mut self.rng);
+            n += 1;
+        }
+        n as f64 / t0.elapsed().as_secs_f64()
+    }
+}
+
+fn runner(case: &Case, threads: usize) -> Runner {
     let mut cfg = case.cfg.clone();
     cfg.threads_per_update = threads;
     let mut rng = Rng::new(1);
@@ -183,19 +219,15 @@ fn measure(case: &Case, threads: usize, seconds: f64) -> (f64, f64) {
             None,
         )
     };
-    // Warm-up (buffers grow to size, caches fill), then timed updates.
-    let t0 = Instant::now();
-    while t0.elapsed().as_secs_f64() < 0.3 * seconds {
+    // Buffers grow to size on the first updates.
+    for _ in 0..3 {
         step(&mut rng);
     }
-    let t0 = Instant::now();
-    let mut n = 0u64;
-    while t0.elapsed().as_secs_f64() < seconds {
-        step(&mut rng);
-        n += 1;
+    Runner {
+        step,
+        rng,
+        flops: flops(case, &spec, sampler_spec.as_ref()),
     }
-    let ups = n as f64 / t0.elapsed().as_secs_f64();
-    (ups, ups * flops(case, &spec, sampler_spec.as_ref()) / 1e9)
 }
 
 /// This core's peak FLOP/s, measured: independent multiply-add chains at the widest vector
@@ -293,51 +325,106 @@ fn fma_loop_portable() -> f64 {
     (FMA_STEPS / 4 * 12 * 2) as f64 / dt / 1e9
 }
 
-fn torch_results(python: &PathBuf, seconds: f64) -> Vec<serde_json::Value> {
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/pytorch_update.py");
-    // PyTorch's vector kernels, MKL's and oneDNN's at the same width as psqd's.
-    let isa: &[(&str, &str)] = match psqd_core::nn::kernels::selected() {
-        psqd_core::nn::Kernels::Avx512 => &[],
-        psqd_core::nn::Kernels::Avx2 => &[
-            ("ATEN_CPU_CAPABILITY", "avx2"),
-            ("MKL_ENABLE_INSTRUCTIONS", "AVX2"),
-            ("DNNL_MAX_CPU_ISA", "AVX2"),
-        ],
-        psqd_core::nn::Kernels::Portable => &[
-            ("ATEN_CPU_CAPABILITY", "default"),
-            ("MKL_ENABLE_INSTRUCTIONS", "SSE4_2"),
-            ("DNNL_MAX_CPU_ISA", "SSE41"),
-        ],
-    };
-    let out = std::process::Command::new(python)
-        .envs(isa.iter().copied())
-        .arg(&script)
-        .args([
-            "--threads",
-            "1,2",
-            "--cases",
-            "a,b,c",
-            "--seconds",
-            &seconds.to_string(),
-        ])
-        .output();
-    match out {
-        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout)
-            .lines()
-            .filter_map(|l| serde_json::from_str(l).ok())
-            .collect(),
-        Ok(o) => {
-            eprintln!(
-                "pytorch bench failed: {}",
-                String::from_utf8_lossy(&o.stderr)
-            );
-            Vec::new()
+/// `bench/pytorch_update.py --serve`, at the vector width of psqd's kernels.
+struct Torch {
+    child: Child,
+    requests: ChildStdin,
+    replies: BufReader<ChildStdout>,
+}
+
+impl Torch {
+    fn start(python: &PathBuf) -> Result<Torch, String> {
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/pytorch_update.py");
+        // PyTorch's vector kernels, MKL's and oneDNN's at the same width as psqd's.
+        let isa: &[(&str, &str)] = match psqd_core::nn::kernels::selected() {
+            psqd_core::nn::Kernels::Avx512 => &[],
+            psqd_core::nn::Kernels::Avx2 => &[
+                ("ATEN_CPU_CAPABILITY", "avx2"),
+                ("MKL_ENABLE_INSTRUCTIONS", "AVX2"),
+                ("DNNL_MAX_CPU_ISA", "AVX2"),
+            ],
+            psqd_core::nn::Kernels::Portable => &[
+                ("ATEN_CPU_CAPABILITY", "default"),
+                ("MKL_ENABLE_INSTRUCTIONS", "SSE4_2"),
+                ("DNNL_MAX_CPU_ISA", "SSE41"),
+            ],
+        };
+        let mut child = Command::new(python)
+            .envs(isa.iter().copied())
+            .arg(&script)
+            .arg("--serve")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
+        let requests = child.stdin.take().expect("piped stdin");
+        let replies = BufReader::new(child.stdout.take().expect("piped stdout"));
+        Ok(Torch {
+            child,
+            requests,
+            replies,
+        })
+    }
+
+    /// One slice of `case` at `threads` threads: PyTorch's reply line.
+    fn slice(
+        &mut self,
+        case: &str,
+        threads: usize,
+        seconds: f64,
+    ) -> Result<serde_json::Value, String> {
+        writeln!(self.requests, "{case} {threads} {seconds}")
+            .and_then(|()| self.requests.flush())
+            .map_err(|e| format!("PyTorch stopped taking requests: {e}"))?;
+        let mut line = String::new();
+        let n = self
+            .replies
+            .read_line(&mut line)
+            .map_err(|e| format!("PyTorch's reply: {e}"))?;
+        if n == 0 {
+            let status = self.child.wait().map(|s| s.to_string()).unwrap_or_default();
+            return Err(format!(
+                "PyTorch exited ({status}) before it replied; its error is above"
+            ));
         }
-        Err(e) => {
-            eprintln!("cannot run {}: {e}", python.display());
-            Vec::new()
+        let v: serde_json::Value =
+            serde_json::from_str(&line).map_err(|e| format!("PyTorch's reply {line:?}: {e}"))?;
+        match v.get("error") {
+            Some(e) => Err(format!("PyTorch refused the request: {e}")),
+            None if v["updates_per_s"].is_f64() => Ok(v),
+            None => Err(format!("PyTorch's reply has no rate: {line:?}")),
         }
     }
+}
+
+/// The median and the span of `xs` (not empty).
+fn spread(xs: &[f64]) -> (f64, [f64; 2]) {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    let median = if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    };
+    (median, [v[0], v[n - 1]])
+}
+
+/// What one case at one thread count gave in each round.
+struct Measured {
+    case: &'static str,
+    what: &'static str,
+    threads: usize,
+    psqd: Vec<f64>,
+    of_peak: Vec<f64>,
+    gflops: Vec<f64>,
+    pytorch: Vec<f64>,
+    torch_info: Option<serde_json::Value>,
+}
+
+fn fail(why: &str) -> ! {
+    eprintln!("update bench: {why}");
+    std::process::exit(1)
 }
 
 fn main() {
@@ -348,7 +435,16 @@ fn main() {
             .and_then(|i| args.get(i + 1))
             .cloned()
     };
-    let seconds: f64 = arg("--seconds").and_then(|s| s.parse().ok()).unwrap_or(4.0);
+    let seconds: f64 = match arg("--seconds").map(|s| s.parse::<f64>()) {
+        None => 4.0,
+        Some(Ok(s)) if s > 0.0 && s.is_finite() => s,
+        Some(_) => fail("--seconds takes a positive number of seconds per slice"),
+    };
+    let rounds: usize = match arg("--rounds").map(|s| s.parse::<usize>()) {
+        None => 3,
+        Some(Ok(r)) if r > 0 => r,
+        Some(_) => fail("--rounds takes a positive whole number"),
+    };
     let python = arg("--python")
         .or_else(|| std::env::var("PSQD_TORCH_PYTHON").ok())
         .map(PathBuf::from)
@@ -358,42 +454,121 @@ fn main() {
     println!(
         "{}",
         serde_json::json!({"cpu": model, "mhz": mhz, "peak_gflops_per_core": peak,
-            "peak_measured_with": width, "kernels": psqd_core::nn::kernels::selected().name()})
+            "peak_measured_with": width, "kernels": psqd_core::nn::kernels::selected().name(),
+            "rounds": rounds, "seconds_per_slice": seconds})
     );
-    let mut rust = Vec::new();
-    for case in cases() {
-        if only
-            .as_ref()
-            .is_some_and(|o| !o.split(',').any(|c| c == case.name))
-        {
-            continue;
+    let mut torch = if args.iter().any(|a| a == "--no-torch") {
+        None
+    } else {
+        match Torch::start(&python) {
+            Ok(t) => Some(t),
+            Err(e) => fail(&format!("{e}; pass --no-torch to measure psqd alone")),
         }
+    };
+    let cases: Vec<Case> = cases()
+        .into_iter()
+        .filter(|c| {
+            only.as_ref()
+                .is_none_or(|o| o.split(',').any(|n| n == c.name))
+        })
+        .collect();
+    let mut runs: Vec<(Runner, Measured)> = Vec::new();
+    for case in &cases {
         for threads in [1usize, 2] {
-            let (ups, gflops) = measure(&case, threads, seconds);
-            rust.push((case.name, threads, ups));
+            runs.push((
+                runner(case, threads),
+                Measured {
+                    case: case.name,
+                    what: case.what,
+                    threads,
+                    psqd: Vec::new(),
+                    of_peak: Vec::new(),
+                    gflops: Vec::new(),
+                    pytorch: Vec::new(),
+                    torch_info: None,
+                },
+            ));
+        }
+    }
+    for round in 0..rounds {
+        let (peak, _) = (0..3)
+            .map(|_| measure_fma_peak())
+            .fold((0.0, "?"), |best, m| if m.0 > best.0 { m } else { best });
+        for (run, m) in &mut runs {
+            let torch_case = matches!(m.case, "a" | "b" | "c");
+            let mut theirs = None;
+            let mut torch_slice = |torch: &mut Option<Torch>| {
+                if let (Some(t), true) = (torch.as_mut(), torch_case) {
+                    match t.slice(m.case, m.threads, seconds) {
+                        Ok(v) => theirs = Some(v),
+                        Err(e) => fail(&e),
+                    }
+                }
+            };
+            // Which side goes first alternates, so neither always meets the VM warmer.
+            if round % 2 == 1 {
+                torch_slice(&mut torch);
+            }
+            let ours = run.slice(seconds);
+            if round % 2 == 0 {
+                torch_slice(&mut torch);
+            }
+            let gflops = ours * run.flops / 1e9;
+            m.psqd.push(ours);
+            m.gflops.push(gflops);
+            m.of_peak.push(gflops / (peak * m.threads as f64));
+            let tups = theirs.as_ref().and_then(|v| v["updates_per_s"].as_f64());
+            if let Some(t) = tups {
+                m.pytorch.push(t);
+            }
+            if m.torch_info.is_none() {
+                m.torch_info = theirs;
+            }
             println!(
                 "{}",
-                serde_json::json!({"impl": "psqd", "case": case.name, "what": case.what, "threads": threads,
-                    "updates_per_s": ups, "gflops": gflops, "fraction_of_peak": gflops / (peak * threads as f64)})
+                serde_json::json!({"round": round, "case": m.case, "threads": m.threads,
+                    "psqd_updates_per_s": ours, "pytorch_updates_per_s": tups,
+                    "peak_gflops_per_core": peak})
             );
         }
     }
-    if args.iter().any(|a| a == "--no-torch") {
-        return;
-    }
-    for t in torch_results(&python, seconds) {
-        let case = t["case"].as_str().unwrap_or("").to_string();
-        let threads = t["threads"].as_u64().unwrap_or(0) as usize;
-        let tups = t["updates_per_s"].as_f64().unwrap_or(f64::NAN);
-        let ours = rust
-            .iter()
-            .find(|(c, th, _)| *c == case && *th == threads)
-            .map(|r| r.2);
-        println!("{t}");
-        if let Some(ours) = ours {
+    for (_, m) in &runs {
+        let (ups, ups_span) = spread(&m.psqd);
+        let (of_peak, of_peak_span) = spread(&m.of_peak);
+        println!(
+            "{}",
+            serde_json::json!({"impl": "psqd", "case": m.case, "what": m.what, "threads": m.threads,
+                "updates_per_s": ups, "span": ups_span, "gflops": spread(&m.gflops).0,
+                "fraction_of_peak": of_peak, "fraction_of_peak_span": of_peak_span})
+        );
+        if m.threads == 2
+            && let Some((_, one)) = runs
+                .iter()
+                .find(|(_, o)| o.case == m.case && o.threads == 1)
+        {
+            let per_round: Vec<f64> = m.psqd.iter().zip(&one.psqd).map(|(t, o)| t / o).collect();
+            let (x, span) = spread(&per_round);
             println!(
                 "{}",
-                serde_json::json!({"ratio": case, "threads": threads, "psqd_over_pytorch": ours / tups})
+                serde_json::json!({"scaling": m.case, "two_threads_over_one": x, "span": span})
+            );
+        }
+        if !m.pytorch.is_empty() {
+            let (tups, tspan) = spread(&m.pytorch);
+            let info = m.torch_info.as_ref();
+            println!(
+                "{}",
+                serde_json::json!({"impl": "pytorch", "case": m.case, "threads": m.threads,
+                    "updates_per_s": tups, "span": tspan,
+                    "torch": info.and_then(|v| v.get("torch")),
+                    "capability": info.and_then(|v| v.get("capability"))})
+            );
+            let per_round: Vec<f64> = m.psqd.iter().zip(&m.pytorch).map(|(o, t)| o / t).collect();
+            let (x, span) = spread(&per_round);
+            println!(
+                "{}",
+                serde_json::json!({"ratio": m.case, "threads": m.threads,
+                    "psqd_over_pytorch": x, "span": span})
             );
         }
     }
