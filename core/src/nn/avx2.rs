@@ -12,28 +12,34 @@
 
 use std::arch::x86_64::*;
 
-/// Where [`sgemm_order`] starts each output: from nothing (sgemm's `beta = 0`), or from what
-/// `c` already holds (`beta = 1`; `dense` puts its bias there first).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Start {
+/// Where [`sgemm_order`] starts each output: from nothing (sgemm's `beta = 0`), from what `c`
+/// already holds (`beta = 1`), or from a row every output row shares (a dense layer's bias, as
+/// if it had been copied into `c` first: the same operations, without the copy).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) enum Start<'a> {
     Zero,
     C,
+    Row(&'a [f32]),
 }
 
-/// How one block of `k` meets the output: stored as it is, or added to what `c` holds.
+/// How one block of `k` meets the output: stored as it is, added to what `c` holds, or added
+/// to the start row (its columns from the block's first on).
 #[derive(Clone, Copy, PartialEq, Eq)]
 pub(super) enum Meet {
     Store,
     AddC,
+    AddRow(*const f32),
 }
 
 impl Meet {
-    /// How block `k0` (its first index) meets the output, for outputs that start at `start`.
-    pub(super) fn of(k0: usize, start: Start) -> Meet {
-        if k0 == 0 && start == Start::Zero {
-            Meet::Store
-        } else {
-            Meet::AddC
+    /// How block `k0` (its first index) meets the outputs from column `j` on, for outputs that
+    /// start at `start`.
+    pub(super) fn of(k0: usize, start: Start<'_>, j: usize) -> Meet {
+        match start {
+            _ if k0 > 0 => Meet::AddC,
+            Start::Zero => Meet::Store,
+            Start::C => Meet::AddC,
+            Start::Row(row) => Meet::AddRow(row[j..].as_ptr()),
         }
     }
 }
@@ -50,8 +56,9 @@ fn first_lanes(n: usize) -> __m256i {
 }
 
 /// `R` rows by `8·L` columns of one k-block of [`sgemm_order`]: the `kb` products of each
-/// output multiply-added in order from +0, then met with the output as `meet` says. With
-/// `MASKED` (and `L = 1`) only the lanes of `mask` are read and written.
+/// output multiply-added in order from +0, then met with the output as `meet` says, then
+/// (`tanh`, on the last block) [`tanh8`]. With `MASKED` (and `L = 1`) only the lanes of `mask`
+/// are read and written.
 ///
 /// # Safety
 /// The CPU supports AVX2 and FMA, and every offset the strides reach for `r < R`, `i < kb` and
@@ -66,12 +73,12 @@ unsafe fn sgemm_block<const L: usize, const R: usize, const MASKED: bool>(
     b: *const f32,
     ldb: usize,
     mask: __m256i,
-    meet: Meet,
+    (meet, tanh): (Meet, bool),
     c: *mut f32,
     ldc: usize,
 ) {
-    // SAFETY (every pointer below): the caller guarantees the offsets; masked lanes are not
-    // touched.
+    // SAFETY (every pointer below): the caller guarantees the offsets (a start row's too);
+    // masked lanes are not touched.
     let load = |p: *const f32| unsafe {
         if MASKED {
             _mm256_maskload_ps(p, mask)
@@ -98,7 +105,9 @@ unsafe fn sgemm_block<const L: usize, const R: usize, const MASKED: bool>(
             let v = match meet {
                 Meet::Store => v,
                 Meet::AddC => _mm256_add_ps(v, load(p)),
+                Meet::AddRow(row) => _mm256_add_ps(v, load(unsafe { row.add(8 * j) })),
             };
+            let v = if tanh { tanh8(v) } else { v };
             unsafe {
                 if MASKED {
                     _mm256_maskstore_ps(p, mask, v)
@@ -111,13 +120,15 @@ unsafe fn sgemm_block<const L: usize, const R: usize, const MASKED: bool>(
 }
 
 /// `c (m×n) = start + A·B` by sgemm's arithmetic, without its packing: `A` (`m×k`) read
-/// through the strides `(ars, acs)`, `B` row-major with rows `ldb` apart, `c` row-major `m×n`.
-/// Panels of 16 columns (6 rows × 2 registers: 12 accumulators of AVX2's 16 registers), then
-/// of 8, then the last columns masked.
+/// through the strides `(ars, acs)`, `B` row-major with rows `ldb` apart, `c` row-major `m×n`;
+/// with `tanh`, [`tanh8`] of each output after its last block, before it is stored (the bits of
+/// `tanh_inplace` on the product). Panels of 16 columns (6 rows × 2 registers: 12
+/// accumulators of AVX2's 16 registers), then of 8, then the last columns masked.
 ///
 /// # Safety
 /// The CPU supports AVX2 and FMA; `k > 0`; `A` holds every `a[r·ars + i·acs]` for `r < m`,
-/// `i < k`; `b` every `b[i·ldb + j]` for `i < k`, `j < n`; `c.len() ≥ m·n`.
+/// `i < k`; `b` every `b[i·ldb + j]` for `i < k`, `j < n`; `c.len() ≥ m·n`; a start row has
+/// `n` values.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)] // the shape, three operands and their strides
 pub(super) unsafe fn sgemm_order(
@@ -128,10 +139,12 @@ pub(super) unsafe fn sgemm_order(
     strides: (usize, usize),
     b: &[f32],
     ldb: usize,
-    start: Start,
+    start: Start<'_>,
+    tanh: bool,
     c: &mut [f32],
 ) {
     debug_assert!(k > 0 && c.len() >= m * n);
+    debug_assert!(!matches!(start, Start::Row(row) if row.len() < n));
     let (ars, acs) = strides;
     let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
     let all = first_lanes(8);
@@ -139,10 +152,11 @@ pub(super) unsafe fn sgemm_order(
     // SAFETY (every call): offsets stay inside the buffers as the contract above states.
     while k0 < k {
         let kb = SGEMM_KC.min(k - k0);
-        let meet = Meet::of(k0, start);
+        let last = tanh && k0 + kb == k;
         let (ak, bk) = unsafe { (ap.add(k0 * acs), bp.add(k0 * ldb)) };
         let mut j = 0;
         while j < n {
+            let meet = (Meet::of(k0, start, j), last);
             let (bj, left) = (unsafe { bk.add(j) }, n - j);
             let mask = first_lanes(left.min(8));
             let mut r = 0;
@@ -185,6 +199,29 @@ pub(super) unsafe fn sgemm_order(
         }
         k0 += kb;
     }
+}
+
+/// `tanh_f32` of `rational.rs` on 8 lanes, operation for operation (as `avx512::tanh16`), so
+/// its bits are the scalar function's.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(super) fn tanh8(x: __m256) -> __m256 {
+    use super::rational::coef::*;
+    // `clamp`: NaN stays NaN (`max`/`min` return their second operand when either is NaN).
+    let x = _mm256_min_ps(
+        _mm256_set1_ps(CLAMP),
+        _mm256_max_ps(_mm256_set1_ps(-CLAMP), x),
+    );
+    let x2 = _mm256_mul_ps(x, x);
+    let mut p = _mm256_fmadd_ps(x2, _mm256_set1_ps(A13), _mm256_set1_ps(A11));
+    for c in [A9, A7, A5, A3, A1] {
+        p = _mm256_fmadd_ps(x2, p, _mm256_set1_ps(c));
+    }
+    p = _mm256_mul_ps(p, x);
+    let mut q = _mm256_fmadd_ps(x2, _mm256_set1_ps(B6), _mm256_set1_ps(B4));
+    q = _mm256_fmadd_ps(x2, q, _mm256_set1_ps(B2));
+    q = _mm256_fmadd_ps(x2, q, _mm256_set1_ps(B0));
+    _mm256_div_ps(p, q)
 }
 
 /// `dst (cols×rows) = srcᵀ` for a row-major `src (rows×cols)`: 8×8 tiles through the AVX
@@ -289,7 +326,7 @@ mod tests {
                         // SAFETY: the CPU has AVX2 and FMA (asserted) and the buffers hold
                         // every element the strides reach (A has m·k values either way).
                         unsafe {
-                            sgemm_order(m, k, n, &a, strides, &b, n, start, &mut ours);
+                            sgemm_order(m, k, n, &a, strides, &b, n, start, false, &mut ours);
                             super::super::gemm::sgemm(
                                 (m, k, n),
                                 &a,
@@ -307,6 +344,82 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// From a start row (a bias) and with `tanh` after the last block, the kernel gives what
+    /// copying the row into every output row, sgemm onto it and `tanh_f32` of each give, with
+    /// `k` in one and in two blocks and every kind of panel and tail.
+    #[test]
+    fn the_8_lane_product_from_a_row_with_tanh_is_copy_add_then_tanh() {
+        assert!(
+            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+            "this test needs a CPU with AVX2 and FMA"
+        );
+        let mut rng = crate::Rng::new(16);
+        for (m, k) in [(1usize, 1usize), (7, 9), (13, 256), (9, 300)] {
+            for n in [3usize, 8, 13, 16, 24, 100, 128, 263] {
+                let (mut a, mut b, mut row) = (vec![0.0; m * k], vec![0.0; k * n], vec![0.0; n]);
+                rng.fill_normal(&mut a);
+                rng.fill_normal(&mut b);
+                rng.fill_normal(&mut row);
+                let mut theirs: Vec<f32> = row.iter().copied().cycle().take(m * n).collect();
+                let mut ours = vec![f32::NAN; m * n];
+                // SAFETY: the CPU has AVX2 and FMA (asserted) and the buffers fit.
+                unsafe {
+                    sgemm_order(
+                        m,
+                        k,
+                        n,
+                        &a,
+                        (k, 1),
+                        &b,
+                        n,
+                        Start::Row(&row),
+                        true,
+                        &mut ours,
+                    );
+                    super::super::gemm::sgemm((m, k, n), &a, (k, 1), &b, (n, 1), 1.0, &mut theirs);
+                }
+                theirs
+                    .iter_mut()
+                    .for_each(|x| *x = super::super::rational::tanh_f32(*x));
+                assert_eq!(bits(&ours), bits(&theirs), "m {m} k {k} n {n}");
+            }
+        }
+    }
+
+    /// [`tanh8`] is the scalar function to the bit, NaN, infinities and signed zeros included.
+    #[test]
+    fn the_8_lane_tanh_is_the_scalar_one() {
+        assert!(
+            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+            "this test needs a CPU with AVX2 and FMA"
+        );
+        let mut xs: Vec<f32> = (0..=80_000).map(|i| -10.0 + i as f32 / 4_000.0).collect();
+        xs.extend([0.0, -0.0, 1e-30, -1e-30, f32::MAX, f32::MIN, f32::INFINITY]);
+        xs.extend([
+            f32::NEG_INFINITY,
+            f32::NAN,
+            7.998_811_7,
+            7.998_812,
+            -7.998_812,
+        ]);
+        while !xs.len().is_multiple_of(8) {
+            xs.push(0.5);
+        }
+        for chunk in xs.chunks_exact(8) {
+            let mut got = [0.0f32; 8];
+            // SAFETY: AVX2 and FMA (asserted); 8 values in, 8 out.
+            unsafe { _mm256_storeu_ps(got.as_mut_ptr(), tanh8(_mm256_loadu_ps(chunk.as_ptr()))) };
+            for (g, &x) in got.iter().zip(chunk) {
+                let want = super::super::rational::tanh_f32(x);
+                assert_eq!(
+                    g.to_bits(),
+                    want.to_bits(),
+                    "tanh({x:e}): {g:e} against {want:e}"
+                );
             }
         }
     }

@@ -10,9 +10,10 @@
 //! even where AVX-512 is enabled). Each computes every output by the same operations in the
 //! same order as the portable code, so the two agree to the bit.
 //!
-//! Below them, the wide layers' products (`gemm_wide`, `gemm_nt`), which sum in their own
-//! order, and `sgemm_order`, the 16-lane form of `avx2.rs`'s kernel of the same name, which
-//! keeps sgemm's. Callers check that the AVX-512 kernels are selected (`kernels.rs`).
+//! Below them, `sgemm_order`, the 16-lane form of `avx2.rs`'s kernel of the same name, which
+//! keeps sgemm's order and takes every other product of the nets, the wide layers' included
+//! (with their bias and `tanh`), so those too have the same bits under either kernel set.
+//! Callers check that the AVX-512 kernels are selected (`kernels.rs`).
 
 use super::avx2::{Meet, SGEMM_KC, Start};
 use std::arch::x86_64::*;
@@ -264,177 +265,10 @@ fn tanh16(x: __m512) -> __m512 {
     _mm512_div_ps(p, q)
 }
 
-/// A block of `R` rows by `16·L` columns of `c = start + A·W`, with `A` read through strides:
-/// `a(r, i) = a[r·ars + i·acs]`, `w` rows `ldw` apart, `c` rows `ldc` apart, `start` the
-/// bias row (or zeros). All pointers already point at the block's first row and column.
-///
-/// # Safety
-/// The CPU supports AVX-512F and every offset the strides reach for `r < R`, `i < k` and the
-/// `16·L` columns lies inside the caller's buffers.
-#[inline]
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)] // a GEMM block: three operands with their strides
-unsafe fn block<const L: usize, const R: usize, const T: bool>(
-    k: usize,
-    a: *const f32,
-    (ars, acs): (usize, usize),
-    w: *const f32,
-    ldw: usize,
-    start: Option<*const f32>,
-    c: *mut f32,
-    ldc: usize,
-) {
-    // SAFETY (every pointer below): the caller guarantees the offsets.
-    let mut init = [_mm512_setzero_ps(); L];
-    if let Some(s) = start {
-        for (j, v) in init.iter_mut().enumerate() {
-            *v = unsafe { _mm512_loadu_ps(s.add(16 * j)) };
-        }
-    }
-    let mut acc = [init; R];
-    for i in 0..k {
-        let mut wi = [_mm512_setzero_ps(); L];
-        for (j, v) in wi.iter_mut().enumerate() {
-            *v = unsafe { _mm512_loadu_ps(w.add(i * ldw + 16 * j)) };
-        }
-        for (rr, acc_r) in acc.iter_mut().enumerate() {
-            let x = _mm512_set1_ps(unsafe { *a.add(rr * ars + i * acs) });
-            for j in 0..L {
-                acc_r[j] = _mm512_fmadd_ps(x, wi[j], acc_r[j]);
-            }
-        }
-    }
-    for (rr, acc_r) in acc.iter().enumerate() {
-        for (j, v) in acc_r.iter().enumerate() {
-            let v = if T { tanh16(*v) } else { *v };
-            unsafe { _mm512_storeu_ps(c.add(rr * ldc + 16 * j), v) };
-        }
-    }
-}
-
-/// `c (m×n) = start + A·w` for a width `n` that is a multiple of 16, `A` (`m×k`) read through
-/// the strides `(ars, acs)`, `w` row-major `k×n`, `start` the bias (`n` values) or zeros;
-/// with `T`, `tanh` of it, applied in the registers before the store.
-/// Column panels of 64 (6 rows × 4 registers of accumulators, 24 of the 32), then of 16.
-///
-/// The wide layers of the arm's nets (256) went to matrixmultiply's sgemm, which packs both
-/// operands on every call and applies no bias or `tanh`; here `w` is read in place, a panel of
-/// it (64 columns) is reused by every row block, and `A`'s values are broadcast from where they
-/// lie, so the same kernel serves `A·W` (`ars = k`, `acs = 1`) and `Aᵀ·B` (`ars = 1`,
-/// `acs = m`).
-///
-/// # Safety
-/// The CPU supports AVX-512F; `n.is_multiple_of(16)`; `A` holds every `a[r·ars + i·acs]` for `r < m`,
-/// `i < k`; `w.len() ≥ k·n`; `start`, if given, has `n` values; `c.len() ≥ m·n`.
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)] // the shape, three operands and A's strides
-pub(super) unsafe fn gemm_wide<const T: bool>(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f32],
-    strides: (usize, usize),
-    w: &[f32],
-    start: Option<&[f32]>,
-    c: &mut [f32],
-) {
-    debug_assert!(n.is_multiple_of(16) && w.len() >= k * n && c.len() >= m * n);
-    let (ap, wp, cp) = (a.as_ptr(), w.as_ptr(), c.as_mut_ptr());
-    let sp = start.map(<[f32]>::as_ptr);
-    let (ars, _) = strides;
-    let mut j = 0;
-    // SAFETY (every call): offsets stay inside the buffers as the contract above states.
-    while j < n {
-        let wide = n - j >= 64;
-        let (wj, sj) = (unsafe { wp.add(j) }, sp.map(|s| unsafe { s.add(j) }));
-        let mut r = 0;
-        while r < m {
-            let (ar, cr) = unsafe { (ap.add(r * ars), cp.add(r * n + j)) };
-            let left = m - r;
-            unsafe {
-                match (wide, left) {
-                    (true, 6..) => block::<4, 6, T>(k, ar, strides, wj, n, sj, cr, n),
-                    (true, _) => block::<4, 1, T>(k, ar, strides, wj, n, sj, cr, n),
-                    (false, 8..) => block::<1, 8, T>(k, ar, strides, wj, n, sj, cr, n),
-                    (false, _) => block::<1, 1, T>(k, ar, strides, wj, n, sj, cr, n),
-                }
-            }
-            r += match (wide, left) {
-                (true, 6..) => 6,
-                (false, 8..) => 8,
-                _ => 1,
-            };
-        }
-        j += if wide { 64 } else { 16 };
-    }
-}
-
-/// `P × Q` dot products of length `k` (a multiple of 16): rows `a[p·k..]` against rows
-/// `b[q·k..]`, into `c[p·ldc + q]`.
-///
-/// # Safety
-/// The CPU supports AVX-512F and the `P` rows of `a`, the `Q` rows of `b` and the outputs lie
-/// inside the caller's buffers.
-#[inline]
-#[target_feature(enable = "avx512f")]
-unsafe fn dots<const P: usize, const Q: usize>(
-    k: usize,
-    a: *const f32,
-    b: *const f32,
-    c: *mut f32,
-    ldc: usize,
-) {
-    // SAFETY (every access): the caller guarantees the rows.
-    let mut acc = [[_mm512_setzero_ps(); Q]; P];
-    let mut o = 0;
-    while o < k {
-        let mut bv = [_mm512_setzero_ps(); Q];
-        for (q, v) in bv.iter_mut().enumerate() {
-            *v = unsafe { _mm512_loadu_ps(b.add(q * k + o)) };
-        }
-        for (p, acc_p) in acc.iter_mut().enumerate() {
-            let av = unsafe { _mm512_loadu_ps(a.add(p * k + o)) };
-            for q in 0..Q {
-                acc_p[q] = _mm512_fmadd_ps(av, bv[q], acc_p[q]);
-            }
-        }
-        o += 16;
-    }
-    for (p, acc_p) in acc.iter().enumerate() {
-        for (q, v) in acc_p.iter().enumerate() {
-            unsafe { *c.add(p * ldc + q) = _mm512_reduce_add_ps(*v) };
-        }
-    }
-}
-
-/// `c (m×n) = a (m×k) · bᵀ` with `b` stored `n×k` and `k` a multiple of 16: dot products of
-/// rows, 4 rows of `a` against 4 rows of `b` at a time (16 accumulators of 16 lanes, each
-/// summed across its lanes at the end), one by one at the edges.
-///
-/// # Safety
-/// The CPU supports AVX-512F; `k.is_multiple_of(16)`; `a.len() ≥ m·k`, `b.len() ≥ n·k`, `c.len() ≥ m·n`.
-#[target_feature(enable = "avx512f")]
-pub(super) unsafe fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    debug_assert!(k.is_multiple_of(16) && a.len() >= m * k && b.len() >= n * k && c.len() >= m * n);
-    let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
-    let (m4, n4) = (m - m % 4, n - n % 4);
-    // SAFETY (every call): the blocks' rows and outputs are below m, n as the contract states.
-    for r in (0..m4).step_by(4) {
-        for i in (0..n4).step_by(4) {
-            unsafe { dots::<4, 4>(k, ap.add(r * k), bp.add(i * k), cp.add(r * n + i), n) };
-        }
-    }
-    for r in 0..m {
-        let cols = if r < m4 { n4..n } else { 0..n };
-        for i in cols {
-            unsafe { dots::<1, 1>(k, ap.add(r * k), bp.add(i * k), cp.add(r * n + i), n) };
-        }
-    }
-}
-
 /// `R` rows by `16·L` columns of one k-block of [`sgemm_order`]: the `kb` products of each
-/// output multiply-added in order from +0, then met with the output as `meet` says, the last
-/// register's lanes outside `mask` neither read nor written.
+/// output multiply-added in order from +0, then met with the output as `meet` says, then
+/// (`tanh`, on the last block) [`tanh16`], the last register's lanes outside `mask` neither
+/// read nor written.
 ///
 /// # Safety
 /// The CPU supports AVX-512F and every offset the strides reach for `r < R`, `i < kb` and the
@@ -449,7 +283,7 @@ unsafe fn sgemm_block<const L: usize, const R: usize>(
     b: *const f32,
     ldb: usize,
     mask: __mmask16,
-    meet: Meet,
+    (meet, tanh): (Meet, bool),
     c: *mut f32,
     ldc: usize,
 ) {
@@ -476,7 +310,11 @@ unsafe fn sgemm_block<const L: usize, const R: usize>(
             let v = match meet {
                 Meet::Store => v,
                 Meet::AddC => _mm512_add_ps(v, unsafe { _mm512_maskz_loadu_ps(m, p) }),
+                Meet::AddRow(row) => {
+                    _mm512_add_ps(v, unsafe { _mm512_maskz_loadu_ps(m, row.add(16 * j)) })
+                }
             };
+            let v = if tanh { tanh16(v) } else { v };
             unsafe { _mm512_mask_storeu_ps(p, m, v) };
         }
     }
@@ -489,13 +327,15 @@ unsafe fn sgemm_block<const L: usize, const R: usize>(
 /// products are multiply-added in order from +0; the first block's sum is the output (or is
 /// added to what `c` holds, one rounding, when the start is `c`) and each later block's sum is
 /// added to it. Here every output takes the same operations in the same order, so the two
-/// agree to the bit (tested against sgemm in `gemm.rs`). Small products were dominated by
-/// sgemm packing its operands, and allocating a buffer for them, on every call. Panels of 64
+/// agree to the bit (tested against sgemm in `gemm.rs`); with `tanh`, [`tanh16`] of each
+/// output after its last block, before the store. Small products were dominated by sgemm
+/// packing its operands, and allocating a buffer for them, on every call. Panels of 64
 /// columns (6 rows × 4 registers), then of 16, the last of them masked.
 ///
 /// # Safety
 /// The CPU supports AVX-512F; `k > 0`; `A` holds every `a[r·ars + i·acs]` for `r < m`,
-/// `i < k`; `b` every `b[i·ldb + j]` for `i < k`, `j < n`; `c.len() ≥ m·n`.
+/// `i < k`; `b` every `b[i·ldb + j]` for `i < k`, `j < n`; `c.len() ≥ m·n`; a start row has
+/// `n` values.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)] // the shape, three operands and their strides
 pub(super) unsafe fn sgemm_order(
@@ -506,10 +346,12 @@ pub(super) unsafe fn sgemm_order(
     strides: (usize, usize),
     b: &[f32],
     ldb: usize,
-    start: Start,
+    start: Start<'_>,
+    tanh: bool,
     c: &mut [f32],
 ) {
     debug_assert!(k > 0 && c.len() >= m * n);
+    debug_assert!(!matches!(start, Start::Row(row) if row.len() < n));
     if m == 0 || n == 0 {
         return;
     }
@@ -519,10 +361,11 @@ pub(super) unsafe fn sgemm_order(
     // SAFETY (every call): offsets stay inside the buffers as the contract above states.
     while k0 < k {
         let kb = SGEMM_KC.min(k - k0);
+        let last = tanh && k0 + kb == k;
         let (ak, bk) = unsafe { (ap.add(k0 * acs), bp.add(k0 * ldb)) };
         let mut j = 0;
         while j < n {
-            let meet = Meet::of(k0, start);
+            let meet = (Meet::of(k0, start, j), last);
             let (bj, left) = (unsafe { bk.add(j) }, n - j);
             let wide = left >= 64;
             let width = if wide { 64 } else { left.min(16) };

@@ -1,15 +1,11 @@
 //! Safe wrappers over `matrixmultiply::sgemm` for the three products an MLP needs, all on
-//! row-major buffers: `C = A·B`, `C = Aᵀ·B` and `C = A·Bᵀ`. With the AVX-512 kernels the wide
-//! layers (at least [`WIDE`] outputs, or inputs for `A·Bᵀ`, a multiple of 16) go to the kernels
-//! of `avx512.rs` instead; with the AVX-512 or the AVX2 kernels (`kernels.rs`) the other
-//! products take sgemm's own arithmetic without its packing (`sgemm_order`). A dense layer may
-//! apply its `tanh` before it stores its outputs ([`dense_with`]).
+//! row-major buffers: `C = A·B`, `C = Aᵀ·B` and `C = A·Bᵀ`. With the AVX-512 or the AVX2
+//! kernels (`kernels.rs`) every product takes sgemm's own arithmetic without its packing
+//! (`sgemm_order`, 16 or 8 lanes, the same bits), but for the narrow dense layers (8 to 64
+//! wide), which have kernels of their own. A dense layer may apply its `tanh` before it stores
+//! its outputs ([`dense_with`]).
 
 use super::rational::tanh_f32;
-
-/// The width from which a layer counts as wide for the AVX-512 kernels (the arm's nets are 256
-/// wide; the point-nav nets, 32, keep their measured paths).
-pub const WIDE: usize = 128;
 
 use super::kernels::{avx2, avx512};
 
@@ -68,10 +64,10 @@ pub(super) unsafe fn sgemm(
 
 /// `c (m×n) = a (m×k) · b (k×n) + beta·c`, with sgemm's bits and without its packing buffer,
 /// which it allocates on every call, wherever that can be had:
-/// - from zero, at the widths the dense kernels take, with `k` within one of sgemm's blocks
-///   (256) and FMA: those kernels with a zero bias (each output `k` multiply-adds in order from
-///   +0, as sgemm's FMA kernels compute it). The first layer's action part, which an actor
-///   computes for every action it takes, is such a product;
+/// - from zero, at the narrow widths the dense kernels take, with `k` within one of sgemm's
+///   blocks (256) and FMA: those kernels with a zero bias (each output `k` multiply-adds in
+///   order from +0, as sgemm's FMA kernels compute it). The first layer's action part, which an
+///   actor computes for every action it takes, is such a product;
 /// - with the AVX-512 or AVX2 kernels, every other `beta` of 0 or 1: [`sgemm_order`];
 /// - sgemm itself elsewhere.
 pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
@@ -79,16 +75,14 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         a.len() >= m * k && b.len() >= k * n && c.len() >= m * n,
         "gemm_nn: buffer too short"
     );
-    static ZERO: [f32; 1024] = [0.0; 1024];
-    let dense_width =
-        matches!(n, 8 | 16 | 32 | 64) || (n >= WIDE && n.is_multiple_of(16) && avx512());
-    if beta == 0.0 && dense_width && n <= ZERO.len() && k <= 256 && fma() {
+    static ZERO: [f32; 64] = [0.0; 64];
+    if beta == 0.0 && matches!(n, 8 | 16 | 32 | 64) && n <= ZERO.len() && k <= 256 && fma() {
         return dense_with(m, k, n, a, b, &ZERO[..n], c, Epilogue::Linear);
     }
     #[cfg(target_arch = "x86_64")]
     if let Some(start) = sgemm_start(k, beta) {
         // SAFETY: the kernels run (`sgemm_start`), `k > 0`, and the lengths are asserted.
-        unsafe { sgemm_order((m, k, n), a, (k, 1), b, n, start, c) };
+        unsafe { sgemm_order((m, k, n), a, (k, 1), b, n, start, false, c) };
         return;
     }
     // SAFETY: the asserts above keep every index the strides reach inside the slices.
@@ -101,7 +95,7 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
 /// nets reaches matrixmultiply, whose own dispatch would pick its AVX-512 kernel wherever the
 /// CPU has one.
 #[cfg(target_arch = "x86_64")]
-fn sgemm_start(k: usize, beta: f32) -> Option<super::avx2::Start> {
+fn sgemm_start(k: usize, beta: f32) -> Option<super::avx2::Start<'static>> {
     use super::avx2::Start;
     if k == 0 || !avx2() {
         return None;
@@ -114,7 +108,7 @@ fn sgemm_start(k: usize, beta: f32) -> Option<super::avx2::Start> {
 }
 
 /// sgemm's arithmetic without its packing, 16 lanes wide with the AVX-512 kernels and 8 with
-/// AVX2's (the same bits either way).
+/// AVX2's (the same bits either way), with `tanh` of each output before it is stored if asked.
 ///
 /// # Safety
 /// The AVX2 kernels (at least) run here, and the contract of [`super::avx2::sgemm_order`].
@@ -126,15 +120,16 @@ unsafe fn sgemm_order(
     strides: (usize, usize),
     b: &[f32],
     ldb: usize,
-    start: super::avx2::Start,
+    start: super::avx2::Start<'_>,
+    tanh: bool,
     c: &mut [f32],
 ) {
     // SAFETY: the caller's contract; the AVX-512 kernels run only where AVX-512F does.
     unsafe {
         if avx512() {
-            super::avx512::sgemm_order(m, k, n, a, strides, b, ldb, start, c)
+            super::avx512::sgemm_order(m, k, n, a, strides, b, ldb, start, tanh, c)
         } else {
-            super::avx2::sgemm_order(m, k, n, a, strides, b, ldb, start, c)
+            super::avx2::sgemm_order(m, k, n, a, strides, b, ldb, start, tanh, c)
         }
     }
 }
@@ -146,15 +141,9 @@ pub fn gemm_tn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         "gemm_tn: buffer too short"
     );
     #[cfg(target_arch = "x86_64")]
-    if beta == 0.0 && n >= WIDE && n.is_multiple_of(16) && avx512() {
-        // SAFETY: AVX-512F is there; element (i, r) of aᵀ is a[i + r·m], inside `a` as asserted.
-        unsafe { super::avx512::gemm_wide::<false>(m, k, n, a, (1, m), b, None, c) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
     if let Some(start) = sgemm_start(k, beta) {
         // SAFETY: the kernels run, `k > 0`, and aᵀ's elements lie in `a` as asserted.
-        unsafe { sgemm_order((m, k, n), a, (1, m), b, n, start, c) };
+        unsafe { sgemm_order((m, k, n), a, (1, m), b, n, start, false, c) };
         return;
     }
     // SAFETY: as above; element (i, r) of aᵀ is a[r·m + i].
@@ -167,12 +156,6 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         a.len() >= m * k && b.len() >= n * k && c.len() >= m * n,
         "gemm_nt: buffer too short"
     );
-    #[cfg(target_arch = "x86_64")]
-    if beta == 0.0 && k >= WIDE && k.is_multiple_of(16) && avx512() {
-        // SAFETY: AVX-512F is there and the lengths are asserted above.
-        unsafe { super::avx512::gemm_nt(m, k, n, a, b, c) };
-        return;
-    }
     #[cfg(target_arch = "x86_64")]
     if let Some(start) = sgemm_start(k, beta) {
         // bᵀ laid out row-major (`k×n`) in this thread's scratch, which grows once and stays.
@@ -187,7 +170,7 @@ pub fn gemm_nt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
             // and the rest is asserted.
             unsafe {
                 super::avx2::transpose(n, k, b, bt);
-                sgemm_order((m, k, n), a, (k, 1), &bt[..k * n], n, start, c);
+                sgemm_order((m, k, n), a, (k, 1), &bt[..k * n], n, start, false, c);
             }
         });
         return;
@@ -255,9 +238,12 @@ fn dense_for<const T: bool>(
         32 => dense_dispatch::<32, T>(m, k, a, w, bias, c),
         64 => dense_dispatch::<64, T>(m, k, a, w, bias, c),
         #[cfg(target_arch = "x86_64")]
-        _ if n >= WIDE && n.is_multiple_of(16) && avx512() => {
-            // SAFETY: AVX-512F is there and `dense_with` checked the lengths.
-            unsafe { super::avx512::gemm_wide::<T>(m, k, n, a, (k, 1), w, Some(bias), c) };
+        _ if k > 0 && avx2() => {
+            use super::avx2::Start;
+            // SAFETY: the kernels run, `k > 0`, and `dense_with` checked the lengths. Starting
+            // from the bias row is copying it into `c` and adding the product (`Start::C`), and
+            // the `tanh` in the registers is `tanh_inplace`'s: the bits of the arm below.
+            unsafe { sgemm_order((m, k, n), a, (k, 1), w, n, Start::Row(&bias[..n]), T, c) };
         }
         _ => {
             for row in c[..m * n].chunks_exact_mut(n) {
@@ -588,8 +574,9 @@ mod tests {
             (13, 300),
             (32, 520),
             (9, 700),
+            (11, 256),
         ] {
-            for n in [1usize, 2, 3, 9, 16, 17, 33, 64, 65, 100] {
+            for n in [1usize, 2, 3, 9, 16, 17, 33, 64, 65, 100, 128, 256] {
                 let mut a = vec![0.0; m * k];
                 let mut b = vec![0.0; k * n];
                 let mut c0 = vec![0.0; m * n];
@@ -609,13 +596,41 @@ mod tests {
                 gemm_tn(m, k, n, &at, &b, 0.0, &mut ours);
                 sgemm((m, k, n), &at, (1, m), &b, (n, 1), 0.0, &mut theirs);
                 assert_eq!(bits(&ours), bits(&theirs), "tn, {what}");
-                // A·Bᵀ with B stored n×k (k a multiple of 16 from 128 on goes to `gemm_nt`'s
-                // dot products instead; none of these is).
+                // A·Bᵀ with B stored n×k (k of 256 and of 64: the wide layers' and the
+                // narrow ones' input gradients).
                 let bt = transpose(k, n, &b);
                 let (mut ours, mut theirs) = (vec![f32::NAN; m * n], vec![0.0; m * n]);
                 gemm_nt(m, k, n, &a, &bt, 0.0, &mut ours);
                 sgemm((m, k, n), &a, (k, 1), &bt, (1, k), 0.0, &mut theirs);
                 assert_eq!(bits(&ours), bits(&theirs), "nt, {what}");
+            }
+        }
+    }
+
+    /// A dense layer of any width but the narrow ones (8 to 64, which have their own kernels
+    /// and bits, held to the portable kernel's above) gives, under any kernels, the bits of
+    /// copying the bias into every row, sgemm onto it and `tanh_inplace`: so a 256-wide net
+    /// computes the same under the AVX-512, the AVX2 and the portable kernels (CI runs this
+    /// under each). `k` in one and two of sgemm's blocks; with and without `tanh`.
+    #[test]
+    fn wide_layers_are_bias_then_sgemm_then_tanh_under_any_kernels() {
+        let mut rng = crate::Rng::new(24);
+        for (m, k) in [(1usize, 1usize), (7, 9), (13, 256), (6, 300)] {
+            for n in [3usize, 24, 100, 128, 136, 256] {
+                let (mut a, mut w, mut bias) = (vec![0.0; m * k], vec![0.0; k * n], vec![0.0; n]);
+                rng.fill_normal(&mut a);
+                rng.fill_normal(&mut w);
+                rng.fill_normal(&mut bias);
+                for then in [Epilogue::Tanh, Epilogue::Linear] {
+                    let mut ours = vec![f32::NAN; m * n];
+                    dense_with(m, k, n, &a, &w, &bias, &mut ours, then);
+                    let mut theirs: Vec<f32> = bias.iter().copied().cycle().take(m * n).collect();
+                    sgemm((m, k, n), &a, (k, 1), &w, (n, 1), 1.0, &mut theirs);
+                    if then == Epilogue::Tanh {
+                        super::super::tanh::tanh_inplace(&mut theirs);
+                    }
+                    assert_eq!(bits(&ours), bits(&theirs), "{then:?}, m {m} k {k} n {n}");
+                }
             }
         }
     }
