@@ -30,11 +30,10 @@ fn nodes_of(config: &Config) -> Result<(usize, Vec<DeadNodeView<Svc>>), Transpor
     Ok((alive, dead))
 }
 
-/// iceoryx2's per-domain node counter segment(s) of a run (`/dev/shm/psqd_<run>_…_node…
-/// .global_mgmt`): the one file that outlives every node on purpose.
-fn node_counter_files(config: &Config, run_id: &str) -> Vec<std::path::PathBuf> {
+/// The run's files in shared memory (`/dev/shm/psqd_<run>_<rest>`) whose `<rest>` passes
+/// `rest_is`; the test keeps a run whose id extends this one (`<run>_x`) from matching.
+fn run_shm_files(run_id: &str, rest_is: impl Fn(&str) -> bool) -> Vec<std::path::PathBuf> {
     let prefix = run_prefix(run_id);
-    let suffix = config.global.node.global_mgmt_suffix.to_string();
     let Ok(rd) = std::fs::read_dir(SHM_DIR) else {
         return Vec::new();
     };
@@ -42,16 +41,23 @@ fn node_counter_files(config: &Config, run_id: &str) -> Vec<std::path::PathBuf> 
         .filter(|e| {
             let name = e.file_name();
             let name = name.to_string_lossy();
-            name.strip_prefix(&prefix).is_some_and(|rest| {
-                // `<hash>_node.<version><suffix>`: the hash has no `_`, so a run whose id
-                // extends this one (`<run>_x`) never matches.
-                rest.split_once("_node.").is_some_and(|(hash, tail)| {
-                    hash.bytes().all(|b| b.is_ascii_hexdigit()) && tail.ends_with(&suffix)
-                })
-            })
+            name.strip_prefix(&prefix).is_some_and(&rest_is)
         })
         .map(|e| e.path())
         .collect()
+}
+
+/// iceoryx2's per-domain node counter segment(s) of a run (`/dev/shm/psqd_<run>_…_node…
+/// .global_mgmt`): the one file that outlives every node on purpose.
+fn node_counter_files(config: &Config, run_id: &str) -> Vec<std::path::PathBuf> {
+    let suffix = config.global.node.global_mgmt_suffix.to_string();
+    // `<hash>_node.<version><suffix>`: the hash has no `_`, so a run whose id extends this
+    // one (`<run>_x`) never matches.
+    run_shm_files(run_id, |rest| {
+        rest.split_once("_node.").is_some_and(|(hash, tail)| {
+            hash.bytes().all(|b| b.is_ascii_hexdigit()) && tail.ends_with(&suffix)
+        })
+    })
 }
 
 /// Cleans the stale resources of a run's dead nodes, then, when no node is left, the node
@@ -94,22 +100,11 @@ fn clean_domain(config: &Config, run_id: &str) -> Result<bool, TransportError> {
 /// looks. With no node left, no process of the run can be using them. The service hash (40 hex
 /// digits) keeps a run whose id extends this one (`<run>_x`) from matching.
 fn orphan_service_files(run_id: &str) -> Vec<std::path::PathBuf> {
-    let prefix = run_prefix(run_id);
-    let Ok(rd) = std::fs::read_dir(SHM_DIR) else {
-        return Vec::new();
-    };
-    rd.flatten()
-        .filter(|e| {
-            let name = e.file_name();
-            let name = name.to_string_lossy();
-            name.strip_prefix(&prefix).is_some_and(|rest| {
-                rest.split_once(['_', '.']).is_some_and(|(hash, _)| {
-                    hash.len() == 40 && hash.bytes().all(|b| b.is_ascii_hexdigit())
-                })
-            })
+    run_shm_files(run_id, |rest| {
+        rest.split_once(['_', '.']).is_some_and(|(hash, _)| {
+            hash.len() == 40 && hash.bytes().all(|b| b.is_ascii_hexdigit())
         })
-        .map(|e| e.path())
-        .collect()
+    })
 }
 
 /// Removes `file`; one that is already gone is fine.
