@@ -289,6 +289,15 @@ mod tests {
         v.iter().map(|x| x.to_bits()).collect()
     }
 
+    /// These tests call the 8-lane kernels themselves, whatever `PSQD_KERNELS` says, so on a
+    /// CPU without AVX2 and FMA they fail rather than pass untried.
+    fn needs_avx2_and_fma() {
+        assert!(
+            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+            "this test needs a CPU with AVX2 and FMA"
+        );
+    }
+
     /// This kernel against matrixmultiply's sgemm on `A·B` and `Aᵀ·B`, from zero and onto `c`,
     /// with `k` in one, two and three of sgemm's blocks, widths that end in every masked tail
     /// (0 to 7 columns) after panels of 16 and of 8, and heights that leave whole blocks of 6
@@ -297,10 +306,7 @@ mod tests {
     /// FMA rather than pass untried.
     #[test]
     fn the_8_lane_product_matches_sgemm_to_the_bit() {
-        assert!(
-            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-            "this test needs a CPU with AVX2 and FMA"
-        );
+        needs_avx2_and_fma();
         let mut rng = crate::Rng::new(15);
         for (m, k) in [
             (1usize, 1usize),
@@ -353,10 +359,7 @@ mod tests {
     /// `k` in one and in two blocks and every kind of panel and tail.
     #[test]
     fn the_8_lane_product_from_a_row_with_tanh_is_copy_add_then_tanh() {
-        assert!(
-            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-            "this test needs a CPU with AVX2 and FMA"
-        );
+        needs_avx2_and_fma();
         let mut rng = crate::Rng::new(16);
         for (m, k) in [(1usize, 1usize), (7, 9), (13, 256), (9, 300)] {
             for n in [3usize, 8, 13, 16, 24, 100, 128, 263] {
@@ -393,10 +396,7 @@ mod tests {
     /// [`tanh8`] is the scalar function to the bit, NaN, infinities and signed zeros included.
     #[test]
     fn the_8_lane_tanh_is_the_scalar_one() {
-        assert!(
-            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-            "this test needs a CPU with AVX2 and FMA"
-        );
+        needs_avx2_and_fma();
         let mut xs: Vec<f32> = (0..=80_000).map(|i| -10.0 + i as f32 / 4_000.0).collect();
         xs.extend([0.0, -0.0, 1e-30, -1e-30, f32::MAX, f32::MIN, f32::INFINITY]);
         xs.extend([
