@@ -76,7 +76,7 @@ pub fn gemm_nn(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c:
         "gemm_nn: buffer too short"
     );
     static ZERO: [f32; 64] = [0.0; 64];
-    if beta == 0.0 && matches!(n, 8 | 16 | 32 | 64) && n <= ZERO.len() && k <= 256 && fma() {
+    if beta == 0.0 && matches!(n, 8 | 16 | 32 | 64) && k <= 256 && fma() {
         return dense_with(m, k, n, a, b, &ZERO[..n], c, Epilogue::Linear);
     }
     #[cfg(target_arch = "x86_64")]
