@@ -417,7 +417,6 @@ struct Measured {
     threads: usize,
     psqd: Vec<f64>,
     of_peak: Vec<f64>,
-    gflops: Vec<f64>,
     pytorch: Vec<f64>,
     torch_info: Option<serde_json::Value>,
 }
@@ -483,7 +482,6 @@ fn main() {
                     threads,
                     psqd: Vec::new(),
                     of_peak: Vec::new(),
-                    gflops: Vec::new(),
                     pytorch: Vec::new(),
                     torch_info: None,
                 },
@@ -515,7 +513,6 @@ fn main() {
             }
             let gflops = ours * run.flops / 1e9;
             m.psqd.push(ours);
-            m.gflops.push(gflops);
             m.of_peak.push(gflops / (peak * m.threads as f64));
             let tups = theirs.as_ref().and_then(|v| v["updates_per_s"].as_f64());
             if let Some(t) = tups {
@@ -532,13 +529,13 @@ fn main() {
             );
         }
     }
-    for (_, m) in &runs {
+    for (run, m) in &runs {
         let (ups, ups_span) = spread(&m.psqd);
         let (of_peak, of_peak_span) = spread(&m.of_peak);
         println!(
             "{}",
             serde_json::json!({"impl": "psqd", "case": m.case, "what": m.what, "threads": m.threads,
-                "updates_per_s": ups, "span": ups_span, "gflops": spread(&m.gflops).0,
+                "updates_per_s": ups, "span": ups_span, "gflops": ups * run.flops / 1e9,
                 "fraction_of_peak": of_peak, "fraction_of_peak_span": of_peak_span})
         );
         if m.threads == 2
