@@ -487,6 +487,7 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
     let mut published_updates = u64::MAX;
     let mut last_periodic = Instant::now();
     let mut written: Option<String> = None;
+    let mut no_space: Option<WaitingForSpace> = None;
     let mut rate = RateMeter::default();
     let (mut obs, mut next_obs) = (Vec::new(), Vec::new());
     let mut passes: u64 = 0;
@@ -552,20 +553,46 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
         // bought are spent, so it holds them.
         let can_train = training && s.replay.len() >= s.cfg.batch_size;
         let owes = can_train && !control.offline && pacer.owed() > 0;
+        // On a full disk it waits, retrying, and trains no further: nothing the checkpoint
+        // would hold is lost, and the run goes on once there is room.
         if let Some(tag) = &control.checkpoint {
-            if written.as_deref() != Some(tag.as_str()) && !owes {
+            if written.as_deref() != Some(tag.as_str())
+                && !owes
+                && no_space.as_ref().is_none_or(|w| w.retry_due())
+            {
                 let complete = tag == &s.phase.name;
-                let info = write_checkpoint(&mut s, tag, complete)?;
-                s.shared.report.lock().expect("report").checkpoint_written = Some(info);
-                written = Some(tag.clone());
-                if complete {
-                    tracing::info!(
-                        phase = s.phase.name,
-                        transitions = s.phase.env_steps,
-                        budget = control.env_step_budget,
-                        gradient_steps = s.phase.updates,
-                        "phase finished"
-                    );
+                match write_checkpoint(&mut s, tag, complete) {
+                    Ok(info) => {
+                        if no_space.take().is_some() {
+                            tracing::info!(
+                                tag,
+                                "space again: the checkpoint waited for is written"
+                            );
+                        }
+                        s.shared.report.lock().expect("report").checkpoint_written = Some(info);
+                        written = Some(tag.clone());
+                        if complete {
+                            tracing::info!(
+                                phase = s.phase.name,
+                                transitions = s.phase.env_steps,
+                                budget = control.env_step_budget,
+                                gradient_steps = s.phase.updates,
+                                "phase finished"
+                            );
+                        }
+                    }
+                    Err(e) if out_of_space(&e) => {
+                        if no_space.as_ref().is_none_or(|w| w.tag != *tag) {
+                            tracing::warn!(
+                                error = %format!("{e:#}"),
+                                tag,
+                                retry_every_ms = SPACE_RETRY.as_millis() as u64,
+                                "no space for a checkpoint: waiting for space, training paused"
+                            );
+                        }
+                        no_space = Some(WaitingForSpace::new(tag));
+                    }
+                    Err(e) => return Err(e),
                 }
             }
         } else if training
@@ -794,6 +821,28 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
     Ok(())
 }
 
+/// How often a checkpoint the coordinator asked for is tried again on a full disk.
+const SPACE_RETRY: Duration = Duration::from_secs(1);
+
+/// A checkpoint the coordinator asked for that a full disk could not take, and when to try again.
+struct WaitingForSpace {
+    tag: String,
+    since: Instant,
+}
+
+impl WaitingForSpace {
+    fn new(tag: &str) -> Self {
+        Self {
+            tag: tag.to_owned(),
+            since: Instant::now(),
+        }
+    }
+
+    fn retry_due(&self) -> bool {
+        self.since.elapsed() >= SPACE_RETRY
+    }
+}
+
 /// A periodic checkpoint: one that a full disk cannot write is skipped, with a warning, and
 /// training goes on (the phase's end writes one again; until then a restart resumes from the
 /// last one written). Any other failure is the learner's.
@@ -832,11 +881,15 @@ fn write_checkpoint(
     }
     // A deterministic run's periodic checkpoint is written at the weights it just published,
     // under their version, so that it changes nothing the run does after.
+    // The version moves only once the checkpoint is written: a write a full disk refused
+    // changes nothing the run does after.
     let scheduled_periodic = s.rounds.is_some() && tag == "periodic";
-    if !scheduled_periodic {
-        *s.version += 1;
-    }
-    let mut weights = s.learner.snapshot(*s.version);
+    let version = if scheduled_periodic {
+        *s.version
+    } else {
+        *s.version + 1
+    };
+    let mut weights = s.learner.snapshot(version);
     weights.trained_rounds = s.trained_rounds();
     let state = CheckpointState {
         format: CHECKPOINT_FORMAT,
@@ -845,7 +898,7 @@ fn write_checkpoint(
         phase_env_steps: s.phase.env_steps,
         phase_updates: s.phase.updates,
         updates: s.learner.trainers().iter().map(|t| t.steps()).collect(),
-        weights_version: *s.version,
+        weights_version: version,
         // No wall clock in a deterministic run's checkpoints, so that reruns are byte-identical.
         unix_ms: if s.rounds.is_some() { 0 } else { unix_ms() },
     };
@@ -859,12 +912,13 @@ fn write_checkpoint(
         s.unfiltered.as_ref(),
         &learner_state,
     )?;
+    *s.version = version;
     tracing::info!(tag, path = %dir.display(), replay = s.replay.len(), "checkpoint written");
     Ok(pb::CheckpointInfo {
         phase_name: tag.to_owned(),
         path: dir.display().to_string(),
         unix_ms: state.unix_ms,
-        weights_version: *s.version,
+        weights_version: version,
     })
 }
 

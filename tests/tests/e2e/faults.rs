@@ -915,10 +915,11 @@ fn learner_killed_mid_checkpoint_write_resumes_from_the_last_complete_one() {
     assert!(debris.is_empty(), "the torn checkpoint is left: {debris:?}");
 }
 
-/// The checkpoints live on a 32 MiB tmpfs, filled up by a ballast file mid pre-training: the
-/// learner's periodic checkpoints hit ENOSPC and are skipped with a warning, the learner trains
-/// on without a restart, and once the ballast is gone the phase checkpoints are written and
-/// the run completes.
+/// The checkpoints live on a 32 MiB tmpfs that a ballast file fills before the run starts.
+/// Through pre-training every periodic checkpoint hits ENOSPC and is skipped with a warning
+/// while the learner trains on. At the phase's end the learner waits, retrying, for room for
+/// the `pretrain` checkpoint instead of dying; once the ballast is gone it is written, and the
+/// run completes without a learner restart.
 #[test]
 fn a_full_disk_skips_periodic_checkpoints_and_the_run_completes() {
     let tmp = TempDir::new("enospc");
@@ -944,34 +945,53 @@ fn a_full_disk_skips_periodic_checkpoints_and_the_run_completes() {
         }
     }
     let _unmount = Unmount(ck.clone());
-    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=40000"]));
-    let seen = prove_scans_see(&dir);
-    let learner = child_pid(&mut c, "role=learner");
-    wait_until("a periodic checkpoint", Duration::from_secs(90), || {
-        checkpoint_of(&dir, "periodic").is_some()
-    });
     // Fill the file system: what is left is too little for any checkpoint.
     let ballast = ck.join("ballast");
-    let filled = std::process::Command::new("sh")
-        .arg("-c")
-        .arg(format!(
-            "dd if=/dev/zero of={} bs=64k 2>/dev/null; sync",
-            ballast.display()
-        ))
+    let filled = std::process::Command::new("dd")
+        .arg("if=/dev/zero")
+        .arg(format!("of={}", ballast.display()))
+        .arg("bs=64k")
+        .stderr(std::process::Stdio::null())
         .status()
         .unwrap();
-    assert!(filled.success() || ballast.exists());
+    assert!(!filled.success(), "dd stops only when the tmpfs is full");
+    assert!(ballast.metadata().unwrap().len() > 30 << 20);
+    // Pre-training lasts seconds, several periodic checkpoints' worth.
+    let mut c = Coordinator::up(&dir, &[], &fault(&["budgets.pretrain_env_steps=60000"]));
+    let seen = prove_scans_see(&dir);
+    let learner = child_pid(&mut c, "role=learner");
     let learner_log = dir.join("logs/learner.log");
+    let log_has =
+        |what: &str| std::fs::read_to_string(&learner_log).is_ok_and(|l| l.contains(what));
     wait_until(
-        "a skipped periodic checkpoint",
-        Duration::from_secs(60),
-        || {
-            std::fs::read_to_string(&learner_log)
-                .is_ok_and(|l| l.contains("no space for a periodic checkpoint: skipped"))
-        },
+        "the pretrain checkpoint waiting for space",
+        Duration::from_secs(180),
+        || log_has("no space for a checkpoint: waiting for space"),
     );
+    let text = std::fs::read_to_string(&learner_log).unwrap();
+    let skipped = text
+        .find("no space for a periodic checkpoint: skipped")
+        .unwrap_or_else(|| panic!("no periodic checkpoint was skipped:\n{text}"));
+    let waiting = text.find("no space for a checkpoint: waiting").unwrap();
+    assert!(skipped < waiting, "{text}");
+    assert!(
+        text[waiting..]
+            .lines()
+            .next()
+            .unwrap()
+            .contains("tag=\"pretrain\""),
+        "{text}"
+    );
+    // It waits, retrying, rather than dying or being killed as stalled.
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(checkpoint_of(&dir, "pretrain").is_none());
     std::fs::remove_file(&ballast).unwrap();
     let log = completes(c, &dir, &seen);
+    assert!(
+        log_has("space again: the checkpoint waited for is written"),
+        "{}",
+        std::fs::read_to_string(&learner_log).unwrap_or_default()
+    );
     assert!(
         !log.lines()
             .any(|l| l.contains("child died") && l.contains("role=learner")),
