@@ -50,6 +50,12 @@ fn child_pid(c: &mut Coordinator, role: &str) -> u32 {
     ))
 }
 
+/// A pre-training budget that a run stopped after its first periodic checkpoint is still
+/// inside, however fast the machine: the fault config's learner takes in over 20,000
+/// transitions a second. Runs stopped there resume with a small budget (`resume_completes`),
+/// so its size costs nothing.
+const MID_PRETRAIN: &str = "budgets.pretrain_env_steps=400000";
+
 /// Resumes the stopped run in `dir` with a small pre-training budget; it must complete.
 /// Returns its log.
 fn resume_completes(dir: &Path) -> String {
@@ -93,7 +99,7 @@ fn assert_resumed_from(dir: &Path, ck: &str) {
 /// Starts a run and stops it with Ctrl-C mid pre-training, once it has written at least one
 /// periodic checkpoint (so a mid-phase fallback exists), leaving a resumable run directory.
 fn stopped_run(tag: &str) -> (TempDir, PathBuf) {
-    let (tmp, dir, mut c, seen) = live_run(tag, &[], &["budgets.pretrain_env_steps=30000"]);
+    let (tmp, dir, mut c, seen) = live_run(tag, &[], &[MID_PRETRAIN]);
     wait_until("a periodic checkpoint", Duration::from_secs(90), || {
         checkpoint_of(&dir, "periodic").is_some()
     });
@@ -107,11 +113,7 @@ fn stopped_run(tag: &str) -> (TempDir, PathBuf) {
 
 #[test]
 fn killed_coordinator_resumes_and_its_shared_memory_is_removed_by_the_next_start() {
-    let (tmp, killed, mut c, seen_killed) = live_run(
-        "kill-coordinator",
-        &[],
-        &["budgets.pretrain_env_steps=30000"],
-    );
+    let (tmp, killed, mut c, seen_killed) = live_run("kill-coordinator", &[], &[MID_PRETRAIN]);
     let id = seen_killed.run_id.clone();
     wait_until("a periodic checkpoint", Duration::from_secs(90), || {
         checkpoint_of(&killed, "periodic").is_some()
@@ -305,18 +307,20 @@ fn stopped_child_is_killed_and_restarted(
     tag: &str,
     role: &str,
     restarted: &str,
+    sets: &[&str],
 ) -> (String, String) {
-    // Pre-training must outlast the stall timeout with one actor stopped: the fault config's
-    // learner takes in over 2,000 transitions a second, so 4,000 could end before the stall
-    // was seen.
-    let (_tmp, dir, mut c, seen) = live_run(
-        tag,
-        &[],
+    // The stopped child must hold the run up until the stall is seen, however fast the
+    // machine: with the learner stopped nothing is taken in, and the actor's case runs a
+    // single actor. Pre-training is long enough that the stop lands in it.
+    let sets = [
         &[
-            "budgets.pretrain_env_steps=40000",
+            "budgets.pretrain_env_steps=100000",
             "supervision.heartbeat_timeout_ms=3000",
-        ],
-    );
+        ][..],
+        sets,
+    ]
+    .concat();
+    let (_tmp, dir, mut c, seen) = live_run(tag, &[], &sets);
     let pid = child_pid(&mut c, role);
     wait_until("a checkpoint", Duration::from_secs(90), || {
         checkpoint::latest(&checkpoints(&dir)).is_some()
@@ -342,6 +346,7 @@ fn stopped_learner_is_killed_and_restarted_from_its_checkpoint() {
         "sigstop-learner",
         "role=learner",
         "learner restarted from the latest checkpoint",
+        &[],
     );
     assert!(
         !log.contains("actor restarted"),
@@ -386,8 +391,12 @@ fn a_deterministic_run_whose_learner_is_killed_runs_free_and_completes() {
 
 #[test]
 fn stopped_actor_is_killed_and_restarted() {
-    let (log, _) =
-        stopped_child_is_killed_and_restarted("sigstop-actor", "actor 1", "actor restarted");
+    let (log, _) = stopped_child_is_killed_and_restarted(
+        "sigstop-actor",
+        "actor 0",
+        "actor restarted",
+        &["actors=1"],
+    );
     assert!(!log.contains("learner restarted"), "{log}");
 }
 
@@ -820,8 +829,7 @@ fn a_run_completes_with_the_coordinator_as_pid_1() {
 /// complete checkpoint stays, and the run resumes from it and completes.
 #[test]
 fn second_sigint_exits_at_once_and_the_last_good_checkpoint_stays() {
-    let (_tmp, dir, mut c, seen) =
-        live_run("second-sigint", &[], &["budgets.pretrain_env_steps=30000"]);
+    let (_tmp, dir, mut c, seen) = live_run("second-sigint", &[], &[MID_PRETRAIN]);
     wait_until("a checkpoint", Duration::from_secs(90), || {
         checkpoint::latest(&checkpoints(&dir)).is_some()
     });
@@ -867,12 +875,20 @@ fn learner_killed_mid_checkpoint_write_resumes_from_the_last_complete_one() {
     );
     let seen = prove_scans_see(&dir);
     let learner = child_pid(&mut c, "role=learner");
-    wait_until("a periodic checkpoint", Duration::from_secs(90), || {
-        checkpoint_of(&dir, "periodic").is_some()
-    });
+    // A checkpoint's directory appears a moment before LATEST names it.
+    let mut latest = None;
+    wait_until(
+        "LATEST naming a complete checkpoint",
+        Duration::from_secs(90),
+        || {
+            latest =
+                checkpoint::latest(&checkpoints(&dir)).filter(|l| checkpoint::verify(l).is_ok());
+            latest.is_some()
+        },
+    );
+    let latest = latest.unwrap();
     // Armed: the next checkpoint the learner writes is its last. What LATEST names now is
     // complete, so the restarted learner resumes from it or a newer one.
-    let (latest, _) = latest_verified(&dir);
     std::fs::write(&arm, b"").unwrap();
     let died = c.wait_for(
         |l| l.contains("child died") && l.contains("role=learner"),
