@@ -606,10 +606,12 @@ fn invalid_config_names_the_key_and_starts_nothing() {
 fn sigint_checkpoints_and_exits_zero_and_resume_completes_the_run() {
     let tmp = TempDir::new("resume");
     let dir = tmp.0.join("run");
+    // Pre-training that the stop lands in however fast the machine; the resume then asks
+    // for a few thousand steps beyond where the stop left it.
     let mut c = Coordinator::up(
         &dir,
         &["--actors", "2"],
-        &fault(&["budgets.pretrain_env_steps=20000"]),
+        &fault(&["budgets.pretrain_env_steps=400000"]),
     );
     let seen = prove_scans_see(&dir);
     c.wait_for(
@@ -629,19 +631,32 @@ fn sigint_checkpoints_and_exits_zero_and_resume_completes_the_run() {
         log.join("\n")
     );
     let interrupted = checkpoint_of(&dir, "interrupted").expect("an interrupted checkpoint");
-    psqd_learner::checkpoint::verify(&interrupted).unwrap();
+    let stopped_at = psqd_learner::checkpoint::verify(&interrupted)
+        .unwrap()
+        .phase_env_steps;
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("run_state.json")).unwrap()).unwrap();
     assert_eq!(state["phase"], "pretrain", "stopped mid pre-training");
     assert_eq!(summary(&dir)["completed"], false);
     assert_clean(&seen);
 
-    let c = resume(&dir, &[]);
+    let c = resume(
+        &dir,
+        &[format!("budgets.pretrain_env_steps={}", stopped_at + 4000)],
+    );
     let seen = prove_scans_see(&dir);
     let (ok, log) = c.finish(Duration::from_secs(240));
     assert!(ok, "{}", log.join("\n"));
     let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(learner_log.contains("learner resumed"), "{learner_log}");
+    let pretrain = checkpoint_of(&dir, "pretrain").expect("a pretrain checkpoint");
+    assert!(
+        psqd_learner::checkpoint::verify(&pretrain)
+            .unwrap()
+            .phase_env_steps
+            >= stopped_at + 4000,
+        "the resumed pre-training did not go on from where it stopped"
+    );
     assert_complete_run(&dir);
     assert_clean(&seen);
 }
