@@ -104,36 +104,14 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         .enable_all()
         .build()?;
     let tls = psqd_transport::tls::ClientTls::read_opt(args.ca.as_deref())?;
-    let (mut client, run_id) = rt.block_on(join_run(
-        &args.coordinator,
-        tls.as_ref(),
-        args.insecure,
-        args.run_id.as_deref(),
-        args.coordinator_timeout,
-    ))?;
-    let request = RegisterActorRequest {
-        run_id: run_id.clone(),
-        token: args.token.expose().to_owned(),
-        actor_id: args.actor_id,
-        pid: std::process::id(),
-        host: hostname(),
-        transports: vec![
-            pb::TransportKind::Shm as i32,
-            pb::TransportKind::Grpc as i32,
-        ],
-        actor_credential: args
-            .ticket
-            .as_ref()
-            .map(|t| t.expose().to_owned())
-            .unwrap_or_default(),
+    let Some(joined) = rt.block_on(until_sigterm(join_and_register(&args, tls.as_ref()))) else {
+        tracing::info!(
+            coordinator = args.coordinator,
+            "SIGTERM while waiting to join the run: stopping"
+        );
+        return Ok(());
     };
-    let reg = rt
-        .block_on(register(
-            &mut client,
-            request.clone(),
-            args.coordinator_timeout,
-        ))
-        .context("the coordinator refused to register this actor")?;
+    let (client, run_id, request, reg) = joined?;
     let actor_id = reg.actor_id;
     // What makes this process the actor `actor_id`: its heartbeats and its stream to the
     // learner show it, and joining again renews it.
@@ -232,6 +210,61 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
 /// Registers with the coordinator. A refusal that says "retry" (`UNAVAILABLE`: over gRPC the
 /// learner, whose address the actor needs, has not registered yet) is retried with backoff until
 /// `deadline` has passed; any other refusal is final.
+/// `fut`'s output, or `None` once SIGTERM comes first (what `fut` was waiting for is dropped).
+async fn until_sigterm<T>(fut: impl std::future::Future<Output = T>) -> Option<T> {
+    let sigterm = async {
+        while !TERMINATED.load(Ordering::SeqCst) {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    };
+    tokio::select! {
+        out = fut => Some(out),
+        () = sigterm => None,
+    }
+}
+
+/// Reaches the coordinator and registers with it, each retried for up to
+/// `--coordinator-timeout-s`: the client, the run's id, the registration (repeated when
+/// rejoining) and the coordinator's answer.
+async fn join_and_register(
+    args: &ActorArgs,
+    tls: Option<&psqd_transport::tls::ClientTls>,
+) -> Result<(
+    CoordinatorClient<tonic::transport::Channel>,
+    String,
+    RegisterActorRequest,
+    pb::RegisterActorResponse,
+)> {
+    let (mut client, run_id) = join_run(
+        &args.coordinator,
+        tls,
+        args.insecure,
+        args.run_id.as_deref(),
+        args.coordinator_timeout,
+    )
+    .await?;
+    let request = RegisterActorRequest {
+        run_id: run_id.clone(),
+        token: args.token.expose().to_owned(),
+        actor_id: args.actor_id,
+        pid: std::process::id(),
+        host: hostname(),
+        transports: vec![
+            pb::TransportKind::Shm as i32,
+            pb::TransportKind::Grpc as i32,
+        ],
+        actor_credential: args
+            .ticket
+            .as_ref()
+            .map(|t| t.expose().to_owned())
+            .unwrap_or_default(),
+    };
+    let reg = register(&mut client, request.clone(), args.coordinator_timeout)
+        .await
+        .context("the coordinator refused to register this actor")?;
+    Ok((client, run_id, request, reg))
+}
+
 async fn register(
     client: &mut CoordinatorClient<tonic::transport::Channel>,
     request: RegisterActorRequest,

@@ -1026,3 +1026,68 @@ fn a_full_disk_skips_periodic_checkpoints_and_the_run_completes() {
         );
     }
 }
+
+/// An actor still waiting for its coordinator (nobody listens at the address) stops on SIGTERM
+/// with status 0 and says so, rather than retrying until `--coordinator-timeout-s` runs out: a
+/// process supervisor or a cluster stopping it gets it back at once.
+#[test]
+fn an_actor_waiting_for_its_coordinator_stops_on_sigterm() {
+    use std::io::Read;
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = TempDir::new("actor-sigterm");
+    let token = tmp.0.join("token");
+    std::fs::write(&token, "5e".repeat(20)).unwrap();
+    std::fs::set_permissions(&token, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    /// Killed if the test fails, so that nothing outlives it.
+    struct Actor(std::process::Child);
+    impl Drop for Actor {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut actor = Actor(
+        std::process::Command::new(bin("actor"))
+            .args(["run", "--coordinator", &format!("127.0.0.1:{port}")])
+            .arg("--token-file")
+            .arg(&token)
+            .args(["--coordinator-timeout-s", "600"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("the actor starts"),
+    );
+    let actor = &mut actor.0;
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(
+        actor.try_wait().unwrap().is_none(),
+        "the actor stopped before it was told to"
+    );
+    signal(actor.id(), libc::SIGTERM);
+    let mut status = None;
+    wait_until(
+        "the actor to exit on SIGTERM",
+        Duration::from_secs(10),
+        || {
+            status = actor.try_wait().unwrap();
+            status.is_some()
+        },
+    );
+    let mut err = String::new();
+    actor
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    assert!(status.unwrap().success(), "{err}");
+    assert!(
+        err.contains("SIGTERM while waiting to join the run: stopping"),
+        "{err}"
+    );
+}
