@@ -213,9 +213,23 @@ pub struct DeadRunCleanup {
     pub failed: Vec<(String, String)>,
 }
 
+/// The run of a service segment, from its name after `psqd_` (`<run>_<service hash>` and then
+/// `_…` or `.…`): the longest such prefix, since a run id may hold `_` and hex digits but what
+/// follows the service hash holds no 40 of them in a row.
+fn service_segment_run(rest: &str) -> Option<&str> {
+    let b = rest.as_bytes();
+    (1..b.len()).rev().filter(|&i| b[i] == b'_').find_map(|i| {
+        let hash = b.get(i + 1..i + 41)?;
+        let next = *b.get(i + 41)?;
+        (hash.iter().all(u8::is_ascii_hexdigit) && matches!(next, b'_' | b'.')).then(|| &rest[..i])
+    })
+}
+
 /// The ids of psqd runs with iceoryx2 files on this host: from the node monitor files
-/// (`psqd_<run>_<node id>.node_monitor…`) and the node counters
-/// (`psqd_<run>_<hash>_node.….global_mgmt`).
+/// (`psqd_<run>_<node id>.node_monitor…`), the node counters
+/// (`psqd_<run>_<hash>_node.….global_mgmt`) and the service segments
+/// (`psqd_<run>_<service hash>_….event_mgmt`, say), which a process killed while creating a
+/// port may leave as the run's only file.
 fn runs_on_host() -> Vec<String> {
     let config = Config::default();
     let mut ids = std::collections::BTreeSet::new();
@@ -235,6 +249,7 @@ fn runs_on_host() -> Vec<String> {
                     .and_then(|(head, _)| head.rsplit_once('_'))
                     .filter(|(_, hash)| hash.bytes().all(|b| b.is_ascii_hexdigit()))
                     .map(|(id, _)| id)
+                    .or_else(|| service_segment_run(rest))
             } else {
                 rest.split_once(monitor.as_str())
                     .and_then(|(head, _)| head.rsplit_once('_'))
@@ -291,5 +306,47 @@ mod tests {
         result.unwrap();
         assert!(!orphan_left, "{} was left", orphan.display());
         assert!(other_left, "{} of another run was removed", other.display());
+    }
+
+    /// A service segment names its run: the whole prefix before the service hash, though the
+    /// run id holds `_` and hex digits of its own; names without a hash name no run.
+    #[test]
+    fn a_service_segment_names_its_run() {
+        let hash = "33c1ac61b54bf6edd0a0a8390f0c2fd7cf74d745";
+        for run in ["r1798164274-16908", "a_b", "x_0123", &format!("y_{hash}z")] {
+            for tail in ["_5545.event_mgmt", ".static", "_node.1.global_mgmt"] {
+                let rest = format!("{run}_{hash}{tail}");
+                assert_eq!(service_segment_run(&rest), Some(run), "{rest}");
+            }
+        }
+        for rest in [
+            "r1_33c1ac61.event_mgmt",
+            &format!("{hash}_1.event_mgmt"),
+            &format!("r1_{hash}"),
+            &format!("r1_{}_1.event_mgmt", &hash[1..]),
+            "",
+        ] {
+            assert_eq!(service_segment_run(rest), None, "{rest}");
+        }
+    }
+
+    /// A dead run whose only file left is a service segment is among the runs the next
+    /// start's sweep ([`remove_dead_runs`]) looks at, and what the sweep does to each of them
+    /// removes it. (The sweep itself is not called here: it looks at every run on the host,
+    /// those of the tests running beside this one too.)
+    #[test]
+    fn a_run_left_with_only_a_service_segment_is_swept() {
+        let run = format!("cleanup-sweep-{}", std::process::id());
+        let hash = "33c1ac61b54bf6edd0a0a8390f0c2fd7cf74d745";
+        let orphan =
+            std::path::Path::new(SHM_DIR).join(format!("psqd_{run}_{hash}_5545.event_mgmt"));
+        std::fs::write(&orphan, b"").unwrap();
+        let found = runs_on_host().contains(&run);
+        let cleaned = run_config(&run).and_then(|config| clean_domain(&config, &run));
+        let left = orphan.exists();
+        let _ = std::fs::remove_file(&orphan);
+        assert!(found, "{run} is not among the runs on the host");
+        assert!(cleaned.unwrap(), "the domain of {run} reads as in use");
+        assert!(!left, "{} was left", orphan.display());
     }
 }
