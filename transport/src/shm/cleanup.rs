@@ -287,16 +287,21 @@ pub fn remove_dead_runs() -> DeadRunCleanup {
 mod tests {
     use super::*;
 
+    /// A service hash as iceoryx2 writes it: 40 hex digits.
+    const HASH: &str = "33c1ac61b54bf6edd0a0a8390f0c2fd7cf74d745";
+
+    /// Where the event segment of run `run`'s service `HASH` would be.
+    fn segment_of(run: &str) -> std::path::PathBuf {
+        std::path::Path::new(SHM_DIR).join(format!("psqd_{run}_{HASH}_5545.event_mgmt"))
+    }
+
     /// A service segment that no node recorded goes with the run's domain; one of a run whose
     /// id extends this one stays.
     #[test]
     fn an_orphaned_service_segment_goes_with_the_domain() {
         let run = format!("cleanup-test-{}", std::process::id());
-        let hash = "33c1ac61b54bf6edd0a0a8390f0c2fd7cf74d745";
-        let orphan =
-            std::path::Path::new(SHM_DIR).join(format!("psqd_{run}_{hash}_5545.event_mgmt"));
-        let other =
-            std::path::Path::new(SHM_DIR).join(format!("psqd_{run}_x_{hash}_5545.event_mgmt"));
+        let orphan = segment_of(&run);
+        let other = segment_of(&format!("{run}_x"));
         std::fs::write(&orphan, b"").unwrap();
         std::fs::write(&other, b"").unwrap();
         let result = remove_run_domain(&run);
@@ -312,7 +317,7 @@ mod tests {
     /// run id holds `_` and hex digits of its own; names without a hash name no run.
     #[test]
     fn a_service_segment_names_its_run() {
-        let hash = "33c1ac61b54bf6edd0a0a8390f0c2fd7cf74d745";
+        let hash = HASH;
         for run in ["r1798164274-16908", "a_b", "x_0123", &format!("y_{hash}z")] {
             for tail in ["_5545.event_mgmt", ".static", "_node.1.global_mgmt"] {
                 let rest = format!("{run}_{hash}{tail}");
@@ -337,9 +342,7 @@ mod tests {
     #[test]
     fn a_run_left_with_only_a_service_segment_is_swept() {
         let run = format!("cleanup-sweep-{}", std::process::id());
-        let hash = "33c1ac61b54bf6edd0a0a8390f0c2fd7cf74d745";
-        let orphan =
-            std::path::Path::new(SHM_DIR).join(format!("psqd_{run}_{hash}_5545.event_mgmt"));
+        let orphan = segment_of(&run);
         std::fs::write(&orphan, b"").unwrap();
         let found = runs_on_host().contains(&run);
         let cleaned = run_config(&run).and_then(|config| clean_domain(&config, &run));
