@@ -207,9 +207,6 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     result
 }
 
-/// Registers with the coordinator. A refusal that says "retry" (`UNAVAILABLE`: over gRPC the
-/// learner, whose address the actor needs, has not registered yet) is retried with backoff until
-/// `deadline` has passed; any other refusal is final.
 /// `fut`'s output, or `None` once SIGTERM comes first (what `fut` was waiting for is dropped).
 async fn until_sigterm<T>(fut: impl std::future::Future<Output = T>) -> Option<T> {
     let sigterm = async {
@@ -265,6 +262,9 @@ async fn join_and_register(
     Ok((client, run_id, request, reg))
 }
 
+/// Registers with the coordinator. A refusal that says "retry" (`UNAVAILABLE`: over gRPC the
+/// learner, whose address the actor needs, has not registered yet) is retried with backoff until
+/// `deadline` has passed; any other refusal is final.
 async fn register(
     client: &mut CoordinatorClient<tonic::transport::Channel>,
     request: RegisterActorRequest,

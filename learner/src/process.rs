@@ -880,9 +880,9 @@ fn write_checkpoint(
         bail!("refusing to write checkpoint {tag:?}: {why}");
     }
     // A deterministic run's periodic checkpoint is written at the weights it just published,
-    // under their version, so that it changes nothing the run does after.
-    // The version moves only once the checkpoint is written: a write a full disk refused
-    // changes nothing the run does after.
+    // under their version, so that it changes nothing the run does after; any other takes the
+    // next version, and only once it is written, so that a write a full disk refused changes
+    // nothing either.
     let scheduled_periodic = s.rounds.is_some() && tag == "periodic";
     let version = if scheduled_periodic {
         *s.version
