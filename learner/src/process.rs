@@ -824,22 +824,23 @@ fn train_loop(mut s: TrainLoop<'_>) -> Result<()> {
 /// How often a checkpoint the coordinator asked for is tried again on a full disk.
 const SPACE_RETRY: Duration = Duration::from_secs(1);
 
-/// A checkpoint the coordinator asked for that a full disk could not take, and when to try again.
+/// A checkpoint the coordinator asked for that a full disk could not take, and when it was
+/// last tried.
 struct WaitingForSpace {
     tag: String,
-    since: Instant,
+    tried: Instant,
 }
 
 impl WaitingForSpace {
     fn new(tag: &str) -> Self {
         Self {
             tag: tag.to_owned(),
-            since: Instant::now(),
+            tried: Instant::now(),
         }
     }
 
     fn retry_due(&self) -> bool {
-        self.since.elapsed() >= SPACE_RETRY
+        self.tried.elapsed() >= SPACE_RETRY
     }
 }
 
